@@ -1,0 +1,646 @@
+//! `ExperimentConfig`: the one root configuration of a run, read from TOML.
+//!
+//! Every section has defaults (the `quick` preset's values), unknown keys are rejected by the
+//! parser with the key and line named, and [`ExperimentConfig::validate`] rejects impossible
+//! values with the dotted field path (`gaze.k`, `sim.image_side`, ...).
+
+mod sim;
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+pub use sim::{ConditionStrengths, SimConfig};
+
+use crate::candidates::CandidateSet;
+use crate::error::{CoreError, Result};
+use crate::image::MaskFill;
+use crate::normalize::RelevanceNorm;
+use crate::normalizer::NormKind;
+
+/// The four precision tasks of the benchmark (the paper's appendix).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TaskName {
+    /// Straw insertion: an 11.8 mm straw into a 13.8 mm cup opening.
+    Straw,
+    /// Hose insertion: a compliant 4.6 mm hose into a 5.0 mm opening.
+    Hose,
+    /// LEGO assembly: an eight-hole brick onto its mating brick.
+    Lego,
+    /// Connector plug-in: a 24-pin connector into its socket, 0.4 mm clearance.
+    Connector,
+}
+
+impl TaskName {
+    /// All tasks, in the paper's table order.
+    pub const ALL: [TaskName; 4] =
+        [TaskName::Straw, TaskName::Hose, TaskName::Lego, TaskName::Connector];
+
+    /// The lowercase name used in configs, paths and reports.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TaskName::Straw => "straw",
+            TaskName::Hose => "hose",
+            TaskName::Lego => "lego",
+            TaskName::Connector => "connector",
+        }
+    }
+}
+
+impl std::fmt::Display for TaskName {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for TaskName {
+    type Err = CoreError;
+    fn from_str(s: &str) -> Result<Self> {
+        TaskName::ALL.into_iter().find(|t| t.as_str() == s).ok_or_else(|| {
+            CoreError::config("task", format!("unknown task `{s}` (straw, hose, lego, connector)"))
+        })
+    }
+}
+
+/// Evaluation-time visual conditions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Condition {
+    /// The demonstration distribution.
+    Clean,
+    /// Distractor objects of task-like shapes and colours near the target.
+    Clutter,
+    /// A strong global change of light intensity, direction and colour.
+    Lighting,
+    /// Moving specular spots.
+    Glare,
+}
+
+impl Condition {
+    /// All conditions.
+    pub const ALL: [Condition; 4] =
+        [Condition::Clean, Condition::Clutter, Condition::Lighting, Condition::Glare];
+
+    /// The lowercase name used in configs, paths and reports.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Condition::Clean => "clean",
+            Condition::Clutter => "clutter",
+            Condition::Lighting => "lighting",
+            Condition::Glare => "glare",
+        }
+    }
+}
+
+impl std::fmt::Display for Condition {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for Condition {
+    type Err = CoreError;
+    fn from_str(s: &str) -> Result<Self> {
+        Condition::ALL.into_iter().find(|c| c.as_str() == s).ok_or_else(|| {
+            CoreError::config(
+                "condition",
+                format!("unknown condition `{s}` (clean, clutter, lighting, glare)"),
+            )
+        })
+    }
+}
+
+/// The root configuration of an experiment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ExperimentConfig {
+    /// Preset or experiment name, written into reports.
+    pub name: String,
+    /// Master seed: data generation, initialization, sampling and evaluation derive from it.
+    pub seed: u64,
+    /// The task `cargo xtask train` runs.
+    pub task: TaskName,
+    /// The tasks `cargo xtask reproduce` runs (Tables I and II).
+    pub tasks: Vec<TaskName>,
+    /// Simulator.
+    pub sim: SimConfig,
+    /// Demonstration datasets.
+    pub data: DataConfig,
+    /// ViT vision encoder.
+    pub vision: VisionConfig,
+    /// VLA policy: prefix and flow-matching action expert.
+    pub policy: PolicyConfig,
+    /// Counterfactual relevance and the gaze head (Stage II).
+    pub gaze: GazeConfig,
+    /// Stage I: policy initialization.
+    pub stage1: Stage1Config,
+    /// Stage II: action-to-gaze distillation.
+    pub stage2: Stage2Config,
+    /// Stage III: gaze-to-action refinement.
+    pub stage3: Stage3Config,
+    /// Evaluation.
+    pub eval: EvalConfig,
+}
+
+impl Default for ExperimentConfig {
+    fn default() -> Self {
+        ExperimentConfig {
+            name: "default".into(),
+            seed: 0,
+            task: TaskName::Straw,
+            tasks: TaskName::ALL.to_vec(),
+            sim: SimConfig::default(),
+            data: DataConfig::default(),
+            vision: VisionConfig::default(),
+            policy: PolicyConfig::default(),
+            gaze: GazeConfig::default(),
+            stage1: Stage1Config::default(),
+            stage2: Stage2Config::default(),
+            stage3: Stage3Config::default(),
+            eval: EvalConfig::default(),
+        }
+    }
+}
+
+/// `[data]`: demonstration datasets.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DataConfig {
+    /// Expert demonstrations per task.
+    pub demos_per_task: usize,
+    /// Fraction of episodes held out for validation (split by episode).
+    pub val_fraction: f32,
+    /// Where datasets are cached, relative to the working directory.
+    pub dir: PathBuf,
+    /// Episodes per shard file.
+    pub episodes_per_shard: usize,
+    /// State and action normalization.
+    pub norm: NormKind,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        DataConfig {
+            demos_per_task: 40,
+            val_fraction: 0.1,
+            dir: PathBuf::from("data"),
+            episodes_per_shard: 10,
+            norm: NormKind::ZScore,
+        }
+    }
+}
+
+/// `[vision]`: the ViT encoder, weights shared across views.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct VisionConfig {
+    /// Token width.
+    pub d_model: usize,
+    /// Transformer blocks.
+    pub layers: usize,
+    /// Attention heads; must divide `d_model`.
+    pub heads: usize,
+    /// MLP hidden width as a multiple of `d_model`.
+    pub mlp_ratio: usize,
+}
+
+impl Default for VisionConfig {
+    fn default() -> Self {
+        VisionConfig { d_model: 64, layers: 2, heads: 4, mlp_ratio: 2 }
+    }
+}
+
+/// `[policy]`: prefix tokens and the flow-matching action expert.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PolicyConfig {
+    /// Action chunk length `H`.
+    pub chunk: usize,
+    /// Actions of a chunk executed before replanning (`n_action_steps`), at most `chunk`.
+    pub execute_steps: usize,
+    /// Width of the action expert.
+    pub expert_d_model: usize,
+    /// Action expert layers.
+    pub expert_layers: usize,
+    /// Action expert heads; must divide `expert_d_model`.
+    pub expert_heads: usize,
+    /// Transformer layers over the whole prefix (0 = none).
+    pub prefix_layers: usize,
+    /// Maximum instruction length in tokens.
+    pub max_language_tokens: usize,
+    /// `t ~ Beta(a, b) * (1 - t_min) + t_min`: parameter `a`.
+    pub time_beta_a: f32,
+    /// Parameter `b` of the flow-time Beta distribution.
+    pub time_beta_b: f32,
+    /// Smallest flow time.
+    pub time_min: f32,
+    /// Euler steps from t = 1 to t = 0 at inference.
+    pub inference_steps: usize,
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        PolicyConfig {
+            chunk: 8,
+            execute_steps: 4,
+            expert_d_model: 64,
+            expert_layers: 2,
+            expert_heads: 4,
+            prefix_layers: 0,
+            max_language_tokens: 16,
+            time_beta_a: 1.5,
+            time_beta_b: 1.0,
+            time_min: 0.001,
+            inference_steps: 10,
+        }
+    }
+}
+
+/// `[gaze]`: counterfactual interventions and the gaze head.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GazeConfig {
+    /// Candidate block side in patches (paper: 2).
+    pub block: usize,
+    /// Candidate stride in patches: 2 gives 64 candidates per view, 1 gives 225.
+    pub stride: usize,
+    /// Candidates sampled per view per step (paper: K = 2).
+    pub k: usize,
+    /// Fill of a masked camera view.
+    pub mask_fill: MaskFillConfig,
+    /// Blur standard deviation in patch sides (1.0 = one patch side).
+    pub blur_sigma_patches: f32,
+    /// Normalization of relevance within a candidate set and over views.
+    pub relevance_norm: RelevanceNorm,
+    /// Draws of (t, noise) averaged per relevance estimate (M).
+    pub draws: usize,
+    /// Hidden width of the gaze MLP.
+    pub hidden: usize,
+    /// Hidden layers of the gaze MLP.
+    pub hidden_layers: usize,
+    /// Weight of the camera-mass cross-entropy between `w` and the per-view mass of `g_hat`
+    /// (0 = the paper-literal loss).
+    pub camera_mass_weight: f32,
+}
+
+impl Default for GazeConfig {
+    fn default() -> Self {
+        GazeConfig {
+            block: 2,
+            stride: 2,
+            k: 2,
+            mask_fill: MaskFillConfig::Zero,
+            blur_sigma_patches: 1.0,
+            relevance_norm: RelevanceNorm::default(),
+            draws: 1,
+            hidden: 128,
+            hidden_layers: 2,
+            camera_mass_weight: 1.0,
+        }
+    }
+}
+
+/// Fill of a masked camera view, as written in a config.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MaskFillConfig {
+    /// Black.
+    Zero,
+    /// The dataset's mean colour.
+    DatasetMean,
+}
+
+impl MaskFillConfig {
+    /// The concrete fill, given the dataset's mean colour.
+    pub fn resolve(self, dataset_mean: [f32; 3]) -> MaskFill {
+        match self {
+            MaskFillConfig::Zero => MaskFill::Zero,
+            MaskFillConfig::DatasetMean => MaskFill::Mean(dataset_mean),
+        }
+    }
+}
+
+/// Optimizer and loop settings shared by every stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OptimConfig {
+    /// Optimization steps (the cap, for Stage I).
+    pub steps: usize,
+    /// Frames per batch.
+    pub batch_size: usize,
+    /// Peak AdamW learning rate.
+    pub lr: f64,
+    /// AdamW weight decay.
+    pub weight_decay: f32,
+    /// Linear warm-up steps before cosine decay.
+    pub warmup_steps: usize,
+    /// Global gradient-norm clip (0 = off).
+    pub grad_clip: f32,
+    /// Steps between validation passes.
+    pub val_every: usize,
+    /// Steps between checkpoints.
+    pub checkpoint_every: usize,
+}
+
+impl Default for OptimConfig {
+    fn default() -> Self {
+        OptimConfig::with_steps(1000, 1e-3)
+    }
+}
+
+impl OptimConfig {
+    fn with_steps(steps: usize, lr: f64) -> Self {
+        OptimConfig {
+            steps,
+            batch_size: 16,
+            lr,
+            weight_decay: 1e-4,
+            warmup_steps: steps / 20,
+            grad_clip: 1.0,
+            val_every: (steps / 10).max(1),
+            checkpoint_every: (steps / 4).max(1),
+        }
+    }
+
+    fn validate(&self, section: &str) -> Result<()> {
+        let f = |name: &str| format!("{section}.{name}");
+        if self.steps == 0 {
+            return Err(CoreError::config(f("steps"), "must be > 0"));
+        }
+        if self.batch_size == 0 {
+            return Err(CoreError::config(f("batch_size"), "must be > 0"));
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return Err(CoreError::config(f("lr"), "must be a finite number > 0"));
+        }
+        if !(self.weight_decay >= 0.0) {
+            return Err(CoreError::config(f("weight_decay"), "must be >= 0"));
+        }
+        if self.warmup_steps > self.steps {
+            return Err(CoreError::config(f("warmup_steps"), "must not exceed steps"));
+        }
+        if !(self.grad_clip >= 0.0) {
+            return Err(CoreError::config(f("grad_clip"), "must be >= 0 (0 = off)"));
+        }
+        if self.val_every == 0 {
+            return Err(CoreError::config(f("val_every"), "must be > 0"));
+        }
+        if self.checkpoint_every == 0 {
+            return Err(CoreError::config(f("checkpoint_every"), "must be > 0"));
+        }
+        Ok(())
+    }
+}
+
+/// `[stage1]`: policy initialization.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Stage1Config {
+    /// Optimizer and loop (`[stage1.optim]`); `steps` is the cap.
+    pub optim: OptimConfig,
+    /// Stop once the validation action loss falls below this (paper: 0.002).
+    pub eps_act: f32,
+}
+
+impl Default for Stage1Config {
+    fn default() -> Self {
+        Stage1Config { optim: OptimConfig::with_steps(1500, 1e-3), eps_act: 0.002 }
+    }
+}
+
+/// `[stage2]`: gaze-head distillation with the policy frozen.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Stage2Config {
+    /// Optimizer and loop (`[stage2.optim]`).
+    pub optim: OptimConfig,
+}
+
+impl Default for Stage2Config {
+    fn default() -> Self {
+        Stage2Config { optim: OptimConfig::with_steps(400, 1e-3) }
+    }
+}
+
+/// `[stage3]`: gaze-to-action refinement.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Stage3Config {
+    /// Optimizer and loop (`[stage3.optim]`); the base policy is Stage I continued for as many
+    /// steps.
+    pub optim: OptimConfig,
+    /// `lambda_align`, the weight of `||alpha - g_hat||^2`.
+    pub lambda_align: f32,
+    /// Resolve conflicts between the action and alignment gradients with PCGrad.
+    pub pcgrad: bool,
+}
+
+impl Default for Stage3Config {
+    fn default() -> Self {
+        Stage3Config { optim: OptimConfig::with_steps(500, 3e-4), lambda_align: 1.0, pcgrad: true }
+    }
+}
+
+/// `[eval]`: S_GT frames and closed-loop evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvalConfig {
+    /// Closed-loop episodes per task, condition and method.
+    pub episodes: usize,
+    /// First evaluation seed; evaluation seeds are disjoint from demonstration seeds.
+    pub seed_start: u64,
+    /// Conditions evaluated by `reproduce`.
+    pub conditions: Vec<Condition>,
+    /// Held-out expert episodes from which S_GT frames are sampled.
+    pub sgt_episodes: usize,
+    /// Frames sampled per held-out episode, spread across its phases.
+    pub sgt_frames_per_episode: usize,
+    /// Episodes stepped in parallel by the vectorized environment.
+    pub parallel_envs: usize,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            episodes: 50,
+            seed_start: 1_000_000,
+            conditions: vec![Condition::Clean],
+            sgt_episodes: 10,
+            sgt_frames_per_episode: 30,
+            parallel_envs: 50,
+        }
+    }
+}
+
+impl ExperimentConfig {
+    /// Parses a TOML document; `path` only names the source in errors.
+    ///
+    /// # Errors
+    /// [`CoreError::ConfigParse`] for syntax errors, unknown keys and wrong types, naming the key.
+    pub fn from_toml_str(text: &str, path: &Path) -> Result<Self> {
+        toml::from_str(text)
+            .map_err(|e| CoreError::ConfigParse { path: path.to_path_buf(), message: e.to_string() })
+    }
+
+    /// Reads, parses and validates a TOML config file.
+    ///
+    /// # Errors
+    /// [`CoreError::Io`] when the file cannot be read, [`CoreError::ConfigParse`] when it does
+    /// not parse, [`CoreError::Config`] (with the file named) when a value is impossible.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| CoreError::Io { op: "read", path: path.to_path_buf(), source })?;
+        let cfg = Self::from_toml_str(&text, path)?;
+        cfg.validate().map_err(|e| match e {
+            CoreError::Config { field, reason, .. } => {
+                CoreError::Config { field, reason, source_path: Some(path.to_path_buf()) }
+            }
+            other => other,
+        })?;
+        Ok(cfg)
+    }
+
+    /// The config as TOML (the run directory's resolved `config.toml`).
+    pub fn to_toml_string(&self) -> String {
+        toml::to_string_pretty(self).expect("every config field serializes to TOML")
+    }
+
+    /// Rejects impossible values and combinations, naming the first bad field.
+    ///
+    /// # Errors
+    /// [`CoreError::Config`] with the dotted field path.
+    pub fn validate(&self) -> Result<()> {
+        self.sim.validate()?;
+        if self.tasks.is_empty() {
+            return Err(CoreError::config("tasks", "must name at least one task"));
+        }
+        let d = &self.data;
+        if d.demos_per_task < 2 {
+            return Err(CoreError::config(
+                "data.demos_per_task",
+                "must be at least 2 (one training and one validation episode)",
+            ));
+        }
+        if !(d.val_fraction > 0.0 && d.val_fraction < 1.0) {
+            return Err(CoreError::config("data.val_fraction", "must lie strictly between 0 and 1"));
+        }
+        if d.episodes_per_shard == 0 {
+            return Err(CoreError::config("data.episodes_per_shard", "must be > 0"));
+        }
+        let v = &self.vision;
+        for (field, value) in
+            [("vision.d_model", v.d_model), ("vision.layers", v.layers), ("vision.heads", v.heads)]
+        {
+            if value == 0 {
+                return Err(CoreError::config(field, "must be > 0"));
+            }
+        }
+        if v.d_model % v.heads != 0 {
+            return Err(CoreError::config(
+                "vision.heads",
+                format!("{} does not divide vision.d_model = {}", v.heads, v.d_model),
+            ));
+        }
+        if v.mlp_ratio == 0 {
+            return Err(CoreError::config("vision.mlp_ratio", "must be > 0"));
+        }
+        let p = &self.policy;
+        for (field, value) in [
+            ("policy.chunk", p.chunk),
+            ("policy.expert_d_model", p.expert_d_model),
+            ("policy.expert_layers", p.expert_layers),
+            ("policy.expert_heads", p.expert_heads),
+            ("policy.max_language_tokens", p.max_language_tokens),
+            ("policy.inference_steps", p.inference_steps),
+            ("policy.execute_steps", p.execute_steps),
+        ] {
+            if value == 0 {
+                return Err(CoreError::config(field, "must be > 0"));
+            }
+        }
+        if p.execute_steps > p.chunk {
+            return Err(CoreError::config(
+                "policy.execute_steps",
+                format!("{} exceeds policy.chunk = {}", p.execute_steps, p.chunk),
+            ));
+        }
+        if p.expert_d_model % p.expert_heads != 0 {
+            return Err(CoreError::config(
+                "policy.expert_heads",
+                format!("{} does not divide policy.expert_d_model = {}", p.expert_heads, p.expert_d_model),
+            ));
+        }
+        if !(p.time_beta_a > 0.0) || !(p.time_beta_b > 0.0) {
+            return Err(CoreError::config("policy.time_beta_a", "Beta parameters must be > 0"));
+        }
+        if !(0.0..1.0).contains(&p.time_min) {
+            return Err(CoreError::config("policy.time_min", "must lie in [0, 1)"));
+        }
+        let g = &self.gaze;
+        let set = CandidateSet::new(g.block, g.stride).map_err(|e| match e {
+            CoreError::Config { field, reason, .. } => CoreError::config(field, reason),
+            other => other,
+        })?;
+        if g.k == 0 || g.k > set.len() {
+            return Err(CoreError::config(
+                "gaze.k",
+                format!(
+                    "K = {} must lie in 1..={} (the {}x{} blocks at stride {} per view)",
+                    g.k,
+                    set.len(),
+                    g.block,
+                    g.block,
+                    g.stride
+                ),
+            ));
+        }
+        if !(g.blur_sigma_patches >= 0.0) {
+            return Err(CoreError::config("gaze.blur_sigma_patches", "must be >= 0"));
+        }
+        match g.relevance_norm {
+            RelevanceNorm::Relu { tolerance } if !(tolerance >= 0.0) => {
+                return Err(CoreError::config("gaze.relevance_norm.tolerance", "must be >= 0"));
+            }
+            RelevanceNorm::Softmax { temperature } if !(temperature > 0.0) => {
+                return Err(CoreError::config("gaze.relevance_norm.temperature", "must be > 0"));
+            }
+            _ => {}
+        }
+        if g.draws == 0 {
+            return Err(CoreError::config("gaze.draws", "must be > 0"));
+        }
+        if g.hidden == 0 || g.hidden_layers == 0 {
+            return Err(CoreError::config("gaze.hidden", "width and layers must be > 0"));
+        }
+        if !(g.camera_mass_weight >= 0.0) {
+            return Err(CoreError::config("gaze.camera_mass_weight", "must be >= 0"));
+        }
+        self.stage1.optim.validate("stage1")?;
+        if !(self.stage1.eps_act >= 0.0) {
+            return Err(CoreError::config("stage1.eps_act", "must be >= 0"));
+        }
+        self.stage2.optim.validate("stage2")?;
+        self.stage3.optim.validate("stage3")?;
+        if !(self.stage3.lambda_align >= 0.0 && self.stage3.lambda_align.is_finite()) {
+            return Err(CoreError::config("stage3.lambda_align", "must be a finite number >= 0"));
+        }
+        let e = &self.eval;
+        if e.episodes == 0 {
+            return Err(CoreError::config("eval.episodes", "must be > 0"));
+        }
+        if e.conditions.is_empty() {
+            return Err(CoreError::config("eval.conditions", "must name at least one condition"));
+        }
+        if e.sgt_episodes == 0 || e.sgt_frames_per_episode == 0 {
+            return Err(CoreError::config("eval.sgt_episodes", "S_GT needs at least one frame"));
+        }
+        if e.parallel_envs == 0 {
+            return Err(CoreError::config("eval.parallel_envs", "must be > 0"));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,97 @@
+//! The `[sim]` section: the simulated benchmark's rendering, control and condition settings.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{CoreError, Result};
+
+/// Settings of the simulated benchmark (`actgaze-sim`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimConfig {
+    /// Side of every camera image in pixels; a positive multiple of 16.
+    pub image_side: usize,
+    /// Supersampling factor per axis for anti-aliasing (1 = none).
+    pub supersample: usize,
+    /// Control frequency in Hz (one action per control step).
+    pub control_hz: f32,
+    /// Step limit of an episode; an episode not finished by then is a timeout.
+    pub max_steps: usize,
+    /// Standard deviation of the scripted expert's injected position noise, in metres.
+    pub expert_noise: f32,
+    /// Strength of the evaluation-time visual conditions.
+    pub conditions: ConditionStrengths,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            image_side: 64,
+            supersample: 2,
+            control_hz: 10.0,
+            max_steps: 120,
+            expert_noise: 0.002,
+            conditions: ConditionStrengths::default(),
+        }
+    }
+}
+
+/// Densities and strengths of the visual conditions; chosen at evaluation time, never applied to
+/// demonstrations.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ConditionStrengths {
+    /// Number of distractor objects placed near the target under `clutter`.
+    pub clutter_objects: usize,
+    /// Relative change of light intensity under `lighting` (0 = none, 1 = strong).
+    pub lighting_strength: f32,
+    /// Number of moving specular spots under `glare`.
+    pub glare_spots: usize,
+    /// Peak brightness added by a glare spot, in [0, 1].
+    pub glare_strength: f32,
+}
+
+impl Default for ConditionStrengths {
+    fn default() -> Self {
+        ConditionStrengths {
+            clutter_objects: 4,
+            lighting_strength: 0.6,
+            glare_spots: 2,
+            glare_strength: 0.8,
+        }
+    }
+}
+
+impl SimConfig {
+    /// Rejects impossible values, naming the field.
+    ///
+    /// # Errors
+    /// [`CoreError::Config`] naming the first bad field.
+    pub fn validate(&self) -> Result<()> {
+        if self.image_side == 0 || self.image_side % 16 != 0 {
+            return Err(CoreError::config(
+                "sim.image_side",
+                format!("{} is not a positive multiple of 16 (the patch grid is 16x16)", self.image_side),
+            ));
+        }
+        if !(1..=8).contains(&self.supersample) {
+            return Err(CoreError::config("sim.supersample", "must be in 1..=8"));
+        }
+        if !(self.control_hz > 0.0) {
+            return Err(CoreError::config("sim.control_hz", "must be > 0"));
+        }
+        if self.max_steps == 0 {
+            return Err(CoreError::config("sim.max_steps", "must be > 0"));
+        }
+        if !(self.expert_noise >= 0.0) {
+            return Err(CoreError::config("sim.expert_noise", "must be >= 0"));
+        }
+        let c = &self.conditions;
+        if !(0.0..=1.0).contains(&c.lighting_strength) {
+            return Err(CoreError::config("sim.conditions.lighting_strength", "must be in [0, 1]"));
+        }
+        if !(0.0..=1.0).contains(&c.glare_strength) {
+            return Err(CoreError::config("sim.conditions.glare_strength", "must be in [0, 1]"));
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,113 @@
+use super::*;
+
+fn parse(text: &str) -> Result<ExperimentConfig> {
+    let cfg = ExperimentConfig::from_toml_str(text, Path::new("test.toml"))?;
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+fn field_of(err: &CoreError) -> &str {
+    match err {
+        CoreError::Config { field, .. } => field,
+        other => panic!("expected a config error, got {other}"),
+    }
+}
+
+fn presets_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs")
+}
+
+#[test]
+fn the_defaults_validate() {
+    ExperimentConfig::default().validate().expect("defaults are valid");
+}
+
+#[test]
+fn every_preset_parses_and_validates() {
+    for name in ["smoke", "quick", "paper"] {
+        let path = presets_dir().join(format!("{name}.toml"));
+        let cfg = ExperimentConfig::load(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(cfg.name, name);
+    }
+}
+
+#[test]
+fn the_paper_preset_uses_the_papers_settings() {
+    let cfg = ExperimentConfig::load(&presets_dir().join("paper.toml")).expect("valid");
+    assert_eq!(cfg.data.demos_per_task, 200);
+    assert_eq!(cfg.eval.episodes, 50);
+    assert_eq!((cfg.gaze.k, cfg.gaze.block, cfg.gaze.stride), (2, 2, 2));
+    assert_eq!(cfg.stage1.eps_act, 0.002);
+    assert_eq!(cfg.tasks, TaskName::ALL.to_vec());
+}
+
+#[test]
+fn an_unknown_key_is_rejected_with_its_name() {
+    let err = parse("[gaze]\nkk = 3\n").expect_err("unknown key");
+    let msg = err.to_string();
+    assert!(matches!(err, CoreError::ConfigParse { .. }));
+    assert!(msg.contains("kk") && msg.contains("test.toml"), "{msg}");
+    let err = parse("bogus = 1\n").expect_err("unknown root key");
+    assert!(err.to_string().contains("bogus"), "{err}");
+}
+
+#[test]
+fn an_image_side_of_60_is_rejected_naming_the_field() {
+    let err = parse("[sim]\nimage_side = 60\n").expect_err("60 % 16 != 0");
+    assert_eq!(field_of(&err), "sim.image_side");
+    assert!(err.to_string().contains("60"), "{err}");
+}
+
+#[test]
+fn k_of_100_is_rejected_naming_the_field() {
+    let err = parse("[gaze]\nk = 100\n").expect_err("K > 64");
+    assert_eq!(field_of(&err), "gaze.k");
+    assert!(err.to_string().contains("1..=64"), "{err}");
+    // With stride 1 the set holds 225 blocks, so K = 100 is fine.
+    parse("[gaze]\nk = 100\nstride = 1\n").expect("K = 100 of 225");
+}
+
+#[test]
+fn impossible_values_name_their_fields() {
+    let cases = [
+        ("[stage3]\nlambda_align = -1.0\n", "stage3.lambda_align"),
+        ("[stage1.optim]\nsteps = 0\n", "stage1.steps"),
+        ("[stage2.optim]\nbatch_size = 0\n", "stage2.batch_size"),
+        ("[policy]\nchunk = 4\nexecute_steps = 8\n", "policy.execute_steps"),
+        ("[vision]\nd_model = 30\nheads = 4\n", "vision.heads"),
+        ("[data]\nval_fraction = 1.5\n", "data.val_fraction"),
+        ("[gaze]\nblock = 0\n", "gaze.block"),
+        ("[gaze]\nrelevance_norm = { kind = \"softmax\", temperature = 0.0 }\n", "gaze.relevance_norm.temperature"),
+    ];
+    for (text, field) in cases {
+        let err = parse(text).expect_err(text);
+        assert_eq!(field_of(&err), field, "{text}");
+    }
+}
+
+#[test]
+fn a_file_error_names_the_file() {
+    let dir = std::env::temp_dir().join(format!("actgaze-cfg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let path = dir.join("bad.toml");
+    std::fs::write(&path, "[sim]\nimage_side = 60\n").expect("write");
+    let msg = ExperimentConfig::load(&path).expect_err("invalid").to_string();
+    assert!(msg.contains("bad.toml") && msg.contains("sim.image_side"), "{msg}");
+    let missing = ExperimentConfig::load(&dir.join("missing.toml")).expect_err("missing");
+    assert!(missing.to_string().contains("missing.toml"));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn the_resolved_config_round_trips_through_toml() {
+    let cfg = ExperimentConfig::default();
+    let back = parse(&cfg.to_toml_string()).expect("round trip");
+    assert_eq!(back, cfg);
+}
+
+#[test]
+fn task_and_condition_names_parse() {
+    assert_eq!("lego".parse::<TaskName>().ok(), Some(TaskName::Lego));
+    assert!("legos".parse::<TaskName>().is_err());
+    assert_eq!("glare".parse::<Condition>().ok(), Some(Condition::Glare));
+}

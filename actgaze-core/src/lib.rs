@@ -1,0 +1,43 @@
+//! Pure data and math of ActGaze, with no deep-learning framework: the 16x16 patch grid and its
+//! view-major index, candidate regions, multi-view image buffers and the two counterfactual
+//! interventions (camera mask, region blur), the normalizations that turn relevance responses
+//! `r_t(S)` into distributions `q_{t,v}` and camera weights `w_{t,v}`, the Ground-Truth Alignment
+//! Score `S_GT`, per-dimension state/action normalizers, the experiment configuration, and the
+//! run-directory layout shared by training and evaluation.
+//!
+//! Architecture invariant: this crate depends on no other actgaze crate and never on burn. The
+//! pure-Rust functions here are the reference that tensor implementations are tested against.
+//!
+//! ```
+//! use actgaze_core::{CandidateSet, Intervention, MaskFill, MultiViewImage};
+//! use actgaze_core::normalize::{relevance_to_distribution, RelevanceNorm};
+//!
+//! let mut image = MultiViewImage::zeros(3, 64)?;          // [views, 3, 64, 64]
+//! let candidates = CandidateSet::new(2, 2)?;               // 64 blocks of 2x2 patches per view
+//! let block = candidates.as_slice()[10];
+//! image.apply(&Intervention::BlurRegion { view: 1, candidate: block, sigma: 4.0 })?;
+//! image.apply(&Intervention::MaskView { view: 0, fill: MaskFill::Zero })?;
+//!
+//! // r_t(S) for K = 2 candidates -> q_{t,v}
+//! let q = relevance_to_distribution(&[0.03, 0.01], RelevanceNorm::default());
+//! assert!((q[0] - 0.75).abs() < 1e-6);
+//! # Ok::<(), actgaze_core::CoreError>(())
+//! ```
+
+pub mod candidates;
+pub mod config;
+pub mod error;
+pub mod grid;
+pub mod image;
+pub mod normalize;
+pub mod normalizer;
+pub mod run;
+pub mod sgt;
+
+pub use candidates::{Candidate, CandidateSet};
+pub use config::{Condition, ExperimentConfig, TaskName};
+pub use error::{CoreError, Result};
+pub use grid::{GRID, PATCHES_PER_VIEW, PatchGrid, PatchIndex};
+pub use image::{Intervention, MaskFill, MultiViewImage};
+pub use normalizer::{NormKind, NormStats, Normalizer};
+pub use sgt::PixelBox;

@@ -1,0 +1,174 @@
+//! The run-directory layout and its metadata schema, shared by the trainer (which writes runs)
+//! and the evaluator (which reads them) so that neither depends on the other; and atomic file
+//! writes, so that an interrupted write never replaces a good file with half a file.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{CoreError, Result};
+
+/// Paths inside a run directory `runs/NAME/`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RunLayout {
+    root: PathBuf,
+}
+
+impl RunLayout {
+    /// The layout rooted at `root` (nothing is created).
+    pub fn new(root: impl Into<PathBuf>) -> Self {
+        RunLayout { root: root.into() }
+    }
+
+    /// The run directory.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// The resolved config, `config.toml`.
+    pub fn config(&self) -> PathBuf {
+        self.root.join("config.toml")
+    }
+
+    /// Run metadata, `metadata.json` ([`RunMetadata`]).
+    pub fn metadata(&self) -> PathBuf {
+        self.root.join("metadata.json")
+    }
+
+    /// One JSON object per line of metrics, `metrics.jsonl`.
+    pub fn metrics(&self) -> PathBuf {
+        self.root.join("metrics.jsonl")
+    }
+
+    /// A checkpoint's weights, e.g. `stage1.safetensors`.
+    pub fn checkpoint(&self, name: &str) -> PathBuf {
+        self.root.join(format!("{name}.safetensors"))
+    }
+
+    /// The JSON beside a checkpoint (its config, normalization statistics, optimizer position).
+    pub fn checkpoint_meta(&self, name: &str) -> PathBuf {
+        self.root.join(format!("{name}.json"))
+    }
+
+    /// A report file, e.g. `report.md`, `report.json`.
+    pub fn report(&self, file: &str) -> PathBuf {
+        self.root.join(file)
+    }
+
+    /// Directory of PNG heatmap overlays.
+    pub fn heatmaps(&self) -> PathBuf {
+        self.root.join("heatmaps")
+    }
+}
+
+/// `metadata.json`: what produced a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunMetadata {
+    /// Version of the metadata schema.
+    pub schema: u32,
+    /// Version of actgaze that wrote the run.
+    pub actgaze_version: String,
+    /// `git rev-parse HEAD` of the working tree, or `unknown`.
+    pub git_commit: String,
+    /// Backend name (`flex`, `wgpu`).
+    pub backend: String,
+    /// Device description.
+    pub device: String,
+    /// Worker threads of the CPU backend (or of the host for GPU backends).
+    pub threads: usize,
+    /// The master seed.
+    pub seed: u64,
+    /// Unix time the run was created, seconds.
+    pub created_unix: u64,
+}
+
+impl RunMetadata {
+    /// The current schema version.
+    pub const SCHEMA: u32 = 1;
+}
+
+/// Writes `bytes` to `path` atomically: a temporary file in the same directory, flushed and
+/// synced, then renamed over `path`. Readers see either the old file or the new one.
+///
+/// # Errors
+/// [`CoreError::Io`] naming the file.
+pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir)
+        .map_err(|source| CoreError::Io { op: "create directory", path: dir.to_path_buf(), source })?;
+    let file_name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = dir.join(format!(".{file_name}.{}.tmp", std::process::id()));
+    let io = |op, source| CoreError::Io { op, path: tmp.clone(), source };
+    let mut f = std::fs::File::create(&tmp).map_err(|e| io("create", e))?;
+    f.write_all(bytes).map_err(|e| io("write", e))?;
+    f.sync_all().map_err(|e| io("sync", e))?;
+    drop(f);
+    std::fs::rename(&tmp, path).map_err(|source| {
+        let _ = std::fs::remove_file(&tmp);
+        CoreError::Io { op: "rename into", path: path.to_path_buf(), source }
+    })
+}
+
+/// Reads and parses a JSON file, naming it in every error.
+///
+/// # Errors
+/// [`CoreError::Io`] or [`CoreError::Json`].
+pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|source| CoreError::Io { op: "read", path: path.to_path_buf(), source })?;
+    serde_json::from_str(&text)
+        .map_err(|e| CoreError::Json { path: path.to_path_buf(), message: e.to_string() })
+}
+
+/// Serializes `value` as pretty JSON and writes it atomically.
+///
+/// # Errors
+/// [`CoreError::Io`].
+pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+    let text = serde_json::to_string_pretty(value).expect("serializable values serialize");
+    atomic_write(path, text.as_bytes())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn atomic_write_replaces_and_leaves_no_temporary() {
+        let dir = std::env::temp_dir().join(format!("actgaze-run-{}", std::process::id()));
+        let path = dir.join("nested").join("a.json");
+        atomic_write(&path, b"one").expect("write");
+        atomic_write(&path, b"two").expect("overwrite");
+        assert_eq!(std::fs::read(&path).expect("read"), b"two");
+        let names: Vec<_> = std::fs::read_dir(path.parent().expect("parent"))
+            .expect("list")
+            .map(|e| e.expect("entry").file_name())
+            .collect();
+        assert_eq!(names.len(), 1, "{names:?}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn metadata_round_trips_and_bad_json_names_the_file() {
+        let dir = std::env::temp_dir().join(format!("actgaze-meta-{}", std::process::id()));
+        let layout = RunLayout::new(&dir);
+        let meta = RunMetadata {
+            schema: RunMetadata::SCHEMA,
+            actgaze_version: "0.1.0".into(),
+            git_commit: "abc".into(),
+            backend: "flex".into(),
+            device: "cpu".into(),
+            threads: 2,
+            seed: 7,
+            created_unix: 0,
+        };
+        write_json(&layout.metadata(), &meta).expect("write");
+        assert_eq!(read_json::<RunMetadata>(&layout.metadata()).expect("read"), meta);
+        std::fs::write(layout.metadata(), "{ truncated").expect("write");
+        let err = read_json::<RunMetadata>(&layout.metadata()).expect_err("corrupt");
+        assert!(err.to_string().contains("metadata.json"), "{err}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
