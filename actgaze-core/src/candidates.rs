@@ -53,7 +53,10 @@ impl CandidateSet {
     /// [`CoreError::Config`] when `block` is 0 or larger than 16, or `stride` is 0.
     pub fn new(block: usize, stride: usize) -> Result<Self> {
         if block == 0 || block > GRID {
-            return Err(CoreError::config("gaze.block", format!("{block} must be in 1..=16")));
+            return Err(CoreError::config(
+                "gaze.block",
+                format!("{block} must be in 1..=16"),
+            ));
         }
         if stride == 0 {
             return Err(CoreError::config("gaze.stride", "must be at least 1"));
@@ -63,7 +66,11 @@ impl CandidateSet {
             .iter()
             .flat_map(|&row| starts.iter().map(move |&col| Candidate { row, col, block }))
             .collect();
-        Ok(CandidateSet { block, stride, candidates })
+        Ok(CandidateSet {
+            block,
+            stride,
+            candidates,
+        })
     }
 
     /// Number of candidates per view.
@@ -102,7 +109,10 @@ impl CandidateSet {
     /// [`CoreError::TooManyCandidates`] when `k` exceeds the set.
     pub fn sample(&self, k: usize, rng: &mut impl Rng) -> Result<Vec<usize>> {
         if k > self.len() {
-            return Err(CoreError::TooManyCandidates { k, available: self.len() });
+            return Err(CoreError::TooManyCandidates {
+                k,
+                available: self.len(),
+            });
         }
         Ok(sample(rng, self.len(), k).into_vec())
     }

@@ -97,12 +97,20 @@ fn source_suffix(path: &Option<PathBuf>) -> String {
 impl CoreError {
     /// A [`CoreError::Config`] for `field` with `reason`, without a file.
     pub fn config(field: impl Into<String>, reason: impl Into<String>) -> Self {
-        CoreError::Config { field: field.into(), reason: reason.into(), source_path: None }
+        CoreError::Config {
+            field: field.into(),
+            reason: reason.into(),
+            source_path: None,
+        }
     }
 
     /// A [`CoreError::Shape`] error.
     pub fn shape(what: impl Into<String>, expected: impl ToString, got: impl ToString) -> Self {
-        CoreError::Shape { what: what.into(), expected: expected.to_string(), got: got.to_string() }
+        CoreError::Shape {
+            what: what.into(),
+            expected: expected.to_string(),
+            got: got.to_string(),
+        }
     }
 }
 

@@ -37,7 +37,11 @@ impl PatchIndex {
     pub fn from_flat(index: usize) -> Self {
         let view = index / PATCHES_PER_VIEW;
         let within = index % PATCHES_PER_VIEW;
-        PatchIndex { view, row: within / GRID, col: within % GRID }
+        PatchIndex {
+            view,
+            row: within / GRID,
+            col: within % GRID,
+        }
     }
 }
 
@@ -83,7 +87,10 @@ mod tests {
     #[test]
     fn rejects_sides_that_are_not_multiples_of_16() {
         for side in [0, 15, 60, 100] {
-            assert!(matches!(PatchGrid::new(side), Err(CoreError::ImageSide { .. })), "{side}");
+            assert!(
+                matches!(PatchGrid::new(side), Err(CoreError::ImageSide { .. })),
+                "{side}"
+            );
         }
         assert_eq!(PatchGrid::new(64).map(|g| g.patch_side()).ok(), Some(4));
         assert_eq!(PatchGrid::new(224).map(|g| g.patch_side()).ok(), Some(14));
@@ -91,7 +98,15 @@ mod tests {
 
     #[test]
     fn flat_index_is_view_major() {
-        assert_eq!(PatchIndex { view: 2, row: 3, col: 5 }.flat(), 2 * 256 + 3 * 16 + 5);
+        assert_eq!(
+            PatchIndex {
+                view: 2,
+                row: 3,
+                col: 5
+            }
+            .flat(),
+            2 * 256 + 3 * 16 + 5
+        );
     }
 
     proptest! {

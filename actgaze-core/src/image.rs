@@ -60,7 +60,11 @@ impl MultiViewImage {
     /// [`CoreError::ImageSide`] when `side` is not a positive multiple of 16.
     pub fn zeros(views: usize, side: usize) -> Result<Self> {
         let grid = PatchGrid::new(side)?;
-        Ok(MultiViewImage { views, grid, data: vec![0.0; views * 3 * side * side] })
+        Ok(MultiViewImage {
+            views,
+            grid,
+            data: vec![0.0; views * 3 * side * side],
+        })
     }
 
     /// Wraps a `[views, 3, side, side]` buffer.
@@ -134,7 +138,11 @@ impl MultiViewImage {
 
     fn check_view(&self, view: usize) -> Result<()> {
         if view >= self.views {
-            return Err(CoreError::Index { what: "view", index: view, len: self.views });
+            return Err(CoreError::Index {
+                what: "view",
+                index: view,
+                len: self.views,
+            });
         }
         Ok(())
     }
@@ -146,7 +154,11 @@ impl MultiViewImage {
     pub fn apply(&mut self, intervention: &Intervention) -> Result<()> {
         match *intervention {
             Intervention::MaskView { view, fill } => self.mask_view(view, fill),
-            Intervention::BlurRegion { view, candidate, sigma } => {
+            Intervention::BlurRegion {
+                view,
+                candidate,
+                sigma,
+            } => {
                 let rect = candidate.pixels(self.grid.patch_side());
                 self.blur_region(view, rect, sigma)
             }
@@ -256,10 +268,14 @@ mod tests {
     use proptest::prelude::*;
 
     fn noise_image(views: usize, side: usize, seed: u64) -> MultiViewImage {
-        let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        let mut s = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         let data = (0..views * 3 * side * side)
             .map(|_| {
-                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
                 (s >> 40) as f32 / (1u64 << 24) as f32
             })
             .collect();
@@ -267,7 +283,12 @@ mod tests {
     }
 
     /// The straightforward reference: blur the whole view, then copy the rectangle.
-    fn blur_reference(img: &MultiViewImage, view: usize, rect: (usize, usize, usize, usize), sigma: f32) -> MultiViewImage {
+    fn blur_reference(
+        img: &MultiViewImage,
+        view: usize,
+        rect: (usize, usize, usize, usize),
+        sigma: f32,
+    ) -> MultiViewImage {
         let side = img.side();
         let k = gaussian_kernel(sigma);
         let r = k.len() / 2;
@@ -277,17 +298,21 @@ mod tests {
             let mut tmp = vec![0.0f32; side * side];
             for y in 0..side {
                 for x in 0..side {
-                    tmp[y * side + x] = k.iter().enumerate().map(|(i, w)| {
-                        w * src[y * side + (x + i).saturating_sub(r).min(side - 1)]
-                    }).sum();
+                    tmp[y * side + x] = k
+                        .iter()
+                        .enumerate()
+                        .map(|(i, w)| w * src[y * side + (x + i).saturating_sub(r).min(side - 1)])
+                        .sum();
                 }
             }
             let dst = &mut out.view_mut(view)[c * side * side..(c + 1) * side * side];
             for y in rect.0..rect.2 {
                 for x in rect.1..rect.3 {
-                    dst[y * side + x] = k.iter().enumerate().map(|(i, w)| {
-                        w * tmp[(y + i).saturating_sub(r).min(side - 1) * side + x]
-                    }).sum();
+                    dst[y * side + x] = k
+                        .iter()
+                        .enumerate()
+                        .map(|(i, w)| w * tmp[(y + i).saturating_sub(r).min(side - 1) * side + x])
+                        .sum();
                 }
             }
         }
@@ -296,7 +321,10 @@ mod tests {
 
     #[test]
     fn images_with_bad_sides_are_rejected() {
-        assert!(matches!(MultiViewImage::zeros(3, 60), Err(CoreError::ImageSide { side: 60 })));
+        assert!(matches!(
+            MultiViewImage::zeros(3, 60),
+            Err(CoreError::ImageSide { side: 60 })
+        ));
         assert!(matches!(
             MultiViewImage::from_vec(3, 64, vec![0.0; 10]),
             Err(CoreError::Shape { .. })
@@ -307,7 +335,8 @@ mod tests {
     fn mask_view_fills_one_view_only() {
         let mut img = noise_image(3, 32, 1);
         let before = img.clone();
-        img.mask_view(1, MaskFill::Mean([0.1, 0.2, 0.3])).expect("view exists");
+        img.mask_view(1, MaskFill::Mean([0.1, 0.2, 0.3]))
+            .expect("view exists");
         assert_eq!(img.view(0), before.view(0));
         assert_eq!(img.view(2), before.view(2));
         let plane = 32 * 32;
@@ -321,7 +350,12 @@ mod tests {
         let mut img = noise_image(1, 64, 7);
         let before = img.clone();
         let cand = CandidateSet::new(2, 2).expect("valid").as_slice()[27];
-        img.apply(&Intervention::BlurRegion { view: 0, candidate: cand, sigma: 4.0 }).expect("ok");
+        img.apply(&Intervention::BlurRegion {
+            view: 0,
+            candidate: cand,
+            sigma: 4.0,
+        })
+        .expect("ok");
         assert_ne!(img, before);
     }
 

@@ -84,13 +84,26 @@ pub fn softmax(logits: &[f32]) -> Vec<f32> {
 pub fn normalize_joint(map: &[f32], valid: &[bool]) -> Result<Vec<f32>> {
     let views = valid.len();
     if map.len() != views * PATCHES_PER_VIEW {
-        return Err(CoreError::shape("patch map", views * PATCHES_PER_VIEW, map.len()));
+        return Err(CoreError::shape(
+            "patch map",
+            views * PATCHES_PER_VIEW,
+            map.len(),
+        ));
     }
     let n_valid = valid.iter().filter(|&&v| v).count();
     if n_valid == 0 {
-        return Err(CoreError::config("valid views", "at least one view must be valid"));
+        return Err(CoreError::config(
+            "valid views",
+            "at least one view must be valid",
+        ));
     }
-    let clean = |v: f32| if v.is_finite() && v > 0.0 { v as f64 } else { 0.0 };
+    let clean = |v: f32| {
+        if v.is_finite() && v > 0.0 {
+            v as f64
+        } else {
+            0.0
+        }
+    };
     let sum: f64 = map
         .chunks_exact(PATCHES_PER_VIEW)
         .zip(valid)
@@ -113,7 +126,9 @@ pub fn normalize_joint(map: &[f32], valid: &[bool]) -> Result<Vec<f32>> {
 
 /// Per-view mass `sum_p map[v * 256 + p]` of a `[views * 256]` map.
 pub fn view_mass(map: &[f32]) -> Vec<f32> {
-    map.chunks_exact(PATCHES_PER_VIEW).map(|c| c.iter().sum()).collect()
+    map.chunks_exact(PATCHES_PER_VIEW)
+        .map(|c| c.iter().sum())
+        .collect()
 }
 
 /// The candidate score of the gaze head: `log sum_{p in block} exp(logit_p)` over the patches of
@@ -150,7 +165,10 @@ mod tests {
     #[test]
     fn relu_normalization_matches_hand_computed_values() {
         let q = relevance_to_distribution(&[0.3, -0.2, 0.1], RelevanceNorm::default());
-        assert!((q[0] - 0.75).abs() < 1e-6 && q[1] == 0.0 && (q[2] - 0.25).abs() < 1e-6, "{q:?}");
+        assert!(
+            (q[0] - 0.75).abs() < 1e-6 && q[1] == 0.0 && (q[2] - 0.25).abs() < 1e-6,
+            "{q:?}"
+        );
     }
 
     #[test]
@@ -161,8 +179,10 @@ mod tests {
 
     #[test]
     fn softmax_temperature_sharpens() {
-        let soft = relevance_to_distribution(&[1.0, 0.0], RelevanceNorm::Softmax { temperature: 10.0 });
-        let sharp = relevance_to_distribution(&[1.0, 0.0], RelevanceNorm::Softmax { temperature: 0.1 });
+        let soft =
+            relevance_to_distribution(&[1.0, 0.0], RelevanceNorm::Softmax { temperature: 10.0 });
+        let sharp =
+            relevance_to_distribution(&[1.0, 0.0], RelevanceNorm::Softmax { temperature: 0.1 });
         assert!(sharp[0] > soft[0] && sharp[0] > 0.99);
     }
 

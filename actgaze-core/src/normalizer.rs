@@ -32,7 +32,11 @@ pub struct Normalizer {
 impl Normalizer {
     /// The identity map over `dims` dimensions.
     pub fn identity(dims: usize) -> Self {
-        Normalizer { kind: NormKind::ZScore, offset: vec![0.0; dims], scale: vec![1.0; dims] }
+        Normalizer {
+            kind: NormKind::ZScore,
+            offset: vec![0.0; dims],
+            scale: vec![1.0; dims],
+        }
     }
 
     /// Fits the normalizer on `rows` (each of length `dims`).
@@ -47,10 +51,17 @@ impl Normalizer {
         for (i, row) in rows.iter().enumerate() {
             let row = row.as_ref();
             if row.len() != dims {
-                return Err(CoreError::shape(format!("normalizer row {i}"), dims, row.len()));
+                return Err(CoreError::shape(
+                    format!("normalizer row {i}"),
+                    dims,
+                    row.len(),
+                ));
             }
             if let Some(j) = row.iter().position(|v| !v.is_finite()) {
-                return Err(CoreError::NonFinite { what: format!("normalizer row {i}"), index: j });
+                return Err(CoreError::NonFinite {
+                    what: format!("normalizer row {i}"),
+                    index: j,
+                });
             }
             for (c, &v) in columns.iter_mut().zip(row) {
                 c.push(v as f64);
@@ -68,11 +79,18 @@ impl Normalizer {
                 NormKind::Quantile => {
                     col.sort_by(f64::total_cmp);
                     let (lo, hi) = (quantile(col, 0.01), quantile(col, 0.99));
-                    (((lo + hi) / 2.0) as f32, (((hi - lo) / 2.0) as f32).max(MIN_SCALE))
+                    (
+                        ((lo + hi) / 2.0) as f32,
+                        (((hi - lo) / 2.0) as f32).max(MIN_SCALE),
+                    )
                 }
             })
             .unzip();
-        Ok(Normalizer { kind, offset, scale })
+        Ok(Normalizer {
+            kind,
+            offset,
+            scale,
+        })
     }
 
     /// Number of dimensions.
@@ -133,7 +151,10 @@ mod tests {
         let n = Normalizer::fit(NormKind::Quantile, &rows, 1).expect("fits");
         let mut x = [1.0, 99.0];
         n.normalize(&mut x);
-        assert!((x[0] + 1.0).abs() < 1e-5 && (x[1] - 1.0).abs() < 1e-5, "{x:?}");
+        assert!(
+            (x[0] + 1.0).abs() < 1e-5 && (x[1] - 1.0).abs() < 1e-5,
+            "{x:?}"
+        );
     }
 
     #[test]

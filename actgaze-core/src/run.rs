@@ -95,19 +95,36 @@ impl RunMetadata {
 /// # Errors
 /// [`CoreError::Io`] naming the file.
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir)
-        .map_err(|source| CoreError::Io { op: "create directory", path: dir.to_path_buf(), source })?;
-    let file_name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|source| CoreError::Io {
+        op: "create directory",
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    let file_name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp = dir.join(format!(".{file_name}.{}.tmp", std::process::id()));
-    let io = |op, source| CoreError::Io { op, path: tmp.clone(), source };
+    let io = |op, source| CoreError::Io {
+        op,
+        path: tmp.clone(),
+        source,
+    };
     let mut f = std::fs::File::create(&tmp).map_err(|e| io("create", e))?;
     f.write_all(bytes).map_err(|e| io("write", e))?;
     f.sync_all().map_err(|e| io("sync", e))?;
     drop(f);
     std::fs::rename(&tmp, path).map_err(|source| {
         let _ = std::fs::remove_file(&tmp);
-        CoreError::Io { op: "rename into", path: path.to_path_buf(), source }
+        CoreError::Io {
+            op: "rename into",
+            path: path.to_path_buf(),
+            source,
+        }
     })
 }
 
@@ -116,10 +133,15 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
 /// # Errors
 /// [`CoreError::Io`] or [`CoreError::Json`].
 pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|source| CoreError::Io { op: "read", path: path.to_path_buf(), source })?;
-    serde_json::from_str(&text)
-        .map_err(|e| CoreError::Json { path: path.to_path_buf(), message: e.to_string() })
+    let text = std::fs::read_to_string(path).map_err(|source| CoreError::Io {
+        op: "read",
+        path: path.to_path_buf(),
+        source,
+    })?;
+    serde_json::from_str(&text).map_err(|e| CoreError::Json {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
 }
 
 /// Serializes `value` as pretty JSON and writes it atomically.
@@ -165,7 +187,10 @@ mod tests {
             created_unix: 0,
         };
         write_json(&layout.metadata(), &meta).expect("write");
-        assert_eq!(read_json::<RunMetadata>(&layout.metadata()).expect("read"), meta);
+        assert_eq!(
+            read_json::<RunMetadata>(&layout.metadata()).expect("read"),
+            meta
+        );
         std::fs::write(layout.metadata(), "{ truncated").expect("write");
         let err = read_json::<RunMetadata>(&layout.metadata()).expect_err("corrupt");
         assert!(err.to_string().contains("metadata.json"), "{err}");

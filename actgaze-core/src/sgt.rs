@@ -75,7 +75,12 @@ pub fn frame_alignment(map: &[f32], mask: &[bool]) -> Result<f32> {
     if map.len() != mask.len() {
         return Err(CoreError::shape("S_GT mask", map.len(), mask.len()));
     }
-    Ok(map.iter().zip(mask).filter(|(_, m)| **m).map(|(z, _)| *z as f64).sum::<f64>() as f32)
+    Ok(map
+        .iter()
+        .zip(mask)
+        .filter(|(_, m)| **m)
+        .map(|(z, _)| *z as f64)
+        .sum::<f64>() as f32)
 }
 
 /// `S_GT` over a sequence of normalized maps `z_t` `[views * 256]` and masks `m_t`.
@@ -118,10 +123,20 @@ mod tests {
     fn a_box_covering_a_quarter_of_a_patch_counts_and_less_does_not() {
         let grid = PatchGrid::new(64).expect("valid");
         // Patch (0, 0) spans 0..4 x 0..4: a 2x2 box in its corner covers exactly 25%.
-        let quarter = PixelBox { x0: 6.0, y0: 6.0, x1: 8.0, y1: 8.0 };
+        let quarter = PixelBox {
+            x0: 6.0,
+            y0: 6.0,
+            x1: 8.0,
+            y1: 8.0,
+        };
         let m = boxes_to_patch_mask(&[quarter], grid, MIN_PATCH_COVERAGE);
         assert!(m[16 + 1], "centre patch (1,1)");
-        let small = PixelBox { x0: 3.0, y0: 3.0, x1: 4.5, y1: 4.5 };
+        let small = PixelBox {
+            x0: 3.0,
+            y0: 3.0,
+            x1: 4.5,
+            y1: 4.5,
+        };
         let m = boxes_to_patch_mask(&[small], grid, MIN_PATCH_COVERAGE);
         // Centre (3.75, 3.75) lies in patch (0, 0); patch (1, 1) is covered 0.25/16 only.
         assert!(m[0] && !m[17]);
@@ -131,8 +146,17 @@ mod tests {
     #[test]
     fn boxes_outside_the_image_give_an_empty_mask() {
         let grid = PatchGrid::new(64).expect("valid");
-        let out = PixelBox { x0: 70.0, y0: 0.0, x1: 80.0, y1: 10.0 };
-        assert!(boxes_to_patch_mask(&[out], grid, MIN_PATCH_COVERAGE).iter().all(|&v| !v));
+        let out = PixelBox {
+            x0: 70.0,
+            y0: 0.0,
+            x1: 80.0,
+            y1: 10.0,
+        };
+        assert!(
+            boxes_to_patch_mask(&[out], grid, MIN_PATCH_COVERAGE)
+                .iter()
+                .all(|&v| !v)
+        );
     }
 
     #[test]

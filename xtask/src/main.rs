@@ -1,1 +1,272 @@
-fn main() {}
+//! The actgaze command line: `cargo xtask train | eval | reproduce | render | demos | bench | tidy`.
+//!
+//! A thin layer: it parses arguments into one validated `ExperimentConfig`, picks the backend
+//! and device, and calls the library crates (`actgaze-train`, `actgaze-eval`, `actgaze-sim`).
+//! Nothing imports this crate; it is the only place that uses `anyhow`.
+
+mod backend;
+mod tidy;
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use actgaze_core::{Condition, ExperimentConfig, TaskName};
+use anyhow::{Context, bail};
+use clap::{Args, Parser, Subcommand};
+
+use backend::BackendChoice;
+
+/// ActGaze: teach a VLA policy where to look, from its own action loss.
+#[derive(Debug, Parser)]
+#[command(name = "cargo xtask", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the pipeline: demonstrations, Stage I, Stage II, base continuation, Stage III, eval.
+    Train(TrainArgs),
+    /// Re-evaluate a finished run (closed-loop success and S_GT) into a new report.
+    Eval(EvalArgs),
+    /// Run the paper's experiments on the simulator into one combined report.
+    Reproduce(ReproduceArgs),
+    /// Write PNGs of the three camera views, with ground-truth boxes, and a contact sheet.
+    Render(RenderArgs),
+    /// Generate an expert demonstration dataset.
+    Demos(DemosArgs),
+    /// Run the speed benchmarks and write bench.json.
+    Bench(BenchArgs),
+    /// Check crate docs and formatting.
+    Tidy,
+}
+
+/// Backend and thread options shared by the commands that compute.
+#[derive(Debug, Args)]
+struct BackendArgs {
+    /// Compute backend: `auto` takes wgpu when compiled in and an adapter exists.
+    #[arg(long, value_enum, default_value = "auto")]
+    backend: BackendChoice,
+    /// CPU worker threads (0 = one per core, or RAYON_NUM_THREADS).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+}
+
+#[derive(Debug, Args)]
+struct TrainArgs {
+    /// Experiment config (TOML).
+    #[arg(long, default_value = "configs/quick.toml")]
+    config: PathBuf,
+    /// Run directory (default: runs/<preset>-<task>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Task, overriding the config's `task`.
+    #[arg(long)]
+    task: Option<TaskName>,
+    /// Stages to run, e.g. `1`, `1,2`, `2,3`, `all`; the others are read from the run directory.
+    #[arg(long, default_value = "all")]
+    stages: String,
+    /// Continue an interrupted run from its last checkpoint.
+    #[arg(long)]
+    resume: bool,
+    #[command(flatten)]
+    backend: BackendArgs,
+}
+
+#[derive(Debug, Args)]
+struct EvalArgs {
+    /// The run directory to evaluate.
+    #[arg(long)]
+    run: PathBuf,
+    /// Visual condition.
+    #[arg(long, default_value = "clean")]
+    condition: Condition,
+    /// Number of episodes from the config's first evaluation seed.
+    #[arg(long, conflicts_with = "seeds")]
+    episodes: Option<usize>,
+    /// Seed range `A..B` (B exclusive).
+    #[arg(long)]
+    seeds: Option<String>,
+    #[command(flatten)]
+    backend: BackendArgs,
+}
+
+#[derive(Debug, Args)]
+struct ReproduceArgs {
+    /// `quick` or `paper`.
+    #[arg(long, default_value = "quick")]
+    preset: String,
+    /// Output directory (default: runs/reproduce-<preset>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    #[command(flatten)]
+    backend: BackendArgs,
+}
+
+#[derive(Debug, Args)]
+struct RenderArgs {
+    /// Task.
+    #[arg(long)]
+    task: TaskName,
+    /// Visual condition.
+    #[arg(long, default_value = "clean")]
+    condition: Condition,
+    /// Episode seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Experiment config whose `[sim]` section is used.
+    #[arg(long, default_value = "configs/quick.toml")]
+    config: PathBuf,
+}
+
+#[derive(Debug, Args)]
+struct DemosArgs {
+    /// Task.
+    #[arg(long)]
+    task: TaskName,
+    /// Number of expert episodes.
+    #[arg(long)]
+    episodes: usize,
+    /// Output dataset directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// First episode seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Experiment config whose `[sim]` and `[data]` sections are used.
+    #[arg(long, default_value = "configs/quick.toml")]
+    config: PathBuf,
+}
+
+#[derive(Debug, Args)]
+struct BenchArgs {
+    /// Where to write the results.
+    #[arg(long, default_value = "bench.json")]
+    out: PathBuf,
+    #[command(flatten)]
+    backend: BackendArgs,
+}
+
+/// The workspace root (the parent of this crate's manifest directory).
+fn workspace_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_default()
+}
+
+fn load_config(path: &Path) -> anyhow::Result<ExperimentConfig> {
+    Ok(ExperimentConfig::load(path)?)
+}
+
+/// Parses `A..B` into the seeds `A, A+1, ..., B-1`.
+fn parse_seed_range(text: &str) -> anyhow::Result<std::ops::Range<u64>> {
+    let (a, b) = text
+        .split_once("..")
+        .with_context(|| format!("--seeds `{text}`: expected A..B"))?;
+    let a: u64 = a
+        .trim()
+        .parse()
+        .with_context(|| format!("--seeds `{text}`: bad start"))?;
+    let b: u64 = b
+        .trim()
+        .parse()
+        .with_context(|| format!("--seeds `{text}`: bad end"))?;
+    if b <= a {
+        bail!("--seeds `{text}`: the range is empty (B must be greater than A)");
+    }
+    Ok(a..b)
+}
+
+fn not_yet(command: &str, issue: u32) -> anyhow::Result<()> {
+    bail!("`cargo xtask {command}` is not implemented yet (tracked in issue #{issue})")
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Train(args) => {
+            let mut cfg = load_config(&args.config)?;
+            if let Some(task) = args.task {
+                cfg.task = task;
+            }
+            backend::init_threads(args.backend.threads)?;
+            let selected = backend::select(args.backend.backend)?;
+            println!("{}", selected.banner());
+            let _ = (args.out, args.stages, args.resume);
+            not_yet("train", 4)
+        }
+        Command::Eval(args) => {
+            if let Some(seeds) = &args.seeds {
+                parse_seed_range(seeds)?;
+            }
+            backend::init_threads(args.backend.threads)?;
+            let selected = backend::select(args.backend.backend)?;
+            println!("{}", selected.banner());
+            let _ = (args.run, args.condition, args.episodes);
+            not_yet("eval", 4)
+        }
+        Command::Reproduce(args) => {
+            let _ = (args.preset, args.out, args.backend);
+            not_yet("reproduce", 6)
+        }
+        Command::Render(args) => {
+            let _ = (
+                args.task,
+                args.condition,
+                args.seed,
+                args.out,
+                load_config(&args.config)?,
+            );
+            not_yet("render", 3)
+        }
+        Command::Demos(args) => {
+            let _ = (
+                args.task,
+                args.episodes,
+                args.out,
+                args.seed,
+                load_config(&args.config)?,
+            );
+            not_yet("demos", 3)
+        }
+        Command::Bench(args) => {
+            let _ = (args.out, args.backend);
+            not_yet("bench", 7)
+        }
+        Command::Tidy => tidy::run(&workspace_root()),
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seed_ranges_parse_and_reject_empty_ranges() {
+        assert_eq!(parse_seed_range("1000..1010").expect("valid"), 1000..1010);
+        assert!(parse_seed_range("5..5").is_err());
+        assert!(parse_seed_range("a..5").is_err());
+        assert!(parse_seed_range("5").is_err());
+    }
+
+    #[test]
+    fn the_cli_definition_is_consistent() {
+        use clap::CommandFactory;
+        Cli::command().debug_assert();
+    }
+}

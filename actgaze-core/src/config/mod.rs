@@ -34,8 +34,12 @@ pub enum TaskName {
 
 impl TaskName {
     /// All tasks, in the paper's table order.
-    pub const ALL: [TaskName; 4] =
-        [TaskName::Straw, TaskName::Hose, TaskName::Lego, TaskName::Connector];
+    pub const ALL: [TaskName; 4] = [
+        TaskName::Straw,
+        TaskName::Hose,
+        TaskName::Lego,
+        TaskName::Connector,
+    ];
 
     /// The lowercase name used in configs, paths and reports.
     pub fn as_str(self) -> &'static str {
@@ -57,9 +61,15 @@ impl std::fmt::Display for TaskName {
 impl std::str::FromStr for TaskName {
     type Err = CoreError;
     fn from_str(s: &str) -> Result<Self> {
-        TaskName::ALL.into_iter().find(|t| t.as_str() == s).ok_or_else(|| {
-            CoreError::config("task", format!("unknown task `{s}` (straw, hose, lego, connector)"))
-        })
+        TaskName::ALL
+            .into_iter()
+            .find(|t| t.as_str() == s)
+            .ok_or_else(|| {
+                CoreError::config(
+                    "task",
+                    format!("unknown task `{s}` (straw, hose, lego, connector)"),
+                )
+            })
     }
 }
 
@@ -79,8 +89,12 @@ pub enum Condition {
 
 impl Condition {
     /// All conditions.
-    pub const ALL: [Condition; 4] =
-        [Condition::Clean, Condition::Clutter, Condition::Lighting, Condition::Glare];
+    pub const ALL: [Condition; 4] = [
+        Condition::Clean,
+        Condition::Clutter,
+        Condition::Lighting,
+        Condition::Glare,
+    ];
 
     /// The lowercase name used in configs, paths and reports.
     pub fn as_str(self) -> &'static str {
@@ -102,12 +116,15 @@ impl std::fmt::Display for Condition {
 impl std::str::FromStr for Condition {
     type Err = CoreError;
     fn from_str(s: &str) -> Result<Self> {
-        Condition::ALL.into_iter().find(|c| c.as_str() == s).ok_or_else(|| {
-            CoreError::config(
-                "condition",
-                format!("unknown condition `{s}` (clean, clutter, lighting, glare)"),
-            )
-        })
+        Condition::ALL
+            .into_iter()
+            .find(|c| c.as_str() == s)
+            .ok_or_else(|| {
+                CoreError::config(
+                    "condition",
+                    format!("unknown condition `{s}` (clean, clutter, lighting, glare)"),
+                )
+            })
     }
 }
 
@@ -207,7 +224,12 @@ pub struct VisionConfig {
 
 impl Default for VisionConfig {
     fn default() -> Self {
-        VisionConfig { d_model: 64, layers: 2, heads: 4, mlp_ratio: 2 }
+        VisionConfig {
+            d_model: 64,
+            layers: 2,
+            heads: 4,
+            mlp_ratio: 2,
+        }
     }
 }
 
@@ -378,7 +400,10 @@ impl OptimConfig {
             return Err(CoreError::config(f("weight_decay"), "must be >= 0"));
         }
         if self.warmup_steps > self.steps {
-            return Err(CoreError::config(f("warmup_steps"), "must not exceed steps"));
+            return Err(CoreError::config(
+                f("warmup_steps"),
+                "must not exceed steps",
+            ));
         }
         if !(self.grad_clip >= 0.0) {
             return Err(CoreError::config(f("grad_clip"), "must be >= 0 (0 = off)"));
@@ -405,7 +430,10 @@ pub struct Stage1Config {
 
 impl Default for Stage1Config {
     fn default() -> Self {
-        Stage1Config { optim: OptimConfig::with_steps(1500, 1e-3), eps_act: 0.002 }
+        Stage1Config {
+            optim: OptimConfig::with_steps(1500, 1e-3),
+            eps_act: 0.002,
+        }
     }
 }
 
@@ -419,7 +447,9 @@ pub struct Stage2Config {
 
 impl Default for Stage2Config {
     fn default() -> Self {
-        Stage2Config { optim: OptimConfig::with_steps(400, 1e-3) }
+        Stage2Config {
+            optim: OptimConfig::with_steps(400, 1e-3),
+        }
     }
 }
 
@@ -438,7 +468,11 @@ pub struct Stage3Config {
 
 impl Default for Stage3Config {
     fn default() -> Self {
-        Stage3Config { optim: OptimConfig::with_steps(500, 3e-4), lambda_align: 1.0, pcgrad: true }
+        Stage3Config {
+            optim: OptimConfig::with_steps(500, 3e-4),
+            lambda_align: 1.0,
+            pcgrad: true,
+        }
     }
 }
 
@@ -479,8 +513,10 @@ impl ExperimentConfig {
     /// # Errors
     /// [`CoreError::ConfigParse`] for syntax errors, unknown keys and wrong types, naming the key.
     pub fn from_toml_str(text: &str, path: &Path) -> Result<Self> {
-        toml::from_str(text)
-            .map_err(|e| CoreError::ConfigParse { path: path.to_path_buf(), message: e.to_string() })
+        toml::from_str(text).map_err(|e| CoreError::ConfigParse {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })
     }
 
     /// Reads, parses and validates a TOML config file.
@@ -489,13 +525,18 @@ impl ExperimentConfig {
     /// [`CoreError::Io`] when the file cannot be read, [`CoreError::ConfigParse`] when it does
     /// not parse, [`CoreError::Config`] (with the file named) when a value is impossible.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| CoreError::Io { op: "read", path: path.to_path_buf(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| CoreError::Io {
+            op: "read",
+            path: path.to_path_buf(),
+            source,
+        })?;
         let cfg = Self::from_toml_str(&text, path)?;
         cfg.validate().map_err(|e| match e {
-            CoreError::Config { field, reason, .. } => {
-                CoreError::Config { field, reason, source_path: Some(path.to_path_buf()) }
-            }
+            CoreError::Config { field, reason, .. } => CoreError::Config {
+                field,
+                reason,
+                source_path: Some(path.to_path_buf()),
+            },
             other => other,
         })?;
         Ok(cfg)
@@ -523,15 +564,20 @@ impl ExperimentConfig {
             ));
         }
         if !(d.val_fraction > 0.0 && d.val_fraction < 1.0) {
-            return Err(CoreError::config("data.val_fraction", "must lie strictly between 0 and 1"));
+            return Err(CoreError::config(
+                "data.val_fraction",
+                "must lie strictly between 0 and 1",
+            ));
         }
         if d.episodes_per_shard == 0 {
             return Err(CoreError::config("data.episodes_per_shard", "must be > 0"));
         }
         let v = &self.vision;
-        for (field, value) in
-            [("vision.d_model", v.d_model), ("vision.layers", v.layers), ("vision.heads", v.heads)]
-        {
+        for (field, value) in [
+            ("vision.d_model", v.d_model),
+            ("vision.layers", v.layers),
+            ("vision.heads", v.heads),
+        ] {
             if value == 0 {
                 return Err(CoreError::config(field, "must be > 0"));
             }
@@ -568,11 +614,17 @@ impl ExperimentConfig {
         if p.expert_d_model % p.expert_heads != 0 {
             return Err(CoreError::config(
                 "policy.expert_heads",
-                format!("{} does not divide policy.expert_d_model = {}", p.expert_heads, p.expert_d_model),
+                format!(
+                    "{} does not divide policy.expert_d_model = {}",
+                    p.expert_heads, p.expert_d_model
+                ),
             ));
         }
         if !(p.time_beta_a > 0.0) || !(p.time_beta_b > 0.0) {
-            return Err(CoreError::config("policy.time_beta_a", "Beta parameters must be > 0"));
+            return Err(CoreError::config(
+                "policy.time_beta_a",
+                "Beta parameters must be > 0",
+            ));
         }
         if !(0.0..1.0).contains(&p.time_min) {
             return Err(CoreError::config("policy.time_min", "must lie in [0, 1)"));
@@ -600,10 +652,16 @@ impl ExperimentConfig {
         }
         match g.relevance_norm {
             RelevanceNorm::Relu { tolerance } if !(tolerance >= 0.0) => {
-                return Err(CoreError::config("gaze.relevance_norm.tolerance", "must be >= 0"));
+                return Err(CoreError::config(
+                    "gaze.relevance_norm.tolerance",
+                    "must be >= 0",
+                ));
             }
             RelevanceNorm::Softmax { temperature } if !(temperature > 0.0) => {
-                return Err(CoreError::config("gaze.relevance_norm.temperature", "must be > 0"));
+                return Err(CoreError::config(
+                    "gaze.relevance_norm.temperature",
+                    "must be > 0",
+                ));
             }
             _ => {}
         }
@@ -611,7 +669,10 @@ impl ExperimentConfig {
             return Err(CoreError::config("gaze.draws", "must be > 0"));
         }
         if g.hidden == 0 || g.hidden_layers == 0 {
-            return Err(CoreError::config("gaze.hidden", "width and layers must be > 0"));
+            return Err(CoreError::config(
+                "gaze.hidden",
+                "width and layers must be > 0",
+            ));
         }
         if !(g.camera_mass_weight >= 0.0) {
             return Err(CoreError::config("gaze.camera_mass_weight", "must be >= 0"));
@@ -623,17 +684,26 @@ impl ExperimentConfig {
         self.stage2.optim.validate("stage2")?;
         self.stage3.optim.validate("stage3")?;
         if !(self.stage3.lambda_align >= 0.0 && self.stage3.lambda_align.is_finite()) {
-            return Err(CoreError::config("stage3.lambda_align", "must be a finite number >= 0"));
+            return Err(CoreError::config(
+                "stage3.lambda_align",
+                "must be a finite number >= 0",
+            ));
         }
         let e = &self.eval;
         if e.episodes == 0 {
             return Err(CoreError::config("eval.episodes", "must be > 0"));
         }
         if e.conditions.is_empty() {
-            return Err(CoreError::config("eval.conditions", "must name at least one condition"));
+            return Err(CoreError::config(
+                "eval.conditions",
+                "must name at least one condition",
+            ));
         }
         if e.sgt_episodes == 0 || e.sgt_frames_per_episode == 0 {
-            return Err(CoreError::config("eval.sgt_episodes", "S_GT needs at least one frame"));
+            return Err(CoreError::config(
+                "eval.sgt_episodes",
+                "S_GT needs at least one frame",
+            ));
         }
         if e.parallel_envs == 0 {
             return Err(CoreError::config("eval.parallel_envs", "must be > 0"));

@@ -70,7 +70,10 @@ impl SimConfig {
         if self.image_side == 0 || self.image_side % 16 != 0 {
             return Err(CoreError::config(
                 "sim.image_side",
-                format!("{} is not a positive multiple of 16 (the patch grid is 16x16)", self.image_side),
+                format!(
+                    "{} is not a positive multiple of 16 (the patch grid is 16x16)",
+                    self.image_side
+                ),
             ));
         }
         if !(1..=8).contains(&self.supersample) {
@@ -87,10 +90,16 @@ impl SimConfig {
         }
         let c = &self.conditions;
         if !(0.0..=1.0).contains(&c.lighting_strength) {
-            return Err(CoreError::config("sim.conditions.lighting_strength", "must be in [0, 1]"));
+            return Err(CoreError::config(
+                "sim.conditions.lighting_strength",
+                "must be in [0, 1]",
+            ));
         }
         if !(0.0..=1.0).contains(&c.glare_strength) {
-            return Err(CoreError::config("sim.conditions.glare_strength", "must be in [0, 1]"));
+            return Err(CoreError::config(
+                "sim.conditions.glare_strength",
+                "must be in [0, 1]",
+            ));
         }
         Ok(())
     }

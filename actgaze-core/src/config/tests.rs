@@ -19,7 +19,9 @@ fn presets_dir() -> PathBuf {
 
 #[test]
 fn the_defaults_validate() {
-    ExperimentConfig::default().validate().expect("defaults are valid");
+    ExperimentConfig::default()
+        .validate()
+        .expect("defaults are valid");
 }
 
 #[test]
@@ -73,11 +75,17 @@ fn impossible_values_name_their_fields() {
         ("[stage3]\nlambda_align = -1.0\n", "stage3.lambda_align"),
         ("[stage1.optim]\nsteps = 0\n", "stage1.steps"),
         ("[stage2.optim]\nbatch_size = 0\n", "stage2.batch_size"),
-        ("[policy]\nchunk = 4\nexecute_steps = 8\n", "policy.execute_steps"),
+        (
+            "[policy]\nchunk = 4\nexecute_steps = 8\n",
+            "policy.execute_steps",
+        ),
         ("[vision]\nd_model = 30\nheads = 4\n", "vision.heads"),
         ("[data]\nval_fraction = 1.5\n", "data.val_fraction"),
         ("[gaze]\nblock = 0\n", "gaze.block"),
-        ("[gaze]\nrelevance_norm = { kind = \"softmax\", temperature = 0.0 }\n", "gaze.relevance_norm.temperature"),
+        (
+            "[gaze]\nrelevance_norm = { kind = \"softmax\", temperature = 0.0 }\n",
+            "gaze.relevance_norm.temperature",
+        ),
     ];
     for (text, field) in cases {
         let err = parse(text).expect_err(text);
@@ -91,8 +99,13 @@ fn a_file_error_names_the_file() {
     std::fs::create_dir_all(&dir).expect("temp dir");
     let path = dir.join("bad.toml");
     std::fs::write(&path, "[sim]\nimage_side = 60\n").expect("write");
-    let msg = ExperimentConfig::load(&path).expect_err("invalid").to_string();
-    assert!(msg.contains("bad.toml") && msg.contains("sim.image_side"), "{msg}");
+    let msg = ExperimentConfig::load(&path)
+        .expect_err("invalid")
+        .to_string();
+    assert!(
+        msg.contains("bad.toml") && msg.contains("sim.image_side"),
+        "{msg}"
+    );
     let missing = ExperimentConfig::load(&dir.join("missing.toml")).expect_err("missing");
     assert!(missing.to_string().contains("missing.toml"));
     std::fs::remove_dir_all(&dir).ok();
