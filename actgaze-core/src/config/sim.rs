@@ -67,7 +67,7 @@ impl SimConfig {
     /// # Errors
     /// [`CoreError::Config`] naming the first bad field.
     pub fn validate(&self) -> Result<()> {
-        if self.image_side == 0 || self.image_side % 16 != 0 {
+        if self.image_side == 0 || !self.image_side.is_multiple_of(16) {
             return Err(CoreError::config(
                 "sim.image_side",
                 format!(
@@ -79,13 +79,13 @@ impl SimConfig {
         if !(1..=8).contains(&self.supersample) {
             return Err(CoreError::config("sim.supersample", "must be in 1..=8"));
         }
-        if !(self.control_hz > 0.0) {
+        if self.control_hz.is_nan() || self.control_hz <= 0.0 {
             return Err(CoreError::config("sim.control_hz", "must be > 0"));
         }
         if self.max_steps == 0 {
             return Err(CoreError::config("sim.max_steps", "must be > 0"));
         }
-        if !(self.expert_noise >= 0.0) {
+        if self.expert_noise.is_nan() || self.expert_noise < 0.0 {
             return Err(CoreError::config("sim.expert_noise", "must be >= 0"));
         }
         let c = &self.conditions;

@@ -1,0 +1,501 @@
+//! The on-disk dataset format: `manifest.json` plus shards `shard-00000.safetensors`, ...
+//!
+//! Each shard holds, for each of its episodes `ep{index:06}`, the tensors
+//! `.images` u8 `[T, 3, 3, side, side]`, `.state` f32 `[T, 5]`, `.action` f32 `[T, 5]`,
+//! `.phase` u8 `[T]` (index into [`Phase::ALL`]), `.gt_count` u8 `[T, 3]` and `.gt_boxes` f32
+//! `[T, 3, MAX_BOXES, 4]` (`x0, y0, x1, y1`; unused slots are zero). The manifest records the
+//! format version, task, counts, shapes, camera names, fps, state/action statistics, the sim
+//! config, and per shard its size and SHA-256. Every file is written atomically and the manifest
+//! last (an older manifest is removed first), so an interrupted write never leaves a dataset that
+//! reads as valid.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use actgaze_core::config::SimConfig;
+use actgaze_core::run::{atomic_write, read_json, write_json};
+use actgaze_core::{NormStats, PixelBox, TaskName};
+use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+use sha2::{Digest, Sha256};
+
+use super::{Dataset, EpisodeRecord};
+use crate::error::{Result, SimError};
+use crate::observation::{
+    ACTION_DIM, ACTION_NAMES, CAMERA_NAMES, MAX_BOXES, Phase, STATE_DIM, STATE_NAMES, VIEWS,
+};
+
+/// The format version this crate writes and reads.
+pub const FORMAT_VERSION: u32 = 1;
+/// The manifest's file name.
+pub const MANIFEST: &str = "manifest.json";
+
+/// `manifest.json`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    /// [`FORMAT_VERSION`].
+    pub format_version: u32,
+    /// The task.
+    pub task: TaskName,
+    /// Its instruction.
+    pub instruction: String,
+    /// Number of episodes.
+    pub episodes: usize,
+    /// Number of frames over all episodes.
+    pub frames: usize,
+    /// Image side in pixels.
+    pub image_side: usize,
+    /// The camera views in image order.
+    pub camera_names: Vec<String>,
+    /// Frames per second (control frequency).
+    pub fps: f32,
+    /// State dimension and names.
+    pub state_names: Vec<String>,
+    /// Action dimension and names.
+    pub action_names: Vec<String>,
+    /// Most ground-truth boxes per view and frame.
+    pub max_boxes: usize,
+    /// Tensor shapes per episode, with `T` for its number of steps.
+    pub shapes: HashMap<String, String>,
+    /// The dataset seed.
+    pub seed: u64,
+    /// The simulator settings.
+    pub sim: SimConfig,
+    /// Per-dimension state and action statistics (over all frames).
+    pub norm_stats: NormStats,
+    /// The shards.
+    pub shards: Vec<ShardEntry>,
+}
+
+/// One shard file of the manifest.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShardEntry {
+    /// File name inside the dataset directory.
+    pub file: String,
+    /// Size in bytes.
+    pub bytes: u64,
+    /// SHA-256 of the file, lowercase hex.
+    pub sha256: String,
+    /// The episodes it holds.
+    pub episodes: Vec<EpisodeEntry>,
+}
+
+/// One episode of a shard.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeEntry {
+    /// Index of the episode in the dataset.
+    pub index: usize,
+    /// Episode seed.
+    pub seed: u64,
+    /// Number of steps `T`.
+    pub steps: usize,
+    /// Whether the expert succeeded.
+    pub success: bool,
+}
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+fn f32_bytes(values: impl Iterator<Item = f32>) -> Vec<u8> {
+    values.flat_map(f32::to_le_bytes).collect()
+}
+
+fn shapes() -> HashMap<String, String> {
+    [
+        ("images", "u8 [T, 3, 3, side, side]"),
+        ("state", "f32 [T, 5]"),
+        ("action", "f32 [T, 5]"),
+        ("phase", "u8 [T]"),
+        ("gt_count", "u8 [T, 3]"),
+        ("gt_boxes", "f32 [T, 3, 2, 4]"),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v.to_string()))
+    .collect()
+}
+
+/// The safetensors bytes of one shard.
+fn encode_shard(
+    first: usize,
+    episodes: &[EpisodeRecord],
+    side: usize,
+) -> std::result::Result<Vec<u8>, safetensors::SafeTensorError> {
+    let mut buffers: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+    for (i, e) in episodes.iter().enumerate() {
+        let name = format!("ep{:06}", first + i);
+        let t = e.len();
+        let mut counts = Vec::with_capacity(t * VIEWS);
+        let mut boxes = vec![0.0f32; t * VIEWS * MAX_BOXES * 4];
+        for (s, views) in e.gt_boxes.iter().enumerate() {
+            for (v, bs) in views.iter().enumerate() {
+                counts.push(bs.len().min(MAX_BOXES) as u8);
+                for (k, b) in bs.iter().take(MAX_BOXES).enumerate() {
+                    let o = ((s * VIEWS + v) * MAX_BOXES + k) * 4;
+                    boxes[o..o + 4].copy_from_slice(&[b.x0, b.y0, b.x1, b.y1]);
+                }
+            }
+        }
+        buffers.push((
+            format!("{name}.images"),
+            Dtype::U8,
+            vec![t, VIEWS, 3, side, side],
+            e.images.clone(),
+        ));
+        buffers.push((
+            format!("{name}.state"),
+            Dtype::F32,
+            vec![t, STATE_DIM],
+            f32_bytes(e.states.iter().flatten().copied()),
+        ));
+        buffers.push((
+            format!("{name}.action"),
+            Dtype::F32,
+            vec![t, ACTION_DIM],
+            f32_bytes(e.actions.iter().flatten().copied()),
+        ));
+        buffers.push((
+            format!("{name}.phase"),
+            Dtype::U8,
+            vec![t],
+            e.phases.iter().map(|p| p.index()).collect(),
+        ));
+        buffers.push((
+            format!("{name}.gt_count"),
+            Dtype::U8,
+            vec![t, VIEWS],
+            counts,
+        ));
+        buffers.push((
+            format!("{name}.gt_boxes"),
+            Dtype::F32,
+            vec![t, VIEWS, MAX_BOXES, 4],
+            f32_bytes(boxes.into_iter()),
+        ));
+    }
+    let views: Vec<(String, TensorView<'_>)> = buffers
+        .iter()
+        .map(|(n, d, s, b)| TensorView::new(*d, s.clone(), b).map(|v| (n.clone(), v)))
+        .collect::<std::result::Result<_, _>>()?;
+    safetensors::serialize(views, None)
+}
+
+impl Dataset {
+    /// Writes the dataset into `dir` (created if needed) and returns its manifest.
+    ///
+    /// # Errors
+    /// [`SimError::Io`] / [`SimError::Core`] naming the file on I/O failure.
+    pub fn write(&self, dir: &Path) -> Result<Manifest> {
+        std::fs::create_dir_all(dir).map_err(|source| SimError::Io {
+            op: "create directory",
+            path: dir.to_path_buf(),
+            source,
+        })?;
+        let manifest_path = dir.join(MANIFEST);
+        if manifest_path.exists() {
+            std::fs::remove_file(&manifest_path).map_err(|source| SimError::Io {
+                op: "remove",
+                path: manifest_path.clone(),
+                source,
+            })?;
+        }
+        let side = self.image_side();
+        let per = self.episodes_per_shard.max(1);
+        let mut shards = Vec::new();
+        for (s, chunk) in self.episodes.chunks(per).enumerate() {
+            let file = format!("shard-{s:05}.safetensors");
+            let path = dir.join(&file);
+            let bytes = encode_shard(s * per, chunk, side)
+                .map_err(|e| SimError::corrupt(&path, "safetensors", e.to_string()))?;
+            atomic_write(&path, &bytes)?;
+            shards.push(ShardEntry {
+                file,
+                bytes: bytes.len() as u64,
+                sha256: sha256_hex(&bytes),
+                episodes: chunk
+                    .iter()
+                    .enumerate()
+                    .map(|(i, e)| EpisodeEntry {
+                        index: s * per + i,
+                        seed: e.seed,
+                        steps: e.len(),
+                        success: e.success,
+                    })
+                    .collect(),
+            });
+        }
+        let manifest = Manifest {
+            format_version: FORMAT_VERSION,
+            task: self.task,
+            instruction: self.instruction.clone(),
+            episodes: self.episodes.len(),
+            frames: self.frames(),
+            image_side: side,
+            camera_names: CAMERA_NAMES.iter().map(|s| s.to_string()).collect(),
+            fps: self.fps(),
+            state_names: STATE_NAMES.iter().map(|s| s.to_string()).collect(),
+            action_names: ACTION_NAMES.iter().map(|s| s.to_string()).collect(),
+            max_boxes: MAX_BOXES,
+            shapes: shapes(),
+            seed: self.seed,
+            sim: self.sim.clone(),
+            norm_stats: self.norm_stats.clone(),
+            shards,
+        };
+        write_json(&manifest_path, &manifest)?;
+        Ok(manifest)
+    }
+
+    /// Reads and validates the dataset in `dir`: format version, camera names, dimensions, every
+    /// shard's size and SHA-256, every tensor's dtype and shape, and the episode and frame counts.
+    ///
+    /// # Errors
+    /// [`SimError::Corrupt`] naming the file and field of the first mismatch,
+    /// [`SimError::FormatVersion`], or I/O and JSON errors naming the file.
+    pub fn read(dir: &Path) -> Result<Dataset> {
+        let mpath = dir.join(MANIFEST);
+        let m: Manifest = read_json(&mpath)?;
+        if m.format_version != FORMAT_VERSION {
+            return Err(SimError::FormatVersion {
+                path: mpath,
+                found: m.format_version,
+                expected: FORMAT_VERSION,
+            });
+        }
+        let expect = |field: &str, ok: bool, reason: String| {
+            if ok {
+                Ok(())
+            } else {
+                Err(SimError::corrupt(&mpath, field, reason))
+            }
+        };
+        expect(
+            "camera_names",
+            m.camera_names == CAMERA_NAMES,
+            format!("{:?}, expected {CAMERA_NAMES:?}", m.camera_names),
+        )?;
+        expect(
+            "state_names",
+            m.state_names == STATE_NAMES,
+            format!("{:?}, expected {STATE_NAMES:?}", m.state_names),
+        )?;
+        expect(
+            "action_names",
+            m.action_names == ACTION_NAMES,
+            format!("{:?}, expected {ACTION_NAMES:?}", m.action_names),
+        )?;
+        expect(
+            "max_boxes",
+            m.max_boxes == MAX_BOXES,
+            format!("{}, expected {MAX_BOXES}", m.max_boxes),
+        )?;
+        expect(
+            "image_side",
+            m.image_side == m.sim.image_side && actgaze_core::PatchGrid::new(m.image_side).is_ok(),
+            format!("{} (sim.image_side = {})", m.image_side, m.sim.image_side),
+        )?;
+        expect(
+            "norm_stats",
+            m.norm_stats.state.dims() == STATE_DIM && m.norm_stats.action.dims() == ACTION_DIM,
+            "wrong dimensions".into(),
+        )?;
+        let side = m.image_side;
+        let mut episodes = Vec::with_capacity(m.episodes);
+        for shard in &m.shards {
+            if shard.file.contains(['/', '\\']) || shard.file.starts_with('.') {
+                return Err(SimError::corrupt(
+                    &mpath,
+                    "shards.file",
+                    format!("`{}` is not a plain file name", shard.file),
+                ));
+            }
+            let path = dir.join(&shard.file);
+            let bytes = std::fs::read(&path).map_err(|source| SimError::Io {
+                op: "read",
+                path: path.clone(),
+                source,
+            })?;
+            if bytes.len() as u64 != shard.bytes {
+                return Err(SimError::corrupt(
+                    &path,
+                    "bytes",
+                    format!(
+                        "{} bytes on disk, the manifest says {} (truncated or replaced)",
+                        bytes.len(),
+                        shard.bytes
+                    ),
+                ));
+            }
+            let sum = sha256_hex(&bytes);
+            if sum != shard.sha256 {
+                return Err(SimError::corrupt(
+                    &path,
+                    "sha256",
+                    format!("{sum}, the manifest says {}", shard.sha256),
+                ));
+            }
+            let st = SafeTensors::deserialize(&bytes)
+                .map_err(|e| SimError::corrupt(&path, "safetensors", e.to_string()))?;
+            for entry in &shard.episodes {
+                if entry.index != episodes.len() {
+                    return Err(SimError::corrupt(
+                        &mpath,
+                        "shards.episodes.index",
+                        format!("{}, expected {}", entry.index, episodes.len()),
+                    ));
+                }
+                episodes.push(read_episode(&st, &path, entry, side)?);
+            }
+        }
+        let frames: usize = episodes.iter().map(EpisodeRecord::len).sum();
+        expect(
+            "episodes",
+            episodes.len() == m.episodes,
+            format!("{}, the shards hold {}", m.episodes, episodes.len()),
+        )?;
+        expect(
+            "frames",
+            frames == m.frames,
+            format!("{}, the shards hold {frames}", m.frames),
+        )?;
+        Ok(Dataset {
+            task: m.task,
+            instruction: m.instruction,
+            seed: m.seed,
+            sim: m.sim,
+            norm_stats: m.norm_stats,
+            episodes,
+            episodes_per_shard: m
+                .shards
+                .first()
+                .map(|s| s.episodes.len())
+                .unwrap_or(1)
+                .max(1),
+        })
+    }
+}
+
+fn tensor<'a>(
+    st: &'a SafeTensors<'a>,
+    path: &Path,
+    name: &str,
+    dtype: Dtype,
+    shape: &[usize],
+) -> Result<&'a [u8]> {
+    let t = st
+        .tensor(name)
+        .map_err(|e| SimError::corrupt(path, name, format!("missing: {e}")))?;
+    if t.dtype() != dtype || t.shape() != shape {
+        return Err(SimError::corrupt(
+            path,
+            name,
+            format!(
+                "{:?} {:?}, expected {dtype:?} {shape:?}",
+                t.dtype(),
+                t.shape()
+            ),
+        ));
+    }
+    Ok(t.data())
+}
+
+fn floats(bytes: &[u8]) -> Vec<f32> {
+    bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}
+
+fn read_episode(
+    st: &SafeTensors<'_>,
+    path: &Path,
+    entry: &EpisodeEntry,
+    side: usize,
+) -> Result<EpisodeRecord> {
+    let name = format!("ep{:06}", entry.index);
+    let t = entry.steps;
+    let images = tensor(
+        st,
+        path,
+        &format!("{name}.images"),
+        Dtype::U8,
+        &[t, VIEWS, 3, side, side],
+    )?
+    .to_vec();
+    let rows = |field: &str, dims: usize| -> Result<Vec<Vec<f32>>> {
+        let key = format!("{name}.{field}");
+        let v = floats(tensor(st, path, &key, Dtype::F32, &[t, dims])?);
+        if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+            return Err(SimError::corrupt(
+                path,
+                key,
+                format!("non-finite value at {i}"),
+            ));
+        }
+        Ok(v.chunks_exact(dims).map(<[f32]>::to_vec).collect())
+    };
+    let states = rows("state", STATE_DIM)?
+        .into_iter()
+        .map(|r| std::array::from_fn(|i| r[i]))
+        .collect();
+    let actions = rows("action", ACTION_DIM)?
+        .into_iter()
+        .map(|r| std::array::from_fn(|i| r[i]))
+        .collect();
+    let key = format!("{name}.phase");
+    let phases = tensor(st, path, &key, Dtype::U8, &[t])?
+        .iter()
+        .map(|&p| {
+            Phase::from_index(p).ok_or_else(|| {
+                SimError::corrupt(path, key.as_str(), format!("phase code {p} is not in 0..6"))
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let key = format!("{name}.gt_count");
+    let counts = tensor(st, path, &key, Dtype::U8, &[t, VIEWS])?;
+    if let Some(c) = counts.iter().find(|&&c| c as usize > MAX_BOXES) {
+        return Err(SimError::corrupt(
+            path,
+            key,
+            format!("{c} boxes, at most {MAX_BOXES}"),
+        ));
+    }
+    let boxes = floats(tensor(
+        st,
+        path,
+        &format!("{name}.gt_boxes"),
+        Dtype::F32,
+        &[t, VIEWS, MAX_BOXES, 4],
+    )?);
+    let gt_boxes = (0..t)
+        .map(|s| {
+            std::array::from_fn(|v| {
+                (0..counts[s * VIEWS + v] as usize)
+                    .map(|k| {
+                        let o = ((s * VIEWS + v) * MAX_BOXES + k) * 4;
+                        PixelBox {
+                            x0: boxes[o],
+                            y0: boxes[o + 1],
+                            x1: boxes[o + 2],
+                            y1: boxes[o + 3],
+                        }
+                    })
+                    .collect()
+            })
+        })
+        .collect();
+    Ok(EpisodeRecord {
+        seed: entry.seed,
+        success: entry.success,
+        images,
+        states,
+        actions,
+        phases,
+        gt_boxes,
+    })
+}

@@ -1,0 +1,278 @@
+//! Expert demonstration datasets: generation (deterministic in the seed, parallel over episodes),
+//! the in-memory layout, train/validation splits by episode, state/action statistics, and the
+//! on-disk format ([`io`]: a JSON manifest plus checksummed safetensors shards).
+//!
+//! Seeds: demonstration episode `k` of a dataset with seed `s` uses the episode seed
+//! [`demo_seed`]`(s, k)`, which always lies below [`DEMO_SEED_LIMIT`] = 1,000,000; evaluation uses
+//! seeds from `eval.seed_start` (default 1,000,000) upwards, which [`eval_seeds`] enforces, so no
+//! evaluation episode is ever a demonstration.
+
+pub mod io;
+
+use actgaze_core::config::SimConfig;
+use actgaze_core::{
+    Condition, MultiViewImage, NormKind, NormStats, Normalizer, PixelBox, TaskName,
+};
+use rayon::prelude::*;
+
+use crate::episode::{Episode, Status};
+use crate::error::{Result, SimError};
+use crate::expert::Expert;
+use crate::observation::{ACTION_DIM, Observation, Phase, STATE_DIM, VIEWS, image_from_bytes};
+use crate::tasks::instruction;
+
+pub use io::{EpisodeEntry, FORMAT_VERSION, Manifest, ShardEntry};
+
+/// Every demonstration episode seed lies below this; evaluation seeds start at or above it.
+pub const DEMO_SEED_LIMIT: u64 = 1_000_000;
+
+/// The episode seed of candidate `k` of the demonstration dataset with seed `seed`; always below
+/// [`DEMO_SEED_LIMIT`], and distinct for distinct `k < DEMO_SEED_LIMIT`.
+pub fn demo_seed(seed: u64, k: u64) -> u64 {
+    (seed.wrapping_mul(100_003) % DEMO_SEED_LIMIT + k) % DEMO_SEED_LIMIT
+}
+
+/// The `n` evaluation seeds `start, start + 1, ...`.
+///
+/// # Errors
+/// [`SimError::InvalidArgument`] when `start` is below [`DEMO_SEED_LIMIT`] (the seeds would
+/// overlap demonstrations).
+pub fn eval_seeds(start: u64, n: usize) -> Result<Vec<u64>> {
+    if start < DEMO_SEED_LIMIT {
+        return Err(SimError::invalid(
+            "eval.seed_start",
+            format!("{start} is below {DEMO_SEED_LIMIT}, where demonstration seeds live"),
+        ));
+    }
+    Ok((0..n as u64).map(|i| start + i).collect())
+}
+
+/// One demonstration episode of `T` steps.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeRecord {
+    /// The episode seed.
+    pub seed: u64,
+    /// Whether the expert completed the task.
+    pub success: bool,
+    /// Images `[T, views = 3, 3, side, side]`, bytes (value / 255 is the f32 image).
+    pub images: Vec<u8>,
+    /// Robot states `[T, STATE_DIM]`.
+    pub states: Vec<[f32; STATE_DIM]>,
+    /// Expert action labels `[T, ACTION_DIM]`.
+    pub actions: Vec<[f32; ACTION_DIM]>,
+    /// Phases `[T]`.
+    pub phases: Vec<Phase>,
+    /// Ground-truth relevance boxes `[T][views]`, pixel coordinates of each view.
+    pub gt_boxes: Vec<[Vec<PixelBox>; VIEWS]>,
+}
+
+impl EpisodeRecord {
+    /// Number of steps `T`.
+    pub fn len(&self) -> usize {
+        self.states.len()
+    }
+
+    /// Whether the episode has no steps.
+    pub fn is_empty(&self) -> bool {
+        self.states.is_empty()
+    }
+
+    /// The bytes of frame `t`, `[views, 3, side, side]`.
+    ///
+    /// # Panics
+    /// When `t >= len()`.
+    pub fn frame_bytes(&self, t: usize, side: usize) -> &[u8] {
+        let n = VIEWS * 3 * side * side;
+        &self.images[t * n..(t + 1) * n]
+    }
+
+    /// Frame `t` as a [`MultiViewImage`] `[views = 3, 3, side, side]` in [0, 1].
+    ///
+    /// # Errors
+    /// [`SimError::InvalidArgument`] when `t` is out of range; core errors for a bad side.
+    pub fn frame_image(&self, t: usize, side: usize) -> Result<MultiViewImage> {
+        if t >= self.len() {
+            return Err(SimError::invalid(
+                "t",
+                format!("frame {t} of an episode of {} steps", self.len()),
+            ));
+        }
+        Ok(image_from_bytes(self.frame_bytes(t, side), side)?)
+    }
+
+    /// Frame `t` as the [`Observation`] the closed-loop environment would give.
+    ///
+    /// # Errors
+    /// As [`EpisodeRecord::frame_image`].
+    pub fn observation(&self, t: usize, side: usize, instruction: &str) -> Result<Observation> {
+        Ok(Observation {
+            images: self.frame_image(t, side)?,
+            state: self.states[t],
+            instruction: instruction.to_string(),
+            phase: self.phases[t],
+            gt_boxes: self.gt_boxes[t].clone(),
+        })
+    }
+}
+
+/// A demonstration dataset of one task.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Dataset {
+    /// The task.
+    pub task: TaskName,
+    /// The task's instruction.
+    pub instruction: String,
+    /// The dataset seed.
+    pub seed: u64,
+    /// The simulator settings it was generated with.
+    pub sim: SimConfig,
+    /// State and action statistics over all frames of all episodes.
+    pub norm_stats: NormStats,
+    /// The episodes, in seed order.
+    pub episodes: Vec<EpisodeRecord>,
+    /// Episodes per shard file when written.
+    pub episodes_per_shard: usize,
+}
+
+/// Episode indices of a train/validation split.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Split {
+    /// Training episodes.
+    pub train: Vec<usize>,
+    /// Validation episodes.
+    pub val: Vec<usize>,
+}
+
+/// Records one clean expert episode (the demonstrations never see a visual condition).
+pub fn record_episode(task: TaskName, seed: u64, cfg: &SimConfig) -> EpisodeRecord {
+    let mut ep = Episode::new(task, Condition::Clean, seed, cfg);
+    let mut expert = Expert::new(seed, cfg.expert_noise);
+    let mut rec = EpisodeRecord {
+        seed,
+        success: false,
+        images: Vec::new(),
+        states: Vec::new(),
+        actions: Vec::new(),
+        phases: Vec::new(),
+        gt_boxes: Vec::new(),
+    };
+    while !ep.done() {
+        let frame = ep.frame();
+        let action = expert.act(&ep);
+        rec.images.extend_from_slice(&frame.rgb);
+        rec.states.push(frame.state);
+        rec.actions.push(action.label);
+        rec.phases.push(frame.phase);
+        rec.gt_boxes.push(frame.gt_boxes);
+        ep.step(&action.executed);
+    }
+    rec.success = ep.status() == Status::Success;
+    rec
+}
+
+/// Fits the state and action normalizers of `kind` over every frame of `episodes`.
+///
+/// # Errors
+/// Core errors for no frames or non-finite values.
+pub fn fit_norm_stats<'a>(
+    episodes: impl IntoIterator<Item = &'a EpisodeRecord>,
+    kind: NormKind,
+) -> Result<NormStats> {
+    let (mut s, mut a) = (Vec::new(), Vec::new());
+    for e in episodes {
+        s.extend_from_slice(&e.states);
+        a.extend_from_slice(&e.actions);
+    }
+    Ok(NormStats {
+        state: Normalizer::fit(kind, &s, STATE_DIM)?,
+        action: Normalizer::fit(kind, &a, ACTION_DIM)?,
+    })
+}
+
+impl Dataset {
+    /// Generates `episodes` successful clean expert demonstrations of `task`, in parallel over
+    /// episodes and deterministic in `seed` (independent of the thread count). Candidates whose
+    /// expert run fails are replaced by the next seeds.
+    ///
+    /// # Errors
+    /// [`SimError::Core`] for an invalid config, [`SimError::InvalidArgument`] for zero episodes,
+    /// [`SimError::ExpertFailed`] when more candidates fail than `episodes + 10`.
+    pub fn generate(
+        task: TaskName,
+        episodes: usize,
+        seed: u64,
+        cfg: &SimConfig,
+        norm: NormKind,
+    ) -> Result<Dataset> {
+        cfg.validate()?;
+        if episodes == 0 {
+            return Err(SimError::invalid("episodes", "must be > 0"));
+        }
+        let mut kept: Vec<EpisodeRecord> = Vec::with_capacity(episodes);
+        let mut next = 0u64;
+        let mut failed = 0usize;
+        while kept.len() < episodes {
+            let want = episodes - kept.len();
+            let batch: Vec<EpisodeRecord> = (next..next + want as u64)
+                .into_par_iter()
+                .map(|k| record_episode(task, demo_seed(seed, k), cfg))
+                .collect();
+            next += want as u64;
+            for rec in batch {
+                if rec.success {
+                    kept.push(rec);
+                } else {
+                    failed += 1;
+                }
+            }
+            if failed > episodes + 10 {
+                return Err(SimError::ExpertFailed {
+                    task,
+                    failed,
+                    tried: next as usize,
+                    seed,
+                });
+            }
+        }
+        let norm_stats = fit_norm_stats(&kept, norm)?;
+        Ok(Dataset {
+            task,
+            instruction: instruction(task).to_string(),
+            seed,
+            sim: cfg.clone(),
+            norm_stats,
+            episodes: kept,
+            episodes_per_shard: 10,
+        })
+    }
+
+    /// Image side in pixels.
+    pub fn image_side(&self) -> usize {
+        self.sim.image_side
+    }
+
+    /// Frames per second of the recordings (the control frequency).
+    pub fn fps(&self) -> f32 {
+        self.sim.control_hz
+    }
+
+    /// Total number of frames.
+    pub fn frames(&self) -> usize {
+        self.episodes.iter().map(EpisodeRecord::len).sum()
+    }
+
+    /// Splits the episodes by episode: the last `round(n * val_fraction)` episodes (at least one,
+    /// and at least one left for training when there are two or more) are validation.
+    pub fn split(&self, val_fraction: f32) -> Split {
+        let n = self.episodes.len();
+        let val = if n < 2 {
+            0
+        } else {
+            ((n as f32 * val_fraction).round() as usize).clamp(1, n - 1)
+        };
+        Split {
+            train: (0..n - val).collect(),
+            val: (n - val..n).collect(),
+        }
+    }
+}

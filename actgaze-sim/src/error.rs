@@ -1,0 +1,98 @@
+//! The error type of `actgaze-sim`.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong in the simulator, its datasets and its renders.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// An error of the core crate (config validation, image shapes, JSON, file I/O there).
+    #[error(transparent)]
+    Core(#[from] actgaze_core::CoreError),
+    /// Reading, writing or listing a file failed.
+    #[error("{op} {path}: {source}")]
+    Io {
+        /// What was being done ("read", "create directory", ...).
+        op: &'static str,
+        /// The file or directory involved.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A dataset file whose content disagrees with its manifest or is not what was written:
+    /// a wrong checksum, size, tensor shape or dtype, a missing tensor, an invalid value.
+    #[error("corrupt dataset file {path}, field `{field}`: {reason}")]
+    Corrupt {
+        /// The file (manifest or shard).
+        path: PathBuf,
+        /// The manifest field or tensor name that disagrees.
+        field: String,
+        /// What is wrong, with the expected and the found value where there are both.
+        reason: String,
+    },
+    /// A manifest of a format version this reader does not know.
+    #[error("{path}: dataset format version {found}, this reader reads version {expected}")]
+    FormatVersion {
+        /// The manifest.
+        path: PathBuf,
+        /// The version in the file.
+        found: u32,
+        /// The version this crate writes and reads.
+        expected: u32,
+    },
+    /// A call whose arguments cannot be served (wrong number of actions, no seeds, a seed in the
+    /// wrong range, a non-finite action).
+    #[error("invalid argument `{what}`: {reason}")]
+    InvalidArgument {
+        /// The argument.
+        what: &'static str,
+        /// Why it is rejected.
+        reason: String,
+    },
+    /// Too many scripted-expert episodes failed while generating demonstrations.
+    #[error("the scripted expert failed {failed} of {tried} {task} episodes (seed {seed})")]
+    ExpertFailed {
+        /// The task.
+        task: actgaze_core::TaskName,
+        /// Failed episodes.
+        failed: usize,
+        /// Episodes tried.
+        tried: usize,
+        /// The dataset seed.
+        seed: u64,
+    },
+    /// Encoding a PNG failed.
+    #[error("cannot encode PNG {path}: {message}")]
+    Png {
+        /// The file that was being written.
+        path: PathBuf,
+        /// The encoder's message.
+        message: String,
+    },
+}
+
+impl SimError {
+    /// A [`SimError::Corrupt`] for `field` of `path`.
+    pub fn corrupt(
+        path: &std::path::Path,
+        field: impl Into<String>,
+        reason: impl Into<String>,
+    ) -> Self {
+        SimError::Corrupt {
+            path: path.to_path_buf(),
+            field: field.into(),
+            reason: reason.into(),
+        }
+    }
+
+    /// A [`SimError::InvalidArgument`].
+    pub fn invalid(what: &'static str, reason: impl Into<String>) -> Self {
+        SimError::InvalidArgument {
+            what,
+            reason: reason.into(),
+        }
+    }
+}
+
+/// Result alias of this crate.
+pub type Result<T, E = SimError> = std::result::Result<T, E>;

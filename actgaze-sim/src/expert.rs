@@ -1,0 +1,180 @@
+//! The scripted expert: a privileged controller (it reads the true tip, grasp point, entry and
+//! yaw errors) whose executed actions carry injected noise and, in about half of the episodes, one
+//! deliberate lateral bump while aligning, so that demonstrations contain recoveries.
+//!
+//! DART-style recording: a demonstration's action label is the expert's noise-free corrective
+//! command for the state it is in; the executed action adds the noise. The noise is
+//! `sim.expert_noise` metres (standard deviation per axis) scaled by phase: 1.0 while approaching
+//! and transporting, 0.5 while lifting, 0.3 at the grasp, 0.15 while aligning (0.06 within 6 mm
+//! of contact) and 0.1 while inserting; yaw noise is 5 rad per metre of that. The expert only descends onto the target once
+//! the tip is within half the capture range (and half the yaw capture range), and backs off when a
+//! disturbance pushes it out near contact.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+use crate::episode::Episode;
+use crate::observation::{ACTION_DIM, MAX_STEP_XYZ, Phase};
+use crate::tasks::YawSymmetry;
+use crate::world::{MAX_GAP, Vec3};
+
+/// Salt of the expert's noise stream.
+const EXPERT_SALT: u64 = 0x0E8B_E270_015E;
+/// Height of the pre-grasp pose above the grasp point, metres.
+const PRE_GRASP: f32 = 0.035;
+/// Height above the entry at which the tip hovers while aligning, metres.
+const HOVER: f32 = 0.012;
+/// Descent per step while inserting, metres.
+const INSERT_SPEED: f32 = 0.005;
+
+/// One expert decision.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExpertAction {
+    /// The noise-free corrective command: what a demonstration records.
+    pub label: [f32; ACTION_DIM],
+    /// The command actually executed: the label plus injected noise and disturbances.
+    pub executed: [f32; ACTION_DIM],
+}
+
+/// The scripted expert of one episode, with its own seeded noise stream.
+#[derive(Debug, Clone)]
+pub struct Expert {
+    rng: ChaCha8Rng,
+    noise: f32,
+    bump: Option<Vec3>,
+}
+
+impl Expert {
+    /// The expert for episode `seed` with noise `noise` metres (`sim.expert_noise`).
+    pub fn new(seed: u64, noise: f32) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ EXPERT_SALT);
+        let bump = rng.random_bool(0.5).then(|| {
+            let a = rng.random_range(0.0..std::f32::consts::TAU);
+            let m = rng.random_range(0.004..0.008);
+            Vec3::new(m * a.cos(), m * a.sin(), 0.0)
+        });
+        Expert { rng, noise, bump }
+    }
+
+    /// The next action in `episode`.
+    pub fn act(&mut self, episode: &Episode) -> ExpertAction {
+        let label = expert_command(episode);
+        let phase = episode.phase();
+        let scale = match phase {
+            Phase::Approach | Phase::Transport => 1.0,
+            Phase::Grasp => 0.3,
+            Phase::Lift => 0.5,
+            Phase::Align if episode.tip().z < episode.layout().entry.z + 0.006 => 0.06,
+            Phase::Align => 0.15,
+            Phase::Insert => 0.1,
+        };
+        let sigma = self.noise * scale;
+        let mut executed = label;
+        for v in executed.iter_mut().take(3) {
+            *v += sigma * self.rng.sample::<f32, _>(StandardNormal);
+        }
+        executed[3] += 5.0 * sigma * self.rng.sample::<f32, _>(StandardNormal);
+        if phase == Phase::Align
+            && !episode.engaged()
+            && let Some(b) = self.bump.take()
+        {
+            executed[0] += b.x;
+            executed[1] += b.y;
+        }
+        ExpertAction { label, executed }
+    }
+}
+
+fn clip(v: f32, m: f32) -> f32 {
+    v.clamp(-m, m)
+}
+
+/// The noise-free privileged expert command for the episode's current state.
+pub fn expert_command(ep: &Episode) -> [f32; ACTION_DIM] {
+    let l = ep.layout();
+    let g = ep.gripper();
+    let m = MAX_STEP_XYZ;
+    if !ep.holding() {
+        let target = ep.grasp_point();
+        let dyaw = match l.symmetry {
+            YawSymmetry::Any => 0.0,
+            _ => YawSymmetry::Half.error(g.yaw, ep.object_yaw()),
+        };
+        let d = target - g.pos;
+        if g.opening < l.grasp_width / MAX_GAP - 0.02 {
+            // The fingers closed on nothing: open and back off upwards.
+            return [0.0, 0.0, clip(target.z + PRE_GRASP - g.pos.z, m), 0.0, 1.0];
+        }
+        if d.xy().norm() > 0.004 || dyaw.abs() > 0.05 {
+            // To the pre-grasp pose above the grasp point.
+            let dz = target.z + PRE_GRASP - g.pos.z;
+            return [
+                clip(d.x, m),
+                clip(d.y, m),
+                clip(dz, m),
+                clip(dyaw, 0.2),
+                1.0,
+            ];
+        }
+        let near = d.xy().norm() < 0.003 && d.z.abs() < 0.003;
+        return [
+            clip(d.x, m),
+            clip(d.y, m),
+            clip(d.z, m),
+            clip(dyaw, 0.2),
+            if near { 0.0 } else { 1.0 },
+        ];
+    }
+    if ep.engaged() {
+        return [0.0, 0.0, -INSERT_SPEED, 0.0, 0.0];
+    }
+    let tip = ep.tip();
+    let dyaw = clip(ep.yaw_error(), 0.2);
+    let e = Vec3::new(l.entry.x - tip.x, l.entry.y - tip.y, 0.0);
+    let lateral = e.norm();
+    if lateral > 0.003 {
+        if tip.z < l.clear_z - 0.005 && lateral > 0.01 {
+            // Lift straight up (off the holder, or back off the target) before moving sideways.
+            return [0.0, 0.0, clip(l.clear_z - tip.z, m), 0.0, 0.0];
+        }
+        return [
+            clip(e.x, m),
+            clip(e.y, m),
+            clip(l.clear_z - tip.z, m),
+            dyaw,
+            0.0,
+        ];
+    }
+    let yaw_ok =
+        matches!(l.symmetry, YawSymmetry::Any) || ep.yaw_error().abs() < 0.5 * l.capture_yaw;
+    let hover = l.entry.z + HOVER;
+    // The hose's lag decays and grows with the correction itself: aim so that the tip lands.
+    let (lag, settled) = match &l.compliance {
+        Some(c) => {
+            let lag = ep.lag();
+            (
+                ((e + lag * (1.0 - c.lag_decay)) / (1.0 - c.lag_gain)) - e,
+                lag.norm() < 0.15 * l.capture_xy,
+            )
+        }
+        None => (Vec3::zeros(), true),
+    };
+    let e = e + lag;
+    let dz = if tip.z > hover + 0.001 {
+        clip(hover - tip.z, 0.015)
+    } else if lateral < 0.5 * l.capture_xy && yaw_ok && settled {
+        // Slow down to touch the entry just past contact, then push home.
+        let to_contact = tip.z - l.entry.z;
+        -(if to_contact > 0.0 {
+            INSERT_SPEED.min(to_contact + 0.0005)
+        } else {
+            INSERT_SPEED
+        })
+    } else if tip.z < l.entry.z + 0.004 && lateral > 0.8 * l.capture_xy {
+        0.002
+    } else {
+        0.0
+    };
+    [e.x, e.y, dz, dyaw, 0.0]
+}

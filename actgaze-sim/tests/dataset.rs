@@ -1,0 +1,133 @@
+//! Datasets on disk: exact round trips, determinism, rejection of corrupted shards, seeds.
+
+use std::path::PathBuf;
+
+use actgaze_core::config::SimConfig;
+use actgaze_core::{NormKind, TaskName};
+use actgaze_sim::{DEMO_SEED_LIMIT, Dataset, SimError, eval_seeds};
+
+fn tmp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("actgaze-sim-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+fn small() -> SimConfig {
+    SimConfig {
+        image_side: 32,
+        ..SimConfig::default()
+    }
+}
+
+#[test]
+fn a_dataset_round_trips_exactly_and_generation_is_deterministic() {
+    let cfg = small();
+    let data = Dataset::generate(TaskName::Hose, 3, 7, &cfg, NormKind::ZScore).expect("generates");
+    assert_eq!(data.episodes.len(), 3);
+    assert!(data.episodes.iter().all(|e| e.success && e.len() > 10));
+    let again = Dataset::generate(TaskName::Hose, 3, 7, &cfg, NormKind::ZScore).expect("generates");
+    assert_eq!(data, again);
+    let single = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .expect("pool");
+    let serial = single
+        .install(|| Dataset::generate(TaskName::Hose, 3, 7, &cfg, NormKind::ZScore))
+        .expect("generates");
+    assert_eq!(data, serial, "independent of the thread count");
+
+    let mut data = data;
+    data.episodes_per_shard = 2;
+    let dir = tmp("roundtrip");
+    let manifest = data.write(&dir).expect("writes");
+    assert_eq!(manifest.shards.len(), 2);
+    assert_eq!(manifest.frames, data.frames());
+    let back = Dataset::read(&dir).expect("reads");
+    assert_eq!(back, data);
+    let obs = back.episodes[0]
+        .observation(0, 32, &back.instruction)
+        .expect("frame 0");
+    assert_eq!(obs.images.as_slice().len(), 3 * 3 * 32 * 32);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_flipped_byte_or_a_truncated_shard_is_rejected_with_its_file_named() {
+    let data =
+        Dataset::generate(TaskName::Straw, 2, 1, &small(), NormKind::Quantile).expect("generates");
+    let dir = tmp("corrupt");
+    data.write(&dir).expect("writes");
+    let shard = dir.join("shard-00000.safetensors");
+    let good = std::fs::read(&shard).expect("shard");
+
+    let mut flipped = good.clone();
+    let i = flipped.len() / 2;
+    flipped[i] ^= 0x01;
+    std::fs::write(&shard, &flipped).expect("write");
+    let err = Dataset::read(&dir).expect_err("flipped byte");
+    assert!(
+        matches!(&err, SimError::Corrupt { field, .. } if field == "sha256"),
+        "{err}"
+    );
+    assert!(err.to_string().contains("shard-00000.safetensors"), "{err}");
+
+    std::fs::write(&shard, &good[..good.len() - 100]).expect("write");
+    let err = Dataset::read(&dir).expect_err("truncated");
+    assert!(
+        matches!(&err, SimError::Corrupt { field, .. } if field == "bytes"),
+        "{err}"
+    );
+    assert!(err.to_string().contains("shard-00000.safetensors"), "{err}");
+
+    std::fs::write(&shard, &good).expect("restore");
+    Dataset::read(&dir).expect("valid again");
+    std::fs::remove_file(&shard).expect("remove");
+    let err = Dataset::read(&dir).expect_err("missing shard");
+    assert!(err.to_string().contains("shard-00000.safetensors"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_manifest_that_disagrees_with_its_shards_names_the_field() {
+    let data =
+        Dataset::generate(TaskName::Lego, 2, 3, &small(), NormKind::ZScore).expect("generates");
+    let dir = tmp("manifest");
+    data.write(&dir).expect("writes");
+    let path = dir.join("manifest.json");
+    let text = std::fs::read_to_string(&path).expect("manifest");
+    let mut m: serde_json::Value = serde_json::from_str(&text).expect("json");
+    m["shards"][0]["episodes"][0]["steps"] = serde_json::json!(3);
+    std::fs::write(&path, m.to_string()).expect("write");
+    let err = Dataset::read(&dir).expect_err("wrong steps");
+    assert!(err.to_string().contains("ep000000.images"), "{err}");
+    m["shards"][0]["episodes"][0]["steps"] = serde_json::json!(data.episodes[0].len());
+    m["episodes"] = serde_json::json!(5);
+    std::fs::write(&path, m.to_string()).expect("write");
+    let err = Dataset::read(&dir).expect_err("wrong count");
+    assert!(
+        matches!(&err, SimError::Corrupt { field, .. } if field == "episodes"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn demonstration_and_evaluation_seeds_are_disjoint_and_splits_go_by_episode() {
+    for seed in [0u64, 1, 42, 9_999, u64::MAX] {
+        for k in [0u64, 1, 199, 5_000] {
+            assert!(actgaze_sim::demo_seed(seed, k) < DEMO_SEED_LIMIT);
+        }
+    }
+    assert!(eval_seeds(999_999, 3).is_err());
+    assert_eq!(
+        eval_seeds(1_000_000, 3).expect("valid"),
+        vec![1_000_000, 1_000_001, 1_000_002]
+    );
+
+    let data = Dataset::generate(TaskName::Connector, 4, 0, &small(), NormKind::ZScore)
+        .expect("generates");
+    assert!(data.episodes.iter().all(|e| e.seed < DEMO_SEED_LIMIT));
+    let split = data.split(0.25);
+    assert_eq!((split.train, split.val), (vec![0, 1, 2], vec![3]));
+    assert_eq!(data.norm_stats.state.dims(), 5);
+}

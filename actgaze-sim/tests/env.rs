@@ -1,0 +1,88 @@
+//! The closed-loop vectorized environment.
+
+use actgaze_core::config::SimConfig;
+use actgaze_core::{Condition, TaskName};
+use actgaze_sim::{ACTION_DIM, FailureReason, VecEnv, eval_seeds};
+
+fn rollout(env: &mut VecEnv) -> Vec<Vec<f32>> {
+    let mut trace = Vec::new();
+    let obs = env.reset();
+    trace.extend(obs.iter().map(|o| o.images.as_slice().to_vec()));
+    while !env.all_done() {
+        let actions = env.expert_actions();
+        for t in env.step(&actions).expect("one action per episode") {
+            trace.push(
+                t.observation
+                    .images
+                    .as_slice()
+                    .iter()
+                    .step_by(97)
+                    .copied()
+                    .collect(),
+            );
+        }
+    }
+    trace
+}
+
+#[test]
+fn the_oracle_expert_succeeds_in_closed_loop_and_equal_seeds_give_equal_episodes() {
+    let cfg = SimConfig::default();
+    let seeds = eval_seeds(1_000_000, 4).expect("valid");
+    for task in TaskName::ALL {
+        let mut a = VecEnv::new(task, Condition::Clutter, &seeds, &cfg).expect("valid");
+        let mut b = VecEnv::new(task, Condition::Clutter, &seeds, &cfg).expect("valid");
+        assert_eq!(rollout(&mut a), rollout(&mut b), "{task}");
+        for o in a.outcomes() {
+            assert!(
+                o.success && o.failure.is_none() && o.steps > 10,
+                "{task}: {o:?}"
+            );
+        }
+    }
+}
+
+#[test]
+fn observations_have_the_dataset_layout_and_failures_are_reported() {
+    let cfg = SimConfig {
+        max_steps: 5,
+        ..SimConfig::default()
+    };
+    let mut env = VecEnv::new(
+        TaskName::Straw,
+        Condition::Clean,
+        &[1_000_000, 1_000_001],
+        &cfg,
+    )
+    .expect("valid");
+    let obs = env.reset();
+    assert_eq!(obs.len(), 2);
+    assert_eq!(obs[0].images.views(), 3);
+    assert_eq!(obs[0].images.side(), 64);
+    assert!(
+        obs[0]
+            .images
+            .as_slice()
+            .iter()
+            .all(|v| (v * 255.0 - (v * 255.0).round()).abs() < 1e-3)
+    );
+    assert_eq!(
+        obs[0].instruction,
+        "insert the straw into the opening of the cup lid"
+    );
+    assert!(
+        env.step(&[[0.0; ACTION_DIM]]).is_err(),
+        "one action per episode"
+    );
+    while !env.all_done() {
+        env.step(&[[0.0; ACTION_DIM]; 2]).expect("valid");
+    }
+    for o in env.outcomes() {
+        assert_eq!(
+            (o.success, o.failure, o.steps),
+            (false, Some(FailureReason::Timeout), 5)
+        );
+    }
+    // Reset restarts the same episodes.
+    assert_eq!(env.reset(), obs);
+}
