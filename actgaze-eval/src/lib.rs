@@ -1,6 +1,24 @@
 //! Evaluation of ActGaze: `S_GT` over held-out expert frames for base attention, gaze head and
-//! refined attention; closed-loop success on paired seeds with Wilson intervals and McNemar
+//! refined attention; closed-loop success on paired seeds with Wilson intervals and exact McNemar
 //! tests; reports (`report.md`, `report.json`) and PNG heatmap overlays.
 //!
+//! - [`closed_loop`]: a policy drives the simulator over seeded episodes.
+//! - [`success`]: every policy of a run on one seed list, with intervals and paired tests.
+//! - [`stats`]: Wilson intervals, exact McNemar.
+//!
 //! Architecture invariant: imports policy, gaze, sim and core, never train or xtask; it reads
-//! run directories through `actgaze_core::run`. (Implemented in the evaluation issue.)
+//! run directories through `actgaze_core::run`.
+//!
+//! ```
+//! use actgaze_eval::stats::{mcnemar_exact, wilson95};
+//! let (lo, hi) = wilson95(18, 20);
+//! assert!(lo < 0.9 && 0.9 < hi);
+//! assert!(mcnemar_exact(1, 8) < 0.05);
+//! ```
+
+pub mod closed_loop;
+pub mod error;
+pub mod stats;
+pub mod success;
+
+pub use error::{EvalError, Result};

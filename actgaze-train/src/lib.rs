@@ -1,6 +1,38 @@
 //! Training of ActGaze: the Stage I, II and III loops, counterfactual relevance estimation
 //! `r_t(S)`, PCGrad, checkpoints, resume, run directories and metric logs.
 //!
+//! - [`data`]: demonstrations (generated on first use, cached), split by episode, batches with
+//!   normalized action chunks.
+//! - [`stage1`]: the policy loop — Stage I with the `eps_act` stopping rule, and the base
+//!   continuation.
+//! - [`state`]: resumable state (network, optimizer, RNG, step) in alternating slots.
+//! - [`grads`]: whole-model gradient arithmetic (norms, dot products, clipping, combinations).
+//!
 //! Architecture invariant: imports policy, gaze, vision, sim and core, never eval or xtask; the
 //! run-directory layout it writes is defined in `actgaze_core::run` so that eval reads runs
-//! without depending on this crate. (Implemented in the policy and Stages II/III issues.)
+//! without depending on this crate.
+//!
+//! ```no_run
+//! use actgaze_core::ExperimentConfig;
+//! use actgaze_train::{RunInfo, TrainContext, stage1};
+//! use burn::tensor::Device;
+//!
+//! let cfg = ExperimentConfig::load("configs/smoke.toml".as_ref())?;
+//! let info = RunInfo { git_commit: "unknown".into(), backend: "flex".into(), device: "cpu".into(), threads: 2 };
+//! let mut ctx = TrainContext::prepare(cfg.clone(), "runs/smoke".as_ref(), Device::flex(), &info, false, true)?;
+//! let summary = stage1::train_policy(&mut ctx, "stage1", &cfg.stage1.optim, stage1::PolicyInit::Scratch, Some(cfg.stage1.eps_act))?;
+//! println!("Stage I: {} steps, validation loss {}", summary.steps, summary.val_loss);
+//! # Ok::<(), actgaze_train::TrainError>(())
+//! ```
+
+pub mod context;
+pub mod data;
+pub mod error;
+pub mod grads;
+pub mod metrics;
+pub mod schedule;
+pub mod stage1;
+pub mod state;
+
+pub use context::{RunInfo, TrainContext, VIEWS};
+pub use error::{Result, TrainError};

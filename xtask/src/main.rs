@@ -5,6 +5,7 @@
 //! Nothing imports this crate; it is the only place that uses `anyhow`.
 
 mod backend;
+mod commands;
 mod tidy;
 
 use std::path::{Path, PathBuf};
@@ -88,6 +89,9 @@ struct EvalArgs {
     /// Seed range `A..B` (B exclusive).
     #[arg(long)]
     seeds: Option<String>,
+    /// Also evaluate a freshly initialized (untrained) policy on the same seeds.
+    #[arg(long)]
+    untrained: bool,
     #[command(flatten)]
     backend: BackendArgs,
 }
@@ -193,45 +197,53 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if let Some(task) = args.task {
                 cfg.task = task;
             }
+            let stages = commands::parse_stages(&args.stages)?;
             backend::init_threads(args.backend.threads)?;
             let selected = backend::select(args.backend.backend)?;
             println!("{}", selected.banner());
-            let _ = (args.out, args.stages, args.resume);
-            not_yet("train", 4)
+            let out = args.out.unwrap_or_else(|| {
+                PathBuf::from("runs").join(format!("{}-{}", cfg.name, cfg.task))
+            });
+            commands::train(cfg, &out, &stages, args.resume, &selected)
         }
         Command::Eval(args) => {
-            if let Some(seeds) = &args.seeds {
-                parse_seed_range(seeds)?;
-            }
             backend::init_threads(args.backend.threads)?;
             let selected = backend::select(args.backend.backend)?;
             println!("{}", selected.banner());
-            let _ = (args.run, args.condition, args.episodes);
-            not_yet("eval", 4)
+            let seeds = match &args.seeds {
+                Some(text) => Some(parse_seed_range(text)?),
+                None => None,
+            };
+            commands::eval(
+                &args.run,
+                args.condition,
+                args.episodes,
+                seeds,
+                args.untrained,
+                &selected,
+            )
         }
         Command::Reproduce(args) => {
             let _ = (args.preset, args.out, args.backend);
             not_yet("reproduce", 6)
         }
         Command::Render(args) => {
-            let _ = (
+            let cfg = load_config(&args.config)?;
+            let files = actgaze_sim::write_render(
                 args.task,
                 args.condition,
                 args.seed,
-                args.out,
-                load_config(&args.config)?,
-            );
-            not_yet("render", 3)
+                &args.out,
+                &cfg.sim,
+            )?;
+            for f in &files {
+                println!("wrote {}", f.display());
+            }
+            Ok(())
         }
         Command::Demos(args) => {
-            let _ = (
-                args.task,
-                args.episodes,
-                args.out,
-                args.seed,
-                load_config(&args.config)?,
-            );
-            not_yet("demos", 3)
+            let cfg = load_config(&args.config)?;
+            commands::demos(&cfg, args.task, args.episodes, args.seed, &args.out)
         }
         Command::Bench(args) => {
             let _ = (args.out, args.backend);

@@ -1,0 +1,238 @@
+//! Checkpoints: the network's weights as safetensors (readable from Python with the standard
+//! `safetensors` package) and a JSON beside them with everything needed to rebuild and use the
+//! network: its config, the tokenizer, the normalization statistics, the weights' length and
+//! SHA-256, and free-form extra fields for the trainer (step, optimizer position, ...).
+//!
+//! Both files are written atomically (temporary file, then rename), weights first. Loading
+//! validates the JSON, the config, the weights' length and checksum, and that every parameter was
+//! found with the right shape; any failure names the offending file.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use actgaze_core::NormStats;
+use actgaze_core::run::atomic_write;
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::tensor::Device;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::config::PolicyNetConfig;
+use crate::error::{PolicyError, Result};
+use crate::model::PolicyNet;
+use crate::tokenizer::Tokenizer;
+
+/// The JSON written beside a checkpoint's weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CheckpointMeta {
+    /// Schema version ([`CheckpointMeta::SCHEMA`]).
+    pub schema: u32,
+    /// The network's configuration.
+    pub config: PolicyNetConfig,
+    /// The instruction tokenizer.
+    pub tokenizer: Tokenizer,
+    /// State and action normalization statistics.
+    pub norm: NormStats,
+    /// Length of the weights file in bytes.
+    pub weights_bytes: u64,
+    /// Lowercase hex SHA-256 of the weights file.
+    pub weights_sha256: String,
+    /// Free-form fields for the trainer (step, optimizer position, ...).
+    #[serde(default)]
+    pub extra: BTreeMap<String, serde_json::Value>,
+}
+
+impl CheckpointMeta {
+    /// The current schema version.
+    pub const SCHEMA: u32 = 1;
+}
+
+/// What a checkpoint stores besides the weights.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CheckpointContents {
+    /// The network's configuration.
+    pub config: PolicyNetConfig,
+    /// The instruction tokenizer.
+    pub tokenizer: Tokenizer,
+    /// Normalization statistics.
+    pub norm: NormStats,
+    /// Free-form trainer fields.
+    pub extra: BTreeMap<String, serde_json::Value>,
+}
+
+fn checkpoint_error(path: &Path, reason: impl Into<String>) -> PolicyError {
+    PolicyError::Checkpoint {
+        path: path.to_path_buf(),
+        reason: reason.into(),
+    }
+}
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+/// Checks that a tokenizer and statistics fit a network configuration.
+pub(crate) fn check_contents(
+    config: &PolicyNetConfig,
+    tokenizer: &Tokenizer,
+    norm: &NormStats,
+) -> Result<()> {
+    config.validate()?;
+    if tokenizer.vocab_size() != config.vocab_size {
+        return Err(PolicyError::config(
+            "vocab_size",
+            format!(
+                "{} differs from the tokenizer's vocabulary size {}",
+                config.vocab_size,
+                tokenizer.vocab_size()
+            ),
+        ));
+    }
+    if tokenizer.max_len() != config.policy.max_language_tokens {
+        return Err(PolicyError::config(
+            "policy.max_language_tokens",
+            format!(
+                "{} differs from the tokenizer's length {}",
+                config.policy.max_language_tokens,
+                tokenizer.max_len()
+            ),
+        ));
+    }
+    for (what, norm_dims, dims) in [
+        ("state_dim", norm.state.dims(), config.state_dim),
+        ("action_dim", norm.action.dims(), config.action_dim),
+    ] {
+        if norm_dims != dims
+            || norm.state.scale.len() != norm.state.offset.len()
+            || norm.action.scale.len() != norm.action.offset.len()
+        {
+            return Err(PolicyError::config(
+                what,
+                format!("{dims} differs from the normalizer's {norm_dims} dimensions"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Saves `net` to `weights` (safetensors) and `contents` to `meta` (JSON), both atomically.
+///
+/// # Errors
+/// [`PolicyError::Config`] when the contents do not fit each other, [`PolicyError::Core`] for
+/// I/O errors (naming the file), [`PolicyError::Checkpoint`] when serialization fails.
+pub fn save_checkpoint(
+    net: &PolicyNet,
+    contents: &CheckpointContents,
+    weights: &Path,
+    meta: &Path,
+) -> Result<()> {
+    check_contents(&contents.config, &contents.tokenizer, &contents.norm)?;
+    let mut store = SafetensorsStore::from_bytes(None);
+    net.save_into(&mut store)
+        .map_err(|e| checkpoint_error(weights, format!("cannot serialize weights: {e}")))?;
+    let bytes = store
+        .get_bytes()
+        .map_err(|e| checkpoint_error(weights, format!("cannot serialize weights: {e}")))?;
+    atomic_write(weights, &bytes)?;
+    let record = CheckpointMeta {
+        schema: CheckpointMeta::SCHEMA,
+        config: contents.config.clone(),
+        tokenizer: contents.tokenizer.clone(),
+        norm: contents.norm.clone(),
+        weights_bytes: bytes.len() as u64,
+        weights_sha256: sha256_hex(&bytes),
+        extra: contents.extra.clone(),
+    };
+    let text =
+        serde_json::to_string_pretty(&record).expect("checkpoint metadata serializes to JSON");
+    atomic_write(meta, text.as_bytes())?;
+    Ok(())
+}
+
+/// Reads and validates a checkpoint's JSON.
+///
+/// # Errors
+/// [`PolicyError::Io`] when it cannot be read, [`PolicyError::Checkpoint`] (naming `meta`) when
+/// it does not parse, has another schema, or holds an impossible configuration.
+pub fn read_meta(meta: &Path) -> Result<CheckpointMeta> {
+    let text = std::fs::read_to_string(meta).map_err(|source| PolicyError::Io {
+        op: "read",
+        path: meta.to_path_buf(),
+        source,
+    })?;
+    let record: CheckpointMeta = serde_json::from_str(&text)
+        .map_err(|e| checkpoint_error(meta, format!("cannot parse JSON: {e}")))?;
+    if record.schema != CheckpointMeta::SCHEMA {
+        return Err(checkpoint_error(
+            meta,
+            format!(
+                "schema {} (expected {})",
+                record.schema,
+                CheckpointMeta::SCHEMA
+            ),
+        ));
+    }
+    check_contents(&record.config, &record.tokenizer, &record.norm)
+        .map_err(|e| checkpoint_error(meta, e.to_string()))?;
+    Ok(record)
+}
+
+/// Loads a checkpoint onto `device` (use `device.autodiff()` to continue training).
+///
+/// # Errors
+/// [`PolicyError::Io`] when a file cannot be read; [`PolicyError::Checkpoint`] naming the file
+/// when the JSON is invalid or the weights are truncated, corrupt, or do not match the config.
+pub fn load_checkpoint(
+    weights: &Path,
+    meta: &Path,
+    device: &Device,
+) -> Result<(PolicyNet, CheckpointMeta)> {
+    let record = read_meta(meta)?;
+    let bytes = std::fs::read(weights).map_err(|source| PolicyError::Io {
+        op: "read",
+        path: weights.to_path_buf(),
+        source,
+    })?;
+    if bytes.len() as u64 != record.weights_bytes {
+        return Err(checkpoint_error(
+            weights,
+            format!(
+                "{} bytes, but {} records {} bytes (truncated or replaced file)",
+                bytes.len(),
+                meta.display(),
+                record.weights_bytes
+            ),
+        ));
+    }
+    let digest = sha256_hex(&bytes);
+    if digest != record.weights_sha256 {
+        return Err(checkpoint_error(
+            weights,
+            format!(
+                "SHA-256 {digest} differs from {} recorded in {} (corrupt file)",
+                record.weights_sha256,
+                meta.display()
+            ),
+        ));
+    }
+    let mut net = record.config.init(device)?;
+    let mut store = SafetensorsStore::from_bytes(Some(bytes));
+    let applied = net
+        .load_from(&mut store)
+        .map_err(|e| checkpoint_error(weights, format!("cannot read safetensors: {e}")))?;
+    if !applied.missing.is_empty() || !applied.unused.is_empty() || !applied.errors.is_empty() {
+        let missing: Vec<&str> = applied.missing.iter().map(|(p, _)| p.as_str()).collect();
+        return Err(checkpoint_error(
+            weights,
+            format!(
+                "does not match the config: missing {missing:?}, unused {:?}, errors {:?}",
+                applied.unused, applied.errors
+            ),
+        ));
+    }
+    Ok((net, record))
+}

@@ -1,0 +1,253 @@
+//! Model-level tests of the network: loss determinism, alpha, prefix independence from the
+//! action inputs, cached sampling, and the precomputed-token paths Stage II uses.
+
+mod common;
+
+use actgaze_policy::{PolicyError, TokenObservation, Tokenizer};
+use actgaze_vision::splice_view;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use common::*;
+
+#[test]
+fn same_time_and_noise_give_identical_per_sample_losses() {
+    let device = Device::flex();
+    let net = config(0).init(&device).expect("valid config");
+    let obs = Frames::random(3, 1).observation(&device);
+    let f = flow(3, 2, &device);
+    let a = to_vec(net.loss(&obs, &f).expect("loss").per_sample);
+    let b = to_vec(net.loss(&obs, &f).expect("loss").per_sample);
+    assert_eq!(a.len(), 3);
+    assert_eq!(a, b);
+    let other = flow(3, 3, &device);
+    let c = to_vec(net.loss(&obs, &other).expect("loss").per_sample);
+    assert_ne!(a, c, "a different (t, noise) must change the loss");
+}
+
+#[test]
+fn alpha_is_a_distribution_over_vision_tokens_that_follows_the_image() {
+    let device = Device::flex();
+    let net = config(0).init(&device).expect("valid config");
+    let mut frames = Frames::random(2, 4);
+    let f = flow(2, 5, &device);
+    let alpha = net
+        .loss(&frames.observation(&device), &f)
+        .expect("loss")
+        .alpha;
+    assert_eq!(alpha.dims(), [2, VIEWS * 256]);
+    let values = to_vec(alpha.clone());
+    assert!(values.iter().all(|&a| a >= 0.0));
+    for row in values.chunks(VIEWS * 256) {
+        let sum: f32 = row.iter().sum();
+        assert!((sum - 1.0).abs() < 1e-4, "row sums to {sum}");
+    }
+    // Brighten one corner of view 1 in sample 0.
+    let data = frames.images[0].as_mut_slice();
+    for px in &mut data[3 * SIDE * SIDE..3 * SIDE * SIDE + 200] {
+        *px = 1.0 - *px;
+    }
+    let changed = net
+        .loss(&frames.observation(&device), &f)
+        .expect("loss")
+        .alpha;
+    assert!(
+        max_abs_diff(
+            alpha.clone().narrow(0, 0, 1),
+            changed.clone().narrow(0, 0, 1)
+        ) > 1e-7
+    );
+    assert_eq!(
+        max_abs_diff(alpha.narrow(0, 1, 1), changed.narrow(0, 1, 1)),
+        0.0,
+        "sample 1 is untouched"
+    );
+}
+
+#[test]
+fn alpha_is_differentiable_down_to_the_images() {
+    let device = Device::flex().autodiff();
+    let net = config(0).init(&device).expect("valid config");
+    let mut obs = Frames::random(2, 6).observation(&device);
+    obs.images = obs.images.require_grad();
+    let out = net.loss(&obs, &flow(2, 7, &device)).expect("loss");
+    let grads = out.alpha.square().sum().backward();
+    let g = obs.images.grad(&grads).expect("alpha reaches the images");
+    assert!(to_vec(g.abs().sum())[0] > 0.0);
+}
+
+#[test]
+fn action_inputs_leave_the_prefix_unchanged() {
+    let device = Device::flex();
+    let net = config(1).init(&device).expect("valid config");
+    let obs = Frames::random(2, 8).observation(&device);
+    let a = net.forward(&obs, &flow(2, 9, &device)).expect("forward");
+    let b = net.forward(&obs, &flow(2, 10, &device)).expect("forward");
+    assert_eq!(
+        max_abs_diff(a.prefix.tokens.clone(), b.prefix.tokens.clone()),
+        0.0
+    );
+    assert!(
+        max_abs_diff(a.velocity.clone(), b.velocity) > 1e-4,
+        "the expert must see the action inputs"
+    );
+    // The cached prefix keys/values are those of the prefix alone.
+    let cache = net.cache(&net.prefix(&obs).expect("prefix"));
+    let again = net.cache(&a.prefix);
+    for (x, y) in cache.layers.iter().zip(&again.layers) {
+        assert_eq!(max_abs_diff(x.key.clone(), y.key.clone()), 0.0);
+        assert_eq!(max_abs_diff(x.value.clone(), y.value.clone()), 0.0);
+    }
+}
+
+#[test]
+fn padded_instruction_positions_are_never_attended() {
+    let device = Device::flex();
+    let net = config(1).init(&device).expect("valid config");
+    let obs = Frames::random(2, 11).observation(&device);
+    let f = flow(2, 12, &device);
+    let base = net.loss(&obs, &f).expect("loss");
+    // Overwrite the ids at padding positions with a real word's id: nothing may change.
+    let mut changed = obs.clone();
+    let pad = obs.language.padding.clone().int();
+    changed.language.ids = obs.language.ids.clone() + pad.mul_scalar(3);
+    let after = net.loss(&changed, &f).expect("loss");
+    assert!(max_abs_diff(base.per_sample.clone(), after.per_sample) < 1e-6);
+    // Changing a real token (the first word, known to the tokenizer) to UNK does change it.
+    let unk =
+        Tensor::<2, Int>::from_data(TensorData::new(vec![Tokenizer::UNK; 2], [2, 1]), &device);
+    changed.language.ids = obs.language.ids.clone().slice_assign([0..2, 0..1], unk);
+    let real = net.loss(&changed, &f).expect("loss");
+    assert!(max_abs_diff(base.per_sample, real.per_sample) > 1e-7);
+}
+
+#[test]
+fn cached_and_uncached_sampling_agree() {
+    let device = Device::flex();
+    let net = config(1).init(&device).expect("valid config");
+    let obs = Frames::random(2, 13).observation(&device);
+    let noise = flow(2, 14, &device).noise;
+    let cached = net.sample(&obs, noise.clone()).expect("sample");
+    let uncached = net.sample_uncached(&obs, noise.clone()).expect("sample");
+    assert_eq!(cached.actions.dims(), [2, CHUNK, ACTION]);
+    assert!(max_abs_diff(cached.actions.clone(), uncached.actions) < 1e-5);
+    assert!(max_abs_diff(cached.alpha.clone(), uncached.alpha) < 1e-6);
+    assert!(
+        max_abs_diff(cached.actions, noise) > 1e-3,
+        "sampling moved away from the noise"
+    );
+    let sums = to_vec(cached.alpha.sum_dim(1));
+    assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-4), "{sums:?}");
+}
+
+#[test]
+fn loss_from_precomputed_tokens_equals_loss_from_images() {
+    for prefix_layers in [0, 1] {
+        let device = Device::flex();
+        let net = config(prefix_layers).init(&device).expect("valid config");
+        let obs = Frames::random(2, 15).observation(&device);
+        let f = flow(2, 16, &device);
+        let (from_images, tokens) = net.loss_with_tokens(&obs, &f).expect("loss");
+        let from_tokens = net
+            .loss_from_tokens(&obs.with_tokens(tokens), &f)
+            .expect("loss");
+        assert!(max_abs_diff(from_images.per_sample, from_tokens.per_sample) < 1e-6);
+        assert!(max_abs_diff(from_images.alpha, from_tokens.alpha) < 1e-7);
+    }
+}
+
+#[test]
+fn recomputing_one_view_matches_a_full_pass_on_the_intervened_images() {
+    let device = Device::flex();
+    let net = config(0).init(&device).expect("valid config");
+    let obs = Frames::random(2, 17).observation(&device);
+    let f = flow(2, 18, &device);
+    let clean_tokens = net.encode_vision(obs.images.clone()).expect("encodes");
+    // Camera mask on view 0 for the whole batch: encode the masked view once and broadcast it.
+    let masked = Tensor::<5>::zeros([1, 1, 3, SIDE, SIDE], &device);
+    let masked_tokens = net
+        .encode_views(masked, &[0])
+        .expect("one view")
+        .repeat_dim(0, 2);
+    let spliced = splice_view(clean_tokens, 0, masked_tokens).expect("splices");
+    let via_tokens = net
+        .loss_from_tokens(
+            &TokenObservation {
+                vision_tokens: spliced,
+                state: obs.state.clone(),
+                language: obs.language.clone(),
+            },
+            &f,
+        )
+        .expect("loss");
+    let mut intervened = obs.clone();
+    intervened.images = obs.images.clone().slice_assign(
+        [0..2, 0..1, 0..3, 0..SIDE, 0..SIDE],
+        Tensor::zeros([2, 1, 3, SIDE, SIDE], &device),
+    );
+    let full = net.loss(&intervened, &f).expect("loss");
+    assert!(max_abs_diff(via_tokens.per_sample.clone(), full.per_sample) < 1e-5);
+    let clean = net.loss(&obs, &f).expect("loss");
+    assert!(
+        max_abs_diff(via_tokens.per_sample, clean.per_sample) > 1e-7,
+        "masking a view changes L_act"
+    );
+}
+
+#[test]
+fn mismatched_inputs_are_rejected_with_the_field_named() {
+    let device = Device::flex();
+    let net = config(0).init(&device).expect("valid config");
+    let mut obs = Frames::random(2, 19).observation(&device);
+    let f = flow(2, 20, &device);
+    obs.state = Tensor::zeros([2, STATE + 1], &device);
+    let err = net.loss(&obs, &f).expect_err("bad state");
+    assert!(
+        matches!(&err, PolicyError::Shape { what, .. } if what == "observation.state"),
+        "{err}"
+    );
+    let obs = Frames::random(2, 19).observation(&device);
+    let err = net
+        .loss(&obs, &flow(3, 20, &device))
+        .expect_err("bad batch");
+    assert!(err.to_string().contains("flow.actions"), "{err}");
+    let err = net
+        .sample(&obs, Tensor::zeros([2, CHUNK + 1, ACTION], &device))
+        .expect_err("bad noise");
+    assert!(err.to_string().contains("noise"), "{err}");
+    let mut bad = config(0);
+    bad.policy.execute_steps = CHUNK + 1;
+    let err = bad.init(&device).expect_err("execute_steps > chunk");
+    assert!(err.to_string().contains("policy.execute_steps"), "{err}");
+}
+
+#[test]
+fn parameter_count_and_flops_are_positive_and_consistent() {
+    let device = Device::flex();
+    let cfg = config(0);
+    let net = cfg.init(&device).expect("valid config");
+    assert!(burn::module::Module::num_params(&net) > 1000);
+    let flops = cfg.flops();
+    assert_eq!(flops.train_step, 3 * flops.train_forward);
+    assert!(flops.inference > flops.expert_step * cfg.policy.inference_steps as u64);
+    let deeper = config(1).flops();
+    assert!(deeper.prefix > flops.prefix);
+}
+
+#[test]
+fn prefix_layout_and_context_vector() {
+    let device = Device::flex();
+    let cfg = config(0);
+    let net = cfg.init(&device).expect("valid config");
+    let obs = Frames::random(2, 23).observation(&device);
+    let prefix = net.prefix(&obs).expect("prefix");
+    assert_eq!(prefix.layout.len(), cfg.prefix_len());
+    assert_eq!(prefix.tokens.dims(), [2, VIEWS * 256 + 6 + 1, 16]);
+    assert_eq!(prefix.vision_tokens().dims(), [2, VIEWS * 256, 16]);
+    let context = prefix.context();
+    assert_eq!(context.dims(), [2, 32]);
+    // Padded ids do not reach the pooled context.
+    let mut changed = obs.clone();
+    changed.language.ids =
+        obs.language.ids.clone() + obs.language.padding.clone().int().mul_scalar(2);
+    let after = net.prefix(&changed).expect("prefix").context();
+    assert!(max_abs_diff(context, after) < 1e-6);
+}

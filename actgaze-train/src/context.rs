@@ -1,0 +1,175 @@
+//! Everything a stage needs: the config, the run directory, the device, the demonstrations, the
+//! metric log, and how to report progress.
+
+use std::path::Path;
+
+use actgaze_core::run::{RunLayout, RunMetadata, write_json};
+use actgaze_core::{ExperimentConfig, TaskName};
+use actgaze_policy::{PolicyNet, PolicyNetConfig, load_checkpoint};
+use actgaze_sim::{ACTION_DIM, STATE_DIM};
+use burn::tensor::Device;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::data::{DemoData, dataset_dir, ensure_dataset};
+use crate::error::{Result, TrainError};
+use crate::metrics::MetricsLog;
+
+/// Number of camera views of the benchmark.
+pub const VIEWS: usize = actgaze_sim::CAMERA_NAMES.len();
+
+/// What the command line knows about the process that the run records.
+#[derive(Debug, Clone)]
+pub struct RunInfo {
+    /// `git rev-parse HEAD`, or `unknown`.
+    pub git_commit: String,
+    /// Backend name.
+    pub backend: String,
+    /// Device description.
+    pub device: String,
+    /// Compute threads.
+    pub threads: usize,
+}
+
+/// The shared state of a training run.
+pub struct TrainContext {
+    /// The resolved config.
+    pub cfg: ExperimentConfig,
+    /// The task.
+    pub task: TaskName,
+    /// The run directory.
+    pub run: RunLayout,
+    /// Inference device; `.autodiff()` gives the training device.
+    pub device: Device,
+    /// The demonstrations.
+    pub data: DemoData,
+    /// `metrics.jsonl`.
+    pub metrics: MetricsLog,
+    /// Whether stages continue from their resume slots.
+    pub resume: bool,
+    /// Draw progress bars (on a terminal) and print stage lines.
+    pub verbose: bool,
+}
+
+impl TrainContext {
+    /// Prepares the run directory `out` (creating it, writing the resolved config and metadata)
+    /// and loads or generates the demonstrations.
+    ///
+    /// An existing run directory is reused: its `config.toml` must equal the resolved config
+    /// (otherwise the run would mix settings), so a different config needs a new `--out`.
+    ///
+    /// # Errors
+    /// [`TrainError::RunDir`] for a directory whose config differs; data and I/O errors.
+    pub fn prepare(
+        cfg: ExperimentConfig,
+        out: &Path,
+        device: Device,
+        info: &RunInfo,
+        resume: bool,
+        verbose: bool,
+    ) -> Result<Self> {
+        cfg.validate()?;
+        let run = RunLayout::new(out);
+        let resolved = cfg.to_toml_string();
+        if run.config().is_file() {
+            let existing =
+                std::fs::read_to_string(run.config()).map_err(|source| TrainError::Io {
+                    op: "read",
+                    path: run.config(),
+                    source,
+                })?;
+            if existing != resolved {
+                return Err(TrainError::RunDir {
+                    path: out.to_path_buf(),
+                    reason: "holds a run with a different config.toml; choose another --out (or \
+                             delete the directory) to train with these settings"
+                        .into(),
+                });
+            }
+        } else {
+            actgaze_core::run::atomic_write(&run.config(), resolved.as_bytes())?;
+        }
+        let meta = RunMetadata {
+            schema: RunMetadata::SCHEMA,
+            actgaze_version: env!("CARGO_PKG_VERSION").into(),
+            git_commit: info.git_commit.clone(),
+            backend: info.backend.clone(),
+            device: info.device.clone(),
+            threads: info.threads,
+            seed: cfg.seed,
+            created_unix: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs())
+                .unwrap_or(0),
+        };
+        write_json(&run.metadata(), &meta)?;
+        let task = cfg.task;
+        let dir = dataset_dir(&cfg, task);
+        if verbose {
+            eprintln!("data: {}", dir.display());
+        }
+        let dataset = ensure_dataset(&cfg, task, &dir)?;
+        let data = DemoData::new(dataset, &cfg);
+        let metrics = MetricsLog::open(&run.metrics())?;
+        Ok(TrainContext {
+            cfg,
+            task,
+            run,
+            device,
+            data,
+            metrics,
+            resume,
+            verbose,
+        })
+    }
+
+    /// The policy network configuration of this run.
+    pub fn policy_config(&self) -> PolicyNetConfig {
+        PolicyNetConfig::from_experiment(
+            &self.cfg,
+            VIEWS,
+            STATE_DIM,
+            ACTION_DIM,
+            self.data.tokenizer.vocab_size(),
+        )
+    }
+
+    /// Loads the saved stage output `name` (e.g. `stage1`) onto `device`.
+    ///
+    /// # Errors
+    /// Checkpoint errors naming the file.
+    pub fn load_policy(&self, name: &str, device: &Device) -> Result<PolicyNet> {
+        let (net, _) = load_checkpoint(
+            &self.run.checkpoint(name),
+            &self.run.checkpoint_meta(name),
+            device,
+        )?;
+        Ok(net)
+    }
+
+    /// Prints a line (when verbose).
+    pub fn say(&self, line: impl AsRef<str>) {
+        if self.verbose {
+            eprintln!("{}", line.as_ref());
+        }
+    }
+
+    /// A progress bar over `len` steps at `pos`, showing the message and steps per second;
+    /// hidden when not verbose or not on a terminal.
+    pub fn progress(&self, stage: &str, len: u64, pos: u64) -> ProgressBar {
+        let bar = if self.verbose {
+            ProgressBar::new(len)
+        } else {
+            ProgressBar::hidden()
+        };
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{prefix:>7} [{bar:30}] {pos}/{len} {msg} ({per_sec}, eta {eta})",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        bar.set_prefix(stage.to_string());
+        bar.set_position(pos);
+        bar
+    }
+}

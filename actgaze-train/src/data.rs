@@ -1,0 +1,219 @@
+//! Demonstration data for training: the dataset (generated on first use and cached on disk),
+//! the train/validation split by episode, the instruction tokenizer, and batches of frames with
+//! their normalized action chunks.
+
+use std::path::{Path, PathBuf};
+
+use actgaze_core::{ExperimentConfig, NormStats, TaskName};
+use actgaze_policy::{Frame, Observation, Tokenizer, build_observation};
+use actgaze_sim::{ACTION_DIM, Dataset, Split};
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::Rng;
+
+use crate::error::Result;
+
+/// One frame of a demonstration: episode index in the dataset and step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct FrameRef {
+    /// Index into `Dataset::episodes`.
+    pub episode: usize,
+    /// Step within the episode.
+    pub t: usize,
+}
+
+/// A training batch.
+#[derive(Debug, Clone)]
+pub struct TrainBatch {
+    /// Images `[batch, views, 3, side, side]`, normalized state `[batch, S]`, instruction tokens.
+    pub obs: Observation,
+    /// Normalized target action chunks `[batch, chunk, A]`.
+    pub actions: Tensor<3>,
+    /// Which frames the batch holds (named in errors).
+    pub frames: Vec<FrameRef>,
+}
+
+/// The cache directory of a task's demonstrations under `cfg.data.dir`: one directory per task,
+/// size, seed and image side, so that presets never read each other's data.
+pub fn dataset_dir(cfg: &ExperimentConfig, task: TaskName) -> PathBuf {
+    cfg.data.dir.join(format!(
+        "{task}-n{}-s{}-px{}",
+        cfg.data.demos_per_task, cfg.seed, cfg.sim.image_side
+    ))
+}
+
+/// Reads the task's dataset from `dir`, or generates and writes it when `dir` holds none.
+///
+/// A directory that holds a dataset which does not match the config (task, episode count,
+/// simulator settings) is an error rather than silently reused.
+///
+/// # Errors
+/// Dataset read, validation, generation and write errors, each naming the file.
+pub fn ensure_dataset(cfg: &ExperimentConfig, task: TaskName, dir: &Path) -> Result<Dataset> {
+    if dir.join("manifest.json").is_file() {
+        let data = Dataset::read(dir)?;
+        let mismatch = if data.task != task {
+            Some(format!("holds task {}, not {task}", data.task))
+        } else if data.episodes.len() != cfg.data.demos_per_task {
+            Some(format!(
+                "holds {} episodes, the config asks for data.demos_per_task = {}",
+                data.episodes.len(),
+                cfg.data.demos_per_task
+            ))
+        } else if data.sim != cfg.sim {
+            Some("was generated with other [sim] settings".to_string())
+        } else {
+            None
+        };
+        if let Some(why) = mismatch {
+            return Err(crate::TrainError::RunDir {
+                path: dir.to_path_buf(),
+                reason: format!("the cached dataset {why}; delete it or change data.dir"),
+            });
+        }
+        return Ok(data);
+    }
+    let mut data = Dataset::generate(
+        task,
+        cfg.data.demos_per_task,
+        cfg.seed,
+        &cfg.sim,
+        cfg.data.norm,
+    )?;
+    data.episodes_per_shard = cfg.data.episodes_per_shard;
+    data.write(dir)?;
+    Ok(data)
+}
+
+/// The tokenizer over every task's instruction, so one vocabulary serves all tasks.
+pub fn task_tokenizer(max_tokens: usize) -> Tokenizer {
+    let instructions: Vec<&str> = TaskName::ALL
+        .iter()
+        .map(|&t| actgaze_sim::tasks::instruction(t))
+        .collect();
+    Tokenizer::fit(&instructions, max_tokens)
+}
+
+/// A dataset prepared for training.
+#[derive(Debug, Clone)]
+pub struct DemoData {
+    /// The demonstrations.
+    pub dataset: Dataset,
+    /// Episode split.
+    pub split: Split,
+    /// Instruction tokenizer.
+    pub tokenizer: Tokenizer,
+    /// Normalization statistics (the dataset's).
+    pub norm: NormStats,
+    /// Action chunk length `H`.
+    pub chunk: usize,
+    train: Vec<FrameRef>,
+    val: Vec<FrameRef>,
+}
+
+impl DemoData {
+    /// Prepares `dataset` with the config's split, chunk length and tokenizer.
+    pub fn new(dataset: Dataset, cfg: &ExperimentConfig) -> Self {
+        let split = dataset.split(cfg.data.val_fraction);
+        let frames = |eps: &[usize]| -> Vec<FrameRef> {
+            eps.iter()
+                .flat_map(|&e| {
+                    (0..dataset.episodes[e].len()).map(move |t| FrameRef { episode: e, t })
+                })
+                .collect()
+        };
+        let (train, val) = (frames(&split.train), frames(&split.val));
+        DemoData {
+            norm: dataset.norm_stats.clone(),
+            tokenizer: task_tokenizer(cfg.policy.max_language_tokens),
+            chunk: cfg.policy.chunk,
+            split,
+            train,
+            val,
+            dataset,
+        }
+    }
+
+    /// Training frames.
+    pub fn train_frames(&self) -> &[FrameRef] {
+        &self.train
+    }
+
+    /// Validation frames.
+    pub fn val_frames(&self) -> &[FrameRef] {
+        &self.val
+    }
+
+    /// `n` training frames drawn uniformly with replacement.
+    pub fn sample_train(&self, n: usize, rng: &mut impl Rng) -> Vec<FrameRef> {
+        (0..n)
+            .map(|_| self.train[rng.random_range(0..self.train.len())])
+            .collect()
+    }
+
+    /// At most `n` validation frames spread evenly over the validation set (deterministic).
+    pub fn val_subset(&self, n: usize) -> Vec<FrameRef> {
+        let len = self.val.len();
+        if len <= n {
+            return self.val.clone();
+        }
+        (0..n).map(|i| self.val[i * len / n]).collect()
+    }
+
+    /// The normalized action chunk `[H, A]` starting at `frame`; past the episode's end the chunk
+    /// is padded with "hold" actions (no motion, the last gripper command), so the policy learns
+    /// to stay put once the task is done.
+    pub fn action_chunk(&self, frame: FrameRef) -> Vec<f32> {
+        let ep = &self.dataset.episodes[frame.episode];
+        let last = ep.actions[ep.len() - 1];
+        let mut hold = [0.0; ACTION_DIM];
+        hold[ACTION_DIM - 1] = last[ACTION_DIM - 1];
+        let mut out = Vec::with_capacity(self.chunk * ACTION_DIM);
+        for k in 0..self.chunk {
+            let a = ep.actions.get(frame.t + k).copied().unwrap_or(hold);
+            out.extend_from_slice(&a);
+        }
+        self.norm.action.normalize(&mut out);
+        out
+    }
+
+    /// The batch of `frames` on `device`.
+    ///
+    /// # Errors
+    /// Frame decoding or observation-building errors.
+    pub fn batch(&self, frames: &[FrameRef], device: &Device) -> Result<TrainBatch> {
+        let side = self.dataset.image_side();
+        let images = frames
+            .iter()
+            .map(|f| self.dataset.episodes[f.episode].frame_image(f.t, side))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        let host: Vec<Frame<'_>> = frames
+            .iter()
+            .zip(&images)
+            .map(|(f, img)| Frame {
+                images: img,
+                state: &self.dataset.episodes[f.episode].states[f.t],
+                instruction: &self.dataset.instruction,
+            })
+            .collect();
+        let obs = build_observation(&host, &self.tokenizer, &self.norm.state, device)?;
+        let actions: Vec<f32> = frames.iter().flat_map(|&f| self.action_chunk(f)).collect();
+        let actions = Tensor::from_data(
+            TensorData::new(actions, [frames.len(), self.chunk, ACTION_DIM]),
+            device,
+        );
+        Ok(TrainBatch {
+            obs,
+            actions,
+            frames: frames.to_vec(),
+        })
+    }
+
+    /// `(episode seed, t)` of frames, for error messages.
+    pub fn describe(&self, frames: &[FrameRef]) -> String {
+        frames
+            .iter()
+            .map(|f| format!("({}, {})", self.dataset.episodes[f.episode].seed, f.t))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+}

@@ -1,0 +1,63 @@
+//! The error type of `actgaze-train`.
+
+use std::path::PathBuf;
+
+/// Everything that can stop a training run.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// Core data, config or file error.
+    #[error(transparent)]
+    Core(#[from] actgaze_core::CoreError),
+    /// Simulator or dataset error.
+    #[error(transparent)]
+    Sim(#[from] actgaze_sim::SimError),
+    /// Policy network or checkpoint error.
+    #[error(transparent)]
+    Policy(#[from] actgaze_policy::PolicyError),
+    /// A loss that is NaN or infinite: the run stops and names where.
+    #[error(
+        "non-finite {what} ({value}) in {stage} at step {step}; batch frames (episode seed, t): {frames}"
+    )]
+    NonFinite {
+        /// Which quantity (`action loss`, `gaze loss`, ...).
+        what: &'static str,
+        /// The value.
+        value: f32,
+        /// The stage.
+        stage: &'static str,
+        /// The optimization step.
+        step: usize,
+        /// The frames of the batch, as `(episode seed, t)` pairs.
+        frames: String,
+    },
+    /// A run directory that cannot be used as asked.
+    #[error("run directory {path}: {reason}")]
+    RunDir {
+        /// The directory.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
+    /// A resume checkpoint that is missing, inconsistent or corrupt.
+    #[error("cannot resume from {path}: {reason}")]
+    Resume {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
+    /// A file operation failed.
+    #[error("{op} {path}: {source}")]
+    Io {
+        /// What was being done.
+        op: &'static str,
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// Result alias of this crate.
+pub type Result<T, E = TrainError> = std::result::Result<T, E>;

@@ -1,0 +1,242 @@
+//! The policy training loop: Stage I (policy initialization, from scratch, stopped by the
+//! validation action loss `eps_act` or the step cap) and the base continuation (Stage I's policy
+//! trained further with the action loss alone, as many steps as Stage III takes, so the base and
+//! ActGaze policies see the same number of optimization steps).
+//!
+//! One step: sample frames, draw `(t, noise)`, `L_act` = mean flow-matching loss, backward,
+//! global-norm clip, AdamW with warm-up + cosine learning rate. A non-finite loss stops the run
+//! with the step and the batch's frames named.
+
+use std::time::Instant;
+
+use actgaze_core::config::OptimConfig;
+use actgaze_policy::{CheckpointContents, FlowSample, PolicyNet, PolicyNetConfig};
+use burn::module::Module;
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::context::TrainContext;
+use crate::error::{Result, TrainError};
+use crate::grads::clip_global_norm;
+use crate::schedule::learning_rate;
+use crate::state::{
+    Resumed, RngState, TrainerState, clear_resume, load_resume, save_output, save_resume,
+};
+
+/// Validation frames per pass (spread evenly over the validation episodes).
+pub const VAL_FRAMES: usize = 128;
+
+/// Where a policy stage starts.
+#[derive(Debug, Clone)]
+pub enum PolicyInit {
+    /// Fresh weights from the config's seed.
+    Scratch,
+    /// The weights of a saved stage output (e.g. `stage1`).
+    From(String),
+}
+
+/// What a finished policy stage reports.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StageSummary {
+    /// The stage.
+    pub stage: String,
+    /// Optimization steps taken in total.
+    pub steps: usize,
+    /// Final validation action loss.
+    pub val_loss: f32,
+    /// Whether the stopping rule (`eps_act`) ended the stage before the cap.
+    pub stopped_early: bool,
+    /// Wall time of this invocation, seconds.
+    pub wall_s: f64,
+}
+
+/// The AdamW optimizer of a stage.
+pub fn make_optimizer(cfg: &OptimConfig) -> ModuleOptimizer {
+    AdamWConfig::new()
+        .with_weight_decay(cfg.weight_decay)
+        .init()
+}
+
+/// The mean validation action loss of `net` over the fixed validation frames, under a fixed
+/// `(t, noise)` draw so that values are comparable across steps and runs.
+///
+/// # Errors
+/// Batch or loss errors.
+pub fn validation_loss(ctx: &TrainContext, net: &PolicyNet) -> Result<f32> {
+    let frames = ctx.data.val_subset(VAL_FRAMES);
+    let mut rng = ChaCha8Rng::seed_from_u64(ctx.cfg.seed ^ 0x5EED_0000_0000_0001);
+    let mut total = 0.0f64;
+    for chunk in frames.chunks(32) {
+        let batch = ctx.data.batch(chunk, &ctx.device)?;
+        let flow = FlowSample::draw(batch.actions, &ctx.cfg.policy, &mut rng)?;
+        let loss = net.loss(&batch.obs, &flow)?;
+        let values = loss
+            .per_sample
+            .try_into_vec_as::<f32>()
+            .expect("f32 losses");
+        total += values.iter().map(|&v| v as f64).sum::<f64>();
+    }
+    Ok((total / frames.len().max(1) as f64) as f32)
+}
+
+/// The checkpoint contents of this run's policy (config, tokenizer, statistics).
+pub fn policy_contents(ctx: &TrainContext, config: &PolicyNetConfig) -> CheckpointContents {
+    CheckpointContents {
+        config: config.clone(),
+        tokenizer: ctx.data.tokenizer.clone(),
+        norm: ctx.data.norm.clone(),
+        extra: Default::default(),
+    }
+}
+
+/// Trains a policy with the action loss alone: Stage I (`stage = "stage1"`, `eps_act` stopping)
+/// or the base continuation (`stage = "base"`, no early stop).
+///
+/// # Errors
+/// Data, model, checkpoint and non-finite-loss errors.
+pub fn train_policy(
+    ctx: &mut TrainContext,
+    stage: &'static str,
+    optim_cfg: &OptimConfig,
+    init: PolicyInit,
+    eps_act: Option<f32>,
+) -> Result<StageSummary> {
+    let started = Instant::now();
+    let train_device = ctx.device.clone().autodiff();
+    let net_config = ctx.policy_config();
+    let contents = policy_contents(ctx, &net_config);
+    let stage_seed = ctx.cfg.seed.wrapping_add(match stage {
+        "stage1" => 1,
+        "base" => 2,
+        _ => 3,
+    });
+
+    let resumed = if ctx.resume {
+        load_resume(&ctx.run, stage, || make_optimizer(optim_cfg), &train_device)?
+    } else {
+        None
+    };
+    let (mut net, mut optim, mut rng, start, mut slot, mut val_loss) = match resumed {
+        Some(Resumed {
+            net,
+            optim,
+            state,
+            slot,
+        }) => {
+            let rng = state.rng.restore().ok_or_else(|| TrainError::Resume {
+                path: ctx.run.root().to_path_buf(),
+                reason: format!("bad RNG state in the {stage} resume slot {slot}"),
+            })?;
+            crate::metrics::MetricsLog::truncate_stage_after(
+                &ctx.run.metrics(),
+                stage,
+                state.step,
+            )?;
+            ctx.say(format!(
+                "{stage}: resuming at step {} (slot {slot})",
+                state.step
+            ));
+            let other = if slot == 'a' { 'b' } else { 'a' };
+            (net, optim, rng, state.step, other, state.val_loss)
+        }
+        None => {
+            let net = match &init {
+                PolicyInit::Scratch => {
+                    train_device.seed(stage_seed);
+                    net_config.init(&train_device)?
+                }
+                PolicyInit::From(name) => ctx.load_policy(name, &train_device)?,
+            };
+            (
+                net,
+                make_optimizer(optim_cfg),
+                ChaCha8Rng::seed_from_u64(stage_seed),
+                0,
+                'a',
+                None,
+            )
+        }
+    };
+
+    let progress = ctx.progress(stage, optim_cfg.steps as u64, start as u64);
+    let mut stopped_early = false;
+    let mut step = start;
+    while step < optim_cfg.steps {
+        let frames = ctx.data.sample_train(optim_cfg.batch_size, &mut rng);
+        let batch = ctx.data.batch(&frames, &train_device)?;
+        let flow = FlowSample::draw(batch.actions, &ctx.cfg.policy, &mut rng)?;
+        let loss = net.loss(&batch.obs, &flow)?.mean();
+        let value = loss.clone().try_into_vec_as::<f32>().expect("f32 loss")[0];
+        if !value.is_finite() {
+            return Err(TrainError::NonFinite {
+                what: "action loss",
+                value,
+                stage,
+                step,
+                frames: ctx.data.describe(&frames),
+            });
+        }
+        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        let (grads, grad_norm) = clip_global_norm(&net, grads, optim_cfg.grad_clip);
+        let lr = learning_rate(step, optim_cfg);
+        net = optim.step(lr, net, grads);
+        step += 1;
+        progress.set_position(step as u64);
+        progress.set_message(format!("loss {value:.4}"));
+
+        let mut record = vec![("loss", value as f64), ("lr", lr), ("grad_norm", grad_norm)];
+        let validate = step % optim_cfg.val_every == 0 || step == optim_cfg.steps;
+        if validate {
+            let v = validation_loss(ctx, &net.valid())?;
+            val_loss = Some(v);
+            record.push(("val_loss", v as f64));
+            progress.println(format!("{stage} step {step}: loss {value:.4}, val {v:.4}"));
+            if eps_act.is_some_and(|eps| v < eps) {
+                stopped_early = true;
+            }
+        }
+        ctx.metrics.log(stage, step, &record)?;
+        let done = stopped_early || step == optim_cfg.steps;
+        if !done && step % optim_cfg.checkpoint_every == 0 {
+            let state = TrainerState {
+                stage: stage.to_string(),
+                step,
+                done: false,
+                rng: RngState::capture(&rng),
+                val_loss,
+                optim_sha256: None,
+            };
+            save_resume(&ctx.run, &net, &optim, &contents, &state, slot)?;
+            slot = if slot == 'a' { 'b' } else { 'a' };
+        }
+        if stopped_early {
+            progress.println(format!(
+                "{stage}: validation loss below eps_act at step {step}"
+            ));
+            break;
+        }
+    }
+    progress.finish_and_clear();
+    let val_loss = match val_loss {
+        Some(v) => v,
+        None => validation_loss(ctx, &net.valid())?,
+    };
+    let state = TrainerState {
+        stage: stage.to_string(),
+        step,
+        done: true,
+        rng: RngState::capture(&rng),
+        val_loss: Some(val_loss),
+        optim_sha256: None,
+    };
+    save_output(&ctx.run, stage, &net.valid(), &contents, &state)?;
+    clear_resume(&ctx.run, stage);
+    Ok(StageSummary {
+        stage: stage.to_string(),
+        steps: step,
+        val_loss,
+        stopped_early,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}

@@ -1,0 +1,254 @@
+//! Resumable training state: the network, the optimizer, the data/flow RNG and the step, saved
+//! together so that `--resume` reaches the same weights as an uninterrupted run.
+//!
+//! Each stage keeps two alternating resume slots (`<stage>.resume-a.*`, `<stage>.resume-b.*`),
+//! so an interruption while one is being written always leaves the other intact. A slot is its
+//! policy checkpoint (safetensors + JSON, from `actgaze-policy`) and the optimizer's state
+//! (`.optim`, burn's burnpack bytes), whose SHA-256 the JSON records.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use actgaze_core::run::{RunLayout, atomic_write};
+use actgaze_policy::{CheckpointContents, PolicyNet, load_checkpoint, save_checkpoint};
+use burn::optim::ModuleOptimizer;
+use burn::tensor::{Bytes, Device};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use sha2::{Digest, Sha256};
+
+use crate::error::{Result, TrainError};
+
+/// The exact position of a ChaCha8 generator.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RngState {
+    /// Seed, hex.
+    pub seed: String,
+    /// Stream.
+    pub stream: u64,
+    /// Word position, decimal (a u128).
+    pub word_pos: String,
+}
+
+impl RngState {
+    /// Captures `rng`.
+    pub fn capture(rng: &ChaCha8Rng) -> Self {
+        RngState {
+            seed: rng.get_seed().iter().map(|b| format!("{b:02x}")).collect(),
+            stream: rng.get_stream(),
+            word_pos: rng.get_word_pos().to_string(),
+        }
+    }
+
+    /// Rebuilds the generator at the captured position.
+    pub fn restore(&self) -> Option<ChaCha8Rng> {
+        use rand::SeedableRng;
+        if self.seed.len() != 64 {
+            return None;
+        }
+        let mut seed = [0u8; 32];
+        for (i, b) in seed.iter_mut().enumerate() {
+            *b = u8::from_str_radix(&self.seed[2 * i..2 * i + 2], 16).ok()?;
+        }
+        let mut rng = ChaCha8Rng::from_seed(seed);
+        rng.set_stream(self.stream);
+        rng.set_word_pos(self.word_pos.parse().ok()?);
+        Some(rng)
+    }
+}
+
+/// Trainer fields stored in a checkpoint's JSON `extra`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainerState {
+    /// The stage (`stage1`, `base`, `stage3`).
+    pub stage: String,
+    /// Optimization steps completed.
+    pub step: usize,
+    /// Whether the stage finished (step cap reached or stopping rule met).
+    pub done: bool,
+    /// Data and flow RNG after `step` steps.
+    pub rng: RngState,
+    /// Last validation action loss, if any.
+    pub val_loss: Option<f32>,
+    /// SHA-256 of the optimizer file of this slot (resume slots only).
+    pub optim_sha256: Option<String>,
+}
+
+impl TrainerState {
+    fn to_extra(&self) -> BTreeMap<String, Value> {
+        let mut m = BTreeMap::new();
+        m.insert(
+            "trainer".into(),
+            serde_json::to_value(self).expect("trainer state serializes"),
+        );
+        m
+    }
+
+    /// Reads the trainer state from a checkpoint's `extra`.
+    pub fn from_extra(extra: &BTreeMap<String, Value>) -> Option<Self> {
+        serde_json::from_value(extra.get("trainer")?.clone()).ok()
+    }
+}
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+/// Paths of one resume slot.
+fn slot_paths(run: &RunLayout, stage: &str, slot: char) -> (PathBuf, PathBuf, PathBuf) {
+    let name = format!("{stage}.resume-{slot}");
+    (
+        run.checkpoint(&name),
+        run.checkpoint_meta(&name),
+        run.root().join(format!("{name}.optim")),
+    )
+}
+
+/// Saves the final output of a stage (`<stage>.safetensors` + `<stage>.json`).
+///
+/// # Errors
+/// Checkpoint write errors.
+pub fn save_output(
+    run: &RunLayout,
+    name: &str,
+    net: &PolicyNet,
+    contents: &CheckpointContents,
+    state: &TrainerState,
+) -> Result<()> {
+    let mut contents = contents.clone();
+    contents.extra.extend(state.to_extra());
+    save_checkpoint(
+        net,
+        &contents,
+        &run.checkpoint(name),
+        &run.checkpoint_meta(name),
+    )?;
+    Ok(())
+}
+
+/// Writes a resume slot: optimizer first, then the policy checkpoint whose JSON (written last)
+/// names the optimizer's checksum. Alternates between the two slots by step parity of saves.
+///
+/// # Errors
+/// Write errors naming the file.
+pub fn save_resume(
+    run: &RunLayout,
+    net: &PolicyNet,
+    optim: &ModuleOptimizer,
+    contents: &CheckpointContents,
+    state: &TrainerState,
+    slot: char,
+) -> Result<()> {
+    let (weights, meta, optim_path) = slot_paths(run, &state.stage, slot);
+    let bytes = optim.into_bytes().map_err(|e| TrainError::Resume {
+        path: optim_path.clone(),
+        reason: format!("cannot serialize the optimizer state: {e}"),
+    })?;
+    atomic_write(&optim_path, &bytes)?;
+    let mut state = state.clone();
+    state.optim_sha256 = Some(sha256_hex(&bytes));
+    let mut contents = contents.clone();
+    contents.extra.extend(state.to_extra());
+    save_checkpoint(net, &contents, &weights, &meta)?;
+    Ok(())
+}
+
+/// A resume slot loaded back.
+pub struct Resumed {
+    /// The network (on the training device).
+    pub net: PolicyNet,
+    /// The optimizer with its state.
+    pub optim: ModuleOptimizer,
+    /// Trainer fields.
+    pub state: TrainerState,
+    /// The slot it came from, so the next save goes to the other one.
+    pub slot: char,
+}
+
+fn load_slot(
+    run: &RunLayout,
+    stage: &str,
+    slot: char,
+    optim: ModuleOptimizer,
+    device: &Device,
+) -> Result<Resumed> {
+    let (weights, meta, optim_path) = slot_paths(run, stage, slot);
+    let (net, record) = load_checkpoint(&weights, &meta, device)?;
+    let state = TrainerState::from_extra(&record.extra).ok_or_else(|| TrainError::Resume {
+        path: meta.clone(),
+        reason: "no trainer state in `extra`".into(),
+    })?;
+    let bytes = std::fs::read(&optim_path).map_err(|source| TrainError::Io {
+        op: "read",
+        path: optim_path.clone(),
+        source,
+    })?;
+    if state.optim_sha256.as_deref() != Some(sha256_hex(&bytes).as_str()) {
+        return Err(TrainError::Resume {
+            path: optim_path,
+            reason: format!("checksum differs from the one {} records", meta.display()),
+        });
+    }
+    let optim = optim
+        .from_bytes(Bytes::from_bytes_vec(bytes))
+        .map_err(|e| TrainError::Resume {
+            path: optim_path.clone(),
+            reason: format!("cannot decode the optimizer state: {e}"),
+        })?;
+    Ok(Resumed {
+        net,
+        optim,
+        state,
+        slot,
+    })
+}
+
+/// Loads the newest valid resume slot of `stage`, or `None` when neither slot exists. A slot
+/// that exists but fails validation is skipped when the other is valid; when no slot is valid,
+/// the first error is returned.
+///
+/// # Errors
+/// [`TrainError::Resume`] (or a checkpoint error) when slots exist but none is valid.
+pub fn load_resume(
+    run: &RunLayout,
+    stage: &str,
+    make_optim: impl Fn() -> ModuleOptimizer,
+    device: &Device,
+) -> Result<Option<Resumed>> {
+    let mut best: Option<Resumed> = None;
+    let mut first_err = None;
+    for slot in ['a', 'b'] {
+        if !slot_paths(run, stage, slot).1.is_file() {
+            continue;
+        }
+        match load_slot(run, stage, slot, make_optim(), device) {
+            Ok(r) if best.as_ref().is_none_or(|b| r.state.step > b.state.step) => best = Some(r),
+            Ok(_) => {}
+            Err(e) => first_err = first_err.or(Some(e)),
+        }
+    }
+    match (best, first_err) {
+        (Some(b), _) => Ok(Some(b)),
+        (None, Some(e)) => Err(e),
+        (None, None) => Ok(None),
+    }
+}
+
+/// Removes both resume slots of a finished stage.
+pub fn clear_resume(run: &RunLayout, stage: &str) {
+    for slot in ['a', 'b'] {
+        let (w, m, o) = slot_paths(run, stage, slot);
+        for p in [w, m, o] {
+            let _ = std::fs::remove_file(p);
+        }
+    }
+}
+
+/// Whether `path` exists (helper for callers deciding what a run directory holds).
+pub fn exists(path: &Path) -> bool {
+    path.is_file()
+}

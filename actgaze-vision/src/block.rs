@@ -1,0 +1,98 @@
+//! A pre-norm transformer block with burn's fused attention (no attention weights are
+//! materialized), shared by the ViT and by the policy's optional prefix layers.
+
+use burn::config::Config;
+use burn::module::Module;
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::tensor::activation::gelu;
+use burn::tensor::module::attention;
+use burn::tensor::ops::AttentionModuleOptions;
+use burn::tensor::{Bool, Device, Tensor};
+
+/// Configuration of a [`Block`].
+#[derive(Config, Debug)]
+pub struct BlockConfig {
+    /// Token width.
+    pub d_model: usize,
+    /// Attention heads; must divide `d_model`.
+    pub heads: usize,
+    /// MLP hidden width as a multiple of `d_model`.
+    #[config(default = 2)]
+    pub mlp_ratio: usize,
+}
+
+impl BlockConfig {
+    /// Builds the block. `heads` must divide `d_model` (checked by the callers' configs).
+    pub fn init(&self, device: &Device) -> Block {
+        assert!(
+            self.heads > 0 && self.d_model.is_multiple_of(self.heads),
+            "BlockConfig: heads {} must divide d_model {}",
+            self.heads,
+            self.d_model
+        );
+        let d = self.d_model;
+        Block {
+            norm_attn: LayerNormConfig::new(d).init(device),
+            qkv: LinearConfig::new(d, 3 * d).init(device),
+            proj: LinearConfig::new(d, d).init(device),
+            norm_mlp: LayerNormConfig::new(d).init(device),
+            mlp_in: LinearConfig::new(d, self.mlp_ratio * d).init(device),
+            mlp_out: LinearConfig::new(self.mlp_ratio * d, d).init(device),
+            heads: self.heads,
+        }
+    }
+}
+
+/// `x + attn(LN(x))`, then `x + MLP(LN(x))`, with bidirectional fused attention.
+#[derive(Module, Debug)]
+pub struct Block {
+    norm_attn: LayerNorm,
+    qkv: Linear,
+    proj: Linear,
+    norm_mlp: LayerNorm,
+    mlp_in: Linear,
+    mlp_out: Linear,
+    heads: usize,
+}
+
+impl Block {
+    /// Applies the block.
+    ///
+    /// # Shapes
+    /// - `x`: `[batch, tokens, d_model]`
+    /// - `key_padding`: `[batch, tokens]`, `true` marks a padding key no query may attend to
+    /// - output: `[batch, tokens, d_model]`
+    pub fn forward(&self, x: Tensor<3>, key_padding: Option<Tensor<2, Bool>>) -> Tensor<3> {
+        let [b, n, d] = x.dims();
+        let (h, dk) = (self.heads, d / self.heads);
+        // [b, n, 3d] -> [3, b, h, n, dk]
+        let qkv = self
+            .qkv
+            .forward(self.norm_attn.forward(x.clone()))
+            .reshape([b, n, 3, h, dk])
+            .permute([2, 0, 3, 1, 4]);
+        let part = |i: usize| qkv.clone().narrow(0, i, 1).reshape([b, h, n, dk]);
+        let mask = key_padding.map(|m| m.reshape([b, 1, 1, n]).expand([b, h, n, n]));
+        let context = attention(
+            part(0),
+            part(1),
+            part(2),
+            mask,
+            None,
+            AttentionModuleOptions::default(),
+        );
+        let context = context.swap_dims(1, 2).reshape([b, n, d]);
+        let x = x + self.proj.forward(context);
+        let hidden = gelu(self.mlp_in.forward(self.norm_mlp.forward(x.clone())));
+        x + self.mlp_out.forward(hidden)
+    }
+
+    /// Forward multiply-adds times two (FLOPs) for one sequence of `tokens` tokens.
+    pub fn flops(d_model: usize, mlp_ratio: usize, tokens: usize) -> u64 {
+        let (d, n, r) = (d_model as u64, tokens as u64, mlp_ratio as u64);
+        let projections = 2 * n * d * (3 * d + d);
+        let attention = 2 * 2 * n * n * d;
+        let mlp = 2 * 2 * n * d * r * d;
+        projections + attention + mlp
+    }
+}

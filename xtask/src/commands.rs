@@ -1,0 +1,200 @@
+//! The bodies of `train`, `eval` and `demos`: fill the library calls from validated arguments.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Instant;
+
+use actgaze_core::{Condition, ExperimentConfig, TaskName};
+use actgaze_sim::Dataset;
+use actgaze_train::stage1::{PolicyInit, train_policy};
+use actgaze_train::{RunInfo, TrainContext};
+use anyhow::{Context, bail};
+
+use crate::backend::SelectedBackend;
+
+/// A pipeline stage of `cargo xtask train --stages`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Stage {
+    /// Stage I: policy initialization.
+    One,
+    /// Stage II: action-to-gaze distillation.
+    Two,
+    /// Stage III and the base continuation.
+    Three,
+    /// Closed-loop evaluation and the report.
+    Eval,
+}
+
+/// Parses `all` or a comma-separated list of `1`, `2`, `3`, `eval`.
+pub fn parse_stages(text: &str) -> anyhow::Result<Vec<Stage>> {
+    if text.trim() == "all" {
+        return Ok(vec![Stage::One, Stage::Two, Stage::Three, Stage::Eval]);
+    }
+    let mut stages = Vec::new();
+    for part in text.split(',').map(str::trim) {
+        stages.push(match part {
+            "1" => Stage::One,
+            "2" => Stage::Two,
+            "3" => Stage::Three,
+            "eval" => Stage::Eval,
+            other => bail!("--stages: unknown stage `{other}` (use 1, 2, 3, eval or all)"),
+        });
+    }
+    stages.sort();
+    stages.dedup();
+    Ok(stages)
+}
+
+fn git_commit() -> String {
+    Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .and_then(|o| String::from_utf8(o.stdout).ok())
+        .map(|s| s.trim().to_string())
+        .unwrap_or_else(|| "unknown".into())
+}
+
+/// `cargo xtask train`.
+pub fn train(
+    cfg: ExperimentConfig,
+    out: &Path,
+    stages: &[Stage],
+    resume: bool,
+    backend: &SelectedBackend,
+) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let info = RunInfo {
+        git_commit: git_commit(),
+        backend: backend.name.into(),
+        device: backend.description.clone(),
+        threads: backend.threads,
+    };
+    println!(
+        "run: {} (task {}, preset {})",
+        out.display(),
+        cfg.task,
+        cfg.name
+    );
+    let mut ctx = TrainContext::prepare(
+        cfg.clone(),
+        out,
+        backend.device.clone(),
+        &info,
+        resume,
+        true,
+    )?;
+    for &stage in stages {
+        match stage {
+            Stage::One => {
+                let s = train_policy(
+                    &mut ctx,
+                    "stage1",
+                    &cfg.stage1.optim,
+                    PolicyInit::Scratch,
+                    Some(cfg.stage1.eps_act),
+                )?;
+                println!(
+                    "stage1: {} steps, validation action loss {:.5}{} ({:.0} s)",
+                    s.steps,
+                    s.val_loss,
+                    if s.stopped_early {
+                        " (below eps_act)"
+                    } else {
+                        ""
+                    },
+                    s.wall_s
+                );
+            }
+            Stage::Two | Stage::Three => {
+                eprintln!("notice: stage {stage:?} is not implemented yet (issue #5); skipped");
+            }
+            Stage::Eval => {
+                let seeds = actgaze_sim::eval_seeds(cfg.eval.seed_start, cfg.eval.episodes)?;
+                let report = actgaze_eval::success::evaluate_run(
+                    out,
+                    Condition::Clean,
+                    &seeds,
+                    &backend.device,
+                    false,
+                )?;
+                let path = actgaze_eval::success::write_new(out, "eval-clean", &report)?;
+                println!("{}", actgaze_eval::success::to_markdown(&report));
+                println!("wrote {}", path.display());
+            }
+        }
+    }
+    println!("done in {:.0} s", started.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// `cargo xtask eval`.
+pub fn eval(
+    run: &Path,
+    condition: Condition,
+    episodes: Option<usize>,
+    seeds: Option<std::ops::Range<u64>>,
+    untrained: bool,
+    backend: &SelectedBackend,
+) -> anyhow::Result<()> {
+    let cfg = ExperimentConfig::load(&actgaze_core::run::RunLayout::new(run).config())
+        .with_context(|| format!("{} is not a run directory", run.display()))?;
+    let seeds: Vec<u64> = match (seeds, episodes) {
+        (Some(range), _) => {
+            let v: Vec<u64> = range.collect();
+            actgaze_sim::eval_seeds(v[0], v.len())?
+        }
+        (None, n) => actgaze_sim::eval_seeds(cfg.eval.seed_start, n.unwrap_or(cfg.eval.episodes))?,
+    };
+    let report =
+        actgaze_eval::success::evaluate_run(run, condition, &seeds, &backend.device, untrained)?;
+    let path = actgaze_eval::success::write_new(run, &format!("eval-{condition}"), &report)?;
+    println!("{}", actgaze_eval::success::to_markdown(&report));
+    println!("wrote {}", path.display());
+    Ok(())
+}
+
+/// `cargo xtask demos`.
+pub fn demos(
+    cfg: &ExperimentConfig,
+    task: TaskName,
+    episodes: usize,
+    seed: u64,
+    out: &Path,
+) -> anyhow::Result<()> {
+    if out.join("manifest.json").exists() {
+        bail!(
+            "{} already holds a dataset; choose another --out",
+            out.display()
+        );
+    }
+    let started = Instant::now();
+    let mut data = Dataset::generate(task, episodes, seed, &cfg.sim, cfg.data.norm)?;
+    data.episodes_per_shard = cfg.data.episodes_per_shard;
+    let manifest = data.write(out)?;
+    println!(
+        "wrote {} ({} episodes, {} frames, {} shards) in {:.1} s",
+        out.display(),
+        data.episodes.len(),
+        data.frames(),
+        manifest.shards.len(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stages_parse() {
+        assert_eq!(parse_stages("all").expect("valid").len(), 4);
+        assert_eq!(
+            parse_stages("3,1").expect("valid"),
+            vec![Stage::One, Stage::Three]
+        );
+        assert!(parse_stages("4").is_err());
+    }
+}
