@@ -1,0 +1,173 @@
+//! Checkpoints of the gaze head: the weights as safetensors (burn's store) and a JSON beside them
+//! with the head's configuration, the weights' length and SHA-256, and free-form trainer fields.
+//! Both files are written atomically (temporary file, then rename; weights first). Loading
+//! validates the JSON, the weights' length and checksum, and that every parameter was found with
+//! the right shape; every failure names the offending file.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use actgaze_core::run::atomic_write;
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::tensor::Device;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::error::{GazeError, Result};
+use crate::head::{GazeHead, GazeHeadConfig};
+
+/// The JSON written beside a gaze head's weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GazeCheckpointMeta {
+    /// Schema version ([`GazeCheckpointMeta::SCHEMA`]).
+    pub schema: u32,
+    /// The head's configuration.
+    pub config: GazeHeadConfig,
+    /// Length of the weights file in bytes.
+    pub weights_bytes: u64,
+    /// Lowercase hex SHA-256 of the weights file.
+    pub weights_sha256: String,
+    /// Free-form fields for the trainer (step, loss, ...).
+    #[serde(default)]
+    pub extra: BTreeMap<String, serde_json::Value>,
+}
+
+impl GazeCheckpointMeta {
+    /// The current schema version.
+    pub const SCHEMA: u32 = 1;
+}
+
+fn checkpoint_error(path: &Path, reason: impl Into<String>) -> GazeError {
+    GazeError::Checkpoint {
+        path: path.to_path_buf(),
+        reason: reason.into(),
+    }
+}
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+/// Saves `head` to `weights` (safetensors) and its configuration and `extra` to `meta` (JSON),
+/// both atomically. In a run directory the paths are
+/// `RunLayout::checkpoint("gaze")` and `RunLayout::checkpoint_meta("gaze")`.
+///
+/// # Errors
+/// [`GazeError::Core`] for I/O errors (naming the file), [`GazeError::Checkpoint`] when
+/// serialization fails.
+pub fn save_gaze_head(
+    head: &GazeHead,
+    weights: &Path,
+    meta: &Path,
+    extra: BTreeMap<String, serde_json::Value>,
+) -> Result<()> {
+    let mut store = SafetensorsStore::from_bytes(None);
+    head.save_into(&mut store)
+        .map_err(|e| checkpoint_error(weights, format!("cannot serialize weights: {e}")))?;
+    let bytes = store
+        .get_bytes()
+        .map_err(|e| checkpoint_error(weights, format!("cannot serialize weights: {e}")))?;
+    atomic_write(weights, &bytes)?;
+    let record = GazeCheckpointMeta {
+        schema: GazeCheckpointMeta::SCHEMA,
+        config: head.config().clone(),
+        weights_bytes: bytes.len() as u64,
+        weights_sha256: sha256_hex(&bytes),
+        extra,
+    };
+    let text = serde_json::to_string_pretty(&record)
+        .map_err(|e| checkpoint_error(meta, format!("cannot serialize metadata: {e}")))?;
+    atomic_write(meta, text.as_bytes())?;
+    Ok(())
+}
+
+/// Reads and validates a gaze checkpoint's JSON.
+///
+/// # Errors
+/// [`GazeError::Io`] when it cannot be read; [`GazeError::Checkpoint`] naming `meta` when it does
+/// not parse, has another schema, or holds an impossible configuration.
+pub fn read_gaze_meta(meta: &Path) -> Result<GazeCheckpointMeta> {
+    let text = std::fs::read_to_string(meta).map_err(|source| GazeError::Io {
+        op: "read",
+        path: meta.to_path_buf(),
+        source,
+    })?;
+    let record: GazeCheckpointMeta = serde_json::from_str(&text)
+        .map_err(|e| checkpoint_error(meta, format!("cannot parse JSON: {e}")))?;
+    if record.schema != GazeCheckpointMeta::SCHEMA {
+        return Err(checkpoint_error(
+            meta,
+            format!(
+                "schema {} (expected {})",
+                record.schema,
+                GazeCheckpointMeta::SCHEMA
+            ),
+        ));
+    }
+    record
+        .config
+        .validate()
+        .map_err(|e| checkpoint_error(meta, e.to_string()))?;
+    Ok(record)
+}
+
+/// Loads a gaze head onto `device` (use `device.autodiff()` to continue training, or call
+/// `.valid()` on a trained head for the frozen Stage III copy).
+///
+/// # Errors
+/// [`GazeError::Io`] when a file cannot be read; [`GazeError::Checkpoint`] naming the file when
+/// the JSON is invalid or the weights are truncated, corrupt, or do not fit the configuration.
+pub fn load_gaze_head(
+    weights: &Path,
+    meta: &Path,
+    device: &Device,
+) -> Result<(GazeHead, GazeCheckpointMeta)> {
+    let record = read_gaze_meta(meta)?;
+    let bytes = std::fs::read(weights).map_err(|source| GazeError::Io {
+        op: "read",
+        path: weights.to_path_buf(),
+        source,
+    })?;
+    if bytes.len() as u64 != record.weights_bytes {
+        return Err(checkpoint_error(
+            weights,
+            format!(
+                "{} bytes, but {} records {} bytes (truncated or replaced file)",
+                bytes.len(),
+                meta.display(),
+                record.weights_bytes
+            ),
+        ));
+    }
+    let digest = sha256_hex(&bytes);
+    if digest != record.weights_sha256 {
+        return Err(checkpoint_error(
+            weights,
+            format!(
+                "SHA-256 {digest} differs from {} recorded in {} (corrupt file)",
+                record.weights_sha256,
+                meta.display()
+            ),
+        ));
+    }
+    let mut head = record.config.init(device)?;
+    let mut store = SafetensorsStore::from_bytes(Some(bytes));
+    let applied = head
+        .load_from(&mut store)
+        .map_err(|e| checkpoint_error(weights, format!("cannot read safetensors: {e}")))?;
+    if !applied.missing.is_empty() || !applied.unused.is_empty() || !applied.errors.is_empty() {
+        let missing: Vec<&str> = applied.missing.iter().map(|(p, _)| p.as_str()).collect();
+        return Err(checkpoint_error(
+            weights,
+            format!(
+                "does not match the config: missing {missing:?}, unused {:?}, errors {:?}",
+                applied.unused, applied.errors
+            ),
+        ));
+    }
+    Ok((head, record))
+}
