@@ -14,6 +14,9 @@ pub enum EvalError {
     /// Policy or checkpoint error.
     #[error(transparent)]
     Policy(#[from] actgaze_policy::PolicyError),
+    /// Gaze head or checkpoint error.
+    #[error(transparent)]
+    Gaze(#[from] actgaze_gaze::GazeError),
     /// An argument that cannot be evaluated.
     #[error("invalid evaluation request: {0}")]
     Invalid(String),

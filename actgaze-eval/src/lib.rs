@@ -5,6 +5,8 @@
 //! - [`closed_loop`]: a policy drives the simulator over seeded episodes.
 //! - [`success`]: every policy of a run on one seed list, with intervals and paired tests.
 //! - [`stats`]: Wilson intervals, exact McNemar.
+//! - [`sgt`]: S_GT of base attention, gaze head and refined attention on held-out frames.
+//! - [`report`]: `report.json` / `report.md` / per-record files; [`heatmap`]: PNG overlays.
 //!
 //! Architecture invariant: imports policy, gaze, sim and core, never train or xtask; it reads
 //! run directories through `actgaze_core::run`.
@@ -18,6 +20,9 @@
 
 pub mod closed_loop;
 pub mod error;
+pub mod heatmap;
+pub mod report;
+pub mod sgt;
 pub mod stats;
 pub mod success;
 

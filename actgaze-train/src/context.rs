@@ -153,6 +153,19 @@ impl TrainContext {
         }
     }
 
+    /// Prints a line above the progress bar, or plainly when the bar is hidden (not a terminal),
+    /// so logs keep the validation lines.
+    pub fn line(&self, bar: &ProgressBar, line: impl AsRef<str>) {
+        if !self.verbose {
+            return;
+        }
+        if bar.is_hidden() {
+            eprintln!("{}", line.as_ref());
+        } else {
+            bar.println(line.as_ref());
+        }
+    }
+
     /// A progress bar over `len` steps at `pos`, showing the message and steps per second;
     /// hidden when not verbose or not on a terminal.
     pub fn progress(&self, stage: &str, len: u64, pos: u64) -> ProgressBar {

@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use actgaze_core::{ExperimentConfig, NormStats, TaskName};
+use actgaze_core::{ExperimentConfig, MultiViewImage, NormStats, TaskName};
 use actgaze_policy::{Frame, Observation, Tokenizer, build_observation};
 use actgaze_sim::{ACTION_DIM, Dataset, Split};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -176,16 +176,47 @@ impl DemoData {
         out
     }
 
+    /// The host images of `frames`, `[views, 3, side, side]` each.
+    ///
+    /// # Errors
+    /// Frame decoding errors.
+    pub fn images(&self, frames: &[FrameRef]) -> Result<Vec<MultiViewImage>> {
+        let side = self.dataset.image_side();
+        Ok(frames
+            .iter()
+            .map(|f| self.dataset.episodes[f.episode].frame_image(f.t, side))
+            .collect::<std::result::Result<Vec<_>, _>>()?)
+    }
+
+    /// The mean RGB colour over the first frame of every episode (the `dataset_mean` mask fill).
+    pub fn mean_colour(&self) -> [f32; 3] {
+        let side = self.dataset.image_side();
+        let plane = side * side;
+        let mut sum = [0.0f64; 3];
+        let mut n = 0usize;
+        for ep in &self.dataset.episodes {
+            let bytes = ep.frame_bytes(0, side);
+            for view in bytes.chunks_exact(3 * plane) {
+                for (c, channel) in view.chunks_exact(plane).enumerate() {
+                    sum[c] += channel.iter().map(|&b| b as f64).sum::<f64>();
+                }
+                n += plane;
+            }
+        }
+        let n = (n.max(1) as f64) * 255.0;
+        [
+            (sum[0] / n) as f32,
+            (sum[1] / n) as f32,
+            (sum[2] / n) as f32,
+        ]
+    }
+
     /// The batch of `frames` on `device`.
     ///
     /// # Errors
     /// Frame decoding or observation-building errors.
     pub fn batch(&self, frames: &[FrameRef], device: &Device) -> Result<TrainBatch> {
-        let side = self.dataset.image_side();
-        let images = frames
-            .iter()
-            .map(|f| self.dataset.episodes[f.episode].frame_image(f.t, side))
-            .collect::<std::result::Result<Vec<_>, _>>()?;
+        let images = self.images(frames)?;
         let host: Vec<Frame<'_>> = frames
             .iter()
             .zip(&images)

@@ -14,6 +14,12 @@ pub enum TrainError {
     /// Policy network or checkpoint error.
     #[error(transparent)]
     Policy(#[from] actgaze_policy::PolicyError),
+    /// Vision encoder error.
+    #[error(transparent)]
+    Vision(#[from] actgaze_vision::VisionError),
+    /// Gaze head or gaze checkpoint error.
+    #[error(transparent)]
+    Gaze(#[from] actgaze_gaze::GazeError),
     /// A loss that is NaN or infinite: the run stops and names where.
     #[error(
         "non-finite {what} ({value}) in {stage} at step {step}; batch frames (episode seed, t): {frames}"

@@ -3,8 +3,9 @@
 //!
 //! - [`data`]: demonstrations (generated on first use, cached), split by episode, batches with
 //!   normalized action chunks.
-//! - [`stage1`]: the policy loop — Stage I with the `eps_act` stopping rule, and the base
-//!   continuation.
+//! - [`policy_stage`]: the policy loop — Stage I with the `eps_act` stopping rule, the base
+//!   continuation, and Stage III with the alignment term and PCGrad ([`pcgrad`]).
+//! - [`relevance`], [`stage2`]: counterfactual relevance and the gaze-head distillation.
 //! - [`state`]: resumable state (network, optimizer, RNG, step) in alternating slots.
 //! - [`grads`]: whole-model gradient arithmetic (norms, dot products, clipping, combinations).
 //!
@@ -14,13 +15,13 @@
 //!
 //! ```no_run
 //! use actgaze_core::ExperimentConfig;
-//! use actgaze_train::{RunInfo, TrainContext, stage1};
+//! use actgaze_train::{RunInfo, TrainContext, policy_stage};
 //! use burn::tensor::Device;
 //!
 //! let cfg = ExperimentConfig::load("configs/smoke.toml".as_ref())?;
 //! let info = RunInfo { git_commit: "unknown".into(), backend: "flex".into(), device: "cpu".into(), threads: 2 };
 //! let mut ctx = TrainContext::prepare(cfg.clone(), "runs/smoke".as_ref(), Device::flex(), &info, false, true)?;
-//! let summary = stage1::train_policy(&mut ctx, "stage1", &cfg.stage1.optim, stage1::PolicyInit::Scratch, Some(cfg.stage1.eps_act))?;
+//! let summary = policy_stage::train_policy(&mut ctx, "stage1", &cfg.stage1.optim, policy_stage::PolicyInit::Scratch, Some(cfg.stage1.eps_act), None)?;
 //! println!("Stage I: {} steps, validation loss {}", summary.steps, summary.val_loss);
 //! # Ok::<(), actgaze_train::TrainError>(())
 //! ```
@@ -30,8 +31,11 @@ pub mod data;
 pub mod error;
 pub mod grads;
 pub mod metrics;
+pub mod pcgrad;
+pub mod policy_stage;
+pub mod relevance;
 pub mod schedule;
-pub mod stage1;
+pub mod stage2;
 pub mod state;
 
 pub use context::{RunInfo, TrainContext, VIEWS};

@@ -1,27 +1,45 @@
-//! The policy training loop: Stage I (policy initialization, from scratch, stopped by the
-//! validation action loss `eps_act` or the step cap) and the base continuation (Stage I's policy
-//! trained further with the action loss alone, as many steps as Stage III takes, so the base and
-//! ActGaze policies see the same number of optimization steps).
+//! The policy training loop of all three policy stages:
 //!
-//! One step: sample frames, draw `(t, noise)`, `L_act` = mean flow-matching loss, backward,
-//! global-norm clip, AdamW with warm-up + cosine learning rate. A non-finite loss stops the run
-//! with the step and the batch's frames named.
+//! - **Stage I** (`stage1`): policy initialization from scratch with `L_act`, stopped by the
+//!   validation action loss `eps_act` or the step cap.
+//! - **Base continuation** (`base`): Stage I's policy trained further with `L_act` alone, with
+//!   Stage III's optimizer settings and step count, so base and ActGaze see the same number of
+//!   optimization steps (the paper's fair-comparison protocol).
+//! - **Stage III** (`stage3`, gaze-to-action refinement, the paper's policy_refinement equation):
+//!   the policy re-initialized from Stage I, trained with
+//!   `L_refine = L_act + lambda_align * ||alpha - g_hat||^2`, where `g_hat` is the frozen gaze
+//!   head's map on the frozen Stage I policy's vision tokens and `alpha` the refined policy's
+//!   action-to-vision attention, both normalized over all valid patches; with PCGrad on, the two
+//!   terms' gradients come from two forward/backward passes (burn has no `retain_graph`) and
+//!   are combined by [`crate::pcgrad::pcgrad`].
+//!
+//! One step: sample frames, draw `(t, noise)`, losses, backward, global-norm clip, AdamW with
+//! warm-up + cosine learning rate. A non-finite loss stops the run with the step and the batch's
+//! frames named.
 
 use std::time::Instant;
 
 use actgaze_core::config::OptimConfig;
-use actgaze_policy::{CheckpointContents, FlowSample, PolicyNet, PolicyNetConfig};
+use actgaze_gaze::{GazeHead, GazeInput, alignment_loss};
+use actgaze_policy::{
+    CheckpointContents, FlowSample, LanguageTokens, Observation, PolicyNet, PolicyNetConfig,
+    TokenObservation,
+};
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::context::TrainContext;
+use crate::data::TrainBatch;
 use crate::error::{Result, TrainError};
 use crate::grads::clip_global_norm;
+use crate::pcgrad::pcgrad;
 use crate::schedule::learning_rate;
 use crate::state::{
-    Resumed, RngState, TrainerState, clear_resume, load_resume, save_output, save_resume,
+    PolicySaver, Resumed, RngState, TrainerState, clear_resume, load_resume, save_output,
+    save_resume,
 };
 
 /// Validation frames per pass (spread evenly over the validation episodes).
@@ -69,7 +87,7 @@ pub fn validation_loss(ctx: &TrainContext, net: &PolicyNet) -> Result<f32> {
     let mut total = 0.0f64;
     for chunk in frames.chunks(32) {
         let batch = ctx.data.batch(chunk, &ctx.device)?;
-        let flow = FlowSample::draw(batch.actions, &ctx.cfg.policy, &mut rng)?;
+        let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, &mut rng)?;
         let loss = net.loss(&batch.obs, &flow)?;
         let values = loss
             .per_sample
@@ -78,6 +96,26 @@ pub fn validation_loss(ctx: &TrainContext, net: &PolicyNet) -> Result<f32> {
         total += values.iter().map(|&v| v as f64).sum::<f64>();
     }
     Ok((total / frames.len().max(1) as f64) as f32)
+}
+
+fn check_finite(
+    what: &'static str,
+    value: f32,
+    stage: &'static str,
+    step: usize,
+    ctx: &TrainContext,
+    frames: &[crate::data::FrameRef],
+) -> Result<()> {
+    if value.is_finite() {
+        return Ok(());
+    }
+    Err(TrainError::NonFinite {
+        what,
+        value,
+        stage,
+        step,
+        frames: ctx.data.describe(frames),
+    })
 }
 
 /// The checkpoint contents of this run's policy (config, tokenizer, statistics).
@@ -90,8 +128,95 @@ pub fn policy_contents(ctx: &TrainContext, config: &PolicyNetConfig) -> Checkpoi
     }
 }
 
-/// Trains a policy with the action loss alone: Stage I (`stage = "stage1"`, `eps_act` stopping)
-/// or the base continuation (`stage = "base"`, no early stop).
+/// The gaze guidance of Stage III.
+pub struct Alignment {
+    /// The frozen gaze head (inference device).
+    pub head: GazeHead,
+    /// The frozen Stage I policy whose vision tokens and context the head reads (inference).
+    pub frozen: PolicyNet,
+    /// `lambda_align`.
+    pub lambda: f32,
+    /// Combine the two gradients with PCGrad (else: backward of the weighted sum).
+    pub pcgrad: bool,
+}
+
+impl Alignment {
+    /// `g_hat` `[B, V * 256]` of a training batch, computed on the inference device and returned
+    /// as a constant on `device`.
+    ///
+    /// # Errors
+    /// Policy and gaze errors.
+    pub fn g_hat(&self, obs: &Observation, device: &Device) -> Result<Tensor<2>> {
+        let images = obs.images.clone().without_autodiff();
+        let tokens = self.frozen.encode_vision(images)?;
+        let inner = TokenObservation {
+            vision_tokens: tokens.clone(),
+            state: obs.state.clone().without_autodiff(),
+            language: LanguageTokens {
+                ids: obs.language.ids.clone().without_autodiff(),
+                padding: obs.language.padding.clone().without_autodiff(),
+            },
+        };
+        let context = self.frozen.prefix_from_tokens(&inner)?.context();
+        let g = self.head.forward(GazeInput::new(tokens, context))?.g_hat;
+        Ok(g.to_device(device).detach())
+    }
+}
+
+/// Per-step values of the alignment term.
+struct AlignStep {
+    grads: GradientsParams,
+    act: f32,
+    align: f32,
+    cosine: Option<f64>,
+}
+
+fn scalar(t: Tensor<1>) -> f32 {
+    t.try_into_vec_as::<f32>().expect("f32 scalar")[0]
+}
+
+/// One Stage III gradient: `L_act + lambda * L_align`, by PCGrad or by the plain sum.
+fn refine_grads(
+    net: &PolicyNet,
+    batch: &TrainBatch,
+    flow: &FlowSample,
+    g_hat: Tensor<2>,
+    align: &Alignment,
+) -> Result<AlignStep> {
+    let out = net.loss(&batch.obs, flow)?;
+    let l_act = out.per_sample.mean();
+    let l_align = alignment_loss(out.alpha, g_hat.clone())?
+        .mean()
+        .mul_scalar(align.lambda);
+    let (act, al) = (scalar(l_act.clone()), scalar(l_align.clone()));
+    if !align.pcgrad {
+        let grads = GradientsParams::from_grads((l_act + l_align).backward(), net);
+        return Ok(AlignStep {
+            grads,
+            act,
+            align: al,
+            cosine: None,
+        });
+    }
+    // Two graphs: burn cannot backward the same graph twice.
+    let g_act = GradientsParams::from_grads(l_act.backward(), net);
+    drop(l_align);
+    let again = net.loss(&batch.obs, flow)?;
+    let l_align = alignment_loss(again.alpha, g_hat)?
+        .mean()
+        .mul_scalar(align.lambda);
+    let g_align = GradientsParams::from_grads(l_align.backward(), net);
+    let (grads, stats) = pcgrad(net, g_act, g_align);
+    Ok(AlignStep {
+        grads,
+        act,
+        align: al,
+        cosine: Some(stats.cosine()),
+    })
+}
+
+/// Trains a policy: Stage I (`stage1`, `eps_act` stopping, `align = None`), the base
+/// continuation (`base`, `align = None`) or Stage III (`stage3`, with `align`).
 ///
 /// # Errors
 /// Data, model, checkpoint and non-finite-loss errors.
@@ -101,11 +226,12 @@ pub fn train_policy(
     optim_cfg: &OptimConfig,
     init: PolicyInit,
     eps_act: Option<f32>,
+    align: Option<&Alignment>,
 ) -> Result<StageSummary> {
     let started = Instant::now();
     let train_device = ctx.device.clone().autodiff();
     let net_config = ctx.policy_config();
-    let contents = policy_contents(ctx, &net_config);
+    let saver = PolicySaver(policy_contents(ctx, &net_config));
     let stage_seed = ctx.cfg.seed.wrapping_add(match stage {
         "stage1" => 1,
         "base" => 2,
@@ -113,13 +239,19 @@ pub fn train_policy(
     });
 
     let resumed = if ctx.resume {
-        load_resume(&ctx.run, stage, || make_optimizer(optim_cfg), &train_device)?
+        load_resume(
+            &ctx.run,
+            &saver,
+            stage,
+            || make_optimizer(optim_cfg),
+            &train_device,
+        )?
     } else {
         None
     };
     let (mut net, mut optim, mut rng, start, mut slot, mut val_loss) = match resumed {
         Some(Resumed {
-            net,
+            model: net,
             optim,
             state,
             slot,
@@ -165,19 +297,30 @@ pub fn train_policy(
     while step < optim_cfg.steps {
         let frames = ctx.data.sample_train(optim_cfg.batch_size, &mut rng);
         let batch = ctx.data.batch(&frames, &train_device)?;
-        let flow = FlowSample::draw(batch.actions, &ctx.cfg.policy, &mut rng)?;
-        let loss = net.loss(&batch.obs, &flow)?.mean();
-        let value = loss.clone().try_into_vec_as::<f32>().expect("f32 loss")[0];
-        if !value.is_finite() {
-            return Err(TrainError::NonFinite {
-                what: "action loss",
-                value,
-                stage,
-                step,
-                frames: ctx.data.describe(&frames),
-            });
-        }
-        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, &mut rng)?;
+        let (grads, value, extra) = match align {
+            None => {
+                let loss = net.loss(&batch.obs, &flow)?.mean();
+                let value = scalar(loss.clone());
+                check_finite("action loss", value, stage, step, ctx, &frames)?;
+                (
+                    GradientsParams::from_grads(loss.backward(), &net),
+                    value,
+                    Vec::new(),
+                )
+            }
+            Some(a) => {
+                let g_hat = a.g_hat(&batch.obs, &train_device)?;
+                let s = refine_grads(&net, &batch, &flow, g_hat, a)?;
+                check_finite("action loss", s.act, stage, step, ctx, &frames)?;
+                check_finite("alignment loss", s.align, stage, step, ctx, &frames)?;
+                let mut extra = vec![("align_loss", s.align as f64)];
+                if let Some(c) = s.cosine {
+                    extra.push(("grad_cosine", c));
+                }
+                (s.grads, s.act, extra)
+            }
+        };
         let (grads, grad_norm) = clip_global_norm(&net, grads, optim_cfg.grad_clip);
         let lr = learning_rate(step, optim_cfg);
         net = optim.step(lr, net, grads);
@@ -186,12 +329,16 @@ pub fn train_policy(
         progress.set_message(format!("loss {value:.4}"));
 
         let mut record = vec![("loss", value as f64), ("lr", lr), ("grad_norm", grad_norm)];
+        record.extend(extra);
         let validate = step % optim_cfg.val_every == 0 || step == optim_cfg.steps;
         if validate {
             let v = validation_loss(ctx, &net.valid())?;
             val_loss = Some(v);
             record.push(("val_loss", v as f64));
-            progress.println(format!("{stage} step {step}: loss {value:.4}, val {v:.4}"));
+            ctx.line(
+                &progress,
+                format!("{stage} step {step}: loss {value:.4}, val {v:.4}"),
+            );
             if eps_act.is_some_and(|eps| v < eps) {
                 stopped_early = true;
             }
@@ -207,7 +354,7 @@ pub fn train_policy(
                 val_loss,
                 optim_sha256: None,
             };
-            save_resume(&ctx.run, &net, &optim, &contents, &state, slot)?;
+            save_resume(&ctx.run, &saver, &net, &optim, &state, slot)?;
             slot = if slot == 'a' { 'b' } else { 'a' };
         }
         if stopped_early {
@@ -230,7 +377,7 @@ pub fn train_policy(
         val_loss: Some(val_loss),
         optim_sha256: None,
     };
-    save_output(&ctx.run, stage, &net.valid(), &contents, &state)?;
+    save_output(&ctx.run, stage, &saver, &net.valid(), &state)?;
     clear_resume(&ctx.run, stage);
     Ok(StageSummary {
         stage: stage.to_string(),

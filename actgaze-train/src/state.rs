@@ -10,6 +10,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use actgaze_core::run::{RunLayout, atomic_write};
+use actgaze_gaze::{GazeHead, load_gaze_head, save_gaze_head};
 use actgaze_policy::{CheckpointContents, PolicyNet, load_checkpoint, save_checkpoint};
 use burn::optim::ModuleOptimizer;
 use burn::tensor::{Bytes, Device};
@@ -76,7 +77,8 @@ pub struct TrainerState {
 }
 
 impl TrainerState {
-    fn to_extra(&self) -> BTreeMap<String, Value> {
+    /// The state as a checkpoint `extra` map.
+    pub fn to_extra(&self) -> BTreeMap<String, Value> {
         let mut m = BTreeMap::new();
         m.insert(
             "trainer".into(),
@@ -98,6 +100,56 @@ fn sha256_hex(bytes: &[u8]) -> String {
         .collect()
 }
 
+/// How a model of one kind is written to and read from a checkpoint pair (weights + JSON), with
+/// trainer fields in the JSON's `extra`.
+pub trait Saver<M> {
+    /// Writes `model` with `extra`.
+    ///
+    /// # Errors
+    /// Write errors naming the file.
+    fn save(&self, model: &M, weights: &Path, meta: &Path, extra: Extra) -> Result<()>;
+    /// Reads a model and its `extra` onto `device`.
+    ///
+    /// # Errors
+    /// Read and validation errors naming the file.
+    fn load(&self, weights: &Path, meta: &Path, device: &Device) -> Result<(M, Extra)>;
+}
+
+/// The JSON `extra` map of a checkpoint.
+pub type Extra = BTreeMap<String, Value>;
+
+/// Saves policy networks with their config, tokenizer and statistics.
+pub struct PolicySaver(pub CheckpointContents);
+
+impl Saver<PolicyNet> for PolicySaver {
+    fn save(&self, model: &PolicyNet, weights: &Path, meta: &Path, extra: Extra) -> Result<()> {
+        let mut contents = self.0.clone();
+        contents.extra.extend(extra);
+        save_checkpoint(model, &contents, weights, meta)?;
+        Ok(())
+    }
+
+    fn load(&self, weights: &Path, meta: &Path, device: &Device) -> Result<(PolicyNet, Extra)> {
+        let (net, record) = load_checkpoint(weights, meta, device)?;
+        Ok((net, record.extra))
+    }
+}
+
+/// Saves gaze heads.
+pub struct GazeSaver;
+
+impl Saver<GazeHead> for GazeSaver {
+    fn save(&self, model: &GazeHead, weights: &Path, meta: &Path, extra: Extra) -> Result<()> {
+        save_gaze_head(model, weights, meta, extra)?;
+        Ok(())
+    }
+
+    fn load(&self, weights: &Path, meta: &Path, device: &Device) -> Result<(GazeHead, Extra)> {
+        let (head, record) = load_gaze_head(weights, meta, device)?;
+        Ok((head, record.extra))
+    }
+}
+
 /// Paths of one resume slot.
 fn slot_paths(run: &RunLayout, stage: &str, slot: char) -> (PathBuf, PathBuf, PathBuf) {
     let name = format!("{stage}.resume-{slot}");
@@ -108,38 +160,35 @@ fn slot_paths(run: &RunLayout, stage: &str, slot: char) -> (PathBuf, PathBuf, Pa
     )
 }
 
-/// Saves the final output of a stage (`<stage>.safetensors` + `<stage>.json`).
+/// Saves the final output of a stage (`<name>.safetensors` + `<name>.json`).
 ///
 /// # Errors
 /// Checkpoint write errors.
-pub fn save_output(
+pub fn save_output<M>(
     run: &RunLayout,
     name: &str,
-    net: &PolicyNet,
-    contents: &CheckpointContents,
+    saver: &impl Saver<M>,
+    model: &M,
     state: &TrainerState,
 ) -> Result<()> {
-    let mut contents = contents.clone();
-    contents.extra.extend(state.to_extra());
-    save_checkpoint(
-        net,
-        &contents,
+    saver.save(
+        model,
         &run.checkpoint(name),
         &run.checkpoint_meta(name),
-    )?;
-    Ok(())
+        state.to_extra(),
+    )
 }
 
-/// Writes a resume slot: optimizer first, then the policy checkpoint whose JSON (written last)
-/// names the optimizer's checksum. Alternates between the two slots by step parity of saves.
+/// Writes a resume slot: optimizer first, then the checkpoint whose JSON (written last) names
+/// the optimizer's checksum.
 ///
 /// # Errors
 /// Write errors naming the file.
-pub fn save_resume(
+pub fn save_resume<M>(
     run: &RunLayout,
-    net: &PolicyNet,
+    saver: &impl Saver<M>,
+    model: &M,
     optim: &ModuleOptimizer,
-    contents: &CheckpointContents,
     state: &TrainerState,
     slot: char,
 ) -> Result<()> {
@@ -151,16 +200,13 @@ pub fn save_resume(
     atomic_write(&optim_path, &bytes)?;
     let mut state = state.clone();
     state.optim_sha256 = Some(sha256_hex(&bytes));
-    let mut contents = contents.clone();
-    contents.extra.extend(state.to_extra());
-    save_checkpoint(net, &contents, &weights, &meta)?;
-    Ok(())
+    saver.save(model, &weights, &meta, state.to_extra())
 }
 
 /// A resume slot loaded back.
-pub struct Resumed {
-    /// The network (on the training device).
-    pub net: PolicyNet,
+pub struct Resumed<M> {
+    /// The model (on the training device).
+    pub model: M,
     /// The optimizer with its state.
     pub optim: ModuleOptimizer,
     /// Trainer fields.
@@ -169,16 +215,17 @@ pub struct Resumed {
     pub slot: char,
 }
 
-fn load_slot(
+fn load_slot<M>(
     run: &RunLayout,
+    saver: &impl Saver<M>,
     stage: &str,
     slot: char,
     optim: ModuleOptimizer,
     device: &Device,
-) -> Result<Resumed> {
+) -> Result<Resumed<M>> {
     let (weights, meta, optim_path) = slot_paths(run, stage, slot);
-    let (net, record) = load_checkpoint(&weights, &meta, device)?;
-    let state = TrainerState::from_extra(&record.extra).ok_or_else(|| TrainError::Resume {
+    let (model, extra) = saver.load(&weights, &meta, device)?;
+    let state = TrainerState::from_extra(&extra).ok_or_else(|| TrainError::Resume {
         path: meta.clone(),
         reason: "no trainer state in `extra`".into(),
     })?;
@@ -200,7 +247,7 @@ fn load_slot(
             reason: format!("cannot decode the optimizer state: {e}"),
         })?;
     Ok(Resumed {
-        net,
+        model,
         optim,
         state,
         slot,
@@ -213,19 +260,20 @@ fn load_slot(
 ///
 /// # Errors
 /// [`TrainError::Resume`] (or a checkpoint error) when slots exist but none is valid.
-pub fn load_resume(
+pub fn load_resume<M>(
     run: &RunLayout,
+    saver: &impl Saver<M>,
     stage: &str,
     make_optim: impl Fn() -> ModuleOptimizer,
     device: &Device,
-) -> Result<Option<Resumed>> {
-    let mut best: Option<Resumed> = None;
+) -> Result<Option<Resumed<M>>> {
+    let mut best: Option<Resumed<M>> = None;
     let mut first_err = None;
     for slot in ['a', 'b'] {
         if !slot_paths(run, stage, slot).1.is_file() {
             continue;
         }
-        match load_slot(run, stage, slot, make_optim(), device) {
+        match load_slot(run, saver, stage, slot, make_optim(), device) {
             Ok(r) if best.as_ref().is_none_or(|b| r.state.step > b.state.step) => best = Some(r),
             Ok(_) => {}
             Err(e) => first_err = first_err.or(Some(e)),
@@ -246,9 +294,4 @@ pub fn clear_resume(run: &RunLayout, stage: &str) {
             let _ = std::fs::remove_file(p);
         }
     }
-}
-
-/// Whether `path` exists (helper for callers deciding what a run directory holds).
-pub fn exists(path: &Path) -> bool {
-    path.is_file()
 }

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use actgaze_core::{Condition, ExperimentConfig, TaskName};
 use actgaze_sim::Dataset;
-use actgaze_train::stage1::{PolicyInit, train_policy};
+use actgaze_train::policy_stage::{Alignment, PolicyInit, train_policy};
 use actgaze_train::{RunInfo, TrainContext};
 use anyhow::{Context, bail};
 
@@ -94,6 +94,7 @@ pub fn train(
                     &cfg.stage1.optim,
                     PolicyInit::Scratch,
                     Some(cfg.stage1.eps_act),
+                    None,
                 )?;
                 println!(
                     "stage1: {} steps, validation action loss {:.5}{} ({:.0} s)",
@@ -107,21 +108,71 @@ pub fn train(
                     s.wall_s
                 );
             }
-            Stage::Two | Stage::Three => {
-                eprintln!("notice: stage {stage:?} is not implemented yet (issue #5); skipped");
+            Stage::Two => {
+                let s = actgaze_train::stage2::train_gaze(&mut ctx)?;
+                println!(
+                    "stage2: {} steps, validation gaze loss {:.4} ({:.0} s)",
+                    s.steps, s.val_loss, s.wall_s
+                );
+            }
+            Stage::Three => {
+                let optim = cfg.stage3.optim.clone();
+                let base = train_policy(
+                    &mut ctx,
+                    "base",
+                    &optim,
+                    PolicyInit::From("stage1".into()),
+                    None,
+                    None,
+                )?;
+                println!(
+                    "base: {} more steps of Stage I, validation action loss {:.5} ({:.0} s)",
+                    base.steps, base.val_loss, base.wall_s
+                );
+                let align = Alignment {
+                    head: actgaze_gaze::load_gaze_head(
+                        &ctx.run.checkpoint("gaze"),
+                        &ctx.run.checkpoint_meta("gaze"),
+                        &ctx.device,
+                    )?
+                    .0,
+                    frozen: ctx.load_policy("stage1", &ctx.device)?,
+                    lambda: cfg.stage3.lambda_align,
+                    pcgrad: cfg.stage3.pcgrad,
+                };
+                let s = train_policy(
+                    &mut ctx,
+                    "stage3",
+                    &optim,
+                    PolicyInit::From("stage1".into()),
+                    None,
+                    Some(&align),
+                )?;
+                println!(
+                    "stage3: {} steps, validation action loss {:.5} (base {:.5}, change {:+.5}) ({:.0} s)",
+                    s.steps,
+                    s.val_loss,
+                    base.val_loss,
+                    s.val_loss - base.val_loss,
+                    s.wall_s
+                );
             }
             Stage::Eval => {
                 let seeds = actgaze_sim::eval_seeds(cfg.eval.seed_start, cfg.eval.episodes)?;
-                let report = actgaze_eval::success::evaluate_run(
+                let stem = actgaze_eval::report::free_stem(out, "report");
+                let (report, path) = actgaze_eval::report::evaluate_and_report(
                     out,
+                    &stem,
                     Condition::Clean,
                     &seeds,
                     &backend.device,
-                    false,
+                    backend.name,
                 )?;
-                let path = actgaze_eval::success::write_new(out, "eval-clean", &report)?;
-                println!("{}", actgaze_eval::success::to_markdown(&report));
-                println!("wrote {}", path.display());
+                println!("\n{}", actgaze_eval::report::to_markdown(&report));
+                println!(
+                    "wrote {} (and .md, -records.json, -heatmaps/)",
+                    path.display()
+                );
             }
         }
     }

@@ -17,6 +17,11 @@ use clap::{Args, Parser, Subcommand};
 
 use backend::BackendChoice;
 
+// Training allocates and frees many short-lived tensors per step; mimalloc cuts the time the
+// system allocator spends in the kernel returning and faulting pages.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// ActGaze: teach a VLA policy where to look, from its own action loss.
 #[derive(Debug, Parser)]
 #[command(name = "cargo xtask", version, about)]

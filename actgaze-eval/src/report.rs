@@ -1,0 +1,392 @@
+//! The run report: `report.json`, `report.md`, `report-records.json` (every per-episode and
+//! per-frame record, from which each number of the report can be recomputed) and heatmap PNGs.
+//!
+//! `report.json` schema (version [`REPORT_SCHEMA`]):
+//!
+//! | field | meaning |
+//! |---|---|
+//! | `schema` | this version |
+//! | `task`, `condition`, `episodes`, `seeds` | the closed-loop episodes every method met |
+//! | `s_gt` | `{base_attention, gaze_head, refined_attention, chance, frames}` (missing stages omitted) |
+//! | `success` | `{method: {successes, episodes, ci95: [lo, hi]}}` for `base` and `actgaze` |
+//! | `p_values` | `{"actgaze_vs_base": exact McNemar p}` |
+//! | `steps` | optimization steps per stage (`stage1`, `stage2`, `base`, `stage3`) |
+//! | `wall_s`, `backend` | evaluation wall time, backend name |
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use actgaze_core::run::{RunLayout, read_json, write_json};
+use actgaze_core::{Condition, ExperimentConfig};
+use actgaze_gaze::load_gaze_head;
+use actgaze_policy::{Policy, load_checkpoint, read_meta};
+use actgaze_sim::EpisodeOutcome;
+use burn::tensor::Device;
+use serde::{Deserialize, Serialize};
+
+use crate::closed_loop::evaluate;
+use crate::error::{EvalError, Result};
+use crate::heatmap::{overlay, write_png};
+use crate::sgt::{Reader, SgtRecord, attention_maps, gaze_maps, recompute, score, sgt_frames};
+use crate::stats::{discordant, mcnemar_exact, wilson95};
+
+/// Version of the report schema.
+pub const REPORT_SCHEMA: u32 = 1;
+
+/// Success of one method.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Success {
+    /// Successful episodes.
+    pub successes: usize,
+    /// Episodes.
+    pub episodes: usize,
+    /// Wilson 95% interval.
+    pub ci95: (f64, f64),
+}
+
+/// `report.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// [`REPORT_SCHEMA`].
+    pub schema: u32,
+    /// Task.
+    pub task: String,
+    /// Condition of the closed-loop episodes.
+    pub condition: Condition,
+    /// Closed-loop episodes per method.
+    pub episodes: usize,
+    /// Their seeds.
+    pub seeds: Vec<u64>,
+    /// S_GT per map plus `chance` and `frames`.
+    pub s_gt: BTreeMap<String, f64>,
+    /// Success per method.
+    pub success: BTreeMap<String, Success>,
+    /// Paired tests.
+    pub p_values: BTreeMap<String, f64>,
+    /// Optimization steps per stage.
+    pub steps: BTreeMap<String, usize>,
+    /// Wall time of the evaluation, seconds.
+    pub wall_s: f64,
+    /// Backend.
+    pub backend: String,
+}
+
+/// `report-records.json`: everything the report's numbers are computed from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Records {
+    /// Per-method closed-loop outcomes, in seed order.
+    pub episodes: BTreeMap<String, Vec<EpisodeOutcome>>,
+    /// Per-frame S_GT records.
+    pub frames: Vec<SgtRecord>,
+}
+
+/// Numbers of a report recomputed from its records: `(s_gt, success, p_values)`.
+pub fn recompute_from_records(
+    r: &Records,
+) -> (
+    BTreeMap<String, f64>,
+    BTreeMap<String, Success>,
+    BTreeMap<String, f64>,
+) {
+    let scores = recompute(&r.frames);
+    let mut s_gt: BTreeMap<String, f64> = scores
+        .methods
+        .iter()
+        .map(|(k, v)| (k.clone(), *v as f64))
+        .collect();
+    s_gt.insert("chance".into(), scores.chance as f64);
+    s_gt.insert("frames".into(), scores.frames as f64);
+    let success = r
+        .episodes
+        .iter()
+        .map(|(k, o)| {
+            let n = o.iter().filter(|e| e.success).count();
+            (
+                k.clone(),
+                Success {
+                    successes: n,
+                    episodes: o.len(),
+                    ci95: wilson95(n, o.len()),
+                },
+            )
+        })
+        .collect();
+    let mut p_values = BTreeMap::new();
+    if let (Some(a), Some(b)) = (r.episodes.get("actgaze"), r.episodes.get("base")) {
+        let sa: Vec<bool> = a.iter().map(|o| o.success).collect();
+        let sb: Vec<bool> = b.iter().map(|o| o.success).collect();
+        let (only_a, only_b) = discordant(&sa, &sb);
+        p_values.insert("actgaze_vs_base".into(), mcnemar_exact(only_a, only_b));
+    }
+    (s_gt, success, p_values)
+}
+
+fn steps_of(run: &RunLayout, name: &str) -> Option<usize> {
+    let meta = run.checkpoint_meta(name);
+    let value: serde_json::Value = read_json(&meta).ok()?;
+    value
+        .get("extra")?
+        .get("trainer")?
+        .get("step")?
+        .as_u64()
+        .map(|s| s as usize)
+}
+
+/// Evaluates a trained run: S_GT of base attention (the `base` policy, or `stage1` when there
+/// is no base), the gaze head and the refined attention (`stage3`) on held-out expert frames,
+/// and closed-loop success of base and ActGaze on `seeds`. Writes the report files under
+/// `stem` (`report` gives `report.json`, `report.md`, `report-records.json`) and heatmaps.
+///
+/// # Errors
+/// [`EvalError::Run`] when the run lacks the Stage I policy; checkpoint, simulator, policy and
+/// write errors.
+pub fn evaluate_and_report(
+    run_dir: &Path,
+    stem: &str,
+    condition: Condition,
+    seeds: &[u64],
+    device: &Device,
+    backend: &str,
+) -> Result<(Report, PathBuf)> {
+    let started = Instant::now();
+    let run = RunLayout::new(run_dir);
+    let cfg = ExperimentConfig::load(&run.config())?;
+    let have = |n: &str| run.checkpoint_meta(n).is_file();
+    if !have("stage1") {
+        return Err(EvalError::Run {
+            path: run_dir.to_path_buf(),
+            reason: "holds no stage1 policy: train first".into(),
+        });
+    }
+    let base_name = if have("base") { "base" } else { "stage1" };
+    let meta = read_meta(&run.checkpoint_meta("stage1"))?;
+    let reader = Reader {
+        tokenizer: &meta.tokenizer,
+        norm: &meta.norm,
+        device,
+    };
+
+    // S_GT on held-out expert frames (seeds above the closed-loop range).
+    let sgt_seeds: Vec<u64> = (0..cfg.eval.sgt_episodes as u64)
+        .map(|i| cfg.eval.seed_start + 500_000 + i)
+        .collect();
+    let frames = sgt_frames(
+        cfg.task,
+        &cfg.sim,
+        &sgt_seeds,
+        cfg.eval.sgt_frames_per_episode,
+    )?;
+    let load = |name: &str| {
+        load_checkpoint(&run.checkpoint(name), &run.checkpoint_meta(name), device).map(|(n, _)| n)
+    };
+    let mut maps: Vec<(&str, Vec<Vec<f32>>)> = Vec::new();
+    maps.push((
+        "base_attention",
+        attention_maps(&load(base_name)?, &reader, &frames, cfg.seed)?,
+    ));
+    if have("gaze") {
+        let (head, _) = load_gaze_head(
+            &run.checkpoint("gaze"),
+            &run.checkpoint_meta("gaze"),
+            device,
+        )?;
+        maps.push((
+            "gaze_head",
+            gaze_maps(&head, &load("stage1")?, &reader, &frames)?,
+        ));
+    }
+    if have("stage3") {
+        maps.push((
+            "refined_attention",
+            attention_maps(&load("stage3")?, &reader, &frames, cfg.seed)?,
+        ));
+    }
+    let (_, frame_records) = score(&frames, &maps)?;
+
+    // Heatmaps of the first frame of each phase.
+    let heat_dir = run_dir.join(format!("{stem}-heatmaps"));
+    let mut seen = Vec::new();
+    for (i, f) in frames.iter().enumerate() {
+        if seen.contains(&f.phase) {
+            continue;
+        }
+        seen.push(f.phase);
+        let rows: Vec<(&str, &[f32])> = maps.iter().map(|(n, m)| (*n, m[i].as_slice())).collect();
+        let (rgb, w, h) = overlay(&f.images, &rows, &f.mask);
+        write_png(
+            &heat_dir.join(format!(
+                "{}-seed{}-t{:03}.png",
+                f.phase.as_str(),
+                f.seed,
+                f.t
+            )),
+            &rgb,
+            w,
+            h,
+        )?;
+    }
+
+    // Closed-loop success on paired seeds.
+    let mut episodes = BTreeMap::new();
+    let mut run_policy = |name: &str, label: &str| -> Result<()> {
+        let mut policy = Policy::load(
+            &run.checkpoint(name),
+            &run.checkpoint_meta(name),
+            device,
+            cfg.seed,
+        )?;
+        let outcomes = evaluate(
+            &mut policy,
+            cfg.task,
+            condition,
+            seeds,
+            &cfg.sim,
+            cfg.eval.parallel_envs,
+        )?;
+        episodes.insert(label.to_string(), outcomes);
+        Ok(())
+    };
+    run_policy(base_name, "base")?;
+    if have("stage3") {
+        run_policy("stage3", "actgaze")?;
+    }
+    let records = Records {
+        episodes,
+        frames: frame_records,
+    };
+    let (s_gt, success, p_values) = recompute_from_records(&records);
+    let steps = ["stage1", "gaze", "base", "stage3"]
+        .iter()
+        .filter_map(|n| {
+            steps_of(&run, n).map(|s| (if *n == "gaze" { "stage2" } else { *n }.to_string(), s))
+        })
+        .collect();
+    let report = Report {
+        schema: REPORT_SCHEMA,
+        task: cfg.task.to_string(),
+        condition,
+        episodes: seeds.len(),
+        seeds: seeds.to_vec(),
+        s_gt,
+        success,
+        p_values,
+        steps,
+        wall_s: started.elapsed().as_secs_f64(),
+        backend: backend.to_string(),
+    };
+    let (json, md, rec) = stem_paths(run_dir, stem);
+    write_json(&rec, &records)?;
+    write_json(&json, &report)?;
+    actgaze_core::run::atomic_write(&md, to_markdown(&report).as_bytes())?;
+    Ok((report, json))
+}
+
+fn stem_paths(dir: &Path, stem: &str) -> (PathBuf, PathBuf, PathBuf) {
+    (
+        dir.join(format!("{stem}.json")),
+        dir.join(format!("{stem}.md")),
+        dir.join(format!("{stem}-records.json")),
+    )
+}
+
+/// The first free report stem `report`, `report-2`, ... in `dir` (reports are never overwritten).
+pub fn free_stem(dir: &Path, stem: &str) -> String {
+    let mut name = stem.to_string();
+    let mut k = 2;
+    while stem_paths(dir, &name).0.exists() || stem_paths(dir, &name).1.exists() {
+        name = format!("{stem}-{k}");
+        k += 1;
+    }
+    name
+}
+
+/// The report as Markdown: the S_GT table (with chance) and the success table.
+pub fn to_markdown(r: &Report) -> String {
+    let mut s = format!("# ActGaze report: {} ({})\n\n", r.task, r.condition);
+    s.push_str(&format!(
+        "S_GT over {} held-out expert frames (higher is better):\n\n| map | S_GT |\n|---|---|\n",
+        r.s_gt.get("frames").copied().unwrap_or(0.0)
+    ));
+    for key in ["base_attention", "gaze_head", "refined_attention", "chance"] {
+        if let Some(v) = r.s_gt.get(key) {
+            s.push_str(&format!("| {key} | {v:.4} |\n"));
+        }
+    }
+    s.push_str(&format!(
+        "\nClosed-loop success, {} paired episodes (seeds {}..={}):\n\n| method | success | Wilson 95% |\n|---|---|---|\n",
+        r.episodes,
+        r.seeds.first().copied().unwrap_or(0),
+        r.seeds.last().copied().unwrap_or(0)
+    ));
+    for (k, v) in &r.success {
+        s.push_str(&format!(
+            "| {k} | {}/{} ({:.1}%) | [{:.1}%, {:.1}%] |\n",
+            v.successes,
+            v.episodes,
+            100.0 * v.successes as f64 / v.episodes.max(1) as f64,
+            100.0 * v.ci95.0,
+            100.0 * v.ci95.1
+        ));
+    }
+    for (k, v) in &r.p_values {
+        s.push_str(&format!("\n{k}: exact McNemar p = {v:.4}\n"));
+    }
+    s.push_str("\nSteps: ");
+    s.push_str(
+        &r.steps
+            .iter()
+            .map(|(k, v)| format!("{k} {v}"))
+            .collect::<Vec<_>>()
+            .join(", "),
+    );
+    s.push_str(&format!(
+        "; backend {}; evaluation {:.0} s\n",
+        r.backend, r.wall_s
+    ));
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use actgaze_sim::Phase;
+
+    #[test]
+    fn numbers_are_recomputed_from_the_records() {
+        let o = |seed, success| EpisodeOutcome {
+            seed,
+            success,
+            failure: None,
+            steps: 10,
+        };
+        let records = Records {
+            episodes: [
+                (
+                    "base".to_string(),
+                    vec![o(1, true), o(2, false), o(3, false)],
+                ),
+                (
+                    "actgaze".to_string(),
+                    vec![o(1, true), o(2, true), o(3, true)],
+                ),
+            ]
+            .into_iter()
+            .collect(),
+            frames: vec![SgtRecord {
+                seed: 9,
+                t: 0,
+                phase: Phase::Align,
+                relevant_patches: 192,
+                patches: 768,
+                alignment: [("gaze_head".to_string(), 0.5f32)].into_iter().collect(),
+            }],
+        };
+        let (s_gt, success, p) = recompute_from_records(&records);
+        assert_eq!(s_gt["gaze_head"], 0.5);
+        assert_eq!(s_gt["chance"], 0.25);
+        assert_eq!(success["actgaze"].successes, 3);
+        assert_eq!(success["base"].successes, 1);
+        assert!((p["actgaze_vs_base"] - 0.5).abs() < 1e-12);
+    }
+}
