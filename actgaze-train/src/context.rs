@@ -48,6 +48,9 @@ pub struct TrainContext {
     pub resume: bool,
     /// Draw progress bars (on a terminal) and print stage lines.
     pub verbose: bool,
+    /// Stop with [`TrainError::Interrupted`] right after the resume checkpoint of this step, as
+    /// if the process had been killed there (for tests of `--resume`).
+    pub interrupt_after: Option<usize>,
 }
 
 impl TrainContext {
@@ -119,6 +122,7 @@ impl TrainContext {
             metrics,
             resume,
             verbose,
+            interrupt_after: None,
         })
     }
 
@@ -144,6 +148,17 @@ impl TrainContext {
             device,
         )?;
         Ok(net)
+    }
+
+    /// Drops `stage`'s metric records after `step` (lines an interrupted run wrote past its last
+    /// checkpoint) and reopens the log.
+    ///
+    /// # Errors
+    /// I/O errors naming the file.
+    pub fn truncate_metrics(&mut self, stage: &str, step: usize) -> Result<()> {
+        MetricsLog::truncate_stage_after(&self.run.metrics(), stage, step)?;
+        self.metrics = MetricsLog::open(&self.run.metrics())?;
+        Ok(())
     }
 
     /// Prints a line (when verbose).

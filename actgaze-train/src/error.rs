@@ -36,6 +36,14 @@ pub enum TrainError {
         /// The frames of the batch, as `(episode seed, t)` pairs.
         frames: String,
     },
+    /// The run stopped on request after a checkpoint ([`crate::TrainContext::interrupt_after`]).
+    #[error("interrupted after the checkpoint of step {step} of {stage}")]
+    Interrupted {
+        /// The stage.
+        stage: &'static str,
+        /// The last checkpointed step.
+        step: usize,
+    },
     /// A run directory that cannot be used as asked.
     #[error("run directory {path}: {reason}")]
     RunDir {

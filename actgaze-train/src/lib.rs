@@ -30,6 +30,7 @@ pub mod context;
 pub mod data;
 pub mod error;
 pub mod grads;
+pub mod ids;
 pub mod metrics;
 pub mod pcgrad;
 pub mod policy_stage;

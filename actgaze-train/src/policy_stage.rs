@@ -35,6 +35,7 @@ use crate::context::TrainContext;
 use crate::data::TrainBatch;
 use crate::error::{Result, TrainError};
 use crate::grads::clip_global_norm;
+use crate::ids::canonical_param_ids;
 use crate::pcgrad::pcgrad;
 use crate::schedule::learning_rate;
 use crate::state::{
@@ -260,17 +261,20 @@ pub fn train_policy(
                 path: ctx.run.root().to_path_buf(),
                 reason: format!("bad RNG state in the {stage} resume slot {slot}"),
             })?;
-            crate::metrics::MetricsLog::truncate_stage_after(
-                &ctx.run.metrics(),
-                stage,
-                state.step,
-            )?;
+            ctx.truncate_metrics(stage, state.step)?;
             ctx.say(format!(
                 "{stage}: resuming at step {} (slot {slot})",
                 state.step
             ));
             let other = if slot == 'a' { 'b' } else { 'a' };
-            (net, optim, rng, state.step, other, state.val_loss)
+            (
+                canonical_param_ids(net),
+                optim,
+                rng,
+                state.step,
+                other,
+                state.val_loss,
+            )
         }
         None => {
             let net = match &init {
@@ -281,7 +285,7 @@ pub fn train_policy(
                 PolicyInit::From(name) => ctx.load_policy(name, &train_device)?,
             };
             (
-                net,
+                canonical_param_ids(net),
                 make_optimizer(optim_cfg),
                 ChaCha8Rng::seed_from_u64(stage_seed),
                 0,
@@ -356,6 +360,9 @@ pub fn train_policy(
             };
             save_resume(&ctx.run, &saver, &net, &optim, &state, slot)?;
             slot = if slot == 'a' { 'b' } else { 'a' };
+            if ctx.interrupt_after == Some(step) {
+                return Err(TrainError::Interrupted { stage: stage, step });
+            }
         }
         if stopped_early {
             progress.println(format!(

@@ -19,6 +19,7 @@ use crate::context::TrainContext;
 use crate::data::FrameRef;
 use crate::error::{Result, TrainError};
 use crate::grads::clip_global_norm;
+use crate::ids::canonical_param_ids;
 use crate::policy_stage::{StageSummary, make_optimizer};
 use crate::relevance::{InterventionSpec, Relevance, estimate};
 use crate::schedule::learning_rate;
@@ -150,17 +151,13 @@ pub fn train_gaze(ctx: &mut TrainContext) -> Result<StageSummary> {
                 path: ctx.run.root().to_path_buf(),
                 reason: format!("bad RNG state in the {STAGE} resume slot {slot}"),
             })?;
-            crate::metrics::MetricsLog::truncate_stage_after(
-                &ctx.run.metrics(),
-                STAGE,
-                state.step,
-            )?;
+            ctx.truncate_metrics(STAGE, state.step)?;
             ctx.say(format!(
                 "{STAGE}: resuming at step {} (slot {slot})",
                 state.step
             ));
             (
-                model,
+                canonical_param_ids(model),
                 optim,
                 rng,
                 state.step,
@@ -169,7 +166,7 @@ pub fn train_gaze(ctx: &mut TrainContext) -> Result<StageSummary> {
         }
         None => {
             train_device.seed(ctx.cfg.seed.wrapping_add(20));
-            let head = head_config(ctx).init(&train_device)?;
+            let head = canonical_param_ids(head_config(ctx).init(&train_device)?);
             let rng = ChaCha8Rng::seed_from_u64(ctx.cfg.seed.wrapping_add(21));
             (head, make_optimizer(&optim_cfg), rng, 0, 'a')
         }
@@ -235,6 +232,9 @@ pub fn train_gaze(ctx: &mut TrainContext) -> Result<StageSummary> {
             };
             save_resume(&ctx.run, &saver, &head, &optim, &state, slot)?;
             slot = if slot == 'a' { 'b' } else { 'a' };
+            if ctx.interrupt_after == Some(step) {
+                return Err(TrainError::Interrupted { stage: STAGE, step });
+            }
         }
     }
     progress.finish_and_clear();

@@ -1,0 +1,147 @@
+//! Run directories and `--resume`: an interrupted run resumes to the weights of an uninterrupted
+//! one; corrupt resume state and mismatched configs are refused.
+
+use std::path::{Path, PathBuf};
+
+use actgaze_core::ExperimentConfig;
+use actgaze_train::policy_stage::{PolicyInit, train_policy};
+use actgaze_train::{RunInfo, TrainContext, TrainError};
+use burn::tensor::Device;
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("actgaze-train-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    dir
+}
+
+fn smoke(data: &Path) -> ExperimentConfig {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/smoke.toml");
+    let mut cfg = ExperimentConfig::load(&path).expect("smoke preset");
+    cfg.data.dir = data.to_path_buf();
+    cfg
+}
+
+fn info() -> RunInfo {
+    RunInfo {
+        git_commit: "test".into(),
+        backend: "flex".into(),
+        device: "cpu".into(),
+        threads: 1,
+    }
+}
+
+fn context(cfg: &ExperimentConfig, out: &Path, resume: bool) -> TrainContext {
+    TrainContext::prepare(cfg.clone(), out, Device::flex(), &info(), resume, false)
+        .expect("prepare")
+}
+
+fn stage1(ctx: &mut TrainContext) -> Result<actgaze_train::policy_stage::StageSummary, TrainError> {
+    let optim = ctx.cfg.stage1.optim.clone();
+    train_policy(
+        ctx,
+        "stage1",
+        &optim,
+        PolicyInit::Scratch,
+        Some(ctx.cfg.stage1.eps_act),
+        None,
+    )
+}
+
+fn read(path: PathBuf) -> Vec<u8> {
+    std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// Every tensor of a safetensors file: name, shape and raw bytes, sorted by name.
+fn tensors(path: &Path) -> Vec<(String, Vec<usize>, Vec<u8>)> {
+    let bytes = read(path.to_path_buf());
+    let file = safetensors::SafeTensors::deserialize(&bytes).expect("valid safetensors");
+    let mut out: Vec<_> = file
+        .tensors()
+        .into_iter()
+        .map(|(name, view)| (name, view.shape().to_vec(), view.data().to_vec()))
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+fn metric(run: &Path, stage: &str, key: &str) -> Vec<f64> {
+    actgaze_train::metrics::read_stage(&run.join("metrics.jsonl"), stage)
+        .expect("metrics")
+        .iter()
+        .filter_map(|m| m.get(key).and_then(|v| v.as_f64()))
+        .collect()
+}
+
+#[test]
+fn resume_reaches_the_weights_of_an_uninterrupted_run() {
+    let root = temp_dir("resume");
+    let cfg = smoke(&root.join("data"));
+    let whole = root.join("whole");
+    let mut ctx = context(&cfg, &whole, false);
+    stage1(&mut ctx).expect("uninterrupted");
+
+    let split = root.join("split");
+    let mut ctx = context(&cfg, &split, false);
+    ctx.interrupt_after = Some(cfg.stage1.optim.checkpoint_every);
+    match stage1(&mut ctx) {
+        Err(TrainError::Interrupted { step, .. }) => {
+            assert_eq!(step, cfg.stage1.optim.checkpoint_every)
+        }
+        other => panic!("expected an interruption, got {other:?}"),
+    }
+    assert!(!split.join("stage1.safetensors").exists());
+    let mut ctx = context(&cfg, &split, true);
+    let resumed = stage1(&mut ctx).expect("resumed");
+    assert_eq!(resumed.steps, cfg.stage1.optim.steps);
+    // Tensor by tensor (the file's JSON header orders its metadata arbitrarily).
+    assert!(
+        tensors(&split.join("stage1.safetensors")) == tensors(&whole.join("stage1.safetensors")),
+        "resumed weights differ from the uninterrupted run's"
+    );
+    // Each step is logged once.
+    assert_eq!(
+        metric(&split, "stage1", "loss"),
+        metric(&whole, "stage1", "loss")
+    );
+    // The finished stage leaves no resume slots behind.
+    assert!(
+        !split.join("stage1.resume-a.json").exists()
+            && !split.join("stage1.resume-b.json").exists()
+    );
+    std::fs::remove_dir_all(&root).ok();
+}
+
+#[test]
+fn a_run_directory_with_another_config_is_refused() {
+    let root = temp_dir("refuse");
+    let cfg = smoke(&root.join("data"));
+    let out = root.join("run");
+    drop(context(&cfg, &out, false));
+    let mut other = cfg.clone();
+    other.seed = 99;
+    let err = TrainContext::prepare(other, &out, Device::flex(), &info(), false, false)
+        .err()
+        .expect("different config");
+    assert!(err.to_string().contains("different config.toml"), "{err}");
+    std::fs::remove_dir_all(&root).ok();
+}
+
+#[test]
+fn a_corrupt_resume_slot_is_rejected_with_its_file_named() {
+    let root = temp_dir("corrupt");
+    let cfg = smoke(&root.join("data"));
+    let out = root.join("run");
+    let mut ctx = context(&cfg, &out, false);
+    ctx.interrupt_after = Some(cfg.stage1.optim.checkpoint_every);
+    assert!(stage1(&mut ctx).is_err());
+    let optim = out.join("stage1.resume-a.optim");
+    let mut bytes = read(optim.clone());
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0xff;
+    std::fs::write(&optim, bytes).expect("write");
+    let mut ctx = context(&cfg, &out, true);
+    let err = stage1(&mut ctx).expect_err("corrupt optimizer state");
+    assert!(err.to_string().contains("stage1.resume-a.optim"), "{err}");
+    std::fs::remove_dir_all(&root).ok();
+}

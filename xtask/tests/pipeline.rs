@@ -1,0 +1,147 @@
+//! The whole pipeline on the smoke preset, as `cargo xtask train --config configs/smoke.toml` runs
+//! it: every stage, the report, and what each stage may and may not change.
+
+use std::path::{Path, PathBuf};
+
+use actgaze_core::{Condition, ExperimentConfig};
+use actgaze_train::policy_stage::{Alignment, PolicyInit, train_policy};
+use actgaze_train::{RunInfo, TrainContext, TrainError};
+
+use burn::tensor::Device;
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("actgaze-train-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    dir
+}
+
+fn smoke(data: &Path) -> ExperimentConfig {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/smoke.toml");
+    let mut cfg = ExperimentConfig::load(&path).expect("smoke preset");
+    cfg.data.dir = data.to_path_buf();
+    cfg
+}
+
+fn info() -> RunInfo {
+    RunInfo {
+        git_commit: "test".into(),
+        backend: "flex".into(),
+        device: "cpu".into(),
+        threads: 1,
+    }
+}
+
+fn context(cfg: &ExperimentConfig, out: &Path, resume: bool) -> TrainContext {
+    TrainContext::prepare(cfg.clone(), out, Device::flex(), &info(), resume, false)
+        .expect("prepare")
+}
+
+fn stage1(ctx: &mut TrainContext) -> Result<actgaze_train::policy_stage::StageSummary, TrainError> {
+    let optim = ctx.cfg.stage1.optim.clone();
+    train_policy(
+        ctx,
+        "stage1",
+        &optim,
+        PolicyInit::Scratch,
+        Some(ctx.cfg.stage1.eps_act),
+        None,
+    )
+}
+
+fn read(path: PathBuf) -> Vec<u8> {
+    std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+fn metric(run: &Path, stage: &str, key: &str) -> Vec<f64> {
+    actgaze_train::metrics::read_stage(&run.join("metrics.jsonl"), stage)
+        .expect("metrics")
+        .iter()
+        .filter_map(|m| m.get(key).and_then(|v| v.as_f64()))
+        .collect()
+}
+
+#[test]
+fn the_smoke_pipeline_writes_every_output_and_a_consistent_report() {
+    let root = temp_dir("pipeline");
+    let cfg = smoke(&root.join("data"));
+    let out = root.join("run");
+    let mut ctx = context(&cfg, &out, false);
+    let s1 = stage1(&mut ctx).expect("stage 1");
+    assert_eq!(s1.steps, cfg.stage1.optim.steps);
+    assert!(s1.val_loss.is_finite());
+
+    let stage1_weights = read(ctx.run.checkpoint("stage1"));
+    let s2 = actgaze_train::stage2::train_gaze(&mut ctx).expect("stage 2");
+    assert_eq!(s2.steps, cfg.stage2.optim.steps);
+    // Stage II freezes the policy: its weights are bit-identical afterwards.
+    assert_eq!(read(ctx.run.checkpoint("stage1")), stage1_weights);
+    assert!(metric(&out, "stage2", "loss").iter().all(|v| v.is_finite()));
+
+    let optim = cfg.stage3.optim.clone();
+    let base = train_policy(
+        &mut ctx,
+        "base",
+        &optim,
+        PolicyInit::From("stage1".into()),
+        None,
+        None,
+    )
+    .expect("base");
+    let align = Alignment {
+        head: actgaze_gaze::load_gaze_head(
+            &ctx.run.checkpoint("gaze"),
+            &ctx.run.checkpoint_meta("gaze"),
+            &ctx.device,
+        )
+        .expect("gaze head")
+        .0,
+        frozen: ctx.load_policy("stage1", &ctx.device).expect("stage1"),
+        lambda: 1.0,
+        pcgrad: true,
+    };
+    let s3 = train_policy(
+        &mut ctx,
+        "stage3",
+        &optim,
+        PolicyInit::From("stage1".into()),
+        None,
+        Some(&align),
+    )
+    .expect("stage 3");
+    assert_eq!(
+        base.steps, s3.steps,
+        "base and ActGaze take the same number of steps"
+    );
+    assert_eq!(metric(&out, "stage3", "align_loss").len(), optim.steps);
+    assert_eq!(metric(&out, "stage3", "grad_cosine").len(), optim.steps);
+
+    let seeds = actgaze_sim::eval_seeds(cfg.eval.seed_start, cfg.eval.episodes).expect("seeds");
+    let (report, json) = actgaze_eval::report::evaluate_and_report(
+        &out,
+        "report",
+        Condition::Clean,
+        &seeds,
+        &ctx.device,
+        "flex",
+    )
+    .expect("report");
+    assert!(
+        json.is_file() && out.join("report.md").is_file() && out.join("report-heatmaps").is_dir()
+    );
+    for key in ["base_attention", "gaze_head", "refined_attention", "chance"] {
+        let v = report.s_gt[key];
+        assert!((0.0..=1.0).contains(&v), "{key} = {v}");
+    }
+    assert_eq!(report.success["base"].episodes, cfg.eval.episodes);
+    assert_eq!(report.success["actgaze"].episodes, cfg.eval.episodes);
+    assert_eq!(report.steps["stage3"], cfg.stage3.optim.steps);
+    // Every number of the report is recomputed from its saved records.
+    let records: actgaze_eval::report::Records =
+        actgaze_core::run::read_json(&out.join("report-records.json")).expect("records");
+    let (s_gt, success, p) = actgaze_eval::report::recompute_from_records(&records);
+    assert_eq!(s_gt, report.s_gt);
+    assert_eq!(success, report.success);
+    assert_eq!(p, report.p_values);
+    std::fs::remove_dir_all(&root).ok();
+}
