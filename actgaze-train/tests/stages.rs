@@ -1,0 +1,384 @@
+//! Stage II and III on real gradients of the model: planted relevance (a policy whose action
+//! depends on one known block ranks that block first, and a gaze head trained on its relevance
+//! puts its largest mass there), PCGrad's guarantees, and Stage III lowering the alignment loss.
+
+use actgaze_core::config::{PolicyConfig, VisionConfig};
+use actgaze_core::normalize::RelevanceNorm;
+use actgaze_core::{CandidateSet, MaskFill, MultiViewImage, Normalizer};
+use actgaze_gaze::{
+    GazeHeadConfig, GazeInput, GazeLossConfig, GazeLossInput, GazeTargets, SampledCandidates,
+    alignment_loss,
+};
+use actgaze_policy::{
+    FlowSample, Frame, Observation, PolicyNet, PolicyNetConfig, Tokenizer, build_observation,
+};
+use actgaze_train::grads::{combine, dot};
+use actgaze_train::pcgrad::{clone_grads, pcgrad, project_conflicting};
+use actgaze_train::policy_stage::make_optimizer;
+use actgaze_train::relevance::{InterventionSpec, estimate};
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const SIDE: usize = 32;
+const VIEWS: usize = 2;
+/// The planted block: view 1, stride-2 candidate 27 (patch rows 6-7, columns 6-7).
+const PLANTED_VIEW: usize = 1;
+const PLANTED: usize = 27;
+
+fn net_config() -> PolicyNetConfig {
+    let vision = VisionConfig {
+        d_model: 16,
+        layers: 1,
+        heads: 2,
+        mlp_ratio: 2,
+    };
+    let policy = PolicyConfig {
+        chunk: 2,
+        execute_steps: 1,
+        expert_d_model: 16,
+        expert_layers: 1,
+        expert_heads: 2,
+        max_language_tokens: 2,
+        inference_steps: 2,
+        ..PolicyConfig::default()
+    };
+    PolicyNetConfig::new(
+        vision,
+        policy,
+        SIDE,
+        VIEWS,
+        1,
+        1,
+        Tokenizer::fit(&["go"], 2).vocab_size(),
+    )
+}
+
+/// A frame of noise whose planted block carries a checkerboard of amplitude `a`, with
+/// `|a|` in [0.5, 1] and a random sign; the action is `a`. Blurring the block erases the
+/// checkerboard (amplitude 0, a value the policy never saw), so only that block's evidence
+/// determines the action.
+fn planted_frame(rng: &mut ChaCha8Rng) -> (MultiViewImage, f32) {
+    let sign = if rng.random_bool(0.5) { 1.0f32 } else { -1.0 };
+    let a = sign * rng.random_range(0.5f32..1.0);
+    let mut data: Vec<f32> = (0..VIEWS * 3 * SIDE * SIDE)
+        .map(|_| rng.random_range(0.0..1.0))
+        .collect();
+    let set = CandidateSet::new(2, 2).expect("valid");
+    let (y0, x0, y1, x1) = set.as_slice()[PLANTED].pixels(SIDE / 16);
+    for c in 0..3 {
+        for y in y0..y1 {
+            for x in x0..x1 {
+                let sign = if (x + y) % 2 == 0 { 1.0 } else { -1.0 };
+                data[((PLANTED_VIEW * 3 + c) * SIDE + y) * SIDE + x] = 0.5 + 0.45 * a * sign;
+            }
+        }
+    }
+    (
+        MultiViewImage::from_vec(VIEWS, SIDE, data).expect("shape"),
+        a,
+    )
+}
+
+struct Batch {
+    images: Vec<MultiViewImage>,
+    obs: Observation,
+    actions: Tensor<3>,
+}
+
+fn batch(n: usize, rng: &mut ChaCha8Rng, tokenizer: &Tokenizer, device: &Device) -> Batch {
+    let frames: Vec<(MultiViewImage, f32)> = (0..n).map(|_| planted_frame(rng)).collect();
+    let state = [0.0f32];
+    let host: Vec<Frame<'_>> = frames
+        .iter()
+        .map(|(img, _)| Frame {
+            images: img,
+            state: &state,
+            instruction: "go",
+        })
+        .collect();
+    let obs = build_observation(&host, tokenizer, &Normalizer::identity(1), device).expect("obs");
+    let actions: Vec<f32> = frames.iter().flat_map(|(_, a)| [*a, *a]).collect();
+    let actions = Tensor::from_data(TensorData::new(actions, [n, 2, 1]), device);
+    Batch {
+        images: frames.into_iter().map(|(i, _)| i).collect(),
+        obs,
+        actions,
+    }
+}
+
+/// A policy trained until its action depends on the planted block.
+fn trained_policy(tokenizer: &Tokenizer) -> PolicyNet {
+    let device = Device::flex().autodiff();
+    device.seed(3);
+    let cfg = net_config();
+    let mut net = cfg.init(&device).expect("init");
+    let mut optim = make_optimizer(&actgaze_core::config::OptimConfig::default());
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    for _ in 0..250 {
+        let b = batch(16, &mut rng, tokenizer, &device);
+        let flow = FlowSample::draw(b.actions, &cfg.policy, &mut rng).expect("flow");
+        let loss = net.loss(&b.obs, &flow).expect("loss").per_sample.mean();
+        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        net = optim.step(2e-3, net, grads);
+    }
+    net.valid()
+}
+
+fn spec(k: usize) -> InterventionSpec {
+    InterventionSpec {
+        candidates: CandidateSet::new(2, 2).expect("valid"),
+        k,
+        fill: MaskFill::Zero,
+        sigma: (SIDE / 16) as f32,
+        draws: 4,
+        norm: RelevanceNorm::default(),
+    }
+}
+
+#[test]
+fn planted_relevance_ranks_the_planted_block_first_and_the_gaze_head_learns_it() {
+    let tokenizer = Tokenizer::fit(&["go"], 2);
+    let policy = trained_policy(&tokenizer);
+    let device = Device::flex();
+    let cfg = net_config();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+
+    // Exhaustive candidate set (K = 64): the planted block must have the largest response.
+    let b = batch(6, &mut rng, &tokenizer, &device);
+    let flows: Vec<FlowSample> = (0..4)
+        .map(|_| FlowSample::draw(b.actions.clone(), &cfg.policy, &mut rng).expect("flow"))
+        .collect();
+    let rel = estimate(&policy, &b.obs, &b.images, &flows, &spec(64), &mut rng).expect("relevance");
+    let mut first = 0;
+    for (f, views) in rel.r_block.iter().enumerate() {
+        let ids = &rel.sampled[f][PLANTED_VIEW];
+        let (best, _) =
+            views[PLANTED_VIEW]
+                .iter()
+                .enumerate()
+                .fold(
+                    (0, f32::NEG_INFINITY),
+                    |acc, (k, &r)| if r > acc.1 { (k, r) } else { acc },
+                );
+        if ids[best] == PLANTED {
+            first += 1;
+        }
+    }
+    // On average, masking the view that holds the evidence hurts more than masking the other.
+    let mean = |v: usize| rel.r_view.iter().map(|r| r[v]).sum::<f32>() / rel.r_view.len() as f32;
+    assert!(
+        mean(PLANTED_VIEW) > mean(0),
+        "camera responses {:?}",
+        rel.r_view
+    );
+    assert!(
+        first >= 5,
+        "the planted block ranked first in {first} of 6 frames"
+    );
+
+    // Stage II on these targets with K = 8 sampled candidates per view (the paper's K = 2 samples
+    // the planted block too rarely for a test of seconds).
+    let ad = Device::flex().autodiff();
+    ad.seed(5);
+    let head_cfg = GazeHeadConfig::new(16, 32, VIEWS)
+        .with_hidden(32)
+        .with_hidden_layers(1);
+    let mut head = head_cfg.init(&ad).expect("head");
+    let mut optim = make_optimizer(&actgaze_core::config::OptimConfig::default());
+    let loss_fn = GazeLossConfig::new().init().expect("loss");
+    let spec2 = spec(8);
+    for _ in 0..150 {
+        let b = batch(8, &mut rng, &tokenizer, &device);
+        let flow = FlowSample::draw(b.actions.clone(), &cfg.policy, &mut rng).expect("flow");
+        let rel =
+            estimate(&policy, &b.obs, &b.images, &[flow], &spec2, &mut rng).expect("relevance");
+        let context = policy
+            .prefix_from_tokens(&b.obs.with_tokens(rel.clean_tokens.clone()))
+            .expect("prefix")
+            .context();
+        let out = head
+            .forward(GazeInput::new(
+                rel.clean_tokens.clone().to_device(&ad),
+                context.to_device(&ad),
+            ))
+            .expect("head");
+        let cands = SampledCandidates::new(&spec2.candidates, &rel.sampled).expect("candidates");
+        let targets = GazeTargets::new(
+            8,
+            VIEWS,
+            spec2.k,
+            rel.q.iter().flatten().flatten().copied().collect(),
+            rel.w.iter().flatten().copied().collect(),
+        )
+        .expect("targets");
+        let loss = loss_fn
+            .forward(GazeLossInput::new(out.logits, &cands, &targets).expect("input"))
+            .expect("loss")
+            .loss;
+        let grads = GradientsParams::from_grads(loss.backward(), &head);
+        head = optim.step(3e-3, head, grads);
+    }
+    // On fresh frames, the head's largest 2x2-block mass lies on the planted block.
+    let head = head.valid();
+    let b = batch(8, &mut rng, &tokenizer, &device);
+    let tokens = policy.encode_vision(b.obs.images.clone()).expect("tokens");
+    let context = policy
+        .prefix_from_tokens(&b.obs.with_tokens(tokens.clone()))
+        .expect("prefix")
+        .context();
+    let g = head
+        .forward(GazeInput::new(tokens, context))
+        .expect("head")
+        .g_hat;
+    let g: Vec<f32> = g.try_into_vec_as::<f32>().expect("f32");
+    let set = CandidateSet::new(2, 2).expect("valid");
+    let mut hits = 0;
+    for frame in g.chunks(VIEWS * 256) {
+        let mass = |v: usize, c: usize| -> f32 {
+            set.as_slice()[c]
+                .patches()
+                .map(|p| frame[v * 256 + p])
+                .sum()
+        };
+        let (best_v, best_c) = (0..VIEWS)
+            .flat_map(|v| (0..set.len()).map(move |c| (v, c)))
+            .max_by(|a, b| mass(a.0, a.1).total_cmp(&mass(b.0, b.1)))
+            .expect("candidates");
+        if (best_v, best_c) == (PLANTED_VIEW, PLANTED) {
+            hits += 1;
+        }
+    }
+    assert!(
+        hits >= 7,
+        "the gaze head's largest block is the planted one in {hits} of 8 frames"
+    );
+}
+
+fn gradients(
+    net: &PolicyNet,
+    b: &Batch,
+    flow: &FlowSample,
+    target: &Tensor<2>,
+) -> (GradientsParams, GradientsParams) {
+    let act = net.loss(&b.obs, flow).expect("loss").per_sample.mean();
+    let g_act = GradientsParams::from_grads(act.backward(), net);
+    let out = net.loss(&b.obs, flow).expect("loss");
+    let align = alignment_loss(out.alpha, target.clone())
+        .expect("align")
+        .mean();
+    let g_align = GradientsParams::from_grads(align.backward(), net);
+    (g_act, g_align)
+}
+
+#[test]
+fn pcgrad_removes_conflicts_on_real_gradients_and_leaves_agreement_alone() {
+    let device = Device::flex().autodiff();
+    device.seed(8);
+    let tokenizer = Tokenizer::fit(&["go"], 2);
+    let cfg = net_config();
+    let net = cfg.init(&device).expect("init");
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let b = batch(4, &mut rng, &tokenizer, &device);
+    let flow = FlowSample::draw(b.actions.clone(), &cfg.policy, &mut rng).expect("flow");
+    let mut target = vec![0.0f32; 4 * VIEWS * 256];
+    for f in 0..4 {
+        target[f * VIEWS * 256 + 300] = 1.0;
+    }
+    let target = Tensor::from_data(TensorData::new(target, [4, VIEWS * 256]), &device);
+    let (g_act, g_align) = gradients(&net, &b, &flow, &target);
+
+    // A conflicting pair built from the real gradients: g_2 = g_align - 2 g_act.
+    let g_2 = combine(
+        &net,
+        clone_grads(&net, &g_align),
+        1.0,
+        clone_grads(&net, &g_act),
+        -2.0,
+    );
+    assert!(dot(&net, &g_act, &g_2) < 0.0, "the pair must conflict");
+    let p1 = project_conflicting(&net, clone_grads(&net, &g_act), &g_2);
+    let p2 = project_conflicting(&net, clone_grads(&net, &g_2), &g_act);
+    let scale = dot(&net, &g_act, &g_act).sqrt() * dot(&net, &g_2, &g_2).sqrt();
+    assert!(
+        dot(&net, &p1, &g_2) >= -1e-4 * scale,
+        "{}",
+        dot(&net, &p1, &g_2)
+    );
+    assert!(
+        dot(&net, &p2, &g_act) >= -1e-4 * scale,
+        "{}",
+        dot(&net, &p2, &g_act)
+    );
+    // The combined update is the sum of the two projections.
+    let (sum, stats) = pcgrad(&net, clone_grads(&net, &g_act), clone_grads(&net, &g_2));
+    assert!(stats.projected && stats.cosine() < 0.0);
+    let both = combine(&net, p1, 1.0, p2, 1.0);
+    let diff = combine(&net, clone_grads(&net, &sum), 1.0, both, -1.0);
+    let size = dot(&net, &g_act, &g_act).sqrt() + dot(&net, &g_2, &g_2).sqrt();
+    assert!(
+        dot(&net, &diff, &diff).sqrt() <= 1e-5 * size,
+        "{}",
+        dot(&net, &diff, &diff).sqrt() / size
+    );
+
+    // An agreeing pair (g_2 = g_act + 0.1 g_align): nothing is projected, the sum is plain.
+    let agree = combine(
+        &net,
+        clone_grads(&net, &g_act),
+        1.0,
+        clone_grads(&net, &g_align),
+        0.1,
+    );
+    assert!(dot(&net, &g_act, &agree) > 0.0);
+    let unchanged = project_conflicting(&net, clone_grads(&net, &g_act), &agree);
+    let d = combine(&net, unchanged, 1.0, clone_grads(&net, &g_act), -1.0);
+    assert_eq!(dot(&net, &d, &d), 0.0);
+    let (sum, stats) = pcgrad(&net, clone_grads(&net, &g_act), clone_grads(&net, &agree));
+    assert!(!stats.projected);
+    let plain = combine(&net, g_act, 1.0, agree, 1.0);
+    let d = combine(&net, sum, 1.0, plain, -1.0);
+    assert_eq!(dot(&net, &d, &d), 0.0);
+}
+
+#[test]
+fn refinement_steps_lower_the_alignment_loss() {
+    let device = Device::flex().autodiff();
+    device.seed(12);
+    let tokenizer = Tokenizer::fit(&["go"], 2);
+    let cfg = net_config();
+    let mut net = cfg.init(&device).expect("init");
+    let mut optim = make_optimizer(&actgaze_core::config::OptimConfig::default());
+    let mut rng = ChaCha8Rng::seed_from_u64(13);
+    // A fixed gaze target concentrated on the planted block.
+    let set = CandidateSet::new(2, 2).expect("valid");
+    let mut g = vec![0.0f32; VIEWS * 256];
+    for p in set.as_slice()[PLANTED].patches() {
+        g[PLANTED_VIEW * 256 + p] = 0.25;
+    }
+    let b = batch(8, &mut rng, &tokenizer, &device);
+    let target = Tensor::<1>::from_data(TensorData::new(g, [VIEWS * 256]), &device)
+        .reshape([1, VIEWS * 256])
+        .repeat_dim(0, 8);
+    let flow = FlowSample::draw(b.actions.clone(), &cfg.policy, &mut rng).expect("flow");
+    let align_value = |net: &PolicyNet| -> f32 {
+        let out = net.valid().loss(&b.obs.clone(), &flow).expect("loss");
+        let _ = out.per_sample;
+        let out = net.loss(&b.obs, &flow).expect("loss");
+        alignment_loss(out.alpha, target.clone())
+            .expect("align")
+            .mean()
+            .try_into_vec_as::<f32>()
+            .expect("f32")[0]
+    };
+    let before = align_value(&net);
+    for _ in 0..60 {
+        let (g_act, g_align) = gradients(&net, &b, &flow, &target);
+        let (grads, _) = pcgrad(&net, g_act, g_align);
+        net = optim.step(1e-2, net, grads);
+    }
+    let after = align_value(&net);
+    assert!(after < 0.9 * before, "alignment loss {before} -> {after}");
+}
