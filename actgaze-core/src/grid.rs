@@ -51,7 +51,7 @@ impl PatchGrid {
     /// # Errors
     /// [`CoreError::ImageSide`] unless `side` is a positive multiple of 16.
     pub fn new(side: usize) -> Result<Self> {
-        if side == 0 || side % GRID != 0 {
+        if side == 0 || !side.is_multiple_of(GRID) {
             return Err(CoreError::ImageSide { side });
         }
         Ok(PatchGrid { side })

@@ -246,7 +246,7 @@ impl MultiViewImage {
 
 /// A normalized 1-D Gaussian kernel of radius `ceil(3 sigma)`; `[1.0]` for `sigma` near 0.
 pub fn gaussian_kernel(sigma: f32) -> Vec<f32> {
-    if !(sigma > 1e-3) {
+    if sigma.is_nan() || sigma <= 1e-3 {
         return vec![1.0];
     }
     let radius = (3.0 * sigma).ceil() as usize;

@@ -361,7 +361,7 @@ pub fn train_policy(
             save_resume(&ctx.run, &saver, &net, &optim, &state, slot)?;
             slot = if slot == 'a' { 'b' } else { 'a' };
             if ctx.interrupt_after == Some(step) {
-                return Err(TrainError::Interrupted { stage: stage, step });
+                return Err(TrainError::Interrupted { stage, step });
             }
         }
         if stopped_early {

@@ -96,6 +96,8 @@ fn stack(obs: &Observation, tokens: Vec<Tensor<3>>) -> TokenObservation {
 ///
 /// # Errors
 /// Policy and intervention errors.
+// The variant loops index frames, views and candidates together; iterators would hide that.
+#[allow(clippy::needless_range_loop)]
 pub fn estimate(
     net: &PolicyNet,
     obs: &Observation,

@@ -4,6 +4,10 @@
 //! parser with the key and line named, and [`ExperimentConfig::validate`] rejects impossible
 //! values with the dotted field path (`gaze.k`, `sim.image_side`, ...).
 
+// `!(x >= 0.0)` is deliberate throughout validation: it also rejects NaN, which `x < 0.0` lets
+// through.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 mod sim;
 
 use std::path::{Path, PathBuf};
@@ -582,7 +586,7 @@ impl ExperimentConfig {
                 return Err(CoreError::config(field, "must be > 0"));
             }
         }
-        if v.d_model % v.heads != 0 {
+        if !v.d_model.is_multiple_of(v.heads) {
             return Err(CoreError::config(
                 "vision.heads",
                 format!("{} does not divide vision.d_model = {}", v.heads, v.d_model),
@@ -611,7 +615,7 @@ impl ExperimentConfig {
                 format!("{} exceeds policy.chunk = {}", p.execute_steps, p.chunk),
             ));
         }
-        if p.expert_d_model % p.expert_heads != 0 {
+        if !p.expert_d_model.is_multiple_of(p.expert_heads) {
             return Err(CoreError::config(
                 "policy.expert_heads",
                 format!(
