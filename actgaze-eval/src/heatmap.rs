@@ -81,6 +81,26 @@ pub fn overlay(
     (out, width, height)
 }
 
+/// Smallest view side of a written sheet: smaller views are enlarged (nearest neighbour) so a
+/// person can see the patches.
+pub const MIN_VIEW_PIXELS: usize = 192;
+
+/// `rgb` enlarged by an integer `factor` (nearest neighbour).
+pub fn enlarge(rgb: &[u8], width: usize, height: usize, factor: usize) -> (Vec<u8>, usize, usize) {
+    if factor <= 1 {
+        return (rgb.to_vec(), width, height);
+    }
+    let (w, h) = (width * factor, height * factor);
+    let mut out = vec![0u8; w * h * 3];
+    for y in 0..h {
+        for x in 0..w {
+            let (o, i) = ((y * w + x) * 3, ((y / factor) * width + x / factor) * 3);
+            out[o..o + 3].copy_from_slice(&rgb[i..i + 3]);
+        }
+    }
+    (out, w, h)
+}
+
 /// Writes an RGB buffer as a PNG.
 ///
 /// # Errors
@@ -113,6 +133,14 @@ mod tests {
         let (rgb, w, h) = overlay(&image, &[("a", &map), ("b", &map)], &vec![false; 768]);
         assert_eq!((w, h), (3 * 32 + 4, 2 * 32 + 2));
         assert_eq!(rgb.len(), w * h * 3);
+    }
+
+    #[test]
+    fn enlarging_repeats_pixels() {
+        let (out, w, h) = enlarge(&[1, 2, 3, 4, 5, 6], 2, 1, 2);
+        assert_eq!((w, h), (4, 2));
+        assert_eq!(&out[..12], &[1, 2, 3, 1, 2, 3, 4, 5, 6, 4, 5, 6]);
+        assert_eq!(&out[12..], &out[..12]);
     }
 
     #[test]

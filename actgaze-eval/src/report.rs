@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::closed_loop::evaluate;
 use crate::error::{EvalError, Result};
-use crate::heatmap::{overlay, write_png};
+use crate::heatmap::{MIN_VIEW_PIXELS, enlarge, overlay, write_png};
 use crate::sgt::{Reader, SgtRecord, attention_maps, gaze_maps, recompute, score, sgt_frames};
 use crate::stats::{discordant, mcnemar_exact, wilson95};
 
@@ -214,6 +214,7 @@ pub fn evaluate_and_report(
         seen.push(f.phase);
         let rows: Vec<(&str, &[f32])> = maps.iter().map(|(n, m)| (*n, m[i].as_slice())).collect();
         let (rgb, w, h) = overlay(&f.images, &rows, &f.mask);
+        let (rgb, w, h) = enlarge(&rgb, w, h, MIN_VIEW_PIXELS.div_ceil(f.images.side()));
         write_png(
             &heat_dir.join(format!(
                 "{}-seed{}-t{:03}.png",

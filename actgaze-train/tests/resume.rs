@@ -8,6 +8,14 @@ use actgaze_train::policy_stage::{PolicyInit, train_policy};
 use actgaze_train::{RunInfo, TrainContext, TrainError};
 use burn::tensor::Device;
 
+/// burn's device seed is process-global on the CPU backend: tests that seed and initialize models
+/// run one at a time so that each sees its own seeded stream.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn temp_dir(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("actgaze-train-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -75,6 +83,7 @@ fn metric(run: &Path, stage: &str, key: &str) -> Vec<f64> {
 
 #[test]
 fn resume_reaches_the_weights_of_an_uninterrupted_run() {
+    let _serial = serial();
     let root = temp_dir("resume");
     let cfg = smoke(&root.join("data"));
     let whole = root.join("whole");
@@ -114,6 +123,7 @@ fn resume_reaches_the_weights_of_an_uninterrupted_run() {
 
 #[test]
 fn a_run_directory_with_another_config_is_refused() {
+    let _serial = serial();
     let root = temp_dir("refuse");
     let cfg = smoke(&root.join("data"));
     let out = root.join("run");
@@ -129,6 +139,7 @@ fn a_run_directory_with_another_config_is_refused() {
 
 #[test]
 fn a_corrupt_resume_slot_is_rejected_with_its_file_named() {
+    let _serial = serial();
     let root = temp_dir("corrupt");
     let cfg = smoke(&root.join("data"));
     let out = root.join("run");
