@@ -92,6 +92,29 @@ pub struct Reader<'a> {
     pub device: &'a Device,
 }
 
+impl Reader<'_> {
+    /// The batch observation of `frames`.
+    ///
+    /// # Errors
+    /// Policy shape errors.
+    pub fn observe(&self, frames: &[SgtFrame]) -> Result<actgaze_policy::Observation> {
+        let host: Vec<Frame<'_>> = frames
+            .iter()
+            .map(|f| Frame {
+                images: &f.images,
+                state: &f.state,
+                instruction: &f.instruction,
+            })
+            .collect();
+        Ok(build_observation(
+            &host,
+            self.tokenizer,
+            &self.norm.state,
+            self.device,
+        )?)
+    }
+}
+
 const CHUNK: usize = 16;
 
 fn to_rows(t: Tensor<2>) -> Vec<Vec<f32>> {
@@ -117,15 +140,7 @@ pub fn attention_maps(
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut maps = Vec::with_capacity(frames.len());
     for group in frames.chunks(CHUNK) {
-        let host: Vec<Frame<'_>> = group
-            .iter()
-            .map(|f| Frame {
-                images: &f.images,
-                state: &f.state,
-                instruction: &f.instruction,
-            })
-            .collect();
-        let obs = build_observation(&host, reader.tokenizer, &reader.norm.state, reader.device)?;
+        let obs = reader.observe(group)?;
         let (b, h, a) = (group.len(), net.chunk(), net.action_dim());
         let noise = Tensor::<3>::from_data(
             TensorData::new(sample_noise(b * h * a, &mut rng), [b, h, a]),
@@ -149,15 +164,7 @@ pub fn gaze_maps(
 ) -> Result<Vec<Vec<f32>>> {
     let mut maps = Vec::with_capacity(frames.len());
     for group in frames.chunks(CHUNK) {
-        let host: Vec<Frame<'_>> = group
-            .iter()
-            .map(|f| Frame {
-                images: &f.images,
-                state: &f.state,
-                instruction: &f.instruction,
-            })
-            .collect();
-        let obs = build_observation(&host, reader.tokenizer, &reader.norm.state, reader.device)?;
+        let obs = reader.observe(group)?;
         let tokens = frozen.encode_vision(obs.images.clone())?;
         let context = frozen
             .prefix_from_tokens(&obs.with_tokens(tokens.clone()))?

@@ -35,12 +35,11 @@ use crate::context::TrainContext;
 use crate::data::TrainBatch;
 use crate::error::{Result, TrainError};
 use crate::grads::clip_global_norm;
-use crate::ids::canonical_param_ids;
 use crate::pcgrad::pcgrad;
 use crate::schedule::learning_rate;
 use crate::state::{
-    PolicySaver, Resumed, RngState, TrainerState, clear_resume, load_resume, save_output,
-    save_resume,
+    PolicySaver, RngState, Start, TrainerState, clear_resume, other_slot, save_output, save_resume,
+    start_or_resume,
 };
 
 /// Validation frames per pass (spread evenly over the validation episodes).
@@ -239,44 +238,20 @@ pub fn train_policy(
         _ => 3,
     });
 
-    let resumed = if ctx.resume {
-        load_resume(
-            &ctx.run,
-            &saver,
-            stage,
-            || make_optimizer(optim_cfg),
-            &train_device,
-        )?
-    } else {
-        None
-    };
-    let (mut net, mut optim, mut rng, start, mut slot, mut val_loss) = match resumed {
-        Some(Resumed {
-            model: net,
-            optim,
-            state,
-            slot,
-        }) => {
-            let rng = state.rng.restore().ok_or_else(|| TrainError::Resume {
-                path: ctx.run.root().to_path_buf(),
-                reason: format!("bad RNG state in the {stage} resume slot {slot}"),
-            })?;
-            ctx.truncate_metrics(stage, state.step)?;
-            ctx.say(format!(
-                "{stage}: resuming at step {} (slot {slot})",
-                state.step
-            ));
-            let other = if slot == 'a' { 'b' } else { 'a' };
-            (
-                canonical_param_ids(net),
-                optim,
-                rng,
-                state.step,
-                other,
-                state.val_loss,
-            )
-        }
-        None => {
+    let Start {
+        model: mut net,
+        mut optim,
+        mut rng,
+        step: start,
+        mut slot,
+        mut val_loss,
+    } = start_or_resume(
+        ctx,
+        &saver,
+        stage,
+        || make_optimizer(optim_cfg),
+        &train_device,
+        |ctx| {
             let net = match &init {
                 PolicyInit::Scratch => {
                     train_device.seed(stage_seed);
@@ -284,16 +259,9 @@ pub fn train_policy(
                 }
                 PolicyInit::From(name) => ctx.load_policy(name, &train_device)?,
             };
-            (
-                canonical_param_ids(net),
-                make_optimizer(optim_cfg),
-                ChaCha8Rng::seed_from_u64(stage_seed),
-                0,
-                'a',
-                None,
-            )
-        }
-    };
+            Ok((net, ChaCha8Rng::seed_from_u64(stage_seed)))
+        },
+    )?;
 
     let progress = ctx.progress(stage, optim_cfg.steps as u64, start as u64);
     let mut stopped_early = false;
@@ -359,7 +327,7 @@ pub fn train_policy(
                 optim_sha256: None,
             };
             save_resume(&ctx.run, &saver, &net, &optim, &state, slot)?;
-            slot = if slot == 'a' { 'b' } else { 'a' };
+            slot = other_slot(slot);
             if ctx.interrupt_after == Some(step) {
                 return Err(TrainError::Interrupted { stage, step });
             }

@@ -19,12 +19,12 @@ use crate::context::TrainContext;
 use crate::data::FrameRef;
 use crate::error::{Result, TrainError};
 use crate::grads::clip_global_norm;
-use crate::ids::canonical_param_ids;
 use crate::policy_stage::{StageSummary, make_optimizer};
 use crate::relevance::{InterventionSpec, Relevance, estimate};
 use crate::schedule::learning_rate;
 use crate::state::{
-    GazeSaver, Resumed, RngState, TrainerState, clear_resume, load_resume, save_output, save_resume,
+    GazeSaver, RngState, Start, TrainerState, clear_resume, other_slot, save_output, save_resume,
+    start_or_resume,
 };
 
 /// Frames of the fixed validation batch of Stage II.
@@ -129,48 +129,26 @@ pub fn train_gaze(ctx: &mut TrainContext) -> Result<StageSummary> {
     let weight = ctx.cfg.gaze.camera_mass_weight;
     let saver = GazeSaver;
 
-    let resumed = if ctx.resume {
-        load_resume(
-            &ctx.run,
-            &saver,
-            STAGE,
-            || make_optimizer(&optim_cfg),
-            &train_device,
-        )?
-    } else {
-        None
-    };
-    let (mut head, mut optim, mut rng, start, mut slot) = match resumed {
-        Some(Resumed {
-            model,
-            optim,
-            state,
-            slot,
-        }) => {
-            let rng = state.rng.restore().ok_or_else(|| TrainError::Resume {
-                path: ctx.run.root().to_path_buf(),
-                reason: format!("bad RNG state in the {STAGE} resume slot {slot}"),
-            })?;
-            ctx.truncate_metrics(STAGE, state.step)?;
-            ctx.say(format!(
-                "{STAGE}: resuming at step {} (slot {slot})",
-                state.step
-            ));
-            (
-                canonical_param_ids(model),
-                optim,
-                rng,
-                state.step,
-                if slot == 'a' { 'b' } else { 'a' },
-            )
-        }
-        None => {
-            train_device.seed(ctx.cfg.seed.wrapping_add(20));
-            let head = canonical_param_ids(head_config(ctx).init(&train_device)?);
-            let rng = ChaCha8Rng::seed_from_u64(ctx.cfg.seed.wrapping_add(21));
-            (head, make_optimizer(&optim_cfg), rng, 0, 'a')
-        }
-    };
+    let seed = ctx.cfg.seed;
+    let Start {
+        model: mut head,
+        mut optim,
+        mut rng,
+        step: start,
+        mut slot,
+        ..
+    } = start_or_resume(
+        ctx,
+        &saver,
+        STAGE,
+        || make_optimizer(&optim_cfg),
+        &train_device,
+        |ctx| {
+            train_device.seed(seed.wrapping_add(20));
+            let head = head_config(ctx).init(&train_device)?;
+            Ok((head, ChaCha8Rng::seed_from_u64(seed.wrapping_add(21))))
+        },
+    )?;
 
     // A fixed validation batch: the same frames, candidates and (t, noise) at every pass.
     let val_frames = ctx.data.val_subset(VAL_FRAMES);
@@ -231,7 +209,7 @@ pub fn train_gaze(ctx: &mut TrainContext) -> Result<StageSummary> {
                 optim_sha256: None,
             };
             save_resume(&ctx.run, &saver, &head, &optim, &state, slot)?;
-            slot = if slot == 'a' { 'b' } else { 'a' };
+            slot = other_slot(slot);
             if ctx.interrupt_after == Some(step) {
                 return Err(TrainError::Interrupted { stage: STAGE, step });
             }

@@ -295,3 +295,84 @@ pub fn clear_resume(run: &RunLayout, stage: &str) {
         }
     }
 }
+
+/// Where a stage's loop starts: fresh, or from its newest resume slot.
+pub struct Start<M> {
+    /// The model, with canonical parameter ids.
+    pub model: M,
+    /// The optimizer (with its state when resumed).
+    pub optim: ModuleOptimizer,
+    /// The data/flow generator at the start step.
+    pub rng: ChaCha8Rng,
+    /// Steps already taken.
+    pub step: usize,
+    /// The slot the next resume checkpoint goes to.
+    pub slot: char,
+    /// The last validation loss, when resumed.
+    pub val_loss: Option<f32>,
+}
+
+/// The other resume slot.
+pub fn other_slot(slot: char) -> char {
+    if slot == 'a' { 'b' } else { 'a' }
+}
+
+/// Starts `stage`: from its newest resume slot when the context resumes and one exists
+/// (truncating the metric lines written after it), else from `fresh()` (the model and the
+/// stage's seeded generator). Either way the model gets canonical parameter ids, so the saved
+/// optimizer state matches it.
+///
+/// # Errors
+/// Resume-slot errors, and whatever `fresh` returns.
+pub fn start_or_resume<M: burn::module::Module>(
+    ctx: &mut crate::TrainContext,
+    saver: &impl Saver<M>,
+    stage: &str,
+    make_optim: impl Fn() -> ModuleOptimizer,
+    device: &Device,
+    fresh: impl FnOnce(&crate::TrainContext) -> Result<(M, ChaCha8Rng)>,
+) -> Result<Start<M>> {
+    use crate::ids::canonical_param_ids;
+    let resumed = if ctx.resume {
+        load_resume(&ctx.run, saver, stage, &make_optim, device)?
+    } else {
+        None
+    };
+    match resumed {
+        Some(Resumed {
+            model,
+            optim,
+            state,
+            slot,
+        }) => {
+            let rng = state.rng.restore().ok_or_else(|| TrainError::Resume {
+                path: ctx.run.root().to_path_buf(),
+                reason: format!("bad RNG state in the {stage} resume slot {slot}"),
+            })?;
+            ctx.truncate_metrics(stage, state.step)?;
+            ctx.say(format!(
+                "{stage}: resuming at step {} (slot {slot})",
+                state.step
+            ));
+            Ok(Start {
+                model: canonical_param_ids(model),
+                optim,
+                rng,
+                step: state.step,
+                slot: other_slot(slot),
+                val_loss: state.val_loss,
+            })
+        }
+        None => {
+            let (model, rng) = fresh(ctx)?;
+            Ok(Start {
+                model: canonical_param_ids(model),
+                optim: make_optim(),
+                rng,
+                step: 0,
+                slot: 'a',
+                val_loss: None,
+            })
+        }
+    }
+}
