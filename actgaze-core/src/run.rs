@@ -128,6 +128,44 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
     })
 }
 
+/// Lowercase hex SHA-256 of `bytes` (the checksum every manifest and checkpoint JSON records).
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+/// Checks a weights file's bytes against the length and SHA-256 its JSON (`meta`) records.
+/// Returns the reason on a mismatch, for the caller's error that names the weights file.
+///
+/// # Errors
+/// `"N bytes, but META records M bytes (truncated or replaced file)"` or
+/// `"SHA-256 X differs from Y recorded in META (corrupt file)"`.
+pub fn verify_weights(
+    bytes: &[u8],
+    expected_len: u64,
+    expected_sha256: &str,
+    meta: &Path,
+) -> std::result::Result<(), String> {
+    if bytes.len() as u64 != expected_len {
+        return Err(format!(
+            "{} bytes, but {} records {expected_len} bytes (truncated or replaced file)",
+            bytes.len(),
+            meta.display()
+        ));
+    }
+    let digest = sha256_hex(bytes);
+    if digest != expected_sha256 {
+        return Err(format!(
+            "SHA-256 {digest} differs from {expected_sha256} recorded in {} (corrupt file)",
+            meta.display()
+        ));
+    }
+    Ok(())
+}
+
 /// Reads and parses a JSON file, naming it in every error.
 ///
 /// # Errors
@@ -170,6 +208,27 @@ mod tests {
             .collect();
         assert_eq!(names.len(), 1, "{names:?}");
         std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn weights_are_verified_by_length_and_checksum() {
+        let meta = Path::new("w.json");
+        let sha = sha256_hex(b"abc");
+        assert_eq!(
+            sha,
+            "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+        );
+        assert!(verify_weights(b"abc", 3, &sha, meta).is_ok());
+        assert!(
+            verify_weights(b"ab", 3, &sha, meta)
+                .expect_err("short")
+                .contains("truncated")
+        );
+        assert!(
+            verify_weights(b"abd", 3, &sha, meta)
+                .expect_err("flipped")
+                .contains("corrupt")
+        );
     }
 
     #[test]

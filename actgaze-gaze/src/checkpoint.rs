@@ -7,11 +7,10 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use actgaze_core::run::atomic_write;
+use actgaze_core::run::{atomic_write, sha256_hex, verify_weights};
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 
 use crate::error::{GazeError, Result};
 use crate::head::{GazeHead, GazeHeadConfig};
@@ -43,13 +42,6 @@ fn checkpoint_error(path: &Path, reason: impl Into<String>) -> GazeError {
         path: path.to_path_buf(),
         reason: reason.into(),
     }
-}
-
-fn sha256_hex(bytes: &[u8]) -> String {
-    Sha256::digest(bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
 }
 
 /// Saves `head` to `weights` (safetensors) and its configuration and `extra` to `meta` (JSON),
@@ -132,28 +124,8 @@ pub fn load_gaze_head(
         path: weights.to_path_buf(),
         source,
     })?;
-    if bytes.len() as u64 != record.weights_bytes {
-        return Err(checkpoint_error(
-            weights,
-            format!(
-                "{} bytes, but {} records {} bytes (truncated or replaced file)",
-                bytes.len(),
-                meta.display(),
-                record.weights_bytes
-            ),
-        ));
-    }
-    let digest = sha256_hex(&bytes);
-    if digest != record.weights_sha256 {
-        return Err(checkpoint_error(
-            weights,
-            format!(
-                "SHA-256 {digest} differs from {} recorded in {} (corrupt file)",
-                record.weights_sha256,
-                meta.display()
-            ),
-        ));
-    }
+    verify_weights(&bytes, record.weights_bytes, &record.weights_sha256, meta)
+        .map_err(|reason| checkpoint_error(weights, reason))?;
     let mut head = record.config.init(device)?;
     let mut store = SafetensorsStore::from_bytes(Some(bytes));
     let applied = head

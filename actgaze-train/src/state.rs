@@ -9,7 +9,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use actgaze_core::run::{RunLayout, atomic_write};
+use actgaze_core::run::{RunLayout, atomic_write, sha256_hex};
 use actgaze_gaze::{GazeHead, load_gaze_head, save_gaze_head};
 use actgaze_policy::{CheckpointContents, PolicyNet, load_checkpoint, save_checkpoint};
 use burn::optim::ModuleOptimizer;
@@ -17,7 +17,6 @@ use burn::tensor::{Bytes, Device};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
-use sha2::{Digest, Sha256};
 
 use crate::error::{Result, TrainError};
 
@@ -91,13 +90,6 @@ impl TrainerState {
     pub fn from_extra(extra: &BTreeMap<String, Value>) -> Option<Self> {
         serde_json::from_value(extra.get("trainer")?.clone()).ok()
     }
-}
-
-fn sha256_hex(bytes: &[u8]) -> String {
-    Sha256::digest(bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
 }
 
 /// How a model of one kind is written to and read from a checkpoint pair (weights + JSON), with

@@ -13,10 +13,9 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use actgaze_core::config::SimConfig;
-use actgaze_core::run::{atomic_write, read_json, write_json};
+use actgaze_core::run::{atomic_write, read_json, sha256_hex, write_json};
 use actgaze_core::{NormStats, PixelBox, TaskName};
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
-use sha2::{Digest, Sha256};
 
 use super::{Dataset, EpisodeRecord};
 use crate::error::{Result, SimError};
@@ -93,13 +92,6 @@ pub struct EpisodeEntry {
     pub steps: usize,
     /// Whether the expert succeeded.
     pub success: bool,
-}
-
-fn sha256_hex(bytes: &[u8]) -> String {
-    Sha256::digest(bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
 }
 
 fn f32_bytes(values: impl Iterator<Item = f32>) -> Vec<u8> {
