@@ -7,6 +7,7 @@
 //! - [`stats`]: Wilson intervals, exact McNemar.
 //! - [`sgt`]: S_GT of base attention, gaze head and refined attention on held-out frames.
 //! - [`report`]: `report.json` / `report.md` / per-record files; [`heatmap`]: PNG overlays.
+//! - [`plot`]: `loss-<stage>.svg` loss curves from a run's `metrics.jsonl`.
 //!
 //! Architecture invariant: imports policy, gaze, sim and core, never train or xtask; it reads
 //! run directories through `actgaze_core::run`.
@@ -21,6 +22,7 @@
 pub mod closed_loop;
 pub mod error;
 pub mod heatmap;
+pub mod plot;
 pub mod report;
 pub mod sgt;
 pub mod stats;

@@ -66,10 +66,42 @@ pub struct Report {
     pub p_values: BTreeMap<String, f64>,
     /// Optimization steps per stage.
     pub steps: BTreeMap<String, usize>,
+    /// The checkpoint behind each method (`base`, `gaze_head` as `head on policy`, `actgaze`).
+    #[serde(default)]
+    pub checkpoints: BTreeMap<String, String>,
     /// Wall time of the evaluation, seconds.
     pub wall_s: f64,
     /// Backend.
     pub backend: String,
+}
+
+/// Which checkpoints of a run the report evaluates.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Methods {
+    /// The policy behind `base_attention` and the `base` success row.
+    pub base: Option<String>,
+    /// The gaze head and the (frozen) policy whose vision tokens and context it reads.
+    pub gaze: Option<(String, String)>,
+    /// The refined policy behind `refined_attention` and the `actgaze` success row.
+    pub refined: Option<String>,
+    /// Leave out the base's closed-loop episodes (its S_GT is still computed), when another
+    /// report already holds them on the same seeds.
+    pub skip_base_episodes: bool,
+}
+
+impl Methods {
+    /// The standard pipeline's checkpoints that `run_dir` holds: base `base` (or `stage1` before
+    /// Stage III), gaze `gaze` on `stage1`, refined `stage3`.
+    pub fn standard(run_dir: &Path) -> Methods {
+        let run = RunLayout::new(run_dir);
+        let have = |n: &str| run.checkpoint_meta(n).is_file();
+        Methods {
+            base: Some(if have("base") { "base" } else { "stage1" }.into()),
+            gaze: have("gaze").then(|| ("gaze".into(), "stage1".into())),
+            refined: have("stage3").then(|| "stage3".into()),
+            skip_base_episodes: false,
+        }
+    }
 }
 
 /// `report-records.json`: everything the report's numbers are computed from.
@@ -146,6 +178,7 @@ pub fn evaluate_and_report(
     stem: &str,
     condition: Condition,
     seeds: &[u64],
+    methods: &Methods,
     device: &Device,
     backend: &str,
 ) -> Result<(Report, PathBuf)> {
@@ -153,14 +186,34 @@ pub fn evaluate_and_report(
     let run = RunLayout::new(run_dir);
     let cfg = ExperimentConfig::load(&run.config())?;
     let have = |n: &str| run.checkpoint_meta(n).is_file();
-    if !have("stage1") {
+    let mut needed: Vec<&str> = methods.base.as_deref().into_iter().collect();
+    needed.extend(
+        methods
+            .gaze
+            .as_ref()
+            .map(|(h, p)| [h.as_str(), p.as_str()])
+            .into_iter()
+            .flatten(),
+    );
+    needed.extend(methods.refined.as_deref());
+    if let Some(missing) = needed.iter().find(|n| !have(n)) {
         return Err(EvalError::Run {
             path: run_dir.to_path_buf(),
-            reason: "holds no stage1 policy: train first".into(),
+            reason: format!("holds no `{missing}` checkpoint: train first"),
         });
     }
-    let base_name = if have("base") { "base" } else { "stage1" };
-    let meta = read_meta(&run.checkpoint_meta("stage1"))?;
+    let Some(first_policy) = methods
+        .base
+        .as_deref()
+        .or(methods.refined.as_deref())
+        .or(methods.gaze.as_ref().map(|(_, p)| p.as_str()))
+    else {
+        return Err(EvalError::Run {
+            path: run_dir.to_path_buf(),
+            reason: "nothing to evaluate: no base, gaze or refined checkpoint named".into(),
+        });
+    };
+    let meta = read_meta(&run.checkpoint_meta(first_policy))?;
     let reader = Reader {
         tokenizer: &meta.tokenizer,
         norm: &meta.norm,
@@ -181,25 +234,27 @@ pub fn evaluate_and_report(
         load_checkpoint(&run.checkpoint(name), &run.checkpoint_meta(name), device).map(|(n, _)| n)
     };
     let mut maps: Vec<(&str, Vec<Vec<f32>>)> = Vec::new();
-    maps.push((
-        "base_attention",
-        attention_maps(&load(base_name)?, &reader, &frames, cfg.seed)?,
-    ));
-    if have("gaze") {
+    if let Some(base) = &methods.base {
+        maps.push((
+            "base_attention",
+            attention_maps(&load(base)?, &reader, &frames, cfg.seed)?,
+        ));
+    }
+    if let Some((head_name, reads)) = &methods.gaze {
         let (head, _) = load_gaze_head(
-            &run.checkpoint("gaze"),
-            &run.checkpoint_meta("gaze"),
+            &run.checkpoint(head_name),
+            &run.checkpoint_meta(head_name),
             device,
         )?;
         maps.push((
             "gaze_head",
-            gaze_maps(&head, &load("stage1")?, &reader, &frames)?,
+            gaze_maps(&head, &load(reads)?, &reader, &frames)?,
         ));
     }
-    if have("stage3") {
+    if let Some(refined) = &methods.refined {
         maps.push((
             "refined_attention",
-            attention_maps(&load("stage3")?, &reader, &frames, cfg.seed)?,
+            attention_maps(&load(refined)?, &reader, &frames, cfg.seed)?,
         ));
     }
     let (_, frame_records) = score(&frames, &maps)?;
@@ -248,9 +303,15 @@ pub fn evaluate_and_report(
         episodes.insert(label.to_string(), outcomes);
         Ok(())
     };
-    run_policy(base_name, "base")?;
-    if have("stage3") {
-        run_policy("stage3", "actgaze")?;
+    if let Some(base) = methods
+        .base
+        .as_deref()
+        .filter(|_| !methods.skip_base_episodes)
+    {
+        run_policy(base, "base")?;
+    }
+    if let Some(refined) = &methods.refined {
+        run_policy(refined, "actgaze")?;
     }
     let records = Records {
         episodes,
@@ -263,6 +324,16 @@ pub fn evaluate_and_report(
             steps_of(&run, n).map(|s| (if *n == "gaze" { "stage2" } else { *n }.to_string(), s))
         })
         .collect();
+    let mut used = BTreeMap::new();
+    if let Some(b) = &methods.base {
+        used.insert("base".to_string(), b.clone());
+    }
+    if let Some((h, p)) = &methods.gaze {
+        used.insert("gaze_head".into(), format!("{h} on {p}"));
+    }
+    if let Some(r) = &methods.refined {
+        used.insert("actgaze".into(), r.clone());
+    }
     let report = Report {
         schema: REPORT_SCHEMA,
         task: cfg.task.to_string(),
@@ -273,6 +344,7 @@ pub fn evaluate_and_report(
         success,
         p_values,
         steps,
+        checkpoints: used,
         wall_s: started.elapsed().as_secs_f64(),
         backend: backend.to_string(),
     };
@@ -345,6 +417,17 @@ pub fn to_markdown(r: &Report) -> String {
         "; backend {}; evaluation {:.0} s\n",
         r.backend, r.wall_s
     ));
+    if !r.checkpoints.is_empty() {
+        s.push_str("\nCheckpoints: ");
+        s.push_str(
+            &r.checkpoints
+                .iter()
+                .map(|(k, v)| format!("{k} = {v}"))
+                .collect::<Vec<_>>()
+                .join(", "),
+        );
+        s.push('\n');
+    }
     s
 }
 

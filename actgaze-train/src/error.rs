@@ -30,7 +30,7 @@ pub enum TrainError {
         /// The value.
         value: f32,
         /// The stage.
-        stage: &'static str,
+        stage: String,
         /// The optimization step.
         step: usize,
         /// The frames of the batch, as `(episode seed, t)` pairs.
@@ -40,7 +40,7 @@ pub enum TrainError {
     #[error("interrupted after the checkpoint of step {step} of {stage}")]
     Interrupted {
         /// The stage.
-        stage: &'static str,
+        stage: String,
         /// The last checkpointed step.
         step: usize,
     },

@@ -5,7 +5,9 @@
 //!   normalized action chunks.
 //! - [`policy_stage`]: the policy loop — Stage I with the `eps_act` stopping rule, the base
 //!   continuation, and Stage III with the alignment term and PCGrad ([`pcgrad`]).
-//! - [`relevance`], [`stage2`]: counterfactual relevance and the gaze-head distillation.
+//! - [`relevance`], [`stage2`]: counterfactual relevance and the gaze-head distillation (and
+//!   the action-only ablation of Stage II).
+//! - [`joint`]: the "without staged training" ablation (head and policy trained together).
 //! - [`state`]: resumable state (network, optimizer, RNG, step) in alternating slots.
 //! - [`grads`]: whole-model gradient arithmetic (norms, dot products, clipping, combinations).
 //!
@@ -31,6 +33,7 @@ pub mod data;
 pub mod error;
 pub mod grads;
 pub mod ids;
+pub mod joint;
 pub mod metrics;
 pub mod pcgrad;
 pub mod policy_stage;

@@ -69,6 +69,35 @@ pub struct StageSummary {
     pub wall_s: f64,
 }
 
+/// The summary of a stage output saved earlier (read from its checkpoint JSON's trainer state),
+/// for pipelines that skip finished stages.
+///
+/// # Errors
+/// [`TrainError::Resume`] when the JSON is unreadable or has no trainer state.
+pub fn summary_of(ctx: &TrainContext, name: &str) -> Result<StageSummary> {
+    let meta = ctx.run.checkpoint_meta(name);
+    let bad = |reason: String| TrainError::Resume {
+        path: meta.clone(),
+        reason,
+    };
+    let value: serde_json::Value =
+        actgaze_core::run::read_json(&meta).map_err(|e| bad(e.to_string()))?;
+    let extra: crate::state::Extra = value
+        .get("extra")
+        .cloned()
+        .and_then(|e| serde_json::from_value(e).ok())
+        .unwrap_or_default();
+    let state = TrainerState::from_extra(&extra)
+        .ok_or_else(|| bad("no trainer state in `extra`".into()))?;
+    Ok(StageSummary {
+        stage: name.to_string(),
+        steps: state.step,
+        val_loss: state.val_loss.unwrap_or(f32::NAN),
+        stopped_early: false,
+        wall_s: 0.0,
+    })
+}
+
 /// The AdamW optimizer of a stage.
 pub fn make_optimizer(cfg: &OptimConfig) -> ModuleOptimizer {
     AdamWConfig::new()
@@ -98,10 +127,10 @@ pub fn validation_loss(ctx: &TrainContext, net: &PolicyNet) -> Result<f32> {
     Ok((total / frames.len().max(1) as f64) as f32)
 }
 
-fn check_finite(
+pub(crate) fn check_finite(
     what: &'static str,
     value: f32,
-    stage: &'static str,
+    stage: &str,
     step: usize,
     ctx: &TrainContext,
     frames: &[crate::data::FrameRef],
@@ -112,7 +141,7 @@ fn check_finite(
     Err(TrainError::NonFinite {
         what,
         value,
-        stage,
+        stage: stage.to_string(),
         step,
         frames: ctx.data.describe(frames),
     })
@@ -164,11 +193,11 @@ impl Alignment {
 }
 
 /// Per-step values of the alignment term.
-struct AlignStep {
-    grads: GradientsParams,
-    act: f32,
-    align: f32,
-    cosine: Option<f64>,
+pub(crate) struct AlignStep {
+    pub(crate) grads: GradientsParams,
+    pub(crate) act: f32,
+    pub(crate) align: f32,
+    pub(crate) cosine: Option<f64>,
 }
 
 fn scalar(t: Tensor<1>) -> f32 {
@@ -176,20 +205,21 @@ fn scalar(t: Tensor<1>) -> f32 {
 }
 
 /// One Stage III gradient: `L_act + lambda * L_align`, by PCGrad or by the plain sum.
-fn refine_grads(
+pub(crate) fn refine_grads(
     net: &PolicyNet,
     batch: &TrainBatch,
     flow: &FlowSample,
     g_hat: Tensor<2>,
-    align: &Alignment,
+    lambda: f32,
+    use_pcgrad: bool,
 ) -> Result<AlignStep> {
     let out = net.loss(&batch.obs, flow)?;
     let l_act = out.per_sample.mean();
     let l_align = alignment_loss(out.alpha, g_hat.clone())?
         .mean()
-        .mul_scalar(align.lambda);
+        .mul_scalar(lambda);
     let (act, al) = (scalar(l_act.clone()), scalar(l_align.clone()));
-    if !align.pcgrad {
+    if !use_pcgrad {
         let grads = GradientsParams::from_grads((l_act + l_align).backward(), net);
         return Ok(AlignStep {
             grads,
@@ -204,7 +234,7 @@ fn refine_grads(
     let again = net.loss(&batch.obs, flow)?;
     let l_align = alignment_loss(again.alpha, g_hat)?
         .mean()
-        .mul_scalar(align.lambda);
+        .mul_scalar(lambda);
     let g_align = GradientsParams::from_grads(l_align.backward(), net);
     let (grads, stats) = pcgrad(net, g_act, g_align);
     Ok(AlignStep {
@@ -222,7 +252,7 @@ fn refine_grads(
 /// Data, model, checkpoint and non-finite-loss errors.
 pub fn train_policy(
     ctx: &mut TrainContext,
-    stage: &'static str,
+    stage: &str,
     optim_cfg: &OptimConfig,
     init: PolicyInit,
     eps_act: Option<f32>,
@@ -283,7 +313,7 @@ pub fn train_policy(
             }
             Some(a) => {
                 let g_hat = a.g_hat(&batch.obs, &train_device)?;
-                let s = refine_grads(&net, &batch, &flow, g_hat, a)?;
+                let s = refine_grads(&net, &batch, &flow, g_hat, a.lambda, a.pcgrad)?;
                 check_finite("action loss", s.act, stage, step, ctx, &frames)?;
                 check_finite("alignment loss", s.align, stage, step, ctx, &frames)?;
                 let mut extra = vec![("align_loss", s.align as f64)];
@@ -329,7 +359,10 @@ pub fn train_policy(
             save_resume(&ctx.run, &saver, &net, &optim, &state, slot)?;
             slot = other_slot(slot);
             if ctx.interrupt_after == Some(step) {
-                return Err(TrainError::Interrupted { stage, step });
+                return Err(TrainError::Interrupted {
+                    stage: stage.to_string(),
+                    step,
+                });
             }
         }
         if stopped_early {

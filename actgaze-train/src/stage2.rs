@@ -111,8 +111,90 @@ pub fn gaze_loss(
     Ok(loss.forward(GazeLossInput::new(out.logits, &candidates, &targets)?)?)
 }
 
+/// The fixed validation batch of a Stage II run.
+enum Validation {
+    /// Relevance targets (counterfactual supervision): the gaze loss.
+    Relevance(RelevanceBatch),
+    /// The action-only ablation: the frozen policy's action loss on modulated tokens.
+    Action(Box<crate::data::TrainBatch>, FlowSample),
+}
+
 fn scalar(t: burn::tensor::Tensor<1>) -> f32 {
     t.try_into_vec_as::<f32>().expect("f32 scalar")[0]
+}
+
+/// How a Stage II head is supervised.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Supervision {
+    /// The paper's Stage II: counterfactual relevance targets (`L_gaze`).
+    Counterfactual,
+    /// The "without counterfactual supervision" ablation: no relevance targets; the head's map
+    /// rescales the frozen policy's vision tokens ([`actgaze_gaze::modulate_tokens`]:
+    /// `tokens * N * g_hat`, the identity for a uniform map) and the frozen policy's action loss
+    /// on the rescaled tokens is backpropagated into the head alone.
+    ActionOnly,
+}
+
+/// What one Stage II run reads and writes.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct GazeStage {
+    /// The name in `metrics.jsonl` and of the resume slots (`stage2`).
+    pub stage: String,
+    /// The frozen policy checkpoint the head learns from (`stage1`).
+    pub policy: String,
+    /// The output gaze checkpoint (`gaze`).
+    pub out: String,
+    /// Its supervision.
+    pub supervision: Supervision,
+}
+
+impl GazeStage {
+    /// The paper's Stage II: `stage2`, from `stage1`, into `gaze`, counterfactual targets.
+    pub fn standard() -> GazeStage {
+        GazeStage {
+            stage: "stage2".into(),
+            policy: "stage1".into(),
+            out: "gaze".into(),
+            supervision: Supervision::Counterfactual,
+        }
+    }
+}
+
+/// One step's loss of the action-only ablation: the frozen policy's mean action loss on vision
+/// tokens rescaled by the head's map, and the map's normalized entropy (1 = uniform).
+fn action_only_loss(
+    head: &GazeHead,
+    policy: &PolicyNet,
+    batch: &crate::data::TrainBatch,
+    flow: &FlowSample,
+) -> Result<(burn::tensor::Tensor<1>, f32)> {
+    let tokens = policy.encode_vision(batch.obs.images.clone())?.detach();
+    let clean = batch.obs.with_tokens(tokens.clone());
+    let context = policy.prefix_from_tokens(&clean)?.context().detach();
+    let g_hat = head.forward(GazeInput::new(tokens.clone(), context))?.g_hat;
+    let entropy = normalized_entropy(g_hat.clone());
+    let modulated = actgaze_gaze::modulate_tokens(tokens, g_hat, None)?;
+    let loss = policy
+        .loss_from_tokens(&batch.obs.with_tokens(modulated), flow)?
+        .mean();
+    Ok((loss, entropy))
+}
+
+/// Mean over the batch of `H(g) / ln N` (1 for a uniform map, 0 for a point mass).
+fn normalized_entropy(g: burn::tensor::Tensor<2>) -> f32 {
+    let [_, n] = g.dims();
+    let rows: Vec<f32> = g.try_into_vec_as::<f32>().expect("f32 map");
+    let b = rows.len() / n.max(1);
+    let total: f64 = rows
+        .chunks(n)
+        .map(|r| {
+            -r.iter()
+                .filter(|&&p| p > 0.0)
+                .map(|&p| p as f64 * (p as f64).ln())
+                .sum::<f64>()
+        })
+        .sum();
+    (total / b.max(1) as f64 / (n as f64).ln()) as f32
 }
 
 /// Runs Stage II: trains the gaze head on the frozen Stage I policy and saves `gaze`.
@@ -120,11 +202,25 @@ fn scalar(t: burn::tensor::Tensor<1>) -> f32 {
 /// # Errors
 /// Data, policy, gaze, checkpoint and non-finite-loss errors.
 pub fn train_gaze(ctx: &mut TrainContext) -> Result<StageSummary> {
-    const STAGE: &str = "stage2";
+    train_gaze_stage(ctx, &GazeStage::standard())
+}
+
+/// Runs one Stage II as `spec` says (the standard one, a later refinement round's, or the
+/// action-only ablation's) and saves the head as `spec.out`.
+///
+/// # Errors
+/// Data, policy, gaze, checkpoint and non-finite-loss errors.
+pub fn train_gaze_stage(ctx: &mut TrainContext, gs: &GazeStage) -> Result<StageSummary> {
+    let stage = gs.stage.as_str();
     let started = Instant::now();
     let optim_cfg = ctx.cfg.stage2.optim.clone();
     let train_device = ctx.device.clone().autodiff();
-    let policy = ctx.load_policy("stage1", &ctx.device)?;
+    let policy = ctx.load_policy(&gs.policy, &ctx.device)?;
+    // The ablation backpropagates through the frozen policy, so it needs it on autodiff.
+    let policy_ad = match gs.supervision {
+        Supervision::ActionOnly => Some(ctx.load_policy(&gs.policy, &train_device)?),
+        Supervision::Counterfactual => None,
+    };
     let spec = intervention_spec(ctx)?;
     let weight = ctx.cfg.gaze.camera_mass_weight;
     let saver = GazeSaver;
@@ -140,7 +236,7 @@ pub fn train_gaze(ctx: &mut TrainContext) -> Result<StageSummary> {
     } = start_or_resume(
         ctx,
         &saver,
-        STAGE,
+        stage,
         || make_optimizer(&optim_cfg),
         &train_device,
         |ctx| {
@@ -153,55 +249,89 @@ pub fn train_gaze(ctx: &mut TrainContext) -> Result<StageSummary> {
     // A fixed validation batch: the same frames, candidates and (t, noise) at every pass.
     let val_frames = ctx.data.val_subset(VAL_FRAMES);
     let mut val_rng = ChaCha8Rng::seed_from_u64(ctx.cfg.seed ^ 0x5EED_0000_0000_0002);
-    let val_batch = relevance_batch(ctx, &policy, &spec, &val_frames, &mut val_rng)?;
+    let val = match &policy_ad {
+        None => Validation::Relevance(relevance_batch(
+            ctx,
+            &policy,
+            &spec,
+            &val_frames,
+            &mut val_rng,
+        )?),
+        Some(_) => {
+            let batch = ctx.data.batch(&val_frames, &train_device)?;
+            let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, &mut val_rng)?;
+            Validation::Action(Box::new(batch), flow)
+        }
+    };
+    let validate = |head: &GazeHead| -> Result<f32> {
+        Ok(match (&val, &policy_ad) {
+            (Validation::Relevance(b), _) => {
+                scalar(gaze_loss(&head.valid(), &spec, b, weight)?.loss)
+            }
+            (Validation::Action(b, flow), Some(p)) => {
+                scalar(action_only_loss(head, p, b, flow)?.0.detach())
+            }
+            (Validation::Action(..), None) => unreachable!("action validation needs the policy"),
+        })
+    };
 
-    let progress = ctx.progress(STAGE, optim_cfg.steps as u64, start as u64);
+    let progress = ctx.progress(stage, optim_cfg.steps as u64, start as u64);
     let mut step = start;
     let mut val_loss = None;
     while step < optim_cfg.steps {
         let frames = ctx.data.sample_train(optim_cfg.batch_size, &mut rng);
-        let batch = relevance_batch(ctx, &policy, &spec, &frames, &mut rng)?;
-        let out = gaze_loss(&head, &spec, &batch, weight)?;
-        let value = scalar(out.loss.clone());
+        let (loss, mut record) = match &policy_ad {
+            None => {
+                let batch = relevance_batch(ctx, &policy, &spec, &frames, &mut rng)?;
+                let out = gaze_loss(&head, &spec, &batch, weight)?;
+                let clean: f32 = batch.relevance.clean_loss.iter().sum::<f32>()
+                    / batch.relevance.clean_loss.len() as f32;
+                let record = vec![
+                    ("candidate_term", scalar(out.candidate_term) as f64),
+                    ("camera_term", scalar(out.camera_term) as f64),
+                    ("clean_action_loss", clean as f64),
+                ];
+                (out.loss, record)
+            }
+            Some(p) => {
+                let batch = ctx.data.batch(&frames, &train_device)?;
+                let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, &mut rng)?;
+                let (loss, entropy) = action_only_loss(&head, p, &batch, &flow)?;
+                (loss, vec![("gaze_entropy", entropy as f64)])
+            }
+        };
+        let value = scalar(loss.clone());
         if !value.is_finite() {
             return Err(TrainError::NonFinite {
                 what: "gaze loss",
                 value,
-                stage: STAGE,
+                stage: stage.to_string(),
                 step,
                 frames: ctx.data.describe(&frames),
             });
         }
-        let grads = GradientsParams::from_grads(out.loss.backward(), &head);
+        let grads = GradientsParams::from_grads(loss.backward(), &head);
         let (grads, grad_norm) = clip_global_norm(&head, grads, optim_cfg.grad_clip);
         let lr = learning_rate(step, &optim_cfg);
         head = optim.step(lr, head, grads);
         step += 1;
         progress.set_position(step as u64);
         progress.set_message(format!("gaze loss {value:.4}"));
-        let clean: f32 = batch.relevance.clean_loss.iter().sum::<f32>()
-            / batch.relevance.clean_loss.len() as f32;
-        let mut record = vec![
-            ("loss", value as f64),
-            ("candidate_term", scalar(out.candidate_term) as f64),
-            ("camera_term", scalar(out.camera_term) as f64),
-            ("clean_action_loss", clean as f64),
-            ("lr", lr),
-            ("grad_norm", grad_norm),
-        ];
+        record.splice(0..0, [("loss", value as f64)]);
+        record.extend([("lr", lr), ("grad_norm", grad_norm)]);
         if step % optim_cfg.val_every == 0 || step == optim_cfg.steps {
-            let v = scalar(gaze_loss(&head.valid(), &spec, &val_batch, weight)?.loss);
+            let v = validate(&head)?;
             val_loss = Some(v);
             record.push(("val_loss", v as f64));
             ctx.line(
                 &progress,
-                format!("{STAGE} step {step}: gaze loss {value:.4}, val {v:.4}"),
+                format!("{stage} step {step}: loss {value:.4}, val {v:.4}"),
             );
         }
-        ctx.metrics.log(STAGE, step, &record)?;
+        ctx.metrics.log(stage, step, &record)?;
         if step < optim_cfg.steps && step % optim_cfg.checkpoint_every == 0 {
             let state = TrainerState {
-                stage: STAGE.into(),
+                stage: stage.into(),
                 step,
                 done: false,
                 rng: RngState::capture(&rng),
@@ -211,27 +341,30 @@ pub fn train_gaze(ctx: &mut TrainContext) -> Result<StageSummary> {
             save_resume(&ctx.run, &saver, &head, &optim, &state, slot)?;
             slot = other_slot(slot);
             if ctx.interrupt_after == Some(step) {
-                return Err(TrainError::Interrupted { stage: STAGE, step });
+                return Err(TrainError::Interrupted {
+                    stage: stage.to_string(),
+                    step,
+                });
             }
         }
     }
     progress.finish_and_clear();
     let val = match val_loss {
         Some(v) => v,
-        None => scalar(gaze_loss(&head.valid(), &spec, &val_batch, weight)?.loss),
+        None => validate(&head)?,
     };
     let state = TrainerState {
-        stage: STAGE.into(),
+        stage: stage.into(),
         step,
         done: true,
         rng: RngState::capture(&rng),
         val_loss: Some(val),
         optim_sha256: None,
     };
-    save_output(&ctx.run, "gaze", &saver, &head.valid(), &state)?;
-    clear_resume(&ctx.run, STAGE);
+    save_output(&ctx.run, &gs.out, &saver, &head.valid(), &state)?;
+    clear_resume(&ctx.run, stage);
     Ok(StageSummary {
-        stage: STAGE.into(),
+        stage: stage.into(),
         steps: step,
         val_loss: val,
         stopped_early: false,

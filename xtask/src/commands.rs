@@ -45,7 +45,8 @@ pub fn parse_stages(text: &str) -> anyhow::Result<Vec<Stage>> {
     Ok(stages)
 }
 
-fn git_commit() -> String {
+/// The commit of the working tree, or `unknown` outside a git checkout.
+pub fn git_commit() -> String {
     Command::new("git")
         .args(["rev-parse", "HEAD"])
         .output()
@@ -54,6 +55,22 @@ fn git_commit() -> String {
         .and_then(|o| String::from_utf8(o.stdout).ok())
         .map(|s| s.trim().to_string())
         .unwrap_or_else(|| "unknown".into())
+}
+
+/// Writes the run's loss-curve plots (`loss-<stage>.svg`); a failure is reported, not fatal.
+pub fn loss_curves(dir: &Path) {
+    match actgaze_eval::plot::write_loss_curves(dir) {
+        Ok(files) if !files.is_empty() => println!(
+            "loss curves: {}",
+            files
+                .iter()
+                .map(|f| f.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+        Ok(_) => {}
+        Err(e) => eprintln!("warning: no loss-curve plots for {}: {e}", dir.display()),
+    }
 }
 
 /// `cargo xtask train`.
@@ -85,7 +102,32 @@ pub fn train(
         resume,
         true,
     )?;
+    // With --resume, a stage whose output is already saved is done: it is skipped, never
+    // retrained over its output.
+    let layout = actgaze_core::run::RunLayout::new(out);
+    let saved = |name: &str| resume && layout.checkpoint_meta(name).is_file();
     for &stage in stages {
+        let outputs: &[&str] = match stage {
+            Stage::One => &["stage1"],
+            Stage::Two => &["gaze"],
+            Stage::Three => &["base", "stage3"],
+            Stage::Eval => &[],
+        };
+        if !outputs.is_empty() && outputs.iter().all(|n| saved(n)) {
+            println!(
+                "{}: already saved in {}, skipped",
+                outputs.join(" and "),
+                out.display()
+            );
+            continue;
+        }
+        if stage == Stage::Eval && resume && out.join("report.json").is_file() {
+            println!(
+                "eval: {} exists, skipped",
+                out.join("report.json").display()
+            );
+            continue;
+        }
         match stage {
             Stage::One => {
                 let s = train_policy(
@@ -117,14 +159,18 @@ pub fn train(
             }
             Stage::Three => {
                 let optim = cfg.stage3.optim.clone();
-                let base = train_policy(
-                    &mut ctx,
-                    "base",
-                    &optim,
-                    PolicyInit::From("stage1".into()),
-                    None,
-                    None,
-                )?;
+                let base = if saved("base") {
+                    actgaze_train::policy_stage::summary_of(&ctx, "base")?
+                } else {
+                    train_policy(
+                        &mut ctx,
+                        "base",
+                        &optim,
+                        PolicyInit::From("stage1".into()),
+                        None,
+                        None,
+                    )?
+                };
                 println!(
                     "base: {} more steps of Stage I, validation action loss {:.5} ({:.0} s)",
                     base.steps, base.val_loss, base.wall_s
@@ -165,6 +211,7 @@ pub fn train(
                     &stem,
                     Condition::Clean,
                     &seeds,
+                    &actgaze_eval::report::Methods::standard(out),
                     &backend.device,
                     backend.name,
                 )?;
@@ -176,11 +223,14 @@ pub fn train(
             }
         }
     }
+    loss_curves(out);
     println!("done in {:.0} s", started.elapsed().as_secs_f64());
     Ok(())
 }
 
-/// `cargo xtask eval`.
+/// `cargo xtask eval`: the full report (S_GT, paired success, heatmaps, records) of a finished
+/// run under a new stem beside the old reports, and with `untrained` also the success of a
+/// freshly initialized policy on the same seeds (`eval-<condition>.json`).
 pub fn eval(
     run: &Path,
     condition: Condition,
@@ -198,11 +248,28 @@ pub fn eval(
         }
         (None, n) => actgaze_sim::eval_seeds(cfg.eval.seed_start, n.unwrap_or(cfg.eval.episodes))?,
     };
-    let report =
-        actgaze_eval::success::evaluate_run(run, condition, &seeds, &backend.device, untrained)?;
-    let path = actgaze_eval::success::write_new(run, &format!("eval-{condition}"), &report)?;
-    println!("{}", actgaze_eval::success::to_markdown(&report));
-    println!("wrote {}", path.display());
+    let stem = actgaze_eval::report::free_stem(run, "report");
+    let (report, path) = actgaze_eval::report::evaluate_and_report(
+        run,
+        &stem,
+        condition,
+        &seeds,
+        &actgaze_eval::report::Methods::standard(run),
+        &backend.device,
+        backend.name,
+    )?;
+    println!("{}", actgaze_eval::report::to_markdown(&report));
+    println!(
+        "wrote {} (and .md, -records.json, -heatmaps/)",
+        path.display()
+    );
+    if untrained {
+        let report =
+            actgaze_eval::success::evaluate_run(run, condition, &seeds, &backend.device, true)?;
+        let path = actgaze_eval::success::write_new(run, &format!("eval-{condition}"), &report)?;
+        println!("{}", actgaze_eval::success::to_markdown(&report));
+        println!("wrote {}", path.display());
+    }
     Ok(())
 }
 

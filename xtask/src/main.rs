@@ -6,6 +6,7 @@
 
 mod backend;
 mod commands;
+mod reproduce;
 mod tidy;
 
 use std::path::{Path, PathBuf};
@@ -103,12 +104,27 @@ struct EvalArgs {
 
 #[derive(Debug, Args)]
 struct ReproduceArgs {
-    /// `quick` or `paper`.
+    /// `quick` or `paper` (the config `configs/<preset>.toml`).
     #[arg(long, default_value = "quick")]
     preset: String,
+    /// A config file instead of the preset's.
+    #[arg(long)]
+    config: Option<PathBuf>,
     /// Output directory (default: runs/reproduce-<preset>).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Experiments at once, each one process with one thread (default: `reproduce.jobs`).
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Start at most N experiments, then stop; the same command later resumes.
+    #[arg(long)]
+    stop_after: Option<usize>,
+    /// Only rebuild reproduce.md / reproduce.json from the finished experiments.
+    #[arg(long)]
+    report_only: bool,
+    /// Run one experiment in this process (what the scheduler's children run).
+    #[arg(long, hide = true)]
+    only: Option<String>,
     #[command(flatten)]
     backend: BackendArgs,
 }
@@ -229,8 +245,34 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             )
         }
         Command::Reproduce(args) => {
-            let _ = (args.preset, args.out, args.backend);
-            not_yet("reproduce", 6)
+            if !matches!(args.preset.as_str(), "quick" | "paper" | "smoke") && args.config.is_none()
+            {
+                bail!(
+                    "--preset {}: unknown preset (quick, paper, smoke, or give --config)",
+                    args.preset
+                );
+            }
+            let config = args
+                .config
+                .unwrap_or_else(|| PathBuf::from(format!("configs/{}.toml", args.preset)));
+            let out = args
+                .out
+                .unwrap_or_else(|| PathBuf::from(format!("runs/reproduce-{}", args.preset)));
+            backend::init_threads(args.backend.threads)?;
+            let selected = backend::select(args.backend.backend)?;
+            if args.only.is_none() {
+                println!("{}", selected.banner());
+            }
+            let opts = reproduce::Options {
+                config,
+                out,
+                jobs: args.jobs,
+                only: args.only,
+                stop_after: args.stop_after,
+                report_only: args.report_only,
+                backend_arg: format!("{:?}", args.backend.backend).to_lowercase(),
+            };
+            reproduce::run(&opts, &selected)
         }
         Command::Render(args) => {
             let cfg = load_config(&args.config)?;

@@ -122,6 +122,7 @@ fn the_smoke_pipeline_writes_every_output_and_a_consistent_report() {
         "report",
         Condition::Clean,
         &seeds,
+        &actgaze_eval::report::Methods::standard(&out),
         &ctx.device,
         "flex",
     )

@@ -162,6 +162,8 @@ pub struct ExperimentConfig {
     pub stage3: Stage3Config,
     /// Evaluation.
     pub eval: EvalConfig,
+    /// What `cargo xtask reproduce` runs beyond Tables I and II.
+    pub reproduce: ReproduceConfig,
 }
 
 impl Default for ExperimentConfig {
@@ -180,6 +182,7 @@ impl Default for ExperimentConfig {
             stage2: Stage2Config::default(),
             stage3: Stage3Config::default(),
             eval: EvalConfig::default(),
+            reproduce: ReproduceConfig::default(),
         }
     }
 }
@@ -480,6 +483,35 @@ impl Default for Stage3Config {
     }
 }
 
+/// `[reproduce]`: the experiments of `cargo xtask reproduce` beyond Tables I and II (which
+/// cover `tasks`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReproduceConfig {
+    /// Tasks of the ablation table (without counterfactual supervision, without staged training).
+    pub ablation_tasks: Vec<TaskName>,
+    /// Task of the robustness table.
+    pub robustness_task: TaskName,
+    /// Task of the iterative-refinement table.
+    pub refinement_task: TaskName,
+    /// Refinement rounds after round 0 (the base policy); round 1 is the standard ActGaze run.
+    pub rounds: usize,
+    /// Experiments run at once, each in its own process with one compute thread.
+    pub jobs: usize,
+}
+
+impl Default for ReproduceConfig {
+    fn default() -> Self {
+        ReproduceConfig {
+            ablation_tasks: vec![TaskName::Straw, TaskName::Lego],
+            robustness_task: TaskName::Lego,
+            refinement_task: TaskName::Lego,
+            rounds: 4,
+            jobs: 2,
+        }
+    }
+}
+
 /// `[eval]`: S_GT frames and closed-loop evaluation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -488,7 +520,8 @@ pub struct EvalConfig {
     pub episodes: usize,
     /// First evaluation seed; evaluation seeds are disjoint from demonstration seeds.
     pub seed_start: u64,
-    /// Conditions evaluated by `reproduce`.
+    /// Conditions of `reproduce`'s robustness table (on `reproduce.robustness_task`; every
+    /// policy is trained on clean demonstrations).
     pub conditions: Vec<Condition>,
     /// Held-out expert episodes from which S_GT frames are sampled.
     pub sgt_episodes: usize,
@@ -503,7 +536,7 @@ impl Default for EvalConfig {
         EvalConfig {
             episodes: 50,
             seed_start: 1_000_000,
-            conditions: vec![Condition::Clean],
+            conditions: vec![Condition::Clean, Condition::Clutter, Condition::Lighting],
             sgt_episodes: 10,
             sgt_frames_per_episode: 30,
             parallel_envs: 50,
@@ -557,6 +590,22 @@ impl ExperimentConfig {
     /// [`CoreError::Config`] with the dotted field path.
     pub fn validate(&self) -> Result<()> {
         self.sim.validate()?;
+        let r = &self.reproduce;
+        if r.rounds == 0 {
+            return Err(CoreError::config(
+                "reproduce.rounds",
+                "must be >= 1 (round 1 is the standard ActGaze run)",
+            ));
+        }
+        if r.jobs == 0 {
+            return Err(CoreError::config("reproduce.jobs", "must be >= 1"));
+        }
+        if self.eval.conditions.is_empty() {
+            return Err(CoreError::config(
+                "eval.conditions",
+                "must name at least one condition",
+            ));
+        }
         if self.tasks.is_empty() {
             return Err(CoreError::config("tasks", "must name at least one task"));
         }
