@@ -136,7 +136,7 @@ fn file_stem(stage: &str) -> String {
 }
 
 // Layout in SVG user units.
-const WIDTH: f64 = 860.0;
+const WIDTH: f64 = 890.0;
 const LEFT: f64 = 78.0;
 const PLOT_W: f64 = 590.0;
 const LEGEND_X: f64 = LEFT + PLOT_W + 18.0;
@@ -261,11 +261,11 @@ pub fn loss_curve_svg(stage: &str, rows: &[MetricRow]) -> String {
         height += PANEL_GAP + TERMS_H;
     }
     let mut svg = String::new();
-    let _ = write!(
+    let _ = writeln!(
         svg,
         "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{WIDTH:.0}\" height=\"{height:.0}\" \
          viewBox=\"0 0 {WIDTH:.0} {height:.0}\" font-family=\"DejaVu Sans, Arial, sans-serif\" \
-         font-size=\"11\">\n"
+         font-size=\"11\">"
     );
     let _ = writeln!(
         svg,
@@ -339,7 +339,7 @@ impl Axis {
         let decimals = (-step.log10().floor()).clamp(0.0, 12.0) as usize;
         let largest = k0.abs().max(k1.abs()) as f64 * step;
         // Very large or very small values get a mantissa precise enough to tell ticks apart.
-        let exponent = largest >= 1e6 || largest < 1e-3;
+        let exponent = !(1e-3..1e6).contains(&largest);
         let precision = (largest.log10().floor() - step.log10().floor()).clamp(0.0, 6.0) as usize;
         let ticks = (k0..=k1)
             .map(|k| {
@@ -417,7 +417,7 @@ impl Axis {
 
 /// The 1-2-5 multiple of a power of ten at or above `raw`.
 fn nice_step(raw: f64) -> f64 {
-    if !(raw > 0.0) || !raw.is_finite() {
+    if raw <= 0.0 || !raw.is_finite() {
         return 1.0;
     }
     let exp = raw.log10().floor() as i32;
@@ -546,8 +546,9 @@ fn panel(svg: &mut String, top: f64, h: f64, x: &Axis, series: &[Series], y_labe
         }
     }
 
+    let spacing = ((h - 12.0) / series.len() as f64).min(18.0);
     for (i, s) in series.iter().enumerate() {
-        let ly = top + 12.0 + 18.0 * i as f64;
+        let ly = top + 12.0 + spacing * i as f64;
         let (x0, x1) = (LEGEND_X, LEGEND_X + 24.0);
         let width = match s.style {
             Style::Line(w) => w,
@@ -773,7 +774,8 @@ mod tests {
         assert!(!svg.contains("log scale"), "{svg}");
         assert!(svg.contains(">0.40<") && svg.contains(">0.50<"), "{svg}");
         // Positive but not more than a factor 10: still linear.
-        assert!(!loss_curve_svg("s", &curve(1.0, 0.1, 10)).contains("log scale"));
+        let tenfold = [row(1, &[("loss", 1.0)]), row(2, &[("loss", 0.1)])];
+        assert!(!loss_curve_svg("s", &tenfold).contains("log scale"));
         // A value at or below zero rules out the log axis.
         let mut rows = curve(1.0, 0.001, 10);
         rows.push(row(11, &[("loss", 0.0)]));
@@ -795,6 +797,25 @@ mod tests {
             "an all-NaN term draws no panel"
         );
         assert_eq!(svg.matches("<polyline").count(), 2);
+    }
+
+    #[test]
+    fn a_single_row_or_a_stage_without_loss_still_renders_finite_coordinates() {
+        let one = loss_curve_svg("s", &[row(5, &[("loss", 0.3), ("val_loss", 0.3)])]);
+        assert!(!one.contains("NaN") && !one.contains("inf"), "{one}");
+        assert_eq!(one.matches("<polyline").count(), 3);
+        let none = loss_curve_svg(
+            "s",
+            &[row(1, &[("gaze_loss", 0.2)]), row(2, &[("lr", 1.0)])],
+        );
+        assert!(none.contains("no finite values"), "{none}");
+        assert!(
+            none.contains("gaze_loss") && !none.contains("NaN"),
+            "{none}"
+        );
+        assert_eq!(none.matches("<polyline").count(), 1);
+        let empty = loss_curve_svg("s", &[]);
+        assert!(empty.starts_with("<svg") && empty.contains("no finite values"));
     }
 
     #[test]

@@ -318,7 +318,19 @@ pub fn evaluate_and_report(
         frames: frame_records,
     };
     let (s_gt, success, p_values) = recompute_from_records(&records);
-    let steps = ["stage1", "gaze", "base", "stage3"]
+    // Steps of the standard stages and of every checkpoint the report evaluates.
+    let mut names: Vec<&str> = vec!["stage1", "gaze", "base", "stage3"];
+    names.extend(methods.base.as_deref());
+    names.extend(
+        methods
+            .gaze
+            .as_ref()
+            .map(|(h, p)| [h.as_str(), p.as_str()])
+            .into_iter()
+            .flatten(),
+    );
+    names.extend(methods.refined.as_deref());
+    let steps = names
         .iter()
         .filter_map(|n| {
             steps_of(&run, n).map(|s| (if *n == "gaze" { "stage2" } else { *n }.to_string(), s))

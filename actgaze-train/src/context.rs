@@ -74,13 +74,10 @@ impl TrainContext {
         let run = RunLayout::new(out);
         let resolved = cfg.to_toml_string();
         if run.config().is_file() {
-            let existing =
-                std::fs::read_to_string(run.config()).map_err(|source| TrainError::Io {
-                    op: "read",
-                    path: run.config(),
-                    source,
-                })?;
-            if existing != resolved {
+            // Compared as settings, not text: a field added later with its default is the same
+            // config.
+            let existing = ExperimentConfig::load(&run.config())?;
+            if existing != cfg {
                 return Err(TrainError::RunDir {
                     path: out.to_path_buf(),
                     reason: "holds a run with a different config.toml; choose another --out (or \

@@ -28,6 +28,7 @@
 //! # Ok::<(), actgaze_train::TrainError>(())
 //! ```
 
+pub mod bench;
 pub mod context;
 pub mod data;
 pub mod error;
@@ -35,6 +36,7 @@ pub mod grads;
 pub mod ids;
 pub mod joint;
 pub mod metrics;
+pub mod parallel;
 pub mod pcgrad;
 pub mod policy_stage;
 pub mod relevance;

@@ -302,14 +302,10 @@ pub fn train_policy(
         let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, &mut rng)?;
         let (grads, value, extra) = match align {
             None => {
-                let loss = net.loss(&batch.obs, &flow)?.mean();
-                let value = scalar(loss.clone());
+                let (grads, value) =
+                    crate::parallel::action_grads(&net, &batch.obs, &flow, optim_cfg.shards)?;
                 check_finite("action loss", value, stage, step, ctx, &frames)?;
-                (
-                    GradientsParams::from_grads(loss.backward(), &net),
-                    value,
-                    Vec::new(),
-                )
+                (grads, value, Vec::new())
             }
             Some(a) => {
                 let g_hat = a.g_hat(&batch.obs, &train_device)?;

@@ -115,7 +115,8 @@ pub fn gaze_loss(
 enum Validation {
     /// Relevance targets (counterfactual supervision): the gaze loss.
     Relevance(RelevanceBatch),
-    /// The action-only ablation: the frozen policy's action loss on modulated tokens.
+    /// The action-only ablation: the frozen policy's action loss on modulated tokens (batch on
+    /// the inference device).
     Action(Box<crate::data::TrainBatch>, FlowSample),
 }
 
@@ -162,20 +163,35 @@ impl GazeStage {
 
 /// One step's loss of the action-only ablation: the frozen policy's mean action loss on vision
 /// tokens rescaled by the head's map, and the map's normalized entropy (1 = uniform).
+///
+/// The clean tokens and the context come from `frozen` on the inference device (no graph is
+/// built for them: an autodiff forward that is never backpropagated keeps its graph alive);
+/// `loss_policy` (the same weights on the head's device) reads the modulated tokens, so the
+/// action loss reaches the head's parameters.
 fn action_only_loss(
     head: &GazeHead,
-    policy: &PolicyNet,
-    batch: &crate::data::TrainBatch,
+    frozen: &PolicyNet,
+    loss_policy: &PolicyNet,
+    obs: &actgaze_policy::Observation,
     flow: &FlowSample,
 ) -> Result<(burn::tensor::Tensor<1>, f32)> {
-    let tokens = policy.encode_vision(batch.obs.images.clone())?.detach();
-    let clean = batch.obs.with_tokens(tokens.clone());
-    let context = policy.prefix_from_tokens(&clean)?.context().detach();
+    let device = obs.images.device();
+    let inner = actgaze_policy::TokenObservation {
+        vision_tokens: frozen.encode_vision(obs.images.clone().without_autodiff())?,
+        state: obs.state.clone().without_autodiff(),
+        language: actgaze_policy::LanguageTokens {
+            ids: obs.language.ids.clone().without_autodiff(),
+            padding: obs.language.padding.clone().without_autodiff(),
+        },
+    };
+    let context = frozen.prefix_from_tokens(&inner)?.context();
+    let tokens = inner.vision_tokens.to_device(&device).detach();
+    let context = context.to_device(&device).detach();
     let g_hat = head.forward(GazeInput::new(tokens.clone(), context))?.g_hat;
     let entropy = normalized_entropy(g_hat.clone());
     let modulated = actgaze_gaze::modulate_tokens(tokens, g_hat, None)?;
-    let loss = policy
-        .loss_from_tokens(&batch.obs.with_tokens(modulated), flow)?
+    let loss = loss_policy
+        .loss_from_tokens(&obs.with_tokens(modulated), flow)?
         .mean();
     Ok((loss, entropy))
 }
@@ -258,20 +274,18 @@ pub fn train_gaze_stage(ctx: &mut TrainContext, gs: &GazeStage) -> Result<StageS
             &mut val_rng,
         )?),
         Some(_) => {
-            let batch = ctx.data.batch(&val_frames, &train_device)?;
+            let batch = ctx.data.batch(&val_frames, &ctx.device)?;
             let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, &mut val_rng)?;
             Validation::Action(Box::new(batch), flow)
         }
     };
     let validate = |head: &GazeHead| -> Result<f32> {
-        Ok(match (&val, &policy_ad) {
-            (Validation::Relevance(b), _) => {
-                scalar(gaze_loss(&head.valid(), &spec, b, weight)?.loss)
+        Ok(match &val {
+            Validation::Relevance(b) => scalar(gaze_loss(&head.valid(), &spec, b, weight)?.loss),
+            // All on the inference device: no graph.
+            Validation::Action(b, flow) => {
+                scalar(action_only_loss(&head.valid(), &policy, &policy, &b.obs, flow)?.0)
             }
-            (Validation::Action(b, flow), Some(p)) => {
-                scalar(action_only_loss(head, p, b, flow)?.0.detach())
-            }
-            (Validation::Action(..), None) => unreachable!("action validation needs the policy"),
         })
     };
 
@@ -296,7 +310,7 @@ pub fn train_gaze_stage(ctx: &mut TrainContext, gs: &GazeStage) -> Result<StageS
             Some(p) => {
                 let batch = ctx.data.batch(&frames, &train_device)?;
                 let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, &mut rng)?;
-                let (loss, entropy) = action_only_loss(&head, p, &batch, &flow)?;
+                let (loss, entropy) = action_only_loss(&head, &policy, p, &batch.obs, &flow)?;
                 (loss, vec![("gaze_entropy", entropy as f64)])
             }
         };

@@ -409,3 +409,41 @@ fn refinement_steps_lower_the_alignment_loss() {
     let after = align_value(&net);
     assert!(after < 0.9 * before, "alignment loss {before} -> {after}");
 }
+
+/// The data-parallel step ([`actgaze_train::parallel::action_grads`]) gives the full batch's
+/// mean loss and its gradient, whatever the number of shards (up to float summation order).
+#[test]
+fn sharded_gradients_equal_the_full_batch_gradient() {
+    let _guard = serial();
+    let tokenizer = Tokenizer::fit(&["go"], 2);
+    let device = Device::flex().autodiff();
+    device.seed(11);
+    let cfg = net_config();
+    let net = cfg.init(&device).expect("init");
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    let b = batch(7, &mut rng, &tokenizer, &device);
+    let flow = FlowSample::draw(b.actions, &cfg.policy, &mut rng).expect("flow");
+    // The straightforward path: one backward of the batch mean.
+    let loss = net.loss(&b.obs, &flow).expect("loss").mean();
+    let value = loss.clone().try_into_vec_as::<f32>().expect("f32")[0];
+    let full = GradientsParams::from_grads(loss.backward(), &net);
+    let norm = dot(&net, &full, &full);
+    assert!(norm > 0.0);
+    for shards in [1, 2, 3, 7, 16] {
+        let (g, v) =
+            actgaze_train::parallel::action_grads(&net, &b.obs, &flow, shards).expect("grads");
+        assert!(
+            (v - value).abs() <= 1e-5 * value.abs().max(1.0),
+            "{shards} shards: loss {v} against {value}"
+        );
+        let diff = combine(
+            &net,
+            clone_grads(&net, &g),
+            1.0,
+            clone_grads(&net, &full),
+            -1.0,
+        );
+        let rel = (dot(&net, &diff, &diff) / norm).sqrt();
+        assert!(rel < 1e-4, "{shards} shards: relative gradient error {rel}");
+    }
+}

@@ -5,6 +5,7 @@
 //! Nothing imports this crate; it is the only place that uses `anyhow`.
 
 mod backend;
+mod bench;
 mod commands;
 mod reproduce;
 mod tidy;
@@ -172,6 +173,18 @@ struct BenchArgs {
     /// Where to write the results.
     #[arg(long, default_value = "bench.json")]
     out: PathBuf,
+    /// Rounds of every comparison (the cases alternate, the first one rotating).
+    #[arg(long, default_value_t = 5)]
+    rounds: usize,
+    /// Iterations of every case per round.
+    #[arg(long, default_value_t = 2)]
+    iters: usize,
+    /// Model sizes: `quick` (configs/quick.toml) and `probe` (configs/bench-probe.toml).
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "quick,probe")]
+    sizes: Vec<bench::Size>,
+    /// Skip the PyTorch twin (bench/twin.py; it installs torch into bench/.venv on first use).
+    #[arg(long)]
+    no_twin: bool,
     #[command(flatten)]
     backend: BackendArgs,
 }
@@ -205,10 +218,6 @@ fn parse_seed_range(text: &str) -> anyhow::Result<std::ops::Range<u64>> {
         bail!("--seeds `{text}`: the range is empty (B must be greater than A)");
     }
     Ok(a..b)
-}
-
-fn not_yet(command: &str, issue: u32) -> anyhow::Result<()> {
-    bail!("`cargo xtask {command}` is not implemented yet (tracked in issue #{issue})")
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -293,8 +302,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             commands::demos(&cfg, args.task, args.episodes, args.seed, &args.out)
         }
         Command::Bench(args) => {
-            let _ = (args.out, args.backend);
-            not_yet("bench", 7)
+            backend::init_threads(args.backend.threads)?;
+            let selected = backend::select(args.backend.backend)?;
+            println!("{}", selected.banner());
+            let opts = bench::Options {
+                out: args.out,
+                rounds: args.rounds,
+                iters: args.iters,
+                sizes: args.sizes,
+                twin: !args.no_twin,
+            };
+            bench::run(&opts, &selected, &workspace_root())
         }
         Command::Tidy => tidy::run(&workspace_root()),
     }

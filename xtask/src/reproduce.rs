@@ -160,11 +160,11 @@ pub fn run(opts: &Options, backend: &SelectedBackend) -> anyhow::Result<()> {
         return run_one(&cfg, &opts.out, id, backend);
     } else {
         let cfg = ExperimentConfig::load(&opts.config)?;
-        let resolved = cfg.to_toml_string();
         if saved.is_file() {
-            let existing = std::fs::read_to_string(&saved)
-                .with_context(|| format!("reading {}", saved.display()))?;
-            if existing != resolved {
+            // Compared as settings, not text: a field added later with its default is the same
+            // config.
+            let existing = ExperimentConfig::load(&saved)?;
+            if existing != cfg {
                 bail!(
                     "{} holds a reproduction with a different config ({}); choose another \
                      --out or delete it",
@@ -175,7 +175,7 @@ pub fn run(opts: &Options, backend: &SelectedBackend) -> anyhow::Result<()> {
         } else {
             std::fs::create_dir_all(&opts.out)
                 .with_context(|| format!("creating {}", opts.out.display()))?;
-            atomic_write(&saved, resolved.as_bytes())?;
+            atomic_write(&saved, cfg.to_toml_string().as_bytes())?;
         }
         cfg
     };
@@ -805,7 +805,12 @@ pub fn combine(cfg: &ExperimentConfig, out: &Path) -> Combined {
             method: method.into(),
             column,
             success: Cell::from(s),
-            s_gt_gaze: rep.s_gt.get("gaze_head").copied(),
+            // The base has no gaze head of its own (the report's head belongs to ActGaze).
+            s_gt_gaze: if label == "base" {
+                None
+            } else {
+                rep.s_gt.get("gaze_head").copied()
+            },
             s_gt_attention: rep
                 .s_gt
                 .get(if label == "base" {

@@ -370,6 +370,10 @@ pub struct OptimConfig {
     pub val_every: usize,
     /// Steps between checkpoints.
     pub checkpoint_every: usize,
+    /// Data-parallel shards of each batch in the action-loss-only stages (Stage I and the
+    /// base): each shard's forward and backward run on their own thread and the gradients are
+    /// summed. The numbers depend on `shards`, not on the thread count. 1 = off.
+    pub shards: usize,
 }
 
 impl Default for OptimConfig {
@@ -389,6 +393,7 @@ impl OptimConfig {
             grad_clip: 1.0,
             val_every: (steps / 10).max(1),
             checkpoint_every: (steps / 4).max(1),
+            shards: 1,
         }
     }
 
@@ -420,6 +425,15 @@ impl OptimConfig {
         }
         if self.checkpoint_every == 0 {
             return Err(CoreError::config(f("checkpoint_every"), "must be > 0"));
+        }
+        if self.shards == 0 || self.shards > self.batch_size {
+            return Err(CoreError::config(
+                f("shards"),
+                format!(
+                    "{} must lie in 1..=batch_size ({})",
+                    self.shards, self.batch_size
+                ),
+            ));
         }
         Ok(())
     }

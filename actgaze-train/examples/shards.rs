@@ -1,0 +1,59 @@
+//! A Stage I step with the batch split into 1, 2, 4 and 8 data-parallel shards
+//! ([`actgaze_train::parallel`]), alternating A/B in one process, at the quick preset's size.
+//!
+//! `cargo run --release -p actgaze-train --example shards [-- CONFIG ROUNDS]`
+
+use actgaze_core::ExperimentConfig;
+use actgaze_train::bench::{Case, Fixture, alternate};
+use actgaze_train::grads::clip_global_norm;
+use actgaze_train::parallel::action_grads;
+use actgaze_train::policy_stage::make_optimizer;
+use actgaze_train::schedule::learning_rate;
+use burn::tensor::Device;
+
+// The allocator of the xtask binary, so the times match a real run's.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().collect();
+    let config = args.get(1).map_or("configs/quick.toml", String::as_str);
+    let rounds: usize = args.get(2).map_or(Ok(4), |s| s.parse())?;
+    let cfg = ExperimentConfig::load(config.as_ref())?;
+    let fx = Fixture::new(cfg, Device::flex())?;
+    let o = fx.cfg.stage1.optim.clone();
+    let lr = learning_rate(o.warmup_steps, &o);
+    let step = |shards: usize| {
+        let mut net = fx.init.clone();
+        let mut optim = make_optimizer(&o);
+        let fx = &fx;
+        let o = o.clone();
+        move || {
+            let (grads, _) =
+                action_grads(&net, &fx.batch_train.obs, &fx.flow_train, shards).expect("grads");
+            let (grads, _) = clip_global_norm(&net, grads, o.grad_clip);
+            net = optim.step(lr, net.clone(), grads);
+        }
+    };
+    let timings = alternate(
+        "stage1 step by shards",
+        vec![
+            Case::new("1 shard", step(1)),
+            Case::new("2 shards", step(2)),
+            Case::new("4 shards", step(4)),
+            Case::new("8 shards", step(8)),
+        ],
+        rounds,
+        1,
+    );
+    let base = timings[0].median();
+    for t in &timings {
+        println!(
+            "{:<10} {:>8.1} ms  speedup {:.2}x",
+            t.name,
+            t.median() * 1e3,
+            base / t.median()
+        );
+    }
+    Ok(())
+}

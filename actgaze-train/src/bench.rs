@@ -1,0 +1,736 @@
+//! Speed measurement, shared by `cargo bench -p actgaze-train --bench stages` and
+//! `cargo xtask bench` so that both time the same code.
+//!
+//! - [`Case`] and [`alternate`]: cases that are compared run in the same process, alternating in
+//!   rounds (the starting case rotates every round) so that machine drift cancels; each is
+//!   reported as its median per-iteration wall time ([`Timing`]), comparisons as ratios.
+//! - [`Fixture`]: one experiment config made ready to time: a small demonstration dataset
+//!   generated in memory, the network, a real training batch, its flow draw, the intervention
+//!   spec and the gaze head config. Its methods return the timed steps: the Stage I step
+//!   (forward, backward, global clip, AdamW), the Stage II step, a clean forward pass, the
+//!   Stage III step with or without PCGrad, chunk inference with the prefix cached or
+//!   recomputed, a data batch; [`matmul`] stands for the backend's peak.
+//! - [`Fixture::relevance_parts`]: where the time of one relevance estimate goes.
+//! - [`policy_config`] and [`param_table`]: the network of a config and its parameter names and
+//!   shapes, which `xtask/tests/twin.rs` compares with the PyTorch twin (`bench/twin.py`).
+//!
+//! The timed closures `expect` on errors: their inputs were built and checked by
+//! [`Fixture::new`], so an error inside a timed step is a bug, not a bad input. Nothing here
+//! asserts a time.
+
+use std::time::Instant;
+
+use actgaze_core::{ExperimentConfig, Intervention, MultiViewImage};
+use actgaze_gaze::{GazeHead, GazeHeadConfig, alignment_loss};
+use actgaze_policy::{FlowSample, PolicyNet, PolicyNetConfig, TokenObservation};
+use actgaze_sim::{ACTION_DIM, Dataset, STATE_DIM};
+use actgaze_vision::splice_view;
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::{GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Distribution, Tensor, TensorData};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::VIEWS;
+use crate::data::{DemoData, FrameRef, TrainBatch, task_tokenizer};
+use crate::error::Result;
+use crate::grads::clip_global_norm;
+use crate::pcgrad::pcgrad;
+use crate::policy_stage::{Alignment, make_optimizer};
+use crate::relevance::{InterventionSpec, estimate};
+use crate::schedule::learning_rate;
+use crate::stage2::{RelevanceBatch, gaze_loss};
+
+/// Episodes of the in-memory demonstration dataset of a [`Fixture`].
+pub const EPISODES: usize = 4;
+/// Side of the square matmul that stands for the backend's peak.
+pub const MATMUL_N: usize = 1024;
+
+/// The median of `v` (NaN when empty).
+pub fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n == 0 {
+        return f64::NAN;
+    }
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// One value of a one-element tensor, read back to the host.
+pub fn scalar(t: Tensor<1>) -> f32 {
+    t.try_into_vec_as::<f32>().expect("f32 scalar")[0]
+}
+
+/// Waits for a tensor by reading one value of it back.
+pub fn sync<const D: usize>(t: Tensor<D>) {
+    let _ = scalar(t.sum());
+}
+
+type Runner<'a> = Box<dyn FnMut(usize) -> Vec<f64> + 'a>;
+
+/// One timed case: runs `n` iterations and returns their seconds.
+pub struct Case<'a> {
+    name: String,
+    run: Runner<'a>,
+}
+
+impl<'a> Case<'a> {
+    /// A case whose iteration is one call of `run` (which waits for its result), timed here.
+    pub fn new(name: impl Into<String>, mut run: impl FnMut() + 'a) -> Self {
+        Case {
+            name: name.into(),
+            run: Box::new(move |n| {
+                (0..n)
+                    .map(|_| {
+                        let t = Instant::now();
+                        run();
+                        t.elapsed().as_secs_f64()
+                    })
+                    .collect()
+            }),
+        }
+    }
+
+    /// A case that times itself: `run(n)` does `n` iterations and returns their seconds (for
+    /// work in another process, such as the PyTorch twin, whose own clock excludes the pipe).
+    /// An empty answer records no time (the case failed; its median is NaN).
+    pub fn self_timed(name: impl Into<String>, run: impl FnMut(usize) -> Vec<f64> + 'a) -> Self {
+        Case {
+            name: name.into(),
+            run: Box::new(run),
+        }
+    }
+}
+
+/// The times of one case.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Timing {
+    /// The case.
+    pub name: String,
+    /// Seconds of every measured iteration, in order.
+    pub times_s: Vec<f64>,
+}
+
+impl Timing {
+    /// Median seconds per iteration (NaN when nothing was measured).
+    pub fn median(&self) -> f64 {
+        median(&self.times_s)
+    }
+
+    /// Fastest iteration in seconds.
+    pub fn min(&self) -> f64 {
+        self.times_s.iter().copied().fold(f64::NAN, f64::min)
+    }
+
+    /// Slowest iteration in seconds.
+    pub fn max(&self) -> f64 {
+        self.times_s.iter().copied().fold(f64::NAN, f64::max)
+    }
+}
+
+/// Runs every case once as warm-up, then `rounds` rounds of `iters` iterations of each case,
+/// the starting case rotating every round; prints a summary of `group` to stderr. Returns the
+/// times by case, in the order given.
+pub fn alternate(
+    group: &str,
+    mut cases: Vec<Case<'_>>,
+    rounds: usize,
+    iters: usize,
+) -> Vec<Timing> {
+    let started = Instant::now();
+    for case in &mut cases {
+        let _ = (case.run)(1);
+    }
+    let n = cases.len();
+    let mut times: Vec<Vec<f64>> = vec![Vec::new(); n];
+    for round in 0..rounds {
+        for j in 0..n {
+            let i = (round + j) % n;
+            times[i].extend((cases[i].run)(iters));
+        }
+    }
+    let timings: Vec<Timing> = cases
+        .into_iter()
+        .zip(times)
+        .map(|(c, times_s)| Timing {
+            name: c.name,
+            times_s,
+        })
+        .collect();
+    eprintln!(
+        "{group}: {rounds} rounds x {iters} iterations in {:.1} s",
+        started.elapsed().as_secs_f64()
+    );
+    for t in &timings {
+        eprintln!(
+            "  {:<28} median {:>9.2} ms  (min {:.2}, max {:.2})",
+            t.name,
+            t.median() * 1e3,
+            t.min() * 1e3,
+            t.max() * 1e3
+        );
+    }
+    timings
+}
+
+/// A `n x n` by `n x n` f32 matmul on `device` (one iteration of the peak case).
+pub fn matmul(n: usize, device: &Device) -> impl FnMut() + use<> {
+    let a = Tensor::<2>::random([n, n], Distribution::Default, device);
+    let b = Tensor::<2>::random([n, n], Distribution::Default, device);
+    move || sync(a.clone().matmul(b.clone()))
+}
+
+/// GFLOP/s of an `n^3` matmul that took `seconds`.
+pub fn matmul_gflops(n: usize, seconds: f64) -> f64 {
+    2.0 * (n as f64).powi(3) / seconds / 1e9
+}
+
+/// The policy network a run of `cfg` trains (as `TrainContext::policy_config` builds it: the
+/// simulator's views, state and action sizes, the tokenizer over every task's instruction).
+pub fn policy_config(cfg: &ExperimentConfig) -> PolicyNetConfig {
+    PolicyNetConfig::from_experiment(
+        cfg,
+        VIEWS,
+        STATE_DIM,
+        ACTION_DIM,
+        task_tokenizer(cfg.policy.max_language_tokens).vocab_size(),
+    )
+}
+
+/// One parameter: its module path (`prefix.vit.blocks.0.qkv.weight`) and shape.
+pub type ParamShape = (String, Vec<usize>);
+
+#[derive(Default)]
+struct Shapes {
+    path: Vec<String>,
+    out: Vec<ParamShape>,
+}
+
+impl ModuleVisitor for Shapes {
+    fn enter_module(&mut self, name: &str, _container_type: &str) {
+        self.path.push(name.to_string());
+    }
+
+    fn exit_module(&mut self, _name: &str, _container_type: &str) {
+        self.path.pop();
+    }
+
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.out
+            .push((self.path.join("."), param.val().dims().to_vec()));
+    }
+}
+
+/// Every float parameter of `module` with its path and shape, in traversal order (the names
+/// the safetensors checkpoints use; a `Linear` weight is `[d_in, d_out]`).
+pub fn param_table<M: Module>(module: &M) -> Vec<ParamShape> {
+    let mut v = Shapes::default();
+    module.visit(&mut v);
+    v.out
+}
+
+/// One Stage III gradient, as `policy_stage` computes it: `L_act + lambda * L_align` by PCGrad
+/// (two forward/backward passes: burn cannot backward one graph twice) or by the backward of
+/// the plain sum.
+fn refine_grads(
+    net: &PolicyNet,
+    batch: &TrainBatch,
+    flow: &FlowSample,
+    g_hat: Tensor<2>,
+    align: &Alignment,
+) -> Result<GradientsParams> {
+    let out = net.loss(&batch.obs, flow)?;
+    let l_act = out.per_sample.mean();
+    let l_align = alignment_loss(out.alpha, g_hat.clone())?
+        .mean()
+        .mul_scalar(align.lambda);
+    let (_act, _align) = (scalar(l_act.clone()), scalar(l_align.clone()));
+    if !align.pcgrad {
+        return Ok(GradientsParams::from_grads(
+            (l_act + l_align).backward(),
+            net,
+        ));
+    }
+    let g_act = GradientsParams::from_grads(l_act.backward(), net);
+    drop(l_align);
+    let again = net.loss(&batch.obs, flow)?;
+    let l_align = alignment_loss(again.alpha, g_hat)?
+        .mean()
+        .mul_scalar(align.lambda);
+    let g_align = GradientsParams::from_grads(l_align.backward(), net);
+    let (grads, stats) = pcgrad(net, g_act, g_align);
+    let _ = stats.cosine();
+    Ok(grads)
+}
+
+/// Median seconds of the parts of one relevance estimate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RelevanceParts {
+    /// A clean forward pass (`net.loss`) timed in the same rotation, the unit of the parts.
+    pub clean_forward: f64,
+    /// The clean vision tokens.
+    pub clean_encode: f64,
+    /// `V` masked views, encoded once each and spliced into the batch.
+    pub masked: f64,
+    /// The host blur of `V * K` blocks per frame.
+    pub blur: f64,
+    /// The `V * K` encodes of `B` blurred single views, spliced.
+    pub blurred_encode: f64,
+    /// One batched loss over all `1 + V + V * K` variants.
+    pub variants_loss: f64,
+}
+
+/// One experiment config made ready to time (see the module docs).
+pub struct Fixture {
+    /// The experiment.
+    pub cfg: ExperimentConfig,
+    /// The in-memory demonstrations ([`EPISODES`] episodes of the config's task).
+    pub data: DemoData,
+    /// The network.
+    pub net_cfg: PolicyNetConfig,
+    /// The inference device.
+    pub device: Device,
+    /// The training device (`device.autodiff()`).
+    pub train_device: Device,
+    /// The initialized network on the training device.
+    pub init: PolicyNet,
+    /// The same network on the inference device (the frozen policy of Stages II and III).
+    pub frozen: PolicyNet,
+    /// The frames of the timed batch (`[stage1.optim] batch_size` of them).
+    pub frames: Vec<FrameRef>,
+    /// Their host images.
+    pub images: Vec<MultiViewImage>,
+    /// The batch on the training device.
+    pub batch_train: TrainBatch,
+    /// The batch on the inference device.
+    pub batch_inf: TrainBatch,
+    /// A flow draw for `batch_train`.
+    pub flow_train: FlowSample,
+    /// A flow draw for `batch_inf`.
+    pub flow_inf: FlowSample,
+    /// Stage II's interventions.
+    pub spec: InterventionSpec,
+    /// The gaze head.
+    pub head_cfg: GazeHeadConfig,
+}
+
+impl Fixture {
+    /// Generates [`EPISODES`] demonstrations of `cfg.task` in memory and builds the network
+    /// (seeded by `cfg.seed`) and one training batch of `[stage1.optim] batch_size` frames on
+    /// `device`.
+    ///
+    /// # Errors
+    /// Simulator, data, network or intervention-spec errors.
+    pub fn new(cfg: ExperimentConfig, device: Device) -> Result<Self> {
+        let dataset = Dataset::generate(cfg.task, EPISODES, cfg.seed, &cfg.sim, cfg.data.norm)?;
+        let data = DemoData::new(dataset, &cfg);
+        let net_cfg = PolicyNetConfig::from_experiment(
+            &cfg,
+            VIEWS,
+            STATE_DIM,
+            ACTION_DIM,
+            data.tokenizer.vocab_size(),
+        );
+        let train_device = device.clone().autodiff();
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(0xBE4C));
+        train_device.seed(cfg.seed);
+        let init = net_cfg.init(&train_device)?;
+        let frozen = init.valid();
+        let frames = data.sample_train(cfg.stage1.optim.batch_size, &mut rng);
+        let images = data.images(&frames)?;
+        let batch_train = data.batch(&frames, &train_device)?;
+        let batch_inf = data.batch(&frames, &device)?;
+        let flow_train = FlowSample::draw(batch_train.actions.clone(), &cfg.policy, &mut rng)?;
+        let flow_inf = FlowSample::draw(batch_inf.actions.clone(), &cfg.policy, &mut rng)?;
+        let spec =
+            InterventionSpec::from_config(&cfg.gaze, cfg.sim.image_side, data.mean_colour())?;
+        let head_cfg =
+            GazeHeadConfig::from_core(&cfg.gaze, cfg.vision.d_model, 2 * cfg.vision.d_model, VIEWS);
+        Ok(Fixture {
+            cfg,
+            data,
+            net_cfg,
+            device,
+            train_device,
+            init,
+            frozen,
+            frames,
+            images,
+            batch_train,
+            batch_inf,
+            flow_train,
+            flow_inf,
+            spec,
+            head_cfg,
+        })
+    }
+
+    /// Frames per training batch.
+    pub fn batch_size(&self) -> usize {
+        self.frames.len()
+    }
+
+    /// Parameters of the network.
+    pub fn params(&self) -> usize {
+        self.init.num_params()
+    }
+
+    /// Estimated GFLOP of one training step of the batch (forward + backward, 3x the forward).
+    pub fn train_step_gflop(&self) -> f64 {
+        self.net_cfg.flops().train_step as f64 * self.batch_size() as f64 / 1e9
+    }
+
+    /// A Stage I step as the trainer runs it: forward and backward over the config's
+    /// `[stage1.optim] shards` micro-batches ([`crate::parallel::action_grads`]), the loss read
+    /// back, global-norm clip, AdamW at the peak learning rate. Each returned closure trains its
+    /// own copy of the network.
+    pub fn stage1_step(&self) -> impl FnMut() + '_ {
+        self.stage1_step_sharded(self.cfg.stage1.optim.shards)
+    }
+
+    /// [`Fixture::stage1_step`] with `shards` micro-batches (1 = the whole batch at once).
+    pub fn stage1_step_sharded(&self, shards: usize) -> impl FnMut() + '_ {
+        let o = &self.cfg.stage1.optim;
+        let lr = learning_rate(o.warmup_steps, o);
+        let mut net = self.init.clone();
+        let mut optim = make_optimizer(o);
+        move || {
+            let (grads, _) = crate::parallel::action_grads(
+                &net,
+                &self.batch_train.obs,
+                &self.flow_train,
+                shards,
+            )
+            .expect("loss of the fixture's batch");
+            let (grads, _) = clip_global_norm(&net, grads, o.grad_clip);
+            net = optim.step(lr, net.clone(), grads);
+        }
+    }
+
+    /// A clean forward pass (`net.loss` on the inference device).
+    pub fn clean_forward(&self) -> impl FnMut() + '_ {
+        move || {
+            let out = self
+                .frozen
+                .loss(&self.batch_inf.obs, &self.flow_inf)
+                .expect("loss of the fixture's batch");
+            sync(out.per_sample);
+        }
+    }
+
+    /// A Stage II step: the counterfactual relevance estimate on the frozen policy (with the
+    /// context vector), then the gaze head's forward, backward and step. Each call returns the
+    /// seconds of its two parts, `(relevance estimate, head)`.
+    ///
+    /// # Errors
+    /// Gaze head errors.
+    pub fn stage2_step(&self) -> Result<impl FnMut() -> (f64, f64) + '_> {
+        let o = &self.cfg.stage2.optim;
+        let lr = learning_rate(o.warmup_steps, o);
+        let weight = self.cfg.gaze.camera_mass_weight;
+        self.train_device.seed(self.cfg.seed.wrapping_add(20));
+        let mut head = self.head_cfg.init(&self.train_device)?;
+        let mut optim = make_optimizer(o);
+        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed.wrapping_add(21));
+        Ok(move || {
+            let t0 = Instant::now();
+            let flows = (0..self.spec.draws)
+                .map(|_| {
+                    FlowSample::draw(self.batch_inf.actions.clone(), &self.cfg.policy, &mut rng)
+                })
+                .collect::<std::result::Result<Vec<_>, _>>()
+                .expect("flow draw of a validated config");
+            let relevance = estimate(
+                &self.frozen,
+                &self.batch_inf.obs,
+                &self.images,
+                &flows,
+                &self.spec,
+                &mut rng,
+            )
+            .expect("relevance of the fixture's batch");
+            let prefix = self
+                .frozen
+                .prefix_from_tokens(
+                    &self
+                        .batch_inf
+                        .obs
+                        .with_tokens(relevance.clean_tokens.clone()),
+                )
+                .expect("prefix of the fixture's batch");
+            let rb = RelevanceBatch {
+                relevance,
+                context: prefix.context(),
+            };
+            sync(rb.context.clone());
+            let t1 = Instant::now();
+            let out = gaze_loss(&head, &self.spec, &rb, weight).expect("gaze loss");
+            let _ = scalar(out.loss.clone());
+            let grads = GradientsParams::from_grads(out.loss.backward(), &head);
+            let (grads, _) = clip_global_norm(&head, grads, o.grad_clip);
+            head = optim.step(lr, head.clone(), grads);
+            ((t1 - t0).as_secs_f64(), t1.elapsed().as_secs_f64())
+        })
+    }
+
+    /// A Stage III step (the alignment target `g_hat` from a freshly initialized, frozen gaze
+    /// head; the gradient by PCGrad or by the plain sum; clip; AdamW). Each returned closure
+    /// trains its own copy of the network.
+    ///
+    /// # Errors
+    /// Gaze head errors.
+    pub fn stage3_step(&self, pcgrad: bool) -> Result<impl FnMut() + '_> {
+        let o = &self.cfg.stage3.optim;
+        let lr = learning_rate(o.warmup_steps, o);
+        self.device.seed(self.cfg.seed.wrapping_add(30));
+        let head: GazeHead = self.head_cfg.init(&self.device)?;
+        let align = Alignment {
+            head,
+            frozen: self.frozen.clone(),
+            lambda: self.cfg.stage3.lambda_align,
+            pcgrad,
+        };
+        let mut net = self.init.clone();
+        let mut optim: ModuleOptimizer = make_optimizer(o);
+        Ok(move || {
+            let g_hat = align
+                .g_hat(&self.batch_train.obs, &self.train_device)
+                .expect("g_hat of the fixture's batch");
+            let grads = refine_grads(&net, &self.batch_train, &self.flow_train, g_hat, &align)
+                .expect("Stage III gradient");
+            let (grads, _) = clip_global_norm(&net, grads, o.grad_clip);
+            net = optim.step(lr, net.clone(), grads);
+        })
+    }
+
+    /// Chunk inference (`inference_steps` Euler steps) of `batch` training frames with the
+    /// prefix cached per chunk (`cached`) or recomputed every step.
+    ///
+    /// # Errors
+    /// Data errors.
+    pub fn sample(&self, batch: usize, cached: bool) -> Result<impl FnMut() + '_> {
+        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed.wrapping_add(40 + batch as u64));
+        let frames = self.data.sample_train(batch, &mut rng);
+        let b = self.data.batch(&frames, &self.device)?;
+        let noise = Tensor::<3>::random(
+            [batch, self.cfg.policy.chunk, ACTION_DIM],
+            Distribution::Normal(0.0, 1.0),
+            &self.device,
+        );
+        Ok(move || {
+            let out = if cached {
+                self.frozen.sample(&b.obs, noise.clone())
+            } else {
+                self.frozen.sample_uncached(&b.obs, noise.clone())
+            }
+            .expect("sample of the fixture's batch");
+            sync(out.actions);
+        })
+    }
+
+    /// A data batch: sample frames, decode them, upload (on the inference device).
+    pub fn data_batch(&self) -> impl FnMut() + '_ {
+        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed.wrapping_add(3));
+        let n = self.batch_size();
+        move || {
+            let f = self.data.sample_train(n, &mut rng);
+            let b = self
+                .data
+                .batch(&f, &self.device)
+                .expect("batch of the fixture's data");
+            sync(b.actions);
+        }
+    }
+
+    /// Times the parts of `relevance::estimate` separately (alternating), as it does them: the
+    /// clean tokens; `V` masked views encoded once each and spliced into the batch; the host blur
+    /// of `V * K` blocks per frame; their `V * K` encodes of `B` single views, spliced; one
+    /// batched loss over all `1 + V + V * K` variants.
+    ///
+    /// # Errors
+    /// Encoding or candidate-sampling errors.
+    pub fn relevance_parts(&self, rounds: usize, iters: usize) -> Result<RelevanceParts> {
+        let net = &self.frozen;
+        let (spec, images, flow) = (&self.spec, &self.images, &self.flow_inf);
+        let obs = &self.batch_inf.obs;
+        let b = images.len();
+        let views = net.views();
+        let [_, _, _, side, _] = obs.images.dims();
+        let device = obs.images.device();
+        let clean_tokens = net.encode_vision(obs.images.clone())?;
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let sampled: Vec<Vec<Vec<usize>>> = (0..b)
+            .map(|_| {
+                (0..views)
+                    .map(|_| spec.candidates.sample(spec.k, &mut rng))
+                    .collect()
+            })
+            .collect::<std::result::Result<_, _>>()?;
+        // (view, candidate slot) in the order `estimate` makes the variants.
+        let slots: Vec<(usize, usize)> = (0..views)
+            .flat_map(|v| (0..spec.k).map(move |k| (v, k)))
+            .collect();
+        let blur = || -> Vec<Tensor<5>> {
+            slots
+                .iter()
+                .map(|&(v, k)| {
+                    let mut pixels = Vec::with_capacity(b * 3 * side * side);
+                    for (img, frame) in images.iter().zip(&sampled) {
+                        let mut one = MultiViewImage::from_vec(1, side, img.view(v).to_vec())
+                            .expect("one view of a valid image");
+                        let candidate = spec.candidates.as_slice()[frame[v][k]];
+                        one.apply(&Intervention::BlurRegion {
+                            view: 0,
+                            candidate,
+                            sigma: spec.sigma,
+                        })
+                        .expect("blur of a sampled candidate");
+                        pixels.extend_from_slice(one.as_slice());
+                    }
+                    Tensor::<5>::from_data(TensorData::new(pixels, [b, 1, 3, side, side]), &device)
+                })
+                .collect()
+        };
+        let blurred = blur();
+        let masked_tokens = || -> Vec<Tensor<3>> {
+            (0..views)
+                .map(|v| {
+                    let mut masked = MultiViewImage::zeros(1, side).expect("image of a valid side");
+                    masked.mask_view(0, spec.fill).expect("mask of view 0");
+                    let pixels = Tensor::<5>::from_data(
+                        TensorData::new(masked.into_vec(), [1, 1, 3, side, side]),
+                        &device,
+                    );
+                    let t = net
+                        .encode_views(pixels, &[v])
+                        .expect("encode one view")
+                        .repeat_dim(0, b);
+                    splice_view(clean_tokens.clone(), v, t).expect("splice one view")
+                })
+                .collect()
+        };
+        let blurred_tokens = || -> Vec<Tensor<3>> {
+            slots
+                .iter()
+                .zip(&blurred)
+                .map(|(&(v, _), pixels)| {
+                    let t = net
+                        .encode_views(pixels.clone(), &[v])
+                        .expect("encode one view");
+                    splice_view(clean_tokens.clone(), v, t).expect("splice one view")
+                })
+                .collect()
+        };
+        let mut variants = vec![clean_tokens.clone()];
+        variants.extend(masked_tokens());
+        variants.extend(blurred_tokens());
+        let n = variants.len();
+        let stacked = TokenObservation {
+            vision_tokens: Tensor::cat(variants, 0),
+            state: obs.state.clone().repeat_dim(0, n),
+            language: obs.language.repeat_batch(n),
+        };
+        let flows = flow.repeat_batch(n);
+        let m: Vec<f64> = alternate(
+            "relevance parts",
+            vec![
+                Case::new("clean forward", || {
+                    sync(net.loss(obs, flow).expect("loss").per_sample);
+                }),
+                Case::new("clean encode_vision", || {
+                    sync(net.encode_vision(obs.images.clone()).expect("encode"));
+                }),
+                Case::new("masked views", || {
+                    for t in masked_tokens() {
+                        sync(t);
+                    }
+                }),
+                Case::new("host blur", || {
+                    let _ = blur();
+                }),
+                Case::new("blurred views", || {
+                    for t in blurred_tokens() {
+                        sync(t);
+                    }
+                }),
+                Case::new("variants loss", || {
+                    let out = net.loss_from_tokens(&stacked, &flows).expect("loss");
+                    sync(out.per_sample);
+                }),
+            ],
+            rounds,
+            iters,
+        )
+        .iter()
+        .map(Timing::median)
+        .collect();
+        Ok(RelevanceParts {
+            clean_forward: m[0],
+            clean_encode: m[1],
+            masked: m[2],
+            blur: m[3],
+            blurred_encode: m[4],
+            variants_loss: m[5],
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn medians_of_odd_even_and_empty_samples() {
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), 2.5);
+        assert!(median(&[]).is_nan());
+    }
+
+    #[test]
+    fn alternate_rotates_the_first_case_and_keeps_every_time() {
+        use std::cell::RefCell;
+        let order = RefCell::new(Vec::new());
+        let cases = vec![
+            Case::self_timed("a", |n| {
+                order.borrow_mut().push('a');
+                vec![1.0; n]
+            }),
+            Case::self_timed("b", |n| {
+                order.borrow_mut().push('b');
+                vec![2.0; n]
+            }),
+        ];
+        let t = alternate("test", cases, 3, 2);
+        // Warm-up a, b; then rounds ab, ba, ab.
+        assert_eq!(
+            order.into_inner(),
+            vec!['a', 'b', 'a', 'b', 'b', 'a', 'a', 'b']
+        );
+        assert_eq!(t[0].times_s, vec![1.0; 6]);
+        assert_eq!(t[1].median(), 2.0);
+        assert_eq!(t[1].name, "b");
+    }
+
+    #[test]
+    fn the_parameter_table_names_nested_modules_and_vec_items() {
+        let device = Device::flex();
+        let cfg = ExperimentConfig::default();
+        let net = policy_config(&cfg)
+            .init(&device)
+            .expect("default config is valid");
+        let table = param_table(&net);
+        let total: usize = table.iter().map(|(_, s)| s.iter().product::<usize>()).sum();
+        assert_eq!(total, net.num_params());
+        let d = cfg.vision.d_model;
+        assert!(table.contains(&("prefix.vit.blocks.0.qkv.weight".into(), vec![d, 3 * d])));
+        assert!(table.contains(&(
+            "expert.norm_out.gamma".into(),
+            vec![cfg.policy.expert_d_model]
+        )));
+    }
+}

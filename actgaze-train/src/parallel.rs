@@ -1,0 +1,120 @@
+//! Data parallelism inside one training step. burn-flex runs each op of these small models on
+//! one thread (a Stage I step takes the same time with one and two threads), so the batch is
+//! split into `shards` contiguous slices whose forward and backward passes run on separate
+//! rayon tasks; the gradients are summed in shard order.
+//!
+//! Each shard's loss is its mean scaled by `len / batch`, so the summed gradient is the gradient
+//! of the full batch's mean loss, up to float summation order. The numbers depend on `shards`,
+//! never on the thread count: one thread runs the same shards one after the other.
+
+use actgaze_policy::{FlowSample, LanguageTokens, Observation, PolicyNet};
+use burn::optim::GradientsParams;
+use burn::tensor::Tensor;
+use rayon::prelude::*;
+
+use crate::error::Result;
+use crate::grads::combine;
+
+/// The `[start, start + len)` slice of an observation and its flow draw.
+pub fn slice(
+    obs: &Observation,
+    flow: &FlowSample,
+    start: usize,
+    len: usize,
+) -> (Observation, FlowSample) {
+    (
+        Observation {
+            images: obs.images.clone().narrow(0, start, len),
+            state: obs.state.clone().narrow(0, start, len),
+            language: LanguageTokens {
+                ids: obs.language.ids.clone().narrow(0, start, len),
+                padding: obs.language.padding.clone().narrow(0, start, len),
+            },
+        },
+        FlowSample {
+            actions: flow.actions.clone().narrow(0, start, len),
+            t: flow.t.clone().narrow(0, start, len),
+            noise: flow.noise.clone().narrow(0, start, len),
+        },
+    )
+}
+
+/// `(start, len)` of `shards` near-equal contiguous slices of `batch` (fewer when the batch is
+/// smaller than `shards`).
+pub fn bounds(batch: usize, shards: usize) -> Vec<(usize, usize)> {
+    let n = shards.clamp(1, batch.max(1));
+    (0..n)
+        .map(|i| {
+            let start = i * batch / n;
+            (start, (i + 1) * batch / n - start)
+        })
+        .filter(|&(_, len)| len > 0)
+        .collect()
+}
+
+/// The gradient of the batch-mean action loss and the loss value, computed over `shards`
+/// slices in parallel.
+///
+/// # Errors
+/// Policy shape errors.
+pub fn action_grads(
+    net: &PolicyNet,
+    obs: &Observation,
+    flow: &FlowSample,
+    shards: usize,
+) -> Result<(GradientsParams, f32)> {
+    let batch = flow.batch_size();
+    let parts = bounds(batch, shards);
+    let run = |&(start, len): &(usize, usize)| -> Result<(GradientsParams, f32)> {
+        let (o, f) = if parts.len() == 1 {
+            (obs.clone(), flow.clone())
+        } else {
+            slice(obs, flow, start, len)
+        };
+        let loss: Tensor<1> = net
+            .loss(&o, &f)?
+            .mean()
+            .mul_scalar(len as f32 / batch as f32);
+        let value = loss.clone().into_scalar_f32();
+        Ok((GradientsParams::from_grads(loss.backward(), net), value))
+    };
+    let results: Vec<Result<(GradientsParams, f32)>> = if parts.len() == 1 {
+        parts.iter().map(run).collect()
+    } else {
+        parts.par_iter().map(run).collect()
+    };
+    let mut total: Option<GradientsParams> = None;
+    let mut value = 0.0f32;
+    for r in results {
+        let (g, v) = r?;
+        value += v;
+        total = Some(match total {
+            None => g,
+            Some(acc) => combine(net, acc, 1.0, g, 1.0),
+        });
+    }
+    Ok((total.unwrap_or_default(), value))
+}
+
+trait ScalarF32 {
+    fn into_scalar_f32(self) -> f32;
+}
+
+impl ScalarF32 for Tensor<1> {
+    fn into_scalar_f32(self) -> f32 {
+        self.try_into_vec_as::<f32>().expect("f32 scalar")[0]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::bounds;
+
+    #[test]
+    fn bounds_cover_the_batch_in_order() {
+        assert_eq!(bounds(16, 2), vec![(0, 8), (8, 8)]);
+        assert_eq!(bounds(5, 2), vec![(0, 2), (2, 3)]);
+        assert_eq!(bounds(3, 8), vec![(0, 1), (1, 1), (2, 1)]);
+        assert_eq!(bounds(7, 1), vec![(0, 7)]);
+    }
+}

@@ -1,0 +1,660 @@
+//! `cargo xtask bench`: the speed ratios of issue 7, measured in one process.
+//!
+//! For every size (`quick`: `configs/quick.toml`; `probe`: `configs/bench-probe.toml`), on a
+//! [`Fixture`] of that config (real demonstration frames generated in memory):
+//!
+//! - the Rust Stage I training step against the PyTorch twin's (`bench/twin.py serve`, a
+//!   persistent subprocess that times its own steps, so each round times Rust and torch back to
+//!   back), with the same batch and thread count;
+//! - the training step's achieved GFLOP/s against a 1024^3 matmul on the same backend;
+//! - the Stage II step (and its relevance estimate) against a clean forward pass;
+//! - the Stage III step with PCGrad against the plain sum;
+//! - chunk inference at batch 1 with the prefix recomputed every step against cached;
+//!
+//! and once, the simulator's three-view frames per second (one thread and the whole pool).
+//! Every comparison is one [`alternate`] group: the cases alternate in rounds, the first case
+//! rotating, and medians are compared. The measurement code is `actgaze_train::bench`, shared
+//! with `cargo bench -p actgaze-train --bench stages`. Writes `bench.json` atomically and prints
+//! a table with the machine. A missing or failing twin is reported (with the reason) and the
+//! rest still runs.
+
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, channel};
+use std::time::{Duration, Instant};
+
+use actgaze_core::config::SimConfig;
+use actgaze_core::{Condition, ExperimentConfig, TaskName};
+use actgaze_sim::{Episode, Expert};
+use actgaze_train::bench::{
+    Case, Fixture, MATMUL_N, Timing, alternate, matmul, matmul_gflops, median,
+};
+use anyhow::Context;
+use rayon::prelude::*;
+use serde_json::{Value, json};
+
+use crate::backend::SelectedBackend;
+
+/// Episodes whose frames the simulator case renders per iteration.
+const SIM_EPISODES: usize = 16;
+/// How long the twin may take to start (the first start installs torch into bench/.venv).
+const TWIN_START: Duration = Duration::from_secs(3600);
+/// How long one twin training step may take before the twin counts as hung.
+const TWIN_STEP: Duration = Duration::from_secs(120);
+
+/// A model size of the benchmark.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Size {
+    /// The quick preset (`configs/quick.toml`).
+    Quick,
+    /// The probe model of issue 7 (`configs/bench-probe.toml`).
+    Probe,
+}
+
+impl Size {
+    fn name(self) -> &'static str {
+        match self {
+            Size::Quick => "quick",
+            Size::Probe => "probe",
+        }
+    }
+
+    fn config(self) -> &'static str {
+        match self {
+            Size::Quick => "configs/quick.toml",
+            Size::Probe => "configs/bench-probe.toml",
+        }
+    }
+}
+
+/// What `cargo xtask bench` was asked for.
+#[derive(Debug, Clone)]
+pub struct Options {
+    /// Where `bench.json` goes.
+    pub out: PathBuf,
+    /// Rounds of every group.
+    pub rounds: usize,
+    /// Iterations of every case per round.
+    pub iters: usize,
+    /// The sizes, in order.
+    pub sizes: Vec<Size>,
+    /// Run the PyTorch twin.
+    pub twin: bool,
+}
+
+/// The PyTorch twin in its persistent mode: `step N` in, one JSON line of timings out.
+struct Twin {
+    child: Child,
+    stdin: ChildStdin,
+    lines: Receiver<String>,
+    /// The twin's `ready` line (torch version, threads, device, parameters).
+    info: Value,
+    /// Why it stopped answering, once it has.
+    error: Option<String>,
+}
+
+impl Twin {
+    /// Starts `python3 bench/twin.py serve` for `config` and waits for it to be ready.
+    fn start(
+        root: &Path,
+        config: &Path,
+        batch: usize,
+        threads: usize,
+        device: &str,
+    ) -> Result<Self, String> {
+        let script = root.join("bench/twin.py");
+        let mut child = Command::new("python3")
+            .arg(&script)
+            .arg("serve")
+            .arg("--config")
+            .arg(config)
+            .args(["--batch", &batch.to_string()])
+            .args(["--threads", &threads.to_string()])
+            .args(["--device", device])
+            .current_dir(root)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .map_err(|e| match e.kind() {
+                std::io::ErrorKind::NotFound => "python3 is not on PATH".to_string(),
+                _ => format!("cannot start python3 {}: {e}", script.display()),
+            })?;
+        let stdin = child.stdin.take().ok_or("the twin has no stdin")?;
+        let stdout = child.stdout.take().ok_or("the twin has no stdout")?;
+        let (tx, lines) = channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines() {
+                let Ok(line) = line else { break };
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        let mut twin = Twin {
+            child,
+            stdin,
+            lines,
+            info: Value::Null,
+            error: None,
+        };
+        let ready = twin.answer(TWIN_START)?;
+        if ready.get("ready").and_then(Value::as_bool) != Some(true) {
+            return Err(format!("unexpected first line from the twin: {ready}"));
+        }
+        twin.info = ready;
+        Ok(twin)
+    }
+
+    /// The next JSON line, or why there is none.
+    fn answer(&mut self, timeout: Duration) -> Result<Value, String> {
+        let line = match self.lines.recv_timeout(timeout) {
+            Ok(line) => line,
+            Err(RecvTimeoutError::Timeout) => {
+                return Err(format!(
+                    "no answer from the twin within {} s",
+                    timeout.as_secs()
+                ));
+            }
+            Err(RecvTimeoutError::Disconnected) => {
+                let status = self
+                    .child
+                    .wait()
+                    .map_or_else(|e| e.to_string(), |s| s.to_string());
+                return Err(format!(
+                    "the twin exited ({status}); see its messages above"
+                ));
+            }
+        };
+        let value: Value = serde_json::from_str(&line)
+            .map_err(|e| format!("the twin printed `{line}`, not JSON: {e}"))?;
+        if let Some(error) = value.get("error").and_then(Value::as_str) {
+            return Err(error.to_string());
+        }
+        Ok(value)
+    }
+
+    /// Runs `n` twin training steps; their seconds as the twin timed them (empty once failed).
+    fn steps(&mut self, n: usize) -> Vec<f64> {
+        if self.error.is_some() {
+            return Vec::new();
+        }
+        let result = writeln!(self.stdin, "step {n}")
+            .and_then(|()| self.stdin.flush())
+            .map_err(|e| format!("cannot write to the twin: {e}"))
+            .and_then(|()| self.answer(TWIN_STEP * n.max(1) as u32));
+        let times = result.and_then(|v| {
+            v.get("times_s")
+                .and_then(Value::as_array)
+                .map(|a| a.iter().filter_map(Value::as_f64).collect::<Vec<_>>())
+                .filter(|t| t.len() == n)
+                .ok_or_else(|| format!("unexpected answer from the twin: {v}"))
+        });
+        match times {
+            Ok(t) => t,
+            Err(e) => {
+                eprintln!("twin: {e}");
+                self.error = Some(e);
+                Vec::new()
+            }
+        }
+    }
+}
+
+impl Drop for Twin {
+    fn drop(&mut self) {
+        let _ = writeln!(self.stdin, "quit").and_then(|()| self.stdin.flush());
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while Instant::now() < deadline {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// How the twin fared at one size.
+enum TwinOutcome {
+    /// Not asked for (`--no-twin`).
+    Off,
+    /// Could not start or failed while timing, with the reason.
+    Failed(String),
+    /// Timed; its `ready` line.
+    Ran(Value),
+}
+
+/// The results of one size.
+struct SizeResult {
+    size: Size,
+    batch: usize,
+    params: usize,
+    twin_params: Option<u64>,
+    twin: TwinOutcome,
+    /// Median seconds: Rust training step (against the twin), twin step.
+    step: f64,
+    twin_step: f64,
+    /// Median seconds: Rust training step (against the matmul), the matmul.
+    step_peak: f64,
+    matmul: f64,
+    train_gflop: f64,
+    stage2: f64,
+    relevance: f64,
+    clean_forward: f64,
+    stage3_pcgrad: f64,
+    stage3_plain: f64,
+    inference_cached: f64,
+    inference_uncached: f64,
+}
+
+impl SizeResult {
+    fn gflops(&self) -> f64 {
+        self.train_gflop / self.step_peak
+    }
+
+    fn matmul_gflops(&self) -> f64 {
+        matmul_gflops(MATMUL_N, self.matmul)
+    }
+
+    fn ratios(&self) -> Value {
+        json!({
+            "rust_over_torch_train_step": self.step / self.twin_step,
+            "train_step_percent_of_matmul_gflops": 100.0 * self.gflops() / self.matmul_gflops(),
+            "stage2_step_over_clean_forward": self.stage2 / self.clean_forward,
+            "stage2_relevance_over_clean_forward": self.relevance / self.clean_forward,
+            "stage3_pcgrad_over_plain": self.stage3_pcgrad / self.stage3_plain,
+            "inference_uncached_over_cached": self.inference_uncached / self.inference_cached,
+        })
+    }
+
+    fn json(&self) -> Value {
+        let ms = |s: f64| s * 1e3;
+        let twin = match &self.twin {
+            TwinOutcome::Off => json!({"status": "off", "reason": "--no-twin"}),
+            TwinOutcome::Failed(why) => json!({"status": "skipped", "reason": why}),
+            TwinOutcome::Ran(info) => json!({"status": "ran", "info": info}),
+        };
+        json!({
+            "config": self.size.config(),
+            "batch": self.batch,
+            "params": {"rust": self.params, "twin": self.twin_params},
+            "twin": twin,
+            "train_step_gflop": self.train_gflop,
+            "ms": {
+                "rust_train_step": ms(self.step),
+                "twin_train_step": ms(self.twin_step),
+                "rust_train_step_beside_matmul": ms(self.step_peak),
+                "matmul_1024": ms(self.matmul),
+                "stage2_step": ms(self.stage2),
+                "stage2_relevance": ms(self.relevance),
+                "clean_forward": ms(self.clean_forward),
+                "stage3_pcgrad": ms(self.stage3_pcgrad),
+                "stage3_plain": ms(self.stage3_plain),
+                "inference_b1_cached": ms(self.inference_cached),
+                "inference_b1_uncached": ms(self.inference_uncached),
+            },
+            "gflops": {"train_step": self.gflops(), "matmul_1024": self.matmul_gflops()},
+            "ratios": self.ratios(),
+        })
+    }
+}
+
+fn medians(t: &[Timing]) -> Vec<f64> {
+    t.iter().map(Timing::median).collect()
+}
+
+/// Every measurement of one size.
+fn bench_size(
+    size: Size,
+    root: &Path,
+    opts: &Options,
+    selected: &SelectedBackend,
+) -> anyhow::Result<SizeResult> {
+    let path = root.join(size.config());
+    let cfg = ExperimentConfig::load(&path)?;
+    let started = Instant::now();
+    let fx = Fixture::new(cfg, selected.device.clone())
+        .with_context(|| format!("preparing the {} size", size.name()))?;
+    eprintln!(
+        "{}: {} parameters, batch {}, fixture ready in {:.1} s",
+        size.name(),
+        fx.params(),
+        fx.batch_size(),
+        started.elapsed().as_secs_f64()
+    );
+    let (rounds, iters) = (opts.rounds, opts.iters);
+
+    // The training step against the twin.
+    let twin_device = if selected.name == "wgpu" {
+        "cuda"
+    } else {
+        "cpu"
+    };
+    let mut outcome = TwinOutcome::Off;
+    let mut twin = None;
+    if opts.twin {
+        match Twin::start(root, &path, fx.batch_size(), selected.threads, twin_device) {
+            Ok(t) => twin = Some(t),
+            Err(why) => {
+                eprintln!("twin skipped: {why}");
+                outcome = TwinOutcome::Failed(why);
+            }
+        }
+    }
+    let twin_params = twin
+        .as_ref()
+        .and_then(|t| t.info.get("params").and_then(Value::as_u64));
+    let mut versus = None;
+    if let Some(t) = twin.as_mut() {
+        let m = medians(&alternate(
+            &format!("{}: training step, Rust vs PyTorch", size.name()),
+            vec![
+                Case::new("Rust step", fx.stage1_step()),
+                Case::self_timed("PyTorch twin step", |n| t.steps(n)),
+            ],
+            rounds,
+            iters,
+        ));
+        outcome = match t.error.take() {
+            Some(why) => TwinOutcome::Failed(why),
+            None => TwinOutcome::Ran(t.info.clone()),
+        };
+        versus = Some((m[0], m[1]));
+    }
+    // The twin process ends here, before the Rust-only groups.
+    drop(twin);
+    let mut result = finish(size, &fx, outcome, versus, rounds, iters, selected)?;
+    result.twin_params = twin_params;
+    Ok(result)
+}
+
+/// The measurements of a size other than the twin's (`versus`: the Rust and twin medians
+/// when the twin group ran).
+fn finish(
+    size: Size,
+    fx: &Fixture,
+    twin: TwinOutcome,
+    versus: Option<(f64, f64)>,
+    rounds: usize,
+    iters: usize,
+    selected: &SelectedBackend,
+) -> anyhow::Result<SizeResult> {
+    let name = size.name();
+    let peak = medians(&alternate(
+        &format!("{name}: training step vs matmul {MATMUL_N}^3"),
+        vec![
+            Case::new("Rust step", fx.stage1_step()),
+            Case::new("matmul", matmul(MATMUL_N, &selected.device)),
+        ],
+        rounds,
+        iters,
+    ));
+    let (step, twin_step) = versus.unwrap_or((peak[0], f64::NAN));
+
+    let mut parts: Vec<(f64, f64)> = Vec::new();
+    let mut stage2 = fx.stage2_step()?;
+    let s2 = medians(&alternate(
+        &format!("{name}: Stage II step vs clean forward"),
+        vec![
+            Case::new("Stage II step", || parts.push(stage2())),
+            Case::new("clean forward", fx.clean_forward()),
+        ],
+        rounds,
+        iters,
+    ));
+    // The first entry is the warm-up.
+    let measured = &parts[1.min(parts.len())..];
+    let relevance = median(&measured.iter().map(|p| p.0).collect::<Vec<_>>());
+
+    let s3 = medians(&alternate(
+        &format!("{name}: Stage III step, PCGrad vs plain sum"),
+        vec![
+            Case::new("PCGrad", fx.stage3_step(true)?),
+            Case::new("plain sum", fx.stage3_step(false)?),
+        ],
+        rounds,
+        iters,
+    ));
+    let inf = medians(&alternate(
+        &format!("{name}: inference chunk at batch 1, cached vs recomputed prefix"),
+        vec![
+            Case::new("cached prefix", fx.sample(1, true)?),
+            Case::new("recomputed prefix", fx.sample(1, false)?),
+        ],
+        rounds,
+        iters + 1,
+    ));
+    Ok(SizeResult {
+        size,
+        batch: fx.batch_size(),
+        params: fx.params(),
+        twin_params: None,
+        twin,
+        step,
+        twin_step,
+        step_peak: peak[0],
+        matmul: peak[1],
+        train_gflop: fx.train_step_gflop(),
+        stage2: s2[0],
+        relevance,
+        clean_forward: s2[1],
+        stage3_pcgrad: s3[0],
+        stage3_plain: s3[1],
+        inference_cached: inf[0],
+        inference_uncached: inf[1],
+    })
+}
+
+/// Episodes advanced to their aligning phase, so that every view shows the object and target
+/// (as `actgaze-sim/benches/sim.rs` measures frames).
+fn aligned_episodes(cfg: &SimConfig, n: usize) -> Vec<Episode> {
+    (0..n as u64)
+        .map(|seed| {
+            let task = TaskName::ALL[seed as usize % 4];
+            let mut ep = Episode::new(task, Condition::Clean, seed, cfg);
+            let mut ex = Expert::new(seed, cfg.expert_noise);
+            for _ in 0..22 {
+                let a = ex.act(&ep);
+                ep.step(&a.executed);
+            }
+            ep
+        })
+        .collect()
+}
+
+/// Three-view frames per second of the simulator, on one thread and on the whole pool.
+fn sim_frames(cfg: &SimConfig, rounds: usize, iters: usize) -> (f64, f64) {
+    let eps = aligned_episodes(cfg, SIM_EPISODES);
+    let m = medians(&alternate(
+        &format!(
+            "simulator: {SIM_EPISODES} three-view frames of {} px",
+            cfg.image_side
+        ),
+        vec![
+            Case::new("one thread", || {
+                let _ = eps.iter().map(|e| e.frame().rgb.len()).sum::<usize>();
+            }),
+            Case::new("all threads", || {
+                let _ = eps.par_iter().map(|e| e.frame().rgb.len()).sum::<usize>();
+            }),
+        ],
+        rounds,
+        iters,
+    ));
+    let n = SIM_EPISODES as f64;
+    (n / m[0], n / m[1])
+}
+
+fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into())
+}
+
+fn cell(v: f64, unit: &str) -> String {
+    if v.is_finite() {
+        format!("{v:.2}{unit}")
+    } else {
+        "-".into()
+    }
+}
+
+fn print_table(results: &[SizeResult], sim: (f64, f64), machine: &str, selected: &SelectedBackend) {
+    println!();
+    println!("cargo xtask bench | {machine}");
+    println!("{}", selected.banner());
+    for r in results {
+        let twin = match &r.twin {
+            TwinOutcome::Off => "off (--no-twin)".to_string(),
+            TwinOutcome::Failed(why) => format!("skipped: {why}"),
+            TwinOutcome::Ran(info) => format!(
+                "torch {} on {}, {} threads, OMP_WAIT_POLICY={}",
+                info.get("torch").and_then(Value::as_str).unwrap_or("?"),
+                info.get("device").and_then(Value::as_str).unwrap_or("?"),
+                info.get("threads").and_then(Value::as_u64).unwrap_or(0),
+                info.get("omp_wait_policy")
+                    .and_then(Value::as_str)
+                    .unwrap_or("unset")
+            ),
+        };
+        println!("PyTorch twin at {}: {twin}", r.size.name());
+    }
+    let mut header = format!("{:<50}", "measure");
+    for r in results {
+        header += &format!(" {:>16}", format!("{} (b{})", r.size.name(), r.batch));
+    }
+    println!();
+    println!("{header}");
+    type Row = (&'static str, fn(&SizeResult) -> String);
+    let rows: Vec<Row> = vec![
+        ("parameters, Rust / twin", |r| {
+            let twin = r.twin_params.map_or("-".into(), |p| p.to_string());
+            format!("{} / {twin}", r.params)
+        }),
+        ("training step, Rust (ms)", |r| cell(r.step * 1e3, "")),
+        ("training step, PyTorch twin (ms)", |r| {
+            cell(r.twin_step * 1e3, "")
+        }),
+        ("  ratio Rust / PyTorch", |r| {
+            cell(r.step / r.twin_step, "x")
+        }),
+        ("training step, achieved GFLOP/s", |r| cell(r.gflops(), "")),
+        ("matmul 1024^3 f32, GFLOP/s", |r| {
+            cell(r.matmul_gflops(), "")
+        }),
+        ("  training step / matmul", |r| {
+            cell(100.0 * r.gflops() / r.matmul_gflops(), "%")
+        }),
+        ("Stage II step (ms)", |r| cell(r.stage2 * 1e3, "")),
+        ("  relevance estimate (ms)", |r| cell(r.relevance * 1e3, "")),
+        ("clean forward (ms)", |r| cell(r.clean_forward * 1e3, "")),
+        ("  ratio Stage II step / clean forward", |r| {
+            cell(r.stage2 / r.clean_forward, "x")
+        }),
+        ("  ratio relevance estimate / clean forward", |r| {
+            cell(r.relevance / r.clean_forward, "x")
+        }),
+        ("Stage III step, PCGrad (ms)", |r| {
+            cell(r.stage3_pcgrad * 1e3, "")
+        }),
+        ("Stage III step, plain sum (ms)", |r| {
+            cell(r.stage3_plain * 1e3, "")
+        }),
+        ("  ratio PCGrad / plain sum", |r| {
+            cell(r.stage3_pcgrad / r.stage3_plain, "x")
+        }),
+        ("inference chunk b1, cached prefix (ms)", |r| {
+            cell(r.inference_cached * 1e3, "")
+        }),
+        ("inference chunk b1, recomputed prefix (ms)", |r| {
+            cell(r.inference_uncached * 1e3, "")
+        }),
+        ("  ratio recomputed / cached", |r| {
+            cell(r.inference_uncached / r.inference_cached, "x")
+        }),
+    ];
+    for (label, f) in rows {
+        let mut line = format!("{label:<50}");
+        for r in results {
+            line += &format!(" {:>16}", f(r));
+        }
+        println!("{line}");
+    }
+    println!(
+        "{:<50} {:>16}",
+        "simulator three-view frames/s, one thread",
+        cell(sim.0, "")
+    );
+    println!(
+        "{:<50} {:>16}",
+        format!(
+            "simulator three-view frames/s, {} threads",
+            selected.threads
+        ),
+        cell(sim.1, "")
+    );
+}
+
+/// Runs the benchmark (see the module docs).
+///
+/// # Errors
+/// Config, data or network errors, and a `bench.json` that cannot be written; a twin that
+/// cannot run is reported in the results instead.
+pub fn run(opts: &Options, selected: &SelectedBackend, root: &Path) -> anyhow::Result<()> {
+    if opts.rounds == 0 || opts.iters == 0 {
+        anyhow::bail!("--rounds and --iters must be at least 1");
+    }
+    if opts.sizes.is_empty() {
+        anyhow::bail!("--sizes names no size (quick, probe)");
+    }
+    let started = Instant::now();
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let machine = format!("{}, {cores} logical cores", cpu_model());
+    let mut results = Vec::new();
+    for &size in &opts.sizes {
+        results.push(bench_size(size, root, opts, selected)?);
+    }
+    let sim_cfg = ExperimentConfig::load(&root.join(opts.sizes[0].config()))?.sim;
+    let sim = sim_frames(&sim_cfg, opts.rounds, opts.iters);
+    print_table(&results, sim, &machine, selected);
+
+    let sizes: serde_json::Map<String, Value> = results
+        .iter()
+        .map(|r| (r.size.name().to_string(), r.json()))
+        .collect();
+    let report = json!({
+        "bench": "cargo xtask bench",
+        "machine": {
+            "cpu": cpu_model(),
+            "cores": cores,
+            "backend": selected.name,
+            "device": selected.description,
+            "threads": selected.threads,
+        },
+        "rounds": opts.rounds,
+        "iters_per_round": opts.iters,
+        "sizes": sizes,
+        "simulator": {
+            "image_side": sim_cfg.image_side,
+            "frames_per_s_one_thread": sim.0,
+            "frames_per_s_all_threads": sim.1,
+        },
+        "wall_s": started.elapsed().as_secs_f64(),
+    });
+    actgaze_core::run::write_json(&opts.out, &report)?;
+    println!(
+        "wrote {} ({:.0} s in all)",
+        opts.out.display(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}

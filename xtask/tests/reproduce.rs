@@ -1,0 +1,171 @@
+//! `cargo xtask reproduce` end to end on the smoke preset: it stops after a slice and resumes
+//! without redoing finished experiments, and every number of the combined report comes from
+//! an experiment's report, whose numbers are in turn recomputed from its saved records.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use actgaze_core::run::read_json;
+use actgaze_eval::report::{Records, Report, recompute_from_records};
+use serde_json::Value;
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("workspace root")
+        .to_path_buf()
+}
+
+fn reproduce(out: &Path, extra: &[&str]) -> std::process::Output {
+    let output = Command::new(env!("CARGO_BIN_EXE_xtask"))
+        .current_dir(root())
+        .args([
+            "reproduce",
+            "--config",
+            "configs/smoke.toml",
+            "--backend",
+            "cpu",
+        ])
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .expect("xtask runs");
+    assert!(
+        output.status.success(),
+        "reproduce failed:\n{}\n{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    output
+}
+
+fn markers(out: &Path) -> BTreeMap<String, String> {
+    std::fs::read_dir(out.join("done"))
+        .map(|d| {
+            d.filter_map(|e| e.ok())
+                .map(|e| {
+                    (
+                        e.file_name().to_string_lossy().into_owned(),
+                        std::fs::read_to_string(e.path()).expect("marker"),
+                    )
+                })
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+#[test]
+fn reproduce_stops_resumes_and_reports_only_recomputable_numbers() {
+    let out = std::env::temp_dir().join(format!("actgaze-reproduce-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+
+    // A slice of three experiments, then a stop.
+    reproduce(&out, &["--stop-after", "3"]);
+    let first = markers(&out);
+    assert_eq!(first.len(), 3, "three experiments finished: {first:?}");
+    let partial: Value = read_json(&out.join("reproduce.json")).expect("partial report");
+    assert!(!partial["pending"].as_array().expect("pending").is_empty());
+    assert!(
+        std::fs::read_to_string(out.join("reproduce.md"))
+            .expect("md")
+            .contains("Partial")
+    );
+
+    // The same command finishes the rest and leaves the finished ones alone.
+    reproduce(&out, &[]);
+    let all = markers(&out);
+    for (name, text) in &first {
+        assert_eq!(&all[name], text, "{name} was not redone");
+    }
+    let combined: Value = read_json(&out.join("reproduce.json")).expect("report");
+    assert!(combined["pending"].as_array().expect("pending").is_empty());
+    assert_eq!(all.len(), combined["done"].as_array().expect("done").len());
+
+    // Every experiment's report is recomputed from its records.
+    let sources = combined["sources"].as_object().expect("sources");
+    let mut reports: BTreeMap<String, Report> = BTreeMap::new();
+    for (id, rel) in sources {
+        let rel = rel.as_str().expect("path");
+        let report: Report = read_json(&out.join(rel)).expect("report json");
+        let records: Records =
+            read_json(&out.join(rel.replace(".json", "-records.json"))).expect("records");
+        let (s_gt, success, p) = recompute_from_records(&records);
+        assert_eq!(s_gt, report.s_gt, "{id}");
+        assert_eq!(success, report.success, "{id}");
+        assert_eq!(p, report.p_values, "{id}");
+        reports.insert(id.clone(), report);
+    }
+
+    // Table I and II cells are the main runs' numbers, for all four tasks.
+    let table1 = combined["table1"].as_array().expect("table1");
+    assert_eq!(table1.len(), 4);
+    for row in table1 {
+        let task = row["task"].as_str().expect("task");
+        let main = &reports[&format!("main-{task}")];
+        for key in ["base_attention", "gaze_head", "refined_attention", "chance"] {
+            assert_eq!(
+                row["s_gt"][key].as_f64(),
+                main.s_gt.get(key).copied(),
+                "{task} {key}"
+            );
+        }
+    }
+    for row in combined["table2"].as_array().expect("table2") {
+        let task = row["task"].as_str().expect("task");
+        let main = &reports[&format!("main-{task}")];
+        assert_eq!(
+            row["actgaze"]["successes"].as_u64(),
+            Some(main.success["actgaze"].successes as u64)
+        );
+        assert_eq!(
+            row["p"].as_f64(),
+            main.p_values.get("actgaze_vs_base").copied()
+        );
+    }
+    // The ablation, robustness and refinement tables are filled from their own experiments.
+    let ablation = combined["ablation"].as_array().expect("ablation");
+    for method in ["w/o CF supervision", "w/o staged training", "ActGaze"] {
+        for task in ["straw", "lego"] {
+            assert!(
+                ablation
+                    .iter()
+                    .any(|c| c["method"] == method && c["column"] == task),
+                "ablation cell {method} / {task}"
+            );
+        }
+    }
+    let joint = &reports["joint-lego"];
+    let cell = ablation
+        .iter()
+        .find(|c| c["method"] == "w/o staged training" && c["column"] == "lego")
+        .expect("joint cell");
+    assert_eq!(
+        cell["success"]["successes"].as_u64(),
+        Some(joint.success["actgaze"].successes as u64)
+    );
+    assert_eq!(joint.checkpoints["actgaze"], "joint");
+    assert_eq!(
+        reports["nocf-lego"].checkpoints["gaze_head"],
+        "gaze on stage1"
+    );
+    let robustness = combined["robustness"].as_array().expect("robustness");
+    assert!(robustness.iter().any(|c| c["column"] == "clutter"));
+    assert_eq!(reports["robust-clutter"].condition.as_str(), "clutter");
+    let rounds = combined["rounds"].as_array().expect("rounds");
+    assert_eq!(rounds.len(), 3, "rounds 0, 1, 2 of the smoke preset");
+    assert_eq!(
+        rounds[2]["s_gt_attention"].as_f64(),
+        reports["round-2"].s_gt.get("refined_attention").copied()
+    );
+    // Loss curves of every trained stage.
+    for f in [
+        "main-lego/loss-stage1.svg",
+        "joint-lego/loss-joint.svg",
+        "rounds-lego/loss-stage3-r2.svg",
+    ] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    std::fs::remove_dir_all(&out).ok();
+}
