@@ -1,4 +1,4 @@
-//! A Stage I step with the batch split into 1, 2, 4 and 8 data-parallel shards
+//! A Stage I step with the batch split into 1, 2, 4 and 8 micro-batches
 //! ([`actgaze_train::parallel`]), alternating A/B in one process, at the quick preset's size.
 //!
 //! `cargo run --release -p actgaze-train --example shards [-- CONFIG ROUNDS]`

@@ -1,16 +1,18 @@
-//! Data parallelism inside one training step. burn-flex runs each op of these small models on
-//! one thread (a Stage I step takes the same time with one and two threads), so the batch is
-//! split into `shards` contiguous slices whose forward and backward passes run on separate
-//! rayon tasks; the gradients are summed in shard order.
+//! Micro-batched training steps. A batch is split into `shards` contiguous micro-batches whose
+//! forward and backward passes run one after the other; the gradients are summed in shard
+//! order. Each shard's loss is its mean scaled by `len / batch`, so the sum is the gradient of
+//! the full batch's mean loss, up to float summation order.
 //!
-//! Each shard's loss is its mean scaled by `len / batch`, so the summed gradient is the gradient
-//! of the full batch's mean loss, up to float summation order. The numbers depend on `shards`,
-//! never on the thread count: one thread runs the same shards one after the other.
+//! Why: on burn-flex a Stage I step at batch 16 takes about 1.1 s whole and about 0.68 s as
+//! eight micro-batches of two frames (measured with one thread and with two: the gain is the
+//! same, so it comes from the smaller per-op tensors — the ViT's attention probabilities
+//! `[frames * 3 * heads, 256, 256]` stay in cache — not from threads). The shards are not run
+//! on parallel threads: two concurrent backward passes through burn's autodiff deadlocked on its
+//! graph lock. The numbers depend on `shards` only.
 
 use actgaze_policy::{FlowSample, LanguageTokens, Observation, PolicyNet};
 use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
-use rayon::prelude::*;
 
 use crate::error::Result;
 use crate::grads::combine;
@@ -53,7 +55,7 @@ pub fn bounds(batch: usize, shards: usize) -> Vec<(usize, usize)> {
 }
 
 /// The gradient of the batch-mean action loss and the loss value, computed over `shards`
-/// slices in parallel.
+/// micro-batches in order.
 ///
 /// # Errors
 /// Policy shape errors.
@@ -65,7 +67,9 @@ pub fn action_grads(
 ) -> Result<(GradientsParams, f32)> {
     let batch = flow.batch_size();
     let parts = bounds(batch, shards);
-    let run = |&(start, len): &(usize, usize)| -> Result<(GradientsParams, f32)> {
+    let mut total: Option<GradientsParams> = None;
+    let mut value = 0.0f32;
+    for &(start, len) in &parts {
         let (o, f) = if parts.len() == 1 {
             (obs.clone(), flow.clone())
         } else {
@@ -75,19 +79,8 @@ pub fn action_grads(
             .loss(&o, &f)?
             .mean()
             .mul_scalar(len as f32 / batch as f32);
-        let value = loss.clone().into_scalar_f32();
-        Ok((GradientsParams::from_grads(loss.backward(), net), value))
-    };
-    let results: Vec<Result<(GradientsParams, f32)>> = if parts.len() == 1 {
-        parts.iter().map(run).collect()
-    } else {
-        parts.par_iter().map(run).collect()
-    };
-    let mut total: Option<GradientsParams> = None;
-    let mut value = 0.0f32;
-    for r in results {
-        let (g, v) = r?;
-        value += v;
+        value += loss.clone().into_scalar_f32();
+        let g = GradientsParams::from_grads(loss.backward(), net);
         total = Some(match total {
             None => g,
             Some(acc) => combine(net, acc, 1.0, g, 1.0),

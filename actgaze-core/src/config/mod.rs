@@ -370,9 +370,9 @@ pub struct OptimConfig {
     pub val_every: usize,
     /// Steps between checkpoints.
     pub checkpoint_every: usize,
-    /// Data-parallel shards of each batch in the action-loss-only stages (Stage I and the
-    /// base): each shard's forward and backward run on their own thread and the gradients are
-    /// summed. The numbers depend on `shards`, not on the thread count. 1 = off.
+    /// Micro-batches per batch in the action-loss-only stages (Stage I and the base): the
+    /// forward and backward of each run in turn and the gradients are summed, which gives the
+    /// batch's gradient faster on burn-flex (smaller tensors stay in cache). 1 = off.
     pub shards: usize,
 }
 
