@@ -90,6 +90,16 @@ pub struct Methods {
 }
 
 impl Methods {
+    /// Every checkpoint these methods read.
+    pub fn checkpoints(&self) -> Vec<&str> {
+        let mut names: Vec<&str> = self.base.as_deref().into_iter().collect();
+        if let Some((head, policy)) = &self.gaze {
+            names.extend([head.as_str(), policy.as_str()]);
+        }
+        names.extend(self.refined.as_deref());
+        names
+    }
+
     /// The standard pipeline's checkpoints that `run_dir` holds: base `base` (or `stage1` before
     /// Stage III), gaze `gaze` on `stage1`, refined `stage3`.
     pub fn standard(run_dir: &Path) -> Methods {
@@ -186,16 +196,7 @@ pub fn evaluate_and_report(
     let run = RunLayout::new(run_dir);
     let cfg = ExperimentConfig::load(&run.config())?;
     let have = |n: &str| run.checkpoint_meta(n).is_file();
-    let mut needed: Vec<&str> = methods.base.as_deref().into_iter().collect();
-    needed.extend(
-        methods
-            .gaze
-            .as_ref()
-            .map(|(h, p)| [h.as_str(), p.as_str()])
-            .into_iter()
-            .flatten(),
-    );
-    needed.extend(methods.refined.as_deref());
+    let needed = methods.checkpoints();
     if let Some(missing) = needed.iter().find(|n| !have(n)) {
         return Err(EvalError::Run {
             path: run_dir.to_path_buf(),
@@ -320,16 +321,7 @@ pub fn evaluate_and_report(
     let (s_gt, success, p_values) = recompute_from_records(&records);
     // Steps of the standard stages and of every checkpoint the report evaluates.
     let mut names: Vec<&str> = vec!["stage1", "gaze", "base", "stage3"];
-    names.extend(methods.base.as_deref());
-    names.extend(
-        methods
-            .gaze
-            .as_ref()
-            .map(|(h, p)| [h.as_str(), p.as_str()])
-            .into_iter()
-            .flatten(),
-    );
-    names.extend(methods.refined.as_deref());
+    names.extend(methods.checkpoints());
     let steps = names
         .iter()
         .filter_map(|n| {
