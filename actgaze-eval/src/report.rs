@@ -10,7 +10,8 @@
 //! | `s_gt` | `{base_attention, gaze_head, refined_attention, chance, frames}` (missing stages omitted) |
 //! | `success` | `{method: {successes, episodes, ci95: [lo, hi]}}` for `base` and `actgaze` |
 //! | `p_values` | `{"actgaze_vs_base": exact McNemar p}` |
-//! | `steps` | optimization steps per stage (`stage1`, `stage2`, `base`, `stage3`) |
+//! | `steps` | optimization steps per stage (`stage1`, `stage2`, `base`, `stage3`, and any other checkpoint evaluated) |
+//! | `checkpoints` | the checkpoint behind each method (`base`, `gaze_head` as `head on policy`, `actgaze`) |
 //! | `wall_s`, `backend` | evaluation wall time, backend name |
 
 use std::collections::BTreeMap;
