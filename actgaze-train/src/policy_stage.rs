@@ -170,6 +170,25 @@ pub struct Alignment {
 }
 
 impl Alignment {
+    /// Stage III's guidance of a run: the saved gaze head `head`, the saved policy `frozen`
+    /// whose tokens it reads, and `[stage3]`'s `lambda_align` and `pcgrad`.
+    ///
+    /// # Errors
+    /// Checkpoint errors naming the file.
+    pub fn load(ctx: &TrainContext, head: &str, frozen: &str) -> Result<Alignment> {
+        Ok(Alignment {
+            head: actgaze_gaze::load_gaze_head(
+                &ctx.run.checkpoint(head),
+                &ctx.run.checkpoint_meta(head),
+                &ctx.device,
+            )?
+            .0,
+            frozen: ctx.load_policy(frozen, &ctx.device)?,
+            lambda: ctx.cfg.stage3.lambda_align,
+            pcgrad: ctx.cfg.stage3.pcgrad,
+        })
+    }
+
     /// `g_hat` `[B, V * 256]` of a training batch, computed on the inference device and returned
     /// as a constant on `device`.
     ///

@@ -175,17 +175,7 @@ pub fn train(
                     "base: {} more steps of Stage I, validation action loss {:.5} ({:.0} s)",
                     base.steps, base.val_loss, base.wall_s
                 );
-                let align = Alignment {
-                    head: actgaze_gaze::load_gaze_head(
-                        &ctx.run.checkpoint("gaze"),
-                        &ctx.run.checkpoint_meta("gaze"),
-                        &ctx.device,
-                    )?
-                    .0,
-                    frozen: ctx.load_policy("stage1", &ctx.device)?,
-                    lambda: cfg.stage3.lambda_align,
-                    pcgrad: cfg.stage3.pcgrad,
-                };
+                let align = Alignment::load(&ctx, "gaze", "stage1")?;
                 let s = train_policy(
                     &mut ctx,
                     "stage3",

@@ -443,17 +443,7 @@ fn refine(
         return Ok(());
     }
     let cfg = ctx.cfg.clone();
-    let align = Alignment {
-        head: actgaze_gaze::load_gaze_head(
-            &ctx.run.checkpoint(head),
-            &ctx.run.checkpoint_meta(head),
-            &ctx.device,
-        )?
-        .0,
-        frozen: ctx.load_policy(frozen, &ctx.device)?,
-        lambda: cfg.stage3.lambda_align,
-        pcgrad: cfg.stage3.pcgrad,
-    };
+    let align = Alignment::load(ctx, head, frozen)?;
     let s = train_policy(
         ctx,
         out_name,
