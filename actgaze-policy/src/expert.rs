@@ -11,16 +11,16 @@
 //! The attention probabilities are explicit (not fused) because `alpha` comes from them:
 //! `alpha = renorm_vision( mean_{layers, heads, action queries} P[query, vision key] )`.
 
+use actgaze_core::PATCHES_PER_VIEW;
+use actgaze_vision::{MASKED_SCORE, softmax};
 use burn::config::Config;
 use burn::module::{Module, Param};
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
-use burn::tensor::activation::{gelu, silu, softmax};
+use burn::tensor::activation::{gelu, silu};
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::prefix::Prefix;
 
-/// Additive score of a padding key: `exp` underflows to exactly 0 after the softmax's max shift.
-const MASKED_SCORE: f32 = -1.0e9;
 /// openpi's sin-cos time embedding periods.
 const MIN_PERIOD: f64 = 4e-3;
 const MAX_PERIOD: f64 = 4.0;
@@ -106,12 +106,13 @@ pub struct ActionExpert {
     heads: usize,
 }
 
-/// Keys and values of the prefix for one expert layer, `[batch, heads, prefix_len, d_head]`.
+/// Keys and values of the prefix for one expert layer. The keys are stored transposed, so the
+/// score product needs no transposed copy.
 #[derive(Debug, Clone)]
 pub struct LayerKeyValue {
-    /// Keys.
-    pub key: Tensor<4>,
-    /// Values.
+    /// Keys, transposed: `[batch, heads, d_head, prefix_len]`.
+    pub key_t: Tensor<4>,
+    /// Values: `[batch, heads, prefix_len, d_head]`.
     pub value: Tensor<4>,
 }
 
@@ -132,6 +133,16 @@ impl PrefixCache {
     pub fn batch_size(&self) -> usize {
         self.key_bias.dims()[0]
     }
+}
+
+/// New vision tokens for one view of a batch (an intervention variant's, see
+/// [`ActionExpert::variant_cache`]).
+#[derive(Debug, Clone)]
+pub struct ViewChange {
+    /// The view whose tokens are replaced.
+    pub view: usize,
+    /// Its new tokens `[batch or 1, 256, d_prefix]`.
+    pub tokens: Tensor<3>,
 }
 
 /// The expert's prediction for one `(x_t, t)`.
@@ -175,11 +186,17 @@ impl ExpertLayer {
         let kv = self
             .prefix_kv
             .forward(self.prefix_norm.forward(prefix))
-            .reshape([b, n, 2, h, dk])
-            .permute([2, 0, 3, 1, 4]);
+            .reshape([b, n, 2, h, dk]);
         LayerKeyValue {
-            key: kv.clone().narrow(0, 0, 1).reshape([b, h, n, dk]),
-            value: kv.narrow(0, 1, 1).reshape([b, h, n, dk]),
+            key_t: kv
+                .clone()
+                .narrow(2, 0, 1)
+                .permute([2, 0, 3, 4, 1])
+                .reshape([b, h, dk, n]),
+            value: kv
+                .narrow(2, 1, 1)
+                .permute([2, 0, 3, 1, 4])
+                .reshape([b, h, n, dk]),
         }
     }
 
@@ -200,20 +217,29 @@ impl ExpertLayer {
             .reshape([b, n, 3, h, dk])
             .permute([2, 0, 3, 1, 4]);
         let part = |i: usize| qkv.clone().narrow(0, i, 1).reshape([b, h, n, dk]);
-        let keys = Tensor::cat(vec![kv.key.clone(), part(1)], 2);
-        let values = Tensor::cat(vec![kv.value.clone(), part(2)], 2);
-        let scores = part(0)
-            .matmul(keys.swap_dims(2, 3))
-            .mul_scalar(1.0 / (dk as f32).sqrt())
-            + key_bias;
-        let probs = softmax(scores, 3); // [b, h, n, prefix + n]
+        // One softmax over [prefix keys; action keys]. The scores of the two key sets are
+        // computed apart and only the (small) scores are concatenated, never the prefix keys
+        // and values; the query is scaled instead of the wider scores.
+        let np = kv.value.dims()[2];
+        let q = part(0).mul_scalar(1.0 / (dk as f32).sqrt());
+        let scores = Tensor::cat(
+            vec![
+                q.clone().matmul(kv.key_t.clone()),
+                q.matmul(part(1).swap_dims(2, 3)),
+            ],
+            3,
+        ) + key_bias;
+        // [b, h, n, prefix + n]; the cheap-backward softmax under autodiff.
+        let probs = softmax(scores, 3);
         let alpha = probs
             .clone()
             .narrow(3, 0, vision_len)
             .mean_dim(1)
             .mean_dim(2)
             .reshape([b, vision_len]);
-        let context = probs.matmul(values).swap_dims(1, 2).reshape([b, n, d]);
+        let context = probs.clone().narrow(3, 0, np).matmul(kv.value.clone())
+            + probs.narrow(3, np, n).matmul(part(2));
+        let context = context.swap_dims(1, 2).reshape([b, n, d]);
         let x = x + self.proj.forward(context);
         let hidden = gelu(self.mlp_in.forward(self.norm_mlp.forward(x.clone())));
         (x + self.mlp_out.forward(hidden), alpha)
@@ -244,7 +270,8 @@ impl ActionExpert {
     ///
     /// # Shapes
     /// - `prefix.tokens`: `[batch, prefix_len, d_prefix]`
-    /// - cache keys/values: `[batch, heads, prefix_len, d_head]` per layer
+    /// - cache keys (transposed) `[batch, heads, d_head, prefix_len]` and values
+    ///   `[batch, heads, prefix_len, d_head]` per layer
     pub fn cache(&self, prefix: &Prefix) -> PrefixCache {
         let [b, np, _] = prefix.tokens.dims();
         let chunk = self.pos.dims()[0];
@@ -260,6 +287,65 @@ impl ActionExpert {
                 .collect(),
             key_bias,
             vision_len: prefix.layout.vision,
+        }
+    }
+
+    /// The cache of `1 + changes.len()` stacked copies of a batch of `B` prefixes: the clean
+    /// one first, then copy `i` with the vision tokens of view `changes[i].view` replaced by
+    /// `changes[i].tokens`. Only the replaced tokens get new keys and values; the others are the
+    /// clean cache's. This equals [`ActionExpert::cache`] of the spliced prefixes because the
+    /// prefix keys and values are token-local (`W_kv LN(token)`), which holds when the prefix
+    /// has no prefix layers (the caller checks; see [`crate::PolicyNet::variant_cache`]).
+    ///
+    /// # Shapes
+    /// - `clean`: batch `B`, vision tokens `views * 256` at the start of the prefix
+    /// - `changes[i].tokens`: `[B or 1, 256, d_prefix]` (a batch of 1 is shared by all frames)
+    /// - output: batch `(1 + changes.len()) * B`, in the order clean, `changes[0]`, ...
+    pub fn variant_cache(&self, clean: &PrefixCache, changes: &[ViewChange]) -> PrefixCache {
+        let b = clean.batch_size();
+        let n = 1 + changes.len();
+        let layers = self
+            .layers
+            .iter()
+            .zip(&clean.layers)
+            .map(|(layer, kv)| {
+                let np = kv.value.dims()[2];
+                let mut keys = vec![kv.key_t.clone()];
+                let mut values = vec![kv.value.clone()];
+                for change in changes {
+                    let fresh = layer.key_value(change.tokens.clone());
+                    let start = change.view * PATCHES_PER_VIEW;
+                    // The prefix axis is 3 for the transposed keys and 2 for the values.
+                    let splice = |clean: &Tensor<4>, fresh: Tensor<4>, axis: usize| {
+                        let fresh = if fresh.dims()[0] == b {
+                            fresh
+                        } else {
+                            fresh.repeat_dim(0, b)
+                        };
+                        let mut parts = Vec::with_capacity(3);
+                        if start > 0 {
+                            parts.push(clean.clone().narrow(axis, 0, start));
+                        }
+                        parts.push(fresh);
+                        let end = start + PATCHES_PER_VIEW;
+                        if end < np {
+                            parts.push(clean.clone().narrow(axis, end, np - end));
+                        }
+                        Tensor::cat(parts, axis)
+                    };
+                    keys.push(splice(&kv.key_t, fresh.key_t, 3));
+                    values.push(splice(&kv.value, fresh.value, 2));
+                }
+                LayerKeyValue {
+                    key_t: Tensor::cat(keys, 0),
+                    value: Tensor::cat(values, 0),
+                }
+            })
+            .collect();
+        PrefixCache {
+            layers,
+            key_bias: clean.key_bias.clone().repeat_dim(0, n),
+            vision_len: clean.vision_len,
         }
     }
 
@@ -307,5 +393,101 @@ impl ActionExpert {
         let (d, n, a) = (cfg.d_model as u64, cfg.chunk as u64, cfg.action_dim as u64);
         let io = 2 * n * (a * d + 2 * d * d + d * d + d * a);
         (cfg.layers as u64 * p, cfg.layers as u64 * s + io)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    /// The layer's attention written the straightforward way: prefix and action keys and values
+    /// concatenated, one product, scores scaled after it, burn's own softmax.
+    fn reference(
+        layer: &ExpertLayer,
+        prefix: Tensor<3>,
+        x: Tensor<3>,
+        bias: Tensor<4>,
+    ) -> Tensor<3> {
+        let [b, np, _] = prefix.dims();
+        let [_, n, d] = x.dims();
+        let (h, dk) = (layer.heads, d / layer.heads);
+        let kv = layer
+            .prefix_kv
+            .forward(layer.prefix_norm.forward(prefix))
+            .reshape([b, np, 2, h, dk])
+            .permute([2, 0, 3, 1, 4]);
+        let qkv = layer
+            .qkv
+            .forward(layer.norm_attn.forward(x.clone()))
+            .reshape([b, n, 3, h, dk])
+            .permute([2, 0, 3, 1, 4]);
+        let part = |t: &Tensor<5>, i: usize, len: usize| {
+            t.clone().narrow(0, i, 1).reshape([b, h, len, dk])
+        };
+        let keys = Tensor::cat(vec![part(&kv, 0, np), part(&qkv, 1, n)], 2);
+        let values = Tensor::cat(vec![part(&kv, 1, np), part(&qkv, 2, n)], 2);
+        let scores = part(&qkv, 0, n)
+            .matmul(keys.swap_dims(2, 3))
+            .mul_scalar(1.0 / (dk as f32).sqrt())
+            + bias;
+        let probs = burn::tensor::activation::softmax(scores, 3);
+        let context = probs.matmul(values).swap_dims(1, 2).reshape([b, n, d]);
+        let x = x + layer.proj.forward(context);
+        let hidden = gelu(layer.mlp_in.forward(layer.norm_mlp.forward(x.clone())));
+        x + layer.mlp_out.forward(hidden)
+    }
+
+    fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.try_into_vec_as::<f32>().expect("f32")
+    }
+
+    fn max_diff(a: Vec<f32>, b: Vec<f32>) -> f32 {
+        a.iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
+    }
+
+    #[test]
+    fn the_layer_equals_the_straightforward_attention_in_value_and_gradient() {
+        let device = Device::flex().autodiff();
+        device.seed(3);
+        let cfg = ActionExpertConfig::new(8, 8, 1, 2, 2, 3, 2);
+        let expert = cfg.init(&device);
+        let layer = &expert.layers[0];
+        let (b, np, n) = (2, 7, 3);
+        let prefix =
+            Tensor::<3>::random([b, np, 8], Distribution::Normal(0.0, 1.0), &device).require_grad();
+        let x =
+            Tensor::<3>::random([b, n, 8], Distribution::Normal(0.0, 1.0), &device).require_grad();
+        // The last prefix key of sample 1 is padding.
+        let mut bias = vec![0.0f32; b * (np + n)];
+        bias[(np + n) + np - 1] = MASKED_SCORE;
+        let bias = Tensor::<4>::from_data(TensorData::new(bias, [b, 1, 1, np + n]), &device);
+        let weights = Tensor::<3>::random([b, n, 8], Distribution::Normal(0.0, 1.0), &device);
+        let grads_of = |out: Tensor<3>| {
+            let g = (out * weights.clone()).sum().backward();
+            (
+                to_vec(prefix.grad(&g).expect("prefix gradient")),
+                to_vec(x.grad(&g).expect("x gradient")),
+            )
+        };
+        let (fast, _) = layer.forward(
+            x.clone(),
+            &layer.key_value(prefix.clone()),
+            bias.clone(),
+            np - 1,
+        );
+        let slow = reference(layer, prefix.clone(), x.clone(), bias);
+        assert!(max_diff(to_vec(fast.clone()), to_vec(slow.clone())) < 1e-5);
+        let (gp_fast, gx_fast) = grads_of(fast);
+        let (gp_slow, gx_slow) = grads_of(slow);
+        assert!(max_diff(gp_fast.clone(), gp_slow) < 1e-5);
+        assert!(max_diff(gx_fast, gx_slow) < 1e-5);
+        assert!(
+            gp_fast.iter().any(|g| g.abs() > 1e-4),
+            "the prefix gets a gradient"
+        );
     }
 }

@@ -64,7 +64,7 @@ pub use checkpoint::{
 };
 pub use config::PolicyNetConfig;
 pub use error::{PolicyError, Result};
-pub use expert::{ExpertOutput, PrefixCache};
+pub use expert::{ExpertOutput, PrefixCache, ViewChange};
 pub use flow::{FlowSample, flow_loss, sample_noise, sample_time};
 pub use model::{FlopEstimate, ForwardOutput, LossOutput, PolicyNet};
 pub use observation::{Frame, LanguageTokens, Observation, TokenObservation, build_observation};

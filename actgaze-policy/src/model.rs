@@ -7,7 +7,7 @@ use burn::tensor::{Device, Tensor};
 
 use crate::config::PolicyNetConfig;
 use crate::error::{PolicyError, Result};
-use crate::expert::{ActionExpert, ActionExpertConfig, ExpertOutput, PrefixCache};
+use crate::expert::{ActionExpert, ActionExpertConfig, ExpertOutput, PrefixCache, ViewChange};
 use crate::flow::{FlowSample, flow_loss};
 use crate::observation::{ExpectedDims, Observation, TokenObservation};
 use crate::prefix::{Prefix, PrefixEncoder, PrefixEncoderConfig};
@@ -265,10 +265,17 @@ impl PolicyNet {
         flow: &FlowSample,
     ) -> Result<(LossOutput, Tensor<3>)> {
         flow.check(self.chunk, self.action_dim, prefix.batch_size())?;
-        let cache = self.cache(prefix);
+        self.loss_and_velocity(&self.cache(prefix), flow)
+    }
+
+    fn loss_and_velocity(
+        &self,
+        cache: &PrefixCache,
+        flow: &FlowSample,
+    ) -> Result<(LossOutput, Tensor<3>)> {
         let out = self
             .expert
-            .forward(&cache, flow.noisy_actions(), flow.t.clone());
+            .forward(cache, flow.noisy_actions(), flow.t.clone());
         let per_sample = flow_loss(out.velocity.clone(), flow.target_velocity());
         Ok((
             LossOutput {
@@ -277,6 +284,64 @@ impl PolicyNet {
             },
             out.velocity,
         ))
+    }
+
+    /// The flow-matching loss given the expert's prefix cache (from [`PolicyNet::cache`] or
+    /// [`PolicyNet::variant_cache`]).
+    ///
+    /// # Errors
+    /// [`PolicyError::Shape`] when `flow` does not match the cache's batch and the network.
+    pub fn loss_from_cache(&self, cache: &PrefixCache, flow: &FlowSample) -> Result<LossOutput> {
+        flow.check(self.chunk, self.action_dim, cache.batch_size())?;
+        Ok(self.loss_and_velocity(cache, flow)?.0)
+    }
+
+    /// Whether the expert's prefix keys and values are token-local, a function of each prefix
+    /// token alone: true without prefix layers. Then [`PolicyNet::variant_cache`] can reuse the
+    /// clean keys of the views an intervention does not touch.
+    pub fn token_local_prefix(&self) -> bool {
+        !self.prefix.has_layers()
+    }
+
+    /// The prefix cache of `1 + changes.len()` stacked variants of a batch: the clean prefix,
+    /// then one per change with that view's vision tokens replaced (see
+    /// [`ActionExpert::variant_cache`]). The same as [`PolicyNet::cache`] of the spliced
+    /// prefixes, at the cost of the changed tokens' keys and values only.
+    ///
+    /// # Shapes
+    /// - `clean`: the prefix of a batch of `B`
+    /// - `changes[i].tokens`: `[B or 1, 256, d_vision]`
+    /// - output: batch `(1 + changes.len()) * B`
+    ///
+    /// # Errors
+    /// [`PolicyError::Config`] when the network has prefix layers (keys are not token-local),
+    /// [`PolicyError::Shape`] for a view out of range or tokens of the wrong shape.
+    pub fn variant_cache(&self, clean: &Prefix, changes: &[ViewChange]) -> Result<PrefixCache> {
+        if !self.token_local_prefix() {
+            return Err(PolicyError::config(
+                "policy.prefix_layers",
+                "variant caches need token-local prefix keys (no prefix layers)",
+            ));
+        }
+        let b = clean.batch_size();
+        for (i, change) in changes.iter().enumerate() {
+            let dims = change.tokens.dims();
+            let batch_ok = dims[0] == b || dims[0] == 1;
+            if change.view >= self.views
+                || !batch_ok
+                || dims[1..] != [PATCHES_PER_VIEW, self.d_vision]
+            {
+                return Err(PolicyError::shape(
+                    format!("changes[{i}] (view {})", change.view),
+                    format!(
+                        "view < {} and tokens [{b} or 1, {PATCHES_PER_VIEW}, {}]",
+                        self.views, self.d_vision
+                    ),
+                    dims,
+                ));
+            }
+        }
+        Ok(self.expert.variant_cache(&self.cache(clean), changes))
     }
 
     /// The full training forward pass from images.

@@ -3,7 +3,7 @@
 
 mod common;
 
-use actgaze_policy::{PolicyError, TokenObservation, Tokenizer};
+use actgaze_policy::{PolicyError, TokenObservation, Tokenizer, ViewChange};
 use actgaze_vision::splice_view;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use common::*;
@@ -93,7 +93,7 @@ fn action_inputs_leave_the_prefix_unchanged() {
     let cache = net.cache(&net.prefix(&obs).expect("prefix"));
     let again = net.cache(&a.prefix);
     for (x, y) in cache.layers.iter().zip(&again.layers) {
-        assert_eq!(max_abs_diff(x.key.clone(), y.key.clone()), 0.0);
+        assert_eq!(max_abs_diff(x.key_t.clone(), y.key_t.clone()), 0.0);
         assert_eq!(max_abs_diff(x.value.clone(), y.value.clone()), 0.0);
     }
 }
@@ -190,6 +190,100 @@ fn recomputing_one_view_matches_a_full_pass_on_the_intervened_images() {
         max_abs_diff(via_tokens.per_sample, clean.per_sample) > 1e-7,
         "masking a view changes L_act"
     );
+}
+
+#[test]
+fn variant_caches_equal_the_caches_of_the_spliced_prefixes() {
+    let device = Device::flex();
+    let net = config(0).init(&device).expect("valid config");
+    let b = 3;
+    let obs = Frames::random(b, 21).observation(&device);
+    let clean_tokens = net.encode_vision(obs.images.clone()).expect("encodes");
+    let other = Frames::random(b, 22).observation(&device);
+    let other_tokens = net.encode_vision(other.images.clone()).expect("encodes");
+    // View 0 (the first block of keys) from other frames, view 1 (followed by the language and
+    // state keys) shared by the batch, and view 1 from other frames.
+    let view = |v: usize| other_tokens.clone().narrow(1, v * 256, 256);
+    let changes = vec![
+        ViewChange {
+            view: 0,
+            tokens: view(0),
+        },
+        ViewChange {
+            view: 1,
+            tokens: view(1).narrow(0, 0, 1),
+        },
+        ViewChange {
+            view: 1,
+            tokens: view(1),
+        },
+    ];
+    let clean = net
+        .prefix_from_tokens(&obs.with_tokens(clean_tokens.clone()))
+        .expect("prefix");
+    let spliced = net.variant_cache(&clean, &changes).expect("variant cache");
+    let mut variants = vec![clean_tokens.clone()];
+    for c in &changes {
+        let t = c.tokens.clone().repeat_dim(0, b / c.tokens.dims()[0]);
+        variants.push(splice_view(clean_tokens.clone(), c.view, t).expect("splices"));
+    }
+    let n = variants.len();
+    let stacked = TokenObservation {
+        vision_tokens: Tensor::cat(variants, 0),
+        state: obs.state.clone().repeat_dim(0, n),
+        language: obs.language.repeat_batch(n),
+    };
+    let full = net.cache(&net.prefix_from_tokens(&stacked).expect("prefix"));
+    assert_eq!(spliced.layers.len(), 2);
+    for (a, e) in spliced.layers.iter().zip(&full.layers) {
+        assert_eq!(a.key_t.dims(), e.key_t.dims());
+        assert!(max_abs_diff(a.key_t.clone(), e.key_t.clone()) < 1e-6);
+        assert!(max_abs_diff(a.value.clone(), e.value.clone()) < 1e-6);
+    }
+    assert_eq!(
+        max_abs_diff(spliced.key_bias.clone(), full.key_bias.clone()),
+        0.0
+    );
+    let f = flow(b, 23, &device).repeat_batch(n);
+    let from_cache = net.loss_from_cache(&spliced, &f).expect("loss");
+    let from_tokens = net.loss_from_tokens(&stacked, &f).expect("loss");
+    assert!(max_abs_diff(from_cache.per_sample.clone(), from_tokens.per_sample) < 1e-6);
+    assert!(max_abs_diff(from_cache.alpha, from_tokens.alpha) < 1e-7);
+    let per = to_vec(from_cache.per_sample);
+    assert!(
+        per[..b]
+            .iter()
+            .zip(&per[b..2 * b])
+            .any(|(x, y)| (x - y).abs() > 1e-7),
+        "a changed view changes L_act"
+    );
+
+    // Bad views and shapes are named; prefix layers make keys depend on every token.
+    let bad = [ViewChange {
+        view: VIEWS,
+        tokens: view(0),
+    }];
+    let err = net
+        .variant_cache(&clean, &bad)
+        .expect_err("view out of range");
+    assert!(err.to_string().contains("changes[0] (view 2)"), "{err}");
+    let bad = [ViewChange {
+        view: 0,
+        tokens: view(0).narrow(0, 0, 2),
+    }];
+    assert!(matches!(
+        net.variant_cache(&clean, &bad),
+        Err(PolicyError::Shape { .. })
+    ));
+    let layered = config(1).init(&device).expect("valid config");
+    assert!(!layered.token_local_prefix());
+    let prefix = layered
+        .prefix_from_tokens(&obs.with_tokens(clean_tokens))
+        .expect("prefix");
+    let err = layered
+        .variant_cache(&prefix, &changes)
+        .expect_err("prefix layers");
+    assert!(err.to_string().contains("policy.prefix_layers"), "{err}");
 }
 
 #[test]

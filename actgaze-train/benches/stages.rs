@@ -209,6 +209,14 @@ fn main() -> BenchResult<()> {
         )),
     );
     row(
+        "    the same, every variant's prefix re-encoded",
+        parts.variants_loss_full_prefix,
+        Some((
+            parts.variants_loss_full_prefix / parts.variants_loss,
+            "of spliced keys",
+        )),
+    );
+    row(
         "  gaze head fwd+bwd+step",
         head_s,
         Some((head_s / s2, "of Stage II step")),
@@ -274,6 +282,7 @@ fn main() -> BenchResult<()> {
             "relevance_host_blur": ms(parts.blur),
             "relevance_blurred_encode": ms(parts.blurred_encode),
             "relevance_variants_loss": ms(parts.variants_loss),
+            "relevance_variants_loss_full_prefix": ms(parts.variants_loss_full_prefix),
             "clean_forward": ms(fwd),
             "data_batch": ms(batch_ms),
             "stage3_pcgrad": ms(s3_pc),
@@ -301,6 +310,7 @@ fn main() -> BenchResult<()> {
                 "host_blur": parts.blur / parts.clean_forward,
                 "blurred_encode": parts.blurred_encode / parts.clean_forward,
                 "variants_loss": parts.variants_loss / parts.clean_forward,
+                "variants_loss_full_prefix": parts.variants_loss_full_prefix / parts.clean_forward,
             },
         },
         "wall_s": started.elapsed().as_secs_f64(),

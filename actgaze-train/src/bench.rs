@@ -20,14 +20,13 @@
 
 use std::time::Instant;
 
-use actgaze_core::{ExperimentConfig, Intervention, MultiViewImage};
-use actgaze_gaze::{GazeHead, GazeHeadConfig, alignment_loss};
-use actgaze_policy::{FlowSample, PolicyNet, PolicyNetConfig, TokenObservation};
+use actgaze_core::{ExperimentConfig, MultiViewImage};
+use actgaze_gaze::{GazeHead, GazeHeadConfig};
+use actgaze_policy::{FlowSample, PolicyNet, PolicyNetConfig};
 use actgaze_sim::{ACTION_DIM, Dataset, STATE_DIM};
-use actgaze_vision::splice_view;
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{GradientsParams, ModuleOptimizer};
-use burn::tensor::{Device, Distribution, Tensor, TensorData};
+use burn::tensor::{Device, Distribution, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -35,9 +34,12 @@ use crate::VIEWS;
 use crate::data::{DemoData, FrameRef, TrainBatch, task_tokenizer};
 use crate::error::Result;
 use crate::grads::clip_global_norm;
-use crate::pcgrad::pcgrad;
+use crate::parallel::refine_grads;
 use crate::policy_stage::{Alignment, make_optimizer};
-use crate::relevance::{InterventionSpec, estimate};
+use crate::relevance::{
+    InterventionSpec, VariantPath, blurred_changes, blurred_views, estimate, masked_changes,
+    sample_candidates, variant_losses,
+};
 use crate::schedule::learning_rate;
 use crate::stage2::{RelevanceBatch, gaze_loss};
 
@@ -234,40 +236,6 @@ pub fn param_table<M: Module>(module: &M) -> Vec<ParamShape> {
     v.out
 }
 
-/// One Stage III gradient, as `policy_stage` computes it: `L_act + lambda * L_align` by PCGrad
-/// (two forward/backward passes: burn cannot backward one graph twice) or by the backward of
-/// the plain sum.
-fn refine_grads(
-    net: &PolicyNet,
-    batch: &TrainBatch,
-    flow: &FlowSample,
-    g_hat: Tensor<2>,
-    align: &Alignment,
-) -> Result<GradientsParams> {
-    let out = net.loss(&batch.obs, flow)?;
-    let l_act = out.per_sample.mean();
-    let l_align = alignment_loss(out.alpha, g_hat.clone())?
-        .mean()
-        .mul_scalar(align.lambda);
-    let (_act, _align) = (scalar(l_act.clone()), scalar(l_align.clone()));
-    if !align.pcgrad {
-        return Ok(GradientsParams::from_grads(
-            (l_act + l_align).backward(),
-            net,
-        ));
-    }
-    let g_act = GradientsParams::from_grads(l_act.backward(), net);
-    drop(l_align);
-    let again = net.loss(&batch.obs, flow)?;
-    let l_align = alignment_loss(again.alpha, g_hat)?
-        .mean()
-        .mul_scalar(align.lambda);
-    let g_align = GradientsParams::from_grads(l_align.backward(), net);
-    let (grads, stats) = pcgrad(net, g_act, g_align);
-    let _ = stats.cosine();
-    Ok(grads)
-}
-
 /// Median seconds of the parts of one relevance estimate.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RelevanceParts {
@@ -281,8 +249,10 @@ pub struct RelevanceParts {
     pub blur: f64,
     /// The `V * K` encodes of `B` blurred single views, spliced.
     pub blurred_encode: f64,
-    /// One batched loss over all `1 + V + V * K` variants.
+    /// One batched loss over all `1 + V + V * K` variants, by [`VariantPath::SplicedKeys`].
     pub variants_loss: f64,
+    /// The same by [`VariantPath::FullPrefix`] (every variant's prefix re-encoded).
+    pub variants_loss_full_prefix: f64,
 }
 
 /// One experiment config made ready to time (see the module docs).
@@ -501,8 +471,17 @@ impl Fixture {
             let g_hat = align
                 .g_hat(&self.batch_train.obs, &self.train_device)
                 .expect("g_hat of the fixture's batch");
-            let grads = refine_grads(&net, &self.batch_train, &self.flow_train, g_hat, &align)
-                .expect("Stage III gradient");
+            let grads = refine_grads(
+                &net,
+                &self.batch_train.obs,
+                &self.flow_train,
+                g_hat,
+                align.lambda,
+                align.pcgrad,
+                o.shards,
+            )
+            .expect("Stage III gradient")
+            .grads;
             let (grads, _) = clip_global_norm(&net, grads, o.grad_clip);
             net = optim.step(lr, net.clone(), grads);
         })
@@ -547,10 +526,10 @@ impl Fixture {
         }
     }
 
-    /// Times the parts of `relevance::estimate` separately (alternating), as it does them: the
-    /// clean tokens; `V` masked views encoded once each and spliced into the batch; the host blur
-    /// of `V * K` blocks per frame; their `V * K` encodes of `B` single views, spliced; one
-    /// batched loss over all `1 + V + V * K` variants.
+    /// Times the parts of `relevance::estimate` separately (alternating), with the functions it
+    /// calls: the clean tokens; `V` masked views encoded once each; the host blur of `V * K`
+    /// blocks per frame; their `V * K` encodes of `B` single views; one batched loss over all
+    /// `1 + V + V * K` variants by each [`VariantPath`].
     ///
     /// # Errors
     /// Encoding or candidate-sampling errors.
@@ -558,84 +537,19 @@ impl Fixture {
         let net = &self.frozen;
         let (spec, images, flow) = (&self.spec, &self.images, &self.flow_inf);
         let obs = &self.batch_inf.obs;
-        let b = images.len();
         let views = net.views();
         let [_, _, _, side, _] = obs.images.dims();
         let device = obs.images.device();
         let clean_tokens = net.encode_vision(obs.images.clone())?;
         let mut rng = ChaCha8Rng::seed_from_u64(7);
-        let sampled: Vec<Vec<Vec<usize>>> = (0..b)
-            .map(|_| {
-                (0..views)
-                    .map(|_| spec.candidates.sample(spec.k, &mut rng))
-                    .collect()
-            })
-            .collect::<std::result::Result<_, _>>()?;
-        // (view, candidate slot) in the order `estimate` makes the variants.
-        let slots: Vec<(usize, usize)> = (0..views)
-            .flat_map(|v| (0..spec.k).map(move |k| (v, k)))
-            .collect();
-        let blur = || -> Vec<Tensor<5>> {
-            slots
-                .iter()
-                .map(|&(v, k)| {
-                    let mut pixels = Vec::with_capacity(b * 3 * side * side);
-                    for (img, frame) in images.iter().zip(&sampled) {
-                        let mut one = MultiViewImage::from_vec(1, side, img.view(v).to_vec())
-                            .expect("one view of a valid image");
-                        let candidate = spec.candidates.as_slice()[frame[v][k]];
-                        one.apply(&Intervention::BlurRegion {
-                            view: 0,
-                            candidate,
-                            sigma: spec.sigma,
-                        })
-                        .expect("blur of a sampled candidate");
-                        pixels.extend_from_slice(one.as_slice());
-                    }
-                    Tensor::<5>::from_data(TensorData::new(pixels, [b, 1, 3, side, side]), &device)
-                })
-                .collect()
+        let sampled = sample_candidates(images.len(), views, spec, &mut rng)?;
+        let blurred = blurred_views(images, &sampled, spec, views, &device)?;
+        let mut changes = masked_changes(net, side, spec, &device)?;
+        changes.extend(blurred_changes(net, &blurred)?);
+        let flows = std::slice::from_ref(flow);
+        let losses = |path| {
+            variant_losses(net, obs, &clean_tokens, &changes, flows, path).expect("variant losses")
         };
-        let blurred = blur();
-        let masked_tokens = || -> Vec<Tensor<3>> {
-            (0..views)
-                .map(|v| {
-                    let mut masked = MultiViewImage::zeros(1, side).expect("image of a valid side");
-                    masked.mask_view(0, spec.fill).expect("mask of view 0");
-                    let pixels = Tensor::<5>::from_data(
-                        TensorData::new(masked.into_vec(), [1, 1, 3, side, side]),
-                        &device,
-                    );
-                    let t = net
-                        .encode_views(pixels, &[v])
-                        .expect("encode one view")
-                        .repeat_dim(0, b);
-                    splice_view(clean_tokens.clone(), v, t).expect("splice one view")
-                })
-                .collect()
-        };
-        let blurred_tokens = || -> Vec<Tensor<3>> {
-            slots
-                .iter()
-                .zip(&blurred)
-                .map(|(&(v, _), pixels)| {
-                    let t = net
-                        .encode_views(pixels.clone(), &[v])
-                        .expect("encode one view");
-                    splice_view(clean_tokens.clone(), v, t).expect("splice one view")
-                })
-                .collect()
-        };
-        let mut variants = vec![clean_tokens.clone()];
-        variants.extend(masked_tokens());
-        variants.extend(blurred_tokens());
-        let n = variants.len();
-        let stacked = TokenObservation {
-            vision_tokens: Tensor::cat(variants, 0),
-            state: obs.state.clone().repeat_dim(0, n),
-            language: obs.language.repeat_batch(n),
-        };
-        let flows = flow.repeat_batch(n);
         let m: Vec<f64> = alternate(
             "relevance parts",
             vec![
@@ -646,21 +560,23 @@ impl Fixture {
                     sync(net.encode_vision(obs.images.clone()).expect("encode"));
                 }),
                 Case::new("masked views", || {
-                    for t in masked_tokens() {
-                        sync(t);
+                    for c in masked_changes(net, side, spec, &device).expect("masked views") {
+                        sync(c.tokens);
                     }
                 }),
                 Case::new("host blur", || {
-                    let _ = blur();
+                    let _ = blurred_views(images, &sampled, spec, views, &device).expect("blur");
                 }),
                 Case::new("blurred views", || {
-                    for t in blurred_tokens() {
-                        sync(t);
+                    for c in blurred_changes(net, &blurred).expect("blurred views") {
+                        sync(c.tokens);
                     }
                 }),
-                Case::new("variants loss", || {
-                    let out = net.loss_from_tokens(&stacked, &flows).expect("loss");
-                    sync(out.per_sample);
+                Case::new("variants loss, spliced keys", || {
+                    let _ = losses(VariantPath::SplicedKeys);
+                }),
+                Case::new("variants loss, full prefix", || {
+                    let _ = losses(VariantPath::FullPrefix);
                 }),
             ],
             rounds,
@@ -676,6 +592,7 @@ impl Fixture {
             blur: m[3],
             blurred_encode: m[4],
             variants_loss: m[5],
+            variants_loss_full_prefix: m[6],
         })
     }
 }

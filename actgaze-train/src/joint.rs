@@ -27,8 +27,9 @@ use rand_chacha::ChaCha8Rng;
 use crate::context::TrainContext;
 use crate::error::{Result, TrainError};
 use crate::grads::clip_global_norm;
+use crate::parallel::refine_grads;
 use crate::policy_stage::{
-    StageSummary, check_finite, make_optimizer, policy_contents, refine_grads, validation_loss,
+    StageSummary, check_finite, make_optimizer, policy_contents, validation_loss,
 };
 use crate::schedule::learning_rate;
 use crate::stage2::{gaze_loss, head_config, intervention_spec, relevance_batch};
@@ -144,7 +145,15 @@ pub fn train_joint(ctx: &mut TrainContext) -> Result<StageSummary> {
             .detach();
         let batch = ctx.data.batch(&frames, &train_device)?;
         let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, &mut rng)?;
-        let s = refine_grads(&net, &batch, &flow, g_hat, lambda, use_pcgrad)?;
+        let s = refine_grads(
+            &net,
+            &batch.obs,
+            &flow,
+            g_hat,
+            lambda,
+            use_pcgrad,
+            policy_optim_cfg.shards,
+        )?;
         check_finite("action loss", s.act, JOINT, step, ctx, &frames)?;
         check_finite("alignment loss", s.align, JOINT, step, ctx, &frames)?;
         let (grads, grad_norm) = clip_global_norm(&net, s.grads, policy_optim_cfg.grad_clip);

@@ -1,4 +1,5 @@
-//! Micro-batched training steps. A batch is split into `shards` contiguous micro-batches whose
+//! Micro-batched training steps (Stage I and the base continuation: [`action_grads`]; Stage III
+//! and the joint ablation: [`refine_grads`]). A batch is split into `shards` contiguous micro-batches whose
 //! forward and backward passes run one after the other; the gradients are summed in shard
 //! order. Each shard's loss is its mean scaled by `len / batch`, so the sum is the gradient of
 //! the full batch's mean loss, up to float summation order.
@@ -10,12 +11,14 @@
 //! on parallel threads: two concurrent backward passes through burn's autodiff deadlocked on its
 //! graph lock. The numbers depend on `shards` only.
 
+use actgaze_gaze::alignment_loss;
 use actgaze_policy::{FlowSample, LanguageTokens, Observation, PolicyNet};
 use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
 
 use crate::error::Result;
 use crate::grads::combine;
+use crate::pcgrad::pcgrad;
 
 /// The `[start, start + len)` slice of an observation and its flow draw.
 pub fn slice(
@@ -87,6 +90,96 @@ pub fn action_grads(
         });
     }
     Ok((total.unwrap_or_default(), value))
+}
+
+/// One Stage III gradient and its loss values.
+pub struct AlignStep {
+    /// The combined gradient.
+    pub grads: GradientsParams,
+    /// `L_act` of the batch.
+    pub act: f32,
+    /// `lambda * L_align` of the batch.
+    pub align: f32,
+    /// Cosine of the two terms' gradients (PCGrad only).
+    pub cosine: Option<f64>,
+}
+
+/// One Stage III gradient, `L_act + lambda * L_align` over `shards` micro-batches: by the
+/// backward of the plain sum, or with PCGrad from the two terms' batch gradients, each summed
+/// over the micro-batches first and then combined by [`pcgrad`] (so the projection sees the
+/// same batch gradients as without micro-batches). PCGrad takes two forward/backward passes
+/// per micro-batch: burn cannot backward one graph twice.
+///
+/// # Shapes
+/// - `g_hat`: `[batch, views * 256]`, a constant
+///
+/// # Errors
+/// Policy and gaze shape errors.
+pub fn refine_grads(
+    net: &PolicyNet,
+    obs: &Observation,
+    flow: &FlowSample,
+    g_hat: Tensor<2>,
+    lambda: f32,
+    use_pcgrad: bool,
+    shards: usize,
+) -> Result<AlignStep> {
+    let batch = flow.batch_size();
+    let parts = bounds(batch, shards);
+    let add = |acc: Option<GradientsParams>, g: GradientsParams| {
+        Some(match acc {
+            None => g,
+            Some(acc) => combine(net, acc, 1.0, g, 1.0),
+        })
+    };
+    let (mut g_act, mut g_align, mut g_sum) = (None, None, None);
+    let (mut act, mut align) = (0.0f32, 0.0f32);
+    for &(start, len) in &parts {
+        let (o, f, g) = if parts.len() == 1 {
+            (obs.clone(), flow.clone(), g_hat.clone())
+        } else {
+            let (o, f) = slice(obs, flow, start, len);
+            (o, f, g_hat.clone().narrow(0, start, len))
+        };
+        let scale = len as f32 / batch as f32;
+        let terms = |o: &Observation| -> Result<(Tensor<1>, Tensor<1>)> {
+            let out = net.loss(o, &f)?;
+            let l_act = out.per_sample.mean().mul_scalar(scale);
+            let l_align = alignment_loss(out.alpha, g.clone())?
+                .mean()
+                .mul_scalar(lambda * scale);
+            Ok((l_act, l_align))
+        };
+        let (l_act, l_align) = terms(&o)?;
+        act += l_act.clone().into_scalar_f32();
+        align += l_align.clone().into_scalar_f32();
+        if !use_pcgrad {
+            g_sum = add(
+                g_sum,
+                GradientsParams::from_grads((l_act + l_align).backward(), net),
+            );
+            continue;
+        }
+        g_act = add(g_act, GradientsParams::from_grads(l_act.backward(), net));
+        drop(l_align);
+        let (_, l_align) = terms(&o)?;
+        g_align = add(
+            g_align,
+            GradientsParams::from_grads(l_align.backward(), net),
+        );
+    }
+    let (grads, cosine) = if use_pcgrad {
+        let (grads, stats) = pcgrad(net, g_act.unwrap_or_default(), g_align.unwrap_or_default());
+        (grads, Some(stats.cosine()))
+    } else {
+        (g_sum.unwrap_or_default(), None)
+    };
+    Ok(AlignStep {
+        grads,
+        act,
+        align,
+        cosine,
+    })
 }
 
 trait ScalarF32 {

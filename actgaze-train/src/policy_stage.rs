@@ -20,22 +20,21 @@
 use std::time::Instant;
 
 use actgaze_core::config::OptimConfig;
-use actgaze_gaze::{GazeHead, GazeInput, alignment_loss};
+use actgaze_gaze::{GazeHead, GazeInput};
 use actgaze_policy::{
     CheckpointContents, FlowSample, LanguageTokens, Observation, PolicyNet, PolicyNetConfig,
     TokenObservation,
 };
 use burn::module::Module;
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{AdamWConfig, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::context::TrainContext;
-use crate::data::TrainBatch;
 use crate::error::{Result, TrainError};
 use crate::grads::clip_global_norm;
-use crate::pcgrad::pcgrad;
+use crate::parallel::refine_grads;
 use crate::schedule::learning_rate;
 use crate::state::{
     PolicySaver, RngState, Start, TrainerState, clear_resume, other_slot, save_output, save_resume,
@@ -211,59 +210,6 @@ impl Alignment {
     }
 }
 
-/// Per-step values of the alignment term.
-pub(crate) struct AlignStep {
-    pub(crate) grads: GradientsParams,
-    pub(crate) act: f32,
-    pub(crate) align: f32,
-    pub(crate) cosine: Option<f64>,
-}
-
-fn scalar(t: Tensor<1>) -> f32 {
-    t.try_into_vec_as::<f32>().expect("f32 scalar")[0]
-}
-
-/// One Stage III gradient: `L_act + lambda * L_align`, by PCGrad or by the plain sum.
-pub(crate) fn refine_grads(
-    net: &PolicyNet,
-    batch: &TrainBatch,
-    flow: &FlowSample,
-    g_hat: Tensor<2>,
-    lambda: f32,
-    use_pcgrad: bool,
-) -> Result<AlignStep> {
-    let out = net.loss(&batch.obs, flow)?;
-    let l_act = out.per_sample.mean();
-    let l_align = alignment_loss(out.alpha, g_hat.clone())?
-        .mean()
-        .mul_scalar(lambda);
-    let (act, al) = (scalar(l_act.clone()), scalar(l_align.clone()));
-    if !use_pcgrad {
-        let grads = GradientsParams::from_grads((l_act + l_align).backward(), net);
-        return Ok(AlignStep {
-            grads,
-            act,
-            align: al,
-            cosine: None,
-        });
-    }
-    // Two graphs: burn cannot backward the same graph twice.
-    let g_act = GradientsParams::from_grads(l_act.backward(), net);
-    drop(l_align);
-    let again = net.loss(&batch.obs, flow)?;
-    let l_align = alignment_loss(again.alpha, g_hat)?
-        .mean()
-        .mul_scalar(lambda);
-    let g_align = GradientsParams::from_grads(l_align.backward(), net);
-    let (grads, stats) = pcgrad(net, g_act, g_align);
-    Ok(AlignStep {
-        grads,
-        act,
-        align: al,
-        cosine: Some(stats.cosine()),
-    })
-}
-
 /// Trains a policy: Stage I (`stage1`, `eps_act` stopping, `align = None`), the base
 /// continuation (`base`, `align = None`) or Stage III (`stage3`, with `align`).
 ///
@@ -328,7 +274,15 @@ pub fn train_policy(
             }
             Some(a) => {
                 let g_hat = a.g_hat(&batch.obs, &train_device)?;
-                let s = refine_grads(&net, &batch, &flow, g_hat, a.lambda, a.pcgrad)?;
+                let s = refine_grads(
+                    &net,
+                    &batch.obs,
+                    &flow,
+                    g_hat,
+                    a.lambda,
+                    a.pcgrad,
+                    optim_cfg.shards,
+                )?;
                 check_finite("action loss", s.act, stage, step, ctx, &frames)?;
                 check_finite("alignment loss", s.align, stage, step, ctx, &frames)?;
                 let mut extra = vec![("align_loss", s.align as f64)];

@@ -7,15 +7,17 @@
 //! `V * K` blurred candidate blocks (`S` = one sampled 2x2-patch block of one view). The ViT
 //! encodes views independently, so a variant's tokens are the clean tokens with one view
 //! replaced: a masked view is the same image for every frame and is encoded once per batch; a
-//! blurred view is encoded alone; every other view reuses the clean tokens. All variants go
-//! through the action expert in one batched loss call.
+//! blurred view is encoded alone (all `V * K` of them in one encoder call); every other view
+//! reuses the clean tokens. All variants go
+//! through the action expert in one batched loss call, whose prefix keys and values are the
+//! clean ones with only the changed view's rows recomputed ([`VariantPath::SplicedKeys`]).
 
 use actgaze_core::config::GazeConfig;
 use actgaze_core::normalize::{camera_weights, relevance_to_distribution};
-use actgaze_core::{CandidateSet, Intervention, MaskFill, MultiViewImage};
-use actgaze_policy::{FlowSample, Observation, PolicyNet, TokenObservation};
+use actgaze_core::{CandidateSet, Intervention, MaskFill, MultiViewImage, PATCHES_PER_VIEW};
+use actgaze_policy::{FlowSample, Observation, PolicyNet, TokenObservation, ViewChange};
 use actgaze_vision::splice_view;
-use burn::tensor::{Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng;
 
 use crate::error::Result;
@@ -78,6 +80,195 @@ fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.try_into_vec_as::<f32>().expect("f32 tensor")
 }
 
+/// How the action expert scores the variants. Both give the same losses up to float rounding
+/// (`tests::spliced_keys_give_the_full_prefix_losses`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VariantPath {
+    /// Each variant's prefix keys and values are the clean ones with the changed view's 256
+    /// rows recomputed ([`PolicyNet::variant_cache`]); needs token-local prefix keys (no prefix
+    /// layers).
+    SplicedKeys,
+    /// Each variant's full vision tokens are spliced and its whole prefix is re-encoded.
+    FullPrefix,
+}
+
+impl VariantPath {
+    /// The faster path the network allows.
+    pub fn for_net(net: &PolicyNet) -> Self {
+        if net.token_local_prefix() {
+            VariantPath::SplicedKeys
+        } else {
+            VariantPath::FullPrefix
+        }
+    }
+}
+
+/// `sampled[frame][view]`: `K` candidate indices per view and frame.
+///
+/// # Errors
+/// Core errors when `K` exceeds the candidate set.
+pub fn sample_candidates(
+    frames: usize,
+    views: usize,
+    spec: &InterventionSpec,
+    rng: &mut impl Rng,
+) -> Result<Vec<Vec<Vec<usize>>>> {
+    Ok((0..frames)
+        .map(|_| {
+            (0..views)
+                .map(|_| spec.candidates.sample(spec.k, rng))
+                .collect()
+        })
+        .collect::<std::result::Result<_, _>>()?)
+}
+
+/// Camera-level changes: view `v` masked, one image encoded once and shared by every frame
+/// (tokens `[1, 256, D]`), for `v` in `0..V`.
+///
+/// # Errors
+/// Image and encoder errors.
+pub fn masked_changes(
+    net: &PolicyNet,
+    side: usize,
+    spec: &InterventionSpec,
+    device: &Device,
+) -> Result<Vec<ViewChange>> {
+    (0..net.views())
+        .map(|view| {
+            let mut masked = MultiViewImage::zeros(1, side)?;
+            masked.mask_view(0, spec.fill)?;
+            let pixels = Tensor::<5>::from_data(
+                TensorData::new(masked.into_vec(), [1, 1, 3, side, side]),
+                device,
+            );
+            Ok(ViewChange {
+                view,
+                tokens: net.encode_views(pixels, &[view])?,
+            })
+        })
+        .collect()
+}
+
+/// The blurred views of the patch-level variants, as one batch for the encoder.
+#[derive(Debug, Clone)]
+pub struct BlurredViews {
+    /// `[B, V * K, 3, side, side]`: slot `v * K + k` is view `v` of every frame with its sampled
+    /// block `sampled[frame][v][k]` blurred.
+    pub pixels: Tensor<5>,
+    /// The view of each slot (`v` for slot `v * K + k`).
+    pub views: Vec<usize>,
+}
+
+/// The host blur of the patch-level variants (see [`BlurredViews`]).
+///
+/// # Errors
+/// Image errors.
+pub fn blurred_views(
+    images: &[MultiViewImage],
+    sampled: &[Vec<Vec<usize>>],
+    spec: &InterventionSpec,
+    views: usize,
+    device: &Device,
+) -> Result<BlurredViews> {
+    let b = images.len();
+    let side = images.first().map_or(0, MultiViewImage::side);
+    let slots: Vec<(usize, usize)> = (0..views)
+        .flat_map(|v| (0..spec.k).map(move |k| (v, k)))
+        .collect();
+    let mut pixels = Vec::with_capacity(b * slots.len() * 3 * side * side);
+    for (img, frame) in images.iter().zip(sampled) {
+        for &(v, k) in &slots {
+            let mut one = MultiViewImage::from_vec(1, side, img.view(v).to_vec())?;
+            let candidate = spec.candidates.as_slice()[frame[v][k]];
+            one.apply(&Intervention::BlurRegion {
+                view: 0,
+                candidate,
+                sigma: spec.sigma,
+            })?;
+            pixels.extend_from_slice(one.as_slice());
+        }
+    }
+    Ok(BlurredViews {
+        pixels: Tensor::<5>::from_data(
+            TensorData::new(pixels, [b, slots.len(), 3, side, side]),
+            device,
+        ),
+        views: slots.iter().map(|&(v, _)| v).collect(),
+    })
+}
+
+/// Encodes the blurred views, all `V * K` slots in one encoder call (each view alone: the
+/// other views keep their clean tokens).
+///
+/// # Errors
+/// Encoder errors.
+pub fn blurred_changes(net: &PolicyNet, blurred: &BlurredViews) -> Result<Vec<ViewChange>> {
+    let tokens = net.encode_views(blurred.pixels.clone(), &blurred.views)?;
+    Ok(blurred
+        .views
+        .iter()
+        .enumerate()
+        .map(|(slot, &view)| ViewChange {
+            view,
+            tokens: tokens
+                .clone()
+                .narrow(1, slot * PATCHES_PER_VIEW, PATCHES_PER_VIEW),
+        })
+        .collect())
+}
+
+/// Per-sample action losses of the clean batch and its variants, averaged over the `M` flow
+/// draws: `[(1 + changes.len()) * B]`, variant-major (clean first).
+///
+/// # Errors
+/// Policy errors (including [`VariantPath::SplicedKeys`] on a network with prefix layers).
+pub fn variant_losses(
+    net: &PolicyNet,
+    obs: &Observation,
+    clean_tokens: &Tensor<3>,
+    changes: &[ViewChange],
+    flows: &[FlowSample],
+    path: VariantPath,
+) -> Result<Vec<f32>> {
+    let b = obs.batch_size();
+    let n = 1 + changes.len();
+    let tokens = obs.with_tokens(clean_tokens.clone());
+    let mut losses = vec![0.0f32; n * b];
+    let mut add = |per: Tensor<1>| {
+        for (acc, l) in losses.iter_mut().zip(to_vec(per)) {
+            *acc += l / flows.len() as f32;
+        }
+    };
+    match path {
+        VariantPath::SplicedKeys => {
+            let cache = net.variant_cache(&net.prefix_from_tokens(&tokens)?, changes)?;
+            for flow in flows {
+                add(net
+                    .loss_from_cache(&cache, &flow.repeat_batch(n))?
+                    .per_sample);
+            }
+        }
+        VariantPath::FullPrefix => {
+            let mut variants = vec![clean_tokens.clone()];
+            for change in changes {
+                let fresh = if change.tokens.dims()[0] == b {
+                    change.tokens.clone()
+                } else {
+                    change.tokens.clone().repeat_dim(0, b)
+                };
+                variants.push(splice_view(clean_tokens.clone(), change.view, fresh)?);
+            }
+            let batched = stack(obs, variants);
+            for flow in flows {
+                add(net
+                    .loss_from_tokens(&batched, &flow.repeat_batch(n))?
+                    .per_sample);
+            }
+        }
+    }
+    Ok(losses)
+}
+
 /// Stacks `parts` along the batch axis of token observations.
 fn stack(obs: &Observation, tokens: Vec<Tensor<3>>) -> TokenObservation {
     let n = tokens.len();
@@ -88,7 +279,8 @@ fn stack(obs: &Observation, tokens: Vec<Tensor<3>>) -> TokenObservation {
     }
 }
 
-/// Estimates the relevance of every variant of a batch.
+/// Estimates the relevance of every variant of a batch, by the faster [`VariantPath`] the
+/// network allows.
 ///
 /// `images` are the host frames of `obs` (the same frames, `[V, 3, side, side]` each); `flows`
 /// are the `M` draws of `(t, noise)` whose losses are averaged. The policy must be the frozen
@@ -96,8 +288,6 @@ fn stack(obs: &Observation, tokens: Vec<Tensor<3>>) -> TokenObservation {
 ///
 /// # Errors
 /// Policy and intervention errors.
-// The variant loops index frames, views and candidates together; iterators would hide that.
-#[allow(clippy::needless_range_loop)]
 pub fn estimate(
     net: &PolicyNet,
     obs: &Observation,
@@ -106,66 +296,43 @@ pub fn estimate(
     spec: &InterventionSpec,
     rng: &mut impl Rng,
 ) -> Result<Relevance> {
+    estimate_with(
+        net,
+        obs,
+        images,
+        flows,
+        spec,
+        rng,
+        VariantPath::for_net(net),
+    )
+}
+
+/// [`estimate`] by a chosen [`VariantPath`].
+///
+/// # Errors
+/// Policy and intervention errors.
+// The variant loops index frames, views and candidates together; iterators would hide that.
+#[allow(clippy::needless_range_loop)]
+pub fn estimate_with(
+    net: &PolicyNet,
+    obs: &Observation,
+    images: &[MultiViewImage],
+    flows: &[FlowSample],
+    spec: &InterventionSpec,
+    rng: &mut impl Rng,
+    path: VariantPath,
+) -> Result<Relevance> {
     let b = images.len();
     let views = net.views();
     let [_, _, _, side, _] = obs.images.dims();
     let device = obs.images.device();
     let clean_tokens = net.encode_vision(obs.images.clone())?;
-
-    // Camera level: one masked image per view, encoded once and shared by the whole batch.
-    let mut variant_tokens = vec![clean_tokens.clone()];
-    for v in 0..views {
-        let mut masked = MultiViewImage::zeros(1, side)?;
-        masked.mask_view(0, spec.fill)?;
-        let pixels = Tensor::<5>::from_data(
-            TensorData::new(masked.into_vec(), [1, 1, 3, side, side]),
-            &device,
-        );
-        let view_tokens = net.encode_views(pixels, &[v])?.repeat_dim(0, b);
-        variant_tokens.push(splice_view(clean_tokens.clone(), v, view_tokens)?);
-    }
-
-    // Patch level: K sampled blocks per view and frame; each blurred view encoded alone.
-    let sampled: Vec<Vec<Vec<usize>>> = (0..b)
-        .map(|_| {
-            (0..views)
-                .map(|_| spec.candidates.sample(spec.k, rng))
-                .collect()
-        })
-        .collect::<std::result::Result<_, _>>()?;
-    for v in 0..views {
-        for k in 0..spec.k {
-            let mut pixels = Vec::with_capacity(b * 3 * side * side);
-            for (i, img) in images.iter().enumerate() {
-                let mut one = MultiViewImage::from_vec(1, side, img.view(v).to_vec())?;
-                let candidate = spec.candidates.as_slice()[sampled[i][v][k]];
-                one.apply(&Intervention::BlurRegion {
-                    view: 0,
-                    candidate,
-                    sigma: spec.sigma,
-                })?;
-                pixels.extend_from_slice(one.as_slice());
-            }
-            let pixels =
-                Tensor::<5>::from_data(TensorData::new(pixels, [b, 1, 3, side, side]), &device);
-            let view_tokens = net.encode_views(pixels, &[v])?;
-            variant_tokens.push(splice_view(clean_tokens.clone(), v, view_tokens)?);
-        }
-    }
-
-    // One batched loss call per (t, noise) draw over all 1 + V + V*K variants.
-    let n_variants = variant_tokens.len();
-    let batched = stack(obs, variant_tokens);
-    let mut losses = vec![0.0f32; n_variants * b];
-    for flow in flows {
-        let per = to_vec(
-            net.loss_from_tokens(&batched, &flow.repeat_batch(n_variants))?
-                .per_sample,
-        );
-        for (acc, l) in losses.iter_mut().zip(per) {
-            *acc += l / flows.len() as f32;
-        }
-    }
+    // Variant order: clean, V masked views, then V * K blurred blocks (view-major).
+    let mut changes = masked_changes(net, side, spec, &device)?;
+    let sampled = sample_candidates(b, views, spec, rng)?;
+    let blurred = blurred_views(images, &sampled, spec, views, &device)?;
+    changes.extend(blurred_changes(net, &blurred)?);
+    let losses = variant_losses(net, obs, &clean_tokens, &changes, flows, path)?;
     let loss = |variant: usize, frame: usize| losses[variant * b + frame];
     let clean_loss: Vec<f32> = (0..b).map(|i| loss(0, i)).collect();
     let r_view: Vec<Vec<f32>> = (0..b)

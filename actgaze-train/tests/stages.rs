@@ -12,10 +12,10 @@ use actgaze_gaze::{
 use actgaze_policy::{
     FlowSample, Frame, Observation, PolicyNet, PolicyNetConfig, Tokenizer, build_observation,
 };
-use actgaze_train::grads::{combine, dot};
+use actgaze_train::grads::{combine, dot, scale};
 use actgaze_train::pcgrad::{clone_grads, pcgrad, project_conflicting};
 use actgaze_train::policy_stage::make_optimizer;
-use actgaze_train::relevance::{InterventionSpec, estimate};
+use actgaze_train::relevance::{InterventionSpec, VariantPath, estimate, estimate_with};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -154,6 +154,43 @@ fn spec(k: usize) -> InterventionSpec {
         draws: 4,
         norm: RelevanceNorm::default(),
     }
+}
+
+#[test]
+fn spliced_keys_give_the_full_prefix_relevance() {
+    let _serial = serial();
+    let tokenizer = Tokenizer::fit(&["go"], 2);
+    let device = Device::flex();
+    device.seed(9);
+    let cfg = net_config();
+    let net = cfg.init(&device).expect("init");
+    assert_eq!(VariantPath::for_net(&net), VariantPath::SplicedKeys);
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    let b = batch(5, &mut rng, &tokenizer, &device);
+    let flows: Vec<FlowSample> = (0..2)
+        .map(|_| FlowSample::draw(b.actions.clone(), &cfg.policy, &mut rng).expect("flow"))
+        .collect();
+    let run = |path| {
+        let mut rng = ChaCha8Rng::seed_from_u64(13);
+        estimate_with(&net, &b.obs, &b.images, &flows, &spec(3), &mut rng, path).expect("relevance")
+    };
+    let (fast, full) = (run(VariantPath::SplicedKeys), run(VariantPath::FullPrefix));
+    assert_eq!(fast.sampled, full.sampled);
+    let close = |a: &[f32], e: &[f32]| {
+        assert_eq!(a.len(), e.len());
+        for (x, y) in a.iter().zip(e) {
+            assert!((x - y).abs() <= 1e-6 + 1e-5 * y.abs(), "{x} vs {y}");
+        }
+    };
+    close(&fast.clean_loss, &full.clean_loss);
+    let flat = |r: &Vec<Vec<f32>>| r.iter().flatten().copied().collect::<Vec<_>>();
+    close(&flat(&fast.r_view), &flat(&full.r_view));
+    let flat3 = |r: &Vec<Vec<Vec<f32>>>| r.iter().flatten().flatten().copied().collect::<Vec<_>>();
+    close(&flat3(&fast.r_block), &flat3(&full.r_block));
+    assert!(
+        flat3(&full.r_block).iter().any(|r| r.abs() > 1e-6),
+        "blurred blocks change the loss"
+    );
 }
 
 #[test]
@@ -445,5 +482,94 @@ fn sharded_gradients_equal_the_full_batch_gradient() {
         );
         let rel = (dot(&net, &diff, &diff) / norm).sqrt();
         assert!(rel < 1e-4, "{shards} shards: relative gradient error {rel}");
+    }
+}
+
+/// The micro-batched Stage III gradient ([`actgaze_train::parallel::refine_grads`]) equals the
+/// straightforward whole-batch one: the plain sum's gradient, and PCGrad of the two terms'
+/// whole-batch gradients (the projection must see batch gradients, not per-shard ones).
+#[test]
+fn sharded_refinement_gradients_equal_the_full_batch_ones() {
+    let _guard = serial();
+    let tokenizer = Tokenizer::fit(&["go"], 2);
+    let device = Device::flex().autodiff();
+    device.seed(14);
+    let cfg = net_config();
+    let net = cfg.init(&device).expect("init");
+    let mut rng = ChaCha8Rng::seed_from_u64(15);
+    let n = 7;
+    let b = batch(n, &mut rng, &tokenizer, &device);
+    let flow = FlowSample::draw(b.actions.clone(), &cfg.policy, &mut rng).expect("flow");
+    // A target per frame: mass on a few random patches.
+    let mut g = vec![0.0f32; n * VIEWS * 256];
+    for f in 0..n {
+        for _ in 0..4 {
+            g[f * VIEWS * 256 + rng.random_range(0..VIEWS * 256)] += 0.25;
+        }
+    }
+    let target = Tensor::<1>::from_data(TensorData::new(g, [n * VIEWS * 256]), &device)
+        .reshape([n, VIEWS * 256]);
+    // lambda's sign is chosen so that the two terms conflict and PCGrad projects.
+    let (g_act, g_align) = gradients(&net, &b, &flow, &target);
+    let lambda = if dot(&net, &g_act, &g_align) < 0.0 {
+        50.0
+    } else {
+        -50.0
+    };
+    let g_align = scale(&net, g_align, lambda);
+    let plain = combine(
+        &net,
+        clone_grads(&net, &g_act),
+        1.0,
+        clone_grads(&net, &g_align),
+        1.0,
+    );
+    let (projected, stats) = pcgrad(&net, g_act, g_align);
+    assert!(stats.projected && stats.cosine() < 0.0);
+    let act = net.loss(&b.obs, &flow).expect("loss").per_sample.mean();
+    let act = act.try_into_vec_as::<f32>().expect("f32")[0];
+    for (use_pcgrad, expected) in [(false, &plain), (true, &projected)] {
+        let norm = dot(&net, expected, expected);
+        assert!(norm > 0.0);
+        for shards in [1, 2, 3, 7] {
+            let s = actgaze_train::parallel::refine_grads(
+                &net,
+                &b.obs,
+                &flow,
+                target.clone(),
+                lambda,
+                use_pcgrad,
+                shards,
+            )
+            .expect("grads");
+            assert!(
+                (s.act - act).abs() <= 1e-5 * act.abs().max(1.0),
+                "{shards} shards: L_act {} against {act}",
+                s.act
+            );
+            assert!(s.align > 0.0);
+            if use_pcgrad {
+                let c = s.cosine.expect("PCGrad reports the cosine");
+                assert!(
+                    (c - stats.cosine()).abs() < 1e-4,
+                    "{c} vs {}",
+                    stats.cosine()
+                );
+            } else {
+                assert!(s.cosine.is_none());
+            }
+            let diff = combine(
+                &net,
+                clone_grads(&net, &s.grads),
+                1.0,
+                clone_grads(&net, expected),
+                -1.0,
+            );
+            let rel = (dot(&net, &diff, &diff) / norm).sqrt();
+            assert!(
+                rel < 1e-4,
+                "pcgrad {use_pcgrad}, {shards} shards: relative gradient error {rel}"
+            );
+        }
     }
 }

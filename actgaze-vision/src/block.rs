@@ -1,13 +1,14 @@
-//! A pre-norm transformer block with burn's fused attention (no attention weights are
-//! materialized), shared by the ViT and by the policy's optional prefix layers.
+//! A pre-norm transformer block, shared by the ViT and by the policy's optional prefix layers.
+//! Its attention is [`crate::attention::attention`]: burn's fused kernel at inference, the
+//! explicit product with a cheap-backward softmax under autodiff.
 
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::gelu;
-use burn::tensor::module::attention;
-use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Bool, Device, Tensor};
+
+use crate::attention::attention;
 
 /// Configuration of a [`Block`].
 #[derive(Config, Debug)]
@@ -43,7 +44,7 @@ impl BlockConfig {
     }
 }
 
-/// `x + attn(LN(x))`, then `x + MLP(LN(x))`, with bidirectional fused attention.
+/// `x + attn(LN(x))`, then `x + MLP(LN(x))`, with bidirectional attention.
 #[derive(Module, Debug)]
 pub struct Block {
     norm_attn: LayerNorm,
@@ -72,15 +73,7 @@ impl Block {
             .reshape([b, n, 3, h, dk])
             .permute([2, 0, 3, 1, 4]);
         let part = |i: usize| qkv.clone().narrow(0, i, 1).reshape([b, h, n, dk]);
-        let mask = key_padding.map(|m| m.reshape([b, 1, 1, n]).expand([b, h, n, n]));
-        let context = attention(
-            part(0),
-            part(1),
-            part(2),
-            mask,
-            None,
-            AttentionModuleOptions::default(),
-        );
+        let context = attention(part(0), part(1), part(2), key_padding);
         let context = context.swap_dims(1, 2).reshape([b, n, d]);
         let x = x + self.proj.forward(context);
         let hidden = gelu(self.mlp_in.forward(self.norm_mlp.forward(x.clone())));

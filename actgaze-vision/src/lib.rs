@@ -26,10 +26,12 @@
 //! # Ok::<(), actgaze_vision::VisionError>(())
 //! ```
 
+pub mod attention;
 pub mod block;
 pub mod encoder;
 pub mod error;
 
+pub use attention::{MASKED_SCORE, attention, softmax};
 pub use block::{Block, BlockConfig};
 pub use encoder::{Vit, VitConfig, splice_view};
 pub use error::{Result, VisionError};
