@@ -1,18 +1,22 @@
 //! Micro-batched training steps (Stage I and the base continuation: [`action_grads`]; Stage III
-//! and the joint ablation: [`refine_grads`]). A batch is split into `shards` contiguous micro-batches whose
-//! forward and backward passes run one after the other; the gradients are summed in shard
-//! order. Each shard's loss is its mean scaled by `len / batch`, so the sum is the gradient of
-//! the full batch's mean loss, up to float summation order.
+//! and the joint ablation: [`refine_grads`]). A batch is split into `shards` contiguous
+//! micro-batches; each one's forward and backward pass runs on one of [`threads`] OS threads
+//! (micro-batch `i` on thread `i % threads`), and the micro-batch gradients are then summed in
+//! shard order on the calling thread. Each shard's loss is its mean scaled by `len / batch`, so
+//! the sum is the gradient of the full batch's mean loss, up to float summation order; the
+//! order depends on `shards` only, so the numbers do not depend on the thread count.
 //!
-//! Why: on burn-flex a Stage I step at batch 16 takes about 1.1 s whole and about 0.68 s as
-//! eight micro-batches of two frames (measured with one thread and with two: the gain is the
-//! same, so it comes from the smaller per-op tensors — the ViT's attention probabilities
-//! `[frames * 3 * heads, 256, 256]` stay in cache — not from threads). The shards are not run
-//! on parallel threads: two concurrent backward passes through burn's autodiff deadlocked on its
-//! graph lock. The numbers depend on `shards` only.
+//! Why micro-batches: on burn-flex a Stage I step at batch 16 took about 1.1 s whole and about
+//! 0.68 s as eight micro-batches of two frames, with one thread as with two: the per-op tensors
+//! are smaller (the ViT's attention probabilities `[frames * 3 * heads, 256, 256]` stay in
+//! cache). Why OS threads: flex barely parallelizes ops of these sizes, so two micro-batches at
+//! a time use the second core. Each micro-batch runs on its own copy of the parameters as new
+//! autodiff leaves (`own_leaves`): micro-batches that shared the parameters' graph nodes
+//! deadlocked inside burn's autodiff, as rayon tasks and as OS threads alike.
 
 use actgaze_gaze::alignment_loss;
 use actgaze_policy::{FlowSample, LanguageTokens, Observation, PolicyNet};
+use burn::module::{Module, ModuleMapper, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
 
@@ -28,20 +32,30 @@ pub fn slice(
     len: usize,
 ) -> (Observation, FlowSample) {
     (
-        Observation {
-            images: obs.images.clone().narrow(0, start, len),
-            state: obs.state.clone().narrow(0, start, len),
-            language: LanguageTokens {
-                ids: obs.language.ids.clone().narrow(0, start, len),
-                padding: obs.language.padding.clone().narrow(0, start, len),
-            },
-        },
-        FlowSample {
-            actions: flow.actions.clone().narrow(0, start, len),
-            t: flow.t.clone().narrow(0, start, len),
-            noise: flow.noise.clone().narrow(0, start, len),
-        },
+        slice_observation(obs, start, len),
+        slice_flow(flow, start, len),
     )
+}
+
+/// The `[start, start + len)` slice of an observation.
+pub fn slice_observation(obs: &Observation, start: usize, len: usize) -> Observation {
+    Observation {
+        images: obs.images.clone().narrow(0, start, len),
+        state: obs.state.clone().narrow(0, start, len),
+        language: LanguageTokens {
+            ids: obs.language.ids.clone().narrow(0, start, len),
+            padding: obs.language.padding.clone().narrow(0, start, len),
+        },
+    }
+}
+
+/// The `[start, start + len)` slice of a flow draw.
+pub fn slice_flow(flow: &FlowSample, start: usize, len: usize) -> FlowSample {
+    FlowSample {
+        actions: flow.actions.clone().narrow(0, start, len),
+        t: flow.t.clone().narrow(0, start, len),
+        noise: flow.noise.clone().narrow(0, start, len),
+    }
 }
 
 /// `(start, len)` of `shards` near-equal contiguous slices of `batch` (fewer when the batch is
@@ -70,9 +84,9 @@ pub fn action_grads(
 ) -> Result<(GradientsParams, f32)> {
     let batch = flow.batch_size();
     let parts = bounds(batch, shards);
-    let mut total: Option<GradientsParams> = None;
-    let mut value = 0.0f32;
-    for &(start, len) in &parts {
+    let per_shard = run_parts(&parts, |start, len| {
+        let local = own_leaves(net);
+        let net = &local;
         let (o, f) = if parts.len() == 1 {
             (obs.clone(), flow.clone())
         } else {
@@ -82,14 +96,96 @@ pub fn action_grads(
             .loss(&o, &f)?
             .mean()
             .mul_scalar(len as f32 / batch as f32);
-        value += loss.clone().into_scalar_f32();
-        let g = GradientsParams::from_grads(loss.backward(), net);
-        total = Some(match total {
-            None => g,
-            Some(acc) => combine(net, acc, 1.0, g, 1.0),
-        });
+        let value = loss.clone().into_scalar_f32();
+        Ok((GradientsParams::from_grads(loss.backward(), net), value))
+    })?;
+    let mut total: Option<GradientsParams> = None;
+    let mut value = 0.0f32;
+    for (g, v) in per_shard {
+        value += v;
+        total = sum(net, total, g);
     }
     Ok((total.unwrap_or_default(), value))
+}
+
+/// OS threads that run micro-batches at the same time: rayon's thread count (`--threads`).
+pub fn threads() -> usize {
+    rayon::current_num_threads().max(1)
+}
+
+/// Runs `step(start, len)` for every part, part `i` on thread `i % threads()`, and returns the
+/// results in part order (the first error, in part order, if any failed).
+pub(crate) fn run_parts<T: Send>(
+    parts: &[(usize, usize)],
+    step: impl Fn(usize, usize) -> Result<T> + Sync,
+) -> Result<Vec<T>> {
+    let n = threads().min(parts.len());
+    if n <= 1 {
+        return parts.iter().map(|&(s, l)| step(s, l)).collect();
+    }
+    let step = &step;
+    let mut slots: Vec<Option<Result<T>>> = (0..parts.len()).map(|_| None).collect();
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = (1..n)
+            .map(|t| {
+                scope.spawn(move || {
+                    (t..parts.len())
+                        .step_by(n)
+                        .map(|i| (i, step(parts[i].0, parts[i].1)))
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        for i in (0..parts.len()).step_by(n) {
+            slots[i] = Some(step(parts[i].0, parts[i].1));
+        }
+        for h in handles {
+            match h.join() {
+                Ok(done) => {
+                    for (i, r) in done {
+                        slots[i] = Some(r);
+                    }
+                }
+                Err(panic) => std::panic::resume_unwind(panic),
+            }
+        }
+    });
+    slots
+        .into_iter()
+        .map(|r| r.expect("every part ran"))
+        .collect()
+}
+
+/// The network with every parameter a new autodiff leaf (same values, same `ParamId`s), so
+/// that each micro-batch's graph is its own: burn 0.22's autodiff merges the graphs of ops
+/// that share a tracked tensor, and a backward's graph cleanup on one thread then deadlocked
+/// with a forward's graph merge on another (a lock-order inversion between its graph locator
+/// and graph state locks, seen in gdb). Gradients are keyed by `ParamId`, so they apply to
+/// `net` unchanged.
+fn own_leaves(net: &PolicyNet) -> PolicyNet {
+    struct OwnLeaves;
+    impl ModuleMapper for OwnLeaves {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            param.map(|t| {
+                let tracked = t.is_require_grad();
+                let t = t.detach();
+                if tracked { t.require_grad() } else { t }
+            })
+        }
+    }
+    net.clone().map(&mut OwnLeaves)
+}
+
+/// `acc + g`, in that order.
+fn sum(
+    net: &PolicyNet,
+    acc: Option<GradientsParams>,
+    g: GradientsParams,
+) -> Option<GradientsParams> {
+    Some(match acc {
+        None => g,
+        Some(acc) => combine(net, acc, 1.0, g, 1.0),
+    })
 }
 
 /// One Stage III gradient and its loss values.
@@ -126,15 +222,10 @@ pub fn refine_grads(
 ) -> Result<AlignStep> {
     let batch = flow.batch_size();
     let parts = bounds(batch, shards);
-    let add = |acc: Option<GradientsParams>, g: GradientsParams| {
-        Some(match acc {
-            None => g,
-            Some(acc) => combine(net, acc, 1.0, g, 1.0),
-        })
-    };
-    let (mut g_act, mut g_align, mut g_sum) = (None, None, None);
-    let (mut act, mut align) = (0.0f32, 0.0f32);
-    for &(start, len) in &parts {
+    // Per shard: (gradient of L_act or of the plain sum, gradient of L_align with PCGrad, values).
+    let per_shard = run_parts(&parts, |start, len| {
+        let local = own_leaves(net);
+        let net = &local;
         let (o, f, g) = if parts.len() == 1 {
             (obs.clone(), flow.clone(), g_hat.clone())
         } else {
@@ -142,32 +233,44 @@ pub fn refine_grads(
             (o, f, g_hat.clone().narrow(0, start, len))
         };
         let scale = len as f32 / batch as f32;
-        let terms = |o: &Observation| -> Result<(Tensor<1>, Tensor<1>)> {
-            let out = net.loss(o, &f)?;
+        let terms = || -> Result<(Tensor<1>, Tensor<1>)> {
+            let out = net.loss(&o, &f)?;
             let l_act = out.per_sample.mean().mul_scalar(scale);
             let l_align = alignment_loss(out.alpha, g.clone())?
                 .mean()
                 .mul_scalar(lambda * scale);
             Ok((l_act, l_align))
         };
-        let (l_act, l_align) = terms(&o)?;
-        act += l_act.clone().into_scalar_f32();
-        align += l_align.clone().into_scalar_f32();
-        if !use_pcgrad {
-            g_sum = add(
-                g_sum,
-                GradientsParams::from_grads((l_act + l_align).backward(), net),
-            );
-            continue;
-        }
-        g_act = add(g_act, GradientsParams::from_grads(l_act.backward(), net));
-        drop(l_align);
-        let (_, l_align) = terms(&o)?;
-        g_align = add(
-            g_align,
-            GradientsParams::from_grads(l_align.backward(), net),
+        let (l_act, l_align) = terms()?;
+        let values = (
+            l_act.clone().into_scalar_f32(),
+            l_align.clone().into_scalar_f32(),
         );
+        if !use_pcgrad {
+            let g_sum = GradientsParams::from_grads((l_act + l_align).backward(), net);
+            return Ok((g_sum, None, values));
+        }
+        let g_act = GradientsParams::from_grads(l_act.backward(), net);
+        drop(l_align);
+        let (_, l_align) = terms()?;
+        let g_align = GradientsParams::from_grads(l_align.backward(), net);
+        Ok((g_act, Some(g_align), values))
+    })?;
+    let (mut g_first, mut g_align) = (None, None);
+    let (mut act, mut align) = (0.0f32, 0.0f32);
+    for (first, second, (a, l)) in per_shard {
+        act += a;
+        align += l;
+        g_first = sum(net, g_first, first);
+        if let Some(second) = second {
+            g_align = sum(net, g_align, second);
+        }
     }
+    let (g_act, g_sum) = if use_pcgrad {
+        (g_first, None)
+    } else {
+        (None, g_first)
+    };
     let (grads, cosine) = if use_pcgrad {
         let (grads, stats) = pcgrad(net, g_act.unwrap_or_default(), g_align.unwrap_or_default());
         (grads, Some(stats.cosine()))

@@ -21,6 +21,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng;
 
 use crate::error::Result;
+use crate::parallel::{bounds, run_parts, slice_flow, slice_observation};
 
 /// The relevance targets of one batch.
 #[derive(Debug, Clone)]
@@ -79,6 +80,10 @@ impl InterventionSpec {
 fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.try_into_vec_as::<f32>().expect("f32 tensor")
 }
+
+/// Fixed groups of frames whose variants are estimated on separate threads (a constant, so the
+/// numbers do not depend on the thread count).
+pub const CHUNKS: usize = 2;
 
 /// How the action expert scores the variants. Both give the same losses up to float rounding
 /// (`tests::spliced_keys_give_the_full_prefix_losses`).
@@ -326,14 +331,49 @@ pub fn estimate_with(
     let views = net.views();
     let [_, _, _, side, _] = obs.images.dims();
     let device = obs.images.device();
-    let clean_tokens = net.encode_vision(obs.images.clone())?;
     // Variant order: clean, V masked views, then V * K blurred blocks (view-major).
-    let mut changes = masked_changes(net, side, spec, &device)?;
+    let masked = masked_changes(net, side, spec, &device)?;
     let sampled = sample_candidates(b, views, spec, rng)?;
-    let blurred = blurred_views(images, &sampled, spec, views, &device)?;
-    changes.extend(blurred_changes(net, &blurred)?);
-    let losses = variant_losses(net, obs, &clean_tokens, &changes, flows, path)?;
-    let loss = |variant: usize, frame: usize| losses[variant * b + frame];
+    // The frames in CHUNKS fixed groups, each on its own thread (inference: no shared graph).
+    let chunks = bounds(b, CHUNKS);
+    let per_chunk = run_parts(&chunks, |start, len| {
+        let whole = chunks.len() == 1;
+        let (o, fl) = if whole {
+            (obs.clone(), flows.to_vec())
+        } else {
+            (
+                slice_observation(obs, start, len),
+                flows.iter().map(|f| slice_flow(f, start, len)).collect(),
+            )
+        };
+        let clean = net.encode_vision(o.images.clone())?;
+        let range = start..start + len;
+        let blurred = blurred_views(
+            &images[range.clone()],
+            &sampled[range],
+            spec,
+            views,
+            &device,
+        )?;
+        let mut changes = masked.clone();
+        changes.extend(blurred_changes(net, &blurred)?);
+        let losses = variant_losses(net, &o, &clean, &changes, &fl, path)?;
+        Ok((clean, losses))
+    })?;
+    // loss(variant, frame), from its chunk's variant-major losses.
+    let mut frame_losses: Vec<Vec<f32>> = Vec::with_capacity(b);
+    let mut tokens = Vec::with_capacity(chunks.len());
+    for (&(_, len), (clean, losses)) in chunks.iter().zip(per_chunk) {
+        let n = losses.len() / len;
+        frame_losses.extend((0..len).map(|i| (0..n).map(|v| losses[v * len + i]).collect()));
+        tokens.push(clean);
+    }
+    let clean_tokens = if tokens.len() == 1 {
+        tokens.remove(0)
+    } else {
+        Tensor::cat(tokens, 0)
+    };
+    let loss = |variant: usize, frame: usize| frame_losses[frame][variant];
     let clean_loss: Vec<f32> = (0..b).map(|i| loss(0, i)).collect();
     let r_view: Vec<Vec<f32>> = (0..b)
         .map(|i| (0..views).map(|v| loss(1 + v, i) - clean_loss[i]).collect())

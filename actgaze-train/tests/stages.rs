@@ -573,3 +573,112 @@ fn sharded_refinement_gradients_equal_the_full_batch_ones() {
         }
     }
 }
+
+/// Micro-batches run on several OS threads at once, but their gradients are summed in shard
+/// order, so the numbers are bit-identical with one thread and with two.
+#[test]
+fn micro_batch_gradients_do_not_depend_on_the_thread_count() {
+    let _guard = serial();
+    let tokenizer = Tokenizer::fit(&["go"], 2);
+    let device = Device::flex().autodiff();
+    device.seed(16);
+    let cfg = net_config();
+    let net = cfg.init(&device).expect("init");
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    let n = 6;
+    let b = batch(n, &mut rng, &tokenizer, &device);
+    let flow = FlowSample::draw(b.actions.clone(), &cfg.policy, &mut rng).expect("flow");
+    let target = Tensor::<2>::ones([n, VIEWS * 256], &device).div_scalar((VIEWS * 256) as f32);
+    let pool = |threads| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("thread pool")
+    };
+    let (one, two) = (pool(1), pool(2));
+    let exact = |a: &GradientsParams, e: &GradientsParams| {
+        let d = combine(&net, clone_grads(&net, a), 1.0, clone_grads(&net, e), -1.0);
+        assert_eq!(
+            dot(&net, &d, &d),
+            0.0,
+            "gradients differ between thread counts"
+        );
+    };
+    for shards in [3, 6] {
+        assert_eq!(two.install(actgaze_train::parallel::threads), 2);
+        let run = |pool: &rayon::ThreadPool| {
+            pool.install(|| {
+                actgaze_train::parallel::action_grads(&net, &b.obs, &flow, shards).expect("grads")
+            })
+        };
+        let ((g1, v1), (g2, v2)) = (run(&one), run(&two));
+        assert_eq!(v1, v2);
+        exact(&g1, &g2);
+        let refine = |pool: &rayon::ThreadPool| {
+            pool.install(|| {
+                actgaze_train::parallel::refine_grads(
+                    &net,
+                    &b.obs,
+                    &flow,
+                    target.clone(),
+                    2.0,
+                    true,
+                    shards,
+                )
+                .expect("grads")
+            })
+        };
+        let (s1, s2) = (refine(&one), refine(&two));
+        assert_eq!((s1.act, s1.align), (s2.act, s2.align));
+        assert_eq!(s1.cosine, s2.cosine);
+        exact(&s1.grads, &s2.grads);
+    }
+}
+
+/// The relevance estimate runs its frames in fixed chunks on separate threads: the numbers are
+/// bit-identical with one thread and two, and each frame's responses are those of the frame
+/// estimated alone (to float rounding).
+#[test]
+fn relevance_chunks_do_not_depend_on_the_thread_count_or_on_the_other_frames() {
+    let _serial = serial();
+    let tokenizer = Tokenizer::fit(&["go"], 2);
+    let device = Device::flex();
+    device.seed(18);
+    let cfg = net_config();
+    let net = cfg.init(&device).expect("init");
+    let mut rng = ChaCha8Rng::seed_from_u64(19);
+    let b = batch(5, &mut rng, &tokenizer, &device);
+    let flow = FlowSample::draw(b.actions.clone(), &cfg.policy, &mut rng).expect("flow");
+    let pool = |threads| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("thread pool")
+    };
+    let run = |threads| {
+        pool(threads).install(|| {
+            let mut rng = ChaCha8Rng::seed_from_u64(20);
+            estimate(&net, &b.obs, &b.images, &[flow.clone()], &spec(2), &mut rng)
+                .expect("relevance")
+        })
+    };
+    let (one, two) = (run(1), run(2));
+    assert_eq!(one.clean_loss, two.clean_loss);
+    assert_eq!(one.r_view, two.r_view);
+    assert_eq!(one.r_block, two.r_block);
+    // Frame 4 alone. Its camera responses do not depend on the sampled candidates.
+    let alone = actgaze_train::parallel::slice(&b.obs, &flow, 4, 1);
+    let single = estimate(
+        &net,
+        &alone.0,
+        &b.images[4..],
+        &[alone.1],
+        &spec(2),
+        &mut ChaCha8Rng::seed_from_u64(21),
+    )
+    .expect("relevance");
+    assert!((single.clean_loss[0] - one.clean_loss[4]).abs() < 1e-5);
+    for (x, y) in single.r_view[0].iter().zip(&one.r_view[4]) {
+        assert!((x - y).abs() < 1e-5, "{x} vs {y}");
+    }
+}
