@@ -74,11 +74,11 @@ def classify(frames):
         op = next((m.group(1) for m in map(BACKWARD_STEP.search, names) if m), None)
         if op is None:
             op = "graph bookkeeping"
-    elif "optim" in joined and ("AdamW" in joined or "burn_optim" in joined or "::step" in joined):
+    elif any(n.startswith("burn_optim::optim::adamw") or "as burn_optim::optim::base::Optimizer" in n for n in names):
         phase, op = "optimizer (AdamW)", None
-    elif "clip_global_norm" in joined or "grads::" in joined:
-        phase, op = "gradient clip and sums", None
-    elif "actgaze_" in joined:
+    elif any(n.startswith(("actgaze_train::grads::", "actgaze_train::pcgrad::")) for n in names):
+        phase, op = "gradient clip, sums, PCGrad", None
+    elif any(n.startswith(("actgaze_policy::", "actgaze_vision::", "actgaze_gaze::")) for n in names):
         phase = "forward"
         op = None
     else:

@@ -145,6 +145,32 @@ fn trained_policy(tokenizer: &Tokenizer) -> PolicyNet {
     net.valid()
 }
 
+/// A freshly initialized network (device seeded with `net_seed`), a batch of `n` planted
+/// frames and its flow draw (from `rng_seed`).
+fn net_and_batch(
+    device: &Device,
+    net_seed: u64,
+    rng_seed: u64,
+    n: usize,
+) -> (PolicyNet, Batch, FlowSample, ChaCha8Rng) {
+    let tokenizer = Tokenizer::fit(&["go"], 2);
+    device.seed(net_seed);
+    let cfg = net_config();
+    let net = cfg.init(device).expect("init");
+    let mut rng = ChaCha8Rng::seed_from_u64(rng_seed);
+    let b = batch(n, &mut rng, &tokenizer, device);
+    let flow = FlowSample::draw(b.actions.clone(), &cfg.policy, &mut rng).expect("flow");
+    (net, b, flow, rng)
+}
+
+/// A rayon pool of `threads` threads (the micro-batch thread count inside its `install`).
+fn pool(threads: usize) -> rayon::ThreadPool {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("thread pool")
+}
+
 fn spec(k: usize) -> InterventionSpec {
     InterventionSpec {
         candidates: CandidateSet::new(2, 2).expect("valid"),
@@ -159,17 +185,10 @@ fn spec(k: usize) -> InterventionSpec {
 #[test]
 fn spliced_keys_give_the_full_prefix_relevance() {
     let _serial = serial();
-    let tokenizer = Tokenizer::fit(&["go"], 2);
-    let device = Device::flex();
-    device.seed(9);
-    let cfg = net_config();
-    let net = cfg.init(&device).expect("init");
+    let (net, b, first, mut rng) = net_and_batch(&Device::flex(), 9, 12, 5);
     assert_eq!(VariantPath::for_net(&net), VariantPath::SplicedKeys);
-    let mut rng = ChaCha8Rng::seed_from_u64(12);
-    let b = batch(5, &mut rng, &tokenizer, &device);
-    let flows: Vec<FlowSample> = (0..2)
-        .map(|_| FlowSample::draw(b.actions.clone(), &cfg.policy, &mut rng).expect("flow"))
-        .collect();
+    let second = FlowSample::draw(b.actions.clone(), &net_config().policy, &mut rng).expect("flow");
+    let flows = vec![first, second];
     let run = |path| {
         let mut rng = ChaCha8Rng::seed_from_u64(13);
         estimate_with(&net, &b.obs, &b.images, &flows, &spec(3), &mut rng, path).expect("relevance")
@@ -491,15 +510,9 @@ fn sharded_gradients_equal_the_full_batch_gradient() {
 #[test]
 fn sharded_refinement_gradients_equal_the_full_batch_ones() {
     let _guard = serial();
-    let tokenizer = Tokenizer::fit(&["go"], 2);
-    let device = Device::flex().autodiff();
-    device.seed(14);
-    let cfg = net_config();
-    let net = cfg.init(&device).expect("init");
-    let mut rng = ChaCha8Rng::seed_from_u64(15);
     let n = 7;
-    let b = batch(n, &mut rng, &tokenizer, &device);
-    let flow = FlowSample::draw(b.actions.clone(), &cfg.policy, &mut rng).expect("flow");
+    let device = Device::flex().autodiff();
+    let (net, b, flow, mut rng) = net_and_batch(&device, 14, 15, n);
     // A target per frame: mass on a few random patches.
     let mut g = vec![0.0f32; n * VIEWS * 256];
     for f in 0..n {
@@ -579,22 +592,10 @@ fn sharded_refinement_gradients_equal_the_full_batch_ones() {
 #[test]
 fn micro_batch_gradients_do_not_depend_on_the_thread_count() {
     let _guard = serial();
-    let tokenizer = Tokenizer::fit(&["go"], 2);
-    let device = Device::flex().autodiff();
-    device.seed(16);
-    let cfg = net_config();
-    let net = cfg.init(&device).expect("init");
-    let mut rng = ChaCha8Rng::seed_from_u64(17);
     let n = 6;
-    let b = batch(n, &mut rng, &tokenizer, &device);
-    let flow = FlowSample::draw(b.actions.clone(), &cfg.policy, &mut rng).expect("flow");
+    let device = Device::flex().autodiff();
+    let (net, b, flow, _) = net_and_batch(&device, 16, 17, n);
     let target = Tensor::<2>::ones([n, VIEWS * 256], &device).div_scalar((VIEWS * 256) as f32);
-    let pool = |threads| {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .expect("thread pool")
-    };
     let (one, two) = (pool(1), pool(2));
     let exact = |a: &GradientsParams, e: &GradientsParams| {
         let d = combine(&net, clone_grads(&net, a), 1.0, clone_grads(&net, e), -1.0);
@@ -641,20 +642,7 @@ fn micro_batch_gradients_do_not_depend_on_the_thread_count() {
 #[test]
 fn relevance_chunks_do_not_depend_on_the_thread_count_or_on_the_other_frames() {
     let _serial = serial();
-    let tokenizer = Tokenizer::fit(&["go"], 2);
-    let device = Device::flex();
-    device.seed(18);
-    let cfg = net_config();
-    let net = cfg.init(&device).expect("init");
-    let mut rng = ChaCha8Rng::seed_from_u64(19);
-    let b = batch(5, &mut rng, &tokenizer, &device);
-    let flow = FlowSample::draw(b.actions.clone(), &cfg.policy, &mut rng).expect("flow");
-    let pool = |threads| {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .expect("thread pool")
-    };
+    let (net, b, flow, _) = net_and_batch(&Device::flex(), 18, 19, 5);
     let run = |threads| {
         pool(threads).install(|| {
             let mut rng = ChaCha8Rng::seed_from_u64(20);
