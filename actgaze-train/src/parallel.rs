@@ -266,16 +266,12 @@ pub fn refine_grads(
             g_align = sum(net, g_align, second);
         }
     }
-    let (g_act, g_sum) = if use_pcgrad {
-        (g_first, None)
-    } else {
-        (None, g_first)
-    };
+    let first = g_first.unwrap_or_default();
     let (grads, cosine) = if use_pcgrad {
-        let (grads, stats) = pcgrad(net, g_act.unwrap_or_default(), g_align.unwrap_or_default());
+        let (grads, stats) = pcgrad(net, first, g_align.unwrap_or_default());
         (grads, Some(stats.cosine()))
     } else {
-        (g_sum.unwrap_or_default(), None)
+        (first, None)
     };
     Ok(AlignStep {
         grads,
