@@ -8,6 +8,8 @@
 //! - [`relevance`], [`stage2`]: counterfactual relevance and the gaze-head distillation (and
 //!   the action-only ablation of Stage II).
 //! - [`joint`]: the "without staged training" ablation (head and policy trained together).
+//! - [`parallel`]: micro-batches of the policy steps, run on OS threads and summed in a fixed
+//!   order (the same gradient as the whole batch, whatever the thread count).
 //! - [`state`]: resumable state (network, optimizer, RNG, step) in alternating slots.
 //! - [`grads`]: whole-model gradient arithmetic (norms, dot products, clipping, combinations).
 //!
