@@ -6,26 +6,10 @@
 #![allow(missing_docs)]
 
 use actgaze_core::config::SimConfig;
-use actgaze_core::{Condition, NormKind, TaskName};
-use actgaze_sim::{Dataset, Episode, Expert};
+use actgaze_core::{NormKind, TaskName};
+use actgaze_sim::{Dataset, aligned_episodes};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use rayon::prelude::*;
-
-/// Episodes advanced to their aligning phase, so that every view shows the object and target.
-fn aligned_episodes(cfg: &SimConfig, n: usize) -> Vec<Episode> {
-    (0..n as u64)
-        .map(|seed| {
-            let task = TaskName::ALL[seed as usize % 4];
-            let mut ep = Episode::new(task, Condition::Clean, seed, cfg);
-            let mut ex = Expert::new(seed, cfg.expert_noise);
-            for _ in 0..22 {
-                let a = ex.act(&ep);
-                ep.step(&a.executed);
-            }
-            ep
-        })
-        .collect()
-}
 
 fn frames(c: &mut Criterion) {
     for side in [64usize, 224] {

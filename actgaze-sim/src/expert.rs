@@ -10,6 +10,8 @@
 //! the tip is within half the capture range (and half the yaw capture range), and backs off when a
 //! disturbance pushes it out near contact.
 
+use actgaze_core::config::SimConfig;
+use actgaze_core::{Condition, TaskName};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -177,4 +179,22 @@ pub fn expert_command(ep: &Episode) -> [f32; ACTION_DIM] {
         0.0
     };
     [e.x, e.y, dz, dyaw, 0.0]
+}
+
+/// `n` clean episodes (the tasks in turn, seeds `0..n`) advanced by 22 expert steps into their
+/// aligning phase, so that every view shows the object and the target: the fixed scenes that
+/// frame-throughput measurements render (`benches/sim.rs`, `cargo xtask bench`).
+pub fn aligned_episodes(cfg: &SimConfig, n: usize) -> Vec<Episode> {
+    (0..n as u64)
+        .map(|seed| {
+            let task = TaskName::ALL[seed as usize % TaskName::ALL.len()];
+            let mut ep = Episode::new(task, Condition::Clean, seed, cfg);
+            let mut ex = Expert::new(seed, cfg.expert_noise);
+            for _ in 0..22 {
+                let a = ex.act(&ep);
+                ep.step(&a.executed);
+            }
+            ep
+        })
+        .collect()
 }

@@ -77,7 +77,7 @@ pub use dataset::{
 pub use env::{EpisodeOutcome, Transition, VecEnv};
 pub use episode::{Episode, FailureReason, Frame, Status};
 pub use error::{Result, SimError};
-pub use expert::{Expert, ExpertAction, expert_command};
+pub use expert::{Expert, ExpertAction, aligned_episodes, expert_command};
 pub use observation::{ACTION_DIM, CAMERA_NAMES, Observation, Phase, STATE_DIM};
 pub use render::{RenderedViews, RoleBoxes, render_views};
 pub use viz::write_render;

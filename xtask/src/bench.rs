@@ -24,9 +24,9 @@ use std::process::{Child, ChildStdin, Command, Stdio};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, channel};
 use std::time::{Duration, Instant};
 
+use actgaze_core::ExperimentConfig;
 use actgaze_core::config::SimConfig;
-use actgaze_core::{Condition, ExperimentConfig, TaskName};
-use actgaze_sim::{Episode, Expert};
+use actgaze_sim::aligned_episodes;
 use actgaze_train::bench::{
     Case, Fixture, MATMUL_N, Timing, alternate, matmul, matmul_gflops, median,
 };
@@ -446,23 +446,6 @@ fn finish(
         inference_cached: inf[0],
         inference_uncached: inf[1],
     })
-}
-
-/// Episodes advanced to their aligning phase, so that every view shows the object and target
-/// (as `actgaze-sim/benches/sim.rs` measures frames).
-fn aligned_episodes(cfg: &SimConfig, n: usize) -> Vec<Episode> {
-    (0..n as u64)
-        .map(|seed| {
-            let task = TaskName::ALL[seed as usize % 4];
-            let mut ep = Episode::new(task, Condition::Clean, seed, cfg);
-            let mut ex = Expert::new(seed, cfg.expert_noise);
-            for _ in 0..22 {
-                let a = ex.act(&ep);
-                ep.step(&a.executed);
-            }
-            ep
-        })
-        .collect()
 }
 
 /// Three-view frames per second of the simulator, on one thread and on the whole pool.
