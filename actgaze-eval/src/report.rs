@@ -448,6 +448,18 @@ mod tests {
             success,
             failure: None,
             steps: 10,
+            diagnostics: actgaze_sim::EpisodeDiagnostics {
+                outcome: if success {
+                    actgaze_sim::Outcome::Success
+                } else {
+                    actgaze_sim::Outcome::MissedGrasp
+                },
+                furthest_phase: Phase::Grasp,
+                closest_contact: None,
+                touches: 0,
+                missed_closes: 1,
+                steps: 10,
+            },
         };
         let records = Records {
             episodes: [

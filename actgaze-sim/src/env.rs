@@ -7,13 +7,13 @@ use actgaze_core::config::SimConfig;
 use actgaze_core::{Condition, TaskName};
 use rayon::prelude::*;
 
-use crate::episode::{Episode, FailureReason, Frame, Status};
+use crate::episode::{Episode, EpisodeDiagnostics, FailureReason, Frame, Status};
 use crate::error::{Result, SimError};
 use crate::expert::expert_command;
 use crate::observation::{ACTION_DIM, Observation, image_from_bytes};
 
 /// The outcome of one episode.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EpisodeOutcome {
     /// The episode seed.
     pub seed: u64,
@@ -23,6 +23,8 @@ pub struct EpisodeOutcome {
     pub failure: Option<FailureReason>,
     /// Steps taken.
     pub steps: usize,
+    /// How it went: the finer outcome, furthest phase, closest contact, touches.
+    pub diagnostics: EpisodeDiagnostics,
 }
 
 /// One episode's result of a [`VecEnv::step`].
@@ -179,6 +181,7 @@ impl VecEnv {
                     _ => None,
                 },
                 steps: e.steps(),
+                diagnostics: e.diagnostics(),
             })
             .collect()
     }

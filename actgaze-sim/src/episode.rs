@@ -4,13 +4,19 @@
 //! Dynamics per control step, in order: the action is clipped ([`MAX_STEP_XYZ`],
 //! [`MAX_STEP_YAW`]); while the held object is engaged in the opening its lateral and yaw deltas
 //! are absorbed by the compliant insertion; the gripper moves (its lowest point, or the held
-//! object's tip, stays above the table); the fingers move towards the commanded opening by at most
-//! [`GRIP_SPEED`]; closing on the grasp region within [`GRASP_TOLERANCE`] grasps the object (the
-//! fingers centre it along their axis, the rest of the offset stays); opening while holding drops
-//! the object (a failure unless it is fully inserted); the hose tip lags the motion; and when the
-//! tip reaches the target's top inside its footprint, the insertion engages (tip within the capture
-//! range: it self-centres) or jams (failure). The episode succeeds once the tip is
-//! `insert_depth` below the entry.
+//! object's tip, stays above the table); the grip command is binary (below [`GRIP_THRESHOLD`]
+//! closes, at or above it opens) and the fingers move towards fully closed or fully open by at
+//! most [`GRIP_SPEED`] per step; on any step on which the fingers close while still wider than
+//! the object, the object is grasped if its grasp point is within [`GRASP_TOLERANCE`] (the
+//! fingers centre it along their axis, the rest of the offset stays), and fingers that close past
+//! the object's width on nothing stay closed until they are opened; an open command while
+//! holding drops the object (a failure unless it is engaged in the target); the hose tip lags the
+//! motion; and when the tip reaches the target's top inside its footprint, the insertion engages
+//! if the tip is within the capture range (it self-centres) and is blocked otherwise: the part
+//! rests on the target's top, and it may slide into the capture range and engage from there.
+//! Every new blocked touch (the tip had been lifted off the top since the last one) counts; the
+//! episode fails as a jam at `sim.jam_touches` touches. The episode succeeds once the tip is
+//! `insert_depth` below the entry, and times out at `sim.max_steps`.
 
 use actgaze_core::config::SimConfig;
 use actgaze_core::{Condition, PixelBox, TaskName};
@@ -26,6 +32,10 @@ use crate::world::{Gripper, MAX_GAP, Scene, Vec3, pose, rot_z, wrap_angle};
 
 /// Largest change of the opening per step (fraction of the full opening).
 pub const GRIP_SPEED: f32 = 0.35;
+/// Grip commands below this close the fingers; commands at or above it open them.
+pub const GRIP_THRESHOLD: f32 = 0.5;
+/// How far the tip must rise above the target's top to end a blocked touch, metres.
+pub const TOUCH_RELEASE: f32 = 0.001;
 /// Largest TCP offset from the grasp point (x, y in the gripper frame; z) at which closing the
 /// fingers grasps the object, metres.
 pub const GRASP_TOLERANCE: [f32; 3] = [0.006, 0.006, 0.008];
@@ -38,7 +48,7 @@ pub const HOME: [f32; 4] = [0.0, -0.08, 0.16, 0.0];
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum FailureReason {
-    /// The tip met the target outside the capture range and jammed.
+    /// The tip met the target outside the capture range `sim.jam_touches` times.
     Jam,
     /// The step limit was reached.
     Timeout,
@@ -55,6 +65,103 @@ impl FailureReason {
             FailureReason::Dropped => "dropped",
         }
     }
+}
+
+/// How an episode ended, in finer terms than [`Status`]: what a failure table counts.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum Outcome {
+    /// Inserted or assembled.
+    Success,
+    /// Timed out without ever coming near the grasp point (phase `grasp`) or closing the
+    /// fingers.
+    NeverReachedGrasp,
+    /// Timed out without holding the object, after closing the fingers off the grasp point or
+    /// hovering in the grasp zone.
+    MissedGrasp,
+    /// Opened the fingers while holding the object before it was engaged.
+    Dropped,
+    /// `sim.jam_touches` blocked touches of the target outside the capture range.
+    Jam,
+    /// Timed out holding the object without ever touching the target or aligning over it.
+    TimeoutHolding,
+    /// Timed out while aligning: the tip reached the alignment zone or touched the target, but
+    /// never engaged deep enough.
+    TimeoutAligning,
+}
+
+impl Outcome {
+    /// Every outcome, success first, in the order a failure table prints them.
+    pub const ALL: [Outcome; 7] = [
+        Outcome::Success,
+        Outcome::NeverReachedGrasp,
+        Outcome::MissedGrasp,
+        Outcome::Dropped,
+        Outcome::Jam,
+        Outcome::TimeoutHolding,
+        Outcome::TimeoutAligning,
+    ];
+
+    /// The snake-case name used in records and reports.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Outcome::Success => "success",
+            Outcome::NeverReachedGrasp => "never_reached_grasp",
+            Outcome::MissedGrasp => "missed_grasp",
+            Outcome::Dropped => "dropped",
+            Outcome::Jam => "jam",
+            Outcome::TimeoutHolding => "timeout_holding",
+            Outcome::TimeoutAligning => "timeout_aligning",
+        }
+    }
+
+    /// A short description for report tables.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Outcome::Success => "success",
+            Outcome::NeverReachedGrasp => "never reached the grasp zone",
+            Outcome::MissedGrasp => "missed the grasp",
+            Outcome::Dropped => "dropped the object",
+            Outcome::Jam => "jammed (blocked touches)",
+            Outcome::TimeoutHolding => "timed out while holding",
+            Outcome::TimeoutAligning => "timed out while aligning",
+        }
+    }
+}
+
+impl std::fmt::Display for Outcome {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// The tip's error against the entry at one touch of the target.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ContactError {
+    /// Lateral distance of the tip from the entry's axis, millimetres.
+    pub lateral_mm: f32,
+    /// Absolute yaw error against the nearest fitting yaw, degrees (0 for round parts).
+    pub yaw_deg: f32,
+}
+
+/// What an episode did, beyond its status: the explanation of an outcome.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EpisodeDiagnostics {
+    /// How it ended (`Running` episodes count as their current state would at a timeout).
+    pub outcome: Outcome,
+    /// The furthest phase reached (by the phase order approach < grasp < ... < insert).
+    pub furthest_phase: Phase,
+    /// The touch of the target with the smallest lateral error (engaging counts as a touch);
+    /// `None` when the tip never met the target's top.
+    pub closest_contact: Option<ContactError>,
+    /// Blocked touches of the target.
+    pub touches: usize,
+    /// Closings of the fingers that grasped nothing.
+    pub missed_closes: usize,
+    /// Steps taken.
+    pub steps: usize,
 }
 
 /// Where an episode stands.
@@ -93,6 +200,13 @@ pub struct Episode {
     engaged: bool,
     steps: usize,
     status: Status,
+    jam_touches: usize,
+    touches: usize,
+    resting: bool,
+    missed_closes: usize,
+    ever_held: bool,
+    furthest: Phase,
+    closest_contact: Option<ContactError>,
 }
 
 /// Salt of the layout stream, mixed with the task so that tasks differ for equal seeds.
@@ -117,7 +231,8 @@ impl Episode {
     /// The episode `seed` of `task` under `condition`. `cfg` must be validated.
     pub fn new(task: TaskName, condition: Condition, seed: u64, cfg: &SimConfig) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ LAYOUT_SALT ^ ((task as u64) << 60));
-        let layout = Layout::sample(task, &mut rng);
+        let mut layout = Layout::sample(task, &mut rng);
+        layout.apply_difficulty(cfg.difficulty, cfg.image_side);
         let visuals = ConditionVisuals::new(condition, seed, &layout, &cfg.conditions);
         Episode {
             task,
@@ -139,6 +254,56 @@ impl Episode {
             engaged: false,
             steps: 0,
             status: Status::Running,
+            jam_touches: cfg.jam_touches,
+            touches: 0,
+            resting: false,
+            missed_closes: 0,
+            ever_held: false,
+            furthest: Phase::Approach,
+            closest_contact: None,
+        }
+    }
+
+    /// Blocked touches of the target so far.
+    pub fn touches(&self) -> usize {
+        self.touches
+    }
+
+    /// Whether the held part rests blocked on the target's top.
+    pub fn resting(&self) -> bool {
+        self.resting
+    }
+
+    /// The explanation of how the episode went so far (its outcome if it ended now by timeout).
+    pub fn diagnostics(&self) -> EpisodeDiagnostics {
+        let outcome = match self.status {
+            Status::Success => Outcome::Success,
+            Status::Failed(FailureReason::Jam) => Outcome::Jam,
+            Status::Failed(FailureReason::Dropped) => Outcome::Dropped,
+            Status::Failed(FailureReason::Timeout) | Status::Running => {
+                if self.ever_held {
+                    if self.touches > 0
+                        || self.closest_contact.is_some()
+                        || self.furthest >= Phase::Align
+                    {
+                        Outcome::TimeoutAligning
+                    } else {
+                        Outcome::TimeoutHolding
+                    }
+                } else if self.missed_closes > 0 || self.furthest >= Phase::Grasp {
+                    Outcome::MissedGrasp
+                } else {
+                    Outcome::NeverReachedGrasp
+                }
+            }
+        };
+        EpisodeDiagnostics {
+            outcome,
+            furthest_phase: self.furthest,
+            closest_contact: self.closest_contact,
+            touches: self.touches,
+            missed_closes: self.missed_closes,
+            steps: self.steps,
         }
     }
 
@@ -281,7 +446,7 @@ impl Episode {
         });
         let mut d = Vec3::new(a[0], a[1], a[2]).map(|v| v.clamp(-MAX_STEP_XYZ, MAX_STEP_XYZ));
         let mut dyaw = a[3].clamp(-MAX_STEP_YAW, MAX_STEP_YAW);
-        let grip = a[4].clamp(0.0, 1.0);
+        let close = a[4] < GRIP_THRESHOLD;
         if self.engaged {
             // The compliant insertion absorbs lateral and rotational motion.
             d.x = 0.0;
@@ -301,7 +466,7 @@ impl Episode {
             None => 0.0,
         };
         g.pos.z = g.pos.z.max(0.001 - lowest);
-        self.move_fingers(grip);
+        self.move_fingers(close);
         if self.done() {
             return;
         }
@@ -316,20 +481,23 @@ impl Episode {
             };
         }
         self.contact();
+        self.furthest = self.furthest.max(self.phase());
         self.steps += 1;
         if self.status == Status::Running && self.steps >= self.max_steps {
             self.status = Status::Failed(FailureReason::Timeout);
         }
     }
 
-    fn move_fingers(&mut self, grip: f32) {
+    fn move_fingers(&mut self, close: bool) {
         let width = self.layout.grasp_width / MAX_GAP;
         let opening = self.gripper.opening;
-        let target = grip.clamp(opening - GRIP_SPEED, opening + GRIP_SPEED);
+        let goal: f32 = if close { 0.0 } else { 1.0 };
+        let target = goal.clamp(opening - GRIP_SPEED, opening + GRIP_SPEED);
         if self.held.is_some() {
-            if target > width + 0.05 {
+            if !close {
                 self.gripper.opening = target;
                 self.held = None;
+                self.resting = false;
                 if !self.engaged {
                     self.status = Status::Failed(FailureReason::Dropped);
                 }
@@ -337,8 +505,9 @@ impl Episode {
             return;
         }
         self.gripper.opening = target;
-        if opening > width && target <= width {
-            // The fingers reach the object's width: is its grasp region between them?
+        if close && opening > width {
+            // The fingers close while still wider than the object: is its grasp region
+            // between them?
             let g = self.gripper;
             let d = rot_z(self.grasp_point() - g.pos, -g.yaw);
             let yaw_ok = match self.layout.symmetry {
@@ -357,6 +526,10 @@ impl Episode {
                 let rel_yaw = wrap_angle(self.object_yaw - g.yaw);
                 let rel = Vec3::new(d.x, 0.0, d.z) - rot_z(self.layout.grasp_offset, rel_yaw);
                 self.held = Some(Held { rel, rel_yaw });
+                self.ever_held = true;
+            } else if target <= width {
+                // Closed past the object's width on nothing.
+                self.missed_closes += 1;
             }
         }
     }
@@ -389,11 +562,26 @@ impl Episode {
             return;
         }
         let inside = ex.abs() <= footprint[0] && ey.abs() <= footprint[1];
+        if !inside || tip.z > entry.z + TOUCH_RELEASE {
+            self.resting = false;
+        }
         if !inside || tip.z > entry.z {
             return;
         }
         let lateral = (ex * ex + ey * ey).sqrt();
-        if lateral <= capture_xy && self.yaw_error().abs() <= capture_yaw {
+        let yaw = self.yaw_error().abs();
+        let touch = ContactError {
+            lateral_mm: lateral * 1000.0,
+            yaw_deg: yaw.to_degrees(),
+        };
+        if self
+            .closest_contact
+            .is_none_or(|c| touch.lateral_mm < c.lateral_mm)
+        {
+            self.closest_contact = Some(touch);
+        }
+        if lateral <= capture_xy && yaw <= capture_yaw {
+            self.resting = false;
             // Self-centring: the tip slides onto the axis and the part turns into the key; the
             // gripper's compliance takes up the difference.
             self.lag = Vec3::zeros();
@@ -409,7 +597,16 @@ impl Episode {
                 self.status = Status::Success;
             }
         } else {
-            self.status = Status::Failed(FailureReason::Jam);
+            // Blocked: the part rests on the target's top; a new touch counts.
+            self.gripper.pos.z += entry.z - tip.z;
+            self.follow();
+            if !self.resting {
+                self.resting = true;
+                self.touches += 1;
+                if self.touches >= self.jam_touches {
+                    self.status = Status::Failed(FailureReason::Jam);
+                }
+            }
         }
     }
 

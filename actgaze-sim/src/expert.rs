@@ -1,6 +1,11 @@
 //! The scripted expert: a privileged controller (it reads the true tip, grasp point, entry and
-//! yaw errors) whose executed actions carry injected noise and, in about half of the episodes, one
-//! deliberate lateral bump while aligning, so that demonstrations contain recoveries.
+//! yaw errors) whose executed actions carry injected noise and deliberate mistakes, so that
+//! demonstrations contain recoveries:
+//! - in about half of the episodes, one lateral bump of 4-8 mm while aligning;
+//! - in a share `sim.missed_grasp_demos` of them, a first grasp 1-2 cm off the grasp point: the
+//!   fingers close on nothing, re-open, and the expert backs off and re-approaches;
+//! - in a share `sim.off_centre_touch_demos`, a first descent 1.2-1.35 capture radii off the
+//!   entry: the touch is blocked, and the expert lifts off and corrects.
 //!
 //! DART-style recording: a demonstration's action label is the expert's noise-free corrective
 //! command for the state it is in; the executed action adds the noise. The noise is
@@ -45,23 +50,64 @@ pub struct Expert {
     rng: ChaCha8Rng,
     noise: f32,
     bump: Option<Vec3>,
+    /// Offset of the deliberate first grasp from the grasp point (world xy), until it closed.
+    miss: Option<Vec3>,
+    /// Offset of the deliberate first descent, in capture radii along a direction (world xy),
+    /// until the first blocked touch.
+    touch: Option<Vec3>,
+    /// The deliberate miss has commanded the fingers closed: hold still until they are.
+    closing_miss: bool,
 }
 
 impl Expert {
-    /// The expert for episode `seed` with noise `noise` metres (`sim.expert_noise`).
-    pub fn new(seed: u64, noise: f32) -> Self {
+    /// The expert for episode `seed` under `cfg` (its `expert_noise` and the shares of
+    /// recovery demonstrations). `cfg` must be validated.
+    pub fn new(seed: u64, cfg: &SimConfig) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ EXPERT_SALT);
-        let bump = rng.random_bool(0.5).then(|| {
-            let a = rng.random_range(0.0..std::f32::consts::TAU);
-            let m = rng.random_range(0.004..0.008);
-            Vec3::new(m * a.cos(), m * a.sin(), 0.0)
-        });
-        Expert { rng, noise, bump }
+        let offset = |rng: &mut ChaCha8Rng, p: f32, lo: f32, hi: f32| {
+            rng.random_bool(f64::from(p.clamp(0.0, 1.0))).then(|| {
+                let a = rng.random_range(0.0..std::f32::consts::TAU);
+                let m = rng.random_range(lo..hi);
+                Vec3::new(m * a.cos(), m * a.sin(), 0.0)
+            })
+        };
+        let bump = offset(&mut rng, 0.5, 0.004, 0.008);
+        let miss = offset(&mut rng, cfg.missed_grasp_demos, 0.010, 0.020);
+        let touch = offset(&mut rng, cfg.off_centre_touch_demos, 1.2, 1.35);
+        Expert {
+            rng,
+            noise: cfg.expert_noise,
+            bump,
+            miss,
+            touch,
+            closing_miss: false,
+        }
     }
 
     /// The next action in `episode`.
     pub fn act(&mut self, episode: &Episode) -> ExpertAction {
         let label = expert_command(episode);
+        let l = episode.layout();
+        if episode.holding() || episode.gripper().opening < l.grasp_width / MAX_GAP - 0.02 {
+            // Held, or the fingers closed on nothing: the deliberate miss is over.
+            self.miss = None;
+            self.closing_miss = false;
+        }
+        if episode.touches() > 0 || episode.engaged() {
+            self.touch = None;
+        }
+        let mut executed = match (self.miss, self.touch) {
+            (Some(_), _) if self.closing_miss => [0.0; ACTION_DIM],
+            (Some(off), _) => {
+                let c = command(episode, off, Vec3::zeros());
+                self.closing_miss = c[4] < 0.5;
+                c
+            }
+            (None, Some(off)) if episode.holding() => {
+                command(episode, Vec3::zeros(), off * l.capture_xy)
+            }
+            _ => label,
+        };
         let phase = episode.phase();
         let scale = match phase {
             Phase::Approach | Phase::Transport => 1.0,
@@ -72,7 +118,6 @@ impl Expert {
             Phase::Insert => 0.1,
         };
         let sigma = self.noise * scale;
-        let mut executed = label;
         for v in executed.iter_mut().take(3) {
             *v += sigma * self.rng.sample::<f32, _>(StandardNormal);
         }
@@ -94,11 +139,17 @@ fn clip(v: f32, m: f32) -> f32 {
 
 /// The noise-free privileged expert command for the episode's current state.
 pub fn expert_command(ep: &Episode) -> [f32; ACTION_DIM] {
+    command(ep, Vec3::zeros(), Vec3::zeros())
+}
+
+/// The expert's command when it aims at the grasp point plus `grasp_off` and, holding the
+/// object, at the entry plus `entry_off` (both world offsets; zero for the true command).
+fn command(ep: &Episode, grasp_off: Vec3, entry_off: Vec3) -> [f32; ACTION_DIM] {
     let l = ep.layout();
     let g = ep.gripper();
     let m = MAX_STEP_XYZ;
     if !ep.holding() {
-        let target = ep.grasp_point();
+        let target = ep.grasp_point() + grasp_off;
         let dyaw = match l.symmetry {
             YawSymmetry::Any => 0.0,
             _ => YawSymmetry::Half.error(g.yaw, ep.object_yaw()),
@@ -133,7 +184,8 @@ pub fn expert_command(ep: &Episode) -> [f32; ACTION_DIM] {
     }
     let tip = ep.tip();
     let dyaw = clip(ep.yaw_error(), 0.2);
-    let e = Vec3::new(l.entry.x - tip.x, l.entry.y - tip.y, 0.0);
+    let aim = l.entry + entry_off;
+    let e = Vec3::new(aim.x - tip.x, aim.y - tip.y, 0.0);
     let lateral = e.norm();
     if lateral > 0.003 {
         if tip.z < l.clear_z - 0.005 && lateral > 0.01 {
@@ -189,7 +241,7 @@ pub fn aligned_episodes(cfg: &SimConfig, n: usize) -> Vec<Episode> {
         .map(|seed| {
             let task = TaskName::ALL[seed as usize % TaskName::ALL.len()];
             let mut ep = Episode::new(task, Condition::Clean, seed, cfg);
-            let mut ex = Expert::new(seed, cfg.expert_noise);
+            let mut ex = Expert::new(seed, cfg);
             for _ in 0..22 {
                 let a = ex.act(&ep);
                 ep.step(&a.executed);

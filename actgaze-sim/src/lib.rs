@@ -17,18 +17,48 @@
 //!
 //! # Tasks, capture ranges and pixel scales
 //!
-//! | task | object into target | randomization | capture range | wrist px at 64 / 224 |
-//! |---|---|---|---|---|
-//! | straw | 11.8 mm straw into 13.8 mm lid opening, 20 mm deep | cup in 10 x 10 cm | 2.0 mm | 2.3 / 0.65 mm |
-//! | hose | 4.6 mm compliant hose into 5.0 mm opening, 12 mm deep | base shifted <= 10 cm, rotated <= 15 deg; bend 2-6 mm | 1.5 mm | 2.2 / 0.63 mm |
-//! | lego | 2x4 yellow brick onto 2x4 orange brick (1.7 mm studs) | yellow 5 x 5 cm, +-30 deg; orange 15 x 15 cm, +-15 deg | 1.6 mm, 3 deg | 1.35 / 0.38 mm |
-//! | connector | 24-pin plug (52 x 10 mm) into socket, 0.4 mm clearance, 6 mm deep | plug over 10 cm, +-15 deg; board +-1.5 cm, +-5 deg | 1.2 mm, 1.5 deg | 1.4 / 0.40 mm |
+//! | task | object into target | randomization | paper clearance (`paper`) | default capture (2.5 wrist px at 64 px) | wrist px at 64 px |
+//! |---|---|---|---|---|---|
+//! | straw | 11.8 mm straw into 13.8 mm lid opening, 20 mm deep | cup in 10 x 10 cm | 2.0 mm | 5.7 mm | 2.27 mm |
+//! | hose | 4.6 mm compliant hose into 5.0 mm opening, 12 mm deep | base shifted <= 10 cm, rotated <= 15 deg; bend 2-6 mm | 1.5 mm | 5.5 mm | 2.19 mm |
+//! | lego | 2x4 yellow brick onto 2x4 orange brick (1.7 mm studs) | yellow 5 x 5 cm, +-30 deg; orange 15 x 15 cm, +-15 deg | 1.6 mm, 3 deg | 3.4 mm, 6.3 deg | 1.35 mm |
+//! | connector | 24-pin plug (52 x 10 mm) into socket, 0.4 mm clearance, 6 mm deep | plug over 10 cm, +-15 deg; board +-1.5 cm, +-5 deg | 1.2 mm, 1.5 deg | 3.5 mm, 4.4 deg | 1.39 mm |
 //!
-//! "Wrist px" is the size of one wrist-camera pixel at the target while the tip hovers 12 mm above
-//! it: at the default 64 pixels every capture range is 0.7 to 1.2 wrist pixels, so success needs
-//! the tip localized to about one pixel (the head camera's pixel is about 8 mm). Within the
-//! capture range the tip self-centres when it reaches the entry; beyond it, or beyond the yaw
-//! capture range of the keyed parts, the insertion jams and the episode fails.
+//! "Wrist px" is the size of one wrist-camera pixel at the entry while the held tip hovers 12 mm
+//! above it ([`tasks::Layout::wrist_pixel`]); it shrinks as `sim.image_side` grows. The capture
+//! range is set by `sim.difficulty`:
+//! - `{ level = "wrist_pixels", pixels = 2.5 }` (the default): a capture radius of 2.5 wrist
+//!   pixels at every image side, and the keyed parts' yaw range grown by the same factor against
+//!   the paper's. The head camera's pixel at the target is 8-12 mm at 64 px, so it resolves less
+//!   than half a pixel of the range and looking at the wrist views matters.
+//! - `{ level = "paper" }`: the paper's millimetre clearances above (0.7 to 1.2 wrist pixels at
+//!   64 px; about 2.5 px at 224 px), for larger views.
+//!
+//! The default was chosen from oracle sweeps, before any policy was evaluated on it
+//! (`cargo run --release -p actgaze-sim --example oracle_sweep`: the noise-free expert command
+//! plus white per-axis position noise on every step, 200 evaluation seeds per task). With the
+//! paper's ranges, 1.5 mm of noise leaves 82 / 55 / 52 / 18 % (straw, hose, lego, connector)
+//! and 2 mm 26 / 10 / 9 / 2 %, so a learned policy with any error reads 0 %; at 2.5 wrist pixels
+//! 1.5 mm of noise costs nothing and 2 mm leaves 100 / 100 / 89 / 84 %. What remains hard is a
+//! steady localization error: the range is about 6 mm (straw, hose) and 3.5 mm (lego,
+//! connector) wide, while one head-camera pixel is 8-12 mm.
+//!
+//! # Contact, jams and grasps
+//!
+//! Within the capture range the tip self-centres when it reaches the entry. Outside it the touch
+//! is blocked: the part rests on the target's top (it may slide into the range from there and
+//! engage). The episode fails as a jam at the `sim.jam_touches`-th blocked touch (3 by default;
+//! a touch ends when the tip is lifted 1 mm off). The grip command is binary (below 0.5
+//! closes); the object is grasped on any closing step while the fingers are wider than it and its
+//! grasp point is within the grasp tolerance (6 mm per axis, 8 mm in height), and an open command
+//! while holding drops it. Every episode reports an [`Outcome`] (success, never reached the
+//! grasp zone, missed grasp, dropped, jam, timeout while holding, timeout while aligning), its
+//! furthest phase and its closest contact error ([`EpisodeDiagnostics`]).
+//!
+//! Demonstrations contain recoveries: about 27 % (`sim.missed_grasp_demos` = 0.3) first close
+//! 1-2 cm off the grasp point, re-open and re-approach; 20 % (`sim.off_centre_touch_demos`) first
+//! touch the target 1.2-1.35 capture radii off the entry and correct; half get a 4-8 mm bump
+//! while aligning.
 //!
 //! # Ground truth
 //!
@@ -75,7 +105,9 @@ pub use dataset::{
     DEMO_SEED_LIMIT, Dataset, EpisodeRecord, Manifest, Split, demo_seed, eval_seeds,
 };
 pub use env::{EpisodeOutcome, Transition, VecEnv};
-pub use episode::{Episode, FailureReason, Frame, Status};
+pub use episode::{
+    ContactError, Episode, EpisodeDiagnostics, FailureReason, Frame, Outcome, Status,
+};
 pub use error::{Result, SimError};
 pub use expert::{Expert, ExpertAction, aligned_episodes, expert_command};
 pub use observation::{ACTION_DIM, CAMERA_NAMES, Observation, Phase, STATE_DIM};

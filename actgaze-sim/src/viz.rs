@@ -163,7 +163,7 @@ pub fn expert_frames(
     cfg: &SimConfig,
 ) -> (Vec<Frame>, Episode) {
     let mut ep = Episode::new(task, condition, seed, cfg);
-    let mut expert = Expert::new(seed, cfg.expert_noise);
+    let mut expert = Expert::new(seed, cfg);
     let mut frames = vec![ep.frame()];
     while !ep.done() {
         let a = expert.act(&ep);

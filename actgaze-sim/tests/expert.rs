@@ -3,11 +3,13 @@
 
 use actgaze_core::config::SimConfig;
 use actgaze_core::{Condition, TaskName};
-use actgaze_sim::{ACTION_DIM, Episode, Expert, FailureReason, Phase, Status, expert_command};
+use actgaze_sim::{
+    ACTION_DIM, Episode, Expert, FailureReason, Outcome, Phase, Status, expert_command,
+};
 
 fn run_expert(task: TaskName, seed: u64, cfg: &SimConfig) -> Episode {
     let mut ep = Episode::new(task, Condition::Clean, seed, cfg);
-    let mut expert = Expert::new(seed, cfg.expert_noise);
+    let mut expert = Expert::new(seed, cfg);
     while !ep.done() {
         let a = expert.act(&ep);
         ep.step(&a.executed);
@@ -27,7 +29,8 @@ fn the_expert_succeeds_on_at_least_98_percent_of_clean_episodes_of_every_task() 
         let longest = runs.iter().map(Episode::steps).max().unwrap_or(0);
         println!("{task}: {ok}/200 clean expert successes, longest episode {longest} steps");
         assert!(ok * 100 >= 98 * runs.len(), "{task}: {ok}/200");
-        // The smoke preset's 60-step limit must leave room for every successful demonstration.
+        // The smoke preset's 60-step limit must leave room for every successful demonstration,
+        // recoveries included.
         assert!(longest <= 60, "{task}: {longest} steps");
     }
 }
@@ -39,7 +42,7 @@ fn demonstrations_contain_recoveries_from_injected_disturbances() {
     let mut recovered = 0;
     for seed in 0..20 {
         let mut ep = Episode::new(TaskName::Lego, Condition::Clean, seed, &cfg);
-        let mut expert = Expert::new(seed, cfg.expert_noise);
+        let mut expert = Expert::new(seed, &cfg);
         let mut worst_after_align = 0.0f32;
         while !ep.done() {
             let a = expert.act(&ep);
@@ -63,8 +66,8 @@ fn demonstrations_contain_recoveries_from_injected_disturbances() {
     );
 }
 
-/// Drives the expert until the tip hovers aligned above the entry, then descends with a lateral
-/// offset of `offset` metres (in the target frame's x).
+/// Drives the expert until the tip hovers aligned above the entry, then shifts the tip to a
+/// lateral offset of `offset` metres (in the target frame's x) and descends onto the target.
 fn descend_with_offset(task: TaskName, seed: u64, offset: f32) -> Episode {
     let cfg = SimConfig {
         expert_noise: 0.0,
@@ -79,43 +82,108 @@ fn descend_with_offset(task: TaskName, seed: u64, offset: f32) -> Episode {
         Status::Running,
         "{task}: the expert reached the hover pose"
     );
+    shift_to(&mut ep, offset, 10);
+    descend(&mut ep);
+    ep
+}
+
+/// `steps` small lateral corrections towards a tip offset of `offset` metres in the target
+/// frame's x (several, so that the hose's lag settles there too), with no height or yaw change.
+fn shift_to(ep: &mut Episode, offset: f32, steps: usize) {
     let yaw = ep.layout().target_yaw;
-    // Several small corrections, so that the hose's lag settles at the offset too.
-    for _ in 0..10 {
+    for _ in 0..steps {
         let [ex, ey] = ep.tip_error();
         let (dx, dy) = (offset - ex, -ey);
-        let world = [
-            dx * yaw.cos() - dy * yaw.sin(),
-            dx * yaw.sin() + dy * yaw.cos(),
-        ];
-        let mut a: [f32; ACTION_DIM] = expert_command(&ep);
-        a[0] = world[0];
-        a[1] = world[1];
+        let mut a: [f32; ACTION_DIM] = expert_command(ep);
+        a[0] = dx * yaw.cos() - dy * yaw.sin();
+        a[1] = dx * yaw.sin() + dy * yaw.cos();
         a[2] = 0.0;
+        a[3] = 0.0;
         ep.step(&a);
     }
+}
+
+/// Ten steps straight down (4 mm each), holding the object.
+fn descend(ep: &mut Episode) {
     for _ in 0..10 {
         if ep.done() {
             break;
         }
         ep.step(&[0.0, 0.0, -0.004, 0.0, 0.0]);
     }
-    ep
+}
+
+/// Lifts the held object 3 mm off whatever it rests on.
+fn lift(ep: &mut Episode) {
+    ep.step(&[0.0, 0.0, 0.003, 0.0, 0.0]);
 }
 
 #[test]
-fn an_offset_insertion_jams_and_one_within_the_capture_range_self_centres() {
+fn an_off_centre_touch_is_blocked_and_jams_only_after_jam_touches_touches() {
+    let jam_touches = SimConfig::default().jam_touches;
     for task in TaskName::ALL {
         let capture = Episode::new(task, Condition::Clean, 0, &SimConfig::default())
             .layout()
             .capture_xy;
-        let jammed = descend_with_offset(task, 5, 2.0 * capture);
-        assert_eq!(
-            jammed.status(),
-            Status::Failed(FailureReason::Jam),
-            "{task}: offset {} mm",
+        let mut ep = descend_with_offset(task, 5, 2.0 * capture);
+        // The first touch outside the capture range is blocked: the part rests on the top.
+        assert_eq!(ep.status(), Status::Running, "{task}");
+        assert!(ep.resting(), "{task}");
+        assert_eq!(ep.touches(), 1, "{task}");
+        let rest = ep.tip().z - ep.layout().entry.z;
+        assert!(
+            rest.abs() < 1e-4,
+            "{task}: rests {rest} m from the entry height"
+        );
+        // Pushing down while resting is no new touch.
+        descend(&mut ep);
+        assert_eq!((ep.status(), ep.touches()), (Status::Running, 1), "{task}");
+        for n in 2..=jam_touches {
+            lift(&mut ep);
+            assert!(!ep.resting(), "{task}");
+            descend(&mut ep);
+            assert_eq!(ep.touches(), n, "{task}");
+        }
+        assert_eq!(ep.status(), Status::Failed(FailureReason::Jam), "{task}");
+        assert_eq!(ep.diagnostics().outcome, Outcome::Jam);
+        let contact = ep.diagnostics().closest_contact.expect("it touched");
+        assert!(
+            (contact.lateral_mm - 2000.0 * capture).abs() < 0.3 * 1000.0 * capture,
+            "{task}: contact at {} mm, offset {} mm",
+            contact.lateral_mm,
             2000.0 * capture
         );
+    }
+}
+
+#[test]
+fn a_blocked_part_slides_into_the_capture_range_and_one_within_it_self_centres() {
+    for task in TaskName::ALL {
+        let capture = Episode::new(task, Condition::Clean, 0, &SimConfig::default())
+            .layout()
+            .capture_xy;
+        let mut ep = descend_with_offset(task, 5, 2.0 * capture);
+        assert!(ep.resting(), "{task}");
+        // Slide on the top towards the axis while pressing down.
+        for _ in 0..6 {
+            let [ex, ey] = ep.tip_error();
+            let yaw = ep.layout().target_yaw;
+            let (dx, dy) = (-ex, -ey);
+            ep.step(&[
+                dx * yaw.cos() - dy * yaw.sin(),
+                dx * yaw.sin() + dy * yaw.cos(),
+                -0.002,
+                0.0,
+                0.0,
+            ]);
+            if ep.engaged() {
+                break;
+            }
+        }
+        assert!(ep.engaged(), "{task}: {:?}", ep.tip_error());
+        descend(&mut ep);
+        assert_eq!(ep.status(), Status::Success, "{task}");
+
         let centred = descend_with_offset(task, 5, 0.7 * capture);
         assert_eq!(
             centred.status(),
@@ -123,11 +191,12 @@ fn an_offset_insertion_jams_and_one_within_the_capture_range_self_centres() {
             "{task}: offset {} mm",
             700.0 * capture
         );
+        assert_eq!(centred.touches(), 0);
     }
 }
 
 #[test]
-fn a_yaw_error_beyond_the_capture_range_jams_keyed_parts() {
+fn a_yaw_error_beyond_the_capture_range_blocks_keyed_parts_until_they_jam() {
     let cfg = SimConfig {
         expert_noise: 0.0,
         ..SimConfig::default()
@@ -139,18 +208,99 @@ fn a_yaw_error_beyond_the_capture_range_jams_keyed_parts() {
             ep.step(&expert_command(&ep));
         }
         let capture = ep.layout().capture_yaw;
-        ep.step(&[0.0, 0.0, 0.0, 2.0 * capture - ep.yaw_error(), 0.0]);
+        ep.step(&[0.0, 0.0, 0.0, 1.5 * capture - ep.yaw_error(), 0.0]);
         // Re-centre the tip laterally (the turn moved it), keep the yaw error.
-        for _ in 0..3 {
-            let mut a = expert_command(&ep);
-            a[2] = 0.0;
-            a[3] = 0.0;
-            ep.step(&a);
-        }
+        shift_to(&mut ep, 0.0, 3);
+        descend(&mut ep);
+        assert_eq!((ep.status(), ep.touches()), (Status::Running, 1), "{task}");
         while !ep.done() {
-            ep.step(&[0.0, 0.0, -0.004, 0.0, 0.0]);
+            lift(&mut ep);
+            descend(&mut ep);
         }
         assert_eq!(ep.status(), Status::Failed(FailureReason::Jam), "{task}");
+        assert_eq!(ep.touches(), cfg.jam_touches, "{task}");
+        let yaw = ep.diagnostics().closest_contact.expect("touched").yaw_deg;
+        assert!(
+            (yaw - 1.5 * capture.to_degrees()).abs() < 0.5,
+            "{task}: {yaw} deg"
+        );
+    }
+}
+
+#[test]
+fn the_grip_is_binary_and_grasps_on_any_closing_step_within_tolerance() {
+    let cfg = SimConfig {
+        expert_noise: 0.0,
+        ..SimConfig::default()
+    };
+    let mut ep = Episode::new(TaskName::Straw, Condition::Clean, 2, &cfg);
+    // To 10 mm beside the grasp point at its height.
+    for _ in 0..40 {
+        let d =
+            ep.grasp_point() + actgaze_sim::world::Vec3::new(0.010, 0.0, 0.0) - ep.gripper().pos;
+        ep.step(&[d.x, d.y, d.z, 0.0, 1.0]);
+    }
+    // A grip command of 0.49 closes; the first closing step is outside the tolerance.
+    ep.step(&[0.0, 0.0, 0.0, 0.0, 0.49]);
+    assert!(!ep.holding() && ep.gripper().opening < 1.0);
+    // Still closing (wider than the straw): moving within tolerance grasps.
+    ep.step(&[-0.008, 0.0, 0.0, 0.0, 0.0]);
+    assert!(ep.holding(), "opening {}", ep.gripper().opening);
+    // Grip noise below the threshold keeps the grasp; 0.5 and above opens and drops.
+    ep.step(&[0.0, 0.0, 0.01, 0.0, 0.45]);
+    assert!(ep.holding());
+    ep.step(&[0.0, 0.0, 0.0, 0.0, 0.5]);
+    assert_eq!(ep.status(), Status::Failed(FailureReason::Dropped));
+    assert_eq!(ep.diagnostics().outcome, Outcome::Dropped);
+
+    // Fingers that closed on nothing grasp nothing until they are opened again.
+    let mut ep = Episode::new(TaskName::Straw, Condition::Clean, 2, &cfg);
+    for _ in 0..40 {
+        let d =
+            ep.grasp_point() + actgaze_sim::world::Vec3::new(0.015, 0.0, 0.0) - ep.gripper().pos;
+        ep.step(&[d.x, d.y, d.z, 0.0, 1.0]);
+    }
+    for _ in 0..4 {
+        ep.step(&[0.0, 0.0, 0.0, 0.0, 0.0]);
+    }
+    assert!(!ep.holding() && ep.gripper().opening == 0.0);
+    assert_eq!(ep.diagnostics().missed_closes, 1);
+    ep.step(&[-0.015, 0.0, 0.0, 0.0, 0.0]);
+    assert!(!ep.holding(), "closed fingers cannot grasp");
+    assert_eq!(ep.diagnostics().outcome, Outcome::MissedGrasp);
+    for _ in 0..3 {
+        ep.step(&[0.0, 0.0, 0.0, 0.0, 1.0]);
+    }
+    ep.step(&[0.0, 0.0, 0.0, 0.0, 0.0]);
+    assert!(ep.holding(), "re-opened and closed again: grasped");
+}
+
+#[test]
+fn capture_ranges_are_stated_in_wrist_pixels_and_the_paper_level_keeps_millimetres() {
+    use actgaze_core::config::Difficulty;
+    for task in TaskName::ALL {
+        for side in [64, 128] {
+            let cfg = SimConfig {
+                image_side: side,
+                ..SimConfig::default()
+            };
+            let ep = Episode::new(task, Condition::Clean, 4, &cfg);
+            let px = ep.layout().wrist_pixel(side);
+            let in_px = ep.layout().capture_xy / px;
+            assert!((in_px - 2.5).abs() < 1e-3, "{task} at {side}: {in_px} px");
+            let paper = Episode::new(
+                task,
+                Condition::Clean,
+                4,
+                &SimConfig {
+                    difficulty: Difficulty::Paper,
+                    ..cfg.clone()
+                },
+            );
+            // The paper's clearances are about one wrist pixel at 64 px.
+            let paper_px = paper.layout().capture_xy / ep.layout().wrist_pixel(64);
+            assert!((0.6..1.3).contains(&paper_px), "{task}: {paper_px} px");
+        }
     }
 }
 

@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-pub use sim::{ConditionStrengths, SimConfig};
+pub use sim::{ConditionStrengths, Difficulty, SimConfig};
 
 use crate::candidates::CandidateSet;
 use crate::error::{CoreError, Result};

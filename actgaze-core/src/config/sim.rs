@@ -18,8 +18,42 @@ pub struct SimConfig {
     pub max_steps: usize,
     /// Standard deviation of the scripted expert's injected position noise, in metres.
     pub expert_noise: f32,
+    /// How precise the insertions must be: the tasks' capture ranges.
+    pub difficulty: Difficulty,
+    /// Off-centre touches of the target (each blocked, the part resting on the target's top)
+    /// after which an episode fails as a jam.
+    pub jam_touches: usize,
+    /// Share of demonstrations whose expert first closes 1-2 cm off the grasp point, re-opens
+    /// and re-approaches, in [0, 1].
+    pub missed_grasp_demos: f32,
+    /// Share of demonstrations whose expert first touches the target off-centre (blocked) and
+    /// then corrects, in [0, 1].
+    pub off_centre_touch_demos: f32,
     /// Strength of the evaluation-time visual conditions.
     pub conditions: ConditionStrengths,
+}
+
+/// The capture ranges of the insertions: within them a compliant, chamfered insertion
+/// self-centres; beyond them a touch is blocked.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "level", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Difficulty {
+    /// Capture radius of `pixels` wrist-camera pixels at the target (measured while the tip
+    /// hovers 12 mm above it), so it scales with `image_side`; the yaw capture range of the
+    /// keyed parts is scaled by the same factor against the paper's. At the default 2.5 px
+    /// the head camera alone resolves less than half a pixel of it and the wrist views matter.
+    WristPixels {
+        /// Capture radius in wrist pixels (> 0).
+        pixels: f32,
+    },
+    /// The paper's millimetre clearances (0.7-1.2 wrist pixels at 64 px): for larger views.
+    Paper,
+}
+
+impl Default for Difficulty {
+    fn default() -> Self {
+        Difficulty::WristPixels { pixels: 2.5 }
+    }
 }
 
 impl Default for SimConfig {
@@ -30,6 +64,10 @@ impl Default for SimConfig {
             control_hz: 10.0,
             max_steps: 120,
             expert_noise: 0.002,
+            difficulty: Difficulty::default(),
+            jam_touches: 3,
+            missed_grasp_demos: 0.3,
+            off_centre_touch_demos: 0.2,
             conditions: ConditionStrengths::default(),
         }
     }
@@ -87,6 +125,25 @@ impl SimConfig {
         }
         if self.expert_noise.is_nan() || self.expert_noise < 0.0 {
             return Err(CoreError::config("sim.expert_noise", "must be >= 0"));
+        }
+        if let Difficulty::WristPixels { pixels } = self.difficulty
+            && !(pixels.is_finite() && pixels > 0.0)
+        {
+            return Err(CoreError::config(
+                "sim.difficulty.pixels",
+                format!("{pixels} must be a finite number > 0"),
+            ));
+        }
+        if self.jam_touches == 0 {
+            return Err(CoreError::config("sim.jam_touches", "must be >= 1"));
+        }
+        for (field, v) in [
+            ("sim.missed_grasp_demos", self.missed_grasp_demos),
+            ("sim.off_centre_touch_demos", self.off_centre_touch_demos),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(CoreError::config(field, format!("{v} is not in [0, 1]")));
+            }
         }
         let c = &self.conditions;
         if !(0.0..=1.0).contains(&c.lighting_strength) {

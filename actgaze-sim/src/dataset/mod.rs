@@ -146,7 +146,7 @@ pub struct Split {
 /// Records one clean expert episode (the demonstrations never see a visual condition).
 pub fn record_episode(task: TaskName, seed: u64, cfg: &SimConfig) -> EpisodeRecord {
     let mut ep = Episode::new(task, Condition::Clean, seed, cfg);
-    let mut expert = Expert::new(seed, cfg.expert_noise);
+    let mut expert = Expert::new(seed, cfg);
     let mut rec = EpisodeRecord {
         seed,
         success: false,

@@ -12,10 +12,16 @@ pub mod lego;
 pub mod straw;
 
 use actgaze_core::TaskName;
+use actgaze_core::config::Difficulty;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::world::{Material, Primitive, Vec3, wrap_angle};
+use crate::camera::wrist_camera;
+use crate::world::{Gripper, Material, Primitive, Pt3, Vec3, rot_z, wrap_angle};
+
+/// Height of the tip above the entry at which the wrist pixel of [`Layout::wrist_pixel`] is
+/// measured (the expert's hover height while aligning), metres.
+pub const WRIST_PIXEL_HOVER: f32 = 0.012;
 
 /// Which rotations of the object about z fit the target.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -111,13 +117,51 @@ pub struct Layout {
 }
 
 impl Layout {
-    /// Draws the layout of `task` from `rng`.
+    /// Draws the layout of `task` from `rng`, with the paper's millimetre capture ranges.
     pub fn sample(task: TaskName, rng: &mut ChaCha8Rng) -> Layout {
         match task {
             TaskName::Straw => straw::layout(rng),
             TaskName::Hose => hose::layout(rng),
             TaskName::Lego => lego::layout(rng),
             TaskName::Connector => connector::layout(rng),
+        }
+    }
+
+    /// The size of one wrist-camera pixel at the entry, metres, for images of `side` pixels,
+    /// while the held tip hovers [`WRIST_PIXEL_HOVER`] above the entry at the target's yaw
+    /// (the mean of the two wrist cameras' depths to the entry).
+    pub fn wrist_pixel(&self, side: usize) -> f32 {
+        let yaw = self.target_yaw;
+        let tcp =
+            self.entry + Vec3::new(0.0, 0.0, WRIST_PIXEL_HOVER) + rot_z(self.grasp_offset, yaw);
+        let gripper = Gripper {
+            pos: tcp,
+            yaw,
+            opening: self.grasp_width / crate::world::MAX_GAP,
+        };
+        let entry = Pt3::from(self.entry);
+        let mpp: f32 = [-1.0f32, 1.0]
+            .iter()
+            .map(|&s| {
+                let cam = wrist_camera(&gripper, s);
+                cam.metres_per_pixel(cam.to_camera(&entry).z.abs(), side)
+            })
+            .sum();
+        0.5 * mpp
+    }
+
+    /// Sets the capture ranges for `difficulty` at images of `side` pixels: for
+    /// [`Difficulty::WristPixels`] the lateral range becomes `pixels` wrist pixels and the yaw
+    /// range of keyed parts grows by the same factor; [`Difficulty::Paper`] keeps the paper's
+    /// millimetres.
+    pub fn apply_difficulty(&mut self, difficulty: Difficulty, side: usize) {
+        if let Difficulty::WristPixels { pixels } = difficulty {
+            let xy = pixels * self.wrist_pixel(side);
+            let scale = xy / self.capture_xy;
+            self.capture_xy = xy;
+            if self.symmetry != YawSymmetry::Any {
+                self.capture_yaw *= scale;
+            }
         }
     }
 }
