@@ -233,6 +233,25 @@ fn command(ep: &Episode, grasp_off: Vec3, entry_off: Vec3) -> [f32; ACTION_DIM] 
     [e.x, e.y, dz, dyaw, 0.0]
 }
 
+/// The expert's plan for the next `h` steps from `ep`'s state: its noise-free commands along
+/// the trajectory they produce (simulated on a copy of the episode; the copy's steps after it
+/// ends repeat a hold command that keeps the grip). What a perfect chunking policy would output.
+pub fn expert_chunk(ep: &Episode, h: usize) -> Vec<[f32; ACTION_DIM]> {
+    let mut sim = ep.clone();
+    let mut out = Vec::with_capacity(h);
+    for _ in 0..h {
+        let a = if sim.done() {
+            let grip = out.last().map_or(1.0, |l: &[f32; ACTION_DIM]| l[4]);
+            [0.0, 0.0, 0.0, 0.0, grip]
+        } else {
+            expert_command(&sim)
+        };
+        sim.step(&a);
+        out.push(a);
+    }
+    out
+}
+
 /// `n` clean episodes (the tasks in turn, seeds `0..n`) advanced by 22 expert steps into their
 /// aligning phase, so that every view shows the object and the target: the fixed scenes that
 /// frame-throughput measurements render (`benches/sim.rs`, `cargo xtask bench`).

@@ -109,7 +109,7 @@ pub use episode::{
     ContactError, Episode, EpisodeDiagnostics, FailureReason, Frame, Outcome, Status,
 };
 pub use error::{Result, SimError};
-pub use expert::{Expert, ExpertAction, aligned_episodes, expert_command};
+pub use expert::{Expert, ExpertAction, aligned_episodes, expert_chunk, expert_command};
 pub use observation::{ACTION_DIM, CAMERA_NAMES, Observation, Phase, STATE_DIM};
 pub use render::{RenderedViews, RoleBoxes, render_views};
 pub use viz::write_render;

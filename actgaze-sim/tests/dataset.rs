@@ -131,3 +131,54 @@ fn demonstration_and_evaluation_seeds_are_disjoint_and_splits_go_by_episode() {
     assert_eq!((split.train, split.val), (vec![0, 1, 2], vec![3]));
     assert_eq!(data.norm_stats.state.dims(), 5);
 }
+
+#[test]
+fn replaying_the_experts_executed_actions_reproduces_a_recorded_episode_bit_for_bit() {
+    use actgaze_core::Condition;
+    use actgaze_sim::{Episode, Expert, dataset::record_episode};
+    let cfg = SimConfig {
+        image_side: 32,
+        ..SimConfig::default()
+    };
+    for (task, seed) in [
+        (TaskName::Straw, 3),
+        (TaskName::Hose, 4),
+        (TaskName::Connector, 7),
+    ] {
+        let rec = record_episode(task, seed, &cfg);
+        assert!(rec.success, "{task} seed {seed}");
+        // The executed actions, as the recording expert drew them.
+        let mut ep = Episode::new(task, Condition::Clean, seed, &cfg);
+        let mut expert = Expert::new(seed, &cfg);
+        let mut executed = Vec::new();
+        while !ep.done() {
+            let a = expert.act(&ep);
+            executed.push(a.executed);
+            ep.step(&a.executed);
+        }
+        let replay = |actions: &[[f32; actgaze_sim::ACTION_DIM]]| {
+            let mut ep = Episode::new(task, Condition::Clean, seed, &cfg);
+            let (mut images, mut states, mut phases, mut boxes) = (vec![], vec![], vec![], vec![]);
+            for a in actions {
+                let f = ep.frame();
+                images.extend_from_slice(&f.rgb);
+                states.push(f.state);
+                phases.push(f.phase);
+                boxes.push(f.gt_boxes);
+                ep.step(a);
+            }
+            (images, states, phases, boxes, ep.status())
+        };
+        let (images, states, phases, boxes, status) = replay(&executed);
+        assert_eq!(status, actgaze_sim::Status::Success, "{task}");
+        assert!(images == rec.images, "{task}: replayed frames differ");
+        assert_eq!(states, rec.states, "{task}");
+        assert_eq!(phases, rec.phases, "{task}");
+        assert_eq!(boxes, rec.gt_boxes, "{task}");
+        // One action changed by a millimetre changes what follows.
+        let mut nudged = executed.clone();
+        nudged[2][0] += 0.001;
+        let (_, nudged_states, ..) = replay(&nudged);
+        assert_ne!(nudged_states, rec.states, "{task}");
+    }
+}

@@ -86,3 +86,37 @@ fn observations_have_the_dataset_layout_and_failures_are_reported() {
     // Reset restarts the same episodes.
     assert_eq!(env.reset(), obs);
 }
+
+#[test]
+fn the_experts_chunks_executed_open_loop_in_part_succeed_on_every_task() {
+    // The expert's 8-step chunk, of which the first 2 actions are executed before replanning
+    // (the presets' execute_steps), through VecEnv: the loop itself loses nothing. The same
+    // oracle through the policy's normalization and action queue is tested in actgaze-eval.
+    let cfg = actgaze_core::config::SimConfig {
+        image_side: 32,
+        ..actgaze_core::config::SimConfig::default()
+    };
+    for task in actgaze_core::TaskName::ALL {
+        let seeds = eval_seeds(1_000_000, 50).expect("eval seeds");
+        let mut env = VecEnv::new(task, actgaze_core::Condition::Clean, &seeds, &cfg).expect("env");
+        env.reset();
+        let mut queues: Vec<std::collections::VecDeque<[f32; ACTION_DIM]>> =
+            vec![Default::default(); seeds.len()];
+        while !env.all_done() {
+            let actions: Vec<[f32; ACTION_DIM]> = env
+                .episodes()
+                .iter()
+                .zip(queues.iter_mut())
+                .map(|(ep, q)| {
+                    if q.is_empty() {
+                        q.extend(actgaze_sim::expert_chunk(ep, 8).into_iter().take(2));
+                    }
+                    q.pop_front().expect("refilled")
+                })
+                .collect();
+            env.step(&actions).expect("step");
+        }
+        let ok = env.outcomes().iter().filter(|o| o.success).count();
+        assert!(ok * 100 >= 98 * seeds.len(), "{task}: {ok}/50");
+    }
+}
