@@ -68,7 +68,7 @@ pub use expert::{ExpertOutput, PrefixCache, ViewChange};
 pub use flow::{FlowSample, flow_loss, sample_noise, sample_time};
 pub use model::{FlopEstimate, ForwardOutput, LossOutput, PolicyNet};
 pub use observation::{Frame, LanguageTokens, Observation, TokenObservation, build_observation};
-pub use policy::{ChunkPrediction, Policy};
+pub use policy::{ActionQueue, ChunkPrediction, Policy};
 pub use prefix::{Prefix, PrefixLayout};
 pub use sampler::SampleOutput;
 pub use tokenizer::Tokenizer;

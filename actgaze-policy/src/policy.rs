@@ -28,6 +28,84 @@ pub struct ChunkPrediction {
     pub alpha: Vec<Vec<f32>>,
 }
 
+/// Per-environment action queues (lerobot's `select_action` queue): whenever an environment's
+/// queue is empty a chunk is planned for it, and the first `execute_steps` actions of the chunk
+/// are queued; every call pops one action per environment. [`Policy`] plans with its network;
+/// a test can plan with an oracle through the same queue.
+#[derive(Debug, Clone)]
+pub struct ActionQueue {
+    queues: Vec<VecDeque<Vec<f32>>>,
+    execute_steps: usize,
+}
+
+impl ActionQueue {
+    /// Empty queues that keep `execute_steps` (>= 1) actions of every planned chunk.
+    pub fn new(execute_steps: usize) -> Self {
+        ActionQueue {
+            queues: Vec::new(),
+            execute_steps: execute_steps.max(1),
+        }
+    }
+
+    /// Forgets every environment (call at the start of each episode batch).
+    pub fn clear(&mut self) {
+        self.queues.clear();
+    }
+
+    /// Clears one environment's queue (its episode restarted).
+    pub fn clear_env(&mut self, env: usize) {
+        if let Some(q) = self.queues.get_mut(env) {
+            q.clear();
+        }
+    }
+
+    /// The next action of each of `envs` environments. `plan` is called once, with the
+    /// environments whose queues are empty (in order), and returns one chunk per environment
+    /// (`chunk[step]` an action), of which the first `execute_steps` steps are queued.
+    ///
+    /// # Errors
+    /// [`PolicyError::Shape`] when `envs` changes without [`ActionQueue::clear`] or `plan`
+    /// returns the wrong number of chunks or an empty chunk; `plan`'s own errors.
+    pub fn next(
+        &mut self,
+        envs: usize,
+        plan: impl FnOnce(&[usize]) -> Result<Vec<Vec<Vec<f32>>>>,
+    ) -> Result<Vec<Vec<f32>>> {
+        if self.queues.is_empty() {
+            self.queues = vec![VecDeque::new(); envs];
+        }
+        if envs != self.queues.len() {
+            return Err(PolicyError::shape(
+                "frames",
+                format!(
+                    "{} environments (call reset to change the count)",
+                    self.queues.len()
+                ),
+                envs,
+            ));
+        }
+        let empty: Vec<usize> = (0..envs).filter(|&i| self.queues[i].is_empty()).collect();
+        if !empty.is_empty() {
+            let chunks = plan(&empty)?;
+            if chunks.len() != empty.len() || chunks.iter().any(Vec::is_empty) {
+                return Err(PolicyError::shape(
+                    "planned chunks",
+                    format!("{} non-empty chunks", empty.len()),
+                    chunks.len(),
+                ));
+            }
+            for (&env, chunk) in empty.iter().zip(chunks) {
+                self.queues[env].extend(chunk.into_iter().take(self.execute_steps));
+            }
+        }
+        Ok(self
+            .queues
+            .iter_mut()
+            .map(|q| q.pop_front().unwrap_or_default())
+            .collect())
+    }
+}
+
 /// A policy that turns frames into actions.
 #[derive(Debug)]
 pub struct Policy {
@@ -37,7 +115,7 @@ pub struct Policy {
     norm: NormStats,
     device: Device,
     rng: ChaCha8Rng,
-    queues: Vec<VecDeque<Vec<f32>>>,
+    queue: ActionQueue,
     last_alpha: Vec<Option<Vec<f32>>>,
     chunks_planned: usize,
 }
@@ -56,6 +134,7 @@ impl Policy {
         seed: u64,
     ) -> Result<Self> {
         check_contents(&config, &tokenizer, &norm)?;
+        let queue = ActionQueue::new(config.policy.execute_steps);
         let net = net.valid();
         let device = net
             .devices()
@@ -70,7 +149,7 @@ impl Policy {
             norm,
             device,
             rng: ChaCha8Rng::seed_from_u64(seed),
-            queues: Vec::new(),
+            queue,
             last_alpha: Vec::new(),
             chunks_planned: 0,
         })
@@ -131,15 +210,13 @@ impl Policy {
 
     /// Clears every environment's action queue (call at the start of each episode batch).
     pub fn reset(&mut self) {
-        self.queues.clear();
+        self.queue.clear();
         self.last_alpha.clear();
     }
 
     /// Clears one environment's queue (its episode restarted).
     pub fn reset_env(&mut self, env: usize) {
-        if let Some(q) = self.queues.get_mut(env) {
-            q.clear();
-        }
+        self.queue.clear_env(env);
     }
 
     /// Plans one chunk per frame: normalize state, sample, denormalize actions.
@@ -180,39 +257,19 @@ impl Policy {
     /// [`PolicyError::Shape`] for frames that do not fit the network, or when the number of
     /// frames changes without a [`Policy::reset`].
     pub fn select_action(&mut self, frames: &[Frame<'_>]) -> Result<Vec<Vec<f32>>> {
-        if self.queues.is_empty() {
-            self.queues = vec![VecDeque::new(); frames.len()];
+        if self.last_alpha.len() != frames.len() {
             self.last_alpha = vec![None; frames.len()];
         }
-        if frames.len() != self.queues.len() {
-            return Err(PolicyError::shape(
-                "frames",
-                format!(
-                    "{} environments (call reset to change the count)",
-                    self.queues.len()
-                ),
-                frames.len(),
-            ));
-        }
-        let empty: Vec<usize> = (0..frames.len())
-            .filter(|&i| self.queues[i].is_empty())
-            .collect();
-        if !empty.is_empty() {
+        let mut queue = std::mem::replace(&mut self.queue, ActionQueue::new(1));
+        let actions = queue.next(frames.len(), |empty| {
             let subset: Vec<Frame<'_>> = empty.iter().map(|&i| frames[i]).collect();
             let plan = self.predict_chunk(&subset)?;
-            let keep = self.config.policy.execute_steps;
-            for ((&env, chunk), alpha) in empty.iter().zip(plan.actions).zip(plan.alpha) {
-                self.queues[env].extend(chunk.into_iter().take(keep));
+            for (&env, alpha) in empty.iter().zip(plan.alpha) {
                 self.last_alpha[env] = Some(alpha);
             }
-        }
-        Ok(self
-            .queues
-            .iter_mut()
-            .map(|q| {
-                q.pop_front()
-                    .expect("a queue was refilled with execute_steps >= 1 actions")
-            })
-            .collect())
+            Ok(plan.actions)
+        });
+        self.queue = queue;
+        actions
     }
 }

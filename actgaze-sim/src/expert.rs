@@ -32,6 +32,21 @@ const EXPERT_SALT: u64 = 0x0E8B_E270_015E;
 const PRE_GRASP: f32 = 0.035;
 /// Height above the entry at which the tip hovers while aligning, metres.
 const HOVER: f32 = 0.012;
+/// Slope of the approach funnel: metres of height allowed above the grasp point per metre of
+/// lateral distance beyond [`GRASP_FUNNEL_XY`].
+const FUNNEL_SLOPE: f32 = 2.0;
+/// Lateral distance within which the approach descends all the way to the grasp point, metres.
+const GRASP_FUNNEL_XY: f32 = 0.002;
+/// Height allowed above the grasp point per radian of yaw error beyond 0.05 rad, metres.
+const FUNNEL_YAW: f32 = 0.1;
+/// The expert closes the fingers within this lateral distance of the grasp point, metres
+/// (the grasp tolerance is 6 mm per axis).
+const CLOSE_XY: f32 = 0.004;
+/// ... and within this height of it, metres (the tolerance is 8 mm).
+const CLOSE_Z: f32 = 0.004;
+/// Slope of the funnel over the entry: metres of hover height per metre of lateral error
+/// beyond 3 mm.
+const ALIGN_FUNNEL_SLOPE: f32 = 1.5;
 /// Descent per step while inserting, metres.
 const INSERT_SPEED: f32 = 0.005;
 
@@ -159,24 +174,20 @@ fn command(ep: &Episode, grasp_off: Vec3, entry_off: Vec3) -> [f32; ACTION_DIM] 
             // The fingers closed on nothing: open and back off upwards.
             return [0.0, 0.0, clip(target.z + PRE_GRASP - g.pos.z, m), 0.0, 1.0];
         }
-        if d.xy().norm() > 0.004 || dyaw.abs() > 0.05 {
-            // To the pre-grasp pose above the grasp point.
-            let dz = target.z + PRE_GRASP - g.pos.z;
-            return [
-                clip(d.x, m),
-                clip(d.y, m),
-                clip(dz, m),
-                clip(dyaw, 0.2),
-                1.0,
-            ];
-        }
-        let near = d.xy().norm() < 0.003 && d.z.abs() < 0.003;
+        // A funnel: the height allowed above the grasp point grows with the lateral (and yaw)
+        // distance, so the command is continuous in the state (no switch from descending to
+        // rising 25 mm at a threshold, which a learned policy can only average into a stall).
+        let xy = d.xy().norm();
+        let allowed = (FUNNEL_SLOPE * (xy - GRASP_FUNNEL_XY).max(0.0)
+            + FUNNEL_YAW * (dyaw.abs() - 0.05).max(0.0))
+        .min(PRE_GRASP);
+        let close = xy < CLOSE_XY && d.z.abs() < CLOSE_Z && dyaw.abs() < 0.1;
         return [
             clip(d.x, m),
             clip(d.y, m),
-            clip(d.z, m),
+            clip(d.z + allowed, m),
             clip(dyaw, 0.2),
-            if near { 0.0 } else { 1.0 },
+            if close { 0.0 } else { 1.0 },
         ];
     }
     if ep.engaged() {
@@ -187,37 +198,33 @@ fn command(ep: &Episode, grasp_off: Vec3, entry_off: Vec3) -> [f32; ACTION_DIM] 
     let aim = l.entry + entry_off;
     let e = Vec3::new(aim.x - tip.x, aim.y - tip.y, 0.0);
     let lateral = e.norm();
-    if lateral > 0.003 {
-        if tip.z < l.clear_z - 0.005 && lateral > 0.01 {
-            // Lift straight up (off the holder, or back off the target) before moving sideways.
-            return [0.0, 0.0, clip(l.clear_z - tip.z, m), 0.0, 0.0];
-        }
-        return [
-            clip(e.x, m),
-            clip(e.y, m),
-            clip(l.clear_z - tip.z, m),
-            dyaw,
-            0.0,
-        ];
+    if tip.z < l.clear_z - 0.005 && lateral > 0.01 && !ep.resting() && tip.z < l.entry.z {
+        // Lift straight up off the holder before moving sideways.
+        return [0.0, 0.0, clip(l.clear_z - tip.z, m), 0.0, 0.0];
     }
     let yaw_ok =
         matches!(l.symmetry, YawSymmetry::Any) || ep.yaw_error().abs() < 0.5 * l.capture_yaw;
-    let hover = l.entry.z + HOVER;
     // The hose's lag decays and grows with the correction itself: aim so that the tip lands.
     let (lag, settled) = match &l.compliance {
-        Some(c) => {
+        Some(c) if lateral <= 0.003 => {
             let lag = ep.lag();
             (
                 ((e + lag * (1.0 - c.lag_decay)) / (1.0 - c.lag_gain)) - e,
                 lag.norm() < 0.15 * l.capture_xy,
             )
         }
+        Some(_) => (Vec3::zeros(), false),
         None => (Vec3::zeros(), true),
     };
     let e = e + lag;
+    // A funnel over the entry: the hover height grows continuously with the lateral error, from
+    // HOVER within 3 mm to the transport height.
+    let hover = l.entry.z
+        + (HOVER + ALIGN_FUNNEL_SLOPE * (lateral - 0.003).max(0.0)).min(l.clear_z - l.entry.z);
+    let ready = lateral < 0.5 * l.capture_xy && yaw_ok && settled;
     let dz = if tip.z > hover + 0.001 {
-        clip(hover - tip.z, 0.015)
-    } else if lateral < 0.5 * l.capture_xy && yaw_ok && settled {
+        clip(hover - tip.z, if ready { 0.015 } else { m })
+    } else if ready {
         // Slow down to touch the entry just past contact, then push home.
         let to_contact = tip.z - l.entry.z;
         -(if to_contact > 0.0 {
@@ -226,11 +233,14 @@ fn command(ep: &Episode, grasp_off: Vec3, entry_off: Vec3) -> [f32; ACTION_DIM] 
             INSERT_SPEED
         })
     } else if tip.z < l.entry.z + 0.004 && lateral > 0.8 * l.capture_xy {
+        // Back off a blocked touch.
         0.002
+    } else if lateral > 0.003 {
+        clip(hover - tip.z, m)
     } else {
         0.0
     };
-    [e.x, e.y, dz, dyaw, 0.0]
+    [clip(e.x, m), clip(e.y, m), dz, dyaw, 0.0]
 }
 
 /// The expert's plan for the next `h` steps from `ep`'s state: its noise-free commands along

@@ -363,3 +363,33 @@ fn the_hose_tip_bends_differently_per_episode_and_lags_behind_motion() {
         - bends.iter().cloned().fold(f32::MAX, f32::min);
     assert!(spread > 0.001, "{bends:?}");
 }
+
+#[test]
+fn demonstrations_contain_missed_grasps_and_off_centre_touches_that_recover() {
+    let cfg = SimConfig::default();
+    for task in TaskName::ALL {
+        let runs: Vec<Episode> = (0..100).map(|seed| run_expert(task, seed, &cfg)).collect();
+        let regrasped = runs
+            .iter()
+            .filter(|e| e.status() == Status::Success && e.diagnostics().missed_closes > 0)
+            .count();
+        let retouched = runs
+            .iter()
+            .filter(|e| e.status() == Status::Success && e.touches() > 0)
+            .count();
+        println!("{task}: {regrasped}/100 re-grasped, {retouched}/100 corrected a touch");
+        // sim.missed_grasp_demos = 0.3 and sim.off_centre_touch_demos = 0.2.
+        assert!((18..=42).contains(&regrasped), "{task}: {regrasped}");
+        assert!((10..=32).contains(&retouched), "{task}: {retouched}");
+    }
+    let none = SimConfig {
+        missed_grasp_demos: 0.0,
+        off_centre_touch_demos: 0.0,
+        ..SimConfig::default()
+    };
+    let clean = (0..50)
+        .map(|seed| run_expert(TaskName::Lego, seed, &none))
+        .filter(|e| e.diagnostics().missed_closes > 0 || e.touches() > 0)
+        .count();
+    assert_eq!(clean, 0);
+}
