@@ -1,13 +1,17 @@
 //! Evaluation of ActGaze: `S_GT` over held-out expert frames for base attention, gaze head and
 //! refined attention; closed-loop success on paired seeds with Wilson intervals and exact McNemar
-//! tests; reports (`report.md`, `report.json`) and PNG heatmap overlays.
+//! tests; reports (`report.md`, `report.json`) with failure tables, PNG heatmap overlays and
+//! SVG plots.
 //!
 //! - [`closed_loop`]: a policy drives the simulator over seeded episodes.
 //! - [`success`]: every policy of a run on one seed list, with intervals and paired tests.
 //! - [`stats`]: Wilson intervals, exact McNemar.
 //! - [`sgt`]: S_GT of base attention, gaze head and refined attention on held-out frames.
-//! - [`report`]: `report.json` / `report.md` / per-record files; [`heatmap`]: PNG overlays.
-//! - [`plot`]: `loss-<stage>.svg` loss curves from a run's `metrics.jsonl`.
+//! - [`report`]: `report.json` / `report.md` / per-record files / `report-contact.svg`;
+//!   [`heatmap`]: PNG overlays.
+//! - [`failures`]: episodes per outcome and furthest phase, closest contact against the capture
+//!   range (the report's failure table).
+//! - [`plot`]: `loss-<stage>.svg` loss curves from a run's `metrics.jsonl`, and the contact plot.
 //!
 //! Architecture invariant: imports policy, gaze, sim and core, never train or xtask; it reads
 //! run directories through `actgaze_core::run`.
@@ -21,6 +25,7 @@
 
 pub mod closed_loop;
 pub mod error;
+pub mod failures;
 pub mod heatmap;
 pub mod plot;
 pub mod report;

@@ -7,6 +7,9 @@
 //! picks a log10 y axis when all its values are positive and span more than a factor 10, else a
 //! linear one. The SVG text is written by hand with fixed precision, so the same metrics give the
 //! same bytes.
+//!
+//! [`contact_svg`] draws `report-contact.svg` (the report's closest lateral errors at contact
+//! against the capture range) with the same axes, ticks and escaping.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -16,6 +19,9 @@ use actgaze_core::CoreError;
 use serde_json::Value;
 
 use crate::error::Result;
+
+mod contact;
+pub use contact::{ContactRow, contact_svg};
 
 /// One line of `metrics.jsonl`: the step and its finite numeric values (`loss`, `val_loss`,
 /// `lr`, ...), without `stage` and `step`.
@@ -445,14 +451,11 @@ fn log_label(mantissa: f64, exp: i32) -> String {
     }
 }
 
-/// Draws one panel: frame, grid, tick labels, the series and their legend.
-fn panel(svg: &mut String, top: f64, h: f64, x: &Axis, series: &[Series], y_label: &str) {
+/// Light grid lines at the ticks of `x` (vertical) and of `y` (horizontal, when given) over a
+/// panel `h` high at `top`.
+fn grid(svg: &mut String, top: f64, h: f64, x: &Axis, y: Option<&Axis>) {
     let bottom = top + h;
     let right = LEFT + PLOT_W;
-    let y = Axis::for_values(series.iter().flat_map(|s| s.points.iter().map(|p| p.1)));
-    let px = |step: f64| LEFT + x.frac(step) * PLOT_W;
-    let py = |v: f64| bottom - y.frac(v) * h;
-
     let _ = writeln!(svg, "<g stroke=\"#e4e4e4\" stroke-width=\"1\">");
     for (t, _) in &x.ticks {
         let xx = LEFT + x.tick_frac(*t) * PLOT_W;
@@ -461,7 +464,7 @@ fn panel(svg: &mut String, top: f64, h: f64, x: &Axis, series: &[Series], y_labe
             "<line x1=\"{xx:.1}\" y1=\"{top:.1}\" x2=\"{xx:.1}\" y2=\"{bottom:.1}\"/>"
         );
     }
-    if !series.is_empty() {
+    if let Some(y) = y {
         for (t, _) in &y.ticks {
             let yy = bottom - y.tick_frac(*t) * h;
             let _ = writeln!(
@@ -471,12 +474,19 @@ fn panel(svg: &mut String, top: f64, h: f64, x: &Axis, series: &[Series], y_labe
         }
     }
     svg.push_str("</g>\n");
+}
+
+/// The frame of a panel `h` high at `top`.
+fn frame(svg: &mut String, top: f64, h: f64) {
     let _ = writeln!(
         svg,
         "<rect x=\"{LEFT:.1}\" y=\"{top:.1}\" width=\"{PLOT_W:.1}\" height=\"{h:.1}\" \
          fill=\"none\" stroke=\"#444\" stroke-width=\"1\"/>"
     );
+}
 
+/// The tick labels of `x` below a panel whose bottom edge is at `bottom`.
+fn x_tick_labels(svg: &mut String, bottom: f64, x: &Axis) {
     let _ = writeln!(svg, "<g fill=\"#333\" text-anchor=\"middle\">");
     for (t, label) in &x.ticks {
         let xx = LEFT + x.tick_frac(*t) * PLOT_W;
@@ -487,6 +497,18 @@ fn panel(svg: &mut String, top: f64, h: f64, x: &Axis, series: &[Series], y_labe
         );
     }
     svg.push_str("</g>\n");
+}
+
+/// Draws one panel: frame, grid, tick labels, the series and their legend.
+fn panel(svg: &mut String, top: f64, h: f64, x: &Axis, series: &[Series], y_label: &str) {
+    let bottom = top + h;
+    let y = Axis::for_values(series.iter().flat_map(|s| s.points.iter().map(|p| p.1)));
+    let px = |step: f64| LEFT + x.frac(step) * PLOT_W;
+    let py = |v: f64| bottom - y.frac(v) * h;
+
+    grid(svg, top, h, x, (!series.is_empty()).then_some(&y));
+    frame(svg, top, h);
+    x_tick_labels(svg, bottom, x);
     let scale = if y.log { " (log scale)" } else { "" };
     let _ = writeln!(
         svg,
@@ -609,10 +631,15 @@ fn thin_out(pixels: &[(f64, f64)]) -> Vec<(f64, f64)> {
 }
 
 fn shorten(label: &str) -> String {
-    if label.chars().count() <= LEGEND_CHARS {
+    shorten_to(label, LEGEND_CHARS)
+}
+
+/// `label` cut to `chars` characters (at least 1), the last one an ellipsis.
+fn shorten_to(label: &str, chars: usize) -> String {
+    if label.chars().count() <= chars {
         label.to_owned()
     } else {
-        let mut s: String = label.chars().take(LEGEND_CHARS - 1).collect();
+        let mut s: String = label.chars().take(chars.saturating_sub(1)).collect();
         s.push('…');
         s
     }

@@ -1,5 +1,9 @@
-//! The run report: `report.json`, `report.md`, `report-records.json` (every per-episode and
-//! per-frame record, from which each number of the report can be recomputed) and heatmap PNGs.
+//! The run report: `report.json`, `report.md` (S_GT, success, and the failure table: how each
+//! method's episodes ended, how close they came at contact, how far they got),
+//! `report-records.json` (every per-episode and per-frame record, from which each number of the
+//! report can be recomputed), `report-contact.svg` (each method's closest lateral error at
+//! contact against the capture range, [`crate::plot::contact_svg`]) and heatmap PNGs. A report
+//! under another stem (`report-2`, ...) names all of its files after that stem.
 //!
 //! `report.json` schema (version [`REPORT_SCHEMA`]):
 //!
@@ -12,6 +16,7 @@
 //! | `p_values` | `{"actgaze_vs_base": exact McNemar p}` |
 //! | `steps` | optimization steps per stage (`stage1`, `stage2`, `base`, `stage3`, and any other checkpoint evaluated) |
 //! | `checkpoints` | the checkpoint behind each method (`base`, `gaze_head` as `head on policy`, `actgaze`) |
+//! | `failures` | `{capture: {lateral_mm, lateral_mm_span, yaw_deg}, methods: {method: {episodes, outcomes: {success, never_reached_grasp, ...}, furthest_phase: {approach, ...}, touched, contact: {median_mm, p90_mm, median_yaw_deg}}}}`, see [`Failures`] |
 //! | `wall_s`, `backend` | evaluation wall time, backend name |
 
 use std::collections::BTreeMap;
@@ -28,7 +33,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::closed_loop::evaluate;
 use crate::error::{EvalError, Result};
+use crate::failures::{CaptureRange, Failures, lateral_errors_mm};
 use crate::heatmap::{MIN_VIEW_PIXELS, enlarge, overlay, write_png};
+use crate::plot::{ContactRow, contact_svg};
 use crate::sgt::{Reader, SgtRecord, attention_maps, gaze_maps, recompute, score, sgt_frames};
 use crate::stats::{discordant, mcnemar_exact, wilson95};
 
@@ -70,6 +77,9 @@ pub struct Report {
     /// The checkpoint behind each method (`base`, `gaze_head` as `head on policy`, `actgaze`).
     #[serde(default)]
     pub checkpoints: BTreeMap<String, String>,
+    /// How each method's episodes ended (empty in reports written before it existed).
+    #[serde(default)]
+    pub failures: Failures,
     /// Wall time of the evaluation, seconds.
     pub wall_s: f64,
     /// Backend.
@@ -320,6 +330,8 @@ pub fn evaluate_and_report(
         frames: frame_records,
     };
     let (s_gt, success, p_values) = recompute_from_records(&records);
+    let capture = CaptureRange::of_episodes(cfg.task, condition, seeds, &cfg.sim);
+    let failures = Failures::of(&records.episodes, capture);
     // Steps of the standard stages and of every checkpoint the report evaluates.
     let mut names: Vec<&str> = vec!["stage1", "gaze", "base", "stage3"];
     names.extend(methods.checkpoints());
@@ -350,36 +362,103 @@ pub fn evaluate_and_report(
         p_values,
         steps,
         checkpoints: used,
+        failures,
         wall_s: started.elapsed().as_secs_f64(),
         backend: backend.to_string(),
     };
-    let (json, md, rec) = stem_paths(run_dir, stem);
-    write_json(&rec, &records)?;
-    write_json(&json, &report)?;
-    actgaze_core::run::atomic_write(&md, to_markdown(&report).as_bytes())?;
-    Ok((report, json))
+    let paths = write_report(run_dir, stem, &report, &records)?;
+    Ok((report, paths.json))
 }
 
-fn stem_paths(dir: &Path, stem: &str) -> (PathBuf, PathBuf, PathBuf) {
-    (
-        dir.join(format!("{stem}.json")),
-        dir.join(format!("{stem}.md")),
-        dir.join(format!("{stem}-records.json")),
-    )
+/// The files of the report `stem` in a directory.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ReportPaths {
+    /// `<stem>.json`: the [`Report`].
+    pub json: PathBuf,
+    /// `<stem>.md`: [`to_markdown`].
+    pub markdown: PathBuf,
+    /// `<stem>-records.json`: the [`Records`].
+    pub records: PathBuf,
+    /// `<stem>-contact.svg`: [`contact_svg`] of the records.
+    pub contact: PathBuf,
 }
 
-/// The first free report stem `report`, `report-2`, ... in `dir` (reports are never overwritten).
+impl ReportPaths {
+    /// The files of the report `stem` in `dir`.
+    pub fn new(dir: &Path, stem: &str) -> ReportPaths {
+        ReportPaths {
+            json: dir.join(format!("{stem}.json")),
+            markdown: dir.join(format!("{stem}.md")),
+            records: dir.join(format!("{stem}-records.json")),
+            contact: dir.join(format!("{stem}-contact.svg")),
+        }
+    }
+
+    fn any_exists(&self) -> bool {
+        [&self.json, &self.markdown, &self.records, &self.contact]
+            .iter()
+            .any(|p| p.exists())
+    }
+}
+
+/// What [`contact_svg`] draws for the records: per method, the closest lateral errors of the
+/// episodes that touched the target and the number that never did.
+pub fn contact_rows(records: &Records) -> Vec<ContactRow> {
+    records
+        .episodes
+        .iter()
+        .map(|(method, outcomes)| ContactRow {
+            method: method.clone(),
+            lateral_mm: lateral_errors_mm(outcomes),
+            never_touched: outcomes
+                .iter()
+                .filter(|o| o.diagnostics.closest_contact.is_none())
+                .count(),
+        })
+        .collect()
+}
+
+/// Writes the report files of `stem` into `dir`, each atomically: records, `report.json`,
+/// Markdown and the contact plot (from `records` and `report.failures.capture`). Call it with a
+/// stem from [`free_stem`] so that no earlier report is overwritten.
+///
+/// # Errors
+/// [`actgaze_core::CoreError`] when a file cannot be written.
+pub fn write_report(
+    dir: &Path,
+    stem: &str,
+    report: &Report,
+    records: &Records,
+) -> Result<ReportPaths> {
+    let paths = ReportPaths::new(dir, stem);
+    write_json(&paths.records, records)?;
+    write_json(&paths.json, report)?;
+    actgaze_core::run::atomic_write(&paths.markdown, to_markdown(report).as_bytes())?;
+    let svg = contact_svg(
+        &report.task,
+        report.condition,
+        report.failures.capture.as_ref(),
+        &contact_rows(records),
+    );
+    actgaze_core::run::atomic_write(&paths.contact, svg.as_bytes())?;
+    Ok(paths)
+}
+
+/// The first free report stem `report`, `report-2`, ... in `dir`: one for which none of the
+/// [`ReportPaths`] exists (reports are never overwritten).
 pub fn free_stem(dir: &Path, stem: &str) -> String {
     let mut name = stem.to_string();
     let mut k = 2;
-    while stem_paths(dir, &name).0.exists() || stem_paths(dir, &name).1.exists() {
+    while ReportPaths::new(dir, &name).any_exists() {
         name = format!("{stem}-{k}");
         k += 1;
     }
     name
 }
 
-/// The report as Markdown: the S_GT table (with chance) and the success table.
+/// The report as Markdown: the S_GT table (with chance), the success table, and the failure
+/// table of the condition with each method's closest contacts and furthest phases
+/// ([`Failures::to_markdown`]).
 pub fn to_markdown(r: &Report) -> String {
     let mut s = format!("# ActGaze report: {} ({})\n\n", r.task, r.condition);
     s.push_str(&format!(
@@ -410,6 +489,7 @@ pub fn to_markdown(r: &Report) -> String {
     for (k, v) in &r.p_values {
         s.push_str(&format!("\n{k}: exact McNemar p = {v:.4}\n"));
     }
+    s.push_str(&r.failures.to_markdown(r.condition));
     s.push_str("\nSteps: ");
     s.push_str(
         &r.steps
