@@ -104,6 +104,8 @@ class NetConfig:
     expert_layers: int
     expert_heads: int
     expert_mlp_ratio: int
+    stem: str
+    state_to_actions: bool
     prefix_layers: int
     language_len: int
     time_beta_a: float
@@ -126,7 +128,7 @@ class NetConfig:
 # Defaults of `actgaze_core::config` for the fields the twin reads (a config may omit any).
 DEFAULTS = {
     "sim": {"image_side": 64},
-    "vision": {"d_model": 64, "layers": 2, "heads": 4, "mlp_ratio": 2},
+    "vision": {"d_model": 64, "layers": 2, "heads": 4, "mlp_ratio": 2, "stem": "conv"},
     "policy": {
         "chunk": 8,
         "expert_d_model": 64,
@@ -137,6 +139,7 @@ DEFAULTS = {
         "time_beta_a": 1.5,
         "time_beta_b": 1.0,
         "time_min": 0.001,
+        "state_to_actions": True,
     },
     "optim": {"batch_size": 16, "lr": 1e-3, "weight_decay": 1e-4, "grad_clip": 1.0},
 }
@@ -167,6 +170,8 @@ def load_config(path: Path) -> tuple[dict, NetConfig]:
         expert_heads=int(policy["expert_heads"]),
         # `from_experiment` takes the expert's MLP ratio from `[vision]`.
         expert_mlp_ratio=int(vision["mlp_ratio"]),
+        stem=str(vision["stem"]),
+        state_to_actions=bool(policy["state_to_actions"]),
         prefix_layers=int(policy["prefix_layers"]),
         language_len=int(policy["max_language_tokens"]),
         time_beta_a=float(policy["time_beta_a"]),
@@ -175,6 +180,8 @@ def load_config(path: Path) -> tuple[dict, NetConfig]:
     )
     if cfg.image_side <= 0 or cfg.image_side % GRID:
         raise SystemExit(f"sim.image_side = {cfg.image_side} is not a positive multiple of 16")
+    if cfg.stem not in ("linear", "conv"):
+        raise SystemExit(f"vision.stem = {cfg.stem!r} is neither \"linear\" nor \"conv\"")
     if cfg.d_model % cfg.heads or cfg.expert_d_model % cfg.expert_heads:
         raise SystemExit("heads must divide the width (vision.heads, policy.expert_heads)")
     return doc, cfg
@@ -198,6 +205,46 @@ def layer_norm(prefix: str, d: int) -> list[tuple[str, Shape]]:
     return [(f"{prefix}.gamma", (d,)), (f"{prefix}.beta", (d,))]
 
 
+def conv(prefix: str, c_in: int, c_out: int, kernel: int) -> list[tuple[str, Shape]]:
+    """burn's `Conv2d`: weight `[c_out, c_in, k, k]` (torch's layout), bias `[c_out]`."""
+    return [(f"{prefix}.weight", (c_out, c_in, kernel, kernel)), (f"{prefix}.bias", (c_out,))]
+
+
+# `actgaze_vision::stem`: the first layer's width, doubled per layer up to `d_model`.
+STEM_FIRST_WIDTH = 16
+
+
+@dataclass(frozen=True)
+class StemLayer:
+    """One downsampling convolution of `ConvStemConfig::layers`."""
+
+    c_in: int
+    c_out: int
+    kernel: int
+    stride: int
+    padding: int
+
+
+def stem_layers(patch_side: int, d_model: int) -> list[StemLayer]:
+    """3x3 stride-2 (padding 1) layers while the remaining factor is even, then one of the
+    remaining odd stride (kernel = stride, padding 0) if it is > 1."""
+    out: list[StemLayer] = []
+    remaining, c_in = patch_side, 3
+
+    def push(kernel: int, stride: int, padding: int) -> None:
+        nonlocal c_in
+        c_out = min(STEM_FIRST_WIDTH << min(len(out), 16), d_model)
+        out.append(StemLayer(c_in, c_out, kernel, stride, padding))
+        c_in = c_out
+
+    while remaining > 1 and remaining % 2 == 0:
+        push(3, 2, 1)
+        remaining //= 2
+    if remaining > 1:
+        push(remaining, remaining, 0)
+    return out
+
+
 def block(prefix: str, d: int, mlp_ratio: int) -> list[tuple[str, Shape]]:
     """`actgaze_vision::Block`, in field order."""
     return [
@@ -216,7 +263,14 @@ def param_shapes(cfg: NetConfig) -> list[tuple[str, Shape]]:
     out: list[tuple[str, Shape]] = []
     # PrefixEncoder { vit, language, language_pos, state_in, state_out, layers }
     vit = "prefix.vit"
-    out += linear(f"{vit}.patch_embed", 3 * p * p, d)
+    # Vit { patch_embed: Option, stem: Option, ... }: one of the two.
+    if cfg.stem == "linear":
+        out += linear(f"{vit}.patch_embed", 3 * p * p, d)
+    else:
+        layers = stem_layers(p, d)
+        for i, l in enumerate(layers):
+            out += conv(f"{vit}.stem.convs.{i}", l.c_in, l.c_out, l.kernel)
+        out += conv(f"{vit}.stem.proj", layers[-1].c_out if layers else 3, d, 1)
     out += [(f"{vit}.pos_embed", (PATCHES_PER_VIEW, d)), (f"{vit}.view_embed", (cfg.views, d))]
     for i in range(cfg.layers):
         out += block(f"{vit}.blocks.{i}", d, cfg.mlp_ratio)
@@ -227,12 +281,16 @@ def param_shapes(cfg: NetConfig) -> list[tuple[str, Shape]]:
     out += linear("prefix.state_out", d, d)
     for i in range(cfg.prefix_layers):
         out += block(f"prefix.layers.{i}", d, cfg.mlp_ratio)
-    # ActionExpert { action_in, time_in, time_out, pos, layers, norm_out, action_out }
+    # ActionExpert { action_in, time_in, time_out, pos, state_embed: Option, layers, norm_out,
+    # action_out }
     e = cfg.expert_d_model
     out += linear("expert.action_in", cfg.action_dim, e)
     out += linear("expert.time_in", 2 * e, e)
     out += linear("expert.time_out", e, e)
     out += [("expert.pos", (cfg.chunk, e))]
+    if cfg.state_to_actions:
+        out += linear("expert.state_embed.input", cfg.state_dim, e)
+        out += linear("expert.state_embed.output", e, e)
     for i in range(cfg.expert_layers):
         layer = f"expert.layers.{i}"
         out += layer_norm(f"{layer}.prefix_norm", d)
@@ -314,21 +372,26 @@ def build_twin(cfg: NetConfig, device: str):
     from torch import nn
 
     def init_param(name: str, shape: Shape) -> torch.Tensor:
-        """burn's initializers: linear weights and biases U(-k, k) with k = sqrt(1 / d_in)
-        (KaimingUniform with gain 1/sqrt(3)); embeddings N(0, 0.02); LayerNorm ones/zeros."""
+        """burn's initializers: linear and convolution weights and biases U(-k, k) with
+        k = sqrt(1 / fan_in) (KaimingUniform with gain 1/sqrt(3)); embeddings N(0, 0.02);
+        LayerNorm ones/zeros."""
         leaf = name.rsplit(".", 1)[-1]
         if leaf == "gamma":
             return torch.ones(shape)
         if leaf == "beta":
             return torch.zeros(shape)
         if leaf in ("weight", "bias") and not name.startswith("prefix.language."):
-            d_in = shape[0] if leaf == "weight" else linear_inputs[name.rsplit(".", 1)[0]]
-            k = math.sqrt(1.0 / d_in)
+            k = math.sqrt(1.0 / fan_in[name.rsplit(".", 1)[0]])
             return torch.empty(shape).uniform_(-k, k)
         return torch.empty(shape).normal_(0.0, 0.02)
 
+    def weight_fan_in(shape: Shape) -> int:
+        # Linear `[d_in, d_out]`; Conv2d `[c_out, c_in, k, k]`.
+        return shape[0] if len(shape) == 2 else math.prod(shape[1:])
+
     table = param_shapes(cfg)
-    linear_inputs = {n.rsplit(".", 1)[0]: s[0] for n, s in table if n.endswith(".weight")}
+    fan_in = {n.rsplit(".", 1)[0]: weight_fan_in(s) for n, s in table if n.endswith(".weight")}
+    stem_plan = stem_layers(cfg.patch_side, cfg.d_model)
 
     class Twin(nn.Module):
         """`PolicyNet` with parameters named by their burn paths (dots kept in a dict)."""
@@ -374,20 +437,39 @@ def build_twin(cfg: NetConfig, device: str):
 
         def vision(self, images: torch.Tensor) -> torch.Tensor:
             """`Vit::forward`: `[b, views, 3, s, s]` -> `[b, views * 256, d]`."""
-            b, k, c, h, _ = images.shape
+            b, k, c, h, w = images.shape
             p, n, d = h // GRID, PATCHES_PER_VIEW, cfg.d_model
-            patches = (
-                (images * 2.0 - 1.0)
-                .reshape(b * k, c, GRID, p, GRID, p)
-                .permute(0, 2, 4, 1, 3, 5)
-                .reshape(b * k, n, c * p * p)
-            )
             vit = "prefix.vit"
+            pixels = images * 2.0 - 1.0
+            if cfg.stem == "linear":
+                patches = (
+                    pixels.reshape(b * k, c, GRID, p, GRID, p)
+                    .permute(0, 2, 4, 1, 3, 5)
+                    .reshape(b * k, n, c * p * p)
+                )
+                embedded = self.lin(f"{vit}.patch_embed", patches)
+            else:
+                # `ConvStem::forward`: convolutions with GELU between, the 1x1 projection, then
+                # the 16x16 grid row-major as tokens.
+                x = pixels.reshape(b * k, c, h, w)
+                for i, l in enumerate(stem_plan):
+                    name = f"{vit}.stem.convs.{i}"
+                    x = F.gelu(
+                        F.conv2d(
+                            x,
+                            self.w(f"{name}.weight"),
+                            self.w(f"{name}.bias"),
+                            stride=l.stride,
+                            padding=l.padding,
+                        )
+                    )
+                x = F.conv2d(x, self.w(f"{vit}.stem.proj.weight"), self.w(f"{vit}.stem.proj.bias"))
+                embedded = x.reshape(b * k, d, n).transpose(1, 2)
             # Rust selects the view embeddings of the encoded views (all of them here).
             ids = torch.arange(k, device=images.device)
             view = self.w(f"{vit}.view_embed").index_select(0, ids).reshape(1, k, 1, d)
             x = (
-                self.lin(f"{vit}.patch_embed", patches).reshape(b, k, n, d)
+                embedded.reshape(b, k, n, d)
                 + self.w(f"{vit}.pos_embed").reshape(1, 1, n, d)
                 + view
             ).reshape(b * k, n, d)
@@ -411,7 +493,7 @@ def build_twin(cfg: NetConfig, device: str):
                 tokens = self.block(f"prefix.layers.{i}", tokens, cfg.heads, ~key_padding)
             return tokens, key_padding
 
-        def expert(self, tokens, key_padding, x_t, t):
+        def expert(self, tokens, key_padding, state, x_t, t):
             """`ActionExpert::cache` + `forward`: velocity `[b, chunk, A]`, alpha `[b, V*256]`."""
             b, np_, _ = tokens.shape
             n, e, h = cfg.chunk, cfg.expert_d_model, cfg.expert_heads
@@ -424,6 +506,12 @@ def build_twin(cfg: NetConfig, device: str):
             x = torch.cat([self.lin("expert.action_in", x_t), time_emb], 2)
             x = self.lin("expert.time_out", F.silu(self.lin("expert.time_in", x)))
             x = x + self.w("expert.pos").reshape(1, n, e)
+            if cfg.state_to_actions:
+                # The state embedding `e_s`, once per chunk, on every action token.
+                e_s = self.lin(
+                    "expert.state_embed.output", F.silu(self.lin("expert.state_embed.input", state))
+                )
+                x = x + e_s.reshape(b, 1, e)
             alpha = None
             for i in range(cfg.expert_layers):
                 name = f"expert.layers.{i}"
@@ -456,7 +544,7 @@ def build_twin(cfg: NetConfig, device: str):
             tt = t.reshape(-1, 1, 1)
             x_t = noise * tt + actions * (1.0 - tt)
             u = noise - actions
-            velocity, alpha = self.expert(tokens, key_padding, x_t, t)
+            velocity, alpha = self.expert(tokens, key_padding, batch["state"], x_t, t)
             per_sample = (velocity - u).square().reshape(velocity.shape[0], -1).mean(1)
             return per_sample, alpha
 

@@ -192,16 +192,28 @@ pub fn load_checkpoint(
     verify_weights(&bytes, record.weights_bytes, &record.weights_sha256, meta)
         .map_err(|reason| checkpoint_error(weights, reason))?;
     let mut net = record.config.init(device)?;
-    let mut store = SafetensorsStore::from_bytes(Some(bytes));
+    // Partial: a mismatch comes back as lists of paths, reported below with a hint.
+    let mut store = SafetensorsStore::from_bytes(Some(bytes)).allow_partial(true);
     let applied = net
         .load_from(&mut store)
         .map_err(|e| checkpoint_error(weights, format!("cannot read safetensors: {e}")))?;
     if !applied.missing.is_empty() || !applied.unused.is_empty() || !applied.errors.is_empty() {
         let missing: Vec<&str> = applied.missing.iter().map(|(p, _)| p.as_str()).collect();
+        // A config saved before `vision.stem` and `policy.state_to_actions` existed reads as the
+        // conv stem and the state embedding, which its weights do not have.
+        let hint = if missing
+            .iter()
+            .any(|p| p.starts_with("prefix.vit.stem.") || p.starts_with("expert.state_embed."))
+        {
+            "; weights saved before `vision.stem` and `policy.state_to_actions` existed need \
+             \"stem\": \"linear\" and \"state_to_actions\": false in the JSON's config"
+        } else {
+            ""
+        };
         return Err(checkpoint_error(
             weights,
             format!(
-                "does not match the config: missing {missing:?}, unused {:?}, errors {:?}",
+                "does not match the config: missing {missing:?}, unused {:?}, errors {:?}{hint}",
                 applied.unused, applied.errors
             ),
         ));

@@ -1,12 +1,21 @@
 //! The flow-matching action expert (pi0-style, own weights).
 //!
-//! Action-chunk tokens are `MLP([W_a x_t, sincos(t)]) + pos_h`. Every expert layer is pre-norm
-//! attention followed by an MLP. Its attention is one softmax over the keys
-//! `[prefix keys; action keys]`: action queries attend to the prefix (cross-attention) and to each
-//! other (bidirectional within the chunk), while the prefix never attends to action tokens — the
-//! prefix keys and values of layer `l` are `W_kv^l LN(prefix)`, a function of the prefix alone.
-//! They are therefore computed once per chunk ([`PrefixCache`], one key/value pair per expert
-//! layer) and reused by every denoising step.
+//! Action-chunk tokens are `MLP([W_a x_t, sincos(t)]) + pos_h + e_s`, where
+//! `e_s = W_2 silu(W_1 s)` embeds the normalized robot state `s` (`policy.state_to_actions`;
+//! without it the tokens are `MLP([W_a x_t, sincos(t)]) + pos_h` and the expert has no such
+//! weights). The state also reaches the expert as the prefix's state token, but that is one key
+//! among about 785 (768 of them vision tokens at three views), and closed-loop policies trained
+//! with it alone were measured to end 6-20 mm from where they should grasp: they hardly act on
+//! the state. Adding `e_s` to every action token gives each query the state directly. `e_s`
+//! depends on the prefix's inputs only, so it is computed once per chunk and kept in the
+//! [`PrefixCache`].
+//!
+//! Every expert layer is pre-norm attention followed by an MLP. Its attention is one softmax over
+//! the keys `[prefix keys; action keys]`: action queries attend to the prefix (cross-attention)
+//! and to each other (bidirectional within the chunk), while the prefix never attends to action
+//! tokens — the prefix keys and values of layer `l` are `W_kv^l LN(prefix)`, a function of the
+//! prefix alone. They are therefore computed once per chunk ([`PrefixCache`], one key/value pair
+//! per expert layer) and reused by every denoising step.
 //!
 //! The attention probabilities are explicit (not fused) because `alpha` comes from them:
 //! `alpha = renorm_vision( mean_{layers, heads, action queries} P[query, vision key] )`.
@@ -42,6 +51,9 @@ pub struct ActionExpertConfig {
     pub chunk: usize,
     /// Action dimension `A`.
     pub action_dim: usize,
+    /// Robot state dimension `S` of the state embedding added to every action token
+    /// (`policy.state_to_actions`); `None` builds the expert without one.
+    pub state_dim: Option<usize>,
 }
 
 impl ActionExpertConfig {
@@ -68,6 +80,10 @@ impl ActionExpertConfig {
                 std: 0.02,
             }
             .init([self.chunk, d], device),
+            state_embed: self.state_dim.map(|s| StateEmbedding {
+                input: LinearConfig::new(s, d).init(device),
+                output: LinearConfig::new(d, d).init(device),
+            }),
             layers: (0..self.layers).map(layer).collect(),
             norm_out: LayerNormConfig::new(d).init(device),
             action_out: LinearConfig::new(d, self.action_dim).init(device),
@@ -91,6 +107,27 @@ pub struct ExpertLayer {
     heads: usize,
 }
 
+/// The state embedding `e_s = W_2 silu(W_1 s)` added to every action token.
+#[derive(Module, Debug)]
+pub struct StateEmbedding {
+    input: Linear,
+    output: Linear,
+}
+
+impl StateEmbedding {
+    /// `e_s` of each sample.
+    ///
+    /// # Shapes
+    /// - `state`: `[batch, state_dim]` (normalized)
+    /// - output: `[batch, 1, d_model]`
+    fn forward(&self, state: Tensor<2>) -> Tensor<3> {
+        let [b, _] = state.dims();
+        let e = self.output.forward(silu(self.input.forward(state)));
+        let d = e.dims()[1];
+        e.reshape([b, 1, d])
+    }
+}
+
 /// The flow-matching action expert.
 #[derive(Module, Debug)]
 pub struct ActionExpert {
@@ -99,6 +136,8 @@ pub struct ActionExpert {
     time_out: Linear,
     /// Learned position embedding of the chunk's steps `[chunk, d_model]`.
     pos: Param<Tensor<2>>,
+    /// The state embedding added to every action token (`policy.state_to_actions`).
+    state_embed: Option<StateEmbedding>,
     layers: Vec<ExpertLayer>,
     norm_out: LayerNorm,
     action_out: Linear,
@@ -126,6 +165,9 @@ pub struct PrefixCache {
     pub key_bias: Tensor<4>,
     /// Vision tokens at the start of the prefix.
     pub vision_len: usize,
+    /// The state embedding `e_s` added to every action token, `[batch, 1, d_model]`; `None`
+    /// when the expert has none (`policy.state_to_actions = false`).
+    pub state_embedding: Option<Tensor<3>>,
 }
 
 impl PrefixCache {
@@ -266,12 +308,18 @@ impl ExpertLayer {
 }
 
 impl ActionExpert {
-    /// Computes the per-layer prefix keys and values: once per chunk.
+    /// Whether the expert adds a state embedding to every action token
+    /// (`policy.state_to_actions`).
+    pub fn has_state_embedding(&self) -> bool {
+        self.state_embed.is_some()
+    }
+
+    /// Computes the per-layer prefix keys and values and the state embedding: once per chunk.
     ///
     /// # Shapes
-    /// - `prefix.tokens`: `[batch, prefix_len, d_prefix]`
+    /// - `prefix.tokens`: `[batch, prefix_len, d_prefix]`; `prefix.state`: `[batch, state_dim]`
     /// - cache keys (transposed) `[batch, heads, d_head, prefix_len]` and values
-    ///   `[batch, heads, prefix_len, d_head]` per layer
+    ///   `[batch, heads, prefix_len, d_head]` per layer; state embedding `[batch, 1, d_model]`
     pub fn cache(&self, prefix: &Prefix) -> PrefixCache {
         let [b, np, _] = prefix.tokens.dims();
         let chunk = self.pos.dims()[0];
@@ -287,15 +335,21 @@ impl ActionExpert {
                 .collect(),
             key_bias,
             vision_len: prefix.layout.vision,
+            state_embedding: self
+                .state_embed
+                .as_ref()
+                .map(|e| e.forward(prefix.state.clone())),
         }
     }
 
     /// The cache of `1 + changes.len()` stacked copies of a batch of `B` prefixes: the clean
     /// one first, then copy `i` with the vision tokens of view `changes[i].view` replaced by
     /// `changes[i].tokens`. Only the replaced tokens get new keys and values; the others are the
-    /// clean cache's. This equals [`ActionExpert::cache`] of the spliced prefixes because the
-    /// prefix keys and values are token-local (`W_kv LN(token)`), which holds when the prefix
-    /// has no prefix layers (the caller checks; see [`crate::PolicyNet::variant_cache`]).
+    /// clean cache's, and the state embedding (which no view change touches) is the clean one's,
+    /// repeated like the key bias. This equals [`ActionExpert::cache`] of the spliced prefixes
+    /// because the prefix keys and values are token-local (`W_kv LN(token)`), which holds when
+    /// the prefix has no prefix layers (the caller checks; see
+    /// [`crate::PolicyNet::variant_cache`]).
     ///
     /// # Shapes
     /// - `clean`: batch `B`, vision tokens `views * 256` at the start of the prefix
@@ -346,6 +400,10 @@ impl ActionExpert {
             layers,
             key_bias: clean.key_bias.clone().repeat_dim(0, n),
             vision_len: clean.vision_len,
+            state_embedding: clean
+                .state_embedding
+                .as_ref()
+                .map(|e| e.clone().repeat_dim(0, n)),
         }
     }
 
@@ -363,6 +421,10 @@ impl ActionExpert {
         let tokens = Tensor::cat(vec![self.action_in.forward(x_t), time], 2);
         let mut x = self.time_out.forward(silu(self.time_in.forward(tokens)))
             + self.pos.val().reshape([1, n, d]);
+        if let Some(state) = &cache.state_embedding {
+            // [batch, 1, d] on every action token.
+            x = x + state.clone();
+        }
         let mut alpha_sum: Option<Tensor<2>> = None;
         for (layer, kv) in self.layers.iter().zip(&cache.layers) {
             let (next, alpha) = layer.forward(x, kv, cache.key_bias.clone(), cache.vision_len);
@@ -381,7 +443,8 @@ impl ActionExpert {
         }
     }
 
-    /// Forward FLOPs: `(per chunk for the prefix keys/values, per denoising step)`.
+    /// Forward FLOPs: `(per chunk for the prefix keys/values and the state embedding, per
+    /// denoising step)`.
     pub fn flops(cfg: &ActionExpertConfig, prefix_len: usize) -> (u64, u64) {
         let (p, s) = ExpertLayer::flops(
             cfg.d_prefix,
@@ -392,7 +455,8 @@ impl ActionExpert {
         );
         let (d, n, a) = (cfg.d_model as u64, cfg.chunk as u64, cfg.action_dim as u64);
         let io = 2 * n * (a * d + 2 * d * d + d * d + d * a);
-        (cfg.layers as u64 * p, cfg.layers as u64 * s + io)
+        let state = cfg.state_dim.map_or(0, |s| 2 * (s as u64 * d + d * d));
+        (cfg.layers as u64 * p + state, cfg.layers as u64 * s + io)
     }
 }
 

@@ -3,9 +3,10 @@
 //! - **Prefix** ([`prefix`]): ViT vision tokens (from `actgaze-vision`), embedded instruction
 //!   tokens ([`Tokenizer`]), a state token (MLP on the normalized state), and optional
 //!   bidirectional prefix layers. Order `[vision | language | state]`.
-//! - **Action expert** ([`expert`]): own weights; action-chunk tokens attend, in one softmax, to
-//!   the prefix and to each other; the prefix never attends to actions, so the expert's per-layer
-//!   prefix keys/values are computed once per chunk ([`PrefixCache`]).
+//! - **Action expert** ([`expert`]): own weights; action-chunk tokens (with an embedding of the
+//!   normalized state added to each, `policy.state_to_actions`) attend, in one softmax, to the
+//!   prefix and to each other; the prefix never attends to actions, so the expert's per-layer
+//!   prefix keys/values and the state embedding are computed once per chunk ([`PrefixCache`]).
 //! - **Flow matching** ([`flow`]) in openpi's convention (t = 1 is noise) with explicit `t` and
 //!   `noise` ([`FlowSample`]); [`PolicyNet::loss`] returns per-sample losses and `alpha` (action
 //!   attention to vision tokens, differentiable), also from precomputed vision tokens
@@ -26,7 +27,9 @@
 //!
 //! let device = Device::flex();
 //! let tokenizer = Tokenizer::fit(&["insert the straw"], 4);
-//! let vision = VisionConfig { d_model: 16, layers: 1, heads: 2, mlp_ratio: 2 };
+//! let vision = VisionConfig {
+//!     d_model: 16, layers: 1, heads: 2, mlp_ratio: 2, ..VisionConfig::default()
+//! };
 //! let policy = PolicyConfig {
 //!     chunk: 4, execute_steps: 2, expert_d_model: 16, expert_layers: 1, expert_heads: 2,
 //!     max_language_tokens: 4, inference_steps: 2, ..PolicyConfig::default()

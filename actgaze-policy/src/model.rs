@@ -48,7 +48,8 @@ pub struct ForwardOutput {
 pub struct FlopEstimate {
     /// The ViT over all views.
     pub vision: u64,
-    /// Prefix layers and the expert's per-layer prefix keys/values (once per chunk).
+    /// Prefix layers, the expert's per-layer prefix keys/values and its state embedding (once
+    /// per chunk).
     pub prefix: u64,
     /// One expert evaluation (one denoising step).
     pub expert_step: u64,
@@ -71,6 +72,7 @@ impl PolicyNetConfig {
             self.policy.chunk,
             self.action_dim,
         )
+        .with_state_dim(self.policy.state_to_actions.then_some(self.state_dim))
     }
 
     /// Prefix length: `views * 256 + max_language_tokens + 1`.

@@ -6,6 +6,7 @@ use std::collections::VecDeque;
 use std::path::Path;
 
 use actgaze_core::NormStats;
+use actgaze_core::config::{ABSOLUTE_DIMS, ActionSpace};
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
@@ -250,7 +251,8 @@ impl Policy {
         })
     }
 
-    /// The next action of every environment, replanning (a new chunk, of which the first
+    /// The next action of every environment (a delta, whatever `policy.action_space` the
+    /// network was trained in), replanning (a new chunk, of which the first
     /// `execute_steps` actions are queued) for each environment whose queue is empty.
     ///
     /// # Errors
@@ -270,6 +272,15 @@ impl Policy {
             Ok(plan.actions)
         });
         self.queue = queue;
-        actions
+        let mut actions = actions?;
+        if self.config.policy.action_space == ActionSpace::Absolute {
+            // Targets in the world become deltas against the state at the step they execute.
+            for (a, f) in actions.iter_mut().zip(frames) {
+                for (v, s) in a.iter_mut().zip(f.state.iter()).take(ABSOLUTE_DIMS) {
+                    *v -= s;
+                }
+            }
+        }
+        Ok(actions)
     }
 }

@@ -48,6 +48,9 @@ pub struct Prefix {
     pub key_padding: Tensor<2, Bool>,
     /// Segment lengths.
     pub layout: PrefixLayout,
+    /// The normalized robot state the state token was made from, `[batch, state_dim]`: the
+    /// input of the action expert's state embedding (`policy.state_to_actions`).
+    pub state: Tensor<2>,
 }
 
 impl Prefix {
@@ -184,7 +187,7 @@ impl PrefixEncoder {
             + self.language_pos.val().reshape([1, l, d]);
         let state_token = self
             .state_out
-            .forward(silu(self.state_in.forward(state)))
+            .forward(silu(self.state_in.forward(state.clone())))
             .reshape([b, 1, d]);
         let mut tokens = Tensor::cat(vec![vision_tokens, lang, state_token], 1);
         let no_pad = |n: usize| {
@@ -202,6 +205,7 @@ impl PrefixEncoder {
                 language: l,
                 state: 1,
             },
+            state,
         })
     }
 }

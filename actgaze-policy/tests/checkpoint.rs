@@ -174,3 +174,59 @@ fn a_checkpoint_loaded_on_an_autodiff_device_keeps_training() {
     assert_eq!(grads.len(), before.len());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_config_written_before_the_stem_and_state_fields_still_reads() {
+    use actgaze_core::config::VisionStem;
+
+    let device = Device::flex();
+    let dir = temp_dir("old-format");
+    let (weights, meta) = (dir.join("stage1.safetensors"), dir.join("stage1.json"));
+    // The network of before: linear patch embedding, no state embedding in the expert.
+    let mut old = contents(0);
+    old.config.vision.stem = VisionStem::Linear;
+    old.config.policy.state_to_actions = false;
+    let net = old.config.init(&device).expect("valid config");
+    save_checkpoint(&net, &old, &weights, &meta).expect("saves");
+    // Its JSON as it was written then, without the two fields.
+    let mut json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&meta).expect("read")).expect("JSON");
+    let config = &mut json["config"];
+    assert_eq!(config["vision"]["stem"], "linear");
+    assert_eq!(config["policy"]["state_to_actions"], false);
+    config["vision"]
+        .as_object_mut()
+        .expect("vision")
+        .remove("stem");
+    config["policy"]
+        .as_object_mut()
+        .expect("policy")
+        .remove("state_to_actions");
+    let old_json = serde_json::to_string(&json).expect("ser");
+    std::fs::write(&meta, &old_json).expect("write");
+    // It parses, with the new defaults.
+    let record = read_meta(&meta).expect("an old config still deserializes");
+    assert_eq!(record.config.vision.stem, VisionStem::Conv);
+    assert!(record.config.policy.state_to_actions);
+    // The old weights lack the stem and the state embedding, and the error says what to set.
+    let err = load_checkpoint(&weights, &meta, &device).expect_err("old weights, new network");
+    let msg = err.to_string();
+    assert!(
+        msg.contains("prefix.vit.stem.")
+            && msg.contains("expert.state_embed.")
+            && msg.contains("\"stem\": \"linear\""),
+        "{msg}"
+    );
+    // Setting the two fields as the hint says loads them.
+    let fixed = old_json.replacen("\"vision\":{", "\"vision\":{\"stem\":\"linear\",", 1);
+    let fixed = fixed.replacen("\"policy\":{", "\"policy\":{\"state_to_actions\":false,", 1);
+    std::fs::write(&meta, fixed).expect("write");
+    let (loaded, _) = load_checkpoint(&weights, &meta, &device).expect("loads");
+    let obs = Frames::random(2, 32).observation(&device);
+    let f = flow(2, 33, &device);
+    assert_eq!(
+        to_vec(net.loss(&obs, &f).expect("loss").per_sample),
+        to_vec(loaded.loss(&obs, &f).expect("loss").per_sample)
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -244,6 +244,18 @@ fn variant_caches_equal_the_caches_of_the_spliced_prefixes() {
         max_abs_diff(spliced.key_bias.clone(), full.key_bias.clone()),
         0.0
     );
+    // The state embedding (on by default) of every variant is its frame's: the clean batch's,
+    // repeated in the same order as the prefixes were stacked.
+    let (a, e) = (
+        spliced.state_embedding.clone().expect("state_to_actions"),
+        full.state_embedding.clone().expect("state_to_actions"),
+    );
+    assert_eq!(a.dims(), [n * b, 1, 16]);
+    assert!(max_abs_diff(a.clone(), e) < 1e-6);
+    assert!(
+        max_abs_diff(a.clone().narrow(0, 0, 1), a.narrow(0, 1, 1)) > 1e-4,
+        "the frames' states differ, so a wrong order would show"
+    );
     let f = flow(b, 23, &device).repeat_batch(n);
     let from_cache = net.loss_from_cache(&spliced, &f).expect("loss");
     let from_tokens = net.loss_from_tokens(&stacked, &f).expect("loss");
@@ -344,4 +356,82 @@ fn prefix_layout_and_context_vector() {
         obs.language.ids.clone() + obs.language.padding.clone().int().mul_scalar(2);
     let after = net.prefix(&changed).expect("prefix").context();
     assert!(max_abs_diff(context, after) < 1e-6);
+}
+
+#[test]
+fn the_state_embedding_moves_every_action_token_when_only_the_state_changes() {
+    let device = Device::flex();
+    let net = config(0).init(&device).expect("valid config");
+    assert!(
+        net.expert.has_state_embedding(),
+        "state_to_actions is on by default"
+    );
+    let obs = Frames::random(2, 40).observation(&device);
+    let mut moved = obs.clone();
+    moved.state = obs.state.clone() + Tensor::<2>::ones([2, STATE], &device).mul_scalar(0.5);
+    let cache = net.cache(&net.prefix(&obs).expect("prefix"));
+    let other = net.cache(&net.prefix(&moved).expect("prefix"));
+    let embedding = cache.state_embedding.clone().expect("state embedding");
+    assert_eq!(embedding.dims(), [2, 1, 16]);
+    // The prefix keys stay those of `obs`; only the embedding added to the action tokens comes
+    // from the other state, so any change of the velocity comes through the new path.
+    let mut hybrid = cache.clone();
+    hybrid.state_embedding = other.state_embedding.clone();
+    let f = flow(2, 41, &device);
+    let velocity = |c| {
+        net.velocity(c, f.noisy_actions(), f.t.clone())
+            .expect("velocity")
+            .velocity
+    };
+    let (base, changed) = (to_vec(velocity(&cache)), to_vec(velocity(&hybrid)));
+    for (token, (x, y)) in base.chunks(ACTION).zip(changed.chunks(ACTION)).enumerate() {
+        let diff = x
+            .iter()
+            .zip(y)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(
+            diff > 1e-6,
+            "action token {token} ignores the state embedding"
+        );
+    }
+    // Without the embedding the same prefix keys give yet another velocity.
+    let mut without = cache.clone();
+    without.state_embedding = None;
+    assert!(max_abs_diff(velocity(&without), velocity(&cache)) > 1e-6);
+}
+
+#[test]
+fn without_state_to_actions_the_network_has_no_extra_parameters() {
+    let device = Device::flex();
+    let on = config(0);
+    let mut off = config(0);
+    off.policy.state_to_actions = false;
+    let (net_on, net_off) = (
+        on.init(&device).expect("valid config"),
+        off.init(&device).expect("valid config"),
+    );
+    assert!(!net_off.expert.has_state_embedding());
+    let d = 16;
+    let mlp = (STATE * d + d) + (d * d + d);
+    assert_eq!(
+        burn::module::Module::num_params(&net_on) - burn::module::Module::num_params(&net_off),
+        mlp
+    );
+    let obs = Frames::random(2, 42).observation(&device);
+    let cache = net_off.cache(&net_off.prefix(&obs).expect("prefix"));
+    assert!(cache.state_embedding.is_none());
+    // The embedding is computed once per chunk: prefix FLOPs, not per-step FLOPs.
+    assert_eq!(
+        on.flops().prefix - off.flops().prefix,
+        2 * (STATE * d + d * d) as u64
+    );
+    assert_eq!(on.flops().expert_step, off.flops().expert_step);
+    // The state still reaches the expert through the prefix's state token.
+    let mut moved = obs.clone();
+    moved.state = obs.state.clone().mul_scalar(-1.0);
+    let f = flow(2, 43, &device);
+    let a = net_off.loss(&obs, &f).expect("loss").per_sample;
+    let b = net_off.loss(&moved, &f).expect("loss").per_sample;
+    assert!(max_abs_diff(a, b) > 1e-7);
 }

@@ -4,9 +4,10 @@
 
 use std::path::{Path, PathBuf};
 
-use actgaze_core::{ExperimentConfig, MultiViewImage, NormStats, TaskName};
+use actgaze_core::config::{ABSOLUTE_DIMS, ActionSpace};
+use actgaze_core::{ExperimentConfig, MultiViewImage, NormStats, Normalizer, TaskName};
 use actgaze_policy::{Frame, Observation, Tokenizer, build_observation};
-use actgaze_sim::{ACTION_DIM, Dataset, Split};
+use actgaze_sim::{ACTION_DIM, Dataset, EpisodeRecord, Split};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng;
 
@@ -93,6 +94,16 @@ pub fn task_tokenizer(max_tokens: usize) -> Tokenizer {
     Tokenizer::fit(&instructions, max_tokens)
 }
 
+/// The absolute target of step `t` of `ep`: its state's pose plus its delta label on the first
+/// [`ABSOLUTE_DIMS`] dimensions, the label as it is on the others.
+pub fn absolute_action(ep: &EpisodeRecord, t: usize) -> [f32; ACTION_DIM] {
+    let mut a = ep.actions[t];
+    for (v, s) in a.iter_mut().zip(ep.states[t]).take(ABSOLUTE_DIMS) {
+        *v += s;
+    }
+    a
+}
+
 /// A dataset prepared for training.
 #[derive(Debug, Clone)]
 pub struct DemoData {
@@ -106,6 +117,8 @@ pub struct DemoData {
     pub norm: NormStats,
     /// Action chunk length `H`.
     pub chunk: usize,
+    /// What the chunks' actions mean (`policy.action_space`).
+    pub action_space: ActionSpace,
     train: Vec<FrameRef>,
     val: Vec<FrameRef>,
 }
@@ -122,8 +135,23 @@ impl DemoData {
                 .collect()
         };
         let (train, val) = (frames(&split.train), frames(&split.val));
+        let mut norm = dataset.norm_stats.clone();
+        if cfg.policy.action_space == ActionSpace::Absolute {
+            // The statistics of what the network outputs: the absolute targets.
+            let rows: Vec<[f32; ACTION_DIM]> = dataset
+                .episodes
+                .iter()
+                .flat_map(|e| (0..e.len()).map(move |t| absolute_action(e, t)))
+                .collect();
+            // The dataset's own statistics were fitted over the same (validated, finite) states
+            // and labels, so this fit cannot meet an empty or non-finite row.
+            if let Ok(action) = Normalizer::fit(cfg.data.norm, &rows, ACTION_DIM) {
+                norm.action = action;
+            }
+        }
         DemoData {
-            norm: dataset.norm_stats.clone(),
+            norm,
+            action_space: cfg.policy.action_space,
             tokenizer: task_tokenizer(cfg.policy.max_language_tokens),
             chunk: cfg.policy.chunk,
             split,
@@ -162,14 +190,24 @@ impl DemoData {
     /// The normalized action chunk `[H, A]` starting at `frame`; past the episode's end the chunk
     /// is padded with "hold" actions (no motion, the last gripper command), so the policy learns
     /// to stay put once the task is done.
+    ///
+    /// With [`ActionSpace::Absolute`] step `k` is the target pose `state_{t+k} + delta_{t+k}`
+    /// (and the grip command), and the hold past the end is the last target.
     pub fn action_chunk(&self, frame: FrameRef) -> Vec<f32> {
         let ep = &self.dataset.episodes[frame.episode];
-        let last = ep.actions[ep.len() - 1];
-        let mut hold = [0.0; ACTION_DIM];
-        hold[ACTION_DIM - 1] = last[ACTION_DIM - 1];
+        let end = ep.len() - 1;
+        let last = ep.actions[end];
         let mut out = Vec::with_capacity(self.chunk * ACTION_DIM);
         for k in 0..self.chunk {
-            let a = ep.actions.get(frame.t + k).copied().unwrap_or(hold);
+            let t = frame.t + k;
+            let a = match self.action_space {
+                ActionSpace::Delta => {
+                    let mut hold = [0.0; ACTION_DIM];
+                    hold[ACTION_DIM - 1] = last[ACTION_DIM - 1];
+                    ep.actions.get(t).copied().unwrap_or(hold)
+                }
+                ActionSpace::Absolute => absolute_action(ep, t.min(end)),
+            };
             out.extend_from_slice(&a);
         }
         self.norm.action.normalize(&mut out);

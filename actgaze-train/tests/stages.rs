@@ -2,7 +2,7 @@
 //! depends on one known block ranks that block first, and a gaze head trained on its relevance
 //! puts its largest mass there), PCGrad's guarantees, and Stage III lowering the alignment loss.
 
-use actgaze_core::config::{PolicyConfig, VisionConfig};
+use actgaze_core::config::{PolicyConfig, VisionConfig, VisionStem};
 use actgaze_core::normalize::RelevanceNorm;
 use actgaze_core::{CandidateSet, MaskFill, MultiViewImage, Normalizer};
 use actgaze_gaze::{
@@ -42,6 +42,9 @@ fn net_config() -> PolicyNetConfig {
         layers: 1,
         heads: 2,
         mlp_ratio: 2,
+        // The network these tests were tuned on (before the conv stem and the state
+        // embedding).
+        stem: VisionStem::Linear,
     };
     let policy = PolicyConfig {
         chunk: 2,
@@ -51,6 +54,7 @@ fn net_config() -> PolicyNetConfig {
         expert_heads: 2,
         max_language_tokens: 2,
         inference_steps: 2,
+        state_to_actions: false,
         ..PolicyConfig::default()
     };
     PolicyNetConfig::new(

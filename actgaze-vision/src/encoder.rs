@@ -1,7 +1,8 @@
-//! The ViT: patch embedding on the 16x16 grid, learned 2-D position and view embeddings, pre-norm
-//! blocks with weights shared across views, and a final LayerNorm.
+//! The ViT: patch embedding on the 16x16 grid (the convolutional stem of [`crate::stem`] or a
+//! linear map of each flattened patch, `vision.stem`), learned 2-D position and view embeddings,
+//! pre-norm blocks with weights shared across views, and a final LayerNorm.
 
-use actgaze_core::config::VisionConfig;
+use actgaze_core::config::{VisionConfig, VisionStem};
 use actgaze_core::{GRID, PATCHES_PER_VIEW};
 use burn::config::Config;
 use burn::module::{Module, Param};
@@ -10,6 +11,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::block::{Block, BlockConfig};
 use crate::error::{Result, VisionError};
+use crate::stem::{ConvStem, ConvStemConfig};
 
 /// Configuration of a [`Vit`].
 #[derive(Config, Debug)]
@@ -30,6 +32,9 @@ pub struct VitConfig {
     /// MLP hidden width as a multiple of `d_model`.
     #[config(default = 2)]
     pub mlp_ratio: usize,
+    /// Patch embedding: the convolutional stem or the linear patch embedding.
+    #[config(default = "VisionStem::Conv")]
+    pub stem: VisionStem,
 }
 
 impl VitConfig {
@@ -40,6 +45,7 @@ impl VitConfig {
             .with_layers(vision.layers)
             .with_heads(vision.heads)
             .with_mlp_ratio(vision.mlp_ratio)
+            .with_stem(vision.stem)
     }
 
     /// Rejects configurations that cannot build an encoder.
@@ -94,8 +100,13 @@ impl VitConfig {
             std: 0.02,
         };
         let block = BlockConfig::new(d, self.heads).with_mlp_ratio(self.mlp_ratio);
+        let (patch_embed, stem) = match self.stem {
+            VisionStem::Linear => (Some(LinearConfig::new(3 * p * p, d).init(device)), None),
+            VisionStem::Conv => (None, Some(ConvStemConfig::new(p, d).init(device))),
+        };
         Ok(Vit {
-            patch_embed: LinearConfig::new(3 * p * p, d).init(device),
+            patch_embed,
+            stem,
             pos_embed: embed_init.init([PATCHES_PER_VIEW, d], device),
             view_embed: embed_init.init([self.views, d], device),
             blocks: (0..self.layers).map(|_| block.init(device)).collect(),
@@ -106,11 +117,14 @@ impl VitConfig {
         })
     }
 
-    /// Estimated forward FLOPs to encode one view (multiply-adds times two).
+    /// Estimated forward FLOPs to encode one view (multiply-adds times two): the patch
+    /// embedding (see [`ConvStemConfig::flops`] for the stem) and the blocks.
     pub fn flops_per_view(&self) -> u64 {
-        let p = self.patch_side() as u64;
-        let n = PATCHES_PER_VIEW as u64;
-        let patch = 2 * n * 3 * p * p * self.d_model as u64;
+        let p = self.patch_side();
+        let patch = match self.stem {
+            VisionStem::Linear => 2 * (PATCHES_PER_VIEW * 3 * p * p * self.d_model) as u64,
+            VisionStem::Conv => ConvStemConfig::new(p, self.d_model).flops(),
+        };
         patch + self.layers as u64 * Block::flops(self.d_model, self.mlp_ratio, PATCHES_PER_VIEW)
     }
 }
@@ -119,7 +133,10 @@ impl VitConfig {
 /// view can be recomputed without touching the others.
 #[derive(Module, Debug)]
 pub struct Vit {
-    patch_embed: Linear,
+    /// The linear patch embedding `[3 p^2 -> d_model]` (`vision.stem = "linear"`).
+    patch_embed: Option<Linear>,
+    /// The convolutional stem (`vision.stem = "conv"`).
+    stem: Option<ConvStem>,
     /// Learned 2-D position embedding, one row per patch of the 16x16 grid: `[256, d_model]`.
     pos_embed: Param<Tensor<2>>,
     /// Learned view embedding: `[views, d_model]`.
@@ -206,20 +223,30 @@ impl Vit {
         let p = h / GRID;
         let n = PATCHES_PER_VIEW;
         let device = images.device();
-        // [b, k, 3, 16, p, 16, p] as [b*k, 3, 16, p, 16, p] -> [b*k, 16, 16, 3, p, p] -> patches
-        let patches = images
-            .mul_scalar(2.0)
-            .sub_scalar(1.0)
-            .reshape([b * k, c, GRID, p, GRID, p])
-            .permute([0, 2, 4, 1, 3, 5])
-            .reshape([b * k, n, c * p * p]);
+        let pixels = images.mul_scalar(2.0).sub_scalar(1.0);
         let ids = Tensor::<1, Int>::from_data(
             TensorData::new(view_ids.iter().map(|&i| i as i64).collect::<Vec<_>>(), [k]),
             &device,
         );
+        // burn initializes a parameter lazily, at its first use: the view and position
+        // embeddings are read before the patch embedding, as they always were, so that a seeded
+        // `vision.stem = "linear"` network draws exactly the weights it drew before the stem
+        // existed.
         let view = self.view_embed.val().select(0, ids).reshape([1, k, 1, d]);
         let pos = self.pos_embed.val().reshape([1, 1, n, d]);
-        let x = self.patch_embed.forward(patches).reshape([b, k, n, d]) + pos + view;
+        let embedded = match (&self.stem, &self.patch_embed) {
+            (Some(stem), _) => stem.forward(pixels.reshape([b * k, c, h, w])),
+            (None, Some(linear)) => {
+                // [b*k, 3, 16, p, 16, p] -> [b*k, 16, 16, 3, p, p] -> flattened patches
+                let patches = pixels
+                    .reshape([b * k, c, GRID, p, GRID, p])
+                    .permute([0, 2, 4, 1, 3, 5])
+                    .reshape([b * k, n, c * p * p]);
+                linear.forward(patches)
+            }
+            (None, None) => unreachable!("VitConfig::init builds a stem or a patch embedding"),
+        };
+        let x = embedded.reshape([b, k, n, d]) + pos + view;
         let mut x = x.reshape([b * k, n, d]);
         for block in &self.blocks {
             x = block.forward(x, None);

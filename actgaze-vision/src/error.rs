@@ -4,7 +4,10 @@
 #[derive(Debug, thiserror::Error)]
 pub enum VisionError {
     /// An image side that the 16x16 patch grid cannot tile.
-    #[error("image side {side} is not a positive multiple of 16 (the patch grid is always 16x16)")]
+    #[error(
+        "image side {side} (`image_side`) is not a positive multiple of 16 (the patch grid is \
+         always 16x16)"
+    )]
     ImageSide {
         /// The rejected side in pixels.
         side: usize,

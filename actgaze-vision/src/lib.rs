@@ -1,13 +1,15 @@
 //! The ViT vision encoder of ActGaze policies (burn): patch embedding on the fixed 16x16 patch
-//! grid (patch side = image side / 16), a learned 2-D position embedding, a learned view
-//! embedding, and pre-norm transformer blocks with burn's fused attention. The weights are shared
+//! grid (patch side = image side / 16) by a small convolutional stem ([`stem`], the default) or a
+//! linear map of each flattened patch (`vision.stem = "linear"`), a learned 2-D position
+//! embedding, a learned view embedding, and pre-norm transformer blocks with burn's fused
+//! attention. The weights are shared
 //! across camera views and every view is encoded independently, so Stage II can recompute the
 //! tokens of the one view an intervention touches ([`Vit::encode_views`], [`splice_view`]) and
 //! reuse the rest.
 //!
 //! Main types: [`VitConfig`] (built from `actgaze_core::config::VisionConfig` with
-//! [`VitConfig::from_core`]), [`Vit`], [`Block`] (also used by the policy's prefix layers) and
-//! [`VisionError`]. Vision tokens are `[batch, views * 256, d_model]` in view-major order
+//! [`VitConfig::from_core`]), [`Vit`], [`ConvStem`], [`Block`] (also used by the policy's prefix
+//! layers) and [`VisionError`]. Vision tokens are `[batch, views * 256, d_model]` in view-major order
 //! (index `v * 256 + row * 16 + col`, as `actgaze_core::PatchIndex::flat`).
 //!
 //! Architecture invariant: this crate imports only `actgaze-core` (and burn); it knows nothing
@@ -30,8 +32,10 @@ pub mod attention;
 pub mod block;
 pub mod encoder;
 pub mod error;
+pub mod stem;
 
 pub use attention::{MASKED_SCORE, attention, softmax};
 pub use block::{Block, BlockConfig};
 pub use encoder::{Vit, VitConfig, splice_view};
 pub use error::{Result, VisionError};
+pub use stem::{ConvStem, ConvStemConfig, StemLayer};

@@ -215,6 +215,20 @@ impl Default for DataConfig {
     }
 }
 
+/// How the ViT turns the pixels of a view into its 16x16 grid of tokens (`vision.stem`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum VisionStem {
+    /// One linear map of each flattened `p x p` patch (`p = side / 16`), the original ViT
+    /// patch embedding.
+    Linear,
+    /// A small convolutional stem: 3x3 convolutions of stride 2, a last convolution of the
+    /// remaining odd stride, GELU between them and a 1x1 projection to `d_model`. Early
+    /// convolutions learn where objects are far faster than a linear patch embedding from
+    /// scratch.
+    Conv,
+}
+
 /// `[vision]`: the ViT encoder, weights shared across views.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -227,6 +241,9 @@ pub struct VisionConfig {
     pub heads: usize,
     /// MLP hidden width as a multiple of `d_model`.
     pub mlp_ratio: usize,
+    /// Patch embedding: `"conv"` (default) or `"linear"` (the network before the conv stem; a
+    /// config or checkpoint written before this field existed reads as `"conv"`).
+    pub stem: VisionStem,
 }
 
 impl Default for VisionConfig {
@@ -236,6 +253,7 @@ impl Default for VisionConfig {
             layers: 2,
             heads: 4,
             mlp_ratio: 2,
+            stem: VisionStem::Conv,
         }
     }
 }
@@ -266,6 +284,34 @@ pub struct PolicyConfig {
     pub time_min: f32,
     /// Euler steps from t = 1 to t = 0 at inference.
     pub inference_steps: usize,
+    /// Also add an MLP embedding of the normalized robot state to every action-chunk token at
+    /// the expert's input (the prefix's state token stays). `false` builds the network without
+    /// it (a config or checkpoint written before this field existed reads as `true`).
+    pub state_to_actions: bool,
+    /// What the network's action chunk means: `"delta"` (each step's pose change, as the
+    /// simulator takes it) or `"absolute"` (each step's target pose in the world, openpi's
+    /// absolute actions: the first [`ABSOLUTE_DIMS`] action dimensions are the target of the
+    /// first [`ABSOLUTE_DIMS`] state dimensions, the rest as they are). Absolute targets are
+    /// learned from the state and the label (`state_{t+k} + delta_{t+k}`), and the policy turns
+    /// them back into deltas against the state at the step it executes them. The default is
+    /// `"delta"`, so configs and checkpoints written before this field keep their meaning; the
+    /// presets ask for `"absolute"`.
+    pub action_space: ActionSpace,
+}
+
+/// How many leading action dimensions are poses of the leading state dimensions (x, y, z, yaw),
+/// converted by [`ActionSpace::Absolute`].
+pub const ABSOLUTE_DIMS: usize = 4;
+
+/// What a policy's action chunk means (`policy.action_space`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActionSpace {
+    /// Pose changes per step (the simulator's action).
+    #[default]
+    Delta,
+    /// Target poses in the world frame, one per step.
+    Absolute,
 }
 
 impl Default for PolicyConfig {
@@ -282,6 +328,8 @@ impl Default for PolicyConfig {
             time_beta_b: 1.0,
             time_min: 0.001,
             inference_steps: 10,
+            state_to_actions: true,
+            action_space: ActionSpace::Delta,
         }
     }
 }

@@ -124,3 +124,18 @@ fn task_and_condition_names_parse() {
     assert!("legos".parse::<TaskName>().is_err());
     assert_eq!("glare".parse::<Condition>().ok(), Some(Condition::Glare));
 }
+
+#[test]
+fn the_stem_and_the_state_embedding_default_on_and_can_be_switched_off() {
+    let cfg = parse("").expect("defaults");
+    assert_eq!(cfg.vision.stem, VisionStem::Conv);
+    assert!(cfg.policy.state_to_actions);
+    let cfg = parse("[vision]\nstem = \"linear\"\n[policy]\nstate_to_actions = false\n")
+        .expect("the network of before");
+    assert_eq!(cfg.vision.stem, VisionStem::Linear);
+    assert!(!cfg.policy.state_to_actions);
+    let err = parse("[vision]\nstem = \"resnet\"\n").expect_err("unknown stem");
+    assert!(matches!(err, CoreError::ConfigParse { .. }));
+    let msg = err.to_string();
+    assert!(msg.contains("stem") && msg.contains("resnet"), "{msg}");
+}

@@ -27,6 +27,7 @@ pub fn config(prefix_layers: usize) -> PolicyNetConfig {
         layers: 1,
         heads: 2,
         mlp_ratio: 2,
+        ..VisionConfig::default()
     };
     let policy = PolicyConfig {
         chunk: CHUNK,

@@ -1,0 +1,111 @@
+//! A policy's closed-loop actions against the expert's command, step by step, for the first two
+//! of N evaluation episodes: where the gripper is, how far the grasp point is, what the policy
+//! commands and what the expert would. With `PROBE=1` it also shows, at step 12, how the first
+//! action changes when only the state moves by 5 cm, and on grey images (does the policy use
+//! its state and its views?).
+//!
+//! `cargo run --release -p actgaze-eval --example trace -- RUN_DIR [stage1|base|stage3] [N]`
+use actgaze_core::run::RunLayout;
+use actgaze_core::{Condition, ExperimentConfig};
+use actgaze_policy::{Frame, Policy};
+use actgaze_sim::{VecEnv, expert_command};
+use burn::tensor::Device;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().collect();
+    let Some(dir) = args.get(1) else {
+        return Err("usage: trace RUN_DIR [stage1|base|stage3] [episodes]".into());
+    };
+    let run = RunLayout::new(dir);
+    let name = args.get(2).map_or("stage1", String::as_str);
+    let n: usize = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(4);
+    let cfg = ExperimentConfig::load(&run.config())?;
+    let device = Device::flex();
+    let mut policy = Policy::load(
+        &run.checkpoint(name),
+        &run.checkpoint_meta(name),
+        &device,
+        0,
+    )?;
+    let seeds: Vec<u64> = (0..n as u64).map(|i| 1_000_000 + i).collect();
+    let mut env = VecEnv::new(cfg.task, Condition::Clean, &seeds, &cfg.sim)?;
+    let mut obs = env.reset();
+    policy.reset();
+    let mut t = 0;
+    while !env.all_done() && t < 40 {
+        let frames: Vec<Frame<'_>> = obs
+            .iter()
+            .map(|o| Frame {
+                images: &o.images,
+                state: &o.state,
+                instruction: &o.instruction,
+            })
+            .collect();
+        if t == 12 && std::env::var("PROBE").is_ok() {
+            for dx in [-0.05f32, 0.0, 0.05] {
+                let mut st = obs[0].state;
+                st[0] += dx;
+                let f = Frame {
+                    images: &obs[0].images,
+                    state: &st,
+                    instruction: &obs[0].instruction,
+                };
+                let mut mean = [0.0f32; 5];
+                for _ in 0..8 {
+                    let c = policy.predict_chunk(&[f])?;
+                    for k in 0..5 {
+                        mean[k] += c.actions[0][0][k] / 8.0;
+                    }
+                }
+                println!("probe state x {dx:+.2}: first action {mean:?}");
+            }
+            let blank = actgaze_core::MultiViewImage::from_vec(
+                3,
+                obs[0].images.side(),
+                vec![0.5; obs[0].images.as_slice().len()],
+            )?;
+            let f = Frame {
+                images: &blank,
+                state: &obs[0].state,
+                instruction: &obs[0].instruction,
+            };
+            let c = policy.predict_chunk(&[f])?;
+            println!("probe grey images: first action {:?}", c.actions[0][0]);
+        }
+        let acts = policy.select_action(&frames)?;
+        let acts: Vec<[f32; 5]> = acts.iter().map(|a| std::array::from_fn(|k| a[k])).collect();
+        for (i, ep) in env.episodes().iter().enumerate().take(2) {
+            let g = ep.gripper();
+            let gp = ep.grasp_point();
+            let e = expert_command(ep);
+            println!(
+                "t{t:02} env{i} {:?} g=({:+.3},{:+.3},{:+.3},op{:.2}) to_grasp=({:+.3},{:+.3},{:+.3}) pol=[{:+.3},{:+.3},{:+.3},{:+.2},{:.2}] exp=[{:+.3},{:+.3},{:+.3},{:+.2},{:.0}]",
+                ep.phase(),
+                g.pos.x,
+                g.pos.y,
+                g.pos.z,
+                g.opening,
+                gp.x - g.pos.x,
+                gp.y - g.pos.y,
+                gp.z - g.pos.z,
+                acts[i][0],
+                acts[i][1],
+                acts[i][2],
+                acts[i][3],
+                acts[i][4],
+                e[0],
+                e[1],
+                e[2],
+                e[3],
+                e[4]
+            );
+        }
+        obs = env
+            .step(&acts)?
+            .into_iter()
+            .map(|t| t.observation)
+            .collect();
+        t += 1;
+    }
+    Ok(())
+}
