@@ -267,16 +267,7 @@ pub fn loss_curve_svg(stage: &str, rows: &[MetricRow]) -> String {
         height += PANEL_GAP + TERMS_H;
     }
     let mut svg = String::new();
-    let _ = writeln!(
-        svg,
-        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{WIDTH:.0}\" height=\"{height:.0}\" \
-         viewBox=\"0 0 {WIDTH:.0} {height:.0}\" font-family=\"DejaVu Sans, Arial, sans-serif\" \
-         font-size=\"11\">"
-    );
-    let _ = writeln!(
-        svg,
-        "<rect x=\"0\" y=\"0\" width=\"{WIDTH:.0}\" height=\"{height:.0}\" fill=\"white\"/>"
-    );
+    open_svg(&mut svg, height);
     let _ = writeln!(
         svg,
         "<text x=\"{LEFT:.1}\" y=\"28.0\" font-size=\"16\" font-weight=\"bold\">{}: loss curves</text>",
@@ -453,6 +444,20 @@ fn log_label(mantissa: f64, exp: i32) -> String {
 
 /// Light grid lines at the ticks of `x` (vertical) and of `y` (horizontal, when given) over a
 /// panel `h` high at `top`.
+/// Opens an SVG document `WIDTH` wide and `height` high on a white background.
+fn open_svg(svg: &mut String, height: f64) {
+    let _ = writeln!(
+        svg,
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{WIDTH:.0}\" height=\"{height:.0}\" \
+         viewBox=\"0 0 {WIDTH:.0} {height:.0}\" font-family=\"DejaVu Sans, Arial, sans-serif\" \
+         font-size=\"11\">"
+    );
+    let _ = writeln!(
+        svg,
+        "<rect x=\"0\" y=\"0\" width=\"{WIDTH:.0}\" height=\"{height:.0}\" fill=\"white\"/>"
+    );
+}
+
 fn grid(svg: &mut String, top: f64, h: f64, x: &Axis, y: Option<&Axis>) {
     let bottom = top + h;
     let right = LEFT + PLOT_W;

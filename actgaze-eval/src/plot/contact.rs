@@ -5,8 +5,8 @@ use std::fmt::Write as _;
 
 use actgaze_core::Condition;
 
-use super::{Axis, LEFT, LEGEND_X, PLOT_W, TITLE_H, WIDTH};
-use super::{escape, frame, grid, shorten, shorten_to, x_tick_labels};
+use super::{Axis, LEFT, LEGEND_X, PLOT_W, TITLE_H};
+use super::{escape, frame, grid, open_svg, shorten, shorten_to, x_tick_labels};
 use crate::failures::{CaptureRange, percentile};
 
 /// Height of one method's strip, SVG units.
@@ -73,16 +73,7 @@ pub fn contact_svg(
     let legend_h = 18.0 * (2 * rows.len() + 3) as f64;
     let height = (bottom + BOTTOM).max(top + legend_h);
     let mut svg = String::new();
-    let _ = writeln!(
-        svg,
-        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{WIDTH:.0}\" height=\"{height:.0}\" \
-         viewBox=\"0 0 {WIDTH:.0} {height:.0}\" font-family=\"DejaVu Sans, Arial, sans-serif\" \
-         font-size=\"11\">"
-    );
-    let _ = writeln!(
-        svg,
-        "<rect x=\"0\" y=\"0\" width=\"{WIDTH:.0}\" height=\"{height:.0}\" fill=\"white\"/>"
-    );
+    open_svg(&mut svg, height);
     let _ = writeln!(
         svg,
         "<text x=\"{LEFT:.1}\" y=\"24.0\" font-size=\"16\" font-weight=\"bold\">{} ({}): closest \
