@@ -53,8 +53,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 let mut mean = [0.0f32; 5];
                 for _ in 0..8 {
                     let c = policy.predict_chunk(&[f])?;
-                    for k in 0..5 {
-                        mean[k] += c.actions[0][0][k] / 8.0;
+                    for (m, v) in mean.iter_mut().zip(&c.actions[0][0]) {
+                        *m += v / 8.0;
                     }
                 }
                 println!("probe state x {dx:+.2}: first action {mean:?}");
