@@ -23,7 +23,8 @@ use crate::tokenizer::Tokenizer;
 /// One planned chunk per frame, denormalized.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ChunkPrediction {
-    /// `actions[frame][step]` is an `[action_dim]` action in robot units (`chunk` steps).
+    /// `actions[frame][step]` is an `[action_dim]` action in robot units (`chunk` steps), in the
+    /// network's `policy.action_space` (relative targets are relative to the frame's state).
     pub actions: Vec<Vec<Vec<f32>>>,
     /// `alpha[frame]` is the `[views * 256]` attention map averaged over the denoising steps.
     pub alpha: Vec<Vec<f32>>,
@@ -265,15 +266,25 @@ impl Policy {
         let mut queue = std::mem::replace(&mut self.queue, ActionQueue::new(1));
         let actions = queue.next(frames.len(), |empty| {
             let subset: Vec<Frame<'_>> = empty.iter().map(|&i| frames[i]).collect();
-            let plan = self.predict_chunk(&subset)?;
+            let mut plan = self.predict_chunk(&subset)?;
             for (&env, alpha) in empty.iter().zip(plan.alpha) {
                 self.last_alpha[env] = Some(alpha);
+            }
+            if self.config.policy.action_space == ActionSpace::Relative {
+                // Targets relative to the state the chunk was planned from become world targets.
+                for (chunk, f) in plan.actions.iter_mut().zip(&subset) {
+                    for a in chunk.iter_mut() {
+                        for (v, s) in a.iter_mut().zip(f.state.iter()).take(ABSOLUTE_DIMS) {
+                            *v += s;
+                        }
+                    }
+                }
             }
             Ok(plan.actions)
         });
         self.queue = queue;
         let mut actions = actions?;
-        if self.config.policy.action_space == ActionSpace::Absolute {
+        if self.config.policy.action_space.is_target() {
             // Targets in the world become deltas against the state at the step they execute.
             for (a, f) in actions.iter_mut().zip(frames) {
                 for (v, s) in a.iter_mut().zip(f.state.iter()).take(ABSOLUTE_DIMS) {

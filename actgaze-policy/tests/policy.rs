@@ -100,3 +100,46 @@ fn a_policy_wraps_a_network_being_trained_on_an_autodiff_device() {
     assert_eq!(plan.actions[0].len(), CHUNK);
     assert!(plan.actions[0].iter().flatten().all(|a| a.is_finite()));
 }
+
+#[test]
+fn target_action_spaces_become_deltas_against_the_state_at_execution() {
+    use actgaze_core::config::{ABSOLUTE_DIMS, ActionSpace};
+    let device = Device::flex();
+    let net = config(0).init(&device).expect("valid config");
+    let planned = Frames::random(1, 42);
+    // The robot moved between the planning step and the next one.
+    let mut moved = Frames::random(1, 42);
+    for v in &mut moved.states[0] {
+        *v += 0.25;
+    }
+    for space in [
+        ActionSpace::Delta,
+        ActionSpace::Absolute,
+        ActionSpace::Relative,
+    ] {
+        let mut cfg = config(0);
+        cfg.policy.action_space = space;
+        let mut policy =
+            Policy::new(&net, cfg.clone(), tokenizer(), identity_norm(), 3).expect("fits");
+        let mut twin = Policy::new(&net, cfg, tokenizer(), identity_norm(), 3).expect("fits");
+        let plan = twin.predict_chunk(&planned.frames()).expect("plans");
+        let first = policy.select_action(&planned.frames()).expect("acts");
+        let second = policy.select_action(&moved.frames()).expect("acts");
+        let (s_plan, s_now) = (&planned.states[0], &moved.states[0]);
+        for (k, (got, state)) in [(first, s_plan), (second, s_now)].iter().enumerate() {
+            for (d, &v) in got[0].iter().enumerate() {
+                let p = plan.actions[0][k][d];
+                let expect = match space {
+                    _ if d >= ABSOLUTE_DIMS => p,
+                    ActionSpace::Delta => p,
+                    ActionSpace::Absolute => p - state[d],
+                    ActionSpace::Relative => p + s_plan[d] - state[d],
+                };
+                assert!(
+                    (v - expect).abs() < 1e-5,
+                    "{space:?} step {k} dim {d}: {v} against {expect}"
+                );
+            }
+        }
+    }
+}

@@ -104,6 +104,32 @@ pub fn absolute_action(ep: &EpisodeRecord, t: usize) -> [f32; ACTION_DIM] {
     a
 }
 
+/// Step `k` of the chunk that starts at step `t` of `ep` in `space` (unnormalized): the delta
+/// label (a hold past the end), the absolute target, or the target relative to `state_t`.
+pub fn chunk_action(
+    ep: &EpisodeRecord,
+    t: usize,
+    k: usize,
+    space: ActionSpace,
+) -> [f32; ACTION_DIM] {
+    let end = ep.len() - 1;
+    match space {
+        ActionSpace::Delta => {
+            let mut hold = [0.0; ACTION_DIM];
+            hold[ACTION_DIM - 1] = ep.actions[end][ACTION_DIM - 1];
+            ep.actions.get(t + k).copied().unwrap_or(hold)
+        }
+        ActionSpace::Absolute => absolute_action(ep, (t + k).min(end)),
+        ActionSpace::Relative => {
+            let mut a = absolute_action(ep, (t + k).min(end));
+            for (v, s) in a.iter_mut().zip(ep.states[t]).take(ABSOLUTE_DIMS) {
+                *v -= s;
+            }
+            a
+        }
+    }
+}
+
 /// A dataset prepared for training.
 #[derive(Debug, Clone)]
 pub struct DemoData {
@@ -136,12 +162,22 @@ impl DemoData {
         };
         let (train, val) = (frames(&split.train), frames(&split.val));
         let mut norm = dataset.norm_stats.clone();
-        if cfg.policy.action_space == ActionSpace::Absolute {
-            // The statistics of what the network outputs: the absolute targets.
+        let space = cfg.policy.action_space;
+        if space.is_target() {
+            // The statistics of what the network outputs: the absolute targets, or every step
+            // of every chunk relative to its first state.
+            let steps = if space == ActionSpace::Relative {
+                cfg.policy.chunk
+            } else {
+                1
+            };
             let rows: Vec<[f32; ACTION_DIM]> = dataset
                 .episodes
                 .iter()
-                .flat_map(|e| (0..e.len()).map(move |t| absolute_action(e, t)))
+                .flat_map(|e| {
+                    (0..e.len())
+                        .flat_map(move |t| (0..steps).map(move |k| chunk_action(e, t, k, space)))
+                })
                 .collect();
             // The dataset's own statistics were fitted over the same (validated, finite) states
             // and labels, so this fit cannot meet an empty or non-finite row.
@@ -192,23 +228,13 @@ impl DemoData {
     /// to stay put once the task is done.
     ///
     /// With [`ActionSpace::Absolute`] step `k` is the target pose `state_{t+k} + delta_{t+k}`
-    /// (and the grip command), and the hold past the end is the last target.
+    /// (and the grip command), and the hold past the end is the last target; with
+    /// [`ActionSpace::Relative`] the same target minus `state_t` (see [`chunk_action`]).
     pub fn action_chunk(&self, frame: FrameRef) -> Vec<f32> {
         let ep = &self.dataset.episodes[frame.episode];
-        let end = ep.len() - 1;
-        let last = ep.actions[end];
         let mut out = Vec::with_capacity(self.chunk * ACTION_DIM);
         for k in 0..self.chunk {
-            let t = frame.t + k;
-            let a = match self.action_space {
-                ActionSpace::Delta => {
-                    let mut hold = [0.0; ACTION_DIM];
-                    hold[ACTION_DIM - 1] = last[ACTION_DIM - 1];
-                    ep.actions.get(t).copied().unwrap_or(hold)
-                }
-                ActionSpace::Absolute => absolute_action(ep, t.min(end)),
-            };
-            out.extend_from_slice(&a);
+            out.extend_from_slice(&chunk_action(ep, frame.t, k, self.action_space));
         }
         self.norm.action.normalize(&mut out);
         out

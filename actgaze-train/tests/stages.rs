@@ -2,7 +2,7 @@
 //! depends on one known block ranks that block first, and a gaze head trained on its relevance
 //! puts its largest mass there), PCGrad's guarantees, and Stage III lowering the alignment loss.
 
-use actgaze_core::config::{PolicyConfig, VisionConfig, VisionStem};
+use actgaze_core::config::{PolicyConfig, PositionInit, VisionConfig, VisionStem};
 use actgaze_core::normalize::RelevanceNorm;
 use actgaze_core::{CandidateSet, MaskFill, MultiViewImage, Normalizer};
 use actgaze_gaze::{
@@ -45,6 +45,7 @@ fn net_config() -> PolicyNetConfig {
         // The network these tests were tuned on (before the conv stem and the state
         // embedding).
         stem: VisionStem::Linear,
+        pos_embed: PositionInit::Random,
     };
     let policy = PolicyConfig {
         chunk: 2,

@@ -2,7 +2,7 @@
 //! linear map of each flattened patch, `vision.stem`), learned 2-D position and view embeddings,
 //! pre-norm blocks with weights shared across views, and a final LayerNorm.
 
-use actgaze_core::config::{VisionConfig, VisionStem};
+use actgaze_core::config::{PositionInit, VisionConfig, VisionStem};
 use actgaze_core::{GRID, PATCHES_PER_VIEW};
 use burn::config::Config;
 use burn::module::{Module, Param};
@@ -35,6 +35,9 @@ pub struct VitConfig {
     /// Patch embedding: the convolutional stem or the linear patch embedding.
     #[config(default = "VisionStem::Conv")]
     pub stem: VisionStem,
+    /// How the position embedding starts (random rows or the 2-D sine-cosine table).
+    #[config(default = "PositionInit::Random")]
+    pub pos_embed: PositionInit,
 }
 
 impl VitConfig {
@@ -46,6 +49,7 @@ impl VitConfig {
             .with_heads(vision.heads)
             .with_mlp_ratio(vision.mlp_ratio)
             .with_stem(vision.stem)
+            .with_pos_embed(vision.pos_embed)
     }
 
     /// Rejects configurations that cannot build an encoder.
@@ -107,7 +111,13 @@ impl VitConfig {
         Ok(Vit {
             patch_embed,
             stem,
-            pos_embed: embed_init.init([PATCHES_PER_VIEW, d], device),
+            pos_embed: match self.pos_embed {
+                PositionInit::Random => embed_init.init([PATCHES_PER_VIEW, d], device),
+                PositionInit::Sincos => Param::from_tensor(Tensor::from_data(
+                    TensorData::new(sincos_table(d), [PATCHES_PER_VIEW, d]),
+                    device,
+                )),
+            },
             view_embed: embed_init.init([self.views, d], device),
             blocks: (0..self.layers).map(|_| block.init(device)).collect(),
             norm: LayerNormConfig::new(d).init(device),
@@ -127,6 +137,27 @@ impl VitConfig {
         };
         patch + self.layers as u64 * Block::flops(self.d_model, self.mlp_ratio, PATCHES_PER_VIEW)
     }
+}
+
+/// The 2-D sine-cosine position table `[256, d]` (row-major over the grid, as MAE builds it):
+/// the first `d / 2` columns code the grid row, the rest the column, each half as
+/// `sin(pos * w_k)` then `cos(pos * w_k)` for `w_k = 10000^(-k / (d / 4))`, `k < d / 4`. For a
+/// width that is not a multiple of 4 the last columns stay zero.
+pub fn sincos_table(d: usize) -> Vec<f32> {
+    let quarter = d / 4;
+    let mut out = vec![0.0f32; PATCHES_PER_VIEW * d];
+    for (i, row) in out.chunks_exact_mut(d).enumerate() {
+        for (axis, pos) in [(0, i / GRID), (1, i % GRID)] {
+            let base = axis * 2 * quarter;
+            for k in 0..quarter {
+                let w = 10000f64.powf(-(k as f64) / quarter.max(1) as f64);
+                let a = pos as f64 * w;
+                row[base + k] = a.sin() as f32;
+                row[base + quarter + k] = a.cos() as f32;
+            }
+        }
+    }
+    out
 }
 
 /// ViT encoder: every view is encoded independently with the same weights, so the tokens of one

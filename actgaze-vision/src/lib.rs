@@ -36,6 +36,6 @@ pub mod stem;
 
 pub use attention::{MASKED_SCORE, attention, softmax};
 pub use block::{Block, BlockConfig};
-pub use encoder::{Vit, VitConfig, splice_view};
+pub use encoder::{Vit, VitConfig, sincos_table, splice_view};
 pub use error::{Result, VisionError};
 pub use stem::{ConvStem, ConvStemConfig, StemLayer};

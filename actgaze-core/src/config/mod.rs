@@ -229,6 +229,18 @@ pub enum VisionStem {
     Conv,
 }
 
+/// How the ViT's position embedding starts (`vision.pos_embed`); it is learned either way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PositionInit {
+    /// Small random rows (normal, std 0.02), the original ViT: position must be learned.
+    Random,
+    /// The 2-D sine-cosine table (MAE): half the width codes the row, half the column, at
+    /// geometric frequencies, so that a token's place on the grid can be read linearly from
+    /// the first step.
+    Sincos,
+}
+
 /// `[vision]`: the ViT encoder, weights shared across views.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -244,6 +256,9 @@ pub struct VisionConfig {
     /// Patch embedding: `"conv"` (default) or `"linear"` (the network before the conv stem; a
     /// config or checkpoint written before this field existed reads as `"conv"`).
     pub stem: VisionStem,
+    /// How the position embedding starts: `"sincos"` or `"random"`. Only the initialization
+    /// differs, so a checkpoint loads whatever this says.
+    pub pos_embed: PositionInit,
 }
 
 impl Default for VisionConfig {
@@ -254,6 +269,7 @@ impl Default for VisionConfig {
             heads: 4,
             mlp_ratio: 2,
             stem: VisionStem::Conv,
+            pos_embed: PositionInit::Random,
         }
     }
 }
@@ -293,7 +309,9 @@ pub struct PolicyConfig {
     /// absolute actions: the first [`ABSOLUTE_DIMS`] action dimensions are the target of the
     /// first [`ABSOLUTE_DIMS`] state dimensions, the rest as they are). Absolute targets are
     /// learned from the state and the label (`state_{t+k} + delta_{t+k}`), and the policy turns
-    /// them back into deltas against the state at the step it executes them. The default is
+    /// them back into deltas against the state at the step it executes them. `"relative"` is
+    /// the same targets minus the state the chunk was planned from (openpi's delta actions).
+    /// The default is
     /// `"delta"`, so configs and checkpoints written before this field keep their meaning; the
     /// presets ask for `"absolute"`.
     pub action_space: ActionSpace,
@@ -312,6 +330,20 @@ pub enum ActionSpace {
     Delta,
     /// Target poses in the world frame, one per step.
     Absolute,
+    /// The same target poses relative to the robot's pose when the chunk was planned (openpi's
+    /// `DeltaActions` transform: `target_{t+k} - state_t`). Targets as robust to a drifting
+    /// execution as absolute ones, normalized over their own, much smaller, spread: an error
+    /// of a few millimetres near the object weighs in the loss as it does in delta actions,
+    /// not as a sliver of the whole workspace.
+    Relative,
+}
+
+impl ActionSpace {
+    /// Whether the chunk holds targets (absolute or relative) that the policy turns into
+    /// deltas against the state at the step it executes them.
+    pub fn is_target(self) -> bool {
+        !matches!(self, ActionSpace::Delta)
+    }
 }
 
 impl Default for PolicyConfig {

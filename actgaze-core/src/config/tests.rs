@@ -139,3 +139,14 @@ fn the_stem_and_the_state_embedding_default_on_and_can_be_switched_off() {
     let msg = err.to_string();
     assert!(msg.contains("stem") && msg.contains("resnet"), "{msg}");
 }
+
+#[test]
+fn the_position_embedding_start_is_named_and_checked() {
+    let cfg = parse("[vision]\npos_embed = \"sincos\"\n").expect("sincos");
+    assert_eq!(cfg.vision.pos_embed, PositionInit::Sincos);
+    let cfg = parse("[vision]\npos_embed = \"random\"\n").expect("random");
+    assert_eq!(cfg.vision.pos_embed, PositionInit::Random);
+    let err = parse("[vision]\npos_embed = \"rope\"\n").expect_err("unknown start");
+    let msg = err.to_string();
+    assert!(msg.contains("pos_embed") && msg.contains("rope"), "{msg}");
+}
