@@ -1,0 +1,383 @@
+//! Rung 2 of the learning ladder: the same flow-matching action expert, trained on the same
+//! demonstrations with the same recipe, but fed the robot state and the simulator's true object
+//! and target poses instead of images. If it cannot act, the action expert and its training
+//! recipe are the bottleneck, not perception.
+//!
+//! ```text
+//! cargo run --release -p actgaze-train --example privileged -- \
+//!     [--config configs/quick.toml] [--task straw|all] [--steps N] [--lr X] [--batch B] \
+//!     [--episodes E] [--features privileged|state]
+//! ```
+//!
+//! `--features state` is the control: the robot state alone, which cannot know where the object
+//! is and should fail. Defaults come from the config (`[stage1.optim]`, `eval.episodes`,
+//! `eval.seed_start`). The vision tokens are zeros (the ViT is not run), so a step costs the
+//! expert's and the prefix keys' share of a Stage I step.
+
+use std::time::Instant;
+
+use actgaze_core::config::{ABSOLUTE_DIMS, ActionSpace};
+use actgaze_core::{Condition, ExperimentConfig, NormKind, Normalizer, PATCHES_PER_VIEW, TaskName};
+use actgaze_policy::{
+    ActionQueue, FlowSample, PolicyNet, PolicyNetConfig, TokenObservation, sample_noise,
+};
+use actgaze_sim::{ACTION_DIM, Episode, Expert, Outcome, STATE_DIM, dataset::eval_seeds};
+use actgaze_train::data::{DemoData, FrameRef, dataset_dir, ensure_dataset};
+use actgaze_train::grads::clip_global_norm;
+use actgaze_train::policy_stage::make_optimizer;
+use actgaze_train::schedule::learning_rate;
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// Privileged features: grasp point (3), object yaw, object tip (3), target entry (3), target
+/// yaw, holding flag.
+const PRIV_DIM: usize = 12;
+
+fn privileged(ep: &Episode) -> [f32; PRIV_DIM] {
+    let (g, tip, l) = (ep.grasp_point(), ep.tip(), ep.layout());
+    [
+        g.x,
+        g.y,
+        g.z,
+        ep.object_yaw(),
+        tip.x,
+        tip.y,
+        tip.z,
+        l.entry.x,
+        l.entry.y,
+        l.entry.z,
+        l.target_yaw,
+        f32::from(u8::from(ep.holding())),
+    ]
+}
+
+#[derive(Clone, Copy, PartialEq)]
+enum Features {
+    Privileged,
+    State,
+}
+
+fn features(ep: &Episode, which: Features) -> Vec<f32> {
+    let mut f = ep.state().to_vec();
+    if which == Features::Privileged {
+        f.extend_from_slice(&privileged(ep));
+    }
+    f
+}
+
+struct Args {
+    config: String,
+    tasks: Vec<TaskName>,
+    steps: Option<usize>,
+    lr: Option<f64>,
+    batch: Option<usize>,
+    episodes: Option<usize>,
+    features: Features,
+}
+
+fn parse_args() -> Result<Args, Box<dyn std::error::Error>> {
+    let mut a = Args {
+        config: "configs/quick.toml".into(),
+        tasks: vec![TaskName::Straw],
+        steps: None,
+        lr: None,
+        batch: None,
+        episodes: None,
+        features: Features::Privileged,
+    };
+    let mut it = std::env::args().skip(1);
+    while let Some(flag) = it.next() {
+        let value = it.next().ok_or_else(|| format!("{flag} needs a value"))?;
+        match flag.as_str() {
+            "--config" => a.config = value,
+            "--task" if value == "all" => a.tasks = TaskName::ALL.to_vec(),
+            "--task" => a.tasks = vec![value.parse().map_err(|e| format!("--task: {e}"))?],
+            "--steps" => a.steps = Some(value.parse()?),
+            "--lr" => a.lr = Some(value.parse()?),
+            "--batch" => a.batch = Some(value.parse()?),
+            "--episodes" => a.episodes = Some(value.parse()?),
+            "--features" => {
+                a.features = match value.as_str() {
+                    "privileged" => Features::Privileged,
+                    "state" => Features::State,
+                    _ => return Err(format!("--features {value}: privileged or state").into()),
+                }
+            }
+            _ => return Err(format!("unknown flag {flag}").into()),
+        }
+    }
+    Ok(a)
+}
+
+/// Per-frame features of every demonstration, by replaying the recorded expert (the replay
+/// reproduces the recorded states exactly; a stale dataset is an error).
+fn demo_features(
+    data: &DemoData,
+    cfg: &ExperimentConfig,
+    which: Features,
+) -> Result<Vec<Vec<Vec<f32>>>, String> {
+    let task = data.dataset.task;
+    data.dataset
+        .episodes
+        .iter()
+        .map(|rec| {
+            let mut ep = Episode::new(task, Condition::Clean, rec.seed, &cfg.sim);
+            let mut expert = Expert::new(rec.seed, &cfg.sim);
+            let mut out = Vec::with_capacity(rec.len());
+            for (t, s) in rec.states.iter().enumerate() {
+                if ep.state() != *s {
+                    return Err(format!(
+                        "episode seed {} step {t}: the replay's state differs from the \
+                         dataset's (a dataset from older simulator code?)",
+                        rec.seed
+                    ));
+                }
+                out.push(features(&ep, which));
+                let a = expert.act(&ep);
+                ep.step(&a.executed);
+            }
+            Ok(out)
+        })
+        .collect()
+}
+
+struct Trained {
+    net: PolicyNet,
+    state_norm: Normalizer,
+    val: f32,
+}
+
+fn token_obs(
+    rows: &[Vec<f32>],
+    norm: &Normalizer,
+    language: &actgaze_policy::LanguageTokens,
+    cfg: &PolicyNetConfig,
+    device: &Device,
+) -> TokenObservation {
+    let b = rows.len();
+    let s = norm.dims();
+    let mut state = Vec::with_capacity(b * s);
+    for r in rows {
+        let mut r = r.clone();
+        norm.normalize(&mut r);
+        state.extend(r);
+    }
+    let tokens = cfg.views * PATCHES_PER_VIEW;
+    TokenObservation {
+        vision_tokens: Tensor::zeros([b, tokens, cfg.vision.d_model], device),
+        state: Tensor::from_data(TensorData::new(state, [b, s]), device),
+        language: actgaze_policy::LanguageTokens {
+            ids: language.ids.clone().slice([0..b]),
+            padding: language.padding.clone().slice([0..b]),
+        },
+    }
+}
+
+fn train(
+    cfg: &ExperimentConfig,
+    data: &DemoData,
+    feats: &[Vec<Vec<f32>>],
+    device: &Device,
+) -> Result<Trained, Box<dyn std::error::Error>> {
+    let optim_cfg = &cfg.stage1.optim;
+    let rows: Vec<Vec<f32>> = feats.iter().flatten().cloned().collect();
+    let dim = rows[0].len();
+    let state_norm = Normalizer::fit(NormKind::ZScore, &rows, dim)?;
+    let net_cfg =
+        PolicyNetConfig::from_experiment(cfg, 3, dim, ACTION_DIM, data.tokenizer.vocab_size());
+    let train_device = device.clone().autodiff();
+    train_device.seed(cfg.seed.wrapping_add(1));
+    let mut net = net_cfg.init(&train_device)?;
+    let mut optim = make_optimizer(optim_cfg);
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(1));
+    let b = optim_cfg.batch_size;
+    let instr = vec![data.dataset.instruction.as_str(); b.max(64)];
+    let lang = data.tokenizer.encode_batch(&instr, &train_device);
+    let lang_eval = data.tokenizer.encode_batch(&instr, device);
+    let chunk = |frames: &[FrameRef], dev: &Device| {
+        let a: Vec<f32> = frames.iter().flat_map(|&f| data.action_chunk(f)).collect();
+        Tensor::<3>::from_data(
+            TensorData::new(a, [frames.len(), data.chunk, ACTION_DIM]),
+            dev,
+        )
+    };
+    let rows_of = |frames: &[FrameRef]| -> Vec<Vec<f32>> {
+        frames
+            .iter()
+            .map(|f| feats[f.episode][f.t].clone())
+            .collect()
+    };
+    let val_frames = data.val_subset(256);
+    let validate = |net: &PolicyNet| -> Result<f32, Box<dyn std::error::Error>> {
+        let net = net.valid();
+        let mut vrng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5EED_0000_0000_0001);
+        let mut total = 0.0f64;
+        for c in val_frames.chunks(64) {
+            let obs = token_obs(&rows_of(c), &state_norm, &lang_eval, &net_cfg, device);
+            let flow = FlowSample::draw(chunk(c, device), &cfg.policy, &mut vrng)?;
+            let l = net.loss_from_tokens(&obs, &flow)?;
+            total += l
+                .per_sample
+                .try_into_vec_as::<f32>()
+                .expect("f32")
+                .iter()
+                .map(|&v| f64::from(v))
+                .sum::<f64>();
+        }
+        Ok((total / val_frames.len().max(1) as f64) as f32)
+    };
+    let started = Instant::now();
+    let mut val = f32::NAN;
+    for step in 0..optim_cfg.steps {
+        let frames = data.sample_train(b, &mut rng);
+        let obs = token_obs(
+            &rows_of(&frames),
+            &state_norm,
+            &lang,
+            &net_cfg,
+            &train_device,
+        );
+        let flow = FlowSample::draw(chunk(&frames, &train_device), &cfg.policy, &mut rng)?;
+        let loss = net.loss_from_tokens(&obs, &flow)?.mean();
+        let value = loss.clone().try_into_vec_as::<f32>().expect("f32 loss")[0];
+        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        let (grads, _) = clip_global_norm(&net, grads, optim_cfg.grad_clip);
+        net = optim.step(learning_rate(step, optim_cfg), net, grads);
+        if (step + 1) % optim_cfg.val_every == 0 || step + 1 == optim_cfg.steps {
+            val = validate(&net)?;
+            eprintln!(
+                "  step {:5}: loss {value:.4}, val {val:.4} ({:.0} s)",
+                step + 1,
+                started.elapsed().as_secs_f64()
+            );
+        }
+    }
+    Ok(Trained {
+        net: net.valid(),
+        state_norm,
+        val,
+    })
+}
+
+fn evaluate(
+    cfg: &ExperimentConfig,
+    data: &DemoData,
+    model: &Trained,
+    which: Features,
+    episodes: usize,
+    device: &Device,
+) -> Result<Vec<Outcome>, Box<dyn std::error::Error>> {
+    let task = data.dataset.task;
+    let net_cfg = PolicyNetConfig::from_experiment(
+        cfg,
+        3,
+        model.state_norm.dims(),
+        ACTION_DIM,
+        data.tokenizer.vocab_size(),
+    );
+    let seeds = eval_seeds(cfg.eval.seed_start, episodes)?;
+    let mut eps: Vec<Episode> = seeds
+        .iter()
+        .map(|&s| Episode::new(task, Condition::Clean, s, &cfg.sim))
+        .collect();
+    let instr = vec![data.dataset.instruction.as_str(); episodes];
+    let lang = data.tokenizer.encode_batch(&instr, device);
+    let mut queue = ActionQueue::new(cfg.policy.execute_steps);
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xE7A1);
+    let (h, a) = (cfg.policy.chunk, ACTION_DIM);
+    while eps.iter().any(|e| !e.done()) {
+        let rows: Vec<Vec<f32>> = eps.iter().map(|e| features(e, which)).collect();
+        let actions = queue.next(eps.len(), |empty| {
+            let sub: Vec<Vec<f32>> = empty.iter().map(|&i| rows[i].clone()).collect();
+            let obs = token_obs(&sub, &model.state_norm, &lang, &net_cfg, device);
+            let noise = sample_noise(sub.len() * h * a, &mut rng);
+            let noise = Tensor::<3>::from_data(TensorData::new(noise, [sub.len(), h, a]), device);
+            let out = model.net.sample_from_tokens(&obs, noise)?;
+            let mut v = out.actions.try_into_vec_as::<f32>().expect("f32");
+            data.norm.action.denormalize(&mut v);
+            if data.action_space == ActionSpace::Relative {
+                for (c, &i) in v.chunks_mut(h * a).zip(empty) {
+                    for step in c.chunks_mut(a) {
+                        for (x, s) in step.iter_mut().zip(eps[i].state()).take(ABSOLUTE_DIMS) {
+                            *x += s;
+                        }
+                    }
+                }
+            }
+            Ok(v.chunks(h * a)
+                .map(|c| c.chunks(a).map(<[f32]>::to_vec).collect())
+                .collect())
+        })?;
+        for (ep, act) in eps.iter_mut().zip(actions) {
+            if ep.done() {
+                continue;
+            }
+            let mut cmd = [0.0f32; ACTION_DIM];
+            cmd.copy_from_slice(&act);
+            if data.action_space.is_target() {
+                let s = ep.state();
+                for (v, s) in cmd.iter_mut().zip(s).take(ABSOLUTE_DIMS) {
+                    *v -= s;
+                }
+            }
+            ep.step(&cmd);
+        }
+    }
+    Ok(eps.iter().map(|e| e.diagnostics().outcome).collect())
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args = parse_args()?;
+    let mut cfg = ExperimentConfig::load(args.config.as_ref())?;
+    if let Some(s) = args.steps {
+        cfg.stage1.optim.steps = s;
+    }
+    if let Some(lr) = args.lr {
+        cfg.stage1.optim.lr = lr;
+    }
+    if let Some(b) = args.batch {
+        cfg.stage1.optim.batch_size = b;
+    }
+    let episodes = args.episodes.unwrap_or(cfg.eval.episodes);
+    let device = Device::flex();
+    let label = match args.features {
+        Features::Privileged => "state + true object/target poses",
+        Features::State => "robot state only (control)",
+    };
+    println!(
+        "rung 2 ({label}), {} steps at batch {}, lr {}, {} demos, execute {} of {}, {:?} actions",
+        cfg.stage1.optim.steps,
+        cfg.stage1.optim.batch_size,
+        cfg.stage1.optim.lr,
+        cfg.data.demos_per_task,
+        cfg.policy.execute_steps,
+        cfg.policy.chunk,
+        cfg.policy.action_space,
+    );
+    for &task in &args.tasks {
+        let started = Instant::now();
+        let dataset = ensure_dataset(&cfg, task, &dataset_dir(&cfg, task))?;
+        let data = DemoData::new(dataset, &cfg);
+        let feats = demo_features(&data, &cfg, args.features)?;
+        debug_assert!(feats[0][0].len() >= STATE_DIM);
+        let model = train(&cfg, &data, &feats, &device)?;
+        let outcomes = evaluate(&cfg, &data, &model, args.features, episodes, &device)?;
+        let mut counts = std::collections::BTreeMap::<&str, usize>::new();
+        for o in &outcomes {
+            *counts.entry(o.as_str()).or_default() += 1;
+        }
+        let wins = counts.get(Outcome::Success.as_str()).copied().unwrap_or(0);
+        println!(
+            "{task}: success {wins}/{episodes}, val {:.4}, outcomes {counts:?}, {:.0} s",
+            model.val,
+            started.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
+}
