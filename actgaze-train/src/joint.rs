@@ -29,7 +29,7 @@ use crate::error::{Result, TrainError};
 use crate::grads::clip_global_norm;
 use crate::parallel::refine_grads;
 use crate::policy_stage::{
-    StageSummary, check_finite, make_optimizer, policy_contents, validation_loss,
+    PolicyInit, StageSummary, check_finite, make_optimizer, policy_contents, validation_loss,
 };
 use crate::schedule::learning_rate;
 use crate::stage2::{gaze_loss, head_config, intervention_spec, relevance_batch};
@@ -67,6 +67,7 @@ pub fn train_joint(ctx: &mut TrainContext) -> Result<StageSummary> {
     let policy_saver = PolicySaver(policy_contents(ctx, &net_config));
     let head_saver = GazeSaver;
     let seed = ctx.cfg.seed;
+    let init = crate::pretrain::stage1_init(ctx)?;
 
     let Start {
         model: mut net,
@@ -81,13 +82,16 @@ pub fn train_joint(ctx: &mut TrainContext) -> Result<StageSummary> {
         JOINT,
         || make_optimizer(&policy_optim_cfg),
         &train_device,
-        |_| {
+        |ctx| {
             // Stage I's initialization, so the joint policy starts where ActGaze's does.
-            train_device.seed(seed.wrapping_add(1));
-            Ok((
-                net_config.init(&train_device)?,
-                ChaCha8Rng::seed_from_u64(seed.wrapping_add(4)),
-            ))
+            let net = match &init {
+                PolicyInit::Scratch => {
+                    train_device.seed(seed.wrapping_add(1));
+                    net_config.init(&train_device)?
+                }
+                PolicyInit::From(name) => ctx.load_policy(name, &train_device)?,
+            };
+            Ok((net, ChaCha8Rng::seed_from_u64(seed.wrapping_add(4))))
         },
     )?;
     let Start {

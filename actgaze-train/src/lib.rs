@@ -41,6 +41,7 @@ pub mod metrics;
 pub mod parallel;
 pub mod pcgrad;
 pub mod policy_stage;
+pub mod pretrain;
 pub mod relevance;
 pub mod schedule;
 pub mod stage2;

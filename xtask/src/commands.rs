@@ -130,11 +130,12 @@ pub fn train(
         }
         match stage {
             Stage::One => {
+                let init = actgaze_train::pretrain::stage1_init(&mut ctx)?;
                 let s = train_policy(
                     &mut ctx,
                     "stage1",
                     &cfg.stage1.optim,
-                    PolicyInit::Scratch,
+                    init,
                     Some(cfg.stage1.eps_act),
                     None,
                 )?;

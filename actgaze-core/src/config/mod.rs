@@ -154,6 +154,8 @@ pub struct ExperimentConfig {
     pub policy: PolicyConfig,
     /// Counterfactual relevance and the gaze head (Stage II).
     pub gaze: GazeConfig,
+    /// Perception pretraining before Stage I (off by default).
+    pub pretrain: PretrainConfig,
     /// Stage I: policy initialization.
     pub stage1: Stage1Config,
     /// Stage II: action-to-gaze distillation.
@@ -178,6 +180,7 @@ impl Default for ExperimentConfig {
             vision: VisionConfig::default(),
             policy: PolicyConfig::default(),
             gaze: GazeConfig::default(),
+            pretrain: PretrainConfig::default(),
             stage1: Stage1Config::default(),
             stage2: Stage2Config::default(),
             stage3: Stage3Config::default(),
@@ -519,6 +522,27 @@ impl OptimConfig {
     }
 }
 
+/// `[pretrain]`: perception pretraining of the ViT before Stage I, a stand-in for the pretrained
+/// vision-language backbone the paper's VLA starts from (ours starts from scratch). The encoder
+/// regresses where the object's grasp point and the target's entry are, in the world and
+/// relative to the gripper, from the vision tokens through a small attention-pooling head that
+/// is dropped afterwards; Stage I (and the joint ablation) then start from its weights. Every
+/// method shares it, so comparisons stay paired. `steps = 0` (the default) is off.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PretrainConfig {
+    /// Optimizer and loop (`[pretrain.optim]`); `steps = 0` skips the pretraining.
+    pub optim: OptimConfig,
+}
+
+impl Default for PretrainConfig {
+    fn default() -> Self {
+        PretrainConfig {
+            optim: OptimConfig::with_steps(0, 1e-3),
+        }
+    }
+}
+
 /// `[stage1]`: policy initialization.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -823,6 +847,9 @@ impl ExperimentConfig {
         }
         if !(g.camera_mass_weight >= 0.0) {
             return Err(CoreError::config("gaze.camera_mass_weight", "must be >= 0"));
+        }
+        if self.pretrain.optim.steps > 0 {
+            self.pretrain.optim.validate("pretrain")?;
         }
         self.stage1.optim.validate("stage1")?;
         if !(self.stage1.eps_act >= 0.0) {

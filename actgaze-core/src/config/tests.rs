@@ -150,3 +150,18 @@ fn the_position_embedding_start_is_named_and_checked() {
     let msg = err.to_string();
     assert!(msg.contains("pos_embed") && msg.contains("rope"), "{msg}");
 }
+
+#[test]
+fn perception_pretraining_is_off_by_default_and_checked_when_on() {
+    let cfg = parse("").expect("defaults");
+    assert_eq!(
+        cfg.pretrain.optim.steps, 0,
+        "off unless a config asks for it"
+    );
+    let cfg = parse("[pretrain.optim]\nsteps = 40\nwarmup_steps = 2\n").expect("on");
+    assert_eq!(cfg.pretrain.optim.steps, 40);
+    let err = parse("[pretrain.optim]\nsteps = 5\nwarmup_steps = 10\n").expect_err("bad warmup");
+    assert_eq!(field_of(&err), "pretrain.warmup_steps");
+    let err = parse("[pretrain]\nsteps = 5\n").expect_err("steps belong in [pretrain.optim]");
+    assert!(matches!(err, CoreError::ConfigParse { .. }), "{err}");
+}
