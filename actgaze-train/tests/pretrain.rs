@@ -1,0 +1,121 @@
+//! Perception pretraining (`[pretrain]`): the targets replay each demonstration exactly, the
+//! pose loss falls, the pretrained network is saved as a policy checkpoint of the run and is
+//! where Stage I starts, and a run directory that already holds it reuses it.
+
+use std::path::{Path, PathBuf};
+
+use actgaze_core::{Condition, ExperimentConfig};
+use actgaze_sim::{Episode, Expert};
+use actgaze_train::data::dataset_dir;
+use actgaze_train::policy_stage::PolicyInit;
+use actgaze_train::pretrain::{PRETRAINED, demo_targets, pose_targets, stage1_init};
+use actgaze_train::{RunInfo, TrainContext};
+use burn::tensor::Device;
+
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("actgaze-pretrain-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    dir
+}
+
+fn smoke(data: &Path, steps: usize) -> ExperimentConfig {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/smoke.toml");
+    let mut cfg = ExperimentConfig::load(&path).expect("smoke preset");
+    cfg.data.dir = data.to_path_buf();
+    cfg.pretrain.optim.steps = steps;
+    cfg.pretrain.optim.batch_size = 4;
+    cfg.pretrain.optim.warmup_steps = 1;
+    cfg.pretrain.optim.val_every = steps;
+    cfg.pretrain.optim.checkpoint_every = steps;
+    cfg
+}
+
+fn context(cfg: &ExperimentConfig, out: &Path) -> TrainContext {
+    let info = RunInfo {
+        git_commit: "test".into(),
+        backend: "flex".into(),
+        device: "cpu".into(),
+        threads: 1,
+    };
+    TrainContext::prepare(cfg.clone(), out, Device::flex(), &info, false, false).expect("prepare")
+}
+
+#[test]
+fn targets_replay_every_demonstration_and_say_where_things_are_from_the_gripper() {
+    let dir = temp_dir("targets");
+    let cfg = smoke(&dir.join("data"), 2);
+    let ctx = context(&cfg, &dir.join("run"));
+    let data = &ctx.data.dataset;
+    let rows = demo_targets(data, &dataset_dir(&cfg, cfg.task)).expect("replays");
+    assert_eq!(rows.len(), data.episodes.len());
+    for (r, e) in rows.iter().zip(&data.episodes) {
+        assert_eq!(r.len(), e.len());
+    }
+    // Step 3 of the first demonstration, by hand.
+    let rec = &data.episodes[0];
+    let mut ep = Episode::new(data.task, Condition::Clean, rec.seed, &data.sim);
+    let mut expert = Expert::new(rec.seed, &data.sim);
+    for _ in 0..3 {
+        let a = expert.act(&ep);
+        ep.step(&a.executed);
+    }
+    assert_eq!(rows[0][3], pose_targets(&ep));
+    let g = ep.grasp_point();
+    let s = ep.state();
+    assert_eq!(rows[0][3][6..9], [g.x - s[0], g.y - s[1], g.z - s[2]]);
+    // A dataset whose states the simulator no longer reaches is refused, naming it.
+    let mut stale = data.clone();
+    stale.episodes[0].states[2][0] += 0.01;
+    let err = demo_targets(&stale, Path::new("data/stale")).expect_err("stale");
+    let msg = err.to_string();
+    assert!(
+        msg.contains("data/stale") && msg.contains("step 2"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn stage1_starts_from_the_pretrained_encoder_and_a_saved_one_is_reused() {
+    let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = temp_dir("init");
+    let data = dir.join("data");
+
+    let off = smoke(&data, 0);
+    let mut ctx = context(&off, &dir.join("off"));
+    assert!(matches!(
+        stage1_init(&mut ctx).expect("off"),
+        PolicyInit::Scratch
+    ));
+    assert!(!ctx.run.checkpoint_meta(PRETRAINED).is_file());
+
+    let cfg = smoke(&data, 12);
+    let mut ctx = context(&cfg, &dir.join("on"));
+    let init = stage1_init(&mut ctx).expect("pretrains");
+    assert!(matches!(&init, PolicyInit::From(n) if n == PRETRAINED));
+    let weights = ctx.run.checkpoint(PRETRAINED);
+    let first = std::fs::read(&weights).expect("saved");
+    // The pose loss fell over the pretraining (metrics: first and last training loss).
+    let metrics = std::fs::read_to_string(ctx.run.root().join("metrics.jsonl")).expect("metrics");
+    let losses: Vec<f64> = metrics
+        .lines()
+        .filter(|l| l.contains("\"pretrain\""))
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter_map(|v| v["loss"].as_f64())
+        .collect();
+    assert_eq!(losses.len(), 12);
+    let head = losses[..3].iter().sum::<f64>() / 3.0;
+    let tail = losses[9..].iter().sum::<f64>() / 3.0;
+    assert!(tail < head, "pose loss {head} -> {tail}");
+    // The pretrained network loads as a policy of this run; a second call reuses it.
+    ctx.load_policy(PRETRAINED, &Device::flex()).expect("loads");
+    stage1_init(&mut ctx).expect("reuses");
+    assert_eq!(
+        std::fs::read(&weights).expect("still there"),
+        first,
+        "not retrained"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
