@@ -173,8 +173,8 @@ fn token_obs(
         vision_tokens: Tensor::zeros([b, tokens, cfg.vision.d_model], device),
         state: Tensor::from_data(TensorData::new(state, [b, s]), device),
         language: actgaze_policy::LanguageTokens {
-            ids: language.ids.clone().slice([0..b]),
-            padding: language.padding.clone().slice([0..b]),
+            ids: language.ids.clone().narrow(0, 0, b),
+            padding: language.padding.clone().narrow(0, 0, b),
         },
     }
 }
