@@ -7,6 +7,7 @@
 //! `cargo run --release -p actgaze-eval --example trace -- RUN_DIR [stage1|base|stage3] [N]`
 use actgaze_core::run::RunLayout;
 use actgaze_core::{Condition, ExperimentConfig};
+use actgaze_eval::closed_loop::policy_frames;
 use actgaze_policy::{Frame, Policy};
 use actgaze_sim::{VecEnv, expert_command};
 use burn::tensor::Device;
@@ -33,14 +34,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     policy.reset();
     let mut t = 0;
     while !env.all_done() && t < 40 {
-        let frames: Vec<Frame<'_>> = obs
-            .iter()
-            .map(|o| Frame {
-                images: &o.images,
-                state: &o.state,
-                instruction: &o.instruction,
-            })
-            .collect();
+        let frames = policy_frames(&obs);
         if t == 12 && std::env::var("PROBE").is_ok() {
             for dx in [-0.05f32, 0.0, 0.05] {
                 let mut st = obs[0].state;

@@ -5,9 +5,20 @@
 use actgaze_core::config::SimConfig;
 use actgaze_core::{Condition, TaskName};
 use actgaze_policy::{Frame, Policy};
-use actgaze_sim::{ACTION_DIM, EpisodeOutcome, VecEnv};
+use actgaze_sim::{ACTION_DIM, EpisodeOutcome, Observation, VecEnv};
 
 use crate::error::{EvalError, Result};
+
+/// The policy's view of the environments' observations (borrowed, nothing copied).
+pub fn policy_frames(obs: &[Observation]) -> Vec<Frame<'_>> {
+    obs.iter()
+        .map(|o| Frame {
+            images: &o.images,
+            state: &o.state,
+            instruction: &o.instruction,
+        })
+        .collect()
+}
 
 /// Runs `policy` on every seed of `seeds` (in groups of `parallel` environments stepped
 /// together) and returns one outcome per seed, in seed order.
@@ -33,14 +44,7 @@ pub fn evaluate(
         let mut obs = env.reset();
         policy.reset();
         while !env.all_done() {
-            let frames: Vec<Frame<'_>> = obs
-                .iter()
-                .map(|o| Frame {
-                    images: &o.images,
-                    state: &o.state,
-                    instruction: &o.instruction,
-                })
-                .collect();
+            let frames = policy_frames(&obs);
             let actions = policy.select_action(&frames)?;
             let actions: Vec<[f32; ACTION_DIM]> = actions
                 .iter()

@@ -21,8 +21,8 @@ use actgaze_core::{Condition, ExperimentConfig, NormKind, Normalizer, PATCHES_PE
 use actgaze_policy::{
     ActionQueue, FlowSample, PolicyNet, PolicyNetConfig, TokenObservation, sample_noise,
 };
-use actgaze_sim::{ACTION_DIM, Episode, Expert, Outcome, STATE_DIM, dataset::eval_seeds};
-use actgaze_train::data::{DemoData, FrameRef, dataset_dir, ensure_dataset};
+use actgaze_sim::{ACTION_DIM, Episode, Outcome, STATE_DIM, dataset::eval_seeds};
+use actgaze_train::data::{DemoData, FrameRef, dataset_dir, ensure_dataset, replay_demos};
 use actgaze_train::grads::clip_global_norm;
 use actgaze_train::policy_stage::make_optimizer;
 use actgaze_train::schedule::learning_rate;
@@ -115,36 +115,14 @@ fn parse_args() -> Result<Args, Box<dyn std::error::Error>> {
     Ok(a)
 }
 
-/// Per-frame features of every demonstration, by replaying the recorded expert (the replay
-/// reproduces the recorded states exactly; a stale dataset is an error).
+/// Per-frame features of every demonstration, replayed from the recorded expert.
 fn demo_features(
     data: &DemoData,
     cfg: &ExperimentConfig,
     which: Features,
-) -> Result<Vec<Vec<Vec<f32>>>, String> {
-    let task = data.dataset.task;
-    data.dataset
-        .episodes
-        .iter()
-        .map(|rec| {
-            let mut ep = Episode::new(task, Condition::Clean, rec.seed, &cfg.sim);
-            let mut expert = Expert::new(rec.seed, &cfg.sim);
-            let mut out = Vec::with_capacity(rec.len());
-            for (t, s) in rec.states.iter().enumerate() {
-                if ep.state() != *s {
-                    return Err(format!(
-                        "episode seed {} step {t}: the replay's state differs from the \
-                         dataset's (a dataset from older simulator code?)",
-                        rec.seed
-                    ));
-                }
-                out.push(features(&ep, which));
-                let a = expert.act(&ep);
-                ep.step(&a.executed);
-            }
-            Ok(out)
-        })
-        .collect()
+) -> actgaze_train::Result<Vec<Vec<Vec<f32>>>> {
+    let dir = dataset_dir(cfg, data.dataset.task);
+    replay_demos(&data.dataset, &dir, |ep| features(ep, which))
 }
 
 struct Trained {

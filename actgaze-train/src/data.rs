@@ -5,9 +5,9 @@
 use std::path::{Path, PathBuf};
 
 use actgaze_core::config::{ABSOLUTE_DIMS, ActionSpace};
-use actgaze_core::{ExperimentConfig, MultiViewImage, NormStats, Normalizer, TaskName};
+use actgaze_core::{Condition, ExperimentConfig, MultiViewImage, NormStats, Normalizer, TaskName};
 use actgaze_policy::{Frame, Observation, Tokenizer, build_observation};
-use actgaze_sim::{ACTION_DIM, Dataset, EpisodeRecord, Split};
+use actgaze_sim::{ACTION_DIM, Dataset, Episode, EpisodeRecord, Expert, Split};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng;
 
@@ -128,6 +128,45 @@ pub fn chunk_action(
             a
         }
     }
+}
+
+/// `at(episode)` at every step of every demonstration, by replaying its recorded expert (the
+/// same seeded noise, so the replay passes through exactly the recorded states): what the
+/// simulator knows at each frame, for targets the dataset does not store.
+///
+/// # Errors
+/// [`crate::TrainError::RunDir`] naming the dataset directory `dir`, the episode seed and the
+/// step where a replayed state differs from the recorded one: a dataset from other simulator
+/// code.
+pub fn replay_demos<T>(
+    data: &Dataset,
+    dir: &Path,
+    at: impl Fn(&Episode) -> T,
+) -> Result<Vec<Vec<T>>> {
+    data.episodes
+        .iter()
+        .map(|rec| {
+            let mut ep = Episode::new(data.task, Condition::Clean, rec.seed, &data.sim);
+            let mut expert = Expert::new(rec.seed, &data.sim);
+            let mut rows = Vec::with_capacity(rec.len());
+            for (t, s) in rec.states.iter().enumerate() {
+                if ep.state() != *s {
+                    return Err(crate::TrainError::RunDir {
+                        path: dir.to_path_buf(),
+                        reason: format!(
+                            "episode seed {} step {t}: replaying the expert does not reach the \
+                             recorded state (a dataset from other simulator code: delete it)",
+                            rec.seed
+                        ),
+                    });
+                }
+                rows.push(at(&ep));
+                let a = expert.act(&ep);
+                ep.step(&a.executed);
+            }
+            Ok(rows)
+        })
+        .collect()
 }
 
 /// A dataset prepared for training.

@@ -281,7 +281,9 @@ pub fn refine_grads(
     })
 }
 
-trait ScalarF32 {
+/// The value of a one-element tensor.
+pub(crate) trait ScalarF32 {
+    /// Reads the single `f32` back to the host.
     fn into_scalar_f32(self) -> f32;
 }
 

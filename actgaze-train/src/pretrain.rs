@@ -15,9 +15,9 @@ use std::path::Path;
 use std::time::Instant;
 
 use actgaze_core::config::OptimConfig;
-use actgaze_core::{Condition, NormKind, Normalizer};
+use actgaze_core::{NormKind, Normalizer};
 use actgaze_policy::{PolicyNet, save_checkpoint};
-use actgaze_sim::{Dataset, Episode, Expert};
+use actgaze_sim::{Dataset, Episode};
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::optim::GradientsParams;
@@ -27,9 +27,10 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::context::{TrainContext, VIEWS};
-use crate::data::{FrameRef, dataset_dir};
-use crate::error::{Result, TrainError};
+use crate::data::{FrameRef, dataset_dir, replay_demos};
+use crate::error::Result;
 use crate::grads::clip_global_norm;
+use crate::parallel::ScalarF32;
 use crate::policy_stage::{PolicyInit, StageSummary, make_optimizer, policy_contents};
 use crate::schedule::learning_rate;
 
@@ -68,37 +69,12 @@ pub fn pose_targets(ep: &Episode) -> [f32; TARGETS] {
     ]
 }
 
-/// [`pose_targets`] of every frame of every demonstration, from replaying its recorded expert
-/// (the same seeded noise, so the replay passes through exactly the recorded states).
+/// [`pose_targets`] of every frame of every demonstration (see [`replay_demos`]).
 ///
 /// # Errors
-/// [`TrainError::RunDir`] naming the dataset directory `dir`, the episode seed and the step
-/// where a replayed state differs from the recorded one: a dataset from other simulator code.
+/// See [`replay_demos`].
 pub fn demo_targets(data: &Dataset, dir: &Path) -> Result<Vec<Vec<[f32; TARGETS]>>> {
-    data.episodes
-        .iter()
-        .map(|rec| {
-            let mut ep = Episode::new(data.task, Condition::Clean, rec.seed, &data.sim);
-            let mut expert = Expert::new(rec.seed, &data.sim);
-            let mut rows = Vec::with_capacity(rec.len());
-            for (t, s) in rec.states.iter().enumerate() {
-                if ep.state() != *s {
-                    return Err(TrainError::RunDir {
-                        path: dir.to_path_buf(),
-                        reason: format!(
-                            "episode seed {} step {t}: replaying the expert does not reach the \
-                             recorded state (a dataset from other simulator code: delete it)",
-                            rec.seed
-                        ),
-                    });
-                }
-                rows.push(pose_targets(&ep));
-                let a = expert.act(&ep);
-                ep.step(&a.executed);
-            }
-            Ok(rows)
-        })
-        .collect()
+    replay_demos(data, dir, pose_targets)
 }
 
 /// Attention pooling per view (`QUERIES` learned scores over the view's tokens, softmax over
@@ -151,10 +127,6 @@ fn pose_loss(
     let tokens = model.net.encode_vision(batch.obs.images)?;
     let pred = model.head.forward(tokens, VIEWS);
     Ok((pred - targets.clone()).square().mean())
-}
-
-fn scalar(t: Tensor<1>) -> f32 {
-    t.try_into_vec_as::<f32>().expect("f32 loss")[0]
 }
 
 /// Where Stage I (and the joint ablation) start: [`PolicyInit::Scratch`] with `pretrain.optim.
@@ -224,7 +196,7 @@ pub fn pretrain_encoder(ctx: &mut TrainContext) -> Result<StageSummary> {
             &targets(&frames, &train_device),
             &train_device,
         )?;
-        let value = scalar(loss.clone());
+        let value = loss.clone().into_scalar_f32();
         crate::policy_stage::check_finite("pose loss", value, "pretrain", step, ctx, &frames)?;
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         let (grads, grad_norm) = clip_global_norm(&model, grads, optim_cfg.grad_clip);
@@ -237,7 +209,7 @@ pub fn pretrain_encoder(ctx: &mut TrainContext) -> Result<StageSummary> {
             let mut total = 0.0f64;
             for c in val.chunks(32) {
                 let l = pose_loss(&m, ctx, c, &targets(c, &ctx.device), &ctx.device)?;
-                total += f64::from(scalar(l)) * c.len() as f64;
+                total += f64::from(l.into_scalar_f32()) * c.len() as f64;
             }
             val_loss = (total / val.len().max(1) as f64) as f32;
             record.push(("val_loss", val_loss as f64));
