@@ -1,5 +1,5 @@
-//! Micro-batched training steps (Stage I and the base continuation: [`action_grads`]; Stage III
-//! and the joint ablation: [`refine_grads`]). A batch is split into `shards` contiguous
+//! Micro-batched training steps (perception pretraining: [`mean_loss_grads`]; Stage I and the
+//! base continuation: [`action_grads`]; Stage III and the joint ablation: [`refine_grads`]). A batch is split into `shards` contiguous
 //! micro-batches; each one's forward and backward pass runs on one of [`threads`] OS threads
 //! (micro-batch `i` on thread `i % threads`), and the micro-batch gradients are then summed in
 //! shard order on the calling thread. Each shard's loss is its mean scaled by `len / batch`, so
@@ -71,6 +71,34 @@ pub fn bounds(batch: usize, shards: usize) -> Vec<(usize, usize)> {
         .collect()
 }
 
+/// The gradient of a batch-mean loss and its value, computed over `shards` micro-batches in
+/// order: `part_loss(model, start, len)` is the mean loss of frames `start..start + len`,
+/// evaluated on the micro-batch's own copy of `model`.
+///
+/// # Errors
+/// Whatever `part_loss` returns.
+pub fn mean_loss_grads<M: Module + Sync>(
+    model: &M,
+    batch: usize,
+    shards: usize,
+    part_loss: impl Fn(&M, usize, usize) -> Result<Tensor<1>> + Sync,
+) -> Result<(GradientsParams, f32)> {
+    let parts = bounds(batch, shards);
+    let per_shard = run_parts(&parts, |start, len| {
+        let local = own_leaves(model);
+        let loss = part_loss(&local, start, len)?.mul_scalar(len as f32 / batch as f32);
+        let value = loss.clone().into_scalar_f32();
+        Ok((GradientsParams::from_grads(loss.backward(), &local), value))
+    })?;
+    let mut total: Option<GradientsParams> = None;
+    let mut value = 0.0f32;
+    for (g, v) in per_shard {
+        value += v;
+        total = sum(model, total, g);
+    }
+    Ok((total.unwrap_or_default(), value))
+}
+
 /// The gradient of the batch-mean action loss and the loss value, computed over `shards`
 /// micro-batches in order.
 ///
@@ -83,29 +111,15 @@ pub fn action_grads(
     shards: usize,
 ) -> Result<(GradientsParams, f32)> {
     let batch = flow.batch_size();
-    let parts = bounds(batch, shards);
-    let per_shard = run_parts(&parts, |start, len| {
-        let local = own_leaves(net);
-        let net = &local;
-        let (o, f) = if parts.len() == 1 {
+    let whole = bounds(batch, shards).len() == 1;
+    mean_loss_grads(net, batch, shards, |net, start, len| {
+        let (o, f) = if whole {
             (obs.clone(), flow.clone())
         } else {
             slice(obs, flow, start, len)
         };
-        let loss: Tensor<1> = net
-            .loss(&o, &f)?
-            .mean()
-            .mul_scalar(len as f32 / batch as f32);
-        let value = loss.clone().into_scalar_f32();
-        Ok((GradientsParams::from_grads(loss.backward(), net), value))
-    })?;
-    let mut total: Option<GradientsParams> = None;
-    let mut value = 0.0f32;
-    for (g, v) in per_shard {
-        value += v;
-        total = sum(net, total, g);
-    }
-    Ok((total.unwrap_or_default(), value))
+        Ok(net.loss(&o, &f)?.mean())
+    })
 }
 
 /// OS threads that run micro-batches at the same time: rayon's thread count (`--threads`).
@@ -162,7 +176,7 @@ pub(crate) fn run_parts<T: Send>(
 /// with a forward's graph merge on another (a lock-order inversion between its graph locator
 /// and graph state locks, seen in gdb). Gradients are keyed by `ParamId`, so they apply to
 /// `net` unchanged.
-fn own_leaves(net: &PolicyNet) -> PolicyNet {
+fn own_leaves<M: Module>(net: &M) -> M {
     struct OwnLeaves;
     impl ModuleMapper for OwnLeaves {
         fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
@@ -177,8 +191,8 @@ fn own_leaves(net: &PolicyNet) -> PolicyNet {
 }
 
 /// `acc + g`, in that order.
-fn sum(
-    net: &PolicyNet,
+fn sum<M: Module>(
+    net: &M,
     acc: Option<GradientsParams>,
     g: GradientsParams,
 ) -> Option<GradientsParams> {

@@ -17,10 +17,10 @@ use std::time::Instant;
 use actgaze_core::config::OptimConfig;
 use actgaze_core::{NormKind, Normalizer};
 use actgaze_policy::{PolicyNet, save_checkpoint};
+use actgaze_sim::tasks::YawSymmetry;
 use actgaze_sim::{Dataset, Episode};
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
-use burn::optim::GradientsParams;
 use burn::tensor::activation::gelu;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
@@ -30,7 +30,7 @@ use crate::context::{TrainContext, VIEWS};
 use crate::data::{FrameRef, dataset_dir, replay_demos};
 use crate::error::Result;
 use crate::grads::clip_global_norm;
-use crate::parallel::ScalarF32;
+use crate::parallel::{ScalarF32, mean_loss_grads};
 use crate::policy_stage::{PolicyInit, StageSummary, make_optimizer, policy_contents};
 use crate::schedule::learning_rate;
 
@@ -40,7 +40,7 @@ pub const PRETRAINED: &str = "pretrained";
 /// exactly the ones Stage I from scratch would start with.
 const STAGE1_SALT: u64 = 1;
 /// Regression targets per frame (see [`pose_targets`]).
-pub const TARGETS: usize = 12;
+pub const TARGETS: usize = 14;
 /// Pooling queries per view in [`PoseHead`].
 const QUERIES: usize = 4;
 /// Hidden width of [`PoseHead`]'s MLP.
@@ -49,10 +49,19 @@ const HIDDEN: usize = 128;
 const VAL_FRAMES: usize = 128;
 
 /// Where things are at this step of `ep`: the grasp point and the entry in the world, the grasp
-/// point minus the gripper's position, the entry minus the object's tip (metres).
+/// point minus the gripper's position, the entry minus the object's tip (metres), and the two
+/// yaw errors the grasp and the insertion check (radians): the gripper's to the object's grasp
+/// yaw (a half turn apart fit the fingers alike) and the object's to the target's (under the
+/// task's symmetry). Round parts (straw, hose) have no yaw to see: both are 0 there.
 pub fn pose_targets(ep: &Episode) -> [f32; TARGETS] {
     let (g, e, tip) = (ep.grasp_point(), ep.layout().entry, ep.tip());
     let s = ep.state();
+    let symmetry = ep.layout().symmetry;
+    let grasp_yaw = match symmetry {
+        YawSymmetry::Any => 0.0,
+        _ => YawSymmetry::Half.error(ep.gripper().yaw, ep.object_yaw()),
+    };
+    let insert_yaw = symmetry.error(ep.object_yaw(), ep.layout().target_yaw);
     [
         g.x,
         g.y,
@@ -66,6 +75,8 @@ pub fn pose_targets(ep: &Episode) -> [f32; TARGETS] {
         e.x - tip.x,
         e.y - tip.y,
         e.z - tip.z,
+        grasp_yaw,
+        insert_yaw,
     ]
 }
 
@@ -156,7 +167,8 @@ pub fn stage1_init(ctx: &mut TrainContext) -> Result<PolicyInit> {
 
 /// Pretrains the encoder for `pretrain.optim.steps` and saves the network as [`PRETRAINED`]
 /// (both files atomically). The summary's `val_loss` is the validation pose loss, normalized
-/// (1 = always predicting the mean). Not resumable: an interrupted pretraining starts over.
+/// (1 = always predicting the mean; on round parts, whose two yaw targets are always 0, the
+/// mean scores 12/14 = 0.86). Not resumable: an interrupted pretraining starts over.
 ///
 /// # Errors
 /// Dataset replay, batch, non-finite loss and checkpoint errors.
@@ -189,16 +201,12 @@ pub fn pretrain_encoder(ctx: &mut TrainContext) -> Result<StageSummary> {
     let mut val_loss = f32::NAN;
     for step in 0..optim_cfg.steps {
         let frames = ctx.data.sample_train(optim_cfg.batch_size, &mut rng);
-        let loss = pose_loss(
-            &model,
-            ctx,
-            &frames,
-            &targets(&frames, &train_device),
-            &train_device,
-        )?;
-        let value = loss.clone().into_scalar_f32();
+        let (grads, value) =
+            mean_loss_grads(&model, frames.len(), optim_cfg.shards, |m, start, len| {
+                let part = &frames[start..start + len];
+                pose_loss(m, ctx, part, &targets(part, &train_device), &train_device)
+            })?;
         crate::policy_stage::check_finite("pose loss", value, "pretrain", step, ctx, &frames)?;
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
         let (grads, grad_norm) = clip_global_norm(&model, grads, optim_cfg.grad_clip);
         let lr = learning_rate(step, &optim_cfg);
         model = optim.step(lr, model, grads);

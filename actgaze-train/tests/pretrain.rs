@@ -119,3 +119,36 @@ fn stage1_starts_from_the_pretrained_encoder_and_a_saved_one_is_reused() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn micro_batches_give_the_same_pretraining() {
+    let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = temp_dir("shards");
+    let data = dir.join("data");
+    let losses = |shards: usize| -> Vec<f64> {
+        let mut cfg = smoke(&data, 3);
+        cfg.pretrain.optim.shards = shards;
+        let mut ctx = context(&cfg, &dir.join(format!("shards-{shards}")));
+        stage1_init(&mut ctx).expect("pretrains");
+        let metrics =
+            std::fs::read_to_string(ctx.run.root().join("metrics.jsonl")).expect("metrics");
+        metrics
+            .lines()
+            .filter(|l| l.contains("\"pretrain\""))
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .flat_map(|v| [v["loss"].as_f64(), v["val_loss"].as_f64()])
+            .flatten()
+            .collect()
+    };
+    let (whole, parts) = (losses(1), losses(4));
+    // Three training losses and the final validation loss.
+    assert_eq!(whole.len(), 4);
+    assert_eq!(whole.len(), parts.len());
+    for (a, b) in whole.iter().zip(&parts) {
+        assert!(
+            (a - b).abs() <= 1e-4 * a.abs().max(1.0),
+            "{whole:?} against {parts:?}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -651,8 +651,15 @@ fn relevance_chunks_do_not_depend_on_the_thread_count_or_on_the_other_frames() {
     let run = |threads| {
         pool(threads).install(|| {
             let mut rng = ChaCha8Rng::seed_from_u64(20);
-            estimate(&net, &b.obs, &b.images, &[flow.clone()], &spec(2), &mut rng)
-                .expect("relevance")
+            estimate(
+                &net,
+                &b.obs,
+                &b.images,
+                std::slice::from_ref(&flow),
+                &spec(2),
+                &mut rng,
+            )
+            .expect("relevance")
         })
     };
     let (one, two) = (run(1), run(2));
