@@ -4,7 +4,8 @@
 
 use std::path::{Path, PathBuf};
 
-use actgaze_core::{Condition, ExperimentConfig};
+use actgaze_core::{Condition, ExperimentConfig, TaskName};
+use actgaze_sim::tasks::YawSymmetry;
 use actgaze_sim::{Episode, Expert};
 use actgaze_train::data::dataset_dir;
 use actgaze_train::policy_stage::PolicyInit;
@@ -75,6 +76,38 @@ fn targets_replay_every_demonstration_and_say_where_things_are_from_the_gripper(
         msg.contains("data/stale") && msg.contains("step 2"),
         "{msg}"
     );
+}
+
+#[test]
+fn the_yaw_targets_are_the_errors_the_grasp_and_the_insertion_check() {
+    let cfg = smoke(Path::new("unused"), 1);
+    for task in TaskName::ALL {
+        let ep = Episode::new(task, Condition::Clean, 3, &cfg.sim);
+        let [.., grasp, insert] = pose_targets(&ep);
+        let layout = ep.layout();
+        if layout.symmetry == YawSymmetry::Any {
+            assert_eq!(
+                [grasp, insert],
+                [0.0, 0.0],
+                "{task}: round parts have no yaw"
+            );
+            continue;
+        }
+        assert_eq!(
+            grasp,
+            YawSymmetry::Half.error(ep.gripper().yaw, ep.object_yaw()),
+            "{task}"
+        );
+        assert_eq!(
+            insert,
+            layout.symmetry.error(ep.object_yaw(), layout.target_yaw),
+            "{task}"
+        );
+        assert!(
+            grasp.abs() <= std::f32::consts::FRAC_PI_2,
+            "{task}: {grasp}"
+        );
+    }
 }
 
 #[test]
