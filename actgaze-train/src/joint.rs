@@ -94,6 +94,7 @@ pub fn train_joint(ctx: &mut TrainContext) -> Result<StageSummary> {
             Ok((net, ChaCha8Rng::seed_from_u64(seed.wrapping_add(4))))
         },
     )?;
+    net = crate::policy_stage::frozen_vision(ctx, net);
     let Start {
         model: mut head,
         optim: mut head_optim,

@@ -210,6 +210,15 @@ impl Alignment {
     }
 }
 
+/// `net` with its ViT fixed when `stage1.freeze_vision` is on: no gradient reaches the ViT, so
+/// the optimizer never moves it (and autodiff does not track its forward pass).
+pub(crate) fn frozen_vision(ctx: &TrainContext, mut net: PolicyNet) -> PolicyNet {
+    if ctx.cfg.stage1.freeze_vision {
+        net.prefix.vit = net.prefix.vit.no_grad();
+    }
+    net
+}
+
 /// Trains a policy: Stage I (`stage1`, `eps_act` stopping, `align = None`), the base
 /// continuation (`base`, `align = None`) or Stage III (`stage3`, with `align`).
 ///
@@ -258,6 +267,7 @@ pub fn train_policy(
         },
     )?;
 
+    net = frozen_vision(ctx, net);
     let progress = ctx.progress(stage, optim_cfg.steps as u64, start as u64);
     let mut stopped_early = false;
     let mut step = start;

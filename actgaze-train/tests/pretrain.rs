@@ -185,3 +185,50 @@ fn micro_batches_give_the_same_pretraining() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Every float parameter of a module, in visiting order.
+fn parameters<M: burn::module::Module>(m: &M) -> Vec<f32> {
+    struct Collect(Vec<f32>);
+    impl burn::module::ModuleVisitor for Collect {
+        fn visit_float<const D: usize>(
+            &mut self,
+            p: &burn::module::Param<burn::tensor::Tensor<D>>,
+        ) {
+            self.0
+                .extend(p.val().try_into_vec_as::<f32>().expect("f32 parameter"));
+        }
+    }
+    let mut c = Collect(Vec::new());
+    m.visit(&mut c);
+    c.0
+}
+
+#[test]
+fn a_frozen_vision_encoder_leaves_stage1_where_pretraining_put_it() {
+    let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = temp_dir("frozen");
+    let mut cfg = smoke(&dir.join("data"), 2);
+    cfg.stage1.freeze_vision = true;
+    cfg.stage1.optim.steps = 3;
+    cfg.stage1.optim.warmup_steps = 1;
+    cfg.stage1.optim.val_every = 3;
+    cfg.stage1.optim.checkpoint_every = 3;
+    let mut ctx = context(&cfg, &dir.join("run"));
+    let init = stage1_init(&mut ctx).expect("pretrains");
+    let optim = cfg.stage1.optim.clone();
+    actgaze_train::policy_stage::train_policy(&mut ctx, "stage1", &optim, init, None, None)
+        .expect("stage 1");
+    let pretrained = ctx.load_policy(PRETRAINED, &Device::flex()).expect("loads");
+    let stage1 = ctx.load_policy("stage1", &Device::flex()).expect("loads");
+    assert_eq!(
+        parameters(&pretrained.prefix.vit),
+        parameters(&stage1.prefix.vit),
+        "the ViT moved"
+    );
+    assert_ne!(
+        parameters(&pretrained.expert),
+        parameters(&stage1.expert),
+        "the action expert did not learn"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -551,6 +551,11 @@ pub struct Stage1Config {
     pub optim: OptimConfig,
     /// Stop once the validation action loss falls below this (paper: 0.002).
     pub eps_act: f32,
+    /// Keep the ViT's weights fixed (as trained by `[pretrain]`, or at their initialization)
+    /// in Stage I, the base continuation and Stage III; only the prefix's language and state
+    /// embeddings and the action expert learn (openpi's freeze filters do the same for a
+    /// pretrained backbone). Off by default.
+    pub freeze_vision: bool,
 }
 
 impl Default for Stage1Config {
@@ -558,6 +563,7 @@ impl Default for Stage1Config {
         Stage1Config {
             optim: OptimConfig::with_steps(1500, 1e-3),
             eps_act: 0.002,
+            freeze_vision: false,
         }
     }
 }

@@ -165,3 +165,13 @@ fn perception_pretraining_is_off_by_default_and_checked_when_on() {
     let err = parse("[pretrain]\nsteps = 5\n").expect_err("steps belong in [pretrain.optim]");
     assert!(matches!(err, CoreError::ConfigParse { .. }), "{err}");
 }
+
+#[test]
+fn the_vision_encoder_trains_in_stage1_unless_frozen() {
+    assert!(!parse("").expect("defaults").stage1.freeze_vision);
+    let cfg = parse("[stage1]\nfreeze_vision = true\n").expect("valid");
+    assert!(cfg.stage1.freeze_vision);
+    // It survives the resolved config a run directory stores.
+    let again = parse(&cfg.to_toml_string()).expect("round trip");
+    assert_eq!(again, cfg);
+}
