@@ -24,6 +24,7 @@
 //!
 //! If the dense teacher is at chance, no gaze head can learn from it, whatever K or its steps.
 
+use actgaze_core::normalize::relevance_to_distribution;
 use actgaze_core::sgt::{MIN_PATCH_COVERAGE, boxes_to_patch_mask};
 use actgaze_core::{ExperimentConfig, PATCHES_PER_VIEW, PatchGrid};
 use actgaze_gaze::{GazeInput, load_gaze_head};
@@ -195,24 +196,24 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("estimated in {:.0} s", started.elapsed().as_secs_f64());
 
     let cands = spec.candidates.as_slice();
+    // The config's normalization of responses into a distribution, as Stage II's targets.
     let relu_dist = |r: &[f64]| -> Vec<f64> {
-        let pos: Vec<f64> = r.iter().map(|x| x.max(0.0)).collect();
-        let s: f64 = pos.iter().sum();
-        if s <= 1e-12 {
-            vec![1.0 / r.len() as f64; r.len()]
-        } else {
-            pos.iter().map(|x| x / s).collect()
-        }
+        let r: Vec<f32> = r.iter().map(|&x| x as f32).collect();
+        relevance_to_distribution(&r, spec.norm)
+            .into_iter()
+            .map(f64::from)
+            .collect()
     };
+    // How many candidates cover each patch of a view.
+    let mut cover = vec![0usize; PATCHES_PER_VIEW];
+    for c in cands {
+        for p in c.patches() {
+            cover[p] += 1;
+        }
+    }
     // Spread a within-view candidate distribution over the view's patches.
     let spread = |q: &[f64]| -> Vec<f64> {
         let mut m = vec![0.0f64; PATCHES_PER_VIEW];
-        let mut cover = vec![0usize; PATCHES_PER_VIEW];
-        for c in cands {
-            for p in c.patches() {
-                cover[p] += 1;
-            }
-        }
         for (c, &qc) in cands.iter().zip(q) {
             let n = c.patches().count() as f64;
             for p in c.patches() {
