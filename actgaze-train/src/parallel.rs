@@ -4,7 +4,8 @@
 //! runs on one of [`threads`] OS threads (micro-batch `i` on thread `i % threads`), and the
 //! micro-batch gradients are then summed in shard order on the calling thread. Each shard's
 //! loss is its mean scaled by `len / batch`, so the sum is the gradient of the full batch's mean
-//! loss, up to float summation order; the order depends on `shards` only, so the numbers do not depend on the thread count.
+//! loss, up to float summation order; the order depends on `shards` only, so the numbers do not
+//! depend on the thread count.
 //!
 //! Why micro-batches: on burn-flex a Stage I step at batch 16 took about 1.1 s whole and about
 //! 0.68 s as eight micro-batches of two frames, with one thread as with two: the per-op tensors
