@@ -4,7 +4,8 @@
 //!
 //! ```text
 //! cargo run --release -p actgaze-train --example teacher -- --run runs/quick-straw \
-//!     [--checkpoint stage1] [--gaze gaze] [--frames 32] [--draws 2] [--sigma-patches X]
+//!     [--checkpoint stage1] [--gaze gaze] [--attention stage1,stage3] [--frames 32] \
+//!     [--draws 2] [--sigma-patches X]
 //! ```
 //!
 //! It prints, over the frames:
@@ -20,7 +21,10 @@
 //!   random pair holds a relevant block, and how often the teacher then ranks it first.
 //!
 //! With `--gaze NAME` the run's trained gaze head is scored on the same frames (`--draws 0`:
-//! only the head).
+//! only the head). With `--attention stage1,base,stage3` those policies' action-to-vision
+//! attention `alpha` (averaged over the denoising steps, fixed noise) is scored there too, and
+//! their held-out action loss is printed beside it: a way to compare Stage III settings without
+//! touching the evaluation seeds.
 //!
 //! If the dense teacher is at chance, no gaze head can learn from it, whatever K or its steps.
 
@@ -28,7 +32,7 @@ use actgaze_core::normalize::relevance_to_distribution;
 use actgaze_core::sgt::{MIN_PATCH_COVERAGE, boxes_to_patch_mask};
 use actgaze_core::{ExperimentConfig, PATCHES_PER_VIEW, PatchGrid};
 use actgaze_gaze::{GazeInput, load_gaze_head};
-use actgaze_policy::{FlowSample, load_checkpoint};
+use actgaze_policy::{FlowSample, load_checkpoint, sample_noise};
 use actgaze_train::data::{DemoData, FrameRef, dataset_dir, ensure_dataset};
 use actgaze_train::relevance::{InterventionSpec, estimate};
 use burn::tensor::Device;
@@ -42,6 +46,7 @@ struct Args {
     run: std::path::PathBuf,
     checkpoint: String,
     gaze: Option<String>,
+    attention: Vec<String>,
     frames: usize,
     draws: usize,
     sigma_patches: Option<f32>,
@@ -52,6 +57,7 @@ fn parse_args() -> Result<Args, Box<dyn std::error::Error>> {
         run: "runs/quick-straw".into(),
         checkpoint: "stage1".into(),
         gaze: None,
+        attention: Vec::new(),
         frames: 32,
         draws: 2,
         sigma_patches: None,
@@ -63,6 +69,7 @@ fn parse_args() -> Result<Args, Box<dyn std::error::Error>> {
             "--run" => a.run = value.into(),
             "--checkpoint" => a.checkpoint = value,
             "--gaze" => a.gaze = Some(value),
+            "--attention" => a.attention = value.split(',').map(str::to_owned).collect(),
             "--frames" => a.frames = value.parse()?,
             "--draws" => a.draws = value.parse()?,
             "--sigma-patches" => a.sigma_patches = Some(value.parse()?),
@@ -131,6 +138,51 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         args.draws,
         spec.sigma
     );
+
+    for name in &args.attention {
+        let (policy, _) = load_checkpoint(
+            &args.run.join(format!("{name}.safetensors")),
+            &args.run.join(format!("{name}.json")),
+            &device,
+        )?;
+        let mut noise_rng = ChaCha8Rng::seed_from_u64(11);
+        let mut flow_rng = ChaCha8Rng::seed_from_u64(13);
+        let (mut s_alpha, mut loss, mut chance) = (0.0, 0.0, 0.0);
+        for group in frames.chunks(4) {
+            let batch = data.batch(group, &device)?;
+            let [b, h, a] = batch.actions.dims();
+            let noise = burn::tensor::Tensor::<3>::from_data(
+                burn::tensor::TensorData::new(sample_noise(b * h * a, &mut noise_rng), [b, h, a]),
+                &device,
+            );
+            let alpha = policy.sample(&batch.obs, noise)?.alpha;
+            let [_, p] = alpha.dims();
+            let alpha: Vec<f32> = alpha.try_into_vec_as::<f32>().expect("f32 map");
+            for (row, &f) in alpha.chunks(p).zip(group) {
+                let mask = mask_of(f);
+                s_alpha += row
+                    .iter()
+                    .zip(&mask)
+                    .filter(|(_, m)| **m)
+                    .map(|(&z, _)| f64::from(z))
+                    .sum::<f64>();
+                chance += mask.iter().filter(|&&m| m).count() as f64 / mask.len() as f64;
+            }
+            for _ in 0..4 {
+                let flow = FlowSample::draw(batch.actions.clone(), &cfg.policy, &mut flow_rng)?;
+                let l = policy.loss(&batch.obs, &flow)?.per_sample;
+                let l: Vec<f32> = l.try_into_vec_as::<f32>().expect("f32 losses");
+                loss += l.iter().map(|&x| f64::from(x)).sum::<f64>() / 4.0;
+            }
+        }
+        let n = frames.len() as f64;
+        println!(
+            "{name}: S_GT of attention {:.4} (chance {:.4}), held-out action loss {:.4}",
+            s_alpha / n,
+            chance / n,
+            loss / n
+        );
+    }
 
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     // Per frame: r[half][view][candidate id], r_view[half][view], mask.

@@ -7,7 +7,11 @@
 //! is dense and noise-free: from the vision tokens alone it regresses the object's grasp point
 //! and the target's entry in the world, the grasp point relative to the gripper and the entry
 //! relative to the object's tip ([`pose_targets`], z-scored), through [`PoseHead`], attention
-//! pooling over each view's tokens and an MLP. The head is dropped afterwards; the network,
+//! pooling over each view's tokens and an MLP. With `[pretrain] keypoint_weight > 0` the first
+//! [`KEYPOINTS`] pooling scores are also trained to locate the grasp point, the entry and the
+//! object's tip projected into each view ([`keypoint_targets`]): a dense signal per token, which
+//! a small object (a LEGO brick covers about two head-camera pixels at 64 px) needs. The head is
+//! dropped afterwards; the network,
 //! saved as the [`PRETRAINED`] checkpoint with freshly initialized (Stage I's) weights
 //! everywhere but the encoder, is where Stage I starts.
 
@@ -21,7 +25,7 @@ use actgaze_sim::tasks::YawSymmetry;
 use actgaze_sim::{Dataset, Episode};
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::activation::gelu;
+use burn::tensor::activation::{gelu, log_softmax};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -41,8 +45,12 @@ pub const PRETRAINED: &str = "pretrained";
 const STAGE1_SALT: u64 = 1;
 /// Regression targets per frame (see [`pose_targets`]).
 pub const TARGETS: usize = 14;
-/// Pooling queries per view in [`PoseHead`].
+/// Pooling queries per view in [`PoseHead`]; the first [`KEYPOINTS`] are the keypoint scores.
 const QUERIES: usize = 4;
+/// Keypoints located per view: the grasp point, the target's entry, the object's tip.
+pub const KEYPOINTS: usize = 3;
+/// Standard deviation of the keypoint targets' Gaussian over the token grid, in patches.
+const KEYPOINT_SIGMA_PATCHES: f32 = 1.0;
 /// Hidden width of [`PoseHead`]'s MLP.
 const HIDDEN: usize = 128;
 /// Validation frames.
@@ -80,6 +88,61 @@ pub fn pose_targets(ep: &Episode) -> [f32; TARGETS] {
     ]
 }
 
+/// Where each keypoint (grasp point, entry, tip) projects in each view at this step of `ep`,
+/// in pixels of a `side`-pixel image, or `None` outside the image or behind the camera.
+pub fn keypoint_targets(ep: &Episode, side: usize) -> [[Option<(f32, f32)>; KEYPOINTS]; VIEWS] {
+    let points = [ep.grasp_point(), ep.layout().entry, ep.tip()];
+    let cameras = ep.cameras();
+    std::array::from_fn(|v| {
+        std::array::from_fn(|k| {
+            let p = actgaze_sim::world::Pt3::from(points[k]);
+            cameras[v].project(&p, side).filter(|&(x, y)| {
+                (0.0..side as f32).contains(&x) && (0.0..side as f32).contains(&y)
+            })
+        })
+    })
+}
+
+/// The keypoint term's targets for `frames`: per (frame, view) row, a distribution over the
+/// view's tokens for each keypoint (`[rows, tokens, KEYPOINTS]`, a Gaussian of
+/// [`KEYPOINT_SIGMA_PATCHES`] around the projection), and which keypoints are in view
+/// (`[rows, KEYPOINTS]`, 1 or 0).
+fn keypoint_batch(
+    points: &[[[Option<(f32, f32)>; KEYPOINTS]; VIEWS]],
+    side: usize,
+    device: &Device,
+) -> (Tensor<3>, Tensor<2>) {
+    let grid = actgaze_core::grid::GRID;
+    let patch = side as f32 / grid as f32;
+    let tokens = grid * grid;
+    let rows = points.len() * VIEWS;
+    let mut dist = vec![0.0f32; rows * tokens * KEYPOINTS];
+    let mut seen = vec![0.0f32; rows * KEYPOINTS];
+    for (r, view) in points.iter().flatten().enumerate() {
+        for (k, p) in view.iter().enumerate() {
+            let Some((x, y)) = *p else { continue };
+            seen[r * KEYPOINTS + k] = 1.0;
+            let (px, py) = (x / patch, y / patch);
+            let mut w: Vec<f32> = (0..tokens)
+                .map(|j| {
+                    let (cx, cy) = ((j % grid) as f32 + 0.5, (j / grid) as f32 + 0.5);
+                    let d2 = (cx - px).powi(2) + (cy - py).powi(2);
+                    (-d2 / (2.0 * KEYPOINT_SIGMA_PATCHES.powi(2))).exp()
+                })
+                .collect();
+            let total: f32 = w.iter().sum();
+            w.iter_mut().for_each(|x| *x /= total);
+            for (j, x) in w.into_iter().enumerate() {
+                dist[(r * tokens + j) * KEYPOINTS + k] = x;
+            }
+        }
+    }
+    (
+        Tensor::from_data(TensorData::new(dist, [rows, tokens, KEYPOINTS]), device),
+        Tensor::from_data(TensorData::new(seen, [rows, KEYPOINTS]), device),
+    )
+}
+
 /// [`pose_targets`] of every frame of every demonstration (see [`replay_demos`]).
 ///
 /// # Errors
@@ -107,16 +170,20 @@ impl PoseHead {
         }
     }
 
+    /// The pose prediction and the pooling scores (their first [`KEYPOINTS`] columns are the
+    /// keypoint logits).
+    ///
     /// # Shapes
     /// - `tokens`: `[batch, views * n, d]`, view-major
-    /// - output: `[batch, TARGETS]`
-    pub fn forward(&self, tokens: Tensor<3>, views: usize) -> Tensor<2> {
+    /// - output: `[batch, TARGETS]` and `[batch * views, n, QUERIES]`
+    pub fn forward(&self, tokens: Tensor<3>, views: usize) -> (Tensor<2>, Tensor<3>) {
         let [b, n, d] = tokens.dims();
         let t = tokens.reshape([b * views, n / views, d]);
-        let w = actgaze_vision::softmax(self.score.forward(t.clone()), 1);
+        let scores = self.score.forward(t.clone());
+        let w = actgaze_vision::softmax(scores.clone(), 1);
         let pooled = w.swap_dims(1, 2).matmul(t);
         let x = pooled.reshape([b, views * QUERIES * d]);
-        self.out.forward(gelu(self.hidden.forward(x)))
+        (self.out.forward(gelu(self.hidden.forward(x))), scores)
     }
 }
 
@@ -126,18 +193,31 @@ struct Pretrainer {
     head: PoseHead,
 }
 
-/// The pose loss (mean squared error of normalized targets) of `frames`.
+/// The pose loss (mean squared error of normalized targets) of `frames`, and the keypoint term:
+/// the cross-entropy of each in-view keypoint's token distribution against its target, summed,
+/// with the number of in-view keypoints. The training term divides the sum by every (frame,
+/// view, keypoint) slot, in view or not, so that micro-batches add up to the whole batch.
 fn pose_loss(
     model: &Pretrainer,
     ctx: &TrainContext,
     frames: &[FrameRef],
     targets: &Tensor<2>,
+    keypoints: &(Tensor<3>, Tensor<2>),
     device: &Device,
-) -> Result<Tensor<1>> {
+) -> Result<(Tensor<1>, Tensor<1>, f32)> {
     let batch = ctx.data.batch(frames, device)?;
     let tokens = model.net.encode_vision(batch.obs.images)?;
-    let pred = model.head.forward(tokens, VIEWS);
-    Ok((pred - targets.clone()).square().mean())
+    let (pred, scores) = model.head.forward(tokens, VIEWS);
+    let pose = (pred - targets.clone()).square().mean();
+    let [rows, n, _] = scores.dims();
+    let log_p = log_softmax(scores.slice([0..rows, 0..n, 0..KEYPOINTS]), 1);
+    let (dist, seen) = keypoints;
+    let ce = (dist.clone() * log_p)
+        .sum_dim(1)
+        .reshape([rows, KEYPOINTS])
+        .neg();
+    let count = seen.clone().sum().into_scalar_f32();
+    Ok((pose, (ce * seen.clone()).sum(), count))
 }
 
 /// Where Stage I (and the joint ablation) start: [`PolicyInit::Scratch`] with `pretrain.optim.
@@ -177,6 +257,16 @@ pub fn pretrain_encoder(ctx: &mut TrainContext) -> Result<StageSummary> {
     let optim_cfg: OptimConfig = ctx.cfg.pretrain.optim.clone();
     let dir = dataset_dir(&ctx.cfg, ctx.data.dataset.task);
     let per_frame = demo_targets(&ctx.data.dataset, &dir)?;
+    let side = ctx.data.dataset.sim.image_side;
+    let keypoint_weight = ctx.cfg.pretrain.keypoint_weight;
+    let per_frame_points = replay_demos(&ctx.data.dataset, &dir, |ep| keypoint_targets(ep, side))?;
+    let points = |frames: &[FrameRef], device: &Device| {
+        let p: Vec<_> = frames
+            .iter()
+            .map(|f| per_frame_points[f.episode][f.t])
+            .collect();
+        keypoint_batch(&p, side, device)
+    };
     let rows: Vec<[f32; TARGETS]> = per_frame.iter().flatten().copied().collect();
     let norm = Normalizer::fit(NormKind::ZScore, &rows, TARGETS)?;
     let targets = |frames: &[FrameRef], device: &Device| {
@@ -204,7 +294,20 @@ pub fn pretrain_encoder(ctx: &mut TrainContext) -> Result<StageSummary> {
         let (grads, value) =
             mean_loss_grads(&model, frames.len(), optim_cfg.shards, |m, start, len| {
                 let part = &frames[start..start + len];
-                pose_loss(m, ctx, part, &targets(part, &train_device), &train_device)
+                let (pose, keypoint, _) = pose_loss(
+                    m,
+                    ctx,
+                    part,
+                    &targets(part, &train_device),
+                    &points(part, &train_device),
+                    &train_device,
+                )?;
+                let slots = (len * VIEWS * KEYPOINTS) as f32;
+                Ok(if keypoint_weight > 0.0 {
+                    pose + keypoint * (keypoint_weight / slots)
+                } else {
+                    pose
+                })
             })?;
         crate::policy_stage::check_finite("pose loss", value, "pretrain", step, ctx, &frames)?;
         let (grads, grad_norm) = clip_global_norm(&model, grads, optim_cfg.grad_clip);
@@ -214,18 +317,32 @@ pub fn pretrain_encoder(ctx: &mut TrainContext) -> Result<StageSummary> {
         let mut record = vec![("loss", value as f64), ("lr", lr), ("grad_norm", grad_norm)];
         if (step + 1) % optim_cfg.val_every == 0 || step + 1 == optim_cfg.steps {
             let m = model.valid();
-            let mut total = 0.0f64;
+            let (mut total, mut total_kp, mut seen) = (0.0f64, 0.0f64, 0.0f64);
             for c in val.chunks(32) {
-                let l = pose_loss(&m, ctx, c, &targets(c, &ctx.device), &ctx.device)?;
+                let (l, kp, count) = pose_loss(
+                    &m,
+                    ctx,
+                    c,
+                    &targets(c, &ctx.device),
+                    &points(c, &ctx.device),
+                    &ctx.device,
+                )?;
                 total += f64::from(l.into_scalar_f32()) * c.len() as f64;
+                total_kp += f64::from(kp.into_scalar_f32());
+                seen += f64::from(count);
             }
             val_loss = (total / val.len().max(1) as f64) as f32;
+            // Mean cross-entropy per in-view keypoint (ln 256 = 5.55 for a uniform guess).
+            let val_kp = total_kp / seen.max(1.0);
             record.push(("val_loss", val_loss as f64));
+            record.push(("val_keypoint_loss", val_kp));
             ctx.line(
                 &progress,
                 format!(
-                    "pretrain step {}: pose loss {value:.4}, val {val_loss:.4}",
-                    step + 1
+                    "pretrain step {}: loss {value:.4}, val pose {val_loss:.4}, val keypoint \
+                     {val_kp:.3} (uniform {:.3})",
+                    step + 1,
+                    (actgaze_core::PATCHES_PER_VIEW as f64).ln()
                 ),
             );
         }

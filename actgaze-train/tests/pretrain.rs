@@ -9,7 +9,9 @@ use actgaze_sim::tasks::YawSymmetry;
 use actgaze_sim::{Episode, Expert};
 use actgaze_train::data::dataset_dir;
 use actgaze_train::policy_stage::PolicyInit;
-use actgaze_train::pretrain::{PRETRAINED, demo_targets, pose_targets, stage1_init};
+use actgaze_train::pretrain::{
+    PRETRAINED, demo_targets, keypoint_targets, pose_targets, stage1_init,
+};
 use actgaze_train::{RunInfo, TrainContext};
 use burn::tensor::Device;
 
@@ -111,6 +113,35 @@ fn the_yaw_targets_are_the_errors_the_grasp_and_the_insertion_check() {
 }
 
 #[test]
+fn keypoints_project_onto_the_ground_truth_grasp_region_of_their_view() {
+    let cfg = smoke(Path::new("unused"), 1);
+    let side = cfg.sim.image_side;
+    for task in TaskName::ALL {
+        for seed in 0..4 {
+            // At the first step the relevant region is the object to grasp: in the head view
+            // (and wherever else it is seen) the grasp point's projection lies in its box.
+            let ep = Episode::new(task, Condition::Clean, seed, &cfg.sim);
+            let frame = ep.frame();
+            let points = keypoint_targets(&ep, side);
+            let (x, y) = points[0][0].expect("the head camera sees the grasp point");
+            let inside = frame.gt_boxes[0]
+                .iter()
+                .any(|b| b.x0 - 1.0 <= x && x <= b.x1 + 1.0 && b.y0 - 1.0 <= y && y <= b.y1 + 1.0);
+            assert!(
+                inside,
+                "{task} seed {seed}: ({x}, {y}) not in {:?}",
+                frame.gt_boxes[0]
+            );
+            for view in points {
+                for (x, y) in view.into_iter().flatten() {
+                    assert!((0.0..side as f32).contains(&x) && (0.0..side as f32).contains(&y));
+                }
+            }
+        }
+    }
+}
+
+#[test]
 fn stage1_starts_from_the_pretrained_encoder_and_a_saved_one_is_reused() {
     let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let dir = temp_dir("init");
@@ -161,6 +192,7 @@ fn micro_batches_give_the_same_pretraining() {
     let losses = |shards: usize| -> Vec<f64> {
         let mut cfg = smoke(&data, 3);
         cfg.pretrain.optim.shards = shards;
+        cfg.pretrain.keypoint_weight = 1.0;
         let mut ctx = context(&cfg, &dir.join(format!("shards-{shards}")));
         stage1_init(&mut ctx).expect("pretrains");
         let metrics =

@@ -533,12 +533,19 @@ impl OptimConfig {
 pub struct PretrainConfig {
     /// Optimizer and loop (`[pretrain.optim]`); `steps = 0` skips the pretraining.
     pub optim: OptimConfig,
+    /// Weight of the keypoint term: each view's tokens also locate the grasp point, the
+    /// target's entry and the object's tip projected into that view (a cross-entropy over the
+    /// view's 256 tokens against a Gaussian of one patch around the projection, where it falls
+    /// inside the image), a dense per-token signal where a small object covers a few pixels.
+    /// 0 (the default) is off.
+    pub keypoint_weight: f32,
 }
 
 impl Default for PretrainConfig {
     fn default() -> Self {
         PretrainConfig {
             optim: OptimConfig::with_steps(0, 1e-3),
+            keypoint_weight: 0.0,
         }
     }
 }
@@ -856,6 +863,13 @@ impl ExperimentConfig {
         }
         if self.pretrain.optim.steps > 0 {
             self.pretrain.optim.validate("pretrain")?;
+        }
+        let kw = self.pretrain.keypoint_weight;
+        if !(kw >= 0.0 && kw.is_finite()) {
+            return Err(CoreError::config(
+                "pretrain.keypoint_weight",
+                "must be a finite number >= 0",
+            ));
         }
         self.stage1.optim.validate("stage1")?;
         if !(self.stage1.eps_act >= 0.0) {

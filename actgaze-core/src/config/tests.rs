@@ -73,6 +73,10 @@ fn k_of_100_is_rejected_naming_the_field() {
 fn impossible_values_name_their_fields() {
     let cases = [
         ("[stage3]\nlambda_align = -1.0\n", "stage3.lambda_align"),
+        (
+            "[pretrain]\nkeypoint_weight = -0.5\n",
+            "pretrain.keypoint_weight",
+        ),
         ("[stage1.optim]\nsteps = 0\n", "stage1.steps"),
         ("[stage2.optim]\nbatch_size = 0\n", "stage2.batch_size"),
         (
