@@ -88,9 +88,12 @@ pub fn pose_targets(ep: &Episode) -> [f32; TARGETS] {
     ]
 }
 
+/// Per view, where each keypoint projects: pixel `(x, y)`, or `None` out of view.
+pub type Keypoints = [[Option<(f32, f32)>; KEYPOINTS]; VIEWS];
+
 /// Where each keypoint (grasp point, entry, tip) projects in each view at this step of `ep`,
 /// in pixels of a `side`-pixel image, or `None` outside the image or behind the camera.
-pub fn keypoint_targets(ep: &Episode, side: usize) -> [[Option<(f32, f32)>; KEYPOINTS]; VIEWS] {
+pub fn keypoint_targets(ep: &Episode, side: usize) -> Keypoints {
     let points = [ep.grasp_point(), ep.layout().entry, ep.tip()];
     let cameras = ep.cameras();
     std::array::from_fn(|v| {
@@ -107,11 +110,7 @@ pub fn keypoint_targets(ep: &Episode, side: usize) -> [[Option<(f32, f32)>; KEYP
 /// view's tokens for each keypoint (`[rows, tokens, KEYPOINTS]`, a Gaussian of
 /// [`KEYPOINT_SIGMA_PATCHES`] around the projection), and which keypoints are in view
 /// (`[rows, KEYPOINTS]`, 1 or 0).
-fn keypoint_batch(
-    points: &[[[Option<(f32, f32)>; KEYPOINTS]; VIEWS]],
-    side: usize,
-    device: &Device,
-) -> (Tensor<3>, Tensor<2>) {
+fn keypoint_batch(points: &[Keypoints], side: usize, device: &Device) -> (Tensor<3>, Tensor<2>) {
     let grid = actgaze_core::grid::GRID;
     let patch = side as f32 / grid as f32;
     let tokens = grid * grid;
