@@ -106,11 +106,19 @@ pub fn keypoint_targets(ep: &Episode, side: usize) -> Keypoints {
     })
 }
 
-/// The keypoint term's targets for `frames`: per (frame, view) row, a distribution over the
-/// view's tokens for each keypoint (`[rows, tokens, KEYPOINTS]`, a Gaussian of
-/// [`KEYPOINT_SIGMA_PATCHES`] around the projection), and which keypoints are in view
-/// (`[rows, KEYPOINTS]`, 1 or 0).
-fn keypoint_batch(points: &[Keypoints], side: usize, device: &Device) -> (Tensor<3>, Tensor<2>) {
+/// The keypoint term's targets for a batch of frames.
+struct KeypointBatch {
+    /// Per (frame, view) row, a distribution over the view's tokens for each keypoint
+    /// (`[rows, tokens, KEYPOINTS]`, a Gaussian of [`KEYPOINT_SIGMA_PATCHES`] around the
+    /// projection).
+    dist: Tensor<3>,
+    /// Which keypoints are in view (`[rows, KEYPOINTS]`, 1 or 0).
+    seen: Tensor<2>,
+    /// How many are.
+    count: usize,
+}
+
+fn keypoint_batch(points: &[Keypoints], side: usize, device: &Device) -> KeypointBatch {
     let grid = actgaze_core::grid::GRID;
     let patch = side as f32 / grid as f32;
     let tokens = grid * grid;
@@ -136,10 +144,12 @@ fn keypoint_batch(points: &[Keypoints], side: usize, device: &Device) -> (Tensor
             }
         }
     }
-    (
-        Tensor::from_data(TensorData::new(dist, [rows, tokens, KEYPOINTS]), device),
-        Tensor::from_data(TensorData::new(seen, [rows, KEYPOINTS]), device),
-    )
+    let count = seen.iter().filter(|&&x| x > 0.0).count();
+    KeypointBatch {
+        dist: Tensor::from_data(TensorData::new(dist, [rows, tokens, KEYPOINTS]), device),
+        seen: Tensor::from_data(TensorData::new(seen, [rows, KEYPOINTS]), device),
+        count,
+    }
 }
 
 /// [`pose_targets`] of every frame of every demonstration (see [`replay_demos`]).
@@ -192,31 +202,33 @@ struct Pretrainer {
     head: PoseHead,
 }
 
-/// The pose loss (mean squared error of normalized targets) of `frames`, and the keypoint term:
-/// the cross-entropy of each in-view keypoint's token distribution against its target, summed,
-/// with the number of in-view keypoints. The training term divides the sum by every (frame,
-/// view, keypoint) slot, in view or not, so that micro-batches add up to the whole batch.
+/// The pose loss (mean squared error of normalized targets) of `frames`, and with `keypoints`
+/// the keypoint term: the cross-entropy of each in-view keypoint's token distribution against
+/// its target, summed over the in-view keypoints. The training term divides the sum by every
+/// (frame, view, keypoint) slot, in view or not, so that micro-batches add up to the whole
+/// batch.
 fn pose_loss(
     model: &Pretrainer,
     ctx: &TrainContext,
     frames: &[FrameRef],
     targets: &Tensor<2>,
-    keypoints: &(Tensor<3>, Tensor<2>),
+    keypoints: Option<&KeypointBatch>,
     device: &Device,
-) -> Result<(Tensor<1>, Tensor<1>, f32)> {
+) -> Result<(Tensor<1>, Option<Tensor<1>>)> {
     let batch = ctx.data.batch(frames, device)?;
     let tokens = model.net.encode_vision(batch.obs.images)?;
     let (pred, scores) = model.head.forward(tokens, VIEWS);
     let pose = (pred - targets.clone()).square().mean();
-    let [rows, n, _] = scores.dims();
-    let log_p = log_softmax(scores.slice([0..rows, 0..n, 0..KEYPOINTS]), 1);
-    let (dist, seen) = keypoints;
-    let ce = (dist.clone() * log_p)
-        .sum_dim(1)
-        .reshape([rows, KEYPOINTS])
-        .neg();
-    let count = seen.clone().sum().into_scalar_f32();
-    Ok((pose, (ce * seen.clone()).sum(), count))
+    let keypoint = keypoints.map(|k| {
+        let [rows, n, _] = scores.dims();
+        let log_p = log_softmax(scores.slice([0..rows, 0..n, 0..KEYPOINTS]), 1);
+        let ce = (k.dist.clone() * log_p)
+            .sum_dim(1)
+            .reshape([rows, KEYPOINTS])
+            .neg();
+        (ce * k.seen.clone()).sum()
+    });
+    Ok((pose, keypoint))
 }
 
 /// Where Stage I (and the joint ablation) start: [`PolicyInit::Scratch`] with `pretrain.optim.
@@ -255,10 +267,19 @@ pub fn pretrain_encoder(ctx: &mut TrainContext) -> Result<StageSummary> {
     let started = Instant::now();
     let optim_cfg: OptimConfig = ctx.cfg.pretrain.optim.clone();
     let dir = dataset_dir(&ctx.cfg, ctx.data.dataset.task);
-    let per_frame = demo_targets(&ctx.data.dataset, &dir)?;
     let side = ctx.data.dataset.sim.image_side;
     let keypoint_weight = ctx.cfg.pretrain.keypoint_weight;
-    let per_frame_points = replay_demos(&ctx.data.dataset, &dir, |ep| keypoint_targets(ep, side))?;
+    let replayed = replay_demos(&ctx.data.dataset, &dir, |ep| {
+        (pose_targets(ep), keypoint_targets(ep, side))
+    })?;
+    let per_frame: Vec<Vec<[f32; TARGETS]>> = replayed
+        .iter()
+        .map(|ep| ep.iter().map(|r| r.0).collect())
+        .collect();
+    let per_frame_points: Vec<Vec<Keypoints>> = replayed
+        .iter()
+        .map(|ep| ep.iter().map(|r| r.1).collect())
+        .collect();
     let points = |frames: &[FrameRef], device: &Device| {
         let p: Vec<_> = frames
             .iter()
@@ -293,19 +314,19 @@ pub fn pretrain_encoder(ctx: &mut TrainContext) -> Result<StageSummary> {
         let (grads, value) =
             mean_loss_grads(&model, frames.len(), optim_cfg.shards, |m, start, len| {
                 let part = &frames[start..start + len];
-                let (pose, keypoint, _) = pose_loss(
+                let keypoints = (keypoint_weight > 0.0).then(|| points(part, &train_device));
+                let (pose, keypoint) = pose_loss(
                     m,
                     ctx,
                     part,
                     &targets(part, &train_device),
-                    &points(part, &train_device),
+                    keypoints.as_ref(),
                     &train_device,
                 )?;
                 let slots = (len * VIEWS * KEYPOINTS) as f32;
-                Ok(if keypoint_weight > 0.0 {
-                    pose + keypoint * (keypoint_weight / slots)
-                } else {
-                    pose
+                Ok(match keypoint {
+                    Some(k) => pose + k * (keypoint_weight / slots),
+                    None => pose,
                 })
             })?;
         crate::policy_stage::check_finite("pose loss", value, "pretrain", step, ctx, &frames)?;
@@ -318,17 +339,20 @@ pub fn pretrain_encoder(ctx: &mut TrainContext) -> Result<StageSummary> {
             let m = model.valid();
             let (mut total, mut total_kp, mut seen) = (0.0f64, 0.0f64, 0.0f64);
             for c in val.chunks(32) {
-                let (l, kp, count) = pose_loss(
+                let keypoints = points(c, &ctx.device);
+                let (l, kp) = pose_loss(
                     &m,
                     ctx,
                     c,
                     &targets(c, &ctx.device),
-                    &points(c, &ctx.device),
+                    Some(&keypoints),
                     &ctx.device,
                 )?;
                 total += f64::from(l.into_scalar_f32()) * c.len() as f64;
-                total_kp += f64::from(kp.into_scalar_f32());
-                seen += f64::from(count);
+                if let Some(kp) = kp {
+                    total_kp += f64::from(kp.into_scalar_f32());
+                }
+                seen += keypoints.count as f64;
             }
             val_loss = (total / val.len().max(1) as f64) as f32;
             // Mean cross-entropy per in-view keypoint (ln 256 = 5.55 for a uniform guess).
