@@ -29,7 +29,7 @@
 //! If the dense teacher is at chance, no gaze head can learn from it, whatever K or its steps.
 
 use actgaze_core::normalize::relevance_to_distribution;
-use actgaze_core::sgt::{MIN_PATCH_COVERAGE, boxes_to_patch_mask};
+use actgaze_core::sgt::{MIN_PATCH_COVERAGE, boxes_to_patch_mask, chance_level, s_gt};
 use actgaze_core::{ExperimentConfig, PATCHES_PER_VIEW, PatchGrid};
 use actgaze_gaze::{GazeInput, load_gaze_head};
 use actgaze_policy::{FlowSample, load_checkpoint, sample_noise};
@@ -139,6 +139,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         spec.sigma
     );
 
+    let masks: Vec<Vec<bool>> = frames.iter().map(|&f| mask_of(f)).collect();
     for name in &args.attention {
         let (policy, _) = load_checkpoint(
             &args.run.join(format!("{name}.safetensors")),
@@ -147,7 +148,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         )?;
         let mut noise_rng = ChaCha8Rng::seed_from_u64(11);
         let mut flow_rng = ChaCha8Rng::seed_from_u64(13);
-        let (mut s_alpha, mut loss, mut chance) = (0.0, 0.0, 0.0);
+        let (mut maps, mut loss) = (Vec::with_capacity(frames.len()), 0.0f64);
         for group in frames.chunks(4) {
             let batch = data.batch(group, &device)?;
             let [b, h, a] = batch.actions.dims();
@@ -158,16 +159,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let alpha = policy.sample(&batch.obs, noise)?.alpha;
             let [_, p] = alpha.dims();
             let alpha: Vec<f32> = alpha.try_into_vec_as::<f32>().expect("f32 map");
-            for (row, &f) in alpha.chunks(p).zip(group) {
-                let mask = mask_of(f);
-                s_alpha += row
-                    .iter()
-                    .zip(&mask)
-                    .filter(|(_, m)| **m)
-                    .map(|(&z, _)| f64::from(z))
-                    .sum::<f64>();
-                chance += mask.iter().filter(|&&m| m).count() as f64 / mask.len() as f64;
-            }
+            maps.extend(alpha.chunks(p).map(<[f32]>::to_vec));
             for _ in 0..4 {
                 let flow = FlowSample::draw(batch.actions.clone(), &cfg.policy, &mut flow_rng)?;
                 let l = policy.loss(&batch.obs, &flow)?.per_sample;
@@ -175,12 +167,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 loss += l.iter().map(|&x| f64::from(x)).sum::<f64>() / 4.0;
             }
         }
-        let n = frames.len() as f64;
         println!(
             "{name}: S_GT of attention {:.4} (chance {:.4}), held-out action loss {:.4}",
-            s_alpha / n,
-            chance / n,
-            loss / n
+            s_gt(&maps, &masks)?,
+            chance_level(&masks)?,
+            loss / frames.len() as f64
         );
     }
 

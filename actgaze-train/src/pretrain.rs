@@ -272,27 +272,16 @@ pub fn pretrain_encoder(ctx: &mut TrainContext) -> Result<StageSummary> {
     let replayed = replay_demos(&ctx.data.dataset, &dir, |ep| {
         (pose_targets(ep), keypoint_targets(ep, side))
     })?;
-    let per_frame: Vec<Vec<[f32; TARGETS]>> = replayed
-        .iter()
-        .map(|ep| ep.iter().map(|r| r.0).collect())
-        .collect();
-    let per_frame_points: Vec<Vec<Keypoints>> = replayed
-        .iter()
-        .map(|ep| ep.iter().map(|r| r.1).collect())
-        .collect();
     let points = |frames: &[FrameRef], device: &Device| {
-        let p: Vec<_> = frames
-            .iter()
-            .map(|f| per_frame_points[f.episode][f.t])
-            .collect();
+        let p: Vec<Keypoints> = frames.iter().map(|f| replayed[f.episode][f.t].1).collect();
         keypoint_batch(&p, side, device)
     };
-    let rows: Vec<[f32; TARGETS]> = per_frame.iter().flatten().copied().collect();
+    let rows: Vec<[f32; TARGETS]> = replayed.iter().flatten().map(|r| r.0).collect();
     let norm = Normalizer::fit(NormKind::ZScore, &rows, TARGETS)?;
     let targets = |frames: &[FrameRef], device: &Device| {
         let mut v: Vec<f32> = frames
             .iter()
-            .flat_map(|f| per_frame[f.episode][f.t])
+            .flat_map(|f| replayed[f.episode][f.t].0)
             .collect();
         norm.normalize(&mut v);
         Tensor::<2>::from_data(TensorData::new(v, [frames.len(), TARGETS]), device)
