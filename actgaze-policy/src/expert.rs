@@ -21,11 +21,11 @@
 //! `alpha = renorm_vision( mean_{layers, heads, action queries} P[query, vision key] )`.
 
 use actgaze_core::PATCHES_PER_VIEW;
-use actgaze_vision::{MASKED_SCORE, softmax};
+use actgaze_vision::{MASKED_SCORE, gelu, layer_norm, softmax};
 use burn::config::Config;
 use burn::module::{Module, Param};
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
-use burn::tensor::activation::{gelu, silu};
+use burn::tensor::activation::silu;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::prefix::Prefix;
@@ -227,7 +227,7 @@ impl ExpertLayer {
         let (h, dk) = (self.heads, d / self.heads);
         let kv = self
             .prefix_kv
-            .forward(self.prefix_norm.forward(prefix))
+            .forward(layer_norm(&self.prefix_norm, prefix))
             .reshape([b, n, 2, h, dk]);
         LayerKeyValue {
             key_t: kv
@@ -255,7 +255,7 @@ impl ExpertLayer {
         let (h, dk) = (self.heads, d / self.heads);
         let qkv = self
             .qkv
-            .forward(self.norm_attn.forward(x.clone()))
+            .forward(layer_norm(&self.norm_attn, x.clone()))
             .reshape([b, n, 3, h, dk])
             .permute([2, 0, 3, 1, 4]);
         let part = |i: usize| qkv.clone().narrow(0, i, 1).reshape([b, h, n, dk]);
@@ -283,7 +283,7 @@ impl ExpertLayer {
             + probs.narrow(3, np, n).matmul(part(2));
         let context = context.swap_dims(1, 2).reshape([b, n, d]);
         let x = x + self.proj.forward(context);
-        let hidden = gelu(self.mlp_in.forward(self.norm_mlp.forward(x.clone())));
+        let hidden = gelu(self.mlp_in.forward(layer_norm(&self.norm_mlp, x.clone())));
         (x + self.mlp_out.forward(hidden), alpha)
     }
 
@@ -438,7 +438,7 @@ impl ActionExpert {
         // Mean over layers, then renormalized over the vision keys (the 1/layers cancels).
         let alpha = alpha.clone().div(alpha.sum_dim(1));
         ExpertOutput {
-            velocity: self.action_out.forward(self.norm_out.forward(x)),
+            velocity: self.action_out.forward(layer_norm(&self.norm_out, x)),
             alpha,
         }
     }

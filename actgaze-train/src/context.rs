@@ -71,6 +71,8 @@ impl TrainContext {
         verbose: bool,
     ) -> Result<Self> {
         cfg.validate()?;
+        // Process-wide: every network this run builds uses the config's kernels.
+        actgaze_vision::set_kernels(cfg.kernels);
         let run = RunLayout::new(out);
         let resolved = cfg.to_toml_string();
         if run.config().is_file() {

@@ -20,9 +20,15 @@ use burn::tensor::module;
 use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Bool, Tensor};
 
-/// Softmax over `dim` with a cheap backward (see the module docs); the backend's softmax
-/// when `scores` is not on an autodiff device.
+/// Softmax over `dim`: the fused kernel ([`crate::fused::softmax`]) on burn-flex, otherwise
+/// [`softmax_decomposed`].
 pub fn softmax<const D: usize>(scores: Tensor<D>, dim: usize) -> Tensor<D> {
+    crate::fused::softmax(scores, dim)
+}
+
+/// Softmax over `dim` from burn's ops with a cheap backward (see the module docs); the
+/// backend's softmax when `scores` is not on an autodiff device.
+pub fn softmax_decomposed<const D: usize>(scores: Tensor<D>, dim: usize) -> Tensor<D> {
     if !scores.is_autodiff() {
         return activation::softmax(scores, dim);
     }
@@ -37,15 +43,31 @@ pub fn softmax<const D: usize>(scores: Tensor<D>, dim: usize) -> Tensor<D> {
 /// Scaled dot-product attention `softmax(q k^T / sqrt(d_k)) v` over `[batch, heads, n, d_k]`.
 ///
 /// Without autodiff: burn's fused [`module::attention`] (no probabilities materialized). Under
-/// autodiff: the explicit product with [`softmax`], the query scaled before the product (a
-/// `d_k`-wide tensor instead of the `n`-wide scores). `key_padding` marks keys no query may
-/// attend to.
+/// autodiff on burn-flex with [`crate::Kernels::Fused`]: one fused op with its own backward
+/// (`crate::fused`). Otherwise the explicit product with [`softmax_decomposed`], the query
+/// scaled before the product (a `d_k`-wide tensor instead of the `n`-wide scores).
+/// `key_padding` marks keys no query may attend to.
 ///
 /// # Shapes
 /// - `q`, `k`, `v`: `[batch, heads, n, d_k]`
 /// - `key_padding`: `[batch, n]`
 /// - output: `[batch, heads, n, d_k]`
 pub fn attention(
+    q: Tensor<4>,
+    k: Tensor<4>,
+    v: Tensor<4>,
+    key_padding: Option<Tensor<2, Bool>>,
+) -> Tensor<4> {
+    if crate::fused::attention_applies(&q) {
+        crate::fused::attention(q, k, v, key_padding)
+    } else {
+        attention_decomposed(q, k, v, key_padding)
+    }
+}
+
+/// [`attention`] from burn's ops alone: [`module::attention`] without autodiff, the explicit
+/// product with [`softmax_decomposed`] under it (the fused op's reference).
+pub fn attention_decomposed(
     q: Tensor<4>,
     k: Tensor<4>,
     v: Tensor<4>,
@@ -66,7 +88,7 @@ pub fn attention(
         }
         None => scores,
     };
-    softmax(scores, 3).matmul(v)
+    softmax_decomposed(scores, 3).matmul(v)
 }
 
 /// Additive score of a padding key: `exp` underflows to exactly 0 after the softmax's max shift.

@@ -5,10 +5,10 @@
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
-use burn::tensor::activation::gelu;
 use burn::tensor::{Bool, Device, Tensor};
 
 use crate::attention::attention;
+use crate::fused::{gelu, layer_norm};
 
 /// Configuration of a [`Block`].
 #[derive(Config, Debug)]
@@ -69,14 +69,14 @@ impl Block {
         // [b, n, 3d] -> [3, b, h, n, dk]
         let qkv = self
             .qkv
-            .forward(self.norm_attn.forward(x.clone()))
+            .forward(layer_norm(&self.norm_attn, x.clone()))
             .reshape([b, n, 3, h, dk])
             .permute([2, 0, 3, 1, 4]);
         let part = |i: usize| qkv.clone().narrow(0, i, 1).reshape([b, h, n, dk]);
         let context = attention(part(0), part(1), part(2), key_padding);
         let context = context.swap_dims(1, 2).reshape([b, n, d]);
         let x = x + self.proj.forward(context);
-        let hidden = gelu(self.mlp_in.forward(self.norm_mlp.forward(x.clone())));
+        let hidden = gelu(self.mlp_in.forward(layer_norm(&self.norm_mlp, x.clone())));
         x + self.mlp_out.forward(hidden)
     }
 

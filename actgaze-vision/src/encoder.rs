@@ -282,7 +282,7 @@ impl Vit {
         for block in &self.blocks {
             x = block.forward(x, None);
         }
-        Ok(self.norm.forward(x).reshape([b, k * n, d]))
+        Ok(crate::fused::layer_norm(&self.norm, x).reshape([b, k * n, d]))
     }
 }
 

@@ -32,10 +32,12 @@ pub mod attention;
 pub mod block;
 pub mod encoder;
 pub mod error;
+pub mod fused;
 pub mod stem;
 
 pub use attention::{MASKED_SCORE, attention, softmax};
 pub use block::{Block, BlockConfig};
 pub use encoder::{Vit, VitConfig, sincos_table, splice_view};
 pub use error::{Result, VisionError};
+pub use fused::{Kernels, gelu, kernels, layer_norm, set_kernels};
 pub use stem::{ConvStem, ConvStemConfig, StemLayer};

@@ -11,12 +11,12 @@
 //! stride-2 layers, `p = 1` (16 px) the projection alone. Layer `i` has `min(16 * 2^i, d_model)`
 //! output channels.
 
+use crate::fused::gelu;
 use actgaze_core::GRID;
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::tensor::activation::gelu;
 use burn::tensor::{Device, Tensor};
 
 /// Output channels of the first stem layer; each further layer doubles them up to `d_model`.

@@ -25,6 +25,7 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError, channel};
 use std::time::{Duration, Instant};
 
 use actgaze_core::ExperimentConfig;
+use actgaze_core::config::Kernels;
 use actgaze_core::config::SimConfig;
 use actgaze_sim::aligned_episodes;
 use actgaze_train::bench::{
@@ -248,6 +249,12 @@ struct SizeResult {
     stage3_plain: f64,
     inference_cached: f64,
     inference_uncached: f64,
+    /// Median seconds: the training step and the clean forward with fused and with decomposed
+    /// kernels (one group each).
+    step_fused: f64,
+    step_decomposed: f64,
+    forward_fused: f64,
+    forward_decomposed: f64,
 }
 
 impl SizeResult {
@@ -267,6 +274,8 @@ impl SizeResult {
             "stage2_relevance_over_clean_forward": self.relevance / self.clean_forward,
             "stage3_pcgrad_over_plain": self.stage3_pcgrad / self.stage3_plain,
             "inference_uncached_over_cached": self.inference_uncached / self.inference_cached,
+            "train_step_fused_over_decomposed": self.step_fused / self.step_decomposed,
+            "clean_forward_fused_over_decomposed": self.forward_fused / self.forward_decomposed,
         })
     }
 
@@ -295,6 +304,10 @@ impl SizeResult {
                 "stage3_plain": ms(self.stage3_plain),
                 "inference_b1_cached": ms(self.inference_cached),
                 "inference_b1_uncached": ms(self.inference_uncached),
+                "train_step_fused": ms(self.step_fused),
+                "train_step_decomposed": ms(self.step_decomposed),
+                "clean_forward_fused": ms(self.forward_fused),
+                "clean_forward_decomposed": ms(self.forward_decomposed),
             },
             "gflops": {"train_step": self.gflops(), "matmul_1024": self.matmul_gflops()},
             "ratios": self.ratios(),
@@ -315,6 +328,7 @@ fn bench_size(
 ) -> anyhow::Result<SizeResult> {
     let path = root.join(size.config());
     let cfg = ExperimentConfig::load(&path)?;
+    actgaze_vision::set_kernels(cfg.kernels);
     let started = Instant::now();
     let fx = Fixture::new(cfg, selected.device.clone())
         .with_context(|| format!("preparing the {} size", size.name()))?;
@@ -371,6 +385,14 @@ fn bench_size(
     Ok(result)
 }
 
+/// A case that selects `kernels` before each run of `run`.
+fn with_kernels<'a>(kernels: Kernels, mut run: impl FnMut() + 'a) -> Case<'a> {
+    Case::new(kernels.as_str(), move || {
+        actgaze_vision::set_kernels(kernels);
+        run()
+    })
+}
+
 /// The measurements of a size other than the twin's (`versus`: the Rust and twin medians
 /// when the twin group ran).
 fn finish(
@@ -393,6 +415,28 @@ fn finish(
         iters,
     ));
     let (step, twin_step) = versus.unwrap_or((peak[0], f64::NAN));
+
+    // Fused against decomposed kernels (attention, softmax, LayerNorm, GELU), one network each.
+    let configured = actgaze_vision::kernels();
+    let kernel_step = medians(&alternate(
+        &format!("{name}: training step, fused vs decomposed kernels"),
+        vec![
+            with_kernels(Kernels::Fused, fx.stage1_step()),
+            with_kernels(Kernels::Decomposed, fx.stage1_step()),
+        ],
+        rounds,
+        iters,
+    ));
+    let kernel_forward = medians(&alternate(
+        &format!("{name}: clean forward, fused vs decomposed kernels"),
+        vec![
+            with_kernels(Kernels::Fused, fx.clean_forward()),
+            with_kernels(Kernels::Decomposed, fx.clean_forward()),
+        ],
+        rounds,
+        iters,
+    ));
+    actgaze_vision::set_kernels(configured);
 
     let mut parts: Vec<(f64, f64)> = Vec::new();
     let mut stage2 = fx.stage2_step()?;
@@ -445,6 +489,10 @@ fn finish(
         stage3_plain: s3[1],
         inference_cached: inf[0],
         inference_uncached: inf[1],
+        step_fused: kernel_step[0],
+        step_decomposed: kernel_step[1],
+        forward_fused: kernel_forward[0],
+        forward_decomposed: kernel_forward[1],
     })
 }
 
@@ -529,6 +577,18 @@ fn print_table(results: &[SizeResult], sim: (f64, f64), machine: &str, selected:
         }),
         ("  ratio Rust / PyTorch", |r| {
             cell(r.step / r.twin_step, "x")
+        }),
+        ("training step, fused kernels (ms)", |r| {
+            cell(r.step_fused * 1e3, "")
+        }),
+        ("training step, decomposed kernels (ms)", |r| {
+            cell(r.step_decomposed * 1e3, "")
+        }),
+        ("  ratio fused / decomposed", |r| {
+            cell(r.step_fused / r.step_decomposed, "x")
+        }),
+        ("clean forward, fused / decomposed kernels", |r| {
+            cell(r.forward_fused / r.forward_decomposed, "x")
         }),
         ("training step, achieved GFLOP/s", |r| cell(r.gflops(), "")),
         ("matmul 1024^3 f32, GFLOP/s", |r| {

@@ -232,6 +232,7 @@ pub fn eval(
 ) -> anyhow::Result<()> {
     let cfg = ExperimentConfig::load(&actgaze_core::run::RunLayout::new(run).config())
         .with_context(|| format!("{} is not a run directory", run.display()))?;
+    actgaze_vision::set_kernels(cfg.kernels);
     let seeds: Vec<u64> = match (seeds, episodes) {
         (Some(range), _) => {
             let v: Vec<u64> = range.collect();

@@ -13,6 +13,7 @@ mod tidy;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+use actgaze_core::config::Kernels;
 use actgaze_core::{Condition, ExperimentConfig, TaskName};
 use anyhow::{Context, bail};
 use clap::{Args, Parser, Subcommand};
@@ -78,6 +79,9 @@ struct TrainArgs {
     /// Continue an interrupted run from its last checkpoint.
     #[arg(long)]
     resume: bool,
+    /// CPU kernels (`fused` or `decomposed`), overriding the config's `kernels`.
+    #[arg(long)]
+    kernels: Option<Kernels>,
     #[command(flatten)]
     backend: BackendArgs,
 }
@@ -226,6 +230,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let mut cfg = load_config(&args.config)?;
             if let Some(task) = args.task {
                 cfg.task = task;
+            }
+            if let Some(kernels) = args.kernels {
+                cfg.kernels = kernels;
             }
             let stages = commands::parse_stages(&args.stages)?;
             backend::init_threads(args.backend.threads)?;

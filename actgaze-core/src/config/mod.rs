@@ -132,6 +132,48 @@ impl std::str::FromStr for Condition {
     }
 }
 
+/// Which implementation the networks' attention, softmax, LayerNorm and GELU use
+/// (`actgaze_vision::fused`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Kernels {
+    /// The fused kernels with their own backward on burn-flex; burn's ops on other backends.
+    #[default]
+    Fused,
+    /// burn's own ops everywhere (the reference the fused kernels are tested against).
+    Decomposed,
+}
+
+impl Kernels {
+    /// `fused` or `decomposed`, as in configs.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Kernels::Fused => "fused",
+            Kernels::Decomposed => "decomposed",
+        }
+    }
+}
+
+impl std::fmt::Display for Kernels {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for Kernels {
+    type Err = CoreError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "fused" => Ok(Kernels::Fused),
+            "decomposed" => Ok(Kernels::Decomposed),
+            other => Err(CoreError::config(
+                "kernels",
+                format!("unknown kernels `{other}` (fused, decomposed)"),
+            )),
+        }
+    }
+}
+
 /// The root configuration of an experiment.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -144,6 +186,10 @@ pub struct ExperimentConfig {
     pub task: TaskName,
     /// The tasks `cargo xtask reproduce` runs (Tables I and II).
     pub tasks: Vec<TaskName>,
+    /// The CPU kernels of attention, softmax, LayerNorm and GELU: `"fused"` (one op with its own
+    /// backward each, on burn-flex; other backends take burn's ops) or `"decomposed"` (burn's
+    /// ops everywhere, the reference).
+    pub kernels: Kernels,
     /// Simulator.
     pub sim: SimConfig,
     /// Demonstration datasets.
@@ -175,6 +221,7 @@ impl Default for ExperimentConfig {
             seed: 0,
             task: TaskName::Straw,
             tasks: TaskName::ALL.to_vec(),
+            kernels: Kernels::default(),
             sim: SimConfig::default(),
             data: DataConfig::default(),
             vision: VisionConfig::default(),
