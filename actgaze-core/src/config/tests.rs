@@ -179,3 +179,23 @@ fn the_vision_encoder_trains_in_stage1_unless_frozen() {
     let again = parse(&cfg.to_toml_string()).expect("round trip");
     assert_eq!(again, cfg);
 }
+
+#[test]
+fn the_kernels_are_named_and_checked() {
+    assert_eq!(parse("").expect("default").kernels, Kernels::Fused);
+    let cfg = parse("kernels = \"decomposed\"\n").expect("decomposed");
+    assert_eq!(cfg.kernels, Kernels::Decomposed);
+    let err = parse("kernels = \"fast\"\n").expect_err("unknown kernels");
+    assert!(matches!(err, CoreError::ConfigParse { .. }));
+    let msg = err.to_string();
+    assert!(
+        msg.contains("kernels") && msg.contains("fast") && msg.contains("test.toml"),
+        "{msg}"
+    );
+    assert_eq!(
+        "decomposed".parse::<Kernels>().ok(),
+        Some(Kernels::Decomposed)
+    );
+    let err = "fast".parse::<Kernels>().expect_err("unknown");
+    assert!(err.to_string().contains("kernels"), "{err}");
+}
