@@ -271,7 +271,7 @@ impl ExpertLayer {
             ],
             3,
         ) + key_bias;
-        // [b, h, n, prefix + n]; the cheap-backward softmax under autodiff.
+        // [b, h, n, prefix + n]; the fused softmax on burn-flex (`actgaze_vision::fused`).
         let probs = softmax(scores, 3);
         let alpha = probs
             .clone()

@@ -1,6 +1,7 @@
 //! A pre-norm transformer block, shared by the ViT and by the policy's optional prefix layers.
-//! Its attention is [`crate::attention::attention`]: burn's fused kernel at inference, the
-//! explicit product with a cheap-backward softmax under autodiff.
+//! Its attention is [`crate::attention::attention`]: burn's fused kernel at inference, one fused
+//! op with its own backward under autodiff on burn-flex ([`crate::fused`]); its LayerNorms and
+//! GELU are the fused ones too.
 
 use burn::config::Config;
 use burn::module::Module;

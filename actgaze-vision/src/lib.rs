@@ -1,8 +1,9 @@
 //! The ViT vision encoder of ActGaze policies (burn): patch embedding on the fixed 16x16 patch
 //! grid (patch side = image side / 16) by a small convolutional stem ([`stem`], the default) or a
 //! linear map of each flattened patch (`vision.stem = "linear"`), a learned 2-D position
-//! embedding, a learned view embedding, and pre-norm transformer blocks with burn's fused
-//! attention. The weights are shared
+//! embedding, a learned view embedding, and pre-norm transformer blocks with fused attention,
+//! LayerNorm and GELU ([`fused`]: one op with its own backward each on burn-flex). The weights
+//! are shared
 //! across camera views and every view is encoded independently, so Stage II can recompute the
 //! tokens of the one view an intervention touches ([`Vit::encode_views`], [`splice_view`]) and
 //! reuse the rest.

@@ -3,13 +3,13 @@
 //! Under autodiff, burn 0.22 records attention as about ten tracked ops (with the
 //! `[sequences, heads, n, n]` probabilities stored for the backward), LayerNorm as about eleven,
 //! and evaluates `exp`/`erf` with scalar libm calls. On burn-flex, with [`Kernels::Fused`]
-//! selected ([`set_kernels`]; the config's `[train] kernels`), the four ops here are one
+//! selected ([`set_kernels`]; the config's top-level `kernels`), the four ops here are one
 //! autodiff node each, with their own kernels ([`cpu`]) and backward:
 //!
-//! - [`attention`]: `softmax(q k^T / sqrt(d_k) + mask) v`. The forward keeps only the output and
-//!   each query row's softmax maximum and normalizer; the backward recomputes the probabilities
-//!   from them (the
-//!   flash-attention recipe: no probability matrix is stored between the passes). The four
+//! - attention ([`crate::attention::attention`]): `softmax(q k^T / sqrt(d_k) + mask) v`. The
+//!   forward keeps only the output and each query row's softmax maximum and normalizer; the
+//!   backward recomputes the probabilities from them (the flash-attention recipe: no
+//!   probability matrix is stored between the passes). The four
 //!   products are burn-flex's matmuls (gemm); the row passes are fused and multi-threaded.
 //! - [`softmax`]: over any dimension, its backward `p (dy - sum(p dy))` in one pass.
 //! - [`layer_norm`]: one pass per row forward, one backward (input, scale and shift gradients).
