@@ -2,9 +2,10 @@
 //! and its backward, GELU and its derivative, and the two row passes of attention. No burn types,
 //! so every kernel is tested against a scalar reference on its own.
 //!
-//! Loops are written so that LLVM vectorizes them on the baseline x86-64 target (SSE2, no FMA):
-//! [`exp`] and [`erf`] use only `+ - * /`, comparisons, `abs`, `copysign`, float-int conversion
-//! and bit casts, with a magic-number rounding instead of `round` (a libm call without SSE4.1).
+//! Loops are written so that LLVM vectorizes them, run through `pulp`'s AVX2 dispatch where the
+//! CPU has it: [`exp`] and [`erf_and_gauss`] use only `+ - * /`, comparisons and selects, `abs`,
+//! `copysign` and integer bit arithmetic, with a magic-number rounding instead of `round` (a
+//! libm call without SSE4.1) and no `as` float-int cast (it saturates and does not vectorize).
 //! Work is split over rows with rayon in chunks of a fixed size, and reductions across chunks
 //! are summed in chunk order, so results do not depend on the number of threads.
 
@@ -71,12 +72,6 @@ pub fn erf_and_gauss(x: f32) -> (f32, f32) {
     (y.copysign(x), g)
 }
 
-/// `erf(x)`; see [`erf_and_gauss`].
-#[inline(always)]
-pub fn erf(x: f32) -> f32 {
-    erf_and_gauss(x).0
-}
-
 /// Runs `f` compiled for the best instruction set the CPU has (AVX2 and FMA where present,
 /// through `pulp`'s safe runtime dispatch), so that the loops inlined into it vectorize wider
 /// than the SSE2 baseline. Every operation is still an IEEE `+ - * /` in a fixed order (Rust
@@ -105,7 +100,7 @@ fn reduce_lanes(mut acc: [f32; LANES]) -> f32 {
 
 /// `sum(x)` in a fixed lane-parallel order.
 #[inline(always)]
-pub fn sum(x: &[f32]) -> f32 {
+fn sum(x: &[f32]) -> f32 {
     let (chunks, tail) = x.as_chunks::<LANES>();
     let mut acc = [0.0; LANES];
     for c in chunks {
@@ -121,7 +116,7 @@ pub fn sum(x: &[f32]) -> f32 {
 
 /// `sum(a * b)` in a fixed lane-parallel order.
 #[inline(always)]
-pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+fn dot(a: &[f32], b: &[f32]) -> f32 {
     let (ca, ta) = a.as_chunks::<LANES>();
     let (cb, tb) = b.as_chunks::<LANES>();
     let mut acc = [0.0; LANES];
@@ -583,6 +578,10 @@ mod tests {
         assert_eq!(exp(-87.5), 0.0);
         assert!(exp(1.0e9).is_finite());
         assert_eq!(exp(0.0), 1.0);
+    }
+
+    fn erf(x: f32) -> f32 {
+        erf_and_gauss(x).0
     }
 
     fn erf64(x: f64) -> f64 {

@@ -282,9 +282,8 @@ fn attention_forward(
     v: &FlexTensor,
     bias: Option<&[f32]>,
 ) -> (FlexTensor, Vec<cpu::RowSoftmax>) {
-    let [b, h, n, dk] = dims4(q);
+    let [_, h, n, dk] = dims4(q);
     let m = dims4(k)[2];
-    let _ = b;
     let mut p = owned(matmul(q.clone(), transposed(k.clone())));
     let rows = cpu::attention_probs(write(&mut p), m, scale_of(dk), bias, h * n);
     (matmul(p, v.clone()), rows)
