@@ -3,6 +3,9 @@
 //!
 //! `cargo bench -p actgaze-core --bench interventions`
 
+// criterion_group! generates an undocumented public function.
+#![allow(missing_docs)]
+
 use actgaze_core::{CandidateSet, Intervention, MaskFill, MultiViewImage};
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use std::hint::black_box;

@@ -3,7 +3,7 @@
 //! interventions (camera mask, region blur), the normalizations that turn relevance responses
 //! `r_t(S)` into distributions `q_{t,v}` and camera weights `w_{t,v}`, the Ground-Truth Alignment
 //! Score `S_GT`, per-dimension state/action normalizers, the experiment configuration, and the
-//! run-directory layout shared by training and evaluation.
+//! run-directory layout and training stages shared by training and evaluation.
 //!
 //! Architecture invariant: this crate depends on no other actgaze crate and never on burn. The
 //! pure-Rust functions here are the reference that tensor implementations are tested against.
@@ -33,6 +33,7 @@ pub mod normalize;
 pub mod normalizer;
 pub mod run;
 pub mod sgt;
+pub mod stage;
 
 pub use candidates::{Candidate, CandidateSet};
 pub use config::{Condition, ExperimentConfig, TaskName};
@@ -41,3 +42,4 @@ pub use grid::{GRID, PATCHES_PER_VIEW, PatchGrid, PatchIndex};
 pub use image::{Intervention, MaskFill, MultiViewImage};
 pub use normalizer::{NormKind, NormStats, Normalizer};
 pub use sgt::PixelBox;
+pub use stage::Stage;

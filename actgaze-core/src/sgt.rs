@@ -189,7 +189,7 @@ mod tests {
             let outside: Vec<f32> = weights.iter().zip(&mask).map(|(w, m)| if *m { 0.0 } else { *w }).collect();
             let inside = normalize_joint(&inside, &[true; 3]).expect("shape");
             let outside = normalize_joint(&outside, &[true; 3]).expect("shape");
-            prop_assert!((s_gt(&[inside], &[mask.clone()]).expect("shapes") - 1.0).abs() < 1e-5);
+            prop_assert!((s_gt(&[inside], std::slice::from_ref(&mask)).expect("shapes") - 1.0).abs() < 1e-5);
             prop_assert!(s_gt(&[outside], &[mask]).expect("shapes").abs() < 1e-6);
         }
 

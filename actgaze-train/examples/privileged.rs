@@ -24,8 +24,8 @@ use actgaze_policy::{
 use actgaze_sim::{ACTION_DIM, Episode, Outcome, STATE_DIM, dataset::eval_seeds};
 use actgaze_train::data::{DemoData, FrameRef, dataset_dir, ensure_dataset, replay_demos};
 use actgaze_train::grads::clip_global_norm;
-use actgaze_train::policy_stage::make_optimizer;
 use actgaze_train::schedule::learning_rate;
+use actgaze_train::stage_loop::make_optimizer;
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};

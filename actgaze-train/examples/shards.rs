@@ -7,8 +7,8 @@ use actgaze_core::ExperimentConfig;
 use actgaze_train::bench::{Case, Fixture, alternate};
 use actgaze_train::grads::clip_global_norm;
 use actgaze_train::parallel::action_grads;
-use actgaze_train::policy_stage::make_optimizer;
 use actgaze_train::schedule::learning_rate;
+use actgaze_train::stage_loop::make_optimizer;
 use burn::tensor::Device;
 
 // The allocator of the xtask binary, so the times match a real run's.

@@ -35,12 +35,13 @@ use crate::data::{DemoData, FrameRef, TrainBatch, task_tokenizer};
 use crate::error::Result;
 use crate::grads::clip_global_norm;
 use crate::parallel::refine_grads;
-use crate::policy_stage::{Alignment, make_optimizer};
+use crate::policy_stage::Alignment;
 use crate::relevance::{
     InterventionSpec, VariantPath, blurred_changes, blurred_views, estimate, masked_changes,
     sample_candidates, variant_losses,
 };
 use crate::schedule::learning_rate;
+use crate::stage_loop::make_optimizer;
 use crate::stage2::{RelevanceBatch, gaze_loss};
 
 /// Episodes of the in-memory demonstration dataset of a [`Fixture`].

@@ -15,10 +15,10 @@
 //! policy `joint` and the head `joint-gaze`. Both resume from their own alternating slots
 //! (`joint`, `joint-gaze`), written at the same steps.
 
-use std::time::Instant;
-
-use actgaze_gaze::GazeInput;
-use actgaze_policy::FlowSample;
+use actgaze_core::Stage;
+use actgaze_core::config::OptimConfig;
+use actgaze_gaze::{GazeHead, GazeInput};
+use actgaze_policy::{FlowSample, PolicyNet};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use rand::SeedableRng;
@@ -26,120 +26,163 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::context::TrainContext;
 use crate::error::{Result, TrainError};
-use crate::grads::clip_global_norm;
 use crate::parallel::refine_grads;
-use crate::policy_stage::{
-    PolicyInit, StageSummary, check_finite, make_optimizer, policy_contents, validation_loss,
-};
-use crate::schedule::learning_rate;
+use crate::policy_stage::{PolicyInit, frozen_vision, policy_contents, validation_loss};
+use crate::relevance::InterventionSpec;
+use crate::stage_loop::{Begin, Method, StepAt, StepOutput, Trainee, Validated, make_optimizer};
 use crate::stage2::{gaze_loss, head_config, intervention_spec, relevance_batch};
 use crate::state::{
-    GazeSaver, PolicySaver, RngState, Start, TrainerState, clear_resume, other_slot, save_output,
-    save_resume, start_or_resume,
+    GazeSaver, PolicySaver, TrainerState, clear_resume, save_output, save_resume, start_or_resume,
 };
 
-/// The metric and resume name of the joint policy, and its output checkpoint.
-pub const JOINT: &str = "joint";
-/// The resume name and output checkpoint of the jointly trained head.
-pub const JOINT_GAZE: &str = "joint-gaze";
+pub use actgaze_core::stage::{JOINT, JOINT_GAZE};
 
 fn scalar(t: burn::tensor::Tensor<1>) -> f32 {
     t.try_into_vec_as::<f32>().expect("f32 scalar")[0]
 }
 
-/// Trains policy and gaze head jointly from scratch (see the module docs); saves `joint` and
-/// `joint-gaze`.
-///
-/// # Errors
-/// Data, model, checkpoint, resume and non-finite-loss errors.
-pub fn train_joint(ctx: &mut TrainContext) -> Result<StageSummary> {
-    let started = Instant::now();
-    let total = ctx.cfg.stage1.optim.steps + ctx.cfg.stage3.optim.steps;
-    let mut policy_optim_cfg = ctx.cfg.stage1.optim.clone();
-    policy_optim_cfg.steps = total;
-    let mut head_optim_cfg = ctx.cfg.stage2.optim.clone();
-    head_optim_cfg.steps = total;
-    let (lambda, use_pcgrad) = (ctx.cfg.stage3.lambda_align, ctx.cfg.stage3.pcgrad);
-    let weight = ctx.cfg.gaze.camera_mass_weight;
-    let spec = intervention_spec(ctx)?;
-    let train_device = ctx.device.clone().autodiff();
-    let net_config = ctx.policy_config();
-    let policy_saver = PolicySaver(policy_contents(ctx, &net_config));
-    let head_saver = GazeSaver;
-    let seed = ctx.cfg.seed;
-    let init = crate::pretrain::stage1_init(ctx)?;
+/// The jointly trained policy and head.
+pub struct JointModels {
+    /// The policy.
+    pub policy: Trainee<PolicyNet>,
+    /// The gaze head.
+    pub head: Trainee<GazeHead>,
+}
 
-    let Start {
-        model: mut net,
-        optim: mut net_optim,
-        mut rng,
-        step: start,
-        mut slot,
-        mut val_loss,
-    } = start_or_resume(
-        ctx,
-        &policy_saver,
-        JOINT,
-        || make_optimizer(&policy_optim_cfg),
-        &train_device,
-        |ctx| {
-            // Stage I's initialization, so the joint policy starts where ActGaze's does.
-            let net = match &init {
-                PolicyInit::Scratch => {
-                    train_device.seed(seed.wrapping_add(1));
-                    net_config.init(&train_device)?
-                }
-                PolicyInit::From(name) => ctx.load_policy(name, &train_device)?,
-            };
-            Ok((net, ChaCha8Rng::seed_from_u64(seed.wrapping_add(4))))
-        },
-    )?;
-    net = crate::policy_stage::frozen_vision(ctx, net);
-    let Start {
-        model: mut head,
-        optim: mut head_optim,
-        step: head_start,
-        ..
-    } = start_or_resume(
-        ctx,
-        &head_saver,
-        JOINT_GAZE,
-        || make_optimizer(&head_optim_cfg),
-        &train_device,
-        |ctx| {
-            train_device.seed(seed.wrapping_add(20));
-            Ok((
-                head_config(ctx).init(&train_device)?,
-                ChaCha8Rng::seed_from_u64(seed.wrapping_add(21)),
-            ))
-        },
-    )?;
-    if head_start != start {
-        return Err(TrainError::Resume {
-            path: ctx.run.root().to_path_buf(),
-            reason: format!(
-                "the joint policy resumes at step {start} but its gaze head at step \
-                 {head_start}; delete the `{JOINT}` and `{JOINT_GAZE}` resume slots to restart"
-            ),
-        });
+/// The joint ablation as a [`Method`] (see the module docs).
+pub struct JointMethod {
+    policy_optim: OptimConfig,
+    head_optim: OptimConfig,
+    init: PolicyInit,
+    spec: InterventionSpec,
+    lambda: f32,
+    pcgrad: bool,
+    camera_mass_weight: f32,
+    saver: PolicySaver,
+}
+
+impl JointMethod {
+    /// The ablation of `ctx`'s run, starting where Stage I starts (`init`: scratch or the
+    /// pretrained network).
+    ///
+    /// # Errors
+    /// An invalid candidate set.
+    pub fn new(ctx: &TrainContext, init: PolicyInit) -> Result<Self> {
+        let total = ctx.cfg.stage1.optim.steps + ctx.cfg.stage3.optim.steps;
+        let mut policy_optim = ctx.cfg.stage1.optim.clone();
+        policy_optim.steps = total;
+        let mut head_optim = ctx.cfg.stage2.optim.clone();
+        head_optim.steps = total;
+        Ok(JointMethod {
+            policy_optim,
+            head_optim,
+            init,
+            spec: intervention_spec(ctx)?,
+            lambda: ctx.cfg.stage3.lambda_align,
+            pcgrad: ctx.cfg.stage3.pcgrad,
+            camera_mass_weight: ctx.cfg.gaze.camera_mass_weight,
+            saver: PolicySaver(policy_contents(ctx, &ctx.policy_config())),
+        })
+    }
+}
+
+impl Method for JointMethod {
+    type Models = JointModels;
+
+    fn stage(&self) -> Stage {
+        Stage::Joint
     }
 
-    let progress = ctx.progress(JOINT, total as u64, start as u64);
-    let mut step = start;
-    while step < total {
-        let frames = ctx.data.sample_train(policy_optim_cfg.batch_size, &mut rng);
+    fn optim(&self) -> &OptimConfig {
+        &self.policy_optim
+    }
+
+    fn start(&mut self, ctx: &mut TrainContext) -> Result<Begin<Self::Models>> {
+        let train_device = ctx.device.clone().autodiff();
+        let net_config = ctx.policy_config();
+        let seed = ctx.cfg.seed;
+        let (init_salt, rng_salt) = Stage::Joint.salts();
+        let init = &self.init;
+        let policy = start_or_resume(
+            ctx,
+            &self.saver,
+            JOINT,
+            || make_optimizer(&self.policy_optim),
+            &train_device,
+            |ctx| {
+                // Stage I's initialization, so the joint policy starts where ActGaze's does.
+                let net = match init {
+                    PolicyInit::Scratch => {
+                        train_device.seed(seed.wrapping_add(init_salt));
+                        net_config.init(&train_device)?
+                    }
+                    PolicyInit::From(name) => ctx.load_policy(name, &train_device)?,
+                };
+                Ok((net, ChaCha8Rng::seed_from_u64(seed.wrapping_add(rng_salt))))
+            },
+        )?;
+        let mut begin = Begin::from(policy);
+        begin.models.model = frozen_vision(ctx, begin.models.model);
+        let (head_init, head_rng) = Stage::Gaze { round: 1 }.salts();
+        let head = start_or_resume(
+            ctx,
+            &GazeSaver,
+            JOINT_GAZE,
+            || make_optimizer(&self.head_optim),
+            &train_device,
+            |ctx| {
+                train_device.seed(seed.wrapping_add(head_init));
+                Ok((
+                    head_config(ctx).init(&train_device)?,
+                    ChaCha8Rng::seed_from_u64(seed.wrapping_add(head_rng)),
+                ))
+            },
+        )?;
+        if head.step != begin.step {
+            return Err(TrainError::Resume {
+                path: ctx.run.root().to_path_buf(),
+                reason: format!(
+                    "the joint policy resumes at step {} but its gaze head at step {}; delete \
+                     the `{JOINT}` and `{JOINT_GAZE}` resume slots to restart",
+                    begin.step, head.step
+                ),
+            });
+        }
+        Ok(Begin {
+            models: JointModels {
+                policy: begin.models,
+                head: Trainee {
+                    model: head.model,
+                    optim: head.optim,
+                },
+            },
+            rng: begin.rng,
+            step: begin.step,
+            slot: begin.slot,
+            val_loss: begin.val_loss,
+        })
+    }
+
+    fn step(
+        &mut self,
+        at: &StepAt<'_>,
+        m: Self::Models,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(Self::Models, StepOutput)> {
+        let ctx = at.ctx;
+        let train_device = ctx.device.clone().autodiff();
+        let JointModels { policy, head } = m;
         // 1-2: relevance under the current policy, then one head step.
-        let current = net.valid();
-        let rb = relevance_batch(ctx, &current, &spec, &frames, &mut rng)?;
-        let out = gaze_loss(&head, &spec, &rb, weight)?;
+        let current = policy.model.valid();
+        let rb = relevance_batch(ctx, &current, &self.spec, at.frames, rng)?;
+        let out = gaze_loss(&head.model, &self.spec, &rb, self.camera_mass_weight)?;
         let gaze_value = scalar(out.loss.clone());
-        check_finite("gaze loss", gaze_value, JOINT, step, ctx, &frames)?;
-        let grads = GradientsParams::from_grads(out.loss.backward(), &head);
-        let (grads, head_norm) = clip_global_norm(&head, grads, head_optim_cfg.grad_clip);
-        let head_lr = learning_rate(step, &head_optim_cfg);
-        head = head_optim.step(head_lr, head, grads);
+        at.finite("gaze loss", gaze_value)?;
+        let grads = GradientsParams::from_grads(out.loss.backward(), &head.model);
+        let (head, head_update) = head.update(grads, at.step, &self.head_optim);
         // 3: one policy step towards the updated head's map.
         let g_hat = head
+            .model
             .valid()
             .forward(GazeInput::new(
                 rb.relevance.clean_tokens.clone(),
@@ -148,112 +191,93 @@ pub fn train_joint(ctx: &mut TrainContext) -> Result<StageSummary> {
             .g_hat
             .to_device(&train_device)
             .detach();
-        let batch = ctx.data.batch(&frames, &train_device)?;
-        let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, &mut rng)?;
+        let batch = ctx.data.batch(at.frames, &train_device)?;
+        let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, rng)?;
         let s = refine_grads(
-            &net,
+            &policy.model,
             &batch.obs,
             &flow,
             g_hat,
-            lambda,
-            use_pcgrad,
-            policy_optim_cfg.shards,
+            self.lambda,
+            self.pcgrad,
+            self.policy_optim.shards,
         )?;
-        check_finite("action loss", s.act, JOINT, step, ctx, &frames)?;
-        check_finite("alignment loss", s.align, JOINT, step, ctx, &frames)?;
-        let (grads, grad_norm) = clip_global_norm(&net, s.grads, policy_optim_cfg.grad_clip);
-        let lr = learning_rate(step, &policy_optim_cfg);
-        net = net_optim.step(lr, net, grads);
-        step += 1;
-        progress.set_position(step as u64);
-        progress.set_message(format!("loss {:.4}, gaze {gaze_value:.4}", s.act));
-
+        at.finite("action loss", s.act)?;
+        at.finite("alignment loss", s.align)?;
+        let (policy, u) = policy.update(s.grads, at.step, &self.policy_optim);
         let mut record = vec![
-            ("loss", s.act as f64),
-            ("align_loss", s.align as f64),
-            ("gaze_loss", gaze_value as f64),
-            ("lr", lr),
-            ("grad_norm", grad_norm),
-            ("gaze_grad_norm", head_norm),
+            ("align_loss", f64::from(s.align)),
+            ("gaze_loss", f64::from(gaze_value)),
+            ("lr", u.lr),
+            ("grad_norm", u.grad_norm),
+            ("gaze_grad_norm", head_update.grad_norm),
         ];
         if let Some(c) = s.cosine {
             record.push(("grad_cosine", c));
         }
-        if step % policy_optim_cfg.val_every == 0 || step == total {
-            let v = validation_loss(ctx, &net.valid())?;
-            val_loss = Some(v);
-            record.push(("val_loss", v as f64));
-            ctx.line(
-                &progress,
-                format!(
-                    "{JOINT} step {step}: loss {:.4}, gaze {gaze_value:.4}, val {v:.4}",
-                    s.act
-                ),
-            );
-        }
-        ctx.metrics.log(JOINT, step, &record)?;
-        if step < total && step % policy_optim_cfg.checkpoint_every == 0 {
-            let state = |stage: &str| TrainerState {
-                stage: stage.into(),
-                step,
-                done: false,
-                rng: RngState::capture(&rng),
-                val_loss,
-                optim_sha256: None,
-            };
-            save_resume(
-                &ctx.run,
-                &head_saver,
-                &head,
-                &head_optim,
-                &state(JOINT_GAZE),
-                slot,
-            )?;
-            save_resume(
-                &ctx.run,
-                &policy_saver,
-                &net,
-                &net_optim,
-                &state(JOINT),
-                slot,
-            )?;
-            slot = other_slot(slot);
-            if ctx.interrupt_after == Some(step) {
-                return Err(TrainError::Interrupted {
-                    stage: JOINT.into(),
-                    step,
-                });
-            }
-        }
+        Ok((
+            JointModels { policy, head },
+            StepOutput {
+                loss: s.act,
+                record,
+                message: format!("loss {:.4}, gaze {gaze_value:.4}", s.act),
+            },
+        ))
     }
-    progress.finish_and_clear();
-    let val = match val_loss {
-        Some(v) => v,
-        None => validation_loss(ctx, &net.valid())?,
-    };
-    let state = |stage: &str| TrainerState {
-        stage: stage.into(),
-        step,
-        done: true,
-        rng: RngState::capture(&rng),
-        val_loss: Some(val),
-        optim_sha256: None,
-    };
-    save_output(
-        &ctx.run,
-        JOINT_GAZE,
-        &head_saver,
-        &head.valid(),
-        &state(JOINT_GAZE),
-    )?;
-    save_output(&ctx.run, JOINT, &policy_saver, &net.valid(), &state(JOINT))?;
-    clear_resume(&ctx.run, JOINT_GAZE);
-    clear_resume(&ctx.run, JOINT);
-    Ok(StageSummary {
-        stage: JOINT.into(),
-        steps: step,
-        val_loss: val,
-        stopped_early: false,
-        wall_s: started.elapsed().as_secs_f64(),
-    })
+
+    fn validate(&self, ctx: &TrainContext, m: &Self::Models) -> Result<Validated> {
+        Ok(validation_loss(ctx, &m.policy.model.valid())?.into())
+    }
+
+    fn save_resume(
+        &self,
+        ctx: &TrainContext,
+        m: &Self::Models,
+        state: &TrainerState,
+        slot: char,
+    ) -> Result<()> {
+        let head_state = TrainerState {
+            stage: JOINT_GAZE.into(),
+            ..state.clone()
+        };
+        save_resume(
+            &ctx.run,
+            &GazeSaver,
+            &m.head.model,
+            &m.head.optim,
+            &head_state,
+            slot,
+        )?;
+        save_resume(
+            &ctx.run,
+            &self.saver,
+            &m.policy.model,
+            &m.policy.optim,
+            state,
+            slot,
+        )
+    }
+
+    fn save_output(
+        &self,
+        ctx: &TrainContext,
+        m: &Self::Models,
+        state: &TrainerState,
+    ) -> Result<()> {
+        let head_state = TrainerState {
+            stage: JOINT_GAZE.into(),
+            ..state.clone()
+        };
+        save_output(
+            &ctx.run,
+            JOINT_GAZE,
+            &GazeSaver,
+            &m.head.model.valid(),
+            &head_state,
+        )?;
+        save_output(&ctx.run, JOINT, &self.saver, &m.policy.model.valid(), state)?;
+        clear_resume(&ctx.run, JOINT_GAZE);
+        clear_resume(&ctx.run, JOINT);
+        Ok(())
+    }
 }

@@ -3,7 +3,11 @@
 //!
 //! - [`data`]: demonstrations (generated on first use, cached), split by episode, batches with
 //!   normalized action chunks.
-//! - [`policy_stage`]: the policy loop — Stage I with the `eps_act` stopping rule, the base
+//! - [`stage_loop`]: the one training loop (resume, progress, metrics, validation, checkpoints,
+//!   NaN stop, summary); each training method is a [`stage_loop::Method`] with its own step.
+//! - [`recipe`]: which stages a run trains, from which checkpoints, in what order.
+//! - [`pretrain`]: perception pretraining of the ViT before Stage I.
+//! - [`policy_stage`]: the policy steps — Stage I with the `eps_act` stopping rule, the base
 //!   continuation, and Stage III with the alignment term and PCGrad ([`pcgrad`]).
 //! - [`relevance`], [`stage2`]: counterfactual relevance and the gaze-head distillation (and
 //!   the action-only ablation of Stage II).
@@ -18,15 +22,15 @@
 //! without depending on this crate.
 //!
 //! ```no_run
-//! use actgaze_core::ExperimentConfig;
-//! use actgaze_train::{RunInfo, TrainContext, policy_stage};
+//! use actgaze_core::{ExperimentConfig, Stage};
+//! use actgaze_train::{RunInfo, TrainContext, recipe};
 //! use burn::tensor::Device;
 //!
 //! let cfg = ExperimentConfig::load("configs/smoke.toml".as_ref())?;
 //! let info = RunInfo { git_commit: "unknown".into(), backend: "flex".into(), device: "cpu".into(), threads: 2 };
-//! let mut ctx = TrainContext::prepare(cfg.clone(), "runs/smoke".as_ref(), Device::flex(), &info, false, true)?;
-//! let summary = policy_stage::train_policy(&mut ctx, "stage1", &cfg.stage1.optim, policy_stage::PolicyInit::Scratch, Some(cfg.stage1.eps_act), None)?;
-//! println!("Stage I: {} steps, validation loss {}", summary.steps, summary.val_loss);
+//! let mut ctx = TrainContext::prepare(cfg, "runs/smoke".as_ref(), Device::flex(), &info, false, true)?;
+//! let stage1 = recipe::ensure(&mut ctx, Stage::Stage1, false)?;
+//! println!("Stage I: {} steps, validation loss {}", stage1.summary().steps, stage1.summary().val_loss);
 //! # Ok::<(), actgaze_train::TrainError>(())
 //! ```
 
@@ -42,9 +46,11 @@ pub mod parallel;
 pub mod pcgrad;
 pub mod policy_stage;
 pub mod pretrain;
+pub mod recipe;
 pub mod relevance;
 pub mod schedule;
 pub mod stage2;
+pub mod stage_loop;
 pub mod state;
 
 pub use context::{RunInfo, TrainContext, VIEWS};

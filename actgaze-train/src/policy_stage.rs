@@ -1,4 +1,4 @@
-//! The policy training loop of all three policy stages:
+//! The policy stages' step, on the one [`crate::stage_loop`]:
 //!
 //! - **Stage I** (`stage1`): policy initialization from scratch with `L_act`, stopped by the
 //!   validation action loss `eps_act` or the step cap.
@@ -13,12 +13,11 @@
 //!   terms' gradients come from two forward/backward passes (burn has no `retain_graph`) and
 //!   are combined by [`crate::pcgrad::pcgrad`].
 //!
-//! One step: sample frames, draw `(t, noise)`, losses, backward, global-norm clip, AdamW with
-//! warm-up + cosine learning rate. A non-finite loss stops the run with the step and the batch's
-//! frames named.
+//! One step: draw `(t, noise)` for the loop's frames, losses, backward, global-norm clip, AdamW
+//! with warm-up + cosine learning rate. A non-finite loss stops the run with the step and the
+//! batch's frames named.
 
-use std::time::Instant;
-
+use actgaze_core::Stage;
 use actgaze_core::config::OptimConfig;
 use actgaze_gaze::{GazeHead, GazeInput};
 use actgaze_policy::{
@@ -26,19 +25,16 @@ use actgaze_policy::{
     TokenObservation,
 };
 use burn::module::Module;
-use burn::optim::{AdamWConfig, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::context::TrainContext;
-use crate::error::{Result, TrainError};
-use crate::grads::clip_global_norm;
+use crate::error::Result;
 use crate::parallel::refine_grads;
-use crate::schedule::learning_rate;
+use crate::stage_loop::{Begin, Method, StepAt, StepOutput, Trainee, Validated, make_optimizer};
 use crate::state::{
-    PolicySaver, RngState, Start, TrainerState, clear_resume, other_slot, save_output, save_resume,
-    start_or_resume,
+    PolicySaver, TrainerState, clear_resume, save_output, save_resume, start_or_resume,
 };
 
 /// Validation frames per pass (spread evenly over the validation episodes).
@@ -47,61 +43,10 @@ pub const VAL_FRAMES: usize = 128;
 /// Where a policy stage starts.
 #[derive(Debug, Clone)]
 pub enum PolicyInit {
-    /// Fresh weights from the config's seed.
+    /// Fresh weights from the config's seed and the stage's salt.
     Scratch,
     /// The weights of a saved stage output (e.g. `stage1`).
     From(String),
-}
-
-/// What a finished policy stage reports.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct StageSummary {
-    /// The stage.
-    pub stage: String,
-    /// Optimization steps taken in total.
-    pub steps: usize,
-    /// Final validation action loss.
-    pub val_loss: f32,
-    /// Whether the stopping rule (`eps_act`) ended the stage before the cap.
-    pub stopped_early: bool,
-    /// Wall time of this invocation, seconds.
-    pub wall_s: f64,
-}
-
-/// The summary of a stage output saved earlier (read from its checkpoint JSON's trainer state),
-/// for pipelines that skip finished stages.
-///
-/// # Errors
-/// [`TrainError::Resume`] when the JSON is unreadable or has no trainer state.
-pub fn summary_of(ctx: &TrainContext, name: &str) -> Result<StageSummary> {
-    let meta = ctx.run.checkpoint_meta(name);
-    let bad = |reason: String| TrainError::Resume {
-        path: meta.clone(),
-        reason,
-    };
-    let value: serde_json::Value =
-        actgaze_core::run::read_json(&meta).map_err(|e| bad(e.to_string()))?;
-    let extra: crate::state::Extra = value
-        .get("extra")
-        .cloned()
-        .and_then(|e| serde_json::from_value(e).ok())
-        .unwrap_or_default();
-    let state = TrainerState::from_extra(&extra)
-        .ok_or_else(|| bad("no trainer state in `extra`".into()))?;
-    Ok(StageSummary {
-        stage: name.to_string(),
-        steps: state.step,
-        val_loss: state.val_loss.unwrap_or(f32::NAN),
-        stopped_early: false,
-        wall_s: 0.0,
-    })
-}
-
-/// The AdamW optimizer of a stage.
-pub fn make_optimizer(cfg: &OptimConfig) -> ModuleOptimizer {
-    AdamWConfig::new()
-        .with_weight_decay(cfg.weight_decay)
-        .init()
 }
 
 /// The mean validation action loss of `net` over the fixed validation frames, under a fixed
@@ -124,26 +69,6 @@ pub fn validation_loss(ctx: &TrainContext, net: &PolicyNet) -> Result<f32> {
         total += values.iter().map(|&v| v as f64).sum::<f64>();
     }
     Ok((total / frames.len().max(1) as f64) as f32)
-}
-
-pub(crate) fn check_finite(
-    what: &'static str,
-    value: f32,
-    stage: &str,
-    step: usize,
-    ctx: &TrainContext,
-    frames: &[crate::data::FrameRef],
-) -> Result<()> {
-    if value.is_finite() {
-        return Ok(());
-    }
-    Err(TrainError::NonFinite {
-        what,
-        value,
-        stage: stage.to_string(),
-        step,
-        frames: ctx.data.describe(frames),
-    })
 }
 
 /// The checkpoint contents of this run's policy (config, tokenizer, statistics).
@@ -219,158 +144,190 @@ pub(crate) fn frozen_vision(ctx: &TrainContext, mut net: PolicyNet) -> PolicyNet
     net
 }
 
-/// Trains a policy: Stage I (`stage1`, `eps_act` stopping, `align = None`), the base
-/// continuation (`base`, `align = None`) or Stage III (`stage3`, with `align`).
-///
-/// # Errors
-/// Data, model, checkpoint and non-finite-loss errors.
-pub fn train_policy(
-    ctx: &mut TrainContext,
-    stage: &str,
-    optim_cfg: &OptimConfig,
+/// A policy stage as a [`Method`]: Stage I (`eps_act` stopping, no alignment), the base
+/// continuation (no alignment) or Stage III (with `align`).
+pub struct PolicyMethod<'a> {
+    stage: Stage,
+    optim: OptimConfig,
     init: PolicyInit,
     eps_act: Option<f32>,
-    align: Option<&Alignment>,
-) -> Result<StageSummary> {
-    let started = Instant::now();
-    let train_device = ctx.device.clone().autodiff();
-    let net_config = ctx.policy_config();
-    let saver = PolicySaver(policy_contents(ctx, &net_config));
-    let stage_seed = ctx.cfg.seed.wrapping_add(match stage {
-        "stage1" => 1,
-        "base" => 2,
-        _ => 3,
-    });
+    align: Option<&'a Alignment>,
+    saver: PolicySaver,
+}
 
-    let Start {
-        model: mut net,
-        mut optim,
-        mut rng,
-        step: start,
-        mut slot,
-        mut val_loss,
-    } = start_or_resume(
-        ctx,
-        &saver,
-        stage,
-        || make_optimizer(optim_cfg),
-        &train_device,
-        |ctx| {
-            let net = match &init {
-                PolicyInit::Scratch => {
-                    train_device.seed(stage_seed);
-                    net_config.init(&train_device)?
-                }
-                PolicyInit::From(name) => ctx.load_policy(name, &train_device)?,
-            };
-            Ok((net, ChaCha8Rng::seed_from_u64(stage_seed)))
-        },
-    )?;
+impl<'a> PolicyMethod<'a> {
+    /// Stage I of `ctx`'s config, from `init` (scratch or the pretrained network).
+    pub fn stage1(ctx: &TrainContext, init: PolicyInit) -> Self {
+        Self::new(
+            ctx,
+            Stage::Stage1,
+            ctx.cfg.stage1.optim.clone(),
+            init,
+            Some(ctx.cfg.stage1.eps_act),
+            None,
+        )
+    }
 
-    net = frozen_vision(ctx, net);
-    let progress = ctx.progress(stage, optim_cfg.steps as u64, start as u64);
-    let mut stopped_early = false;
-    let mut step = start;
-    while step < optim_cfg.steps {
-        let frames = ctx.data.sample_train(optim_cfg.batch_size, &mut rng);
-        let batch = ctx.data.batch(&frames, &train_device)?;
-        let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, &mut rng)?;
-        let (grads, value, extra) = match align {
+    /// The base continuation: Stage I's policy with Stage III's optimizer settings and steps.
+    pub fn base(ctx: &TrainContext) -> Self {
+        Self::new(
+            ctx,
+            Stage::Base,
+            ctx.cfg.stage3.optim.clone(),
+            PolicyInit::From(Stage::Base.source()),
+            None,
+            None,
+        )
+    }
+
+    /// Stage III of `stage`'s round (a [`Stage::Refine`]): from [`Stage::source`], aligned with
+    /// `align`, with Stage III's optimizer settings.
+    pub fn refine(ctx: &TrainContext, stage: Stage, align: &'a Alignment) -> Self {
+        Self::new(
+            ctx,
+            stage,
+            ctx.cfg.stage3.optim.clone(),
+            PolicyInit::From(stage.source()),
+            None,
+            Some(align),
+        )
+    }
+
+    /// Any policy stage: `stage` names it and salts its seeds; `eps_act` stops it early;
+    /// `align` adds Stage III's alignment term.
+    pub fn new(
+        ctx: &TrainContext,
+        stage: Stage,
+        optim: OptimConfig,
+        init: PolicyInit,
+        eps_act: Option<f32>,
+        align: Option<&'a Alignment>,
+    ) -> Self {
+        PolicyMethod {
+            stage,
+            optim,
+            init,
+            eps_act,
+            align,
+            saver: PolicySaver(policy_contents(ctx, &ctx.policy_config())),
+        }
+    }
+}
+
+impl Method for PolicyMethod<'_> {
+    type Models = Trainee<PolicyNet>;
+
+    fn stage(&self) -> Stage {
+        self.stage
+    }
+
+    fn optim(&self) -> &OptimConfig {
+        &self.optim
+    }
+
+    fn start(&mut self, ctx: &mut TrainContext) -> Result<Begin<Self::Models>> {
+        let train_device = ctx.device.clone().autodiff();
+        let net_config = ctx.policy_config();
+        let (init_salt, rng_salt) = self.stage.salts();
+        let (seed, init) = (ctx.cfg.seed, &self.init);
+        let start = start_or_resume(
+            ctx,
+            &self.saver,
+            &self.stage.name(),
+            || make_optimizer(&self.optim),
+            &train_device,
+            |ctx| {
+                let net = match init {
+                    PolicyInit::Scratch => {
+                        train_device.seed(seed.wrapping_add(init_salt));
+                        net_config.init(&train_device)?
+                    }
+                    PolicyInit::From(name) => ctx.load_policy(name, &train_device)?,
+                };
+                Ok((net, ChaCha8Rng::seed_from_u64(seed.wrapping_add(rng_salt))))
+            },
+        )?;
+        let mut begin = Begin::from(start);
+        begin.models.model = frozen_vision(ctx, begin.models.model);
+        Ok(begin)
+    }
+
+    fn step(
+        &mut self,
+        at: &StepAt<'_>,
+        t: Self::Models,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(Self::Models, StepOutput)> {
+        let train_device = at.ctx.device.clone().autodiff();
+        let shards = self.optim.shards;
+        let batch = at.ctx.data.batch(at.frames, &train_device)?;
+        let flow = FlowSample::draw(batch.actions.clone(), &at.ctx.cfg.policy, rng)?;
+        let mut record = Vec::new();
+        let (grads, value) = match self.align {
             None => {
                 let (grads, value) =
-                    crate::parallel::action_grads(&net, &batch.obs, &flow, optim_cfg.shards)?;
-                check_finite("action loss", value, stage, step, ctx, &frames)?;
-                (grads, value, Vec::new())
+                    crate::parallel::action_grads(&t.model, &batch.obs, &flow, shards)?;
+                at.finite("action loss", value)?;
+                (grads, value)
             }
             Some(a) => {
                 let g_hat = a.g_hat(&batch.obs, &train_device)?;
                 let s = refine_grads(
-                    &net,
-                    &batch.obs,
-                    &flow,
-                    g_hat,
-                    a.lambda,
-                    a.pcgrad,
-                    optim_cfg.shards,
+                    &t.model, &batch.obs, &flow, g_hat, a.lambda, a.pcgrad, shards,
                 )?;
-                check_finite("action loss", s.act, stage, step, ctx, &frames)?;
-                check_finite("alignment loss", s.align, stage, step, ctx, &frames)?;
-                let mut extra = vec![("align_loss", s.align as f64)];
+                at.finite("action loss", s.act)?;
+                at.finite("alignment loss", s.align)?;
+                record.push(("align_loss", f64::from(s.align)));
                 if let Some(c) = s.cosine {
-                    extra.push(("grad_cosine", c));
+                    record.push(("grad_cosine", c));
                 }
-                (s.grads, s.act, extra)
+                (s.grads, s.act)
             }
         };
-        let (grads, grad_norm) = clip_global_norm(&net, grads, optim_cfg.grad_clip);
-        let lr = learning_rate(step, optim_cfg);
-        net = optim.step(lr, net, grads);
-        step += 1;
-        progress.set_position(step as u64);
-        progress.set_message(format!("loss {value:.4}"));
-
-        let mut record = vec![("loss", value as f64), ("lr", lr), ("grad_norm", grad_norm)];
-        record.extend(extra);
-        let validate = step % optim_cfg.val_every == 0 || step == optim_cfg.steps;
-        if validate {
-            let v = validation_loss(ctx, &net.valid())?;
-            val_loss = Some(v);
-            record.push(("val_loss", v as f64));
-            ctx.line(
-                &progress,
-                format!("{stage} step {step}: loss {value:.4}, val {v:.4}"),
-            );
-            if eps_act.is_some_and(|eps| v < eps) {
-                stopped_early = true;
-            }
-        }
-        ctx.metrics.log(stage, step, &record)?;
-        let done = stopped_early || step == optim_cfg.steps;
-        if !done && step % optim_cfg.checkpoint_every == 0 {
-            let state = TrainerState {
-                stage: stage.to_string(),
-                step,
-                done: false,
-                rng: RngState::capture(&rng),
-                val_loss,
-                optim_sha256: None,
-            };
-            save_resume(&ctx.run, &saver, &net, &optim, &state, slot)?;
-            slot = other_slot(slot);
-            if ctx.interrupt_after == Some(step) {
-                return Err(TrainError::Interrupted {
-                    stage: stage.to_string(),
-                    step,
-                });
-            }
-        }
-        if stopped_early {
-            progress.println(format!(
-                "{stage}: validation loss below eps_act at step {step}"
-            ));
-            break;
-        }
+        let (t, u) = t.update(grads, at.step, &self.optim);
+        record.splice(0..0, [("lr", u.lr), ("grad_norm", u.grad_norm)]);
+        Ok((
+            t,
+            StepOutput {
+                loss: value,
+                record,
+                message: format!("loss {value:.4}"),
+            },
+        ))
     }
-    progress.finish_and_clear();
-    let val_loss = match val_loss {
-        Some(v) => v,
-        None => validation_loss(ctx, &net.valid())?,
-    };
-    let state = TrainerState {
-        stage: stage.to_string(),
-        step,
-        done: true,
-        rng: RngState::capture(&rng),
-        val_loss: Some(val_loss),
-        optim_sha256: None,
-    };
-    save_output(&ctx.run, stage, &saver, &net.valid(), &state)?;
-    clear_resume(&ctx.run, stage);
-    Ok(StageSummary {
-        stage: stage.to_string(),
-        steps: step,
-        val_loss,
-        stopped_early,
-        wall_s: started.elapsed().as_secs_f64(),
-    })
+
+    fn validate(&self, ctx: &TrainContext, t: &Self::Models) -> Result<Validated> {
+        Ok(validation_loss(ctx, &t.model.valid())?.into())
+    }
+
+    fn stop(&self, val_loss: f32) -> bool {
+        self.eps_act.is_some_and(|eps| val_loss < eps)
+    }
+
+    fn save_resume(
+        &self,
+        ctx: &TrainContext,
+        t: &Self::Models,
+        state: &TrainerState,
+        slot: char,
+    ) -> Result<()> {
+        save_resume(&ctx.run, &self.saver, &t.model, &t.optim, state, slot)
+    }
+
+    fn save_output(
+        &self,
+        ctx: &TrainContext,
+        t: &Self::Models,
+        state: &TrainerState,
+    ) -> Result<()> {
+        save_output(
+            &ctx.run,
+            &self.stage.output(),
+            &self.saver,
+            &t.model.valid(),
+            state,
+        )?;
+        clear_resume(&ctx.run, &self.stage.name());
+        Ok(())
+    }
 }

@@ -16,8 +16,8 @@
 //! everywhere but the encoder, is where Stage I starts.
 
 use std::path::Path;
-use std::time::Instant;
 
+use actgaze_core::Stage;
 use actgaze_core::config::OptimConfig;
 use actgaze_core::{NormKind, Normalizer};
 use actgaze_policy::{PolicyNet, save_checkpoint};
@@ -34,16 +34,13 @@ use rand_chacha::ChaCha8Rng;
 use crate::context::{TrainContext, VIEWS};
 use crate::data::{FrameRef, dataset_dir, replay_demos};
 use crate::error::Result;
-use crate::grads::clip_global_norm;
 use crate::parallel::{ScalarF32, mean_loss_grads};
-use crate::policy_stage::{PolicyInit, StageSummary, make_optimizer, policy_contents};
-use crate::schedule::learning_rate;
+use crate::policy_stage::{PolicyInit, policy_contents};
+use crate::stage_loop::{Begin, Method, StageSummary, StepAt, StepOutput, Trainee, Validated};
+use crate::state::TrainerState;
 
 /// The checkpoint name of the pretrained network.
-pub const PRETRAINED: &str = "pretrained";
-/// The seed salt of Stage I's initialization: the pretrained network's other weights are
-/// exactly the ones Stage I from scratch would start with.
-const STAGE1_SALT: u64 = 1;
+pub use actgaze_core::stage::PRETRAINED;
 /// Regression targets per frame (see [`pose_targets`]).
 pub const TARGETS: usize = 14;
 /// Pooling queries per view in [`PoseHead`]; the first [`KEYPOINTS`] are the keypoint scores.
@@ -242,18 +239,7 @@ pub fn stage1_init(ctx: &mut TrainContext) -> Result<PolicyInit> {
     if ctx.cfg.pretrain.optim.steps == 0 {
         return Ok(PolicyInit::Scratch);
     }
-    if ctx.run.checkpoint_meta(PRETRAINED).is_file() {
-        println!(
-            "{PRETRAINED}: saved in {}, reused",
-            ctx.run.root().display()
-        );
-    } else {
-        let s = pretrain_encoder(ctx)?;
-        println!(
-            "{PRETRAINED}: {} steps, validation pose loss {:.4} (1 = the mean) ({:.0} s)",
-            s.steps, s.val_loss, s.wall_s
-        );
-    }
+    crate::recipe::ensure(ctx, Stage::Pretrain, true)?;
     Ok(PolicyInit::From(PRETRAINED.into()))
 }
 
@@ -265,114 +251,164 @@ pub fn stage1_init(ctx: &mut TrainContext) -> Result<PolicyInit> {
 /// # Errors
 /// Dataset replay, batch, non-finite loss and checkpoint errors.
 pub fn pretrain_encoder(ctx: &mut TrainContext) -> Result<StageSummary> {
-    let started = Instant::now();
-    let optim_cfg: OptimConfig = ctx.cfg.pretrain.optim.clone();
-    let dir = dataset_dir(&ctx.cfg, ctx.data.dataset.task);
-    let side = ctx.data.dataset.sim.image_side;
-    let keypoint_weight = ctx.cfg.pretrain.keypoint_weight;
-    let replayed = replay_demos(&ctx.data.dataset, &dir, |ep| {
-        (pose_targets(ep), keypoint_targets(ep, side))
-    })?;
-    let points = |frames: &[FrameRef], device: &Device| {
-        let p: Vec<Keypoints> = frames.iter().map(|f| replayed[f.episode][f.t].1).collect();
-        keypoint_batch(&p, side, device)
-    };
-    let rows: Vec<[f32; TARGETS]> = replayed.iter().flatten().map(|r| r.0).collect();
-    let norm = Normalizer::fit(NormKind::ZScore, &rows, TARGETS)?;
-    let targets = |frames: &[FrameRef], device: &Device| {
+    let mut method = PretrainMethod::new(ctx)?;
+    crate::stage_loop::run(ctx, &mut method)
+}
+
+/// Perception pretraining as a [`Method`].
+struct PretrainMethod {
+    optim: OptimConfig,
+    keypoint_weight: f32,
+    side: usize,
+    /// Per episode and step: the pose targets and the keypoints.
+    replayed: Vec<Vec<([f32; TARGETS], Keypoints)>>,
+    norm: Normalizer,
+    val: Vec<FrameRef>,
+}
+
+impl PretrainMethod {
+    fn new(ctx: &TrainContext) -> Result<Self> {
+        let dir = dataset_dir(&ctx.cfg, ctx.data.dataset.task);
+        let side = ctx.data.dataset.sim.image_side;
+        let replayed = replay_demos(&ctx.data.dataset, &dir, |ep| {
+            (pose_targets(ep), keypoint_targets(ep, side))
+        })?;
+        let rows: Vec<[f32; TARGETS]> = replayed.iter().flatten().map(|r| r.0).collect();
+        let norm = Normalizer::fit(NormKind::ZScore, &rows, TARGETS)?;
+        Ok(PretrainMethod {
+            optim: ctx.cfg.pretrain.optim.clone(),
+            keypoint_weight: ctx.cfg.pretrain.keypoint_weight,
+            side,
+            replayed,
+            norm,
+            val: ctx.data.val_subset(VAL_FRAMES),
+        })
+    }
+
+    fn points(&self, frames: &[FrameRef], device: &Device) -> KeypointBatch {
+        let p: Vec<Keypoints> = frames
+            .iter()
+            .map(|f| self.replayed[f.episode][f.t].1)
+            .collect();
+        keypoint_batch(&p, self.side, device)
+    }
+
+    fn targets(&self, frames: &[FrameRef], device: &Device) -> Tensor<2> {
         let mut v: Vec<f32> = frames
             .iter()
-            .flat_map(|f| replayed[f.episode][f.t].0)
+            .flat_map(|f| self.replayed[f.episode][f.t].0)
             .collect();
-        norm.normalize(&mut v);
+        self.norm.normalize(&mut v);
         Tensor::<2>::from_data(TensorData::new(v, [frames.len(), TARGETS]), device)
-    };
+    }
+}
 
-    let net_config = ctx.policy_config();
-    let train_device = ctx.device.clone().autodiff();
-    train_device.seed(ctx.cfg.seed.wrapping_add(STAGE1_SALT));
-    let net = net_config.init(&train_device)?;
-    let head = PoseHead::new(ctx.cfg.vision.d_model, VIEWS, &train_device);
-    let mut model = Pretrainer { net, head };
-    let mut optim = make_optimizer(&optim_cfg);
-    let mut rng = ChaCha8Rng::seed_from_u64(ctx.cfg.seed ^ 0x9E7_0000);
-    let val = ctx.data.val_subset(VAL_FRAMES);
-    let progress = ctx.progress("pretrain", optim_cfg.steps as u64, 0);
-    let mut val_loss = f32::NAN;
-    for step in 0..optim_cfg.steps {
-        let frames = ctx.data.sample_train(optim_cfg.batch_size, &mut rng);
-        let (grads, value) =
-            mean_loss_grads(&model, frames.len(), optim_cfg.shards, |m, start, len| {
+impl Method for PretrainMethod {
+    type Models = Trainee<Pretrainer>;
+
+    fn stage(&self) -> Stage {
+        Stage::Pretrain
+    }
+
+    fn optim(&self) -> &OptimConfig {
+        &self.optim
+    }
+
+    fn start(&mut self, ctx: &mut TrainContext) -> Result<Begin<Self::Models>> {
+        let train_device = ctx.device.clone().autodiff();
+        let (init_salt, _) = Stage::Pretrain.salts();
+        train_device.seed(ctx.cfg.seed.wrapping_add(init_salt));
+        let net = ctx.policy_config().init(&train_device)?;
+        let head = PoseHead::new(ctx.cfg.vision.d_model, VIEWS, &train_device);
+        Ok(Begin {
+            models: Trainee::new(Pretrainer { net, head }, &self.optim),
+            rng: ChaCha8Rng::seed_from_u64(ctx.cfg.seed ^ 0x9E7_0000),
+            step: 0,
+            slot: 'a',
+            val_loss: None,
+        })
+    }
+
+    fn step(
+        &mut self,
+        at: &StepAt<'_>,
+        t: Self::Models,
+        _rng: &mut ChaCha8Rng,
+    ) -> Result<(Self::Models, StepOutput)> {
+        let train_device = at.ctx.device.clone().autodiff();
+        let frames = at.frames;
+        let weight = self.keypoint_weight;
+        let (grads, value) = mean_loss_grads(
+            &t.model,
+            frames.len(),
+            self.optim.shards,
+            |m, start, len| {
                 let part = &frames[start..start + len];
-                let keypoints = (keypoint_weight > 0.0).then(|| points(part, &train_device));
-                let (pose, keypoint) = pose_loss(
-                    m,
-                    ctx,
-                    part,
-                    &targets(part, &train_device),
-                    keypoints.as_ref(),
-                    &train_device,
-                )?;
+                let keypoints = (weight > 0.0).then(|| self.points(part, &train_device));
+                let targets = self.targets(part, &train_device);
+                let (pose, keypoint) =
+                    pose_loss(m, at.ctx, part, &targets, keypoints.as_ref(), &train_device)?;
                 let slots = (len * VIEWS * KEYPOINTS) as f32;
                 Ok(match keypoint {
-                    Some(k) => pose + k * (keypoint_weight / slots),
+                    Some(k) => pose + k * (weight / slots),
                     None => pose,
                 })
-            })?;
-        crate::policy_stage::check_finite("pose loss", value, "pretrain", step, ctx, &frames)?;
-        let (grads, grad_norm) = clip_global_norm(&model, grads, optim_cfg.grad_clip);
-        let lr = learning_rate(step, &optim_cfg);
-        model = optim.step(lr, model, grads);
-        progress.set_position(step as u64 + 1);
-        let mut record = vec![("loss", value as f64), ("lr", lr), ("grad_norm", grad_norm)];
-        if (step + 1) % optim_cfg.val_every == 0 || step + 1 == optim_cfg.steps {
-            let m = model.valid();
-            let (mut total, mut total_kp, mut seen) = (0.0f64, 0.0f64, 0.0f64);
-            for c in val.chunks(32) {
-                let keypoints = points(c, &ctx.device);
-                let (l, kp) = pose_loss(
-                    &m,
-                    ctx,
-                    c,
-                    &targets(c, &ctx.device),
-                    Some(&keypoints),
-                    &ctx.device,
-                )?;
-                total += f64::from(l.into_scalar_f32()) * c.len() as f64;
-                if let Some(kp) = kp {
-                    total_kp += f64::from(kp.into_scalar_f32());
-                }
-                seen += keypoints.count as f64;
-            }
-            val_loss = (total / val.len().max(1) as f64) as f32;
-            // Mean cross-entropy per in-view keypoint (ln 256 = 5.55 for a uniform guess).
-            let val_kp = total_kp / seen.max(1.0);
-            record.push(("val_loss", val_loss as f64));
-            record.push(("val_keypoint_loss", val_kp));
-            ctx.line(
-                &progress,
-                format!(
-                    "pretrain step {}: loss {value:.4}, val pose {val_loss:.4}, val keypoint \
-                     {val_kp:.3} (uniform {:.3})",
-                    step + 1,
-                    (actgaze_core::PATCHES_PER_VIEW as f64).ln()
-                ),
-            );
-        }
-        ctx.metrics.log("pretrain", step + 1, &record)?;
+            },
+        )?;
+        at.finite("pose loss", value)?;
+        let (t, u) = t.update(grads, at.step, &self.optim);
+        Ok((
+            t,
+            StepOutput {
+                loss: value,
+                record: vec![("lr", u.lr), ("grad_norm", u.grad_norm)],
+                message: format!("loss {value:.4}"),
+            },
+        ))
     }
-    progress.finish_and_clear();
-    save_checkpoint(
-        &model.net.valid(),
-        &policy_contents(ctx, &net_config),
-        &ctx.run.checkpoint(PRETRAINED),
-        &ctx.run.checkpoint_meta(PRETRAINED),
-    )?;
-    Ok(StageSummary {
-        stage: "pretrain".into(),
-        steps: optim_cfg.steps,
-        val_loss,
-        stopped_early: false,
-        wall_s: started.elapsed().as_secs_f64(),
-    })
+
+    /// The validation pose loss, and the mean cross-entropy per in-view keypoint
+    /// (`val_keypoint_loss`; ln 256 = 5.55 for a uniform guess).
+    fn validate(&self, ctx: &TrainContext, t: &Self::Models) -> Result<Validated> {
+        let m = t.model.valid();
+        let (mut total, mut total_kp, mut seen) = (0.0f64, 0.0f64, 0.0f64);
+        for c in self.val.chunks(32) {
+            let keypoints = self.points(c, &ctx.device);
+            let targets = self.targets(c, &ctx.device);
+            let (l, kp) = pose_loss(&m, ctx, c, &targets, Some(&keypoints), &ctx.device)?;
+            total += f64::from(l.into_scalar_f32()) * c.len() as f64;
+            if let Some(kp) = kp {
+                total_kp += f64::from(kp.into_scalar_f32());
+            }
+            seen += keypoints.count as f64;
+        }
+        Ok(Validated {
+            loss: (total / self.val.len().max(1) as f64) as f32,
+            extra: vec![("val_keypoint_loss", total_kp / seen.max(1.0))],
+        })
+    }
+
+    fn resumable(&self) -> bool {
+        false
+    }
+
+    fn save_resume(
+        &self,
+        _: &TrainContext,
+        _: &Self::Models,
+        _: &TrainerState,
+        _: char,
+    ) -> Result<()> {
+        Ok(())
+    }
+
+    fn save_output(&self, ctx: &TrainContext, t: &Self::Models, _: &TrainerState) -> Result<()> {
+        save_checkpoint(
+            &t.model.net.valid(),
+            &policy_contents(ctx, &ctx.policy_config()),
+            &ctx.run.checkpoint(PRETRAINED),
+            &ctx.run.checkpoint_meta(PRETRAINED),
+        )?;
+        Ok(())
+    }
 }

@@ -3,8 +3,8 @@
 //! trained from scratch on the counterfactual relevance of each batch ([`crate::relevance`]):
 //! `L_gaze = - sum_v w_{t,v} sum_k q_{t,v,k} log q_hat_{t,v,k}` plus the camera-mass term.
 
-use std::time::Instant;
-
+use actgaze_core::Stage;
+use actgaze_core::config::OptimConfig;
 use actgaze_gaze::{
     GazeHead, GazeHeadConfig, GazeInput, GazeLossConfig, GazeLossInput, GazeTargets,
     SampledCandidates,
@@ -17,14 +17,11 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::context::TrainContext;
 use crate::data::FrameRef;
-use crate::error::{Result, TrainError};
-use crate::grads::clip_global_norm;
-use crate::policy_stage::{StageSummary, make_optimizer};
+use crate::error::Result;
 use crate::relevance::{InterventionSpec, Relevance, estimate};
-use crate::schedule::learning_rate;
+use crate::stage_loop::{Begin, Method, StepAt, StepOutput, Trainee, Validated, make_optimizer};
 use crate::state::{
-    GazeSaver, RngState, Start, TrainerState, clear_resume, other_slot, save_output, save_resume,
-    start_or_resume,
+    GazeSaver, TrainerState, clear_resume, save_output, save_resume, start_or_resume,
 };
 
 /// Frames of the fixed validation batch of Stage II.
@@ -136,27 +133,13 @@ pub enum Supervision {
     ActionOnly,
 }
 
-/// What one Stage II run reads and writes.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct GazeStage {
-    /// The name in `metrics.jsonl` and of the resume slots (`stage2`).
-    pub stage: String,
-    /// The frozen policy checkpoint the head learns from (`stage1`).
-    pub policy: String,
-    /// The output gaze checkpoint (`gaze`).
-    pub out: String,
-    /// Its supervision.
-    pub supervision: Supervision,
-}
-
-impl GazeStage {
-    /// The paper's Stage II: `stage2`, from `stage1`, into `gaze`, counterfactual targets.
-    pub fn standard() -> GazeStage {
-        GazeStage {
-            stage: "stage2".into(),
-            policy: "stage1".into(),
-            out: "gaze".into(),
-            supervision: Supervision::Counterfactual,
+impl Supervision {
+    /// The supervision of a Stage II stage: [`Stage::GazeActionOnly`] is the ablation, every
+    /// other stage the paper's.
+    pub fn of(stage: Stage) -> Supervision {
+        match stage {
+            Stage::GazeActionOnly => Supervision::ActionOnly,
+            _ => Supervision::Counterfactual,
         }
     }
 }
@@ -213,175 +196,178 @@ fn normalized_entropy(g: burn::tensor::Tensor<2>) -> f32 {
     (total / b.max(1) as f64 / (n as f64).ln()) as f32
 }
 
-/// Runs Stage II: trains the gaze head on the frozen Stage I policy and saves `gaze`.
-///
-/// # Errors
-/// Data, policy, gaze, checkpoint and non-finite-loss errors.
-pub fn train_gaze(ctx: &mut TrainContext) -> Result<StageSummary> {
-    train_gaze_stage(ctx, &GazeStage::standard())
+/// Stage II as a [`Method`]: the gaze head of [`Stage::Gaze`] (counterfactual relevance
+/// targets) or of [`Stage::GazeActionOnly`] (the ablation), learning from the frozen policy
+/// [`Stage::source`].
+pub struct GazeMethod {
+    stage: Stage,
+    optim: OptimConfig,
+    /// The frozen policy on the inference device.
+    policy: PolicyNet,
+    /// The same weights on the training device, for the ablation's backward pass.
+    policy_ad: Option<PolicyNet>,
+    spec: InterventionSpec,
+    camera_mass_weight: f32,
+    /// The fixed validation batch (built after the head's initialization, in [`Method::start`]).
+    val: Option<Validation>,
 }
 
-/// Runs one Stage II as `spec` says (the standard one, a later refinement round's, or the
-/// action-only ablation's) and saves the head as `spec.out`.
-///
-/// # Errors
-/// Data, policy, gaze, checkpoint and non-finite-loss errors.
-pub fn train_gaze_stage(ctx: &mut TrainContext, gs: &GazeStage) -> Result<StageSummary> {
-    let stage = gs.stage.as_str();
-    let started = Instant::now();
-    let optim_cfg = ctx.cfg.stage2.optim.clone();
-    let train_device = ctx.device.clone().autodiff();
-    let policy = ctx.load_policy(&gs.policy, &ctx.device)?;
-    // The ablation backpropagates through the frozen policy, so it needs it on autodiff.
-    let policy_ad = match gs.supervision {
-        Supervision::ActionOnly => Some(ctx.load_policy(&gs.policy, &train_device)?),
-        Supervision::Counterfactual => None,
-    };
-    let spec = intervention_spec(ctx)?;
-    let weight = ctx.cfg.gaze.camera_mass_weight;
-    let saver = GazeSaver;
-
-    let seed = ctx.cfg.seed;
-    let Start {
-        model: mut head,
-        mut optim,
-        mut rng,
-        step: start,
-        mut slot,
-        ..
-    } = start_or_resume(
-        ctx,
-        &saver,
-        stage,
-        || make_optimizer(&optim_cfg),
-        &train_device,
-        |ctx| {
-            train_device.seed(seed.wrapping_add(20));
-            let head = head_config(ctx).init(&train_device)?;
-            Ok((head, ChaCha8Rng::seed_from_u64(seed.wrapping_add(21))))
-        },
-    )?;
-
-    // A fixed validation batch: the same frames, candidates and (t, noise) at every pass.
-    let val_frames = ctx.data.val_subset(VAL_FRAMES);
-    let mut val_rng = ChaCha8Rng::seed_from_u64(ctx.cfg.seed ^ 0x5EED_0000_0000_0002);
-    let val = match &policy_ad {
-        None => Validation::Relevance(relevance_batch(
-            ctx,
-            &policy,
-            &spec,
-            &val_frames,
-            &mut val_rng,
-        )?),
-        Some(_) => {
-            let batch = ctx.data.batch(&val_frames, &ctx.device)?;
-            let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, &mut val_rng)?;
-            Validation::Action(Box::new(batch), flow)
-        }
-    };
-    let validate = |head: &GazeHead| -> Result<f32> {
-        Ok(match &val {
-            Validation::Relevance(b) => scalar(gaze_loss(&head.valid(), &spec, b, weight)?.loss),
-            // All on the inference device: no graph.
-            Validation::Action(b, flow) => {
-                scalar(action_only_loss(&head.valid(), &policy, &policy, &b.obs, flow)?.0)
+impl GazeMethod {
+    /// Stage II `stage` of `ctx`'s run: loads its frozen policy.
+    ///
+    /// # Errors
+    /// Checkpoint errors naming the file; an invalid candidate set.
+    pub fn new(ctx: &TrainContext, stage: Stage) -> Result<Self> {
+        let source = stage.source();
+        let policy = ctx.load_policy(&source, &ctx.device)?;
+        // The ablation backpropagates through the frozen policy, so it needs it on autodiff.
+        let policy_ad = match Supervision::of(stage) {
+            Supervision::ActionOnly => {
+                Some(ctx.load_policy(&source, &ctx.device.clone().autodiff())?)
             }
+            Supervision::Counterfactual => None,
+        };
+        Ok(GazeMethod {
+            stage,
+            optim: ctx.cfg.stage2.optim.clone(),
+            policy,
+            policy_ad,
+            spec: intervention_spec(ctx)?,
+            camera_mass_weight: ctx.cfg.gaze.camera_mass_weight,
+            val: None,
         })
-    };
+    }
+}
 
-    let progress = ctx.progress(stage, optim_cfg.steps as u64, start as u64);
-    let mut step = start;
-    let mut val_loss = None;
-    while step < optim_cfg.steps {
-        let frames = ctx.data.sample_train(optim_cfg.batch_size, &mut rng);
-        let (loss, mut record) = match &policy_ad {
+impl Method for GazeMethod {
+    type Models = Trainee<GazeHead>;
+
+    fn stage(&self) -> Stage {
+        self.stage
+    }
+
+    fn optim(&self) -> &OptimConfig {
+        &self.optim
+    }
+
+    fn start(&mut self, ctx: &mut TrainContext) -> Result<Begin<Self::Models>> {
+        let train_device = ctx.device.clone().autodiff();
+        let (init_salt, rng_salt) = self.stage.salts();
+        let seed = ctx.cfg.seed;
+        let start = start_or_resume(
+            ctx,
+            &GazeSaver,
+            &self.stage.name(),
+            || make_optimizer(&self.optim),
+            &train_device,
+            |ctx| {
+                train_device.seed(seed.wrapping_add(init_salt));
+                let head = head_config(ctx).init(&train_device)?;
+                Ok((head, ChaCha8Rng::seed_from_u64(seed.wrapping_add(rng_salt))))
+            },
+        )?;
+        // A fixed validation batch: the same frames, candidates and (t, noise) at every pass.
+        let val_frames = ctx.data.val_subset(VAL_FRAMES);
+        let mut val_rng = ChaCha8Rng::seed_from_u64(ctx.cfg.seed ^ 0x5EED_0000_0000_0002);
+        self.val = Some(match &self.policy_ad {
+            None => Validation::Relevance(relevance_batch(
+                ctx,
+                &self.policy,
+                &self.spec,
+                &val_frames,
+                &mut val_rng,
+            )?),
+            Some(_) => {
+                let batch = ctx.data.batch(&val_frames, &ctx.device)?;
+                let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, &mut val_rng)?;
+                Validation::Action(Box::new(batch), flow)
+            }
+        });
+        Ok(start.into())
+    }
+
+    fn step(
+        &mut self,
+        at: &StepAt<'_>,
+        t: Self::Models,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(Self::Models, StepOutput)> {
+        let ctx = at.ctx;
+        let (loss, mut record) = match &self.policy_ad {
             None => {
-                let batch = relevance_batch(ctx, &policy, &spec, &frames, &mut rng)?;
-                let out = gaze_loss(&head, &spec, &batch, weight)?;
-                let clean: f32 = batch.relevance.clean_loss.iter().sum::<f32>()
-                    / batch.relevance.clean_loss.len() as f32;
+                let batch = relevance_batch(ctx, &self.policy, &self.spec, at.frames, rng)?;
+                let out = gaze_loss(&t.model, &self.spec, &batch, self.camera_mass_weight)?;
+                let clean = &batch.relevance.clean_loss;
+                let clean: f32 = clean.iter().sum::<f32>() / clean.len() as f32;
                 let record = vec![
-                    ("candidate_term", scalar(out.candidate_term) as f64),
-                    ("camera_term", scalar(out.camera_term) as f64),
-                    ("clean_action_loss", clean as f64),
+                    ("candidate_term", f64::from(scalar(out.candidate_term))),
+                    ("camera_term", f64::from(scalar(out.camera_term))),
+                    ("clean_action_loss", f64::from(clean)),
                 ];
                 (out.loss, record)
             }
             Some(p) => {
-                let batch = ctx.data.batch(&frames, &train_device)?;
-                let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, &mut rng)?;
-                let (loss, entropy) = action_only_loss(&head, &policy, p, &batch.obs, &flow)?;
-                (loss, vec![("gaze_entropy", entropy as f64)])
+                let batch = ctx.data.batch(at.frames, &ctx.device.clone().autodiff())?;
+                let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, rng)?;
+                let (loss, entropy) =
+                    action_only_loss(&t.model, &self.policy, p, &batch.obs, &flow)?;
+                (loss, vec![("gaze_entropy", f64::from(entropy))])
             }
         };
         let value = scalar(loss.clone());
-        if !value.is_finite() {
-            return Err(TrainError::NonFinite {
-                what: "gaze loss",
-                value,
-                stage: stage.to_string(),
-                step,
-                frames: ctx.data.describe(&frames),
-            });
-        }
-        let grads = GradientsParams::from_grads(loss.backward(), &head);
-        let (grads, grad_norm) = clip_global_norm(&head, grads, optim_cfg.grad_clip);
-        let lr = learning_rate(step, &optim_cfg);
-        head = optim.step(lr, head, grads);
-        step += 1;
-        progress.set_position(step as u64);
-        progress.set_message(format!("gaze loss {value:.4}"));
-        record.splice(0..0, [("loss", value as f64)]);
-        record.extend([("lr", lr), ("grad_norm", grad_norm)]);
-        if step % optim_cfg.val_every == 0 || step == optim_cfg.steps {
-            let v = validate(&head)?;
-            val_loss = Some(v);
-            record.push(("val_loss", v as f64));
-            ctx.line(
-                &progress,
-                format!("{stage} step {step}: loss {value:.4}, val {v:.4}"),
-            );
-        }
-        ctx.metrics.log(stage, step, &record)?;
-        if step < optim_cfg.steps && step % optim_cfg.checkpoint_every == 0 {
-            let state = TrainerState {
-                stage: stage.into(),
-                step,
-                done: false,
-                rng: RngState::capture(&rng),
-                val_loss,
-                optim_sha256: None,
-            };
-            save_resume(&ctx.run, &saver, &head, &optim, &state, slot)?;
-            slot = other_slot(slot);
-            if ctx.interrupt_after == Some(step) {
-                return Err(TrainError::Interrupted {
-                    stage: stage.to_string(),
-                    step,
-                });
-            }
-        }
+        at.finite("gaze loss", value)?;
+        let grads = GradientsParams::from_grads(loss.backward(), &t.model);
+        let (t, u) = t.update(grads, at.step, &self.optim);
+        record.extend([("lr", u.lr), ("grad_norm", u.grad_norm)]);
+        Ok((
+            t,
+            StepOutput {
+                loss: value,
+                record,
+                message: format!("gaze loss {value:.4}"),
+            },
+        ))
     }
-    progress.finish_and_clear();
-    let val = match val_loss {
-        Some(v) => v,
-        None => validate(&head)?,
-    };
-    let state = TrainerState {
-        stage: stage.into(),
-        step,
-        done: true,
-        rng: RngState::capture(&rng),
-        val_loss: Some(val),
-        optim_sha256: None,
-    };
-    save_output(&ctx.run, &gs.out, &saver, &head.valid(), &state)?;
-    clear_resume(&ctx.run, stage);
-    Ok(StageSummary {
-        stage: stage.into(),
-        steps: step,
-        val_loss: val,
-        stopped_early: false,
-        wall_s: started.elapsed().as_secs_f64(),
-    })
+
+    fn validate(&self, _ctx: &TrainContext, t: &Self::Models) -> Result<Validated> {
+        let head = t.model.valid();
+        let loss = match &self.val {
+            Some(Validation::Relevance(b)) => {
+                scalar(gaze_loss(&head, &self.spec, b, self.camera_mass_weight)?.loss)
+            }
+            // All on the inference device: no graph.
+            Some(Validation::Action(b, flow)) => {
+                scalar(action_only_loss(&head, &self.policy, &self.policy, &b.obs, flow)?.0)
+            }
+            None => f32::NAN,
+        };
+        Ok(loss.into())
+    }
+
+    fn save_resume(
+        &self,
+        ctx: &TrainContext,
+        t: &Self::Models,
+        state: &TrainerState,
+        slot: char,
+    ) -> Result<()> {
+        save_resume(&ctx.run, &GazeSaver, &t.model, &t.optim, state, slot)
+    }
+
+    fn save_output(
+        &self,
+        ctx: &TrainContext,
+        t: &Self::Models,
+        state: &TrainerState,
+    ) -> Result<()> {
+        save_output(
+            &ctx.run,
+            &self.stage.output(),
+            &GazeSaver,
+            &t.model.valid(),
+            state,
+        )?;
+        clear_resume(&ctx.run, &self.stage.name());
+        Ok(())
+    }
 }

@@ -5,8 +5,10 @@
 use std::path::{Path, PathBuf};
 
 use actgaze_core::ExperimentConfig;
+use actgaze_core::Stage;
 use actgaze_core::config::Kernels;
-use actgaze_train::policy_stage::{PolicyInit, train_policy};
+use actgaze_train::policy_stage::{PolicyInit, PolicyMethod};
+use actgaze_train::stage_loop;
 use actgaze_train::{RunInfo, TrainContext};
 use burn::tensor::Device;
 
@@ -46,15 +48,15 @@ fn stage1(data: &Path, out: &Path, kernels: Kernels) -> (Vec<f64>, f32) {
     };
     let mut ctx = TrainContext::prepare(cfg.clone(), out, Device::flex(), &info, false, false)
         .expect("prepare");
-    let summary = train_policy(
-        &mut ctx,
-        "stage1",
-        &cfg.stage1.optim,
+    let mut stage1 = PolicyMethod::new(
+        &ctx,
+        Stage::Stage1,
+        cfg.stage1.optim.clone(),
         PolicyInit::Scratch,
         None,
         None,
-    )
-    .expect("stage 1");
+    );
+    let summary = stage_loop::run(&mut ctx, &mut stage1).expect("stage 1");
     let metrics = std::fs::read_to_string(out.join("metrics.jsonl")).expect("metrics");
     let losses = metrics
         .lines()

@@ -247,9 +247,15 @@ fn a_frozen_vision_encoder_leaves_stage1_where_pretraining_put_it() {
     cfg.stage1.optim.checkpoint_every = 3;
     let mut ctx = context(&cfg, &dir.join("run"));
     let init = stage1_init(&mut ctx).expect("pretrains");
-    let optim = cfg.stage1.optim.clone();
-    actgaze_train::policy_stage::train_policy(&mut ctx, "stage1", &optim, init, None, None)
-        .expect("stage 1");
+    let mut stage1 = actgaze_train::policy_stage::PolicyMethod::new(
+        &ctx,
+        actgaze_core::Stage::Stage1,
+        cfg.stage1.optim.clone(),
+        init,
+        None,
+        None,
+    );
+    actgaze_train::stage_loop::run(&mut ctx, &mut stage1).expect("stage 1");
     let pretrained = ctx.load_policy(PRETRAINED, &Device::flex()).expect("loads");
     let stage1 = ctx.load_policy("stage1", &Device::flex()).expect("loads");
     assert_eq!(

@@ -4,7 +4,8 @@
 use std::path::{Path, PathBuf};
 
 use actgaze_core::ExperimentConfig;
-use actgaze_train::policy_stage::{PolicyInit, train_policy};
+use actgaze_train::policy_stage::{PolicyInit, PolicyMethod};
+use actgaze_train::stage_loop::{self, StageSummary};
 use actgaze_train::{RunInfo, TrainContext, TrainError};
 use burn::tensor::Device;
 
@@ -44,16 +45,9 @@ fn context(cfg: &ExperimentConfig, out: &Path, resume: bool) -> TrainContext {
         .expect("prepare")
 }
 
-fn stage1(ctx: &mut TrainContext) -> Result<actgaze_train::policy_stage::StageSummary, TrainError> {
-    let optim = ctx.cfg.stage1.optim.clone();
-    train_policy(
-        ctx,
-        "stage1",
-        &optim,
-        PolicyInit::Scratch,
-        Some(ctx.cfg.stage1.eps_act),
-        None,
-    )
+fn stage1(ctx: &mut TrainContext) -> Result<StageSummary, TrainError> {
+    let mut method = PolicyMethod::stage1(ctx, PolicyInit::Scratch);
+    stage_loop::run(ctx, &mut method)
 }
 
 fn read(path: PathBuf) -> Vec<u8> {

@@ -14,8 +14,8 @@ use actgaze_policy::{
 };
 use actgaze_train::grads::{combine, dot, scale};
 use actgaze_train::pcgrad::{clone_grads, pcgrad, project_conflicting};
-use actgaze_train::policy_stage::make_optimizer;
 use actgaze_train::relevance::{InterventionSpec, VariantPath, estimate, estimate_with};
+use actgaze_train::stage_loop::make_optimizer;
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};

@@ -6,43 +6,47 @@ use std::time::Instant;
 
 use actgaze_core::{Condition, ExperimentConfig, TaskName};
 use actgaze_sim::Dataset;
-use actgaze_train::policy_stage::{Alignment, PolicyInit, train_policy};
+use actgaze_train::recipe::{self, Part};
 use actgaze_train::{RunInfo, TrainContext};
 use anyhow::{Context, bail};
 
 use crate::backend::SelectedBackend;
 
-/// A pipeline stage of `cargo xtask train --stages`.
+/// A pipeline step of `cargo xtask train --stages`: a training part, or the evaluation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
-pub enum Stage {
-    /// Stage I: policy initialization.
-    One,
-    /// Stage II: action-to-gaze distillation.
-    Two,
-    /// Stage III and the base continuation.
-    Three,
+pub enum Step {
+    /// Training: perception pretraining and Stage I, Stage II, or the base and Stage III.
+    Train(Part),
     /// Closed-loop evaluation and the report.
     Eval,
 }
 
+/// Every step, in order.
+pub const ALL: [Step; 4] = [
+    Step::Train(Part::One),
+    Step::Train(Part::Two),
+    Step::Train(Part::Three),
+    Step::Eval,
+];
+
 /// Parses `all` or a comma-separated list of `1`, `2`, `3`, `eval`.
-pub fn parse_stages(text: &str) -> anyhow::Result<Vec<Stage>> {
+pub fn parse_stages(text: &str) -> anyhow::Result<Vec<Step>> {
     if text.trim() == "all" {
-        return Ok(vec![Stage::One, Stage::Two, Stage::Three, Stage::Eval]);
+        return Ok(ALL.to_vec());
     }
-    let mut stages = Vec::new();
+    let mut steps = Vec::new();
     for part in text.split(',').map(str::trim) {
-        stages.push(match part {
-            "1" => Stage::One,
-            "2" => Stage::Two,
-            "3" => Stage::Three,
-            "eval" => Stage::Eval,
+        steps.push(match part {
+            "1" => Step::Train(Part::One),
+            "2" => Step::Train(Part::Two),
+            "3" => Step::Train(Part::Three),
+            "eval" => Step::Eval,
             other => bail!("--stages: unknown stage `{other}` (use 1, 2, 3, eval or all)"),
         });
     }
-    stages.sort();
-    stages.dedup();
-    Ok(stages)
+    steps.sort();
+    steps.dedup();
+    Ok(steps)
 }
 
 /// The commit of the working tree, or `unknown` outside a git checkout.
@@ -73,11 +77,11 @@ pub fn loss_curves(dir: &Path) {
     }
 }
 
-/// `cargo xtask train`.
+/// `cargo xtask train`: the recipe's training parts, then the report.
 pub fn train(
     cfg: ExperimentConfig,
     out: &Path,
-    stages: &[Stage],
+    steps: &[Step],
     resume: bool,
     backend: &SelectedBackend,
 ) -> anyhow::Result<()> {
@@ -102,116 +106,37 @@ pub fn train(
         resume,
         true,
     )?;
-    // With --resume, a stage whose output is already saved is done: it is skipped, never
-    // retrained over its output.
-    let layout = actgaze_core::run::RunLayout::new(out);
-    let saved = |name: &str| resume && layout.checkpoint_meta(name).is_file();
-    for &stage in stages {
-        let outputs: &[&str] = match stage {
-            Stage::One => &["stage1"],
-            Stage::Two => &["gaze"],
-            Stage::Three => &["base", "stage3"],
-            Stage::Eval => &[],
-        };
-        if !outputs.is_empty() && outputs.iter().all(|n| saved(n)) {
-            println!(
-                "{}: already saved in {}, skipped",
-                outputs.join(" and "),
-                out.display()
-            );
-            continue;
-        }
-        if stage == Stage::Eval && resume && out.join("report.json").is_file() {
+    let parts: Vec<Part> = steps
+        .iter()
+        .filter_map(|s| match s {
+            Step::Train(p) => Some(*p),
+            Step::Eval => None,
+        })
+        .collect();
+    recipe::train(&mut ctx, &parts)?;
+    if steps.contains(&Step::Eval) {
+        if resume && out.join("report.json").is_file() {
             println!(
                 "eval: {} exists, skipped",
                 out.join("report.json").display()
             );
-            continue;
-        }
-        match stage {
-            Stage::One => {
-                let init = actgaze_train::pretrain::stage1_init(&mut ctx)?;
-                let s = train_policy(
-                    &mut ctx,
-                    "stage1",
-                    &cfg.stage1.optim,
-                    init,
-                    Some(cfg.stage1.eps_act),
-                    None,
-                )?;
-                println!(
-                    "stage1: {} steps, validation action loss {:.5}{} ({:.0} s)",
-                    s.steps,
-                    s.val_loss,
-                    if s.stopped_early {
-                        " (below eps_act)"
-                    } else {
-                        ""
-                    },
-                    s.wall_s
-                );
-            }
-            Stage::Two => {
-                let s = actgaze_train::stage2::train_gaze(&mut ctx)?;
-                println!(
-                    "stage2: {} steps, validation gaze loss {:.4} ({:.0} s)",
-                    s.steps, s.val_loss, s.wall_s
-                );
-            }
-            Stage::Three => {
-                let optim = cfg.stage3.optim.clone();
-                let base = if saved("base") {
-                    actgaze_train::policy_stage::summary_of(&ctx, "base")?
-                } else {
-                    train_policy(
-                        &mut ctx,
-                        "base",
-                        &optim,
-                        PolicyInit::From("stage1".into()),
-                        None,
-                        None,
-                    )?
-                };
-                println!(
-                    "base: {} more steps of Stage I, validation action loss {:.5} ({:.0} s)",
-                    base.steps, base.val_loss, base.wall_s
-                );
-                let align = Alignment::load(&ctx, "gaze", "stage1")?;
-                let s = train_policy(
-                    &mut ctx,
-                    "stage3",
-                    &optim,
-                    PolicyInit::From("stage1".into()),
-                    None,
-                    Some(&align),
-                )?;
-                println!(
-                    "stage3: {} steps, validation action loss {:.5} (base {:.5}, change {:+.5}) ({:.0} s)",
-                    s.steps,
-                    s.val_loss,
-                    base.val_loss,
-                    s.val_loss - base.val_loss,
-                    s.wall_s
-                );
-            }
-            Stage::Eval => {
-                let seeds = actgaze_sim::eval_seeds(cfg.eval.seed_start, cfg.eval.episodes)?;
-                let stem = actgaze_eval::report::free_stem(out, "report");
-                let (report, path) = actgaze_eval::report::evaluate_and_report(
-                    out,
-                    &stem,
-                    Condition::Clean,
-                    &seeds,
-                    &actgaze_eval::report::Methods::standard(out),
-                    &backend.device,
-                    backend.name,
-                )?;
-                println!("\n{}", actgaze_eval::report::to_markdown(&report));
-                println!(
-                    "wrote {} (and .md, -records.json, -heatmaps/)",
-                    path.display()
-                );
-            }
+        } else {
+            let seeds = actgaze_sim::eval_seeds(cfg.eval.seed_start, cfg.eval.episodes)?;
+            let stem = actgaze_eval::report::free_stem(out, "report");
+            let (report, path) = actgaze_eval::report::evaluate_and_report(
+                out,
+                &stem,
+                Condition::Clean,
+                &seeds,
+                &actgaze_eval::report::Methods::standard(out),
+                &backend.device,
+                backend.name,
+            )?;
+            println!("\n{}", actgaze_eval::report::to_markdown(&report));
+            println!(
+                "wrote {} (and .md, -records.json, -heatmaps/)",
+                path.display()
+            );
         }
     }
     loss_curves(out);
@@ -303,7 +228,7 @@ mod tests {
         assert_eq!(parse_stages("all").expect("valid").len(), 4);
         assert_eq!(
             parse_stages("3,1").expect("valid"),
-            vec![Stage::One, Stage::Three]
+            vec![Step::Train(Part::One), Step::Train(Part::Three)]
         );
         assert!(parse_stages("4").is_err());
     }

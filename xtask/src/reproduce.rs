@@ -26,18 +26,18 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use actgaze_core::Stage;
 use actgaze_core::run::{RunLayout, atomic_write, read_json, write_json};
+use actgaze_core::stage::{BASE, JOINT, JOINT_GAZE, STAGE1, STAGE3};
 use actgaze_core::{Condition, ExperimentConfig, TaskName};
 use actgaze_eval::report::{Methods, Report, Success, evaluate_and_report};
-use actgaze_train::joint::{JOINT, JOINT_GAZE, train_joint};
-use actgaze_train::policy_stage::{Alignment, PolicyInit, train_policy};
-use actgaze_train::stage2::{GazeStage, Supervision, train_gaze_stage};
+use actgaze_train::recipe;
 use actgaze_train::{RunInfo, TrainContext};
 use anyhow::{Context, bail};
 use serde::{Deserialize, Serialize};
 
 use crate::backend::SelectedBackend;
-use crate::commands::{Stage, git_commit, train};
+use crate::commands::{ALL, git_commit, train};
 
 /// One experiment of the reproduction.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -431,46 +431,6 @@ fn seeds(cfg: &ExperimentConfig) -> anyhow::Result<Vec<u64>> {
     )?)
 }
 
-/// Stage III on `head` (reading `frozen`'s tokens), from `init`, saved as `out_name`.
-fn refine(
-    ctx: &mut TrainContext,
-    head: &str,
-    frozen: &str,
-    init: &str,
-    out_name: &str,
-) -> anyhow::Result<()> {
-    if ctx.run.checkpoint_meta(out_name).is_file() {
-        return Ok(());
-    }
-    let cfg = ctx.cfg.clone();
-    let align = Alignment::load(ctx, head, frozen)?;
-    let s = train_policy(
-        ctx,
-        out_name,
-        &cfg.stage3.optim,
-        PolicyInit::From(init.into()),
-        None,
-        Some(&align),
-    )?;
-    println!(
-        "{out_name}: {} steps, validation action loss {:.5} ({:.0} s)",
-        s.steps, s.val_loss, s.wall_s
-    );
-    Ok(())
-}
-
-fn gaze_stage(ctx: &mut TrainContext, gs: &GazeStage) -> anyhow::Result<()> {
-    if ctx.run.checkpoint_meta(&gs.out).is_file() {
-        return Ok(());
-    }
-    let s = train_gaze_stage(ctx, gs)?;
-    println!(
-        "{}: {} steps, validation loss {:.5} ({:.0} s)",
-        gs.stage, s.steps, s.val_loss, s.wall_s
-    );
-    Ok(())
-}
-
 fn report(
     dir: &Path,
     stem: &str,
@@ -525,8 +485,7 @@ fn run_one(
     match &exp {
         Experiment::Main(task) => {
             let c = task_config(cfg, *task);
-            let stages = [Stage::One, Stage::Two, Stage::Three, Stage::Eval];
-            train(c, &out.join(id), &stages, true, backend)?;
+            train(c, &out.join(id), &ALL, true, backend)?;
         }
         Experiment::NoCf(task) => {
             let c = task_config(cfg, *task);
@@ -534,18 +493,10 @@ fn run_one(
             let mut ctx =
                 TrainContext::prepare(c.clone(), &dir, backend.device.clone(), &info, true, true)?;
             let main = RunLayout::new(out.join(Experiment::Main(*task).id()));
-            copy_checkpoint(&main, "stage1", &ctx.run, "stage1")?;
-            copy_checkpoint(&main, "base", &ctx.run, "base")?;
-            gaze_stage(
-                &mut ctx,
-                &GazeStage {
-                    stage: "stage2-nocf".into(),
-                    policy: "stage1".into(),
-                    out: "gaze".into(),
-                    supervision: Supervision::ActionOnly,
-                },
-            )?;
-            refine(&mut ctx, "gaze", "stage1", "stage1", "stage3")?;
+            copy_checkpoint(&main, STAGE1, &ctx.run, STAGE1)?;
+            copy_checkpoint(&main, BASE, &ctx.run, BASE)?;
+            recipe::ensure(&mut ctx, Stage::GazeActionOnly, true)?;
+            recipe::ensure(&mut ctx, Stage::Refine { round: 1 }, true)?;
             let mut methods = Methods::standard(&dir);
             methods.skip_base_episodes = true;
             report(&dir, "report", Condition::Clean, &c, &methods, backend)?;
@@ -555,13 +506,7 @@ fn run_one(
             let dir = out.join(id);
             let mut ctx =
                 TrainContext::prepare(c.clone(), &dir, backend.device.clone(), &info, true, true)?;
-            if !ctx.run.checkpoint_meta(JOINT).is_file() {
-                let s = train_joint(&mut ctx)?;
-                println!(
-                    "{JOINT}: {} steps, validation action loss {:.5} ({:.0} s)",
-                    s.steps, s.val_loss, s.wall_s
-                );
-            }
+            recipe::ensure(&mut ctx, Stage::Joint, true)?;
             let methods = Methods {
                 base: None,
                 gaze: Some((JOINT_GAZE.into(), JOINT.into())),
@@ -587,26 +532,17 @@ fn run_one(
             let dir = out.join(format!("rounds-{}", r.refinement_task));
             let mut ctx =
                 TrainContext::prepare(c.clone(), &dir, backend.device.clone(), &info, true, true)?;
+            let (gaze, refine) = (Stage::Gaze { round: *k }, Stage::Refine { round: *k });
             if *k == 2 {
                 let main = RunLayout::new(out.join(Experiment::Main(r.refinement_task).id()));
-                copy_checkpoint(&main, "stage3", &ctx.run, "stage3-r1")?;
+                copy_checkpoint(&main, STAGE3, &ctx.run, &refine.source())?;
             }
-            let prev = format!("stage3-r{}", k - 1);
-            let (head, policy) = (format!("gaze-r{k}"), format!("stage3-r{k}"));
-            gaze_stage(
-                &mut ctx,
-                &GazeStage {
-                    stage: format!("stage2-r{k}"),
-                    policy: prev.clone(),
-                    out: head.clone(),
-                    supervision: Supervision::Counterfactual,
-                },
-            )?;
-            refine(&mut ctx, &head, &prev, &prev, &policy)?;
+            recipe::ensure(&mut ctx, gaze, true)?;
+            recipe::ensure(&mut ctx, refine, true)?;
             let methods = Methods {
                 base: None,
-                gaze: Some((head, prev)),
-                refined: Some(policy),
+                gaze: Some((gaze.output(), gaze.source())),
+                refined: Some(refine.output()),
                 skip_base_episodes: true,
             };
             report(

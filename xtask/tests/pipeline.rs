@@ -3,9 +3,10 @@
 
 use std::path::{Path, PathBuf};
 
-use actgaze_core::{Condition, ExperimentConfig};
-use actgaze_train::policy_stage::{Alignment, PolicyInit, train_policy};
-use actgaze_train::{RunInfo, TrainContext, TrainError};
+use actgaze_core::{Condition, ExperimentConfig, Stage};
+use actgaze_train::recipe::{self, Part};
+use actgaze_train::stage_loop::summary_of;
+use actgaze_train::{RunInfo, TrainContext};
 
 use burn::tensor::Device;
 
@@ -37,18 +38,6 @@ fn context(cfg: &ExperimentConfig, out: &Path, resume: bool) -> TrainContext {
         .expect("prepare")
 }
 
-fn stage1(ctx: &mut TrainContext) -> Result<actgaze_train::policy_stage::StageSummary, TrainError> {
-    let optim = ctx.cfg.stage1.optim.clone();
-    train_policy(
-        ctx,
-        "stage1",
-        &optim,
-        PolicyInit::Scratch,
-        Some(ctx.cfg.stage1.eps_act),
-        None,
-    )
-}
-
 fn read(path: PathBuf) -> Vec<u8> {
     std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
@@ -67,48 +56,24 @@ fn the_smoke_pipeline_writes_every_output_and_a_consistent_report() {
     let cfg = smoke(&root.join("data"));
     let out = root.join("run");
     let mut ctx = context(&cfg, &out, false);
-    let s1 = stage1(&mut ctx).expect("stage 1");
+    // The recipe `cargo xtask train` runs, one part at a time.
+    recipe::train(&mut ctx, &[Part::One]).expect("stage 1");
+    let s1 = summary_of(&ctx, Stage::Stage1).expect("stage 1 saved");
     assert_eq!(s1.steps, cfg.stage1.optim.steps);
     assert!(s1.val_loss.is_finite());
 
     let stage1_weights = read(ctx.run.checkpoint("stage1"));
-    let s2 = actgaze_train::stage2::train_gaze(&mut ctx).expect("stage 2");
+    recipe::train(&mut ctx, &[Part::Two]).expect("stage 2");
+    let s2 = summary_of(&ctx, Stage::Gaze { round: 1 }).expect("stage 2 saved");
     assert_eq!(s2.steps, cfg.stage2.optim.steps);
     // Stage II freezes the policy: its weights are bit-identical afterwards.
     assert_eq!(read(ctx.run.checkpoint("stage1")), stage1_weights);
     assert!(metric(&out, "stage2", "loss").iter().all(|v| v.is_finite()));
 
-    let optim = cfg.stage3.optim.clone();
-    let base = train_policy(
-        &mut ctx,
-        "base",
-        &optim,
-        PolicyInit::From("stage1".into()),
-        None,
-        None,
-    )
-    .expect("base");
-    let align = Alignment {
-        head: actgaze_gaze::load_gaze_head(
-            &ctx.run.checkpoint("gaze"),
-            &ctx.run.checkpoint_meta("gaze"),
-            &ctx.device,
-        )
-        .expect("gaze head")
-        .0,
-        frozen: ctx.load_policy("stage1", &ctx.device).expect("stage1"),
-        lambda: 1.0,
-        pcgrad: true,
-    };
-    let s3 = train_policy(
-        &mut ctx,
-        "stage3",
-        &optim,
-        PolicyInit::From("stage1".into()),
-        None,
-        Some(&align),
-    )
-    .expect("stage 3");
+    recipe::train(&mut ctx, &[Part::Three]).expect("base and stage 3");
+    let base = summary_of(&ctx, Stage::Base).expect("base saved");
+    let s3 = summary_of(&ctx, Stage::Refine { round: 1 }).expect("stage 3 saved");
+    let optim = &cfg.stage3.optim;
     assert_eq!(
         base.steps, s3.steps,
         "base and ActGaze take the same number of steps"

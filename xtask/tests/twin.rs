@@ -1,8 +1,8 @@
 //! The PyTorch twin (`bench/twin.py`) describes the same network as the Rust model: every
 //! parameter name and shape, their order and the total, at both sizes of `cargo xtask bench`
 //! (`configs/quick.toml` and `configs/bench-probe.toml`). The twin's table is computed without
-//! torch (`twin.py describe`), so only `python3` (3.11 or newer, for `tomllib`) is needed; without
-//! it the tests say so and pass.
+//! torch (`twin.py describe`), so only `python3` (3.11 or newer, for `tomllib`) is needed. Without
+//! it the tests fail and say what is missing; `ACTGAZE_SKIP_TWIN=1` skips them on purpose.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -20,20 +20,26 @@ fn root() -> PathBuf {
         .to_path_buf()
 }
 
-/// The twin's `(table, total)`, or `None` (after a skip message) without a usable python3.
+/// The twin's `(table, total)`, or `None` when `ACTGAZE_SKIP_TWIN=1` asks to skip. A missing
+/// or too old python3 fails the test with what to install: a test that passes without checking
+/// anything would hide a twin that drifted from the model.
 fn twin_describe(config: &Path) -> Option<(Vec<ParamShape>, usize)> {
+    if std::env::var_os("ACTGAZE_SKIP_TWIN").is_some_and(|v| v == "1") {
+        eprintln!("skipped: ACTGAZE_SKIP_TWIN=1");
+        return None;
+    }
     let probe = Command::new("python3")
         .args(["-c", "import sys, tomllib; sys.exit(0)"])
         .output();
     match probe {
-        Err(e) => {
-            eprintln!("skipped: python3 is not on PATH ({e})");
-            return None;
-        }
-        Ok(out) if !out.status.success() => {
-            eprintln!("skipped: python3 has no tomllib (the twin needs Python 3.11 or newer)");
-            return None;
-        }
+        Err(e) => panic!(
+            "python3 is not on PATH ({e}): the twin check needs Python 3.11 or newer (install \
+             it, or set ACTGAZE_SKIP_TWIN=1 to skip this test on purpose)"
+        ),
+        Ok(out) if !out.status.success() => panic!(
+            "python3 has no tomllib: the twin check needs Python 3.11 or newer (install it, or \
+             set ACTGAZE_SKIP_TWIN=1 to skip this test on purpose)"
+        ),
         Ok(_) => {}
     }
     let out = Command::new("python3")

@@ -1,0 +1,150 @@
+//! Which stages a run trains, from which checkpoints, in what order: the one recipe that
+//! `cargo xtask train`, `cargo xtask reproduce` and the tests run.
+//!
+//! [`ensure`] trains one [`Stage`] with its method on the [`crate::stage_loop`], from the
+//! checkpoints the stage names ([`Stage::source`], [`Stage::head`]), unless its output is
+//! already saved and the caller skips saved outputs. [`train`] runs the paper's pipeline parts
+//! (`--stages 1,2,3`): perception pretraining and Stage I, Stage II, then the base continuation
+//! and Stage III, which take the same number of steps.
+
+use actgaze_core::Stage;
+
+use crate::context::TrainContext;
+use crate::error::Result;
+use crate::joint::JointMethod;
+use crate::policy_stage::{Alignment, PolicyMethod};
+use crate::pretrain::{pretrain_encoder, stage1_init};
+use crate::stage_loop::{StageSummary, run, summary_of};
+use crate::stage2::GazeMethod;
+
+/// A part of the paper's pipeline, as `cargo xtask train --stages` names them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Part {
+    /// Perception pretraining (when configured) and Stage I.
+    One,
+    /// Stage II.
+    Two,
+    /// The base continuation and Stage III.
+    Three,
+}
+
+/// How [`ensure`] left a stage.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Outcome {
+    /// Trained now.
+    Trained(StageSummary),
+    /// Its output was saved already; the summary is read back from it.
+    Saved(StageSummary),
+}
+
+impl Outcome {
+    /// The stage's summary either way.
+    pub fn summary(&self) -> &StageSummary {
+        match self {
+            Outcome::Trained(s) | Outcome::Saved(s) => s,
+        }
+    }
+}
+
+/// Trains `stage` of `ctx`'s run, or, with `skip_saved` and its output on disk, reads back its
+/// summary. Stage I includes the perception pretraining it starts from; the joint ablation
+/// starts where Stage I starts.
+///
+/// # Errors
+/// Whatever the stage's method and checkpoints return.
+pub fn ensure(ctx: &mut TrainContext, stage: Stage, skip_saved: bool) -> Result<Outcome> {
+    if skip_saved && ctx.run.checkpoint_meta(&stage.output()).is_file() {
+        let s = match stage {
+            // Pretraining is not resumable and keeps no trainer state.
+            Stage::Pretrain => StageSummary {
+                stage: stage.name(),
+                steps: ctx.cfg.pretrain.optim.steps,
+                val_loss: f32::NAN,
+                stopped_early: false,
+                wall_s: 0.0,
+            },
+            _ => summary_of(ctx, stage)?,
+        };
+        say(
+            ctx,
+            format!("{stage}: saved in {}, reused", ctx.run.root().display()),
+        );
+        return Ok(Outcome::Saved(s));
+    }
+    let s = match stage {
+        Stage::Pretrain => pretrain_encoder(ctx)?,
+        Stage::Stage1 => {
+            let init = stage1_init(ctx)?;
+            run(ctx, &mut PolicyMethod::stage1(ctx, init))?
+        }
+        Stage::Base => run(ctx, &mut PolicyMethod::base(ctx))?,
+        Stage::Gaze { .. } | Stage::GazeActionOnly => run(ctx, &mut GazeMethod::new(ctx, stage)?)?,
+        Stage::Refine { .. } => {
+            let align = Alignment::load(ctx, &stage.head(), &stage.source())?;
+            run(ctx, &mut PolicyMethod::refine(ctx, stage, &align))?
+        }
+        Stage::Joint => {
+            let init = stage1_init(ctx)?;
+            run(ctx, &mut JointMethod::new(ctx, init)?)?
+        }
+    };
+    say(ctx, line(&s));
+    Ok(Outcome::Trained(s))
+}
+
+/// Runs `parts` of the pipeline in order; with `ctx.resume` a stage whose output is saved is
+/// skipped, never retrained over its output, and an interrupted stage continues from its slot.
+///
+/// # Errors
+/// See [`ensure`].
+pub fn train(ctx: &mut TrainContext, parts: &[Part]) -> Result<()> {
+    let skip = ctx.resume;
+    for part in parts {
+        match part {
+            Part::One => {
+                ensure(ctx, Stage::Stage1, skip)?;
+            }
+            Part::Two => {
+                ensure(ctx, Stage::Gaze { round: 1 }, skip)?;
+            }
+            Part::Three => {
+                let base = ensure(ctx, Stage::Base, skip)?;
+                let refined = ensure(ctx, Stage::Refine { round: 1 }, skip)?;
+                let (b, r) = (base.summary(), refined.summary());
+                say(
+                    ctx,
+                    format!(
+                        "{}: {} steps against base's {}, validation action loss change {:+.5}",
+                        r.stage,
+                        r.steps,
+                        b.steps,
+                        r.val_loss - b.val_loss
+                    ),
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The line a finished stage prints.
+pub fn line(s: &StageSummary) -> String {
+    format!(
+        "{}: {} steps, validation loss {:.5}{} ({:.0} s)",
+        s.stage,
+        s.steps,
+        s.val_loss,
+        if s.stopped_early {
+            " (below eps_act)"
+        } else {
+            ""
+        },
+        s.wall_s
+    )
+}
+
+fn say(ctx: &TrainContext, line: String) {
+    if ctx.verbose {
+        println!("{line}");
+    }
+}
