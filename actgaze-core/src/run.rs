@@ -1,6 +1,7 @@
-//! The run-directory layout and its metadata schema, shared by the trainer (which writes runs)
-//! and the evaluator (which reads them) so that neither depends on the other; and atomic file
-//! writes, so that an interrupted write never replaces a good file with half a file.
+//! The run-directory layout, its metadata schema and the metric line of `metrics.jsonl`, shared
+//! by the trainer (which writes runs) and the evaluator (which reads them) so that neither
+//! depends on the other; and atomic file writes, so that an interrupted write never replaces a
+//! good file with half a file.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -87,6 +88,91 @@ pub struct RunMetadata {
 impl RunMetadata {
     /// The current schema version.
     pub const SCHEMA: u32 = 1;
+}
+
+/// One line of `metrics.jsonl`: what a stage measured at one optimization step. Training writes
+/// these lines and the loss curves and `--resume` read them back, through this one type. A field
+/// the stage does not measure is absent from its line; a non-finite value is written as `null`
+/// and read back as absent.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct MetricLine {
+    /// The stage (`actgaze_core::Stage::name`).
+    pub stage: String,
+    /// Optimization steps completed.
+    pub step: usize,
+    /// The stage's training loss (action, gaze or pose loss).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss: Option<f64>,
+    /// Learning rate of the step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lr: Option<f64>,
+    /// Global gradient norm before clipping.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grad_norm: Option<f64>,
+    /// Validation loss, on validation steps.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_loss: Option<f64>,
+    /// Stage III and the joint ablation: `||alpha - g_hat||^2`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub align_loss: Option<f64>,
+    /// Stage III and the joint ablation with PCGrad: cosine of the two terms' gradients.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grad_cosine: Option<f64>,
+    /// Stage II: the within-view candidate term of `L_gaze`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub candidate_term: Option<f64>,
+    /// Stage II: the camera-mass term of `L_gaze`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_term: Option<f64>,
+    /// Stage II: the frozen policy's action loss on the clean batch.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clean_action_loss: Option<f64>,
+    /// Stage II without counterfactual supervision: the map's normalized entropy (1 = uniform).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gaze_entropy: Option<f64>,
+    /// The joint ablation: the head's `L_gaze`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gaze_loss: Option<f64>,
+    /// The joint ablation: the head's gradient norm before clipping.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gaze_grad_norm: Option<f64>,
+    /// Pretraining: the validation cross-entropy per in-view keypoint (ln 256 = 5.55 uniform).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_keypoint_loss: Option<f64>,
+}
+
+impl MetricLine {
+    /// The finite values of the line by field name, in field order (without `stage` and
+    /// `step`).
+    pub fn values(&self) -> Vec<(&'static str, f64)> {
+        [
+            ("loss", self.loss),
+            ("lr", self.lr),
+            ("grad_norm", self.grad_norm),
+            ("val_loss", self.val_loss),
+            ("align_loss", self.align_loss),
+            ("grad_cosine", self.grad_cosine),
+            ("candidate_term", self.candidate_term),
+            ("camera_term", self.camera_term),
+            ("clean_action_loss", self.clean_action_loss),
+            ("gaze_entropy", self.gaze_entropy),
+            ("gaze_loss", self.gaze_loss),
+            ("gaze_grad_norm", self.gaze_grad_norm),
+            ("val_keypoint_loss", self.val_keypoint_loss),
+        ]
+        .into_iter()
+        .filter_map(|(k, v)| Some((k, v.filter(|x| x.is_finite())?)))
+        .collect()
+    }
+
+    /// Parses one line of `metrics.jsonl`.
+    ///
+    /// # Errors
+    /// The JSON error (not an object, no string `stage`, no non-negative integer `step`, a
+    /// field of the wrong type).
+    pub fn parse(line: &str) -> std::result::Result<MetricLine, serde_json::Error> {
+        serde_json::from_str(line)
+    }
 }
 
 /// Writes `bytes` to `path` atomically: a temporary file in the same directory, flushed and

@@ -16,7 +16,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use actgaze_core::CoreError;
-use serde_json::Value;
+use actgaze_core::run::MetricLine;
 
 use crate::error::Result;
 
@@ -38,8 +38,8 @@ pub struct MetricRow {
 ///
 /// # Errors
 /// [`CoreError::Io`] when the file cannot be read; [`CoreError::Json`] naming the file and the
-/// 1-based line number when a line is not a JSON object with a string `stage` and a
-/// non-negative integer `step`.
+/// 1-based line number when a line is not a [`MetricLine`] (a JSON object with a string
+/// `stage`, a non-negative integer `step` and numeric or `null` values).
 pub fn read_metrics(path: &Path) -> Result<BTreeMap<String, Vec<MetricRow>>> {
     let text = std::fs::read_to_string(path).map_err(|source| CoreError::Io {
         op: "read",
@@ -59,27 +59,15 @@ fn parse_metrics(text: &str, path: &Path) -> Result<BTreeMap<String, Vec<MetricR
             path: path.to_path_buf(),
             message: format!("line {}: {message}", i + 1),
         };
-        let Value::Object(map) =
-            serde_json::from_str::<Value>(line).map_err(|e| bad(e.to_string()))?
-        else {
-            return Err(bad("not a JSON object".into()).into());
-        };
-        let stage = map
-            .get("stage")
-            .and_then(Value::as_str)
-            .ok_or_else(|| bad("no string `stage`".into()))?;
-        let step = map
-            .get("step")
-            .and_then(Value::as_u64)
-            .and_then(|s| usize::try_from(s).ok())
-            .ok_or_else(|| bad("no non-negative integer `step`".into()))?;
-        let values = map
-            .iter()
-            .filter(|(k, _)| k.as_str() != "stage" && k.as_str() != "step")
-            .filter_map(|(k, v)| Some((k.clone(), v.as_f64().filter(|x| x.is_finite())?)))
+        let m = MetricLine::parse(line).map_err(|e| bad(e.to_string()))?;
+        let values = m
+            .values()
+            .into_iter()
+            .map(|(k, v)| (k.to_owned(), v))
             .collect();
+        let step = m.step;
         stages
-            .entry(stage.to_owned())
+            .entry(m.stage)
             .or_default()
             .insert(step, MetricRow { step, values });
     }

@@ -26,6 +26,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::context::TrainContext;
 use crate::error::{Result, TrainError};
+use crate::metrics::MetricLine;
 use crate::parallel::refine_grads;
 use crate::policy_stage::{PolicyInit, frozen_vision, policy_contents, validation_loss};
 use crate::relevance::InterventionSpec;
@@ -205,21 +206,18 @@ impl Method for JointMethod {
         at.finite("action loss", s.act)?;
         at.finite("alignment loss", s.align)?;
         let (policy, u) = policy.update(s.grads, at.step, &self.policy_optim);
-        let mut record = vec![
-            ("align_loss", f64::from(s.align)),
-            ("gaze_loss", f64::from(gaze_value)),
-            ("lr", u.lr),
-            ("grad_norm", u.grad_norm),
-            ("gaze_grad_norm", head_update.grad_norm),
-        ];
-        if let Some(c) = s.cosine {
-            record.push(("grad_cosine", c));
-        }
+        let line = MetricLine {
+            align_loss: Some(f64::from(s.align)),
+            grad_cosine: s.cosine,
+            gaze_loss: Some(f64::from(gaze_value)),
+            gaze_grad_norm: Some(head_update.grad_norm),
+            ..u.line()
+        };
         Ok((
             JointModels { policy, head },
             StepOutput {
                 loss: s.act,
-                record,
+                line,
                 message: format!("loss {:.4}, gaze {gaze_value:.4}", s.act),
             },
         ))

@@ -1,9 +1,9 @@
-//! `metrics.jsonl`: one JSON object per line (`stage`, `step`, and the values of that step).
+//! `metrics.jsonl`: one [`MetricLine`] per line (`stage`, `step`, and the values of that step).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use serde_json::{Map, Value};
+pub use actgaze_core::run::MetricLine;
 
 use crate::error::{Result, TrainError};
 
@@ -44,18 +44,11 @@ impl MetricsLog {
         let Ok(text) = std::fs::read_to_string(path) else {
             return Ok(());
         };
+        // A line that does not parse is an interrupted write past the checkpoint: dropped too.
         let kept: Vec<&str> = text
             .lines()
             .filter(|line| {
-                let Ok(Value::Object(m)) = serde_json::from_str::<Value>(line) else {
-                    return false;
-                };
-                let same = m.get("stage").and_then(Value::as_str) == Some(stage);
-                let late = m
-                    .get("step")
-                    .and_then(Value::as_u64)
-                    .is_some_and(|s| s as usize > step);
-                !(same && late)
+                MetricLine::parse(line).is_ok_and(|m| !(m.stage == stage && m.step > step))
             })
             .collect();
         let mut out = kept.join("\n");
@@ -66,22 +59,13 @@ impl MetricsLog {
         Ok(())
     }
 
-    /// Appends one record.
+    /// Appends one line.
     ///
     /// # Errors
     /// [`TrainError::Io`].
-    pub fn log(&mut self, stage: &str, step: usize, values: &[(&str, f64)]) -> Result<()> {
-        let mut m = Map::new();
-        m.insert("stage".into(), Value::from(stage));
-        m.insert("step".into(), Value::from(step));
-        for (k, v) in values {
-            m.insert(
-                (*k).into(),
-                serde_json::Number::from_f64(*v).map_or(Value::Null, Value::Number),
-            );
-        }
-        let line = Value::Object(m).to_string();
-        writeln!(self.file, "{line}").map_err(|source| TrainError::Io {
+    pub fn log(&mut self, line: &MetricLine) -> Result<()> {
+        let text = serde_json::to_string(line).expect("a metric line serializes");
+        writeln!(self.file, "{text}").map_err(|source| TrainError::Io {
             op: "append to",
             path: self.path.clone(),
             source,
@@ -89,11 +73,11 @@ impl MetricsLog {
     }
 }
 
-/// Reads every record of `stage` from a metrics file (for reports and loss curves).
+/// Reads every line of `stage` from a metrics file (lines that do not parse are skipped).
 ///
 /// # Errors
 /// [`TrainError::Io`].
-pub fn read_stage(path: &Path, stage: &str) -> Result<Vec<Map<String, Value>>> {
+pub fn read_stage(path: &Path, stage: &str) -> Result<Vec<MetricLine>> {
     let text = std::fs::read_to_string(path).map_err(|source| TrainError::Io {
         op: "read",
         path: path.to_path_buf(),
@@ -101,11 +85,7 @@ pub fn read_stage(path: &Path, stage: &str) -> Result<Vec<Map<String, Value>>> {
     })?;
     Ok(text
         .lines()
-        .filter_map(|l| match serde_json::from_str::<Value>(l) {
-            Ok(Value::Object(m)) if m.get("stage").and_then(Value::as_str) == Some(stage) => {
-                Some(m)
-            }
-            _ => None,
-        })
+        .filter_map(|l| MetricLine::parse(l).ok())
+        .filter(|m| m.stage == stage)
         .collect())
 }

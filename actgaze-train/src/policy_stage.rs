@@ -31,6 +31,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::context::TrainContext;
 use crate::error::Result;
+use crate::metrics::MetricLine;
 use crate::parallel::refine_grads;
 use crate::stage_loop::{Begin, Method, StepAt, StepOutput, Trainee, Validated, make_optimizer};
 use crate::state::{
@@ -262,7 +263,7 @@ impl Method for PolicyMethod<'_> {
         let shards = self.optim.shards;
         let batch = at.ctx.data.batch(at.frames, &train_device)?;
         let flow = FlowSample::draw(batch.actions.clone(), &at.ctx.cfg.policy, rng)?;
-        let mut record = Vec::new();
+        let (mut align_loss, mut grad_cosine) = (None, None);
         let (grads, value) = match self.align {
             None => {
                 let (grads, value) =
@@ -277,20 +278,21 @@ impl Method for PolicyMethod<'_> {
                 )?;
                 at.finite("action loss", s.act)?;
                 at.finite("alignment loss", s.align)?;
-                record.push(("align_loss", f64::from(s.align)));
-                if let Some(c) = s.cosine {
-                    record.push(("grad_cosine", c));
-                }
+                align_loss = Some(f64::from(s.align));
+                grad_cosine = s.cosine;
                 (s.grads, s.act)
             }
         };
         let (t, u) = t.update(grads, at.step, &self.optim);
-        record.splice(0..0, [("lr", u.lr), ("grad_norm", u.grad_norm)]);
         Ok((
             t,
             StepOutput {
                 loss: value,
-                record,
+                line: MetricLine {
+                    align_loss,
+                    grad_cosine,
+                    ..u.line()
+                },
                 message: format!("loss {value:.4}"),
             },
         ))

@@ -361,7 +361,7 @@ impl Method for PretrainMethod {
             t,
             StepOutput {
                 loss: value,
-                record: vec![("lr", u.lr), ("grad_norm", u.grad_norm)],
+                line: u.line(),
                 message: format!("loss {value:.4}"),
             },
         ))
@@ -384,7 +384,7 @@ impl Method for PretrainMethod {
         }
         Ok(Validated {
             loss: (total / self.val.len().max(1) as f64) as f32,
-            extra: vec![("val_keypoint_loss", total_kp / seen.max(1.0))],
+            keypoint_loss: Some(total_kp / seen.max(1.0)),
         })
     }
 

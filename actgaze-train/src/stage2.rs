@@ -18,6 +18,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::context::TrainContext;
 use crate::data::FrameRef;
 use crate::error::Result;
+use crate::metrics::MetricLine;
 use crate::relevance::{InterventionSpec, Relevance, estimate};
 use crate::stage_loop::{Begin, Method, StepAt, StepOutput, Trainee, Validated, make_optimizer};
 use crate::state::{
@@ -293,37 +294,45 @@ impl Method for GazeMethod {
         rng: &mut ChaCha8Rng,
     ) -> Result<(Self::Models, StepOutput)> {
         let ctx = at.ctx;
-        let (loss, mut record) = match &self.policy_ad {
+        let (loss, terms) = match &self.policy_ad {
             None => {
                 let batch = relevance_batch(ctx, &self.policy, &self.spec, at.frames, rng)?;
                 let out = gaze_loss(&t.model, &self.spec, &batch, self.camera_mass_weight)?;
                 let clean = &batch.relevance.clean_loss;
                 let clean: f32 = clean.iter().sum::<f32>() / clean.len() as f32;
-                let record = vec![
-                    ("candidate_term", f64::from(scalar(out.candidate_term))),
-                    ("camera_term", f64::from(scalar(out.camera_term))),
-                    ("clean_action_loss", f64::from(clean)),
-                ];
-                (out.loss, record)
+                let terms = MetricLine {
+                    candidate_term: Some(f64::from(scalar(out.candidate_term))),
+                    camera_term: Some(f64::from(scalar(out.camera_term))),
+                    clean_action_loss: Some(f64::from(clean)),
+                    ..MetricLine::default()
+                };
+                (out.loss, terms)
             }
             Some(p) => {
                 let batch = ctx.data.batch(at.frames, &ctx.device.clone().autodiff())?;
                 let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, rng)?;
                 let (loss, entropy) =
                     action_only_loss(&t.model, &self.policy, p, &batch.obs, &flow)?;
-                (loss, vec![("gaze_entropy", f64::from(entropy))])
+                let terms = MetricLine {
+                    gaze_entropy: Some(f64::from(entropy)),
+                    ..MetricLine::default()
+                };
+                (loss, terms)
             }
         };
         let value = scalar(loss.clone());
         at.finite("gaze loss", value)?;
         let grads = GradientsParams::from_grads(loss.backward(), &t.model);
         let (t, u) = t.update(grads, at.step, &self.optim);
-        record.extend([("lr", u.lr), ("grad_norm", u.grad_norm)]);
         Ok((
             t,
             StepOutput {
                 loss: value,
-                record,
+                line: MetricLine {
+                    lr: Some(u.lr),
+                    grad_norm: Some(u.grad_norm),
+                    ..terms
+                },
                 message: format!("gaze loss {value:.4}"),
             },
         ))

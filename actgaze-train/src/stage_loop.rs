@@ -22,6 +22,7 @@ use crate::context::TrainContext;
 use crate::data::FrameRef;
 use crate::error::{Result, TrainError};
 use crate::grads::clip_global_norm;
+use crate::metrics::MetricLine;
 use crate::schedule::learning_rate;
 use crate::state::{RngState, Start, TrainerState, other_slot};
 
@@ -47,6 +48,17 @@ pub struct Update {
     pub lr: f64,
     /// Global gradient norm before clipping.
     pub grad_norm: f64,
+}
+
+impl Update {
+    /// A metric line with this update's learning rate and gradient norm.
+    pub fn line(&self) -> MetricLine {
+        MetricLine {
+            lr: Some(self.lr),
+            grad_norm: Some(self.grad_norm),
+            ..MetricLine::default()
+        }
+    }
 }
 
 impl<M: Module> Trainee<M> {
@@ -106,8 +118,9 @@ pub struct Begin<T> {
 pub struct StepOutput {
     /// The stage's training loss (`loss` in `metrics.jsonl`).
     pub loss: f32,
-    /// The other fields of the step's metric line (learning rate, gradient norm, terms).
-    pub record: Vec<(&'static str, f64)>,
+    /// The other fields of the step's metric line (learning rate, gradient norm, terms); the
+    /// loop sets `stage`, `step`, `loss` and the validation fields.
+    pub line: MetricLine,
     /// The progress bar's message.
     pub message: String,
 }
@@ -144,20 +157,20 @@ impl StepAt<'_> {
     }
 }
 
-/// A validation pass: the loss the stage reports, and further metric fields.
+/// A validation pass: the loss the stage reports, and pretraining's keypoint loss.
 #[derive(Debug, Clone, Default)]
 pub struct Validated {
     /// `val_loss` in `metrics.jsonl`, and the summary's.
     pub loss: f32,
-    /// Further fields of the metric line (also printed).
-    pub extra: Vec<(&'static str, f64)>,
+    /// `val_keypoint_loss` (pretraining).
+    pub keypoint_loss: Option<f64>,
 }
 
 impl From<f32> for Validated {
     fn from(loss: f32) -> Self {
         Validated {
             loss,
-            extra: Vec::new(),
+            keypoint_loss: None,
         }
     }
 }
@@ -309,28 +322,31 @@ pub fn run<M: Method>(ctx: &mut TrainContext, method: &mut M) -> Result<StageSum
         progress.set_position(step as u64);
         progress.set_message(out.message.clone());
 
-        let mut record = vec![("loss", f64::from(out.loss))];
-        record.extend(out.record);
+        let mut line = MetricLine {
+            stage: name.clone(),
+            step,
+            loss: Some(f64::from(out.loss)),
+            ..out.line
+        };
         if step % cfg.val_every == 0 || step == cfg.steps {
             let v = method.validate(ctx, &models)?;
             val_loss = Some(v.loss);
-            record.push(("val_loss", f64::from(v.loss)));
-            let extra: String = v
-                .extra
-                .iter()
-                .map(|(k, x)| format!(", {k} {x:.4}"))
-                .collect();
+            line.val_loss = Some(f64::from(v.loss));
+            line.val_keypoint_loss = v.keypoint_loss;
+            let keypoint = v
+                .keypoint_loss
+                .map(|k| format!(", val keypoint {k:.3} (uniform 5.545)"))
+                .unwrap_or_default();
             ctx.line(
                 &progress,
                 format!(
-                    "{name} step {step}: {}, val {:.4}{extra}",
+                    "{name} step {step}: {}, val {:.4}{keypoint}",
                     out.message, v.loss
                 ),
             );
-            record.extend(v.extra);
             stopped_early = method.stop(v.loss);
         }
-        ctx.metrics.log(&name, step, &record)?;
+        ctx.metrics.log(&line)?;
         let done = stopped_early || step == cfg.steps;
         if method.resumable() && !done && step % cfg.checkpoint_every == 0 {
             let state = trainer_state(&name, step, false, &rng, val_loss);

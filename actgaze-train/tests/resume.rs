@@ -71,7 +71,12 @@ fn metric(run: &Path, stage: &str, key: &str) -> Vec<f64> {
     actgaze_train::metrics::read_stage(&run.join("metrics.jsonl"), stage)
         .expect("metrics")
         .iter()
-        .filter_map(|m| m.get(key).and_then(|v| v.as_f64()))
+        .filter_map(|m| {
+            m.values()
+                .into_iter()
+                .find(|(k, _)| *k == key)
+                .map(|(_, v)| v)
+        })
         .collect()
 }
 
