@@ -29,6 +29,7 @@ pub mod failures;
 pub mod heatmap;
 pub mod plot;
 pub mod report;
+pub mod reproduction;
 pub mod sgt;
 pub mod stats;
 pub mod success;

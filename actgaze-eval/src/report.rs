@@ -53,6 +53,103 @@ pub struct Success {
     pub ci95: (f64, f64),
 }
 
+/// The label of the base policy's success row and episode records.
+pub const BASE: &str = "base";
+/// The label of ActGaze's (the refined policy's) success row and episode records.
+pub const ACTGAZE: &str = "actgaze";
+
+/// `report.json`'s `s_gt`: S_GT of the three maps on the held-out expert frames, and the chance
+/// level (a uniform map) on the same frames. A map the run does not have is absent.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct SgtTable {
+    /// The base policy's action-to-vision attention.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub base_attention: Option<f64>,
+    /// The gaze head's map.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gaze_head: Option<f64>,
+    /// The refined (ActGaze) policy's attention.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refined_attention: Option<f64>,
+    /// S_GT of the uniform map.
+    pub chance: f64,
+    /// Frames scored (reports before this type wrote it as a float).
+    #[serde(deserialize_with = "count")]
+    pub frames: usize,
+}
+
+impl SgtTable {
+    /// The three maps by their `report.json` names, in table order.
+    pub fn maps(&self) -> [(&'static str, Option<f64>); 3] {
+        [
+            ("base_attention", self.base_attention),
+            ("gaze_head", self.gaze_head),
+            ("refined_attention", self.refined_attention),
+        ]
+    }
+}
+
+fn count<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<usize, D::Error> {
+    let v = f64::deserialize(d)?;
+    if v >= 0.0 && v.fract() == 0.0 && v <= usize::MAX as f64 {
+        Ok(v as usize)
+    } else {
+        Err(serde::de::Error::custom(format!(
+            "{v} is not a count of frames"
+        )))
+    }
+}
+
+/// `report.json`'s `success`: closed-loop success of the base policy and of ActGaze on the same
+/// seeds (a method the report leaves out is absent).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct SuccessTable {
+    /// ActGaze.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actgaze: Option<Success>,
+    /// The base policy.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub base: Option<Success>,
+}
+
+impl SuccessTable {
+    /// The rows present, by label (`actgaze`, then `base`).
+    pub fn rows(&self) -> Vec<(&'static str, &Success)> {
+        [(ACTGAZE, &self.actgaze), (BASE, &self.base)]
+            .into_iter()
+            .filter_map(|(k, v)| Some((k, v.as_ref()?)))
+            .collect()
+    }
+}
+
+/// `report.json`'s `p_values`: paired tests on the same seeds.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct PValues {
+    /// Exact McNemar p of ActGaze against the base policy.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actgaze_vs_base: Option<f64>,
+}
+
+/// `report.json`'s `checkpoints`: the checkpoint behind each method.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Checkpoints {
+    /// Behind `base_attention` and the base success row.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub base: Option<String>,
+    /// The gaze head, as `head on policy`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gaze_head: Option<String>,
+    /// Behind `refined_attention` and the ActGaze success row.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actgaze: Option<String>,
+}
+
+impl Checkpoints {
+    fn is_empty(&self) -> bool {
+        self == &Checkpoints::default()
+    }
+}
+
 /// `report.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Report {
@@ -66,17 +163,17 @@ pub struct Report {
     pub episodes: usize,
     /// Their seeds.
     pub seeds: Vec<u64>,
-    /// S_GT per map plus `chance` and `frames`.
-    pub s_gt: BTreeMap<String, f64>,
+    /// S_GT per map, with the chance level and the frame count.
+    pub s_gt: SgtTable,
     /// Success per method.
-    pub success: BTreeMap<String, Success>,
+    pub success: SuccessTable,
     /// Paired tests.
-    pub p_values: BTreeMap<String, f64>,
+    pub p_values: PValues,
     /// Optimization steps per stage.
     pub steps: BTreeMap<String, usize>,
     /// The checkpoint behind each method (`base`, `gaze_head` as `head on policy`, `actgaze`).
     #[serde(default)]
-    pub checkpoints: BTreeMap<String, String>,
+    pub checkpoints: Checkpoints,
     /// How each method's episodes ended (empty in reports written before it existed).
     #[serde(default)]
     pub failures: Failures,
@@ -135,42 +232,36 @@ pub struct Records {
 }
 
 /// Numbers of a report recomputed from its records: `(s_gt, success, p_values)`.
-pub fn recompute_from_records(
-    r: &Records,
-) -> (
-    BTreeMap<String, f64>,
-    BTreeMap<String, Success>,
-    BTreeMap<String, f64>,
-) {
+pub fn recompute_from_records(r: &Records) -> (SgtTable, SuccessTable, PValues) {
     let scores = recompute(&r.frames);
-    let mut s_gt: BTreeMap<String, f64> = scores
-        .methods
-        .iter()
-        .map(|(k, v)| (k.clone(), *v as f64))
-        .collect();
-    s_gt.insert("chance".into(), scores.chance as f64);
-    s_gt.insert("frames".into(), scores.frames as f64);
-    let success = r
-        .episodes
-        .iter()
-        .map(|(k, o)| {
+    let map = |name: &str| scores.methods.get(name).map(|&v| f64::from(v));
+    let s_gt = SgtTable {
+        base_attention: map("base_attention"),
+        gaze_head: map("gaze_head"),
+        refined_attention: map("refined_attention"),
+        chance: f64::from(scores.chance),
+        frames: scores.frames,
+    };
+    let success_of = |label: &str| {
+        r.episodes.get(label).map(|o| {
             let n = o.iter().filter(|e| e.success).count();
-            (
-                k.clone(),
-                Success {
-                    successes: n,
-                    episodes: o.len(),
-                    ci95: wilson95(n, o.len()),
-                },
-            )
+            Success {
+                successes: n,
+                episodes: o.len(),
+                ci95: wilson95(n, o.len()),
+            }
         })
-        .collect();
-    let mut p_values = BTreeMap::new();
-    if let (Some(a), Some(b)) = (r.episodes.get("actgaze"), r.episodes.get("base")) {
+    };
+    let success = SuccessTable {
+        actgaze: success_of(ACTGAZE),
+        base: success_of(BASE),
+    };
+    let mut p_values = PValues::default();
+    if let (Some(a), Some(b)) = (r.episodes.get(ACTGAZE), r.episodes.get(BASE)) {
         let sa: Vec<bool> = a.iter().map(|o| o.success).collect();
         let sb: Vec<bool> = b.iter().map(|o| o.success).collect();
         let (only_a, only_b) = discordant(&sa, &sb);
-        p_values.insert("actgaze_vs_base".into(), mcnemar_exact(only_a, only_b));
+        p_values.actgaze_vs_base = Some(mcnemar_exact(only_a, only_b));
     }
     (s_gt, success, p_values)
 }
@@ -320,10 +411,10 @@ pub fn evaluate_and_report(
         .as_deref()
         .filter(|_| !methods.skip_base_episodes)
     {
-        run_policy(base, "base")?;
+        run_policy(base, BASE)?;
     }
     if let Some(refined) = &methods.refined {
-        run_policy(refined, "actgaze")?;
+        run_policy(refined, ACTGAZE)?;
     }
     let records = Records {
         episodes,
@@ -341,16 +432,11 @@ pub fn evaluate_and_report(
             steps_of(&run, n).map(|s| (if *n == "gaze" { "stage2" } else { *n }.to_string(), s))
         })
         .collect();
-    let mut used = BTreeMap::new();
-    if let Some(b) = &methods.base {
-        used.insert("base".to_string(), b.clone());
-    }
-    if let Some((h, p)) = &methods.gaze {
-        used.insert("gaze_head".into(), format!("{h} on {p}"));
-    }
-    if let Some(r) = &methods.refined {
-        used.insert("actgaze".into(), r.clone());
-    }
+    let used = Checkpoints {
+        base: methods.base.clone(),
+        gaze_head: methods.gaze.as_ref().map(|(h, p)| format!("{h} on {p}")),
+        actgaze: methods.refined.clone(),
+    };
     let report = Report {
         schema: REPORT_SCHEMA,
         task: cfg.task.to_string(),
@@ -463,20 +549,21 @@ pub fn to_markdown(r: &Report) -> String {
     let mut s = format!("# ActGaze report: {} ({})\n\n", r.task, r.condition);
     s.push_str(&format!(
         "S_GT over {} held-out expert frames (higher is better):\n\n| map | S_GT |\n|---|---|\n",
-        r.s_gt.get("frames").copied().unwrap_or(0.0)
+        r.s_gt.frames
     ));
-    for key in ["base_attention", "gaze_head", "refined_attention", "chance"] {
-        if let Some(v) = r.s_gt.get(key) {
+    for (key, v) in r.s_gt.maps() {
+        if let Some(v) = v {
             s.push_str(&format!("| {key} | {v:.4} |\n"));
         }
     }
+    s.push_str(&format!("| chance | {:.4} |\n", r.s_gt.chance));
     s.push_str(&format!(
         "\nClosed-loop success, {} paired episodes (seeds {}..={}):\n\n| method | success | Wilson 95% |\n|---|---|---|\n",
         r.episodes,
         r.seeds.first().copied().unwrap_or(0),
         r.seeds.last().copied().unwrap_or(0)
     ));
-    for (k, v) in &r.success {
+    for (k, v) in r.success.rows() {
         s.push_str(&format!(
             "| {k} | {}/{} ({:.1}%) | [{:.1}%, {:.1}%] |\n",
             v.successes,
@@ -486,8 +573,8 @@ pub fn to_markdown(r: &Report) -> String {
             100.0 * v.ci95.1
         ));
     }
-    for (k, v) in &r.p_values {
-        s.push_str(&format!("\n{k}: exact McNemar p = {v:.4}\n"));
+    if let Some(v) = r.p_values.actgaze_vs_base {
+        s.push_str(&format!("\nactgaze_vs_base: exact McNemar p = {v:.4}\n"));
     }
     s.push_str(&r.failures.to_markdown(r.condition));
     s.push_str("\nSteps: ");
@@ -505,11 +592,15 @@ pub fn to_markdown(r: &Report) -> String {
     if !r.checkpoints.is_empty() {
         s.push_str("\nCheckpoints: ");
         s.push_str(
-            &r.checkpoints
-                .iter()
-                .map(|(k, v)| format!("{k} = {v}"))
-                .collect::<Vec<_>>()
-                .join(", "),
+            &[
+                (ACTGAZE, &r.checkpoints.actgaze),
+                (BASE, &r.checkpoints.base),
+                ("gaze_head", &r.checkpoints.gaze_head),
+            ]
+            .iter()
+            .filter_map(|(k, v)| Some(format!("{k} = {}", v.as_ref()?)))
+            .collect::<Vec<_>>()
+            .join(", "),
         );
         s.push('\n');
     }
@@ -564,10 +655,12 @@ mod tests {
             }],
         };
         let (s_gt, success, p) = recompute_from_records(&records);
-        assert_eq!(s_gt["gaze_head"], 0.5);
-        assert_eq!(s_gt["chance"], 0.25);
-        assert_eq!(success["actgaze"].successes, 3);
-        assert_eq!(success["base"].successes, 1);
-        assert!((p["actgaze_vs_base"] - 0.5).abs() < 1e-12);
+        assert_eq!(s_gt.gaze_head, Some(0.5));
+        assert_eq!(s_gt.base_attention, None);
+        assert_eq!(s_gt.chance, 0.25);
+        assert_eq!(s_gt.frames, 1);
+        assert_eq!(success.actgaze.as_ref().map(|s| s.successes), Some(3));
+        assert_eq!(success.base.as_ref().map(|s| s.successes), Some(1));
+        assert!((p.actgaze_vs_base.expect("paired") - 0.5).abs() < 1e-12);
     }
 }

@@ -102,7 +102,7 @@ fn report_and_records() -> (Report, Records) {
         success,
         p_values,
         steps: BTreeMap::new(),
-        checkpoints: BTreeMap::new(),
+        checkpoints: Default::default(),
         failures: Failures::of(&records.episodes, capture),
         wall_s: 0.0,
         backend: "test".into(),
@@ -258,6 +258,16 @@ fn report_json_carries_the_counts_as_named_fields() {
     let old: Report = serde_json::from_value(old).expect("old report");
     assert_eq!(old.failures, Failures::default());
     assert!(!actgaze_eval::report::to_markdown(&old).contains("How the episodes ended"));
+    // Reports written before the typed S_GT table (the frame count as a float, no checkpoints)
+    // still load; a fractional count is refused.
+    let mut older = raw.clone();
+    older["s_gt"]["frames"] = serde_json::json!(back.s_gt.frames as f64);
+    older.as_object_mut().expect("object").remove("checkpoints");
+    let older: Report = serde_json::from_value(older).expect("older report");
+    assert_eq!(older.s_gt, back.s_gt);
+    let mut bad = raw.clone();
+    bad["s_gt"]["frames"] = serde_json::json!(2.5);
+    assert!(serde_json::from_value::<Report>(bad).is_err());
 }
 
 #[test]

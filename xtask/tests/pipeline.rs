@@ -100,12 +100,14 @@ fn the_smoke_pipeline_writes_every_output_and_a_consistent_report() {
     assert!(
         json.is_file() && out.join("report.md").is_file() && out.join("report-heatmaps").is_dir()
     );
-    for key in ["base_attention", "gaze_head", "refined_attention", "chance"] {
-        let v = report.s_gt[key];
+    let s = &report.s_gt;
+    for (key, v) in s.maps().into_iter().chain([("chance", Some(s.chance))]) {
+        let v = v.unwrap_or_else(|| panic!("{key} missing"));
         assert!((0.0..=1.0).contains(&v), "{key} = {v}");
     }
-    assert_eq!(report.success["base"].episodes, cfg.eval.episodes);
-    assert_eq!(report.success["actgaze"].episodes, cfg.eval.episodes);
+    let episodes = |s: &Option<actgaze_eval::report::Success>| s.as_ref().map(|s| s.episodes);
+    assert_eq!(episodes(&report.success.base), Some(cfg.eval.episodes));
+    assert_eq!(episodes(&report.success.actgaze), Some(cfg.eval.episodes));
     assert_eq!(report.steps["stage3"], cfg.stage3.optim.steps);
     // Every number of the report is recomputed from its saved records.
     let records: actgaze_eval::report::Records =

@@ -8,7 +8,7 @@ use std::process::Command;
 
 use actgaze_core::run::read_json;
 use actgaze_eval::report::{Records, Report, recompute_from_records};
-use serde_json::Value;
+use actgaze_eval::reproduction::Combined;
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -65,8 +65,8 @@ fn reproduce_stops_resumes_and_reports_only_recomputable_numbers() {
     reproduce(&out, &["--stop-after", "3"]);
     let first = markers(&out);
     assert_eq!(first.len(), 3, "three experiments finished: {first:?}");
-    let partial: Value = read_json(&out.join("reproduce.json")).expect("partial report");
-    assert!(!partial["pending"].as_array().expect("pending").is_empty());
+    let partial: Combined = read_json(&out.join("reproduce.json")).expect("partial report");
+    assert!(!partial.pending.is_empty());
     assert!(
         std::fs::read_to_string(out.join("reproduce.md"))
             .expect("md")
@@ -79,15 +79,13 @@ fn reproduce_stops_resumes_and_reports_only_recomputable_numbers() {
     for (name, text) in &first {
         assert_eq!(&all[name], text, "{name} was not redone");
     }
-    let combined: Value = read_json(&out.join("reproduce.json")).expect("report");
-    assert!(combined["pending"].as_array().expect("pending").is_empty());
-    assert_eq!(all.len(), combined["done"].as_array().expect("done").len());
+    let combined: Combined = read_json(&out.join("reproduce.json")).expect("report");
+    assert!(combined.pending.is_empty());
+    assert_eq!(all.len(), combined.done.len());
 
     // Every experiment's report is recomputed from its records.
-    let sources = combined["sources"].as_object().expect("sources");
     let mut reports: BTreeMap<String, Report> = BTreeMap::new();
-    for (id, rel) in sources {
-        let rel = rel.as_str().expect("path");
+    for (id, rel) in &combined.sources {
         let report: Report = read_json(&out.join(rel)).expect("report json");
         let records: Records =
             read_json(&out.join(rel.replace(".json", "-records.json"))).expect("records");
@@ -99,65 +97,51 @@ fn reproduce_stops_resumes_and_reports_only_recomputable_numbers() {
     }
 
     // Table I and II cells are the main runs' numbers, for all four tasks.
-    let table1 = combined["table1"].as_array().expect("table1");
-    assert_eq!(table1.len(), 4);
-    for row in table1 {
-        let task = row["task"].as_str().expect("task");
-        let main = &reports[&format!("main-{task}")];
-        for key in ["base_attention", "gaze_head", "refined_attention", "chance"] {
-            assert_eq!(
-                row["s_gt"][key].as_f64(),
-                main.s_gt.get(key).copied(),
-                "{task} {key}"
-            );
-        }
+    assert_eq!(combined.table1.len(), 4);
+    for row in &combined.table1 {
+        let main = &reports[&format!("main-{}", row.task)];
+        assert_eq!(row.s_gt.as_ref(), Some(&main.s_gt), "{}", row.task);
     }
-    for row in combined["table2"].as_array().expect("table2") {
-        let task = row["task"].as_str().expect("task");
-        let main = &reports[&format!("main-{task}")];
-        assert_eq!(
-            row["actgaze"]["successes"].as_u64(),
-            Some(main.success["actgaze"].successes as u64)
-        );
-        assert_eq!(
-            row["p"].as_f64(),
-            main.p_values.get("actgaze_vs_base").copied()
-        );
+    for row in &combined.table2 {
+        let main = &reports[&format!("main-{}", row.task)];
+        assert_eq!(row.actgaze, main.success.actgaze);
+        assert!(row.actgaze.is_some());
+        assert_eq!(row.p, main.p_values.actgaze_vs_base);
     }
     // The ablation, robustness and refinement tables are filled from their own experiments.
-    let ablation = combined["ablation"].as_array().expect("ablation");
     for method in ["w/o CF supervision", "w/o staged training", "ActGaze"] {
         for task in ["straw", "lego"] {
             assert!(
-                ablation
+                combined
+                    .ablation
                     .iter()
-                    .any(|c| c["method"] == method && c["column"] == task),
+                    .any(|c| c.method == method && c.column == task),
                 "ablation cell {method} / {task}"
             );
         }
     }
     let joint = &reports["joint-lego"];
-    let cell = ablation
+    let cell = combined
+        .ablation
         .iter()
-        .find(|c| c["method"] == "w/o staged training" && c["column"] == "lego")
+        .find(|c| c.method == "w/o staged training" && c.column == "lego")
         .expect("joint cell");
+    assert_eq!(Some(&cell.success), joint.success.actgaze.as_ref());
+    assert_eq!(joint.checkpoints.actgaze.as_deref(), Some("joint"));
     assert_eq!(
-        cell["success"]["successes"].as_u64(),
-        Some(joint.success["actgaze"].successes as u64)
+        reports["nocf-lego"].checkpoints.gaze_head.as_deref(),
+        Some("gaze on stage1")
     );
-    assert_eq!(joint.checkpoints["actgaze"], "joint");
-    assert_eq!(
-        reports["nocf-lego"].checkpoints["gaze_head"],
-        "gaze on stage1"
-    );
-    let robustness = combined["robustness"].as_array().expect("robustness");
-    assert!(robustness.iter().any(|c| c["column"] == "clutter"));
+    assert!(combined.robustness.iter().any(|c| c.column == "clutter"));
     assert_eq!(reports["robust-clutter"].condition.as_str(), "clutter");
-    let rounds = combined["rounds"].as_array().expect("rounds");
-    assert_eq!(rounds.len(), 3, "rounds 0, 1, 2 of the smoke preset");
     assert_eq!(
-        rounds[2]["s_gt_attention"].as_f64(),
-        reports["round-2"].s_gt.get("refined_attention").copied()
+        combined.rounds.len(),
+        3,
+        "rounds 0, 1, 2 of the smoke preset"
+    );
+    assert_eq!(
+        combined.rounds[2].s_gt_attention,
+        reports["round-2"].s_gt.refined_attention
     );
     // Loss curves of every trained stage.
     for f in [

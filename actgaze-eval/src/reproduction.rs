@@ -1,0 +1,576 @@
+//! The paper's experiments on the simulator and their combined tables: which experiments the
+//! reproduction holds ([`plan`]), where each one's run directory and report lie, the marker of a
+//! finished one, and the tables shaped like the paper's (`reproduce.json` and `reproduce.md`,
+//! [`combine`], [`to_markdown`]) built from the finished experiments' reports. `cargo xtask
+//! reproduce` trains and evaluates the experiments (as child processes) and writes these
+//! tables.
+//!
+//! The experiments (ids in brackets; each writes its own run directory under the output
+//! directory and, when finished, a marker `done/<id>.json`):
+//!
+//! | table | experiment |
+//! |---|---|
+//! | I, II | `main-<task>`: the standard pipeline (Stage I, II, base, III, clean report) per task |
+//! | ablation | `nocf-<task>`: Stage II without counterfactual supervision (the head learns only through the frozen policy's action loss on tokens rescaled by its map, `actgaze_core::Stage::GazeActionOnly`), then Stage III with that head; Stage I and base are `main-<task>`'s |
+//! | ablation | `joint-<task>`: no staged training (`actgaze_core::Stage::Joint`) |
+//! | robustness | `robust-<condition>`: `main-<task>`'s base and ActGaze under a condition |
+//! | refinement | `round-<k>`, k >= 2: Stage II and III again from round k-1's policy (`rounds-<task>/`); round 0 is the base, round 1 the standard ActGaze run |
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use actgaze_core::run::{atomic_write, read_json, write_json};
+use actgaze_core::{Condition, ExperimentConfig, TaskName};
+use serde::{Deserialize, Serialize};
+
+use crate::error::Result;
+use crate::report::{ACTGAZE, BASE, Report, SgtTable, Success};
+
+/// One experiment of the reproduction.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Experiment {
+    /// The standard pipeline on a task.
+    Main(TaskName),
+    /// Without counterfactual supervision.
+    NoCf(TaskName),
+    /// Without staged training.
+    Joint(TaskName),
+    /// The robustness task's policies under a condition.
+    Robust(Condition),
+    /// Refinement round `k >= 2`.
+    Round(usize),
+}
+
+impl Experiment {
+    /// The id: directory, marker and log name.
+    pub fn id(&self) -> String {
+        match self {
+            Experiment::Main(t) => format!("main-{t}"),
+            Experiment::NoCf(t) => format!("nocf-{t}"),
+            Experiment::Joint(t) => format!("joint-{t}"),
+            Experiment::Robust(c) => format!("robust-{c}"),
+            Experiment::Round(k) => format!("round-{k}"),
+        }
+    }
+
+    /// The task whose demonstrations and run the experiment uses.
+    pub fn task(&self, cfg: &ExperimentConfig) -> TaskName {
+        match self {
+            Experiment::Main(t) | Experiment::NoCf(t) | Experiment::Joint(t) => *t,
+            Experiment::Robust(_) => cfg.reproduce.robustness_task,
+            Experiment::Round(_) => cfg.reproduce.refinement_task,
+        }
+    }
+
+    /// The run directory the experiment trains into or evaluates, under the output directory:
+    /// its id, except that a robustness condition evaluates the task's main run and the
+    /// refinement rounds share `rounds-<task>`.
+    pub fn run_dir(&self, cfg: &ExperimentConfig, out: &Path) -> PathBuf {
+        match self {
+            Experiment::Robust(_) => out.join(Experiment::Main(self.task(cfg)).id()),
+            Experiment::Round(_) => out.join(format!("rounds-{}", self.task(cfg))),
+            _ => out.join(self.id()),
+        }
+    }
+
+    /// The stem of the report the experiment writes in its [`Experiment::run_dir`].
+    pub fn report_stem(&self) -> String {
+        match self {
+            Experiment::Robust(c) => format!("report-{c}"),
+            Experiment::Round(k) => format!("report-r{k}"),
+            _ => "report".into(),
+        }
+    }
+
+    /// The experiments whose outputs this one reads.
+    pub fn deps(&self, cfg: &ExperimentConfig) -> Vec<String> {
+        match self {
+            Experiment::Main(_) | Experiment::Joint(_) => vec![],
+            Experiment::NoCf(t) => vec![Experiment::Main(*t).id()],
+            Experiment::Robust(_) => vec![Experiment::Main(cfg.reproduce.robustness_task).id()],
+            Experiment::Round(2) => vec![Experiment::Main(cfg.reproduce.refinement_task).id()],
+            Experiment::Round(k) => vec![Experiment::Round(k - 1).id()],
+        }
+    }
+}
+
+/// Every experiment of `cfg`, in scheduling priority: the long chains first (the refinement
+/// task's main run and its rounds, the joint ablations), then the rest.
+pub fn plan(cfg: &ExperimentConfig) -> Vec<Experiment> {
+    let r = &cfg.reproduce;
+    let mut mains = vec![r.refinement_task];
+    for t in r.ablation_tasks.iter().chain(&cfg.tasks) {
+        mains.push(*t);
+    }
+    mains.push(r.robustness_task);
+    let mut seen = Vec::new();
+    mains.retain(|t| {
+        let new = !seen.contains(t);
+        seen.push(*t);
+        new
+    });
+    let mut out = vec![Experiment::Main(mains[0])];
+    out.extend((2..=r.rounds).map(Experiment::Round));
+    for t in &r.ablation_tasks {
+        out.push(Experiment::Joint(*t));
+    }
+    for t in &mains[1..] {
+        out.push(Experiment::Main(*t));
+    }
+    for t in &r.ablation_tasks {
+        out.push(Experiment::NoCf(*t));
+    }
+    for c in &cfg.eval.conditions {
+        if *c != Condition::Clean {
+            out.push(Experiment::Robust(*c));
+        }
+    }
+    out
+}
+
+/// The marker of a finished experiment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Done {
+    /// The experiment's id.
+    pub id: String,
+    /// Its wall time, seconds.
+    pub wall_s: f64,
+    /// The backend it ran on.
+    pub backend: String,
+}
+
+/// `done/<id>.json` under the output directory.
+pub fn marker(out: &Path, id: &str) -> PathBuf {
+    out.join("done").join(format!("{id}.json"))
+}
+
+/// Whether experiment `id` has finished.
+pub fn is_done(out: &Path, id: &str) -> bool {
+    marker(out, id).is_file()
+}
+
+/// A row of Table I.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SgtRow {
+    /// Task.
+    pub task: String,
+    /// S_GT of the three maps with the chance level (none before the task's run finished).
+    pub s_gt: Option<SgtTable>,
+}
+
+/// A row of Table II.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SuccessRow {
+    /// Task.
+    pub task: String,
+    /// Base policy.
+    pub base: Option<Success>,
+    /// ActGaze.
+    pub actgaze: Option<Success>,
+    /// Exact McNemar p of ActGaze against base on the same episodes.
+    pub p: Option<f64>,
+}
+
+/// A cell of the ablation or robustness table: success and, where computed, S_GT.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VariantCell {
+    /// Method (`w/o CF supervision`, `w/o staged training`, `ActGaze`, `base`).
+    pub method: String,
+    /// Task or condition.
+    pub column: String,
+    /// Success.
+    pub success: Success,
+    /// S_GT of the variant's gaze head.
+    pub s_gt_gaze: Option<f64>,
+    /// S_GT of the variant's policy attention.
+    pub s_gt_attention: Option<f64>,
+}
+
+/// A row of the iterative-refinement table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoundRow {
+    /// Round (0 = base policy, 1 = ActGaze).
+    pub round: usize,
+    /// S_GT of the round's gaze head (none in round 0).
+    pub s_gt_gaze: Option<f64>,
+    /// S_GT of the round's policy attention.
+    pub s_gt_attention: Option<f64>,
+    /// Success of the round's policy.
+    pub success: Option<Success>,
+}
+
+/// `reproduce.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Combined {
+    /// Preset name.
+    pub preset: String,
+    /// Experiments finished.
+    pub done: Vec<String>,
+    /// Experiments not (yet) finished; their cells are missing.
+    pub pending: Vec<String>,
+    /// Table I (S_GT).
+    pub table1: Vec<SgtRow>,
+    /// Table II (success, base against ActGaze).
+    pub table2: Vec<SuccessRow>,
+    /// Ablation cells.
+    pub ablation: Vec<VariantCell>,
+    /// Robustness cells.
+    pub robustness: Vec<VariantCell>,
+    /// Iterative refinement.
+    pub rounds: Vec<RoundRow>,
+    /// The report file behind each experiment's numbers (relative to the output directory).
+    pub sources: BTreeMap<String, String>,
+    /// Wall time of each finished experiment, seconds.
+    pub wall_s: BTreeMap<String, f64>,
+}
+
+fn load_report(out: &Path, rel: &str) -> Option<Report> {
+    read_json(&out.join(rel)).ok()
+}
+
+/// Builds the combined tables from the finished experiments' reports.
+pub fn combine(cfg: &ExperimentConfig, out: &Path) -> Combined {
+    let all = plan(cfg);
+    let (done, pending): (Vec<String>, Vec<String>) = all
+        .iter()
+        .map(Experiment::id)
+        .partition(|id| is_done(out, id));
+    let mut sources = BTreeMap::new();
+    let mut get = |exp: &str, rel: String| -> Option<Report> {
+        if !is_done(out, exp) {
+            return None;
+        }
+        let r = load_report(out, &rel)?;
+        sources.insert(exp.to_string(), rel);
+        Some(r)
+    };
+    let r = &cfg.reproduce;
+    let main = |t: TaskName| format!("main-{t}");
+    let mut table1 = Vec::new();
+    let mut table2 = Vec::new();
+    let mut main_reports: BTreeMap<TaskName, Report> = BTreeMap::new();
+    let mut main_tasks: Vec<TaskName> = cfg.tasks.clone();
+    for t in r
+        .ablation_tasks
+        .iter()
+        .chain([&r.robustness_task, &r.refinement_task])
+    {
+        if !main_tasks.contains(t) {
+            main_tasks.push(*t);
+        }
+    }
+    for t in &main_tasks {
+        if let Some(rep) = get(&main(*t), format!("{}/report.json", main(*t))) {
+            main_reports.insert(*t, rep);
+        }
+    }
+    for t in &cfg.tasks {
+        let rep = main_reports.get(t);
+        table1.push(SgtRow {
+            task: t.to_string(),
+            s_gt: rep.map(|r| r.s_gt.clone()),
+        });
+        table2.push(SuccessRow {
+            task: t.to_string(),
+            base: rep.and_then(|r| r.success.base.clone()),
+            actgaze: rep.and_then(|r| r.success.actgaze.clone()),
+            p: rep.and_then(|r| r.p_values.actgaze_vs_base),
+        });
+    }
+    let variant = |method: &str, column: String, rep: &Report, label: &str| {
+        let base = label == BASE;
+        let success = if base {
+            &rep.success.base
+        } else {
+            &rep.success.actgaze
+        };
+        success.clone().map(|success| VariantCell {
+            method: method.into(),
+            column,
+            success,
+            // The base has no gaze head of its own (the report's head belongs to ActGaze).
+            s_gt_gaze: if base { None } else { rep.s_gt.gaze_head },
+            s_gt_attention: if base {
+                rep.s_gt.base_attention
+            } else {
+                rep.s_gt.refined_attention
+            },
+        })
+    };
+    let mut ablation = Vec::new();
+    for t in &r.ablation_tasks {
+        let nocf = Experiment::NoCf(*t).id();
+        let joint = Experiment::Joint(*t).id();
+        if let Some(rep) = get(&nocf, format!("{nocf}/report.json")) {
+            ablation.extend(variant("w/o CF supervision", t.to_string(), &rep, ACTGAZE));
+        }
+        if let Some(rep) = get(&joint, format!("{joint}/report.json")) {
+            ablation.extend(variant("w/o staged training", t.to_string(), &rep, ACTGAZE));
+        }
+        if let Some(rep) = main_reports.get(t) {
+            ablation.extend(variant("ActGaze", t.to_string(), rep, ACTGAZE));
+        }
+    }
+    let mut robustness = Vec::new();
+    for c in &cfg.eval.conditions {
+        let rep = if *c == Condition::Clean {
+            main_reports.get(&r.robustness_task).cloned()
+        } else {
+            let id = Experiment::Robust(*c).id();
+            get(&id, format!("{}/report-{c}.json", main(r.robustness_task)))
+        };
+        if let Some(rep) = rep {
+            robustness.extend(variant("base", c.to_string(), &rep, BASE));
+            robustness.extend(variant("ActGaze", c.to_string(), &rep, ACTGAZE));
+        }
+    }
+    let mut rounds = Vec::new();
+    let ft = main_reports.get(&r.refinement_task);
+    rounds.push(RoundRow {
+        round: 0,
+        s_gt_gaze: None,
+        s_gt_attention: ft.and_then(|r| r.s_gt.base_attention),
+        success: ft.and_then(|r| r.success.base.clone()),
+    });
+    rounds.push(RoundRow {
+        round: 1,
+        s_gt_gaze: ft.and_then(|r| r.s_gt.gaze_head),
+        s_gt_attention: ft.and_then(|r| r.s_gt.refined_attention),
+        success: ft.and_then(|r| r.success.actgaze.clone()),
+    });
+    for k in 2..=r.rounds {
+        let id = Experiment::Round(k).id();
+        let rep = get(
+            &id,
+            format!("rounds-{}/report-r{k}.json", r.refinement_task),
+        );
+        rounds.push(RoundRow {
+            round: k,
+            s_gt_gaze: rep.as_ref().and_then(|r| r.s_gt.gaze_head),
+            s_gt_attention: rep.as_ref().and_then(|r| r.s_gt.refined_attention),
+            success: rep.as_ref().and_then(|r| r.success.actgaze.clone()),
+        });
+    }
+    let wall_s = done
+        .iter()
+        .filter_map(|id| {
+            read_json::<Done>(&marker(out, id))
+                .ok()
+                .map(|d| (id.clone(), d.wall_s))
+        })
+        .collect();
+    Combined {
+        preset: cfg.name.clone(),
+        done,
+        pending,
+        table1,
+        table2,
+        ablation,
+        robustness,
+        rounds,
+        sources,
+        wall_s,
+    }
+}
+
+fn pct(v: Option<f64>) -> String {
+    v.map_or("—".into(), |v| format!("{:.2}", 100.0 * v))
+}
+
+fn cell(c: Option<&Success>) -> String {
+    c.map_or("—".into(), |c| {
+        format!(
+            "{}/{} [{:.0}–{:.0}%]",
+            c.successes,
+            c.episodes,
+            100.0 * c.ci95.0,
+            100.0 * c.ci95.1
+        )
+    })
+}
+
+fn mean(values: impl Iterator<Item = Option<f64>>) -> Option<f64> {
+    let v: Option<Vec<f64>> = values.collect();
+    v.filter(|v| !v.is_empty())
+        .map(|v| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+fn rate(c: &Success) -> f64 {
+    c.successes as f64 / c.episodes.max(1) as f64
+}
+
+/// The combined report as Markdown, tables shaped like the paper's.
+pub fn to_markdown(c: &Combined) -> String {
+    let mut s = format!(
+        "# ActGaze reproduction on the simulator (preset `{}`)\n\n",
+        c.preset
+    );
+    if !c.pending.is_empty() {
+        s.push_str(&format!(
+            "**Partial:** {} experiments not finished ({}); their cells show —.\n\n",
+            c.pending.len(),
+            c.pending.join(", ")
+        ));
+    }
+    s.push_str("## Table I: S_GT (%) on held-out expert frames\n\n");
+    s.push_str("| task | base attention | gaze head | refined attention | chance | frames |\n|---|---|---|---|---|---|\n");
+    let value = |s: &SgtTable, k: usize| match k {
+        3 => Some(s.chance),
+        _ => s.maps()[k].1,
+    };
+    for row in &c.table1 {
+        s.push_str(&format!("| {} |", row.task));
+        for k in 0..4 {
+            s.push_str(&format!(
+                " {} |",
+                pct(row.s_gt.as_ref().and_then(|t| value(t, k)))
+            ));
+        }
+        s.push_str(&format!(
+            " {} |\n",
+            row.s_gt
+                .as_ref()
+                .map_or("—".into(), |t| t.frames.to_string())
+        ));
+    }
+    s.push_str("| **avg** |");
+    for k in 0..4 {
+        s.push_str(&format!(
+            " {} |",
+            pct(mean(
+                c.table1
+                    .iter()
+                    .map(|r| r.s_gt.as_ref().and_then(|t| value(t, k)))
+            ))
+        ));
+    }
+    s.push_str(" |\n\n");
+
+    s.push_str(
+        "## Table II: closed-loop success, base against ActGaze (paired seeds, Wilson 95%)\n\n",
+    );
+    s.push_str("| task | base | ActGaze | McNemar p |\n|---|---|---|---|\n");
+    for row in &c.table2 {
+        s.push_str(&format!(
+            "| {} | {} | {} | {} |\n",
+            row.task,
+            cell(row.base.as_ref()),
+            cell(row.actgaze.as_ref()),
+            row.p.map_or("—".into(), |p| format!("{p:.3}"))
+        ));
+    }
+    s.push_str(&format!(
+        "| **avg** | {} | {} | |\n\n",
+        pct(mean(c.table2.iter().map(|r| r.base.as_ref().map(rate)))),
+        pct(mean(c.table2.iter().map(|r| r.actgaze.as_ref().map(rate))))
+    ));
+
+    let table = |s: &mut String,
+                 title: &str,
+                 cells: &[VariantCell],
+                 methods: &[&str],
+                 columns: &[String]| {
+        s.push_str(&format!("## {title}\n\n| method |"));
+        for col in columns {
+            s.push_str(&format!(" {col} |"));
+        }
+        s.push_str(" avg | S_GT gaze / attention |\n|---|");
+        for _ in columns {
+            s.push_str("---|");
+        }
+        s.push_str("---|---|\n");
+        for m in methods {
+            s.push_str(&format!("| {m} |"));
+            let found: Vec<Option<&VariantCell>> = columns
+                .iter()
+                .map(|col| cells.iter().find(|v| v.method == *m && v.column == *col))
+                .collect();
+            for f in &found {
+                s.push_str(&format!(" {} |", cell(f.map(|v| &v.success))));
+            }
+            s.push_str(&format!(
+                " {} |",
+                pct(mean(found.iter().map(|f| f.map(|v| rate(&v.success)))))
+            ));
+            let sg: Vec<String> = found
+                .iter()
+                .map(|f| {
+                    format!(
+                        "{} / {}",
+                        pct(f.and_then(|v| v.s_gt_gaze)),
+                        pct(f.and_then(|v| v.s_gt_attention))
+                    )
+                })
+                .collect();
+            s.push_str(&format!(" {} |\n", sg.join("; ")));
+        }
+        s.push('\n');
+    };
+    let ablation_cols: Vec<String> =
+        c.ablation
+            .iter()
+            .map(|v| v.column.clone())
+            .fold(Vec::new(), |mut acc, col| {
+                if !acc.contains(&col) {
+                    acc.push(col);
+                }
+                acc
+            });
+    table(
+        &mut s,
+        "Ablation: closed-loop success",
+        &c.ablation,
+        &["w/o CF supervision", "w/o staged training", "ActGaze"],
+        &ablation_cols,
+    );
+    let robust_cols: Vec<String> =
+        c.robustness
+            .iter()
+            .map(|v| v.column.clone())
+            .fold(Vec::new(), |mut acc, col| {
+                if !acc.contains(&col) {
+                    acc.push(col);
+                }
+                acc
+            });
+    table(
+        &mut s,
+        "Robustness: closed-loop success under visual conditions",
+        &c.robustness,
+        &["base", "ActGaze"],
+        &robust_cols,
+    );
+    s.push_str("## Iterative refinement: S_GT (%) and success per round\n\n");
+    s.push_str("| round | S_GT gaze | S_GT attention | success |\n|---|---|---|---|\n");
+    for r in &c.rounds {
+        s.push_str(&format!(
+            "| {} | {} | {} | {} |\n",
+            r.round,
+            pct(r.s_gt_gaze),
+            pct(r.s_gt_attention),
+            cell(r.success.as_ref())
+        ));
+    }
+    s.push_str("\nRound 0 is the base policy, round 1 the standard ActGaze run; S_GT attention is the round's policy attention.\n\n## Sources\n\n");
+    for (id, src) in &c.sources {
+        let wall = c
+            .wall_s
+            .get(id)
+            .map_or(String::new(), |w| format!(" ({w:.0} s)"));
+        s.push_str(&format!("- {id}: `{src}`{wall}\n"));
+    }
+    s
+}
+
+/// Writes `reproduce.json` and `reproduce.md` from what has finished; returns their paths
+/// (Markdown, JSON).
+///
+/// # Errors
+/// Write errors naming the file.
+pub fn write_combined(cfg: &ExperimentConfig, out: &Path) -> Result<(PathBuf, PathBuf)> {
+    let c = combine(cfg, out);
+    let (md, json) = (out.join("reproduce.md"), out.join("reproduce.json"));
+    write_json(&json, &c)?;
+    atomic_write(&md, to_markdown(&c).as_bytes())?;
+    Ok((md, json))
+}
