@@ -66,6 +66,14 @@ pub enum CoreError {
         /// The parser's message, which names the key and line.
         message: String,
     },
+    /// An image could not be encoded as PNG.
+    #[error("cannot encode PNG {path}: {message}")]
+    Png {
+        /// The file that was being written.
+        path: PathBuf,
+        /// The encoder's message.
+        message: String,
+    },
     /// Reading or writing a file failed.
     #[error("{op} {path}: {source}")]
     Io {

@@ -90,6 +90,34 @@ impl RunMetadata {
     pub const SCHEMA: u32 = 1;
 }
 
+/// An 8-bit RGB image (`rgb` row-major, `[height, width, 3]`) as PNG bytes.
+///
+/// # Errors
+/// The encoder's message, when the buffer does not hold `width * height * 3` bytes.
+pub fn encode_png(rgb: &[u8], width: usize, height: usize) -> std::result::Result<Vec<u8>, String> {
+    let mut bytes = Vec::new();
+    let mut enc = png::Encoder::new(&mut bytes, width as u32, height as u32);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    let mut w = enc.write_header().map_err(|e| e.to_string())?;
+    w.write_image_data(rgb).map_err(|e| e.to_string())?;
+    w.finish().map_err(|e| e.to_string())?;
+    Ok(bytes)
+}
+
+/// Writes an 8-bit RGB image as a PNG file, atomically: the one PNG writer of the workspace
+/// (heatmap sheets, rendered views).
+///
+/// # Errors
+/// [`CoreError::Png`] or [`CoreError::Io`] naming the file.
+pub fn write_png(path: &Path, rgb: &[u8], width: usize, height: usize) -> Result<()> {
+    let bytes = encode_png(rgb, width, height).map_err(|message| CoreError::Png {
+        path: path.to_path_buf(),
+        message,
+    })?;
+    atomic_write(path, &bytes)
+}
+
 /// One line of `metrics.jsonl`: what a stage measured at one optimization step. Training writes
 /// these lines and the loss curves and `--resume` read them back, through this one type. A field
 /// the stage does not measure is absent from its line; a non-finite value is written as `null`

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use actgaze_core::{GRID, MultiViewImage, PATCHES_PER_VIEW};
 
-use crate::error::{EvalError, Result};
+use crate::error::Result;
 
 /// A dark-blue to yellow ramp (viridis-like) for `x` in [0, 1].
 fn ramp(x: f32) -> [f32; 3] {
@@ -39,7 +39,7 @@ pub fn overlay(
     let side = image.side();
     let views = image.views();
     let patch = side / GRID;
-    let gap = 2;
+    let gap = GAP;
     let width = views * side + (views - 1) * gap;
     let height = rows.len() * side + (rows.len().saturating_sub(1)) * gap;
     let mut out = vec![255u8; width * height * 3];
@@ -81,6 +81,119 @@ pub fn overlay(
     (out, width, height)
 }
 
+/// Pixels between two views (columns) and two maps (rows) of an [`overlay`] sheet.
+pub const GAP: usize = 2;
+
+/// Colour stops of the ramp at `sqrt(z)` = 0, 0.25, ..., 1, as CSS hex (the colour bar).
+fn ramp_hex(x: f32) -> String {
+    let c = ramp(x);
+    format!(
+        "#{:02x}{:02x}{:02x}",
+        (c[0] * 255.0).round() as u8,
+        (c[1] * 255.0).round() as u8,
+        (c[2] * 255.0).round() as u8
+    )
+}
+
+/// The labelled sheet of one frame as SVG: the [`overlay`] PNG (`png`, `width` x `height`
+/// pixels, each view `cell` pixels square with `gap` pixels between) embedded, the map's name
+/// left of each row, the camera's above each column, a title, the colour bar of the ramp (a
+/// patch's value over the view's peak, colour at its square root) and the ground-truth outline's
+/// legend. Text is SVG text, so no font is needed to write it.
+#[allow(clippy::too_many_arguments)]
+pub fn labelled_sheet_svg(
+    png: &[u8],
+    width: usize,
+    height: usize,
+    cell: usize,
+    gap: usize,
+    rows: &[&str],
+    cameras: &[&str],
+    title: &str,
+) -> String {
+    use base64::Engine as _;
+    use std::fmt::Write as _;
+    let (left, top, bottom) = (150usize, 48usize, 64usize);
+    let (w, h) = (left + width + 16, top + height + bottom);
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" \
+         viewBox=\"0 0 {w} {h}\" font-family=\"sans-serif\" font-size=\"14\">"
+    );
+    let _ = writeln!(s, "<rect width=\"{w}\" height=\"{h}\" fill=\"white\"/>");
+    let _ = writeln!(
+        s,
+        "<text x=\"{left}\" y=\"18\" font-size=\"15\" font-weight=\"bold\">{}</text>",
+        crate::plot::escape(title)
+    );
+    for (v, name) in cameras.iter().enumerate() {
+        let x = left + v * (cell + gap) + cell / 2;
+        let _ = writeln!(
+            s,
+            "<text x=\"{x}\" y=\"{}\" text-anchor=\"middle\">{}</text>",
+            top - 8,
+            crate::plot::escape(name)
+        );
+    }
+    for (r, name) in rows.iter().enumerate() {
+        let y = top + r * (cell + gap) + cell / 2;
+        let _ = writeln!(
+            s,
+            "<text x=\"{}\" y=\"{y}\" text-anchor=\"end\" dominant-baseline=\"middle\">{}</text>",
+            left - 10,
+            crate::plot::escape(name)
+        );
+    }
+    let data = base64::engine::general_purpose::STANDARD.encode(png);
+    let _ = writeln!(
+        s,
+        "<image x=\"{left}\" y=\"{top}\" width=\"{width}\" height=\"{height}\" \
+         style=\"image-rendering:pixelated\" href=\"data:image/png;base64,{data}\"/>"
+    );
+    // The colour bar: value over the view's peak, colour at its square root.
+    let (bx, by, bw, bh) = (left, top + height + 14, 240usize, 12usize);
+    let _ = writeln!(s, "<defs><linearGradient id=\"ramp\">");
+    for i in 0..=8 {
+        let t = i as f32 / 8.0;
+        let _ = writeln!(
+            s,
+            "<stop offset=\"{:.3}\" stop-color=\"{}\"/>",
+            t,
+            ramp_hex(t)
+        );
+    }
+    let _ = writeln!(s, "</linearGradient></defs>");
+    let _ = writeln!(
+        s,
+        "<rect x=\"{bx}\" y=\"{by}\" width=\"{bw}\" height=\"{bh}\" fill=\"url(#ramp)\" stroke=\"#333\"/>"
+    );
+    for (z, label) in [(0.0f32, "0"), (0.25, "0.25"), (1.0, "1")] {
+        let x = bx as f32 + z.sqrt() * bw as f32;
+        let _ = writeln!(
+            s,
+            "<text x=\"{x:.1}\" y=\"{}\" text-anchor=\"middle\" font-size=\"12\">{label}</text>",
+            by + bh + 14
+        );
+    }
+    let _ = writeln!(
+        s,
+        "<text x=\"{}\" y=\"{}\" font-size=\"12\">map value / the view's peak over all rows</text>",
+        bx + bw + 12,
+        by + bh - 1
+    );
+    let (lx, ly) = (bx + bw + 12, by + bh + 22);
+    let _ = writeln!(
+        s,
+        "<rect x=\"{lx}\" y=\"{}\" width=\"12\" height=\"12\" fill=\"none\" stroke=\"#ff1a99\" stroke-width=\"2\"/>\
+         <text x=\"{}\" y=\"{ly}\" font-size=\"12\">ground-truth relevant patch</text>",
+        ly - 11,
+        lx + 18
+    );
+    s.push_str("</svg>\n");
+    s
+}
+
 /// Smallest view side of a written sheet: smaller views are enlarged (nearest neighbour) so a
 /// person can see the patches.
 pub const MIN_VIEW_PIXELS: usize = 192;
@@ -106,19 +219,7 @@ pub fn enlarge(rgb: &[u8], width: usize, height: usize, factor: usize) -> (Vec<u
 /// # Errors
 /// [`EvalError::Run`] naming the file on an encoding or write failure.
 pub fn write_png(path: &Path, rgb: &[u8], width: usize, height: usize) -> Result<()> {
-    let mut bytes = Vec::new();
-    {
-        let mut enc = png::Encoder::new(&mut bytes, width as u32, height as u32);
-        enc.set_color(png::ColorType::Rgb);
-        enc.set_depth(png::BitDepth::Eight);
-        let err = |e: png::EncodingError| EvalError::Run {
-            path: path.to_path_buf(),
-            reason: e.to_string(),
-        };
-        let mut w = enc.write_header().map_err(err)?;
-        w.write_image_data(rgb).map_err(err)?;
-    }
-    actgaze_core::run::atomic_write(path, &bytes)?;
+    actgaze_core::run::write_png(path, rgb, width, height)?;
     Ok(())
 }
 
@@ -156,5 +257,44 @@ mod tests {
                 .sum::<u32>()
         };
         assert!(lum(0, 0) > lum(15, 15));
+    }
+
+    #[test]
+    fn the_labelled_sheet_names_every_row_and_camera_and_embeds_the_png() {
+        use base64::Engine as _;
+        let image = MultiViewImage::zeros(3, 16).expect("valid");
+        let map = vec![1.0 / 768.0; 768];
+        let (rgb, w, h) = overlay(&image, &[("a", &map), ("b", &map)], &vec![false; 768]);
+        let png = actgaze_core::run::encode_png(&rgb, w, h).expect("encodes");
+        let svg = labelled_sheet_svg(
+            &png,
+            w,
+            h,
+            16,
+            GAP,
+            &["base attention", "gaze <head>"],
+            &["head", "wrist_left", "wrist_right"],
+            "straw & co",
+        );
+        for text in [
+            ">base attention<",
+            ">gaze &lt;head&gt;<",
+            ">head<",
+            ">wrist_left<",
+            ">wrist_right<",
+            ">straw &amp; co<",
+            "linearGradient",
+        ] {
+            assert!(svg.contains(text), "{text}");
+        }
+        let data = svg
+            .split("base64,")
+            .nth(1)
+            .and_then(|t| t.split('"').next())
+            .expect("an embedded image");
+        let back = base64::engine::general_purpose::STANDARD
+            .decode(data)
+            .expect("base64");
+        assert_eq!(back, png);
     }
 }

@@ -638,7 +638,8 @@ fn shorten_to(label: &str, chars: usize) -> String {
     }
 }
 
-fn escape(text: &str) -> String {
+/// `text` with the five XML special characters escaped.
+pub(crate) fn escape(text: &str) -> String {
     let mut out = String::with_capacity(text.len());
     for c in text.chars() {
         match c {

@@ -34,7 +34,7 @@ use serde::{Deserialize, Serialize};
 use crate::closed_loop::evaluate;
 use crate::error::{EvalError, Result};
 use crate::failures::{CaptureRange, Failures, lateral_errors_mm};
-use crate::heatmap::{MIN_VIEW_PIXELS, enlarge, overlay, write_png};
+use crate::heatmap::{GAP, MIN_VIEW_PIXELS, enlarge, labelled_sheet_svg, overlay, write_png};
 use crate::plot::{ContactRow, contact_svg};
 use crate::sgt::{Reader, SgtRecord, attention_maps, gaze_maps, recompute, score, sgt_frames};
 use crate::stats::{discordant, mcnemar_exact, wilson95};
@@ -266,6 +266,16 @@ pub fn recompute_from_records(r: &Records) -> (SgtTable, SuccessTable, PValues) 
     (s_gt, success, p_values)
 }
 
+/// The row label of a map on the heatmap sheets.
+fn map_label(name: &str) -> &'static str {
+    match name {
+        "base_attention" => "base attention",
+        "gaze_head" => "gaze head",
+        "refined_attention" => "ActGaze attention",
+        _ => "map",
+    }
+}
+
 fn steps_of(run: &RunLayout, name: &str) -> Option<usize> {
     let meta = run.checkpoint_meta(name);
     let value: serde_json::Value = read_json(&meta).ok()?;
@@ -372,18 +382,33 @@ pub fn evaluate_and_report(
         seen.push(f.phase);
         let rows: Vec<(&str, &[f32])> = maps.iter().map(|(n, m)| (*n, m[i].as_slice())).collect();
         let (rgb, w, h) = overlay(&f.images, &rows, &f.mask);
-        let (rgb, w, h) = enlarge(&rgb, w, h, MIN_VIEW_PIXELS.div_ceil(f.images.side()));
-        write_png(
-            &heat_dir.join(format!(
-                "{}-seed{}-t{:03}.png",
+        let factor = MIN_VIEW_PIXELS.div_ceil(f.images.side());
+        let (rgb, w, h) = enlarge(&rgb, w, h, factor);
+        let name = format!("{}-seed{}-t{:03}", f.phase.as_str(), f.seed, f.t);
+        write_png(&heat_dir.join(format!("{name}.png")), &rgb, w, h)?;
+        // The same sheet with the map per row, the camera per column and the colour bar.
+        let png = actgaze_core::run::encode_png(&rgb, w, h).map_err(|reason| EvalError::Run {
+            path: heat_dir.clone(),
+            reason,
+        })?;
+        let labels: Vec<&str> = maps.iter().map(|(n, _)| map_label(n)).collect();
+        let svg = labelled_sheet_svg(
+            &png,
+            w,
+            h,
+            f.images.side() * factor,
+            GAP * factor,
+            &labels,
+            &actgaze_sim::CAMERA_NAMES,
+            &format!(
+                "{}, held-out expert frame: phase {}, seed {}, step {}",
+                cfg.task,
                 f.phase.as_str(),
                 f.seed,
                 f.t
-            )),
-            &rgb,
-            w,
-            h,
-        )?;
+            ),
+        );
+        actgaze_core::run::atomic_write(&heat_dir.join(format!("{name}.svg")), svg.as_bytes())?;
     }
 
     // Closed-loop success on paired seeds.

@@ -3,30 +3,11 @@
 //! which both the trainer and the stateful policy build tensors.
 
 use actgaze_core::{MultiViewImage, Normalizer, PATCHES_PER_VIEW};
-use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::error::{PolicyError, Result};
+pub use crate::tokenizer::LanguageTokens;
 use crate::tokenizer::Tokenizer;
-
-/// Instruction token ids with their padding mask.
-#[derive(Debug, Clone)]
-pub struct LanguageTokens {
-    /// Token ids `[batch, len]`.
-    pub ids: Tensor<2, Int>,
-    /// `[batch, len]`, `true` at padding positions (never attended to).
-    pub padding: Tensor<2, Bool>,
-}
-
-impl LanguageTokens {
-    /// Repeats the batch `times` times as whole blocks (`[b0, b1, b0, b1, ...]`), the layout in
-    /// which Stage II stacks its intervention variants.
-    pub fn repeat_batch(&self, times: usize) -> Self {
-        LanguageTokens {
-            ids: self.ids.clone().repeat_dim(0, times),
-            padding: self.padding.clone().repeat_dim(0, times),
-        }
-    }
-}
 
 /// One batch of observations for the network.
 #[derive(Debug, Clone)]

@@ -14,7 +14,7 @@ use burn::tensor::{Bool, Device, Tensor, TensorData};
 
 use crate::config::PolicyNetConfig;
 use crate::error::Result;
-use crate::observation::LanguageTokens;
+use crate::tokenizer::LanguageTokens;
 
 /// Lengths of the three segments of a prefix, in token order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -11,7 +11,25 @@ use std::collections::BTreeSet;
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
-use crate::observation::LanguageTokens;
+/// Instruction token ids with their padding mask.
+#[derive(Debug, Clone)]
+pub struct LanguageTokens {
+    /// Token ids `[batch, len]`.
+    pub ids: Tensor<2, Int>,
+    /// `[batch, len]`, `true` at padding positions (never attended to).
+    pub padding: Tensor<2, Bool>,
+}
+
+impl LanguageTokens {
+    /// Repeats the batch `times` times as whole blocks (`[b0, b1, b0, b1, ...]`), the layout in
+    /// which Stage II stacks its intervention variants.
+    pub fn repeat_batch(&self, times: usize) -> Self {
+        LanguageTokens {
+            ids: self.ids.clone().repeat_dim(0, times),
+            padding: self.padding.clone().repeat_dim(0, times),
+        }
+    }
+}
 
 /// Word-level tokenizer with a fixed vocabulary.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]

@@ -61,14 +61,6 @@ pub enum SimError {
         /// The dataset seed.
         seed: u64,
     },
-    /// Encoding a PNG failed.
-    #[error("cannot encode PNG {path}: {message}")]
-    Png {
-        /// The file that was being written.
-        path: PathBuf,
-        /// The encoder's message.
-        message: String,
-    },
 }
 
 impl SimError {

@@ -5,7 +5,6 @@
 use std::path::{Path, PathBuf};
 
 use actgaze_core::config::SimConfig;
-use actgaze_core::run::atomic_write;
 use actgaze_core::{Condition, PixelBox, TaskName};
 
 use crate::episode::{Episode, Frame};
@@ -104,22 +103,9 @@ impl RgbImage {
     /// Encodes the image as PNG and writes it atomically.
     ///
     /// # Errors
-    /// [`SimError::Png`] or [`SimError::Core`] (I/O) naming the file.
+    /// [`SimError::Core`] (PNG encoding or I/O) naming the file.
     pub fn write_png(&self, path: &Path) -> Result<()> {
-        let mut bytes = Vec::new();
-        {
-            let png_err = |e: png::EncodingError| SimError::Png {
-                path: path.to_path_buf(),
-                message: e.to_string(),
-            };
-            let mut enc = png::Encoder::new(&mut bytes, self.width as u32, self.height as u32);
-            enc.set_color(png::ColorType::Rgb);
-            enc.set_depth(png::BitDepth::Eight);
-            let mut w = enc.write_header().map_err(png_err)?;
-            w.write_image_data(&self.data).map_err(png_err)?;
-            w.finish().map_err(png_err)?;
-        }
-        atomic_write(path, &bytes)?;
+        actgaze_core::run::write_png(path, &self.data, self.width, self.height)?;
         Ok(())
     }
 }
@@ -180,7 +166,7 @@ pub fn expert_frames(
 /// 128 pixels. Returns the paths written.
 ///
 /// # Errors
-/// [`SimError::Core`] for an invalid config, [`SimError::Png`] or I/O errors naming the file.
+/// [`SimError::Core`] for an invalid config, PNG or I/O errors naming the file.
 pub fn write_render(
     task: TaskName,
     condition: Condition,

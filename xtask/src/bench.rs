@@ -1,4 +1,5 @@
-//! `cargo xtask bench`: the speed ratios of issue 7, measured in one process.
+//! `cargo xtask bench`: the speed ratios (Rust against the PyTorch twin, Stage II against a clean
+//! forward, fused against decomposed kernels, ...), measured in one process.
 //!
 //! For every size (`quick`: `configs/quick.toml`; `probe`: `configs/bench-probe.toml`), on a
 //! [`Fixture`] of that config (real demonstration frames generated in memory):
@@ -49,7 +50,7 @@ const TWIN_STEP: Duration = Duration::from_secs(120);
 pub enum Size {
     /// The quick preset (`configs/quick.toml`).
     Quick,
-    /// The probe model of issue 7 (`configs/bench-probe.toml`).
+    /// The small probe model (`configs/bench-probe.toml`).
     Probe,
 }
 
