@@ -2,7 +2,7 @@
 
 A measuring instrument, like `twin.py`: standard library only, never needed by the tests.
 
-    cargo build --release -p actgaze-train --example profile
+    cargo build --release -p actgaze-bench --example profile
     RAYON_NUM_THREADS=1 perf record -e cpu-clock -F 299 --call-graph dwarf,32768 -o perf.data -- \
         target/release/examples/profile stage1 configs/quick.toml 12
     perf script -i perf.data -F tid,time,ip,sym | python3 bench/perf_ops.py

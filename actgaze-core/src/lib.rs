@@ -10,7 +10,7 @@
 //!
 //! ```
 //! use actgaze_core::{CandidateSet, Intervention, MaskFill, MultiViewImage};
-//! use actgaze_core::normalize::{relevance_to_distribution, RelevanceNorm};
+//! use actgaze_core::relevance_norm::{relevance_to_distribution, RelevanceNorm};
 //!
 //! let mut image = MultiViewImage::zeros(3, 64)?;          // [views, 3, 64, 64]
 //! let candidates = CandidateSet::new(2, 2)?;               // 64 blocks of 2x2 patches per view
@@ -29,8 +29,8 @@ pub mod config;
 pub mod error;
 pub mod grid;
 pub mod image;
-pub mod normalize;
 pub mod normalizer;
+pub mod relevance_norm;
 pub mod run;
 pub mod sgt;
 pub mod stage;

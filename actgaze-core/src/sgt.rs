@@ -115,7 +115,7 @@ pub fn chance_level<K: AsRef<[bool]>>(masks: &[K]) -> Result<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::normalize::{normalize_joint, softmax};
+    use crate::relevance_norm::{normalize_joint, softmax};
     use proptest::collection::vec;
     use proptest::prelude::*;
 

@@ -334,9 +334,7 @@ pub fn evaluate_and_report(
     };
 
     // S_GT on held-out expert frames (seeds above the closed-loop range).
-    let sgt_seeds: Vec<u64> = (0..cfg.eval.sgt_episodes as u64)
-        .map(|i| cfg.eval.seed_start + 500_000 + i)
-        .collect();
+    let sgt_seeds = actgaze_sim::sgt_seeds(cfg.eval.seed_start, cfg.eval.sgt_episodes);
     let frames = sgt_frames(
         cfg.task,
         &cfg.sim,

@@ -158,7 +158,7 @@ pub(crate) fn logsumexp<const D: usize>(x: Tensor<D>, dim: usize) -> Tensor<D> {
 }
 
 /// Candidate scores `s_{t,v,k} = log sum_{p in block(v, k)} exp(logit_p)`, the tensor twin of
-/// `actgaze_core::normalize::candidate_logsumexp`.
+/// `actgaze_core::relevance_norm::candidate_logsumexp`.
 ///
 /// # Shapes
 /// - `logits`: `[batch, views * 256]` (raw, unmasked)
@@ -195,7 +195,7 @@ pub fn candidate_distribution(scores: Tensor<3>) -> Tensor<3> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use actgaze_core::normalize::candidate_logsumexp;
+    use actgaze_core::relevance_norm::candidate_logsumexp;
 
     #[test]
     fn indices_are_view_major_and_follow_the_candidate_blocks() {

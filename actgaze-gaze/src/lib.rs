@@ -12,7 +12,7 @@
 //!
 //! Layouts follow the workspace: vision tokens `[batch, views * 256, d_model]` and maps
 //! `[batch, views * 256]`, view-major (index `v * 256 + row * 16 + col`); validity masks
-//! `[batch, views]`. The pure-Rust functions of `actgaze_core::normalize` are the reference the
+//! `[batch, views]`. The pure-Rust functions of `actgaze_core::relevance_norm` are the reference the
 //! tensor code here is tested against.
 //!
 //! Architecture invariant: this crate imports only `actgaze-core` and burn. It reads vision

@@ -23,7 +23,7 @@ use crate::error::{GazeError, Result};
 use crate::map::{check_valid, views_of};
 
 /// The targets `q_{t,v,k}` and `w_{t,v}` of a batch, computed on the host (by
-/// `actgaze_core::normalize::relevance_to_distribution` and `camera_weights`) and validated here.
+/// `actgaze_core::relevance_norm::relevance_to_distribution` and `camera_weights`) and validated here.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GazeTargets {
     batch: usize,

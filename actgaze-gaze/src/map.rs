@@ -1,6 +1,6 @@
 //! Patch maps on tensors: the gaze map `g_hat` (the softmax of the patch logits jointly over all
 //! views and patches, missing views at zero mass), the joint renormalization of a non-negative map
-//! over the valid patches of all views (the tensor twin of `actgaze_core::normalize::normalize_joint`),
+//! over the valid patches of all views (the tensor twin of `actgaze_core::relevance_norm::normalize_joint`),
 //! and the per-view mass of a map.
 //!
 //! Every map is `[batch, views * 256]`, view-major (index `v * 256 + row * 16 + col`); validity
@@ -77,7 +77,7 @@ pub fn gaze_map(logits: Tensor<2>, valid_views: Option<Tensor<2, Bool>>) -> Resu
 }
 
 /// Joint normalization of a map over the valid patches of all views, the tensor twin of
-/// `actgaze_core::normalize::normalize_joint`: negative and non-finite entries count as 0,
+/// `actgaze_core::relevance_norm::normalize_joint`: negative and non-finite entries count as 0,
 /// missing views get zero mass, the rest is divided by its sum; a row with no mass on its valid
 /// patches becomes uniform over them. Used on `alpha` and `g_hat` before the Stage III alignment
 /// term. Differentiable where the row sum is positive.
@@ -133,7 +133,7 @@ pub fn view_mass(map: Tensor<2>) -> Result<Tensor<2>> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use actgaze_core::normalize as core;
+    use actgaze_core::relevance_norm as core;
     use burn::tensor::{Device, TensorData};
 
     fn tensor2(values: Vec<f32>, shape: [usize; 2], device: &Device) -> Tensor<2> {

@@ -1,9 +1,9 @@
 //! The gaze loss against host-computed values: a hand-worked example, a host reference built
-//! from `actgaze_core::normalize` on random inputs with missing views, the paper-literal case,
+//! from `actgaze_core::relevance_norm` on random inputs with missing views, the paper-literal case,
 //! and where its gradient goes.
 
 use actgaze_core::CandidateSet;
-use actgaze_core::normalize::{candidate_logsumexp, softmax, view_mass};
+use actgaze_core::relevance_norm::{candidate_logsumexp, softmax, view_mass};
 use actgaze_gaze::{
     GazeError, GazeLossConfig, GazeLossInput, GazeTargets, SampledCandidates,
     candidate_distribution, candidate_scores,

@@ -1,7 +1,7 @@
 //! Alignment loss, token modulation, and property tests of the maps and `q_hat`.
 
 use actgaze_core::CandidateSet;
-use actgaze_core::normalize::{logsumexp, softmax};
+use actgaze_core::relevance_norm::{logsumexp, softmax};
 use actgaze_gaze::{
     GazeHeadConfig, GazeInput, SampledCandidates, alignment_loss, candidate_distribution,
     candidate_scores, gaze_map, modulate_tokens, view_mass,

@@ -7,9 +7,9 @@ use actgaze_core::config::SimConfig;
 use actgaze_core::{Condition, TaskName};
 use rayon::prelude::*;
 
+use crate::demonstrator::expert_command;
 use crate::episode::{Episode, EpisodeDiagnostics, FailureReason, Frame, Status};
 use crate::error::{Result, SimError};
-use crate::expert::expert_command;
 use crate::observation::{ACTION_DIM, Observation, image_from_bytes};
 
 /// The outcome of one episode.

@@ -4,7 +4,7 @@
 //! supersampling ([`render`]); a fixed `head` camera and two wrist cameras on the gripper
 //! ([`camera`], order [`CAMERA_NAMES`]); the four tasks of the paper's appendix ([`tasks`]); the
 //! episode dynamics with self-centring insertions and jams ([`episode`]); a scripted expert with
-//! injected noise and recoveries ([`expert`]); exact per-frame ground-truth relevance boxes read
+//! injected noise and recoveries ([`demonstrator`]); exact per-frame ground-truth relevance boxes read
 //! from the renderer's ID buffer; the evaluation-time conditions ([`conditions`]); demonstration
 //! datasets on disk ([`dataset`]); the closed-loop vectorized environment ([`env`]); and PNG
 //! renders and contact sheets ([`viz`]).
@@ -91,10 +91,10 @@
 pub mod camera;
 pub mod conditions;
 pub mod dataset;
+pub mod demonstrator;
 pub mod env;
 pub mod episode;
 pub mod error;
-pub mod expert;
 pub mod observation;
 pub mod render;
 pub mod tasks;
@@ -102,14 +102,15 @@ pub mod viz;
 pub mod world;
 
 pub use dataset::{
-    DEMO_SEED_LIMIT, Dataset, EpisodeRecord, Manifest, Split, demo_seed, eval_seeds,
+    DEMO_SEED_LIMIT, Dataset, EpisodeRecord, Manifest, SGT_SEED_OFFSET, Split, demo_seed,
+    eval_seeds, sgt_seeds,
 };
+pub use demonstrator::{Expert, ExpertAction, aligned_episodes, expert_chunk, expert_command};
 pub use env::{EpisodeOutcome, Transition, VecEnv};
 pub use episode::{
     ContactError, Episode, EpisodeDiagnostics, FailureReason, Frame, Outcome, Status,
 };
 pub use error::{Result, SimError};
-pub use expert::{Expert, ExpertAction, aligned_episodes, expert_chunk, expert_command};
 pub use observation::{ACTION_DIM, CAMERA_NAMES, Observation, Phase, STATE_DIM};
 pub use render::{RenderedViews, RoleBoxes, render_views};
 pub use viz::write_render;

@@ -7,9 +7,9 @@ use std::path::{Path, PathBuf};
 use actgaze_core::config::SimConfig;
 use actgaze_core::{Condition, PixelBox, TaskName};
 
+use crate::demonstrator::Expert;
 use crate::episode::{Episode, Frame};
 use crate::error::{Result, SimError};
-use crate::expert::Expert;
 use crate::observation::{CAMERA_NAMES, Phase, VIEWS};
 
 /// An RGB image, interleaved `[height, width, 3]` bytes.

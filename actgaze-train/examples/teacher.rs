@@ -28,7 +28,7 @@
 //!
 //! If the dense teacher is at chance, no gaze head can learn from it, whatever K or its steps.
 
-use actgaze_core::normalize::relevance_to_distribution;
+use actgaze_core::relevance_norm::relevance_to_distribution;
 use actgaze_core::sgt::{MIN_PATCH_COVERAGE, boxes_to_patch_mask, chance_level, s_gt};
 use actgaze_core::{ExperimentConfig, PATCHES_PER_VIEW, PatchGrid};
 use actgaze_gaze::{GazeInput, load_gaze_head};

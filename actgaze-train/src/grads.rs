@@ -14,7 +14,7 @@ fn add(acc: Option<Tensor<1>>, x: Tensor<1>) -> Option<Tensor<1>> {
 }
 
 fn scalar(t: Option<Tensor<1>>) -> f64 {
-    t.map(|t| t.try_into_vec_as::<f32>().expect("f32 scalar")[0] as f64)
+    t.map(|t| f64::from(crate::parallel::ScalarF32::into_scalar_f32(t)))
         .unwrap_or(0.0)
 }
 

@@ -27,6 +27,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::context::TrainContext;
 use crate::error::{Result, TrainError};
 use crate::metrics::MetricLine;
+use crate::parallel::ScalarF32;
 use crate::parallel::refine_grads;
 use crate::policy_stage::{PolicyInit, frozen_vision, policy_contents, validation_loss};
 use crate::relevance::InterventionSpec;
@@ -37,10 +38,6 @@ use crate::state::{
 };
 
 pub use actgaze_core::stage::{JOINT, JOINT_GAZE};
-
-fn scalar(t: burn::tensor::Tensor<1>) -> f32 {
-    t.try_into_vec_as::<f32>().expect("f32 scalar")[0]
-}
 
 /// The jointly trained policy and head.
 pub struct JointModels {
@@ -177,7 +174,7 @@ impl Method for JointMethod {
         let current = policy.model.valid();
         let rb = relevance_batch(ctx, &current, &self.spec, at.frames, rng)?;
         let out = gaze_loss(&head.model, &self.spec, &rb, self.camera_mass_weight)?;
-        let gaze_value = scalar(out.loss.clone());
+        let gaze_value = ScalarF32::into_scalar_f32(out.loss.clone());
         at.finite("gaze loss", gaze_value)?;
         let grads = GradientsParams::from_grads(out.loss.backward(), &head.model);
         let (head, head_update) = head.update(grads, at.step, &self.head_optim);

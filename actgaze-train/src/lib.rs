@@ -34,7 +34,6 @@
 //! # Ok::<(), actgaze_train::TrainError>(())
 //! ```
 
-pub mod bench;
 pub mod context;
 pub mod data;
 pub mod error;

@@ -13,7 +13,7 @@
 //! clean ones with only the changed view's rows recomputed ([`VariantPath::SplicedKeys`]).
 
 use actgaze_core::config::GazeConfig;
-use actgaze_core::normalize::{camera_weights, relevance_to_distribution};
+use actgaze_core::relevance_norm::{camera_weights, relevance_to_distribution};
 use actgaze_core::{CandidateSet, Intervention, MaskFill, MultiViewImage, PATCHES_PER_VIEW};
 use actgaze_policy::{FlowSample, Observation, PolicyNet, TokenObservation, ViewChange};
 use actgaze_vision::splice_view;
@@ -56,7 +56,7 @@ pub struct InterventionSpec {
     /// Draws of `(t, noise)` averaged per estimate (`M`).
     pub draws: usize,
     /// Normalization of responses.
-    pub norm: actgaze_core::normalize::RelevanceNorm,
+    pub norm: actgaze_core::relevance_norm::RelevanceNorm,
 }
 
 impl InterventionSpec {

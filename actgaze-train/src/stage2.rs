@@ -19,6 +19,7 @@ use crate::context::TrainContext;
 use crate::data::FrameRef;
 use crate::error::Result;
 use crate::metrics::MetricLine;
+use crate::parallel::ScalarF32;
 use crate::relevance::{InterventionSpec, Relevance, estimate};
 use crate::stage_loop::{Begin, Method, StepAt, StepOutput, Trainee, Validated, make_optimizer};
 use crate::state::{
@@ -116,10 +117,6 @@ enum Validation {
     /// The action-only ablation: the frozen policy's action loss on modulated tokens (batch on
     /// the inference device).
     Action(Box<crate::data::TrainBatch>, FlowSample),
-}
-
-fn scalar(t: burn::tensor::Tensor<1>) -> f32 {
-    t.try_into_vec_as::<f32>().expect("f32 scalar")[0]
 }
 
 /// How a Stage II head is supervised.
@@ -301,8 +298,8 @@ impl Method for GazeMethod {
                 let clean = &batch.relevance.clean_loss;
                 let clean: f32 = clean.iter().sum::<f32>() / clean.len() as f32;
                 let terms = MetricLine {
-                    candidate_term: Some(f64::from(scalar(out.candidate_term))),
-                    camera_term: Some(f64::from(scalar(out.camera_term))),
+                    candidate_term: Some(f64::from(ScalarF32::into_scalar_f32(out.candidate_term))),
+                    camera_term: Some(f64::from(ScalarF32::into_scalar_f32(out.camera_term))),
                     clean_action_loss: Some(f64::from(clean)),
                     ..MetricLine::default()
                 };
@@ -320,7 +317,7 @@ impl Method for GazeMethod {
                 (loss, terms)
             }
         };
-        let value = scalar(loss.clone());
+        let value = ScalarF32::into_scalar_f32(loss.clone());
         at.finite("gaze loss", value)?;
         let grads = GradientsParams::from_grads(loss.backward(), &t.model);
         let (t, u) = t.update(grads, at.step, &self.optim);
@@ -341,13 +338,13 @@ impl Method for GazeMethod {
     fn validate(&self, _ctx: &TrainContext, t: &Self::Models) -> Result<Validated> {
         let head = t.model.valid();
         let loss = match &self.val {
-            Some(Validation::Relevance(b)) => {
-                scalar(gaze_loss(&head, &self.spec, b, self.camera_mass_weight)?.loss)
-            }
+            Some(Validation::Relevance(b)) => ScalarF32::into_scalar_f32(
+                gaze_loss(&head, &self.spec, b, self.camera_mass_weight)?.loss,
+            ),
             // All on the inference device: no graph.
-            Some(Validation::Action(b, flow)) => {
-                scalar(action_only_loss(&head, &self.policy, &self.policy, &b.obs, flow)?.0)
-            }
+            Some(Validation::Action(b, flow)) => ScalarF32::into_scalar_f32(
+                action_only_loss(&head, &self.policy, &self.policy, &b.obs, flow)?.0,
+            ),
             None => f32::NAN,
         };
         Ok(loss.into())

@@ -3,7 +3,7 @@
 //! puts its largest mass there), PCGrad's guarantees, and Stage III lowering the alignment loss.
 
 use actgaze_core::config::{PolicyConfig, PositionInit, VisionConfig, VisionStem};
-use actgaze_core::normalize::RelevanceNorm;
+use actgaze_core::relevance_norm::RelevanceNorm;
 use actgaze_core::{CandidateSet, MaskFill, MultiViewImage, Normalizer};
 use actgaze_gaze::{
     GazeHeadConfig, GazeInput, GazeLossConfig, GazeLossInput, GazeTargets, SampledCandidates,

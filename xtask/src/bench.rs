@@ -14,8 +14,8 @@
 //!
 //! and once, the simulator's three-view frames per second (one thread and the whole pool).
 //! Every comparison is one [`alternate`] group: the cases alternate in rounds, the first case
-//! rotating, and medians are compared. The measurement code is `actgaze_train::bench`, shared
-//! with `cargo bench -p actgaze-train --bench stages`. Writes `bench.json` atomically and prints
+//! rotating, and medians are compared. The measurement code is `actgaze_bench`, shared
+//! with `cargo bench -p actgaze-bench --bench stages`. Writes `bench.json` atomically and prints
 //! a table with the machine. A missing or failing twin is reported (with the reason) and the
 //! rest still runs.
 
@@ -25,13 +25,11 @@ use std::process::{Child, ChildStdin, Command, Stdio};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, channel};
 use std::time::{Duration, Instant};
 
+use actgaze_bench::{Case, Fixture, MATMUL_N, Timing, alternate, matmul, matmul_gflops, median};
 use actgaze_core::ExperimentConfig;
 use actgaze_core::config::Kernels;
 use actgaze_core::config::SimConfig;
 use actgaze_sim::aligned_episodes;
-use actgaze_train::bench::{
-    Case, Fixture, MATMUL_N, Timing, alternate, matmul, matmul_gflops, median,
-};
 use anyhow::Context;
 use rayon::prelude::*;
 use serde_json::{Value, json};

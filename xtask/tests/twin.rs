@@ -7,8 +7,8 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use actgaze_bench::{ParamShape, param_table, policy_config};
 use actgaze_core::ExperimentConfig;
-use actgaze_train::bench::{ParamShape, param_table, policy_config};
 use burn::module::Module;
 use burn::tensor::Device;
 use serde_json::Value;

@@ -19,8 +19,8 @@ pub use sim::{ConditionStrengths, Difficulty, SimConfig};
 use crate::candidates::CandidateSet;
 use crate::error::{CoreError, Result};
 use crate::image::MaskFill;
-use crate::normalize::RelevanceNorm;
 use crate::normalizer::NormKind;
+use crate::relevance_norm::RelevanceNorm;
 
 /// The four precision tasks of the benchmark (the paper's appendix).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]

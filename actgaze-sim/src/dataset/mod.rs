@@ -15,9 +15,9 @@ use actgaze_core::{
 };
 use rayon::prelude::*;
 
+use crate::demonstrator::Expert;
 use crate::episode::{Episode, Status};
 use crate::error::{Result, SimError};
-use crate::expert::Expert;
 use crate::observation::{ACTION_DIM, Observation, Phase, STATE_DIM, VIEWS, image_from_bytes};
 use crate::tasks::instruction;
 
@@ -30,6 +30,18 @@ pub const DEMO_SEED_LIMIT: u64 = 1_000_000;
 /// [`DEMO_SEED_LIMIT`], and distinct for distinct `k < DEMO_SEED_LIMIT`.
 pub fn demo_seed(seed: u64, k: u64) -> u64 {
     (seed.wrapping_mul(100_003) % DEMO_SEED_LIMIT + k) % DEMO_SEED_LIMIT
+}
+
+/// How far above the closed-loop evaluation seeds the held-out S_GT episodes start
+/// ([`sgt_seeds`]): more than any evaluation run's episodes, so the two never overlap.
+pub const SGT_SEED_OFFSET: u64 = 500_000;
+
+/// The `n` seeds of the held-out expert episodes whose frames S_GT scores, for closed-loop
+/// evaluation seeds from `eval_start`: `eval_start + SGT_SEED_OFFSET + i`.
+pub fn sgt_seeds(eval_start: u64, n: usize) -> Vec<u64> {
+    (0..n as u64)
+        .map(|i| eval_start + SGT_SEED_OFFSET + i)
+        .collect()
 }
 
 /// The `n` evaluation seeds `start, start + 1, ...`.

@@ -14,9 +14,9 @@
 //! Cases that are compared run in the same process, alternating in rounds (the starting case
 //! rotates every round) so that machine drift cancels; each is reported as the median
 //! per-iteration wall time, and comparisons as ratios. Nothing is asserted. The measurement code
-//! is `actgaze_train::bench`, which `cargo xtask bench` (against the PyTorch twin) also runs.
+//! is `actgaze_bench`, which `cargo xtask bench` (against the PyTorch twin) also runs.
 //!
-//! `cargo bench -p actgaze-train --bench stages`. Environment: `ACTGAZE_BENCH_ROUNDS` (default
+//! `cargo bench -p actgaze-bench --bench stages`. Environment: `ACTGAZE_BENCH_ROUNDS` (default
 //! 5) and `ACTGAZE_BENCH_ITERS` (iterations per case and round, default 2). Writes
 //! `target/bench-stages.json` (or under `CARGO_TARGET_DIR`).
 
@@ -24,9 +24,9 @@ use std::error::Error;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use actgaze_bench::{Case, Fixture, MATMUL_N, Timing, alternate, matmul, median};
 use actgaze_core::ExperimentConfig;
 use actgaze_train::VIEWS;
-use actgaze_train::bench::{Case, Fixture, MATMUL_N, Timing, alternate, matmul, median};
 use burn::tensor::Device;
 use serde_json::json;
 
@@ -71,7 +71,7 @@ fn main() -> BenchResult<()> {
     let fx = Fixture::new(cfg.clone(), device.clone())?;
     eprintln!(
         "data: {} episodes of {} ({} training frames) generated in {:.1} s",
-        actgaze_train::bench::EPISODES,
+        actgaze_bench::EPISODES,
         cfg.task,
         fx.data.train_frames().len(),
         t.elapsed().as_secs_f64()
@@ -136,7 +136,7 @@ fn main() -> BenchResult<()> {
     let b = batch_size as f64;
     let train_gflop = flops.train_step as f64 * b / 1e9;
     let achieved = train_gflop / s1;
-    let matmul_gflops = actgaze_train::bench::matmul_gflops(MATMUL_N, mm);
+    let matmul_gflops = actgaze_bench::matmul_gflops(MATMUL_N, mm);
     let ms = |s: f64| s * 1e3;
     println!();
     println!(

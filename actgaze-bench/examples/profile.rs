@@ -1,7 +1,7 @@
-//! Runs one timed step of `actgaze_train::bench::Fixture` in a loop, for a sampling profiler:
+//! Runs one timed step of `actgaze_bench::Fixture` in a loop, for a sampling profiler:
 //!
 //! ```text
-//! cargo build --release -p actgaze-train --example profile
+//! cargo build --release -p actgaze-bench --example profile
 //! perf record -e cpu-clock -F 499 --call-graph dwarf -o perf.data -- \
 //!     target/release/examples/profile stage1 configs/quick.toml 20
 //! perf report -i perf.data --no-children --sort symbol
@@ -14,8 +14,8 @@
 
 use std::time::Instant;
 
+use actgaze_bench::Fixture;
 use actgaze_core::ExperimentConfig;
-use actgaze_train::bench::Fixture;
 use burn::tensor::Device;
 
 // The allocator of the xtask binary, so the profile matches a real run's.

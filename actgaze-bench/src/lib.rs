@@ -1,5 +1,6 @@
-//! Speed measurement, shared by `cargo bench -p actgaze-train --bench stages` and
-//! `cargo xtask bench` so that both time the same code.
+//! Speed measurement, shared by `cargo bench -p actgaze-bench --bench stages` and
+//! `cargo xtask bench` so that both time the same code. An internal crate (not published): the
+//! training crate's public API is training, not its benchmark harness.
 //!
 //! - [`Case`] and [`alternate`]: cases that are compared run in the same process, alternating in
 //!   rounds (the starting case rotates every round) so that machine drift cancels; each is
@@ -30,19 +31,19 @@ use burn::tensor::{Device, Distribution, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::VIEWS;
-use crate::data::{DemoData, FrameRef, TrainBatch, task_tokenizer};
-use crate::error::Result;
-use crate::grads::clip_global_norm;
-use crate::parallel::refine_grads;
-use crate::policy_stage::Alignment;
-use crate::relevance::{
+use actgaze_train::VIEWS;
+use actgaze_train::data::{DemoData, FrameRef, TrainBatch, task_tokenizer};
+use actgaze_train::error::Result;
+use actgaze_train::grads::clip_global_norm;
+use actgaze_train::parallel::refine_grads;
+use actgaze_train::policy_stage::Alignment;
+use actgaze_train::relevance::{
     InterventionSpec, VariantPath, blurred_changes, blurred_views, estimate, masked_changes,
     sample_candidates, variant_losses,
 };
-use crate::schedule::learning_rate;
-use crate::stage_loop::make_optimizer;
-use crate::stage2::{RelevanceBatch, gaze_loss};
+use actgaze_train::schedule::learning_rate;
+use actgaze_train::stage_loop::make_optimizer;
+use actgaze_train::stage2::{RelevanceBatch, gaze_loss};
 
 /// Episodes of the in-memory demonstration dataset of a [`Fixture`].
 pub const EPISODES: usize = 4;
@@ -357,7 +358,7 @@ impl Fixture {
     }
 
     /// A Stage I step as the trainer runs it: forward and backward over the config's
-    /// `[stage1.optim] shards` micro-batches ([`crate::parallel::action_grads`]), the loss read
+    /// `[stage1.optim] shards` micro-batches ([`actgaze_train::parallel::action_grads`]), the loss read
     /// back, global-norm clip, AdamW at the peak learning rate. Each returned closure trains its
     /// own copy of the network.
     pub fn stage1_step(&self) -> impl FnMut() + '_ {
@@ -371,7 +372,7 @@ impl Fixture {
         let mut net = self.init.clone();
         let mut optim = make_optimizer(o);
         move || {
-            let (grads, _) = crate::parallel::action_grads(
+            let (grads, _) = actgaze_train::parallel::action_grads(
                 &net,
                 &self.batch_train.obs,
                 &self.flow_train,

@@ -1,10 +1,10 @@
 //! A Stage I step with the batch split into 1, 2, 4 and 8 micro-batches
 //! ([`actgaze_train::parallel`]), alternating A/B in one process, at the quick preset's size.
 //!
-//! `cargo run --release -p actgaze-train --example shards [-- CONFIG ROUNDS]`
+//! `cargo run --release -p actgaze-bench --example shards [-- CONFIG ROUNDS]`
 
+use actgaze_bench::{Case, Fixture, alternate};
 use actgaze_core::ExperimentConfig;
-use actgaze_train::bench::{Case, Fixture, alternate};
 use actgaze_train::grads::clip_global_norm;
 use actgaze_train::parallel::action_grads;
 use actgaze_train::schedule::learning_rate;
