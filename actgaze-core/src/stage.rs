@@ -108,15 +108,21 @@ impl Stage {
         }
     }
 
-    /// The salts added to the run's seed: `(init, rng)` for the stage's fresh weights and for its
+        /// The salts added to the run's seed: `(init, rng)` for the stage's fresh weights and for its
     /// data and flow generator. The policy stages share Stage I's initialization salt where they
     /// start from scratch, so the pretrained network's other weights and the joint ablation's
     /// start are Stage I's. Pretraining's generator is seeded apart (`seed ^ 0x9E7_0000`).
+    ///
+    /// The base continuation draws the same batches and flow samples as Stage III (rng salt 3):
+    /// the two differ only in Stage III's alignment term, not in which data they saw. With its
+    /// own stream the base's success moved by as much as the alignment did (straw, the quick
+    /// preset: Stage III without the alignment term, `lambda_align = 0`, on Stage III's stream
+    /// succeeded 17/50 against the base's 12/50 on another stream; README).
     pub fn salts(&self) -> (u64, u64) {
         match self {
             Stage::Pretrain => (1, 0),
             Stage::Stage1 => (1, 1),
-            Stage::Base => (2, 2),
+            Stage::Base => (2, 3),
             Stage::Refine { .. } => (3, 3),
             Stage::Gaze { .. } | Stage::GazeActionOnly => (20, 21),
             Stage::Joint => (1, 4),
@@ -180,6 +186,9 @@ mod tests {
         assert_eq!(Stage::Refine { round: 2 }.source(), "stage3-r1");
         assert_eq!(Stage::Refine { round: 2 }.head(), "gaze-r2");
         assert_eq!(Stage::Gaze { round: 1 }.source(), "stage1");
-        assert_eq!(Stage::Refine { round: 1 }.head(), "gaze");
+                assert_eq!(Stage::Refine { round: 1 }.head(), "gaze");
+        // The base continuation sees Stage III's batches and flow draws.
+        assert_eq!(Stage::Base.salts().1, Stage::Refine { round: 1 }.salts().1);
+        assert_ne!(Stage::Stage1.salts().1, Stage::Base.salts().1);
     }
 }
