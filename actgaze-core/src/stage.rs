@@ -108,7 +108,7 @@ impl Stage {
         }
     }
 
-        /// The salts added to the run's seed: `(init, rng)` for the stage's fresh weights and for its
+    /// The salts added to the run's seed: `(init, rng)` for the stage's fresh weights and for its
     /// data and flow generator. The policy stages share Stage I's initialization salt where they
     /// start from scratch, so the pretrained network's other weights and the joint ablation's
     /// start are Stage I's. Pretraining's generator is seeded apart (`seed ^ 0x9E7_0000`).
@@ -186,7 +186,7 @@ mod tests {
         assert_eq!(Stage::Refine { round: 2 }.source(), "stage3-r1");
         assert_eq!(Stage::Refine { round: 2 }.head(), "gaze-r2");
         assert_eq!(Stage::Gaze { round: 1 }.source(), "stage1");
-                assert_eq!(Stage::Refine { round: 1 }.head(), "gaze");
+        assert_eq!(Stage::Refine { round: 1 }.head(), "gaze");
         // The base continuation sees Stage III's batches and flow draws.
         assert_eq!(Stage::Base.salts().1, Stage::Refine { round: 1 }.salts().1);
         assert_ne!(Stage::Stage1.salts().1, Stage::Base.salts().1);
