@@ -66,11 +66,21 @@ impl Experiment {
     /// its id, except that a robustness condition evaluates the task's main run and the
     /// refinement rounds share `rounds-<task>`.
     pub fn run_dir(&self, cfg: &ExperimentConfig, out: &Path) -> PathBuf {
+        out.join(self.dir_name(cfg))
+    }
+
+    /// [`Experiment::run_dir`] relative to the output directory.
+    fn dir_name(&self, cfg: &ExperimentConfig) -> String {
         match self {
-            Experiment::Robust(_) => out.join(Experiment::Main(self.task(cfg)).id()),
-            Experiment::Round(_) => out.join(format!("rounds-{}", self.task(cfg))),
-            _ => out.join(self.id()),
+            Experiment::Robust(_) => Experiment::Main(self.task(cfg)).id(),
+            Experiment::Round(_) => format!("rounds-{}", self.task(cfg)),
+            _ => self.id(),
         }
+    }
+
+    /// The experiment's `report.json`-style file, relative to the output directory.
+    pub fn report_path(&self, cfg: &ExperimentConfig) -> String {
+        format!("{}/{}.json", self.dir_name(cfg), self.report_stem())
     }
 
     /// The stem of the report the experiment writes in its [`Experiment::run_dir`].
@@ -236,16 +246,17 @@ pub fn combine(cfg: &ExperimentConfig, out: &Path) -> Combined {
         .map(Experiment::id)
         .partition(|id| is_done(out, id));
     let mut sources = BTreeMap::new();
-    let mut get = |exp: &str, rel: String| -> Option<Report> {
-        if !is_done(out, exp) {
+    let mut get = |exp: &Experiment| -> Option<Report> {
+        let id = exp.id();
+        if !is_done(out, &id) {
             return None;
         }
+        let rel = exp.report_path(cfg);
         let r = load_report(out, &rel)?;
-        sources.insert(exp.to_string(), rel);
+        sources.insert(id, rel);
         Some(r)
     };
     let r = &cfg.reproduce;
-    let main = |t: TaskName| format!("main-{t}");
     let mut table1 = Vec::new();
     let mut table2 = Vec::new();
     let mut main_reports: BTreeMap<TaskName, Report> = BTreeMap::new();
@@ -260,7 +271,7 @@ pub fn combine(cfg: &ExperimentConfig, out: &Path) -> Combined {
         }
     }
     for t in &main_tasks {
-        if let Some(rep) = get(&main(*t), format!("{}/report.json", main(*t))) {
+        if let Some(rep) = get(&Experiment::Main(*t)) {
             main_reports.insert(*t, rep);
         }
     }
@@ -299,12 +310,10 @@ pub fn combine(cfg: &ExperimentConfig, out: &Path) -> Combined {
     };
     let mut ablation = Vec::new();
     for t in &r.ablation_tasks {
-        let nocf = Experiment::NoCf(*t).id();
-        let joint = Experiment::Joint(*t).id();
-        if let Some(rep) = get(&nocf, format!("{nocf}/report.json")) {
+        if let Some(rep) = get(&Experiment::NoCf(*t)) {
             ablation.extend(variant("w/o CF supervision", t.to_string(), &rep, ACTGAZE));
         }
-        if let Some(rep) = get(&joint, format!("{joint}/report.json")) {
+        if let Some(rep) = get(&Experiment::Joint(*t)) {
             ablation.extend(variant("w/o staged training", t.to_string(), &rep, ACTGAZE));
         }
         if let Some(rep) = main_reports.get(t) {
@@ -316,8 +325,7 @@ pub fn combine(cfg: &ExperimentConfig, out: &Path) -> Combined {
         let rep = if *c == Condition::Clean {
             main_reports.get(&r.robustness_task).cloned()
         } else {
-            let id = Experiment::Robust(*c).id();
-            get(&id, format!("{}/report-{c}.json", main(r.robustness_task)))
+            get(&Experiment::Robust(*c))
         };
         if let Some(rep) = rep {
             robustness.extend(variant("base", c.to_string(), &rep, BASE));
@@ -339,11 +347,7 @@ pub fn combine(cfg: &ExperimentConfig, out: &Path) -> Combined {
         success: ft.and_then(|r| r.success.actgaze.clone()),
     });
     for k in 2..=r.rounds {
-        let id = Experiment::Round(k).id();
-        let rep = get(
-            &id,
-            format!("rounds-{}/report-r{k}.json", r.refinement_task),
-        );
+        let rep = get(&Experiment::Round(k));
         rounds.push(RoundRow {
             round: k,
             s_gt_gaze: rep.as_ref().and_then(|r| r.s_gt.gaze_head),

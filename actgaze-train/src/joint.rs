@@ -21,7 +21,6 @@ use actgaze_gaze::{GazeHead, GazeInput};
 use actgaze_policy::{FlowSample, PolicyNet};
 use burn::module::Module;
 use burn::optim::GradientsParams;
-use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::context::TrainContext;
@@ -29,13 +28,11 @@ use crate::error::{Result, TrainError};
 use crate::metrics::MetricLine;
 use crate::parallel::ScalarF32;
 use crate::parallel::refine_grads;
-use crate::policy_stage::{PolicyInit, frozen_vision, policy_contents, validation_loss};
+use crate::policy_stage::{PolicyInit, policy_contents, start_policy, validation_loss};
 use crate::relevance::InterventionSpec;
-use crate::stage_loop::{Begin, Method, StepAt, StepOutput, Trainee, Validated, make_optimizer};
-use crate::stage2::{gaze_loss, head_config, intervention_spec, relevance_batch};
-use crate::state::{
-    GazeSaver, PolicySaver, TrainerState, clear_resume, save_output, save_resume, start_or_resume,
-};
+use crate::stage_loop::{Begin, Method, StepAt, StepOutput, Trainee, Validated};
+use crate::stage2::{gaze_loss, intervention_spec, relevance_batch, start_head};
+use crate::state::{GazeSaver, PolicySaver, TrainerState};
 
 pub use actgaze_core::stage::{JOINT, JOINT_GAZE};
 
@@ -96,46 +93,16 @@ impl Method for JointMethod {
     }
 
     fn start(&mut self, ctx: &mut TrainContext) -> Result<Begin<Self::Models>> {
-        let train_device = ctx.device.clone().autodiff();
-        let net_config = ctx.policy_config();
-        let seed = ctx.cfg.seed;
-        let (init_salt, rng_salt) = Stage::Joint.salts();
-        let init = &self.init;
-        let policy = start_or_resume(
+        // Stage I's initialization (`Stage::Joint`'s salts), so the joint policy starts where
+        // ActGaze's does.
+        let begin = start_policy(
             ctx,
             &self.saver,
-            JOINT,
-            || make_optimizer(&self.policy_optim),
-            &train_device,
-            |ctx| {
-                // Stage I's initialization, so the joint policy starts where ActGaze's does.
-                let net = match init {
-                    PolicyInit::Scratch => {
-                        train_device.seed(seed.wrapping_add(init_salt));
-                        net_config.init(&train_device)?
-                    }
-                    PolicyInit::From(name) => ctx.load_policy(name, &train_device)?,
-                };
-                Ok((net, ChaCha8Rng::seed_from_u64(seed.wrapping_add(rng_salt))))
-            },
+            Stage::Joint,
+            &self.policy_optim,
+            &self.init,
         )?;
-        let mut begin = Begin::from(policy);
-        begin.models.model = frozen_vision(ctx, begin.models.model);
-        let (head_init, head_rng) = Stage::Gaze { round: 1 }.salts();
-        let head = start_or_resume(
-            ctx,
-            &GazeSaver,
-            JOINT_GAZE,
-            || make_optimizer(&self.head_optim),
-            &train_device,
-            |ctx| {
-                train_device.seed(seed.wrapping_add(head_init));
-                Ok((
-                    head_config(ctx).init(&train_device)?,
-                    ChaCha8Rng::seed_from_u64(seed.wrapping_add(head_rng)),
-                ))
-            },
-        )?;
+        let head = start_head(ctx, JOINT_GAZE, &self.head_optim)?;
         if head.step != begin.step {
             return Err(TrainError::Resume {
                 path: ctx.run.root().to_path_buf(),
@@ -149,10 +116,7 @@ impl Method for JointMethod {
         Ok(Begin {
             models: JointModels {
                 policy: begin.models,
-                head: Trainee {
-                    model: head.model,
-                    optim: head.optim,
-                },
+                head: head.models,
             },
             rng: begin.rng,
             step: begin.step,
@@ -231,26 +195,9 @@ impl Method for JointMethod {
         state: &TrainerState,
         slot: char,
     ) -> Result<()> {
-        let head_state = TrainerState {
-            stage: JOINT_GAZE.into(),
-            ..state.clone()
-        };
-        save_resume(
-            &ctx.run,
-            &GazeSaver,
-            &m.head.model,
-            &m.head.optim,
-            &head_state,
-            slot,
-        )?;
-        save_resume(
-            &ctx.run,
-            &self.saver,
-            &m.policy.model,
-            &m.policy.optim,
-            state,
-            slot,
-        )
+        m.head
+            .save_resume(ctx, &GazeSaver, &head_state(state), slot)?;
+        m.policy.save_resume(ctx, &self.saver, state, slot)
     }
 
     fn save_output(
@@ -259,20 +206,16 @@ impl Method for JointMethod {
         m: &Self::Models,
         state: &TrainerState,
     ) -> Result<()> {
-        let head_state = TrainerState {
-            stage: JOINT_GAZE.into(),
-            ..state.clone()
-        };
-        save_output(
-            &ctx.run,
-            JOINT_GAZE,
-            &GazeSaver,
-            &m.head.model.valid(),
-            &head_state,
-        )?;
-        save_output(&ctx.run, JOINT, &self.saver, &m.policy.model.valid(), state)?;
-        clear_resume(&ctx.run, JOINT_GAZE);
-        clear_resume(&ctx.run, JOINT);
-        Ok(())
+        m.head
+            .save_output(ctx, JOINT_GAZE, &GazeSaver, &head_state(state))?;
+        m.policy.save_output(ctx, JOINT, &self.saver, state)
+    }
+}
+
+/// The head's trainer state beside the policy's: the same step and generator, its own slots.
+fn head_state(state: &TrainerState) -> TrainerState {
+    TrainerState {
+        stage: JOINT_GAZE.into(),
+        ..state.clone()
     }
 }

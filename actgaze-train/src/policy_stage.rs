@@ -34,9 +34,7 @@ use crate::error::Result;
 use crate::metrics::MetricLine;
 use crate::parallel::refine_grads;
 use crate::stage_loop::{Begin, Method, StepAt, StepOutput, Trainee, Validated, make_optimizer};
-use crate::state::{
-    PolicySaver, TrainerState, clear_resume, save_output, save_resume, start_or_resume,
-};
+use crate::state::{PolicySaver, TrainerState, start_or_resume};
 
 /// Validation frames per pass (spread evenly over the validation episodes).
 pub const VAL_FRAMES: usize = 128;
@@ -145,6 +143,45 @@ pub(crate) fn frozen_vision(ctx: &TrainContext, mut net: PolicyNet) -> PolicyNet
     net
 }
 
+/// A policy and its optimizer at the start of `stage`: from its newest resume slot when the run
+/// resumes, else `init` (fresh weights from the stage's salt, or a saved checkpoint), with the
+/// ViT frozen when `stage1.freeze_vision` is on.
+///
+/// # Errors
+/// Resume-slot and checkpoint errors.
+pub(crate) fn start_policy(
+    ctx: &mut TrainContext,
+    saver: &PolicySaver,
+    stage: Stage,
+    optim: &OptimConfig,
+    init: &PolicyInit,
+) -> Result<Begin<Trainee<PolicyNet>>> {
+    let train_device = ctx.device.clone().autodiff();
+    let net_config = ctx.policy_config();
+    let (init_salt, rng_salt) = stage.salts();
+    let seed = ctx.cfg.seed;
+    let start = start_or_resume(
+        ctx,
+        saver,
+        &stage.name(),
+        || make_optimizer(optim),
+        &train_device,
+        |ctx| {
+            let net = match init {
+                PolicyInit::Scratch => {
+                    train_device.seed(seed.wrapping_add(init_salt));
+                    net_config.init(&train_device)?
+                }
+                PolicyInit::From(name) => ctx.load_policy(name, &train_device)?,
+            };
+            Ok((net, ChaCha8Rng::seed_from_u64(seed.wrapping_add(rng_salt))))
+        },
+    )?;
+    let mut begin = Begin::from(start);
+    begin.models.model = frozen_vision(ctx, begin.models.model);
+    Ok(begin)
+}
+
 /// A policy stage as a [`Method`]: Stage I (`eps_act` stopping, no alignment), the base
 /// continuation (no alignment) or Stage III (with `align`).
 pub struct PolicyMethod<'a> {
@@ -227,30 +264,7 @@ impl Method for PolicyMethod<'_> {
     }
 
     fn start(&mut self, ctx: &mut TrainContext) -> Result<Begin<Self::Models>> {
-        let train_device = ctx.device.clone().autodiff();
-        let net_config = ctx.policy_config();
-        let (init_salt, rng_salt) = self.stage.salts();
-        let (seed, init) = (ctx.cfg.seed, &self.init);
-        let start = start_or_resume(
-            ctx,
-            &self.saver,
-            &self.stage.name(),
-            || make_optimizer(&self.optim),
-            &train_device,
-            |ctx| {
-                let net = match init {
-                    PolicyInit::Scratch => {
-                        train_device.seed(seed.wrapping_add(init_salt));
-                        net_config.init(&train_device)?
-                    }
-                    PolicyInit::From(name) => ctx.load_policy(name, &train_device)?,
-                };
-                Ok((net, ChaCha8Rng::seed_from_u64(seed.wrapping_add(rng_salt))))
-            },
-        )?;
-        let mut begin = Begin::from(start);
-        begin.models.model = frozen_vision(ctx, begin.models.model);
-        Ok(begin)
+        start_policy(ctx, &self.saver, self.stage, &self.optim, &self.init)
     }
 
     fn step(
@@ -313,7 +327,7 @@ impl Method for PolicyMethod<'_> {
         state: &TrainerState,
         slot: char,
     ) -> Result<()> {
-        save_resume(&ctx.run, &self.saver, &t.model, &t.optim, state, slot)
+        t.save_resume(ctx, &self.saver, state, slot)
     }
 
     fn save_output(
@@ -322,14 +336,6 @@ impl Method for PolicyMethod<'_> {
         t: &Self::Models,
         state: &TrainerState,
     ) -> Result<()> {
-        save_output(
-            &ctx.run,
-            &self.stage.output(),
-            &self.saver,
-            &t.model.valid(),
-            state,
-        )?;
-        clear_resume(&ctx.run, &self.stage.name());
-        Ok(())
+        t.save_output(ctx, &self.stage.output(), &self.saver, state)
     }
 }

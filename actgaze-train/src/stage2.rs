@@ -22,9 +22,7 @@ use crate::metrics::MetricLine;
 use crate::parallel::ScalarF32;
 use crate::relevance::{InterventionSpec, Relevance, estimate};
 use crate::stage_loop::{Begin, Method, StepAt, StepOutput, Trainee, Validated, make_optimizer};
-use crate::state::{
-    GazeSaver, TrainerState, clear_resume, save_output, save_resume, start_or_resume,
-};
+use crate::state::{GazeSaver, TrainerState, start_or_resume};
 
 /// Frames of the fixed validation batch of Stage II.
 pub const VAL_FRAMES: usize = 32;
@@ -194,6 +192,34 @@ fn normalized_entropy(g: burn::tensor::Tensor<2>) -> f32 {
     (total / b.max(1) as f64 / (n as f64).ln()) as f32
 }
 
+/// A gaze head and its optimizer at the start of the stage `name`: from its newest resume slot
+/// when the run resumes, else fresh from Stage II's salts.
+///
+/// # Errors
+/// Resume-slot and model errors.
+pub(crate) fn start_head(
+    ctx: &mut TrainContext,
+    name: &str,
+    optim: &OptimConfig,
+) -> Result<Begin<Trainee<GazeHead>>> {
+    let train_device = ctx.device.clone().autodiff();
+    let (init_salt, rng_salt) = Stage::Gaze { round: 1 }.salts();
+    let seed = ctx.cfg.seed;
+    let start = start_or_resume(
+        ctx,
+        &GazeSaver,
+        name,
+        || make_optimizer(optim),
+        &train_device,
+        |ctx| {
+            train_device.seed(seed.wrapping_add(init_salt));
+            let head = head_config(ctx).init(&train_device)?;
+            Ok((head, ChaCha8Rng::seed_from_u64(seed.wrapping_add(rng_salt))))
+        },
+    )?;
+    Ok(start.into())
+}
+
 /// Stage II as a [`Method`]: the gaze head of [`Stage::Gaze`] (counterfactual relevance
 /// targets) or of [`Stage::GazeActionOnly`] (the ablation), learning from the frozen policy
 /// [`Stage::source`].
@@ -249,21 +275,7 @@ impl Method for GazeMethod {
     }
 
     fn start(&mut self, ctx: &mut TrainContext) -> Result<Begin<Self::Models>> {
-        let train_device = ctx.device.clone().autodiff();
-        let (init_salt, rng_salt) = self.stage.salts();
-        let seed = ctx.cfg.seed;
-        let start = start_or_resume(
-            ctx,
-            &GazeSaver,
-            &self.stage.name(),
-            || make_optimizer(&self.optim),
-            &train_device,
-            |ctx| {
-                train_device.seed(seed.wrapping_add(init_salt));
-                let head = head_config(ctx).init(&train_device)?;
-                Ok((head, ChaCha8Rng::seed_from_u64(seed.wrapping_add(rng_salt))))
-            },
-        )?;
+        let start = start_head(ctx, &self.stage.name(), &self.optim)?;
         // A fixed validation batch: the same frames, candidates and (t, noise) at every pass.
         let val_frames = ctx.data.val_subset(VAL_FRAMES);
         let mut val_rng = ChaCha8Rng::seed_from_u64(ctx.cfg.seed ^ 0x5EED_0000_0000_0002);
@@ -281,7 +293,7 @@ impl Method for GazeMethod {
                 Validation::Action(Box::new(batch), flow)
             }
         });
-        Ok(start.into())
+        Ok(start)
     }
 
     fn step(
@@ -357,7 +369,7 @@ impl Method for GazeMethod {
         state: &TrainerState,
         slot: char,
     ) -> Result<()> {
-        save_resume(&ctx.run, &GazeSaver, &t.model, &t.optim, state, slot)
+        t.save_resume(ctx, &GazeSaver, state, slot)
     }
 
     fn save_output(
@@ -366,14 +378,6 @@ impl Method for GazeMethod {
         t: &Self::Models,
         state: &TrainerState,
     ) -> Result<()> {
-        save_output(
-            &ctx.run,
-            &self.stage.output(),
-            &GazeSaver,
-            &t.model.valid(),
-            state,
-        )?;
-        clear_resume(&ctx.run, &self.stage.name());
-        Ok(())
+        t.save_output(ctx, &self.stage.output(), &GazeSaver, state)
     }
 }

@@ -24,7 +24,9 @@ use crate::error::{Result, TrainError};
 use crate::grads::clip_global_norm;
 use crate::metrics::MetricLine;
 use crate::schedule::learning_rate;
-use crate::state::{RngState, Start, TrainerState, other_slot};
+use crate::state::{
+    RngState, Saver, Start, TrainerState, clear_resume, other_slot, save_output, save_resume,
+};
 
 /// The AdamW optimizer of a stage.
 pub fn make_optimizer(cfg: &OptimConfig) -> ModuleOptimizer {
@@ -68,6 +70,37 @@ impl<M: Module> Trainee<M> {
             model,
             optim: make_optimizer(cfg),
         }
+    }
+
+    /// Writes the model and its optimizer as resume slot `slot` of `state.stage`.
+    ///
+    /// # Errors
+    /// Write errors naming the file.
+    pub fn save_resume(
+        &self,
+        ctx: &TrainContext,
+        saver: &impl Saver<M>,
+        state: &TrainerState,
+        slot: char,
+    ) -> Result<()> {
+        save_resume(&ctx.run, saver, &self.model, &self.optim, state, slot)
+    }
+
+    /// Saves the model (without autodiff) as the checkpoint `name` and removes the resume slots
+    /// of `state.stage`.
+    ///
+    /// # Errors
+    /// Write errors naming the file.
+    pub fn save_output(
+        &self,
+        ctx: &TrainContext,
+        name: &str,
+        saver: &impl Saver<M>,
+        state: &TrainerState,
+    ) -> Result<()> {
+        save_output(&ctx.run, name, saver, &self.model.valid(), state)?;
+        clear_resume(&ctx.run, &state.stage);
+        Ok(())
     }
 
     /// One AdamW update at `step` with `grads` clipped to `cfg.grad_clip` (global norm).
