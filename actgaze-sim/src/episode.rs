@@ -25,6 +25,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::camera::{Camera, cameras};
 use crate::conditions::ConditionVisuals;
+use crate::objects::{ObjectBoxes, object_boxes};
 use crate::observation::{ACTION_DIM, MAX_STEP_XYZ, MAX_STEP_YAW, Phase, STATE_DIM, VIEWS};
 use crate::render::{RenderedViews, RoleBoxes, render_views};
 use crate::tasks::{Layout, hose::hose_primitives, instruction};
@@ -221,6 +222,9 @@ pub struct Frame {
     pub gt_boxes: [Vec<PixelBox>; VIEWS],
     /// Every role's visible box per view.
     pub roles: [RoleBoxes; VIEWS],
+    /// The visible boxes of the two objects the instruction names, per view (what an external
+    /// detector would box; not the phase's relevance regions).
+    pub object_boxes: ObjectBoxes,
     /// The phase.
     pub phase: Phase,
     /// The robot state.
@@ -652,6 +656,7 @@ impl Episode {
         Frame {
             rgb: views.rgb,
             gt_boxes,
+            object_boxes: object_boxes(&views.roles),
             roles: views.roles,
             phase,
             state: self.state(),

@@ -31,13 +31,16 @@ pub enum SimError {
         reason: String,
     },
     /// A manifest of a format version this reader does not know.
-    #[error("{path}: dataset format version {found}, this reader reads version {expected}")]
+    #[error(
+        "{path}: dataset format version {found}, this reader reads version {expected} (and the \
+         older version 1, without object boxes)"
+    )]
     FormatVersion {
         /// The manifest.
         path: PathBuf,
         /// The version in the file.
         found: u32,
-        /// The version this crate writes and reads.
+        /// The version this crate writes (it also reads version 1).
         expected: u32,
     },
     /// A call whose arguments cannot be served (wrong number of actions, no seeds, a seed in the

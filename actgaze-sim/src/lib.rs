@@ -5,7 +5,8 @@
 //! ([`camera`], order [`CAMERA_NAMES`]); the four tasks of the paper's appendix ([`tasks`]); the
 //! episode dynamics with self-centring insertions and jams ([`episode`]); a scripted expert with
 //! injected noise and recoveries ([`demonstrator`]); exact per-frame ground-truth relevance boxes read
-//! from the renderer's ID buffer; the evaluation-time conditions ([`conditions`]); demonstration
+//! from the renderer's ID buffer, and the object-level boxes of the two objects each instruction
+//! names ([`objects`]); the evaluation-time conditions ([`conditions`]); demonstration
 //! datasets on disk ([`dataset`]); the closed-loop vectorized environment ([`env`]); and PNG
 //! renders and contact sheets ([`viz`]).
 //!
@@ -68,6 +69,11 @@
 //! target and the tip while aligning and inserting; empty where none is visible. Distractors are
 //! left out of a second ID pass, so no condition changes the ground truth.
 //!
+//! Two more bits mark the whole objects the instruction names: the manipulated object
+//! (`role::OBJECT`) and the target object (`role::FIXTURE`; the table, holders and stands are
+//! neither). Their visible boxes ([`ObjectBoxes`], per view and object) are what an external
+//! detector would give the grounding baselines, and they are stored in datasets from format 2 on.
+//!
 //! # Example
 //!
 //! ```
@@ -95,6 +101,7 @@ pub mod demonstrator;
 pub mod env;
 pub mod episode;
 pub mod error;
+pub mod objects;
 pub mod observation;
 pub mod render;
 pub mod tasks;
@@ -111,6 +118,7 @@ pub use episode::{
     ContactError, Episode, EpisodeDiagnostics, FailureReason, Frame, Outcome, Status,
 };
 pub use error::{Result, SimError};
+pub use objects::{OBJECT_NAMES, OBJECTS, ObjectBoxes, object_boxes, object_phrases};
 pub use observation::{ACTION_DIM, CAMERA_NAMES, Observation, Phase, STATE_DIM};
 pub use render::{RenderedViews, RoleBoxes, render_views};
 pub use viz::write_render;

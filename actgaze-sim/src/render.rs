@@ -28,6 +28,10 @@ pub struct RoleBoxes {
     pub tip: Option<PixelBox>,
     /// The target opening or mating interface.
     pub target: Option<PixelBox>,
+    /// The whole manipulated object ([`role::OBJECT`]); contains `grasp` and `tip`.
+    pub object: Option<PixelBox>,
+    /// The whole target object ([`role::FIXTURE`]); contains `target`.
+    pub fixture: Option<PixelBox>,
 }
 
 /// Three rendered views.
@@ -445,16 +449,23 @@ fn resolve(
 /// The bounding boxes of the visible samples of each role, in output pixel coordinates. A role
 /// needs at least `ss * ss / 2` visible samples (half a pixel) to count as visible.
 fn role_boxes(tris: &[Tri], ids: &[u32], w: usize, ss: usize) -> RoleBoxes {
-    const BITS: [u8; 3] = [role::GRASP, role::TIP, role::TARGET];
-    let mut lo = [[usize::MAX; 2]; 3];
-    let mut hi = [[0usize; 2]; 3];
-    let mut count = [0usize; 3];
+    const BITS: [u8; 5] = [
+        role::GRASP,
+        role::TIP,
+        role::TARGET,
+        role::OBJECT,
+        role::FIXTURE,
+    ];
+    const ANY: u8 = role::GRASP | role::TIP | role::TARGET | role::OBJECT | role::FIXTURE;
+    let mut lo = [[usize::MAX; 2]; BITS.len()];
+    let mut hi = [[0usize; 2]; BITS.len()];
+    let mut count = [0usize; BITS.len()];
     for (i, &id) in ids.iter().enumerate() {
         if id == 0 {
             continue;
         }
         let r = tris[id as usize - 1].role;
-        if r & (role::GRASP | role::TIP | role::TARGET) == 0 {
+        if r & ANY == 0 {
             continue;
         }
         let (x, y) = (i % w, i / w);
@@ -480,6 +491,8 @@ fn role_boxes(tris: &[Tri], ids: &[u32], w: usize, ss: usize) -> RoleBoxes {
         grasp: bx(0),
         tip: bx(1),
         target: bx(2),
+        object: bx(3),
+        fixture: bx(4),
     }
 }
 

@@ -63,7 +63,14 @@ impl Material {
 }
 
 /// Semantic role bits of a primitive, written into the renderer's ID buffer; the ground-truth
-/// relevance boxes are read from these bits, so occlusion is exact.
+/// relevance boxes and the object boxes are read from these bits, so occlusion is exact. Bits
+/// combine (`role::TIP | role::OBJECT`) and never change a pixel: only the ID-buffer read-out
+/// (and the distractor-free ground-truth pass) looks at them.
+///
+/// The phase-specific relevance regions are [`GRASP`](role::GRASP), [`TIP`](role::TIP) and
+/// [`TARGET`](role::TARGET); the object-level bits [`OBJECT`](role::OBJECT) and
+/// [`FIXTURE`](role::FIXTURE) mark the two whole objects an instruction names, as an external
+/// detector would box them.
 pub mod role {
     /// Not relevant.
     pub const NONE: u8 = 0;
@@ -75,6 +82,13 @@ pub mod role {
     pub const TARGET: u8 = 4;
     /// A distractor placed by the `clutter` condition (never relevant).
     pub const DISTRACTOR: u8 = 8;
+    /// Every primitive of the manipulated object named in the instruction (the straw, the hose,
+    /// the yellow LEGO brick, the 24-pin plug), a superset of its grasp region and tip.
+    pub const OBJECT: u8 = 16;
+    /// Every primitive of the target object named in the instruction (the cup with its lid, the
+    /// metal plate, the orange brick, the motherboard socket), a superset of the target region;
+    /// the table, holders and stands are neither.
+    pub const FIXTURE: u8 = 32;
 }
 
 /// One renderable primitive: a shape at a world pose with a material and role bits.

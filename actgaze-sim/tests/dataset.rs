@@ -1,10 +1,14 @@
-//! Datasets on disk: exact round trips, determinism, rejection of corrupted shards, seeds.
+//! Datasets on disk: exact round trips, determinism, rejection of corrupted shards, seeds, the
+//! object boxes of format 2 and the reading of format-1 datasets.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use actgaze_core::config::SimConfig;
+use actgaze_core::run::sha256_hex;
 use actgaze_core::{NormKind, TaskName};
-use actgaze_sim::{DEMO_SEED_LIMIT, Dataset, SimError, eval_seeds};
+use actgaze_sim::dataset::FORMAT_VERSION;
+use actgaze_sim::{DEMO_SEED_LIMIT, Dataset, OBJECTS, SimError, eval_seeds};
+use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 
 fn tmp(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("actgaze-sim-{name}-{}", std::process::id()));
@@ -181,4 +185,246 @@ fn replaying_the_experts_executed_actions_reproduces_a_recorded_episode_bit_for_
         let (_, nudged_states, ..) = replay(&nudged);
         assert_ne!(nudged_states, rec.states, "{task}");
     }
+}
+
+/// One tensor of a shard, owned: dtype, shape, bytes.
+type Owned = (Dtype, Vec<usize>, Vec<u8>);
+
+/// Rewrites shard 0 of the dataset in `dir` tensor by tensor through `edit` (`None` drops the
+/// tensor), sets the manifest's format version to `version`, removes the manifest's shape entries
+/// `drop_shapes`, and fixes the shard's size and checksum there, so only the edit is wrong.
+fn rewrite_shard(
+    dir: &Path,
+    version: u32,
+    drop_shapes: &[&str],
+    edit: impl Fn(&str, Owned) -> Option<Owned>,
+) {
+    let shard = dir.join("shard-00000.safetensors");
+    let bytes = std::fs::read(&shard).expect("shard");
+    let st = SafeTensors::deserialize(&bytes).expect("safetensors");
+    let owned: Vec<(String, Owned)> = st
+        .tensors()
+        .into_iter()
+        .filter_map(|(name, t)| {
+            let o = (t.dtype(), t.shape().to_vec(), t.data().to_vec());
+            edit(&name, o).map(|o| (name, o))
+        })
+        .collect();
+    let views: Vec<(String, TensorView<'_>)> = owned
+        .iter()
+        .map(|(n, (d, s, b))| (n.clone(), TensorView::new(*d, s.clone(), b).expect("view")))
+        .collect();
+    let out = safetensors::serialize(views, None).expect("serialize");
+    std::fs::write(&shard, &out).expect("write shard");
+    let path = dir.join("manifest.json");
+    let text = std::fs::read_to_string(&path).expect("manifest");
+    let mut m: serde_json::Value = serde_json::from_str(&text).expect("json");
+    m["format_version"] = serde_json::json!(version);
+    m["shards"][0]["bytes"] = serde_json::json!(out.len());
+    m["shards"][0]["sha256"] = serde_json::json!(sha256_hex(&out));
+    for k in drop_shapes {
+        m["shapes"]
+            .as_object_mut()
+            .expect("shapes is a map")
+            .remove(*k)
+            .expect("the shape is listed");
+    }
+    std::fs::write(&path, m.to_string()).expect("write manifest");
+}
+
+#[test]
+fn object_boxes_round_trip_through_format_2() {
+    let data =
+        Dataset::generate(TaskName::Straw, 2, 5, &small(), NormKind::ZScore).expect("generates");
+    for e in &data.episodes {
+        assert!(e.has_object_boxes());
+        assert_eq!(e.object_boxes.len(), e.len());
+        assert!(
+            e.object_boxes[0][0].iter().all(Option::is_some),
+            "both objects in the first head view"
+        );
+        assert!(
+            e.object_boxes
+                .iter()
+                .flatten()
+                .flatten()
+                .any(Option::is_none),
+            "some object is out of some view at some step"
+        );
+    }
+    let dir = tmp("objects");
+    let manifest = data.write(&dir).expect("writes");
+    assert_eq!(manifest.format_version, FORMAT_VERSION);
+    assert_eq!(FORMAT_VERSION, 2);
+    assert_eq!(manifest.shapes["object_boxes"], "f32 [T, 3, 2, 4]");
+    assert_eq!(manifest.shapes["object_visible"], "u8 [T, 3, 2]");
+    let back = Dataset::read(&dir).expect("reads");
+    assert_eq!(back.episodes[0].object_boxes, data.episodes[0].object_boxes);
+    assert!(
+        back.episodes == data.episodes,
+        "every episode round-trips exactly"
+    );
+
+    // The tensors on disk: flags 0/1 and zero boxes where not visible.
+    let bytes = std::fs::read(dir.join("shard-00000.safetensors")).expect("shard");
+    let st = SafeTensors::deserialize(&bytes).expect("safetensors");
+    let t = data.episodes[0].len();
+    let flags = st.tensor("ep000000.object_visible").expect("flags");
+    assert_eq!(
+        (flags.dtype(), flags.shape()),
+        (Dtype::U8, &[t, 3, OBJECTS][..])
+    );
+    let boxes = st.tensor("ep000000.object_boxes").expect("boxes");
+    assert_eq!(
+        (boxes.dtype(), boxes.shape()),
+        (Dtype::F32, &[t, 3, OBJECTS, 4][..])
+    );
+    for (i, (&f, b)) in flags
+        .data()
+        .iter()
+        .zip(boxes.data().chunks_exact(16))
+        .enumerate()
+    {
+        let slot = data.episodes[0].object_boxes[i / 6][(i / 2) % 3][i % 2];
+        assert_eq!(f == 1, slot.is_some(), "slot {i}");
+        if f == 0 {
+            assert!(
+                b.iter().all(|&x| x == 0),
+                "slot {i}: zeros where not visible"
+            );
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_format_1_dataset_reads_without_object_boxes_and_other_versions_are_refused() {
+    let data =
+        Dataset::generate(TaskName::Hose, 2, 9, &small(), NormKind::ZScore).expect("generates");
+    let dir = tmp("format1");
+    data.write(&dir).expect("writes");
+    rewrite_shard(&dir, 1, &["object_visible", "object_boxes"], |name, t| {
+        (!name.ends_with(".object_visible") && !name.ends_with(".object_boxes")).then_some(t)
+    });
+    let old = Dataset::read(&dir).expect("a format-1 dataset reads");
+    assert_eq!(old.episodes.len(), 2);
+    for (o, e) in old.episodes.iter().zip(&data.episodes) {
+        assert!(!o.has_object_boxes() && o.object_boxes.is_empty());
+        assert_eq!((&o.images, &o.gt_boxes), (&e.images, &e.gt_boxes));
+    }
+    let err = old
+        .write(&tmp("format1-rewrite"))
+        .expect_err("format 2 needs object boxes");
+    assert!(err.to_string().contains("object boxes"), "{err}");
+
+    // Format 2 without the object tensors is corrupt, naming the tensor.
+    let path = dir.join("manifest.json");
+    let text = std::fs::read_to_string(&path).expect("manifest");
+    let mut m: serde_json::Value = serde_json::from_str(&text).expect("json");
+    m["format_version"] = serde_json::json!(2);
+    std::fs::write(&path, m.to_string()).expect("write");
+    let err = Dataset::read(&dir).expect_err("format 2 without object tensors");
+    assert!(err.to_string().contains("ep000000.object_visible"), "{err}");
+
+    m["format_version"] = serde_json::json!(3);
+    std::fs::write(&path, m.to_string()).expect("write");
+    let err = Dataset::read(&dir).expect_err("unknown version");
+    assert!(
+        matches!(
+            err,
+            SimError::FormatVersion {
+                found: 3,
+                expected: 2,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn corrupt_object_tensors_are_refused_with_the_tensor_named() {
+    let data =
+        Dataset::generate(TaskName::Lego, 1, 2, &small(), NormKind::ZScore).expect("generates");
+    let t = data.episodes[0].len();
+    let first_visible = data.episodes[0]
+        .object_boxes
+        .iter()
+        .flatten()
+        .flatten()
+        .position(Option::is_some)
+        .expect("a visible object");
+    let dir = tmp("objcorrupt");
+    type Edit = Box<dyn Fn(&str, Owned) -> Option<Owned>>;
+    let cases: Vec<(&str, Edit)> = vec![
+        (
+            "wrong shape",
+            Box::new(move |name, (d, s, b)| {
+                Some(if name == "ep000000.object_boxes" {
+                    (d, vec![t, 3, 8], b)
+                } else {
+                    (d, s, b)
+                })
+            }),
+        ),
+        (
+            "wrong dtype",
+            Box::new(move |name, (d, s, b)| {
+                Some(if name == "ep000000.object_visible" {
+                    (Dtype::I8, s, b)
+                } else {
+                    (d, s, b)
+                })
+            }),
+        ),
+        (
+            "flag 2",
+            Box::new(move |name, (d, s, mut b)| {
+                if name == "ep000000.object_visible" {
+                    b[first_visible] = 2;
+                }
+                Some((d, s, b))
+            }),
+        ),
+        (
+            "x1 < x0",
+            Box::new(move |name, (d, s, mut b)| {
+                if name == "ep000000.object_boxes" {
+                    let o = first_visible * 16 + 8; // x1
+                    b[o..o + 4].copy_from_slice(&(-1.0f32).to_le_bytes());
+                }
+                Some((d, s, b))
+            }),
+        ),
+        (
+            "NaN y1",
+            Box::new(move |name, (d, s, mut b)| {
+                if name == "ep000000.object_boxes" {
+                    let o = first_visible * 16 + 12; // y1
+                    b[o..o + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+                }
+                Some((d, s, b))
+            }),
+        ),
+    ];
+    for (what, edit) in cases {
+        data.write(&dir).expect("writes");
+        Dataset::read(&dir).expect("valid before the edit");
+        rewrite_shard(&dir, 2, &[], edit);
+        let err = Dataset::read(&dir).expect_err(what);
+        let tensor = match what {
+            "wrong dtype" | "flag 2" => "ep000000.object_visible",
+            _ => "ep000000.object_boxes",
+        };
+        assert!(
+            matches!(&err, SimError::Corrupt { field, .. } if field == tensor),
+            "{what}: {err}"
+        );
+        assert!(
+            err.to_string().contains("shard-00000.safetensors"),
+            "{what}: {err}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -1,12 +1,15 @@
 //! Rendering and ground truth: determinism, boxes inside the image, the phase change from the
-//! grasp region to the target, wrist views that see the tip and the target, and conditions that
-//! change the images but never the ground truth.
+//! grasp region to the target, wrist views that see the tip and the target, conditions that
+//! change the images but never the ground truth, object boxes that contain their relevance
+//! regions, and role bits that never change a pixel.
 
 use actgaze_core::config::SimConfig;
 use actgaze_core::{Condition, PixelBox, TaskName};
+use actgaze_sim::render::render_views;
 use actgaze_sim::viz::expert_frames;
 use actgaze_sim::world::Pt3;
-use actgaze_sim::{Episode, Phase, VecEnv};
+use actgaze_sim::world::{role, rot_z};
+use actgaze_sim::{Episode, OBJECTS, Phase, VecEnv};
 
 fn contains(b: &PixelBox, (x, y): (f32, f32), margin: f32) -> bool {
     b.x0 - margin <= x && x <= b.x1 + margin && b.y0 - margin <= y && y <= b.y1 + margin
@@ -125,8 +128,8 @@ fn every_condition_changes_the_images_but_not_the_ground_truth() {
             );
             for (a, b) in clean.iter().zip(&other) {
                 assert_eq!(
-                    (a.phase, a.state, &a.gt_boxes),
-                    (b.phase, b.state, &b.gt_boxes),
+                    (a.phase, a.state, &a.gt_boxes, a.object_boxes),
+                    (b.phase, b.state, &b.gt_boxes, b.object_boxes),
                     "{task} {condition}"
                 );
             }
@@ -152,4 +155,107 @@ fn any_multiple_of_16_renders_and_other_sides_are_rejected() {
     let err = VecEnv::new(TaskName::Lego, Condition::Clean, &[0], &bad)
         .expect_err("60 is not a multiple of 16");
     assert!(err.to_string().contains("sim.image_side"), "{err}");
+}
+
+fn contains_box(outer: &PixelBox, inner: &PixelBox) -> bool {
+    outer.x0 <= inner.x0 && outer.y0 <= inner.y0 && inner.x1 <= outer.x1 && inner.y1 <= outer.y1
+}
+
+#[test]
+fn object_boxes_contain_their_relevance_regions_and_both_objects_are_in_the_first_head_view() {
+    let cfg = SimConfig::default();
+    let side = cfg.image_side as f32;
+    for task in TaskName::ALL {
+        for seed in 0..3 {
+            let (frames, ep) = expert_frames(task, Condition::Clean, seed, &cfg);
+            let mut larger = 0;
+            for (t, f) in frames.iter().enumerate() {
+                for (v, r) in f.roles.iter().enumerate() {
+                    assert_eq!(f.object_boxes[v], [r.object, r.fixture], "{task} {t} {v}");
+                    for b in f.object_boxes[v].iter().flatten() {
+                        assert!(
+                            b.x0 >= 0.0 && b.y0 >= 0.0 && b.x1 <= side && b.y1 <= side,
+                            "{task}: {b:?}"
+                        );
+                    }
+                    for part in [r.grasp, r.tip].into_iter().flatten() {
+                        let o = r.object.expect("a visible part makes its object visible");
+                        assert!(contains_box(&o, &part), "{task} seed {seed} t {t} view {v}");
+                        larger += usize::from(o.area() > part.area());
+                    }
+                    if let Some(target) = r.target {
+                        let fx = r
+                            .fixture
+                            .expect("a visible target makes its fixture visible");
+                        assert!(
+                            contains_box(&fx, &target),
+                            "{task} seed {seed} t {t} view {v}"
+                        );
+                    }
+                }
+            }
+            assert!(larger > 0, "{task}: the object box is more than its parts");
+            // At the first frame the head camera sees both objects, around the object's grasp
+            // point and the target's entry.
+            let head = actgaze_sim::camera::head_camera();
+            let [object, target] = frames[0].object_boxes[0];
+            let (object, target) = (
+                object.expect("the object is in the first head view"),
+                target.expect("the target is in the first head view"),
+            );
+            let l = ep.layout();
+            let grasp = l.object_start + rot_z(l.grasp_offset, l.object_yaw);
+            let start = head
+                .project(&Pt3::from(grasp), cfg.image_side)
+                .expect("in view");
+            let entry = head
+                .project(&Pt3::from(l.entry), cfg.image_side)
+                .expect("in view");
+            assert!(
+                contains(&object, start, 1.0),
+                "{task}: {object:?} {start:?}"
+            );
+            assert!(
+                contains(&target, entry, 1.0),
+                "{task}: {target:?} {entry:?}"
+            );
+            assert!(!contains(&object, entry, 0.0), "{task}: {object:?}");
+            assert_eq!(OBJECTS, frames[0].object_boxes[0].len());
+        }
+    }
+}
+
+#[test]
+fn role_bits_never_change_a_pixel() {
+    let cfg = SimConfig::default();
+    for task in TaskName::ALL {
+        let (_, mut ep) = expert_frames(task, Condition::Clutter, 5, &cfg);
+        // The final frame (object on the target) and the first one of a fresh episode.
+        for _ in 0..2 {
+            let scene = ep.scene();
+            assert!(
+                scene.primitives.iter().any(|p| p.role & role::OBJECT != 0)
+                    && scene.primitives.iter().any(|p| p.role & role::FIXTURE != 0),
+                "{task}: both objects are tagged"
+            );
+            let mut bare = scene.clone();
+            for p in &mut bare.primitives {
+                p.role = role::NONE;
+            }
+            let cams = ep.cameras();
+            let tagged = render_views(&scene, &cams, cfg.image_side, cfg.supersample);
+            let untagged = render_views(&bare, &cams, cfg.image_side, cfg.supersample);
+            assert!(
+                tagged.rgb == untagged.rgb,
+                "{task}: role bits changed pixels"
+            );
+            assert!(
+                untagged
+                    .roles
+                    .iter()
+                    .all(|r| r.object.is_none() && r.fixture.is_none())
+            );
+            ep = Episode::new(task, Condition::Clutter, 5, &cfg);
+        }
+    }
 }

@@ -2,12 +2,18 @@
 //!
 //! Each shard holds, for each of its episodes `ep{index:06}`, the tensors
 //! `.images` u8 `[T, 3, 3, side, side]`, `.state` f32 `[T, 5]`, `.action` f32 `[T, 5]`,
-//! `.phase` u8 `[T]` (index into [`Phase::ALL`]), `.gt_count` u8 `[T, 3]` and `.gt_boxes` f32
-//! `[T, 3, MAX_BOXES, 4]` (`x0, y0, x1, y1`; unused slots are zero). The manifest records the
-//! format version, task, counts, shapes, camera names, fps, state/action statistics, the sim
-//! config, and per shard its size and SHA-256. Every file is written atomically and the manifest
-//! last (an older manifest is removed first), so an interrupted write never leaves a dataset that
-//! reads as valid.
+//! `.phase` u8 `[T]` (index into [`Phase::ALL`]), `.gt_count` u8 `[T, 3]`, `.gt_boxes` f32
+//! `[T, 3, MAX_BOXES, 4]` (`x0, y0, x1, y1`; unused slots are zero), and, from format 2 on, the
+//! object-level boxes ([`crate::objects`]): `.object_visible` u8 `[T, 3, OBJECTS = 2]` (0 or 1)
+//! and `.object_boxes` f32 `[T, 3, 2, 4]` (`x0, y0, x1, y1` in pixels; zero where not visible),
+//! the manipulated object first. The manifest records the format version, task, counts, shapes,
+//! camera names, fps, state/action statistics, the sim config, and per shard its size and
+//! SHA-256. Every file is written atomically and the manifest last (an older manifest is removed
+//! first), so an interrupted write never leaves a dataset that reads as valid.
+//!
+//! Versions: this crate writes [`FORMAT_VERSION`] = 2 and reads 2 and 1. A format-1 dataset (no
+//! object tensors) reads with empty [`EpisodeRecord::object_boxes`], so
+//! [`EpisodeRecord::has_object_boxes`] is false; any other version is refused.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -19,12 +25,15 @@ use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 
 use super::{Dataset, EpisodeRecord};
 use crate::error::{Result, SimError};
+use crate::objects::{OBJECTS, ObjectBoxes};
 use crate::observation::{
     ACTION_DIM, ACTION_NAMES, CAMERA_NAMES, MAX_BOXES, Phase, STATE_DIM, STATE_NAMES, VIEWS,
 };
 
-/// The format version this crate writes and reads.
-pub const FORMAT_VERSION: u32 = 1;
+/// The format version this crate writes (and reads, besides [`FORMAT_VERSION_NO_OBJECTS`]).
+pub const FORMAT_VERSION: u32 = 2;
+/// The older format version this crate still reads: without the object-level boxes.
+pub const FORMAT_VERSION_NO_OBJECTS: u32 = 1;
 /// The manifest's file name.
 pub const MANIFEST: &str = "manifest.json";
 
@@ -106,6 +115,8 @@ fn shapes() -> HashMap<String, String> {
         ("phase", "u8 [T]"),
         ("gt_count", "u8 [T, 3]"),
         ("gt_boxes", "f32 [T, 3, 2, 4]"),
+        ("object_visible", "u8 [T, 3, 2]"),
+        ("object_boxes", "f32 [T, 3, 2, 4]"),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v.to_string()))
@@ -169,6 +180,22 @@ fn encode_shard(
             vec![t, VIEWS, MAX_BOXES, 4],
             f32_bytes(boxes.into_iter()),
         ));
+        let slots = || e.object_boxes.iter().flatten().flatten();
+        buffers.push((
+            format!("{name}.object_visible"),
+            Dtype::U8,
+            vec![t, VIEWS, OBJECTS],
+            slots().map(|b| u8::from(b.is_some())).collect(),
+        ));
+        buffers.push((
+            format!("{name}.object_boxes"),
+            Dtype::F32,
+            vec![t, VIEWS, OBJECTS, 4],
+            f32_bytes(slots().flat_map(|b| match b {
+                Some(b) => [b.x0, b.y0, b.x1, b.y1],
+                None => [0.0; 4],
+            })),
+        ));
     }
     let views: Vec<(String, TensorView<'_>)> = buffers
         .iter()
@@ -178,11 +205,23 @@ fn encode_shard(
 }
 
 impl Dataset {
-    /// Writes the dataset into `dir` (created if needed) and returns its manifest.
+    /// Writes the dataset into `dir` (created if needed) in format [`FORMAT_VERSION`] and returns
+    /// its manifest.
     ///
     /// # Errors
-    /// [`SimError::Io`] / [`SimError::Core`] naming the file on I/O failure.
+    /// [`SimError::InvalidArgument`] when an episode has no object boxes (it was read from a
+    /// format-1 dataset: regenerate it); [`SimError::Io`] / [`SimError::Core`] naming the file on
+    /// I/O failure.
     pub fn write(&self, dir: &Path) -> Result<Manifest> {
+        if let Some(i) = self.episodes.iter().position(|e| !e.has_object_boxes()) {
+            return Err(SimError::invalid(
+                "episodes",
+                format!(
+                    "episode {i} has no object boxes (read from a format-{FORMAT_VERSION_NO_OBJECTS} \
+                     dataset?); format {FORMAT_VERSION} needs them: regenerate the dataset"
+                ),
+            ));
+        }
         std::fs::create_dir_all(dir).map_err(|source| SimError::Io {
             op: "create directory",
             path: dir.to_path_buf(),
@@ -244,7 +283,8 @@ impl Dataset {
     }
 
     /// Reads and validates the dataset in `dir`: format version, camera names, dimensions, every
-    /// shard's size and SHA-256, every tensor's dtype and shape, and the episode and frame counts.
+    /// shard's size and SHA-256, every tensor's dtype and shape, the object boxes' flags and
+    /// extents, and the episode and frame counts. A format-1 dataset reads without object boxes.
     ///
     /// # Errors
     /// [`SimError::Corrupt`] naming the file and field of the first mismatch,
@@ -252,7 +292,7 @@ impl Dataset {
     pub fn read(dir: &Path) -> Result<Dataset> {
         let mpath = dir.join(MANIFEST);
         let m: Manifest = read_json(&mpath)?;
-        if m.format_version != FORMAT_VERSION {
+        if m.format_version != FORMAT_VERSION && m.format_version != FORMAT_VERSION_NO_OBJECTS {
             return Err(SimError::FormatVersion {
                 path: mpath,
                 found: m.format_version,
@@ -297,6 +337,7 @@ impl Dataset {
             "wrong dimensions".into(),
         )?;
         let side = m.image_side;
+        let with_objects = m.format_version >= FORMAT_VERSION;
         let mut episodes = Vec::with_capacity(m.episodes);
         for shard in &m.shards {
             if shard.file.contains(['/', '\\']) || shard.file.starts_with('.') {
@@ -341,7 +382,7 @@ impl Dataset {
                         format!("{}, expected {}", entry.index, episodes.len()),
                     ));
                 }
-                episodes.push(read_episode(&st, &path, entry, side)?);
+                episodes.push(read_episode(&st, &path, entry, side, with_objects)?);
             }
         }
         let frames: usize = episodes.iter().map(EpisodeRecord::len).sum();
@@ -408,6 +449,7 @@ fn read_episode(
     path: &Path,
     entry: &EpisodeEntry,
     side: usize,
+    with_objects: bool,
 ) -> Result<EpisodeRecord> {
     let name = format!("ep{:06}", entry.index);
     let t = entry.steps;
@@ -481,6 +523,11 @@ fn read_episode(
             })
         })
         .collect();
+    let object_boxes = if with_objects {
+        read_object_boxes(st, path, &name, t, side)?
+    } else {
+        Vec::new()
+    };
     Ok(EpisodeRecord {
         seed: entry.seed,
         success: entry.success,
@@ -489,5 +536,64 @@ fn read_episode(
         actions,
         phases,
         gt_boxes,
+        object_boxes,
     })
+}
+
+/// The `.object_visible` and `.object_boxes` tensors of episode `name`: flags 0 or 1, and every
+/// visible box finite with `0 <= x0 < x1 <= side` and `0 <= y0 < y1 <= side`.
+fn read_object_boxes(
+    st: &SafeTensors<'_>,
+    path: &Path,
+    name: &str,
+    t: usize,
+    side: usize,
+) -> Result<Vec<ObjectBoxes>> {
+    let vkey = format!("{name}.object_visible");
+    let visible = tensor(st, path, &vkey, Dtype::U8, &[t, VIEWS, OBJECTS])?;
+    if let Some(i) = visible.iter().position(|&f| f > 1) {
+        return Err(SimError::corrupt(
+            path,
+            vkey,
+            format!("flag {} at {i}, expected 0 or 1", visible[i]),
+        ));
+    }
+    let bkey = format!("{name}.object_boxes");
+    let boxes = floats(tensor(
+        st,
+        path,
+        &bkey,
+        Dtype::F32,
+        &[t, VIEWS, OBJECTS, 4],
+    )?);
+    let s = side as f32;
+    let mut slots = Vec::with_capacity(visible.len());
+    for (i, (&flag, c)) in visible.iter().zip(boxes.chunks_exact(4)).enumerate() {
+        if flag == 0 {
+            slots.push(None);
+            continue;
+        }
+        let b = PixelBox {
+            x0: c[0],
+            y0: c[1],
+            x1: c[2],
+            y1: c[3],
+        };
+        let inside = |lo: f32, hi: f32| 0.0 <= lo && lo < hi && hi <= s;
+        if !(inside(b.x0, b.x1) && inside(b.y0, b.y1)) {
+            return Err(SimError::corrupt(
+                path,
+                bkey,
+                format!(
+                    "visible box {i} is {b:?}, expected 0 <= x0 < x1 <= {side} and \
+                     0 <= y0 < y1 <= {side}"
+                ),
+            ));
+        }
+        slots.push(Some(b));
+    }
+    Ok(slots
+        .chunks_exact(VIEWS * OBJECTS)
+        .map(|f| std::array::from_fn(|v| std::array::from_fn(|k| f[v * OBJECTS + k])))
+        .collect())
 }

@@ -18,10 +18,11 @@ use rayon::prelude::*;
 use crate::demonstrator::Expert;
 use crate::episode::{Episode, Status};
 use crate::error::{Result, SimError};
+use crate::objects::ObjectBoxes;
 use crate::observation::{ACTION_DIM, Observation, Phase, STATE_DIM, VIEWS, image_from_bytes};
 use crate::tasks::instruction;
 
-pub use io::{EpisodeEntry, FORMAT_VERSION, Manifest, ShardEntry};
+pub use io::{EpisodeEntry, FORMAT_VERSION, FORMAT_VERSION_NO_OBJECTS, Manifest, ShardEntry};
 
 /// Every demonstration episode seed lies below this; evaluation seeds start at or above it.
 pub const DEMO_SEED_LIMIT: u64 = 1_000_000;
@@ -76,6 +77,9 @@ pub struct EpisodeRecord {
     pub phases: Vec<Phase>,
     /// Ground-truth relevance boxes `[T][views]`, pixel coordinates of each view.
     pub gt_boxes: Vec<[Vec<PixelBox>; VIEWS]>,
+    /// Object-level boxes `[T][views][objects]` (the manipulated object, then the target
+    /// object); empty for an episode read from a format-1 dataset.
+    pub object_boxes: Vec<ObjectBoxes>,
 }
 
 impl EpisodeRecord {
@@ -87,6 +91,12 @@ impl EpisodeRecord {
     /// Whether the episode has no steps.
     pub fn is_empty(&self) -> bool {
         self.states.is_empty()
+    }
+
+    /// Whether the episode carries object boxes, one per step (false for an episode read from a
+    /// format-1 dataset, which predates them).
+    pub fn has_object_boxes(&self) -> bool {
+        self.object_boxes.len() == self.len()
     }
 
     /// The bytes of frame `t`, `[views, 3, side, side]`.
@@ -167,6 +177,7 @@ pub fn record_episode(task: TaskName, seed: u64, cfg: &SimConfig) -> EpisodeReco
         actions: Vec::new(),
         phases: Vec::new(),
         gt_boxes: Vec::new(),
+        object_boxes: Vec::new(),
     };
     while !ep.done() {
         let frame = ep.frame();
@@ -176,6 +187,7 @@ pub fn record_episode(task: TaskName, seed: u64, cfg: &SimConfig) -> EpisodeReco
         rec.actions.push(action.label);
         rec.phases.push(frame.phase);
         rec.gt_boxes.push(frame.gt_boxes);
+        rec.object_boxes.push(frame.object_boxes);
         ep.step(&action.executed);
     }
     rec.success = ep.status() == Status::Success;

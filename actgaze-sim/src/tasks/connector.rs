@@ -88,8 +88,10 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
             black,
         ),
     ];
+    // The socket (floor, walls, key, pins) is the fixture ("the motherboard socket"); the board
+    // around it is not.
     for (c, s, m) in socket {
-        statics.push(Primitive::cuboid(c, 0.0, s, m, role::TARGET).transformed(&b));
+        statics.push(Primitive::cuboid(c, 0.0, s, m, role::TARGET | role::FIXTURE).transformed(&b));
     }
     let pin = Material::matte([0.70, 0.62, 0.35]);
     for i in 0..12 {
@@ -102,7 +104,7 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
                     0.0,
                     Vec3::new(0.0014, 0.0014, 0.0006),
                     pin,
-                    role::TARGET,
+                    role::TARGET | role::FIXTURE,
                 )
                 .transformed(&b),
             );
@@ -115,7 +117,7 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
             0.0,
             Vec3::new(PLUG[0], PLUG[1], PLUG[2]),
             cream,
-            role::GRASP | role::TIP,
+            role::GRASP | role::TIP | role::OBJECT,
         ),
         // Latch on the +y side, matching the socket's key.
         Primitive::cuboid(
@@ -123,7 +125,7 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
             0.0,
             Vec3::new(0.006, 0.003, 0.01),
             cream,
-            role::NONE,
+            role::OBJECT,
         ),
         // The cable bundle leaving the top.
         Primitive::cuboid(
@@ -131,7 +133,7 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
             0.0,
             Vec3::new(0.046, 0.008, 0.012),
             Material::matte([0.08, 0.08, 0.09]),
-            role::NONE,
+            role::OBJECT,
         ),
     ];
     let socket_centre = b * nalgebra::Point3::new(0.0, 0.0, 0.0);

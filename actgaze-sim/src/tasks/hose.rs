@@ -42,6 +42,8 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
     let plate_top = 0.022;
     let collar_top = plate_top + 0.002;
     let holder = Vec3::new(-0.11 + sym(rng, 0.01), -0.05 + sym(rng, 0.01), 0.0);
+    // The metal plate with its collar and opening is the fixture ("the metal plate"); the dark
+    // base it sits on and the holder are stands.
     let statics = vec![
         table(),
         Primitive::cuboid(
@@ -56,7 +58,7 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
             yaw,
             Vec3::new(0.07, 0.05, 0.002),
             METAL,
-            role::NONE,
+            role::FIXTURE,
         ),
         Primitive::upright_cylinder(
             Vec3::new(opening.x, opening.y, plate_top),
@@ -64,7 +66,7 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
             0.002,
             16,
             Material::shiny([0.45, 0.46, 0.48], 0.6, 30.0),
-            role::TARGET,
+            role::TARGET | role::FIXTURE,
         ),
         Primitive::upright_cylinder(
             Vec3::new(opening.x, opening.y, collar_top),
@@ -72,7 +74,7 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
             0.0006,
             12,
             Material::matte([0.03, 0.03, 0.04]),
-            role::TARGET,
+            role::TARGET | role::FIXTURE,
         ),
         Primitive::cuboid(
             holder + Vec3::new(0.0, 0.0, HOLDER * 0.5),
@@ -133,7 +135,7 @@ pub fn hose_primitives(c: &Compliance, rigid_tip: Vec3, tip: Vec3, out: &mut Vec
         c.radius,
         10,
         white,
-        role::GRASP,
+        role::GRASP | role::OBJECT,
     ));
     out.push(Primitive::cylinder_between(
         tip_top,
@@ -141,7 +143,7 @@ pub fn hose_primitives(c: &Compliance, rigid_tip: Vec3, tip: Vec3, out: &mut Vec
         c.radius,
         10,
         white,
-        role::NONE,
+        role::OBJECT,
     ));
     out.push(Primitive::cylinder_between(
         tip,
@@ -149,6 +151,6 @@ pub fn hose_primitives(c: &Compliance, rigid_tip: Vec3, tip: Vec3, out: &mut Vec
         c.radius,
         10,
         white,
-        role::TIP,
+        role::TIP | role::OBJECT,
     ));
 }

@@ -38,11 +38,23 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
     let mut statics = vec![table()];
     let place = crate::world::pose(orange, orange_yaw);
     statics.extend(
-        lego_brick(4, 2, ORANGE, role::TARGET, role::TARGET)
-            .into_iter()
-            .map(|p| p.transformed(&place)),
+        lego_brick(
+            4,
+            2,
+            ORANGE,
+            role::TARGET | role::FIXTURE,
+            role::TARGET | role::FIXTURE,
+        )
+        .into_iter()
+        .map(|p| p.transformed(&place)),
     );
-    let object = lego_brick(4, 2, YELLOW, role::GRASP | role::TIP, role::GRASP);
+    let object = lego_brick(
+        4,
+        2,
+        YELLOW,
+        role::GRASP | role::TIP | role::OBJECT,
+        role::GRASP | role::OBJECT,
+    );
     let entry = Vec3::new(orange.x, orange.y, LEGO_HEIGHT + STUD_HEIGHT);
     Layout {
         task: TaskName::Lego,

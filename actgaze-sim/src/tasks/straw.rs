@@ -40,7 +40,7 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
             CUP_HEIGHT,
             24,
             Material::matte([0.70, 0.80, 0.88]),
-            role::NONE,
+            role::FIXTURE,
         ),
         Primitive::upright_cylinder(
             cup + Vec3::new(0.0, 0.0, CUP_HEIGHT),
@@ -48,16 +48,17 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
             0.004,
             24,
             Material::matte([0.92, 0.92, 0.90]),
-            role::NONE,
+            role::FIXTURE,
         ),
         // The chamfered rim around the opening and the opening itself (dark), both the target.
+        // The cup, its lid, rim and opening are the fixture ("the cup lid"); the holder is not.
         Primitive::upright_cylinder(
             Vec3::new(cup.x, cup.y, lid_top),
             0.0115,
             0.0006,
             16,
             Material::matte([0.55, 0.57, 0.60]),
-            role::TARGET,
+            role::TARGET | role::FIXTURE,
         ),
         Primitive::upright_cylinder(
             Vec3::new(cup.x, cup.y, lid_top),
@@ -65,7 +66,7 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
             0.001,
             16,
             Material::matte([0.05, 0.05, 0.06]),
-            role::TARGET,
+            role::TARGET | role::FIXTURE,
         ),
         Primitive::upright_cylinder(
             holder,
@@ -79,15 +80,22 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
     let red = Material::matte([0.85, 0.18, 0.20]);
     let r = STRAW_DIAMETER * 0.5;
     let object = vec![
-        Primitive::upright_cylinder(Vec3::new(0.0, 0.0, 0.0), r, 0.012, 12, red, role::TIP),
-        Primitive::upright_cylinder(Vec3::new(0.0, 0.0, 0.012), r, 0.038, 12, red, role::NONE),
+        Primitive::upright_cylinder(
+            Vec3::new(0.0, 0.0, 0.0),
+            r,
+            0.012,
+            12,
+            red,
+            role::TIP | role::OBJECT,
+        ),
+        Primitive::upright_cylinder(Vec3::new(0.0, 0.0, 0.012), r, 0.038, 12, red, role::OBJECT),
         Primitive::upright_cylinder(
             Vec3::new(0.0, 0.0, 0.05),
             r,
             STRAW_LENGTH - 0.05,
             12,
             red,
-            role::GRASP,
+            role::GRASP | role::OBJECT,
         ),
     ];
     Layout {
