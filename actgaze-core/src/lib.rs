@@ -2,8 +2,9 @@
 //! view-major index, candidate regions, multi-view image buffers and the two counterfactual
 //! interventions (camera mask, region blur), the normalizations that turn relevance responses
 //! `r_t(S)` into distributions `q_{t,v}` and camera weights `w_{t,v}`, the Ground-Truth Alignment
-//! Score `S_GT`, per-dimension state/action normalizers, the experiment configuration, and the
-//! run-directory layout and training stages shared by training and evaluation.
+//! Score `S_GT`, per-dimension state/action normalizers, the noise model of an external object
+//! detector on exact boxes ([`detector`]), the experiment configuration, and the run-directory
+//! layout and training stages shared by training and evaluation.
 //!
 //! Architecture invariant: this crate depends on no other actgaze crate and never on burn. The
 //! pure-Rust functions here are the reference that tensor implementations are tested against.
@@ -26,6 +27,7 @@
 
 pub mod candidates;
 pub mod config;
+pub mod detector;
 pub mod error;
 pub mod grid;
 pub mod image;
@@ -37,6 +39,7 @@ pub mod stage;
 
 pub use candidates::{Candidate, CandidateSet};
 pub use config::{Condition, ExperimentConfig, TaskName};
+pub use detector::{DetectorNoise, NormBox, box_iou};
 pub use error::{CoreError, Result};
 pub use grid::{GRID, PATCHES_PER_VIEW, PatchGrid, PatchIndex};
 pub use image::{Intervention, MaskFill, MultiViewImage};
