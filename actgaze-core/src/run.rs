@@ -167,6 +167,12 @@ pub struct MetricLine {
     /// Pretraining: the validation cross-entropy per in-view keypoint (ln 256 = 5.55 uniform).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub val_keypoint_loss: Option<f64>,
+    /// The grounding baselines: `L_act` of the step (the loss is the weighted sum).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub act_loss: Option<f64>,
+    /// The grounding baselines: CoT grounding's `L_box` or implicit grounding's `L_recon`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grounding_loss: Option<f64>,
 }
 
 impl MetricLine {
@@ -187,6 +193,8 @@ impl MetricLine {
             ("gaze_loss", self.gaze_loss),
             ("gaze_grad_norm", self.gaze_grad_norm),
             ("val_keypoint_loss", self.val_keypoint_loss),
+            ("act_loss", self.act_loss),
+            ("grounding_loss", self.grounding_loss),
         ]
         .into_iter()
         .filter_map(|(k, v)| Some((k, v.filter(|x| x.is_finite())?)))

@@ -15,6 +15,8 @@
 
 use std::fmt;
 
+use crate::config::{BoxLabels, GroundingKind};
+
 /// The perception pretraining's checkpoint.
 pub const PRETRAINED: &str = "pretrained";
 /// The Stage I policy.
@@ -59,6 +61,24 @@ pub enum Stage {
     /// The "without staged training" ablation: policy and head trained together (`joint`,
     /// saves [`JOINT`] and [`JOINT_GAZE`]).
     Joint,
+    /// The head phase of a visual-grounding baseline, the counterpart of Stage II: the fresh
+    /// grounding part trained on Stage I's frozen policy with Stage II's optimizer settings and
+    /// steps (`cot-head`, `implicit-oracle-head`, ...).
+    GroundingHead {
+        /// The baseline.
+        kind: GroundingKind,
+        /// Its box labels.
+        labels: BoxLabels,
+    },
+    /// A visual-grounding baseline of Table III, the counterpart of Stage III: policy and
+    /// grounding part from its head phase, trained with Stage III's optimizer settings, steps
+    /// and batches (`cot`, `cot-oracle`, `implicit`, `implicit-oracle`).
+    Grounding {
+        /// The baseline.
+        kind: GroundingKind,
+        /// Its box labels.
+        labels: BoxLabels,
+    },
 }
 
 impl Stage {
@@ -74,6 +94,18 @@ impl Stage {
             Stage::Refine { round: 1 } => STAGE3.into(),
             Stage::Refine { round } => format!("stage3-r{round}"),
             Stage::Joint => JOINT.into(),
+            Stage::Grounding { kind, labels } => match labels {
+                BoxLabels::Detector => kind.as_str().into(),
+                BoxLabels::Oracle => format!("{}-oracle", kind.as_str()),
+            },
+            Stage::GroundingHead { kind, labels } => format!(
+                "{}-head",
+                Stage::Grounding {
+                    kind: *kind,
+                    labels: *labels
+                }
+                .name()
+            ),
         }
     }
 
@@ -95,6 +127,11 @@ impl Stage {
             Stage::Gaze { round } | Stage::Refine { round } if *round >= 2 => {
                 format!("stage3-r{}", round - 1)
             }
+            Stage::Grounding { kind, labels } => Stage::GroundingHead {
+                kind: *kind,
+                labels: *labels,
+            }
+            .output(),
             _ => STAGE1.into(),
         }
     }
@@ -126,6 +163,10 @@ impl Stage {
             Stage::Refine { .. } => (3, 3),
             Stage::Gaze { .. } | Stage::GazeActionOnly => (20, 21),
             Stage::Joint => (1, 4),
+            Stage::GroundingHead { .. } => (5, 21),
+            // Stage III's batches and flow draws, like the base; the grounding part comes from
+            // the head phase.
+            Stage::Grounding { .. } => (5, 3),
         }
     }
 }
@@ -189,6 +230,20 @@ mod tests {
         assert_eq!(Stage::Refine { round: 1 }.head(), "gaze");
         // The base continuation sees Stage III's batches and flow draws.
         assert_eq!(Stage::Base.salts().1, Stage::Refine { round: 1 }.salts().1);
+        let cot = Stage::Grounding {
+            kind: GroundingKind::Cot,
+            labels: BoxLabels::Oracle,
+        };
+        assert_eq!(cot.output(), "cot-oracle");
+        assert_eq!(cot.source(), "cot-oracle-head");
+        let head = Stage::GroundingHead {
+            kind: GroundingKind::Cot,
+            labels: BoxLabels::Oracle,
+        };
+        assert_eq!(head.output(), "cot-oracle-head");
+        assert_eq!(head.source(), "stage1");
+        assert_eq!(head.salts().1, Stage::Gaze { round: 1 }.salts().1);
+        assert_eq!(cot.salts().1, Stage::Base.salts().1);
         assert_ne!(Stage::Stage1.salts().1, Stage::Base.salts().1);
     }
 }

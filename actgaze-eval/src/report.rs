@@ -23,8 +23,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use actgaze_core::config::Method;
 use actgaze_core::run::{RunLayout, read_json, write_json};
-use actgaze_core::{Condition, ExperimentConfig};
+use actgaze_core::{Condition, ExperimentConfig, Stage};
 use actgaze_gaze::load_gaze_head;
 use actgaze_policy::{Policy, load_checkpoint, read_meta};
 use actgaze_sim::EpisodeOutcome;
@@ -177,6 +178,10 @@ pub struct Report {
     /// How each method's episodes ended (empty in reports written before it existed).
     #[serde(default)]
     pub failures: Failures,
+    /// The method behind the `actgaze` rows and `refined_attention`: ActGaze, or the grounding
+    /// baseline that took its place (reports written before it existed are ActGaze's).
+    #[serde(default)]
+    pub method: Method,
     /// Wall time of the evaluation, seconds.
     pub wall_s: f64,
     /// Backend.
@@ -195,6 +200,9 @@ pub struct Methods {
     /// Leave out the base's closed-loop episodes (its S_GT is still computed), when another
     /// report already holds them on the same seeds.
     pub skip_base_episodes: bool,
+    /// The method behind `refined`: ActGaze, or a grounding baseline (Table III) whose policy
+    /// then fills the `actgaze` rows of the report under its own name in `report.md`.
+    pub method: Method,
 }
 
 impl Methods {
@@ -209,15 +217,37 @@ impl Methods {
     }
 
     /// The standard pipeline's checkpoints that `run_dir` holds: base `base` (or `stage1` before
-    /// Stage III), gaze `gaze` on `stage1`, refined `stage3`.
+    /// Stage III), gaze `gaze` on `stage1`, refined `stage3`. When the run's config names a
+    /// grounding baseline as its `method`, the refined policy is that baseline's (`cot`,
+    /// `implicit-oracle`, ...) and there is no gaze head.
     pub fn standard(run_dir: &Path) -> Methods {
         let run = RunLayout::new(run_dir);
         let have = |n: &str| run.checkpoint_meta(n).is_file();
+        let base = Some(if have("base") { "base" } else { "stage1" }.into());
+        let cfg = ExperimentConfig::load(&run.config()).ok();
+        if let Some(cfg) = cfg.filter(|c| c.method.grounding().is_some()) {
+            let kind = cfg
+                .method
+                .grounding()
+                .expect("filtered on a grounding method");
+            let stage = Stage::Grounding {
+                kind,
+                labels: cfg.grounding.labels,
+            };
+            return Methods {
+                base,
+                gaze: None,
+                refined: have(&stage.output()).then(|| stage.output()),
+                skip_base_episodes: false,
+                method: cfg.method,
+            };
+        }
         Methods {
-            base: Some(if have("base") { "base" } else { "stage1" }.into()),
+            base,
             gaze: have("gaze").then(|| ("gaze".into(), "stage1".into())),
             refined: have("stage3").then(|| "stage3".into()),
             skip_base_episodes: false,
+            method: Method::Actgaze,
         }
     }
 }
@@ -472,6 +502,7 @@ pub fn evaluate_and_report(
         steps,
         checkpoints: used,
         failures,
+        method: methods.method,
         wall_s: started.elapsed().as_secs_f64(),
         backend: backend.to_string(),
     };
@@ -586,7 +617,13 @@ pub fn to_markdown(r: &Report) -> String {
         r.seeds.first().copied().unwrap_or(0),
         r.seeds.last().copied().unwrap_or(0)
     ));
+    let grounding = r.method.grounding();
     for (k, v) in r.success.rows() {
+        // A grounding baseline's run fills the `actgaze` rows with its own policy.
+        let k = match grounding {
+            Some(_) if k == ACTGAZE => r.method.as_str(),
+            _ => k,
+        };
         s.push_str(&format!(
             "| {k} | {}/{} ({:.1}%) | [{:.1}%, {:.1}%] |\n",
             v.successes,
@@ -597,9 +634,27 @@ pub fn to_markdown(r: &Report) -> String {
         ));
     }
     if let Some(v) = r.p_values.actgaze_vs_base {
-        s.push_str(&format!("\nactgaze_vs_base: exact McNemar p = {v:.4}\n"));
+        let name = if grounding.is_some() {
+            r.method.as_str()
+        } else {
+            ACTGAZE
+        };
+        s.push_str(&format!("\n{name}_vs_base: exact McNemar p = {v:.4}\n"));
     }
-    s.push_str(&r.failures.to_markdown(r.condition));
+    if let Some(kind) = grounding {
+        s.push_str(&format!(
+            "\nMethod: {} (its policy fills the `actgaze` fields and `refined_attention` of \
+             report.json).\n",
+            kind.title()
+        ));
+    }
+    let mut failures = r.failures.clone();
+    if grounding.is_some()
+        && let Some(m) = failures.methods.remove(ACTGAZE)
+    {
+        failures.methods.insert(r.method.as_str().into(), m);
+    }
+    s.push_str(&failures.to_markdown(r.condition));
     s.push_str("\nSteps: ");
     s.push_str(
         &r.steps

@@ -15,16 +15,19 @@
 //! | ablation | `joint-<task>`: no staged training (`actgaze_core::Stage::Joint`) |
 //! | robustness | `robust-<condition>`: `main-<task>`'s base and ActGaze under a condition |
 //! | refinement | `round-<k>`, k >= 2: Stage II and III again from round k-1's policy (`rounds-<task>/`); round 0 is the base, round 1 the standard ActGaze run |
+//! | III | `cot-<task>`, `cot-oracle-<task>`, `implicit-<task>`, `implicit-oracle-<task>` on `reproduce.grounding_tasks`: a visual-grounding baseline (`actgaze_core::Stage::Grounding`) from `main-<task>`'s Stage I policy for Stage III's steps, with detector or exact object boxes |
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use actgaze_core::config::{BoxLabels, GroundingKind};
 use actgaze_core::run::{atomic_write, read_json, write_json};
-use actgaze_core::{Condition, ExperimentConfig, TaskName};
+use actgaze_core::{Condition, ExperimentConfig, Stage, TaskName};
 use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
-use crate::report::{ACTGAZE, BASE, Report, SgtTable, Success};
+use crate::report::{ACTGAZE, BASE, Records, Report, SgtTable, Success};
+use crate::stats::{discordant, mcnemar_exact};
 
 /// One experiment of the reproduction.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -39,6 +42,15 @@ pub enum Experiment {
     Robust(Condition),
     /// Refinement round `k >= 2`.
     Round(usize),
+    /// A visual-grounding baseline of Table III on a task.
+    Grounding {
+        /// The task.
+        task: TaskName,
+        /// The baseline.
+        kind: GroundingKind,
+        /// Its box labels.
+        labels: BoxLabels,
+    },
 }
 
 impl Experiment {
@@ -50,6 +62,23 @@ impl Experiment {
             Experiment::Joint(t) => format!("joint-{t}"),
             Experiment::Robust(c) => format!("robust-{c}"),
             Experiment::Round(k) => format!("round-{k}"),
+            Experiment::Grounding { task, .. } => {
+                format!(
+                    "{}-{task}",
+                    self.stage().map(|s| s.output()).unwrap_or_default()
+                )
+            }
+        }
+    }
+
+    /// The training stage of a grounding experiment.
+    pub fn stage(&self) -> Option<Stage> {
+        match self {
+            Experiment::Grounding { kind, labels, .. } => Some(Stage::Grounding {
+                kind: *kind,
+                labels: *labels,
+            }),
+            _ => None,
         }
     }
 
@@ -57,6 +86,7 @@ impl Experiment {
     pub fn task(&self, cfg: &ExperimentConfig) -> TaskName {
         match self {
             Experiment::Main(t) | Experiment::NoCf(t) | Experiment::Joint(t) => *t,
+            Experiment::Grounding { task, .. } => *task,
             Experiment::Robust(_) => cfg.reproduce.robustness_task,
             Experiment::Round(_) => cfg.reproduce.refinement_task,
         }
@@ -96,7 +126,9 @@ impl Experiment {
     pub fn deps(&self, cfg: &ExperimentConfig) -> Vec<String> {
         match self {
             Experiment::Main(_) | Experiment::Joint(_) => vec![],
-            Experiment::NoCf(t) => vec![Experiment::Main(*t).id()],
+            Experiment::NoCf(t) | Experiment::Grounding { task: t, .. } => {
+                vec![Experiment::Main(*t).id()]
+            }
             Experiment::Robust(_) => vec![Experiment::Main(cfg.reproduce.robustness_task).id()],
             Experiment::Round(2) => vec![Experiment::Main(cfg.reproduce.refinement_task).id()],
             Experiment::Round(k) => vec![Experiment::Round(k - 1).id()],
@@ -109,7 +141,12 @@ impl Experiment {
 pub fn plan(cfg: &ExperimentConfig) -> Vec<Experiment> {
     let r = &cfg.reproduce;
     let mut mains = vec![r.refinement_task];
-    for t in r.ablation_tasks.iter().chain(&cfg.tasks) {
+    for t in r
+        .ablation_tasks
+        .iter()
+        .chain(&cfg.tasks)
+        .chain(&r.grounding_tasks)
+    {
         mains.push(*t);
     }
     mains.push(r.robustness_task);
@@ -133,6 +170,17 @@ pub fn plan(cfg: &ExperimentConfig) -> Vec<Experiment> {
     for c in &cfg.eval.conditions {
         if *c != Condition::Clean {
             out.push(Experiment::Robust(*c));
+        }
+    }
+    for t in &r.grounding_tasks {
+        for kind in [GroundingKind::Cot, GroundingKind::Implicit] {
+            for labels in [BoxLabels::Detector, BoxLabels::Oracle] {
+                out.push(Experiment::Grounding {
+                    task: *t,
+                    kind,
+                    labels,
+                });
+            }
         }
     }
     out
@@ -209,6 +257,26 @@ pub struct RoundRow {
     pub success: Option<Success>,
 }
 
+/// A row of Table III: one method on one task.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GroundingRow {
+    /// Task.
+    pub task: String,
+    /// `ActGaze`, `base`, or the baseline and its labels (`CoT grounding (detector boxes)`).
+    pub method: String,
+    /// Success on the paired evaluation seeds.
+    pub success: Option<Success>,
+    /// Exact McNemar p against ActGaze on the same seeds (none for ActGaze).
+    pub p_vs_actgaze: Option<f64>,
+    /// S_GT of the method's policy attention.
+    pub s_gt_attention: Option<f64>,
+}
+
+/// Table III's method names, in the table's order.
+pub fn grounding_method_name(kind: GroundingKind, labels: BoxLabels) -> String {
+    format!("{} ({} boxes)", kind.title(), labels.as_str())
+}
+
 /// `reproduce.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Combined {
@@ -228,6 +296,10 @@ pub struct Combined {
     pub robustness: Vec<VariantCell>,
     /// Iterative refinement.
     pub rounds: Vec<RoundRow>,
+    /// Table III (visual-grounding baselines against ActGaze); empty in files written before
+    /// it existed.
+    #[serde(default)]
+    pub table3: Vec<GroundingRow>,
     /// The report file behind each experiment's numbers (relative to the output directory).
     pub sources: BTreeMap<String, String>,
     /// Wall time of each finished experiment, seconds.
@@ -265,6 +337,7 @@ pub fn combine(cfg: &ExperimentConfig, out: &Path) -> Combined {
         .ablation_tasks
         .iter()
         .chain([&r.robustness_task, &r.refinement_task])
+        .chain(&r.grounding_tasks)
     {
         if !main_tasks.contains(t) {
             main_tasks.push(*t);
@@ -355,6 +428,57 @@ pub fn combine(cfg: &ExperimentConfig, out: &Path) -> Combined {
             success: rep.as_ref().and_then(|r| r.success.actgaze.clone()),
         });
     }
+    // Table III: ActGaze and the base from the main run, the baselines from their own; the
+    // paired tests from the per-episode records of both reports.
+    let records = |rel: &str| -> Option<Vec<bool>> {
+        let path = out.join(rel.replace(".json", "-records.json"));
+        let r: Records = read_json(&path).ok()?;
+        Some(r.episodes.get(ACTGAZE)?.iter().map(|o| o.success).collect())
+    };
+    let mut table3 = Vec::new();
+    for t in &r.grounding_tasks {
+        let main = main_reports.get(t);
+        let actgaze = records(&Experiment::Main(*t).report_path(cfg));
+        table3.push(GroundingRow {
+            task: t.to_string(),
+            method: "base".into(),
+            success: main.and_then(|r| r.success.base.clone()),
+            p_vs_actgaze: main.and_then(|r| r.p_values.actgaze_vs_base),
+            s_gt_attention: main.and_then(|r| r.s_gt.base_attention),
+        });
+        for kind in [GroundingKind::Cot, GroundingKind::Implicit] {
+            for labels in [BoxLabels::Detector, BoxLabels::Oracle] {
+                let exp = Experiment::Grounding {
+                    task: *t,
+                    kind,
+                    labels,
+                };
+                let rep = get(&exp);
+                let ours = rep.as_ref().and_then(|_| records(&exp.report_path(cfg)));
+                let p = match (&actgaze, &ours) {
+                    (Some(a), Some(b)) if a.len() == b.len() => {
+                        let (only_b, only_a) = discordant(b, a);
+                        Some(mcnemar_exact(only_b, only_a))
+                    }
+                    _ => None,
+                };
+                table3.push(GroundingRow {
+                    task: t.to_string(),
+                    method: grounding_method_name(kind, labels),
+                    success: rep.as_ref().and_then(|r| r.success.actgaze.clone()),
+                    p_vs_actgaze: p,
+                    s_gt_attention: rep.as_ref().and_then(|r| r.s_gt.refined_attention),
+                });
+            }
+        }
+        table3.push(GroundingRow {
+            task: t.to_string(),
+            method: "ActGaze".into(),
+            success: main.and_then(|r| r.success.actgaze.clone()),
+            p_vs_actgaze: None,
+            s_gt_attention: main.and_then(|r| r.s_gt.refined_attention),
+        });
+    }
     let wall_s = done
         .iter()
         .filter_map(|id| {
@@ -372,6 +496,7 @@ pub fn combine(cfg: &ExperimentConfig, out: &Path) -> Combined {
         ablation,
         robustness,
         rounds,
+        table3,
         sources,
         wall_s,
     }
@@ -555,7 +680,9 @@ pub fn to_markdown(c: &Combined) -> String {
             cell(r.success.as_ref())
         ));
     }
-    s.push_str("\nRound 0 is the base policy, round 1 the standard ActGaze run; S_GT attention is the round's policy attention.\n\n## Sources\n\n");
+    s.push_str("\nRound 0 is the base policy, round 1 the standard ActGaze run; S_GT attention is the round's policy attention.\n\n");
+    table3_markdown(&mut s, &c.table3);
+    s.push_str("## Sources\n\n");
     for (id, src) in &c.sources {
         let wall = c
             .wall_s
@@ -564,6 +691,76 @@ pub fn to_markdown(c: &Combined) -> String {
         s.push_str(&format!("- {id}: `{src}`{wall}\n"));
     }
     s
+}
+
+/// Table III: per method, success per task (Wilson 95 %) and its mean, then the paired tests
+/// against ActGaze and the S_GT of each method's attention.
+fn table3_markdown(s: &mut String, rows: &[GroundingRow]) {
+    if rows.is_empty() {
+        return;
+    }
+    let mut tasks: Vec<&str> = Vec::new();
+    let mut methods: Vec<&str> = Vec::new();
+    for r in rows {
+        if !tasks.contains(&r.task.as_str()) {
+            tasks.push(&r.task);
+        }
+        if !methods.contains(&r.method.as_str()) {
+            methods.push(&r.method);
+        }
+    }
+    let find = |m: &str, t: &str| rows.iter().find(|r| r.method == m && r.task == t);
+    s.push_str(
+        "## Table III: ActGaze against the visual-grounding baselines (closed-loop success, paired seeds, Wilson 95%)\n\n| method |",
+    );
+    for t in &tasks {
+        s.push_str(&format!(" {t} |"));
+    }
+    s.push_str(" avg (%) |\n|---|");
+    for _ in &tasks {
+        s.push_str("---|");
+    }
+    s.push_str("---|\n");
+    for m in &methods {
+        s.push_str(&format!("| {m} |"));
+        let found: Vec<Option<&GroundingRow>> = tasks.iter().map(|t| find(m, t)).collect();
+        for f in &found {
+            s.push_str(&format!(" {} |", cell(f.and_then(|r| r.success.as_ref()))));
+        }
+        s.push_str(&format!(
+            " {} |\n",
+            pct(mean(
+                found
+                    .iter()
+                    .map(|f| f.and_then(|r| r.success.as_ref()).map(rate))
+            ))
+        ));
+    }
+    s.push_str("\nExact McNemar p against ActGaze on the same seeds, and S_GT (%) of each policy's attention:\n\n| method |");
+    for t in &tasks {
+        s.push_str(&format!(" {t}: p | {t}: S_GT |"));
+    }
+    s.push_str("\n|---|");
+    for _ in &tasks {
+        s.push_str("---|---|");
+    }
+    s.push('\n');
+    for m in &methods {
+        s.push_str(&format!("| {m} |"));
+        for t in &tasks {
+            let r = find(m, t);
+            s.push_str(&format!(
+                " {} | {} |",
+                r.and_then(|r| r.p_vs_actgaze)
+                    .map_or("—".into(), |p| format!("{p:.3}")),
+                pct(r.and_then(|r| r.s_gt_attention))
+            ));
+        }
+        s.push('\n');
+    }
+    s.push_str(
+        "\nEach baseline starts from the task's Stage I policy and trains for Stage III's steps on Stage III's batches; its boxes are the object-level boxes of the two objects the instruction names, through the detector-noise model (`grounding.detector`) or exact (oracle).\n\n",
+    );
 }
 
 /// Writes `reproduce.json` and `reproduce.md` from what has finished; returns their paths

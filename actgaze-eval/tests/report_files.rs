@@ -104,6 +104,7 @@ fn report_and_records() -> (Report, Records) {
         steps: BTreeMap::new(),
         checkpoints: Default::default(),
         failures: Failures::of(&records.episodes, capture),
+        method: Default::default(),
         wall_s: 0.0,
         backend: "test".into(),
     };

@@ -7,6 +7,7 @@ use actgaze_vision::VitConfig;
 use burn::config::Config;
 
 use crate::error::{PolicyError, Result};
+use crate::grounding::GroundingNetConfig;
 
 /// Configuration of a [`crate::PolicyNet`]: the experiment's `[vision]` and `[policy]` sections
 /// plus the dimensions the data fixes (views, image side, state and action sizes, vocabulary).
@@ -31,6 +32,10 @@ pub struct PolicyNetConfig {
     /// `vision.mlp_ratio`.
     #[config(default = 2)]
     pub expert_mlp_ratio: usize,
+    /// The visual-grounding baseline's part (Table III), `None` for the base and ActGaze
+    /// policies.
+    #[config(default = "None")]
+    pub grounding: Option<GroundingNetConfig>,
 }
 
 impl PolicyNetConfig {
@@ -113,6 +118,17 @@ impl PolicyNetConfig {
         }
         if !(0.0..1.0).contains(&p.time_min) {
             return Err(PolicyError::config("policy.time_min", "must lie in [0, 1)"));
+        }
+        if let Some(g) = &self.grounding {
+            for (field, value) in [
+                ("grounding.objects", g.objects),
+                ("grounding.hidden", g.hidden),
+                ("grounding.crop_side", g.crop_side),
+            ] {
+                if value == 0 {
+                    return Err(PolicyError::config(field, "must be > 0"));
+                }
+            }
         }
         Ok(())
     }

@@ -168,6 +168,9 @@ pub struct PrefixCache {
     /// The state embedding `e_s` added to every action token, `[batch, 1, d_model]`; `None`
     /// when the expert has none (`policy.state_to_actions = false`).
     pub state_embedding: Option<Tensor<3>>,
+    /// CoT grounding's box embedding `e_b` added to every action token, `[batch, 1, d_model]`
+    /// (`crate::grounding`); `None` for other networks.
+    pub box_embedding: Option<Tensor<3>>,
 }
 
 impl PrefixCache {
@@ -314,6 +317,11 @@ impl ActionExpert {
         self.state_embed.is_some()
     }
 
+    /// Expert width.
+    pub fn d_model(&self) -> usize {
+        self.d_model
+    }
+
     /// Computes the per-layer prefix keys and values and the state embedding: once per chunk.
     ///
     /// # Shapes
@@ -339,6 +347,7 @@ impl ActionExpert {
                 .state_embed
                 .as_ref()
                 .map(|e| e.forward(prefix.state.clone())),
+            box_embedding: None,
         }
     }
 
@@ -404,6 +413,10 @@ impl ActionExpert {
                 .state_embedding
                 .as_ref()
                 .map(|e| e.clone().repeat_dim(0, n)),
+            box_embedding: clean
+                .box_embedding
+                .as_ref()
+                .map(|e| e.clone().repeat_dim(0, n)),
         }
     }
 
@@ -424,6 +437,9 @@ impl ActionExpert {
         if let Some(state) = &cache.state_embedding {
             // [batch, 1, d] on every action token.
             x = x + state.clone();
+        }
+        if let Some(boxes) = &cache.box_embedding {
+            x = x + boxes.clone();
         }
         let mut alpha_sum: Option<Tensor<2>> = None;
         for (layer, kv) in self.layers.iter().zip(&cache.layers) {

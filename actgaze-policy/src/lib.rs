@@ -55,6 +55,7 @@ pub mod config;
 pub mod error;
 pub mod expert;
 pub mod flow;
+pub mod grounding;
 pub mod model;
 pub mod observation;
 pub mod policy;
@@ -69,6 +70,10 @@ pub use config::PolicyNetConfig;
 pub use error::{PolicyError, Result};
 pub use expert::{ExpertOutput, PrefixCache, ViewChange};
 pub use flow::{FlowSample, flow_loss, sample_noise, sample_time};
+pub use grounding::{
+    BoxPrediction, BoxTargets, CropTargets, GroundingKind, GroundingNetConfig, box_loss,
+    crop_pixels, recon_loss,
+};
 pub use model::{FlopEstimate, ForwardOutput, LossOutput, PolicyNet};
 pub use observation::{Frame, LanguageTokens, Observation, TokenObservation, build_observation};
 pub use policy::{ActionQueue, ChunkPrediction, Policy};

@@ -9,6 +9,9 @@ use crate::config::PolicyNetConfig;
 use crate::error::{PolicyError, Result};
 use crate::expert::{ActionExpert, ActionExpertConfig, ExpertOutput, PrefixCache, ViewChange};
 use crate::flow::{FlowSample, flow_loss};
+use crate::grounding::{
+    BoxTargets, CropTargets, Grounding, GroundingNetConfig, box_loss, recon_loss,
+};
 use crate::observation::{ExpectedDims, Observation, TokenObservation};
 use crate::prefix::{Prefix, PrefixEncoder, PrefixEncoderConfig};
 
@@ -88,9 +91,18 @@ impl PolicyNetConfig {
     pub fn init(&self, device: &Device) -> Result<PolicyNet> {
         self.validate()?;
         let vit = self.vit().init(device)?;
+        let grounding = self.grounding.as_ref().map(|g| {
+            g.init(
+                self.policy.expert_d_model,
+                self.views,
+                self.policy.expert_d_model,
+                device,
+            )
+        });
         Ok(PolicyNet {
             prefix: PrefixEncoderConfig::from_net(self).init(vit, device),
             expert: self.expert_config().init(device),
+            grounding,
             views: self.views,
             image_side: self.image_side,
             d_vision: self.vision.d_model,
@@ -130,6 +142,9 @@ pub struct PolicyNet {
     pub prefix: PrefixEncoder,
     /// The action expert.
     pub expert: ActionExpert,
+    /// A visual-grounding baseline's part (Table III, [`crate::grounding`]), `None` for the
+    /// base and ActGaze policies.
+    pub grounding: Option<Grounding>,
     views: usize,
     image_side: usize,
     d_vision: usize,
@@ -220,9 +235,88 @@ impl PolicyNet {
             .forward(obs.vision_tokens.clone(), obs.state.clone(), &obs.language)
     }
 
-    /// The expert's per-layer prefix keys and values (once per chunk).
+    /// The expert's per-layer prefix keys and values (once per chunk); under CoT grounding also
+    /// the embedding of the network's own box prediction.
     pub fn cache(&self, prefix: &Prefix) -> PrefixCache {
-        self.expert.cache(prefix)
+        let mut cache = self.expert.cache(prefix);
+        if let Some(cot) = self.grounding.as_ref().and_then(|g| g.cot.as_ref()) {
+            let predicted = cot.predict(Self::grounding_features(&cache));
+            cache.box_embedding = Some(cot.embed(predicted.condition()));
+        }
+        cache
+    }
+
+    /// The network with a freshly initialized grounding part `cfg` (its other weights kept), for
+    /// a grounding baseline that starts from a trained policy.
+    pub fn with_grounding(mut self, cfg: &GroundingNetConfig, device: &Device) -> PolicyNet {
+        let d = self.expert.d_model();
+        self.grounding = Some(cfg.init(d, self.views, d, device));
+        self
+    }
+
+    /// The vision tokens as the action expert sees them, which the grounding baselines read:
+    /// the first expert layer's prefix values `W_v LN(tokens)` over the vision tokens.
+    ///
+    /// # Shapes
+    /// - output: `[batch, views * 256, d_expert]`
+    pub fn grounding_features(cache: &PrefixCache) -> Tensor<3> {
+        let value = cache.layers[0].value.clone();
+        let [b, h, _, dk] = value.dims();
+        value
+            .narrow(2, 0, cache.vision_len)
+            .swap_dims(1, 2)
+            .reshape([b, cache.vision_len, h * dk])
+    }
+
+    /// CoT grounding's training losses: `L_act` with the expert conditioned on the label boxes
+    /// (teacher forcing) and `L_box` of the network's prediction against them.
+    ///
+    /// # Errors
+    /// [`PolicyError::Config`] for a network without CoT grounding, shape errors.
+    pub fn cot_loss(
+        &self,
+        obs: &Observation,
+        flow: &FlowSample,
+        labels: &BoxTargets,
+    ) -> Result<(LossOutput, Tensor<1>)> {
+        let cot = self
+            .grounding
+            .as_ref()
+            .and_then(|g| g.cot.as_ref())
+            .ok_or_else(|| PolicyError::config("grounding", "the network has no CoT grounding"))?;
+        let prefix = self.prefix(obs)?;
+        flow.check(self.chunk, self.action_dim, prefix.batch_size())?;
+        let mut cache = self.expert.cache(&prefix);
+        let predicted = cot.predict(Self::grounding_features(&cache));
+        cache.box_embedding = Some(cot.embed(labels.condition()));
+        let (loss, _) = self.loss_and_velocity(&cache, flow)?;
+        Ok((loss, box_loss(&predicted, labels)))
+    }
+
+    /// Implicit grounding's training losses: `L_act` (the acting path unchanged) and `L_recon`
+    /// of the decoder's crops against `crops`.
+    ///
+    /// # Errors
+    /// [`PolicyError::Config`] for a network without the decoder, shape errors.
+    pub fn implicit_loss(
+        &self,
+        obs: &Observation,
+        flow: &FlowSample,
+        crops: &CropTargets,
+    ) -> Result<(LossOutput, Tensor<1>)> {
+        let decoder = self
+            .grounding
+            .as_ref()
+            .and_then(|g| g.recon.as_ref())
+            .ok_or_else(|| {
+                PolicyError::config("grounding", "the network has no reconstruction decoder")
+            })?;
+        let prefix = self.prefix(obs)?;
+        flow.check(self.chunk, self.action_dim, prefix.batch_size())?;
+        let cache = self.cache(&prefix);
+        let reconstruction = decoder.forward(Self::grounding_features(&cache));
+        let (loss, _) = self.loss_and_velocity(&cache, flow)?;
+        Ok((loss, recon_loss(reconstruction, crops)))
     }
 
     /// One expert evaluation.

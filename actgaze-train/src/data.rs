@@ -71,7 +71,12 @@ pub fn ensure_dataset(cfg: &ExperimentConfig, task: TaskName, dir: &Path) -> Res
                 reason: format!("the cached dataset {why}; delete it or change data.dir"),
             });
         }
-        return Ok(data);
+        if data.episodes.iter().all(|e| e.has_object_boxes()) {
+            return Ok(data);
+        }
+        // A format-1 cache, written before the object boxes existed: the same episodes again
+        // with them (the generator is deterministic; checked below), written over it.
+        return upgrade_dataset(cfg, task, dir, &data);
     }
     let mut data = Dataset::generate(
         task,
@@ -81,6 +86,39 @@ pub fn ensure_dataset(cfg: &ExperimentConfig, task: TaskName, dir: &Path) -> Res
         cfg.data.norm,
     )?;
     data.episodes_per_shard = cfg.data.episodes_per_shard;
+    data.write(dir)?;
+    Ok(data)
+}
+
+/// Regenerates the format-1 dataset `old` in `dir` with the object boxes, after checking that
+/// the new episodes repeat the old ones' states, actions and images exactly.
+fn upgrade_dataset(
+    cfg: &ExperimentConfig,
+    task: TaskName,
+    dir: &Path,
+    old: &Dataset,
+) -> Result<Dataset> {
+    eprintln!(
+        "{}: a format-1 dataset without object boxes; regenerating it with them",
+        dir.display()
+    );
+    let mut data = Dataset::generate(task, old.episodes.len(), old.seed, &cfg.sim, cfg.data.norm)?;
+    let same = data.episodes.len() == old.episodes.len()
+        && data.episodes.iter().zip(&old.episodes).all(|(a, b)| {
+            a.seed == b.seed
+                && a.states == b.states
+                && a.actions == b.actions
+                && a.images == b.images
+        });
+    if !same {
+        return Err(crate::TrainError::RunDir {
+            path: dir.to_path_buf(),
+            reason: "the cached format-1 dataset differs from what this version generates; \
+                     delete it or change data.dir"
+                .into(),
+        });
+    }
+    data.episodes_per_shard = old.episodes_per_shard;
     data.write(dir)?;
     Ok(data)
 }

@@ -38,6 +38,7 @@ pub mod context;
 pub mod data;
 pub mod error;
 pub mod grads;
+pub mod grounding;
 pub mod ids;
 pub mod joint;
 pub mod metrics;

@@ -84,20 +84,58 @@ pub fn mean_loss_grads<M: Module + Sync>(
     shards: usize,
     part_loss: impl Fn(&M, usize, usize) -> Result<Tensor<1>> + Sync,
 ) -> Result<(GradientsParams, f32)> {
+    let (grads, values) = mean_terms_grads(model, batch, shards, |m, start, len| {
+        Ok(vec![(1.0, part_loss(m, start, len)?)])
+    })?;
+    Ok((grads, values[0]))
+}
+
+/// Like [`mean_loss_grads`] for a weighted sum of terms: `part_terms(model, start, len)`
+/// returns each term's mean over frames `start..start + len` with its weight. The gradient is
+/// that of the batch mean of `sum_i w_i term_i`; the values are the batch means of the
+/// unweighted terms, in order.
+///
+/// # Errors
+/// Whatever `part_terms` returns.
+pub fn mean_terms_grads<M: Module + Sync>(
+    model: &M,
+    batch: usize,
+    shards: usize,
+    part_terms: impl Fn(&M, usize, usize) -> Result<Vec<(f32, Tensor<1>)>> + Sync,
+) -> Result<(GradientsParams, Vec<f32>)> {
     let parts = bounds(batch, shards);
     let per_shard = run_parts(&parts, |start, len| {
         let local = own_leaves(model);
-        let loss = part_loss(&local, start, len)?.mul_scalar(len as f32 / batch as f32);
-        let value = loss.clone().into_scalar_f32();
-        Ok((GradientsParams::from_grads(loss.backward(), &local), value))
+        let scale = len as f32 / batch as f32;
+        let mut values = Vec::new();
+        let mut loss: Option<Tensor<1>> = None;
+        for (weight, term) in part_terms(&local, start, len)? {
+            let term = term.mul_scalar(scale);
+            values.push(term.clone().into_scalar_f32());
+            let weighted = term.mul_scalar(weight);
+            loss = Some(match loss {
+                Some(l) => l + weighted,
+                None => weighted,
+            });
+        }
+        let grads = match loss {
+            Some(l) => GradientsParams::from_grads(l.backward(), &local),
+            None => GradientsParams::default(),
+        };
+        Ok((grads, values))
     })?;
     let mut total: Option<GradientsParams> = None;
-    let mut value = 0.0f32;
+    let mut values: Vec<f32> = Vec::new();
     for (g, v) in per_shard {
-        value += v;
+        if values.is_empty() {
+            values = vec![0.0; v.len()];
+        }
+        for (acc, x) in values.iter_mut().zip(v) {
+            *acc += x;
+        }
         total = sum(model, total, g);
     }
-    Ok((total.unwrap_or_default(), value))
+    Ok((total.unwrap_or_default(), values))
 }
 
 /// The gradient of the batch-mean action loss and the loss value, computed over `shards`

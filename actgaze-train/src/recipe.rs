@@ -11,6 +11,7 @@ use actgaze_core::Stage;
 
 use crate::context::TrainContext;
 use crate::error::Result;
+use crate::grounding::GroundingMethod;
 use crate::joint::JointMethod;
 use crate::policy_stage::{Alignment, PolicyMethod};
 use crate::pretrain::{pretrain_encoder, stage1_init};
@@ -87,6 +88,12 @@ pub fn ensure(ctx: &mut TrainContext, stage: Stage, skip_saved: bool) -> Result<
             let init = stage1_init(ctx)?;
             run(ctx, &mut JointMethod::new(ctx, init)?)?
         }
+        Stage::GroundingHead { .. } => run(ctx, &mut GroundingMethod::new(ctx, stage)?)?,
+        Stage::Grounding { kind, labels } => {
+            // The head phase first, reused when saved (the baseline's Stage II).
+            ensure(ctx, Stage::GroundingHead { kind, labels }, true)?;
+            run(ctx, &mut GroundingMethod::new(ctx, stage)?)?
+        }
     };
     say(ctx, line(&s));
     Ok(Outcome::Trained(s))
@@ -104,12 +111,18 @@ pub fn train(ctx: &mut TrainContext, parts: &[Part]) -> Result<()> {
             Part::One => {
                 ensure(ctx, Stage::Stage1, skip)?;
             }
-            Part::Two => {
-                ensure(ctx, Stage::Gaze { round: 1 }, skip)?;
-            }
+            Part::Two => match ctx.cfg.method.grounding() {
+                None => {
+                    ensure(ctx, Stage::Gaze { round: 1 }, skip)?;
+                }
+                Some(kind) => say(
+                    ctx,
+                    format!("stage2: skipped, {} has no gaze head", kind.title()),
+                ),
+            },
             Part::Three => {
                 let base = ensure(ctx, Stage::Base, skip)?;
-                let refined = ensure(ctx, Stage::Refine { round: 1 }, skip)?;
+                let refined = ensure(ctx, method_stage(ctx), skip)?;
                 let (b, r) = (base.summary(), refined.summary());
                 say(
                     ctx,
@@ -125,6 +138,18 @@ pub fn train(ctx: &mut TrainContext, parts: &[Part]) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The stage that trains `ctx`'s `method` after Stage I and Stage II: Stage III for ActGaze,
+/// else the grounding baseline with `grounding.labels`.
+pub fn method_stage(ctx: &TrainContext) -> Stage {
+    match ctx.cfg.method.grounding() {
+        None => Stage::Refine { round: 1 },
+        Some(kind) => Stage::Grounding {
+            kind,
+            labels: ctx.cfg.grounding.labels,
+        },
+    }
 }
 
 /// The line a finished stage prints.

@@ -13,7 +13,7 @@ mod tidy;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use actgaze_core::config::Kernels;
+use actgaze_core::config::{Kernels, Method};
 use actgaze_core::{Condition, ExperimentConfig, TaskName};
 use anyhow::{Context, bail};
 use clap::{Args, Parser, Subcommand};
@@ -82,6 +82,10 @@ struct TrainArgs {
     /// CPU kernels (`fused` or `decomposed`), overriding the config's `kernels`.
     #[arg(long)]
     kernels: Option<Kernels>,
+    /// Training method after Stage I (`actgaze`, `cot_grounding`, `implicit_grounding`),
+    /// overriding the config's `method`.
+    #[arg(long)]
+    method: Option<Method>,
     #[command(flatten)]
     backend: BackendArgs,
 }
@@ -234,12 +238,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if let Some(kernels) = args.kernels {
                 cfg.kernels = kernels;
             }
+            if let Some(method) = args.method {
+                cfg.method = method;
+            }
             let stages = commands::parse_stages(&args.stages)?;
             backend::init_threads(args.backend.threads)?;
             let selected = backend::select(args.backend.backend)?;
             println!("{}", selected.banner());
             let out = args.out.unwrap_or_else(|| {
-                PathBuf::from("runs").join(format!("{}-{}", cfg.name, cfg.task))
+                let method = match cfg.method {
+                    Method::Actgaze => String::new(),
+                    other => format!("-{}", other.as_str()),
+                };
+                PathBuf::from("runs").join(format!("{}-{}{method}", cfg.name, cfg.task))
             });
             commands::train(cfg, &out, &stages, args.resume, &selected)
         }

@@ -17,6 +17,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use actgaze_core::Stage;
+use actgaze_core::config::Method;
 use actgaze_core::run::{RunLayout, atomic_write, write_json};
 use actgaze_core::stage::{BASE, JOINT, JOINT_GAZE, STAGE1, STAGE3};
 use actgaze_core::{Condition, ExperimentConfig, TaskName};
@@ -406,6 +407,7 @@ fn run_one(
                 gaze: Some((JOINT_GAZE.into(), JOINT.into())),
                 refined: Some(JOINT.into()),
                 skip_base_episodes: true,
+                method: Method::Actgaze,
             })
         }
         Experiment::Robust(_) => Some(Methods::standard(&dir)),
@@ -422,6 +424,20 @@ fn run_one(
                 gaze: Some((gaze.output(), gaze.source())),
                 refined: Some(refine.output()),
                 skip_base_episodes: true,
+                method: Method::Actgaze,
+            })
+        }
+        Experiment::Grounding { kind, .. } => {
+            let mut ctx = prepare()?;
+            let stage = exp.stage().expect("a grounding experiment has a stage");
+            copy_checkpoint(&main, STAGE1, &ctx.run, STAGE1)?;
+            recipe::ensure(&mut ctx, stage, true)?;
+            Some(Methods {
+                base: None,
+                gaze: None,
+                refined: Some(stage.output()),
+                skip_base_episodes: true,
+                method: Method::of(*kind),
             })
         }
     };

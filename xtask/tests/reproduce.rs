@@ -144,6 +144,42 @@ fn reproduce_stops_resumes_and_reports_only_recomputable_numbers() {
         reports["round-2"].s_gt.refined_attention
     );
     // Loss curves of every trained stage.
+    // Table III on the smoke preset's grounding task: base, the four baselines, ActGaze; each
+    // baseline's row is its own report's, tested in pairs against ActGaze's episodes.
+    let hose: Vec<_> = combined
+        .table3
+        .iter()
+        .filter(|r| r.task == "hose")
+        .collect();
+    assert_eq!(hose.len(), 6, "{hose:?}");
+    for id in [
+        "cot-hose",
+        "cot-oracle-hose",
+        "implicit-hose",
+        "implicit-oracle-hose",
+    ] {
+        let rep = &reports[id];
+        assert!(rep.method.grounding().is_some(), "{id}");
+        assert_eq!(
+            rep.episodes, reports["main-hose"].episodes,
+            "{id}: same seeds"
+        );
+        assert_eq!(rep.seeds, reports["main-hose"].seeds, "{id}: same seeds");
+    }
+    for row in hose.iter().filter(|r| r.method.contains("grounding")) {
+        assert!(row.success.is_some(), "{row:?}");
+        assert!(row.p_vs_actgaze.is_some(), "{row:?}");
+        assert!(row.s_gt_attention.is_some(), "{row:?}");
+    }
+    assert_eq!(
+        reports["cot-oracle-hose"].checkpoints.actgaze.as_deref(),
+        Some("cot-oracle")
+    );
+    assert!(
+        std::fs::read_to_string(out.join("reproduce.md"))
+            .expect("md")
+            .contains("## Table III")
+    );
     for f in [
         "main-lego/loss-stage1.svg",
         "joint-lego/loss-joint.svg",

@@ -8,12 +8,14 @@
 // through.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+mod grounding;
 mod sim;
 
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+pub use grounding::{BoxLabels, GroundingConfig, GroundingKind, Method};
 pub use sim::{ConditionStrengths, Difficulty, SimConfig};
 
 use crate::candidates::CandidateSet;
@@ -190,6 +192,9 @@ pub struct ExperimentConfig {
     /// backward each, on burn-flex; other backends take burn's ops) or `"decomposed"` (burn's
     /// ops everywhere, the reference).
     pub kernels: Kernels,
+    /// The training method after Stage I: `"actgaze"` (Stage II and III), or a Table III
+    /// baseline, `"cot_grounding"` or `"implicit_grounding"` (`[grounding]`).
+    pub method: Method,
     /// Simulator.
     pub sim: SimConfig,
     /// Demonstration datasets.
@@ -212,6 +217,8 @@ pub struct ExperimentConfig {
     pub eval: EvalConfig,
     /// What `cargo xtask reproduce` runs beyond Tables I and II.
     pub reproduce: ReproduceConfig,
+    /// The visual-grounding baselines (Table III).
+    pub grounding: GroundingConfig,
 }
 
 impl Default for ExperimentConfig {
@@ -222,6 +229,7 @@ impl Default for ExperimentConfig {
             task: TaskName::Straw,
             tasks: TaskName::ALL.to_vec(),
             kernels: Kernels::default(),
+            method: Method::default(),
             sim: SimConfig::default(),
             data: DataConfig::default(),
             vision: VisionConfig::default(),
@@ -233,6 +241,7 @@ impl Default for ExperimentConfig {
             stage3: Stage3Config::default(),
             eval: EvalConfig::default(),
             reproduce: ReproduceConfig::default(),
+            grounding: GroundingConfig::default(),
         }
     }
 }
@@ -676,6 +685,9 @@ pub struct ReproduceConfig {
     pub rounds: usize,
     /// Experiments run at once, each in its own process with one compute thread.
     pub jobs: usize,
+    /// Tasks of Table III (the visual-grounding baselines against ActGaze; the paper's are hose
+    /// and connector).
+    pub grounding_tasks: Vec<TaskName>,
 }
 
 impl Default for ReproduceConfig {
@@ -686,6 +698,7 @@ impl Default for ReproduceConfig {
             refinement_task: TaskName::Lego,
             rounds: 4,
             jobs: 2,
+            grounding_tasks: vec![TaskName::Hose, TaskName::Connector],
         }
     }
 }
@@ -768,6 +781,7 @@ impl ExperimentConfig {
     /// [`CoreError::Config`] with the dotted field path.
     pub fn validate(&self) -> Result<()> {
         self.sim.validate()?;
+        self.grounding.validate()?;
         let r = &self.reproduce;
         if r.rounds == 0 {
             return Err(CoreError::config(

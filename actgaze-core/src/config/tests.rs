@@ -199,3 +199,40 @@ fn the_kernels_are_named_and_checked() {
     let err = "fast".parse::<Kernels>().expect_err("unknown");
     assert!(err.to_string().contains("kernels"), "{err}");
 }
+
+#[test]
+fn the_method_and_the_grounding_section_parse_and_bad_values_name_their_fields() {
+    let cfg = parse("").expect("defaults");
+    assert_eq!(cfg.method, Method::Actgaze);
+    assert_eq!(cfg.method.grounding(), None);
+    let cfg = parse(
+        "method = \"cot_grounding\"\n[grounding]\nlabels = \"oracle\"\n[grounding.detector]\nmiss_rate = 0.2\n",
+    )
+    .expect("cot");
+    assert_eq!(cfg.method.grounding(), Some(GroundingKind::Cot));
+    assert_eq!(cfg.grounding.labels, BoxLabels::Oracle);
+    assert_eq!(cfg.grounding.detector.miss_rate, 0.2);
+    assert_eq!(
+        "implicit_grounding".parse::<Method>().ok(),
+        Some(Method::ImplicitGrounding)
+    );
+    assert!(parse("method = \"ecot\"\n").is_err());
+    for (text, field) in [
+        ("[grounding]\nbox_weight = -1.0\n", "grounding.box_weight"),
+        ("[grounding]\ncrop_side = 0\n", "grounding.crop_side"),
+        (
+            "[grounding.detector]\nmiss_rate = 1.5\n",
+            "grounding.detector.miss_rate",
+        ),
+    ] {
+        let err = parse(text).expect_err(text);
+        assert_eq!(field_of(&err), field, "{text}");
+    }
+    assert_eq!(
+        parse("[reproduce]\ngrounding_tasks = [\"lego\"]\n")
+            .expect("tasks")
+            .reproduce
+            .grounding_tasks,
+        vec![TaskName::Lego]
+    );
+}
