@@ -333,10 +333,12 @@ pub fn evaluate_and_report(
         device,
     };
 
-    // S_GT on held-out expert frames (seeds above the closed-loop range).
+    // S_GT on held-out expert frames (seeds above the closed-loop range), rendered under the
+    // report's condition.
     let sgt_seeds = actgaze_sim::sgt_seeds(cfg.eval.seed_start, cfg.eval.sgt_episodes);
     let frames = sgt_frames(
         cfg.task,
+        condition,
         &cfg.sim,
         &sgt_seeds,
         cfg.eval.sgt_frames_per_episode,
@@ -571,8 +573,8 @@ pub fn free_stem(dir: &Path, stem: &str) -> String {
 pub fn to_markdown(r: &Report) -> String {
     let mut s = format!("# ActGaze report: {} ({})\n\n", r.task, r.condition);
     s.push_str(&format!(
-        "S_GT over {} held-out expert frames (higher is better):\n\n| map | S_GT |\n|---|---|\n",
-        r.s_gt.frames
+        "S_GT over {} held-out expert frames rendered under `{}` (higher is better):\n\n| map | S_GT |\n|---|---|\n",
+        r.s_gt.frames, r.condition
     ));
     for (key, v) in r.s_gt.maps() {
         if let Some(v) = v {

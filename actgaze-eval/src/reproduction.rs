@@ -544,6 +544,11 @@ pub fn to_markdown(c: &Combined) -> String {
         &["base", "ActGaze"],
         &robust_cols,
     );
+    s.push_str(
+        "S_GT in each condition's column is scored on the held-out frames rendered under that \
+         condition (the same expert episodes and ground-truth boxes as the clean frames; \
+         distractors never count as relevant).\n\n",
+    );
     s.push_str("## Iterative refinement: S_GT (%) and success per round\n\n");
     s.push_str("| round | S_GT gaze | S_GT attention | success |\n|---|---|---|---|\n");
     for r in &c.rounds {

@@ -3,8 +3,11 @@
 //! chance level beside them.
 //!
 //! Frames: `per_episode` frames spread evenly over each held-out expert episode (so every phase
-//! is represented), recorded with seeds from the evaluation range, never a demonstration. The
-//! simulator gives exact ground truth on every frame. A frame whose mask is empty in every view
+//! is represented), recorded with seeds from the evaluation range, never a demonstration, and
+//! rendered under the report's visual condition: the same expert episodes and ground-truth
+//! boxes under every condition (distractors never count as relevant), only the images differ
+//! ([`actgaze_sim::dataset::record_episode_under`]). The simulator gives exact ground truth on
+//! every frame. A frame whose mask is empty in every view
 //! (nothing relevant visible anywhere) carries no information about where a map should be and
 //! is left out; the count is reported.
 
@@ -12,7 +15,7 @@ use actgaze_core::config::SimConfig;
 use actgaze_core::sgt::{
     MIN_PATCH_COVERAGE, boxes_to_patch_mask, chance_level, frame_alignment, s_gt,
 };
-use actgaze_core::{MultiViewImage, NormStats, PatchGrid, TaskName};
+use actgaze_core::{Condition, MultiViewImage, NormStats, PatchGrid, TaskName};
 use actgaze_gaze::{GazeHead, GazeInput};
 use actgaze_policy::{Frame, PolicyNet, Tokenizer, build_observation, sample_noise};
 use actgaze_sim::Phase;
@@ -41,13 +44,16 @@ pub struct SgtFrame {
     pub mask: Vec<bool>,
 }
 
-/// Records `seeds.len()` held-out expert episodes and takes `per_episode` frames spread evenly
-/// over each; frames whose mask is empty everywhere are dropped.
+/// Records `seeds.len()` held-out expert episodes rendered under `condition` and takes
+/// `per_episode` frames spread evenly over each; frames whose mask is empty everywhere are
+/// dropped. The frames and masks are the same under every condition; the images are the
+/// condition's.
 ///
 /// # Errors
 /// Simulator errors.
 pub fn sgt_frames(
     task: TaskName,
+    condition: Condition,
     sim: &SimConfig,
     seeds: &[u64],
     per_episode: usize,
@@ -56,7 +62,7 @@ pub fn sgt_frames(
     let instruction = actgaze_sim::tasks::instruction(task).to_string();
     let mut frames = Vec::new();
     for &seed in seeds {
-        let ep = actgaze_sim::dataset::record_episode(task, seed, sim);
+        let ep = actgaze_sim::dataset::record_episode_under(task, condition, seed, sim);
         let n = ep.len();
         let take = per_episode.min(n);
         for i in 0..take {

@@ -182,3 +182,81 @@ fn replaying_the_experts_executed_actions_reproduces_a_recorded_episode_bit_for_
         assert_ne!(nudged_states, rec.states, "{task}");
     }
 }
+
+/// SHA-256 of everything a recorded episode holds: images, states, actions, phases and boxes.
+fn digest(rec: &actgaze_sim::EpisodeRecord) -> String {
+    let mut bytes = rec.images.clone();
+    for s in &rec.states {
+        bytes.extend(s.iter().flat_map(|x| x.to_le_bytes()));
+    }
+    for a in &rec.actions {
+        bytes.extend(a.iter().flat_map(|x| x.to_le_bytes()));
+    }
+    bytes.extend(format!("{:?}{:?}{}", rec.phases, rec.gt_boxes, rec.success).into_bytes());
+    actgaze_core::run::sha256_hex(&bytes)
+}
+
+#[test]
+fn clean_held_out_episodes_are_bit_identical_to_the_recordings_before_conditions() {
+    use actgaze_core::Condition;
+    use actgaze_sim::dataset::{record_episode, record_episode_under};
+    let cfg = small();
+    let seed = actgaze_sim::sgt_seeds(1_000_000, 1)[0];
+    // Pinned from `record_episode` as it was before `record_episode_under` existed: the clean
+    // S_GT frames of every report stay what they were.
+    let expected = [
+        (
+            TaskName::Straw,
+            "7f8384b5a4eeadd1f1fef83f7ed58e89a77cea52c9a95ceacc22f3524ef544a0",
+        ),
+        (
+            TaskName::Lego,
+            "8c6ce447fd40463ba45f46f92eaac06ebb914bef5423bca42c45ec252f335a10",
+        ),
+    ];
+    for (task, want) in expected {
+        let clean = record_episode(task, seed, &cfg);
+        assert_eq!(digest(&clean), want, "{task}");
+        assert!(record_episode_under(task, Condition::Clean, seed, &cfg) == clean);
+    }
+}
+
+#[test]
+fn a_condition_changes_the_images_of_the_held_out_frames_and_nothing_else() {
+    use actgaze_core::Condition;
+    use actgaze_sim::dataset::{record_episode, record_episode_under};
+    let cfg = small();
+    let seed = actgaze_sim::sgt_seeds(1_000_000, 1)[0];
+    let side = cfg.image_side;
+    for task in [TaskName::Lego, TaskName::Straw] {
+        let clean = record_episode(task, seed, &cfg);
+        for condition in [Condition::Clutter, Condition::Lighting, Condition::Glare] {
+            let under = record_episode_under(task, condition, seed, &cfg);
+            // The same expert episode: states, actions, phases, outcome.
+            assert_eq!(under.len(), clean.len(), "{task} {condition}");
+            assert_eq!(under.states, clean.states, "{task} {condition}");
+            assert_eq!(under.actions, clean.actions, "{task} {condition}");
+            assert_eq!(under.phases, clean.phases, "{task} {condition}");
+            assert_eq!(under.success, clean.success, "{task} {condition}");
+            // The relevant roles' boxes are the clean ones: distractors never count as
+            // relevant, light and glare move no geometry.
+            assert_eq!(under.gt_boxes, clean.gt_boxes, "{task} {condition}");
+            assert!(
+                clean
+                    .gt_boxes
+                    .iter()
+                    .any(|views| views.iter().any(|b| !b.is_empty())),
+                "{task}: the episode has relevant boxes to compare"
+            );
+            // What the cameras see differs, on most frames.
+            let changed = (0..clean.len())
+                .filter(|&t| under.frame_bytes(t, side) != clean.frame_bytes(t, side))
+                .count();
+            assert!(
+                2 * changed > clean.len(),
+                "{task} {condition}: only {changed} of {} frames differ from the clean ones",
+                clean.len()
+            );
+        }
+    }
+}

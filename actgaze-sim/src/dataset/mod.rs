@@ -155,9 +155,25 @@ pub struct Split {
     pub val: Vec<usize>,
 }
 
-/// Records one clean expert episode (the demonstrations never see a visual condition).
+/// Records one clean expert episode (the demonstrations never see a visual condition):
+/// [`record_episode_under`] with [`Condition::Clean`].
 pub fn record_episode(task: TaskName, seed: u64, cfg: &SimConfig) -> EpisodeRecord {
-    let mut ep = Episode::new(task, Condition::Clean, seed, cfg);
+    record_episode_under(task, Condition::Clean, seed, cfg)
+}
+
+/// Records the expert episode `seed` of `task` rendered under `condition`: the held-out frames
+/// that S_GT scores under a visual condition. A condition changes only what the cameras see
+/// (its visuals come from their own random stream), so the layout, the expert's actions, the
+/// states, the phases and the ground-truth boxes are those of the clean episode of the same
+/// seed; only the images differ. Distractors never count as relevant: the boxes come from an
+/// ID pass without them ([`crate::render`]). Demonstrations stay clean ([`record_episode`]).
+pub fn record_episode_under(
+    task: TaskName,
+    condition: Condition,
+    seed: u64,
+    cfg: &SimConfig,
+) -> EpisodeRecord {
+    let mut ep = Episode::new(task, condition, seed, cfg);
     let mut expert = Expert::new(seed, cfg);
     let mut rec = EpisodeRecord {
         seed,
