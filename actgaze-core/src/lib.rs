@@ -3,7 +3,8 @@
 //! interventions (camera mask, region blur), the normalizations that turn relevance responses
 //! `r_t(S)` into distributions `q_{t,v}` and camera weights `w_{t,v}`, the Ground-Truth Alignment
 //! Score `S_GT`, per-dimension state/action normalizers, the experiment configuration, and the
-//! run-directory layout and training stages shared by training and evaluation.
+//! run-directory layout, training stages and Stage I's convergence check shared by training and
+//! evaluation.
 //!
 //! Architecture invariant: this crate depends on no other actgaze crate and never on burn. The
 //! pure-Rust functions here are the reference that tensor implementations are tested against.
@@ -26,6 +27,7 @@
 
 pub mod candidates;
 pub mod config;
+pub mod convergence;
 pub mod error;
 pub mod grid;
 pub mod image;

@@ -16,6 +16,7 @@
 //! | `p_values` | `{"actgaze_vs_base": exact McNemar p}` |
 //! | `steps` | optimization steps per stage (`stage1`, `stage2`, `base`, `stage3`, and any other checkpoint evaluated) |
 //! | `checkpoints` | the checkpoint behind each method (`base`, `gaze_head` as `head on policy`, `actgaze`) |
+//! | `stage1_convergence` | Stage I's convergence: `{eps_act, steps, step_cap, reached_eps_act, final_val_loss, slope_per_1000, fit_points, projected_drop, not_converged}` from `metrics.jsonl` (the slope over the last fifth of the validation curve, per 1000 steps; [`actgaze_core::convergence`]), or from the `stage1` checkpoint's trainer state without a slope when the run's Stage I was copied from another run; absent without a `stage1` checkpoint and in older reports |
 //! | `failures` | `{capture: {lateral_mm, lateral_mm_span, yaw_deg}, methods: {method: {episodes, outcomes: {success, never_reached_grasp, ...}, furthest_phase: {approach, ...}, touched, contact: {median_mm, p90_mm, median_yaw_deg}}}}`, see [`Failures`] |
 //! | `wall_s`, `backend` | evaluation wall time, backend name |
 
@@ -23,6 +24,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use actgaze_core::convergence::Convergence;
 use actgaze_core::run::{RunLayout, read_json, write_json};
 use actgaze_core::{Condition, ExperimentConfig};
 use actgaze_gaze::load_gaze_head;
@@ -177,6 +179,10 @@ pub struct Report {
     /// How each method's episodes ended (empty in reports written before it existed).
     #[serde(default)]
     pub failures: Failures,
+    /// Stage I's convergence (absent when the run holds no Stage I, and in reports written
+    /// before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stage1_convergence: Option<Convergence>,
     /// Wall time of the evaluation, seconds.
     pub wall_s: f64,
     /// Backend.
@@ -276,20 +282,39 @@ fn map_label(name: &str) -> &'static str {
     }
 }
 
-fn steps_of(run: &RunLayout, name: &str) -> Option<usize> {
+/// The trainer state's field `key` of checkpoint `name` (`step`, `val_loss`).
+fn trainer_field(run: &RunLayout, name: &str, key: &str) -> Option<serde_json::Value> {
     let meta = run.checkpoint_meta(name);
     let value: serde_json::Value = read_json(&meta).ok()?;
-    value
-        .get("extra")?
-        .get("trainer")?
-        .get("step")?
+    value.get("extra")?.get("trainer")?.get(key).cloned()
+}
+
+fn steps_of(run: &RunLayout, name: &str) -> Option<usize> {
+    trainer_field(run, name, "step")?
         .as_u64()
         .map(|s| s as usize)
 }
 
+/// Stage I's convergence in `run`: from the validation curve of its `metrics.jsonl`, or, when
+/// Stage I was trained in another run and copied here, from the `stage1` checkpoint's trainer
+/// state (steps and final validation loss, no slope); `None` without a `stage1` checkpoint.
+pub fn stage1_convergence(run: &RunLayout, cfg: &ExperimentConfig) -> Option<Convergence> {
+    let (eps, cap) = (cfg.stage1.eps_act, cfg.stage1.optim.steps);
+    if !run.checkpoint_meta(actgaze_core::stage::STAGE1).is_file() {
+        return None;
+    }
+    Convergence::of_run(run, eps, cap).or_else(|| {
+        let steps = steps_of(run, actgaze_core::stage::STAGE1)?;
+        let val = trainer_field(run, actgaze_core::stage::STAGE1, "val_loss")?.as_f64()?;
+        Some(Convergence::from_final(steps, val, eps, cap))
+    })
+}
+
 /// Evaluates a trained run: S_GT of base attention (the `base` policy, or `stage1` when there
-/// is no base), the gaze head and the refined attention (`stage3`) on held-out expert frames,
-/// and closed-loop success of base and ActGaze on `seeds`. Writes the report files under
+/// is no base), the gaze head and the refined attention (`stage3`) on held-out expert frames
+/// rendered under `condition` (the same frames and ground-truth masks under every condition),
+/// closed-loop success of base and ActGaze on `seeds` under `condition`, and Stage I's
+/// convergence ([`stage1_convergence`]). Writes the report files under
 /// `stem` (`report` gives `report.json`, `report.md`, `report-records.json`) and heatmaps.
 ///
 /// # Errors
@@ -474,6 +499,7 @@ pub fn evaluate_and_report(
         steps,
         checkpoints: used,
         failures,
+        stage1_convergence: stage1_convergence(&run, &cfg),
         wall_s: started.elapsed().as_secs_f64(),
         backend: backend.to_string(),
     };
@@ -614,6 +640,19 @@ pub fn to_markdown(r: &Report) -> String {
         "; backend {}; evaluation {:.0} s\n",
         r.backend, r.wall_s
     ));
+    match &r.stage1_convergence {
+        Some(c) => {
+            let line = c.line();
+            let mut lines = line.lines();
+            if let Some(first) = lines.next() {
+                s.push_str(&format!("\n{first}\n"));
+            }
+            for warning in lines {
+                s.push_str(&format!("\n**{warning}**\n"));
+            }
+        }
+        None => s.push_str("\nStage I convergence: not recorded (the run holds no `stage1` checkpoint, or the report predates the field).\n"),
+    }
     if !r.checkpoints.is_empty() {
         s.push_str("\nCheckpoints: ");
         s.push_str(

@@ -104,6 +104,7 @@ fn report_and_records() -> (Report, Records) {
         steps: BTreeMap::new(),
         checkpoints: Default::default(),
         failures: Failures::of(&records.episodes, capture),
+        stage1_convergence: None,
         wall_s: 0.0,
         backend: "test".into(),
     };
@@ -300,4 +301,43 @@ fn the_contact_plot_has_one_mark_per_touching_episode_and_never_overwrites() {
     // A stem is taken as soon as any of its files exists, the plot too.
     std::fs::write(dir.0.join("report-3-contact.svg"), "<svg/>").expect("write stray plot");
     assert_eq!(free_stem(&dir.0, "report"), "report-4");
+}
+
+#[test]
+fn stage1_convergence_is_printed_with_its_warning_and_old_reports_load_without_it() {
+    use actgaze_core::convergence::Convergence;
+    let (mut report, records) = report_and_records();
+    // Capped at 1000 steps far above eps_act, the loss still falling 0.1 per 1000 steps.
+    let curve: Vec<(usize, f64)> = (1..=10)
+        .map(|k| (100 * k, 0.5 - 0.0001 * (100 * k) as f64))
+        .collect();
+    let c = Convergence::from_curve(&curve, 0.002, 1000).expect("curve");
+    assert!(c.not_converged);
+    report.stage1_convergence = Some(c.clone());
+    let dir = TempDir::new("convergence");
+    let paths = write_report(&dir.0, "report", &report, &records).expect("write");
+    let back: Report = actgaze_core::run::read_json(&paths.json).expect("read report");
+    assert_eq!(back.stage1_convergence.as_ref(), Some(&c));
+    let md = std::fs::read_to_string(&paths.markdown).expect("md");
+    assert!(
+        md.contains("did not reach eps_act 0.002 in 1000 steps (cap 1000)"),
+        "{md}"
+    );
+    assert!(md.contains("-0.10000 per 1000 steps"), "{md}");
+    assert!(md.contains("**WARNING: Stage I has not converged"), "{md}");
+    let raw: serde_json::Value = actgaze_core::run::read_json(&paths.json).expect("read json");
+    assert_eq!(raw["stage1_convergence"]["not_converged"], true);
+    // A converged Stage I prints no warning.
+    report.stage1_convergence = Some(Convergence::from_final(40, 0.001, 0.002, 1000));
+    let md = actgaze_eval::report::to_markdown(&report);
+    assert!(md.contains("reached eps_act 0.002 at step 40"), "{md}");
+    assert!(!md.contains("WARNING"), "{md}");
+    // Reports written before the field existed load without it.
+    let mut old = raw.clone();
+    old.as_object_mut()
+        .expect("object")
+        .remove("stage1_convergence");
+    let old: Report = serde_json::from_value(old).expect("old report");
+    assert_eq!(old.stage1_convergence, None);
+    assert!(actgaze_eval::report::to_markdown(&old).contains("Stage I convergence: not recorded"));
 }

@@ -8,6 +8,7 @@
 //! and Stage III, which take the same number of steps.
 
 use actgaze_core::Stage;
+use actgaze_core::convergence::Convergence;
 
 use crate::context::TrainContext;
 use crate::error::Result;
@@ -102,7 +103,8 @@ pub fn train(ctx: &mut TrainContext, parts: &[Part]) -> Result<()> {
     for part in parts {
         match part {
             Part::One => {
-                ensure(ctx, Stage::Stage1, skip)?;
+                let stage1 = ensure(ctx, Stage::Stage1, skip)?;
+                say(ctx, stage1_convergence(ctx, stage1.summary()).line());
             }
             Part::Two => {
                 ensure(ctx, Stage::Gaze { round: 1 }, skip)?;
@@ -125,6 +127,17 @@ pub fn train(ctx: &mut TrainContext, parts: &[Part]) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Stage I's convergence in `ctx`'s run: from its validation curve in `metrics.jsonl`, or from
+/// `summary` (steps and final validation loss, no slope) when the run holds no curve (its
+/// Stage I was copied from another run). The report carries the same
+/// (`actgaze_eval::report::Report::stage1_convergence`).
+pub fn stage1_convergence(ctx: &TrainContext, summary: &StageSummary) -> Convergence {
+    let (eps, cap) = (ctx.cfg.stage1.eps_act, ctx.cfg.stage1.optim.steps);
+    Convergence::of_run(&ctx.run, eps, cap).unwrap_or_else(|| {
+        Convergence::from_final(summary.steps, f64::from(summary.val_loss), eps, cap)
+    })
 }
 
 /// The line a finished stage prints.
