@@ -9,9 +9,21 @@
 //! 3. a policy step on `L_act + lambda_align * ||alpha - g_hat||^2`, with `g_hat` the head's map
 //!    after step 2 (a constant for the policy) and PCGrad as in Stage III.
 //!
-//! The policy trains for `stage1.optim.steps + stage3.optim.steps` steps with Stage I's
-//! optimizer settings, so it sees as many optimization steps as ActGaze's refined policy; the
-//! head uses Stage II's learning rate and clip over the same number of steps. Outputs: the
+//! The policy trains for the steps the staged policy took: the steps Stage I actually took (its
+//! `eps_act` rule may stop it before `stage1.optim.steps`) plus `stage3.optim.steps`, with Stage
+//! I's optimizer settings, so it sees as many optimization steps as ActGaze's refined policy
+//! (the paper's same-steps protocol), never more; the head uses Stage II's learning rate and
+//! clip over the same number of steps.
+//!
+//! Where Stage I's count comes from: [`crate::recipe::ensure`] reads it from the `stage1`
+//! checkpoint of the joint run's own directory (its trainer state,
+//! [`crate::stage_loop::summary_of`]) and trains Stage I there first when the directory has
+//! none. The reproduction copies the main run's `stage1` (and `pretrained`) checkpoint into the
+//! joint experiment's directory before it starts, so the budget is the main run's Stage I, read
+//! from the checkpoint that was trained, not recomputed; the same config and seed would train
+//! the same Stage I anyway, the copy only saves the time. Reading it from the checkpoint, not a
+//! command-line number, keeps the count right on resume: an interrupted joint run resumes with
+//! the same budget because the `stage1` checkpoint it was derived from is still there. Outputs: the
 //! policy `joint` and the head `joint-gaze`. Both resume from their own alternating slots
 //! (`joint`, `joint-gaze`), written at the same steps.
 
@@ -58,12 +70,13 @@ pub struct JointMethod {
 
 impl JointMethod {
     /// The ablation of `ctx`'s run, starting where Stage I starts (`init`: scratch or the
-    /// pretrained network).
+    /// pretrained network), for `stage1_steps` (the steps the staged run's Stage I took) plus
+    /// `stage3.optim.steps` steps.
     ///
     /// # Errors
     /// An invalid candidate set.
-    pub fn new(ctx: &TrainContext, init: PolicyInit) -> Result<Self> {
-        let total = ctx.cfg.stage1.optim.steps + ctx.cfg.stage3.optim.steps;
+    pub fn new(ctx: &TrainContext, init: PolicyInit, stage1_steps: usize) -> Result<Self> {
+        let total = Self::budget(ctx, stage1_steps);
         let mut policy_optim = ctx.cfg.stage1.optim.clone();
         policy_optim.steps = total;
         let mut head_optim = ctx.cfg.stage2.optim.clone();
@@ -78,6 +91,13 @@ impl JointMethod {
             camera_mass_weight: ctx.cfg.gaze.camera_mass_weight,
             saver: PolicySaver(policy_contents(ctx, &ctx.policy_config())),
         })
+    }
+}
+
+impl JointMethod {
+    /// The joint run's steps: `stage1_steps + stage3.optim.steps`.
+    pub fn budget(ctx: &TrainContext, stage1_steps: usize) -> usize {
+        stage1_steps + ctx.cfg.stage3.optim.steps
     }
 }
 

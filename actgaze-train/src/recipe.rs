@@ -49,7 +49,8 @@ impl Outcome {
 
 /// Trains `stage` of `ctx`'s run, or, with `skip_saved` and its output on disk, reads back its
 /// summary. Stage I includes the perception pretraining it starts from; the joint ablation
-/// starts where Stage I starts.
+/// starts where Stage I starts and trains for the steps Stage I took plus Stage III's, so it
+/// needs the run's `stage1` checkpoint: a saved one is read, a missing one is trained first.
 ///
 /// # Errors
 /// Whatever the stage's method and checkpoints return.
@@ -85,8 +86,11 @@ pub fn ensure(ctx: &mut TrainContext, stage: Stage, skip_saved: bool) -> Result<
             run(ctx, &mut PolicyMethod::refine(ctx, stage, &align))?
         }
         Stage::Joint => {
+            // The staged policy's budget: the steps this run's Stage I took (saved here, or
+            // trained here first), not its cap.
+            let stage1 = ensure(ctx, Stage::Stage1, true)?.summary().steps;
             let init = stage1_init(ctx)?;
-            run(ctx, &mut JointMethod::new(ctx, init)?)?
+            run(ctx, &mut JointMethod::new(ctx, init, stage1)?)?
         }
     };
     say(ctx, line(&s));

@@ -155,3 +155,58 @@ fn a_corrupt_resume_slot_is_rejected_with_its_file_named() {
     assert!(err.to_string().contains("stage1.resume-a.optim"), "{err}");
     std::fs::remove_dir_all(&root).ok();
 }
+
+/// The joint ablation trains for the steps Stage I took (here stopped early by `eps_act`), plus
+/// Stage III's, not for Stage I's cap; an interrupted joint run resumes to the same weights.
+#[test]
+fn the_joint_budget_is_the_steps_stage1_took_and_survives_a_resume() {
+    use actgaze_core::Stage;
+    use actgaze_train::recipe;
+    let _serial = serial();
+    let root = temp_dir("joint");
+    let mut cfg = smoke(&root.join("data"));
+    // Every validation loss is below this: Stage I stops at its first validation.
+    cfg.stage1.eps_act = 1e6;
+    let first_val = cfg.stage1.optim.val_every;
+    assert!(first_val < cfg.stage1.optim.steps, "the cap is not reached");
+    let budget = first_val + cfg.stage3.optim.steps;
+
+    // A run without Stage I trains it first, then the joint ablation for its steps.
+    let whole = root.join("whole");
+    let mut ctx = context(&cfg, &whole, false);
+    let joint = recipe::ensure(&mut ctx, Stage::Joint, true).expect("joint");
+    assert_eq!(joint.summary().steps, budget);
+    let stage1 = stage_loop::summary_of(&ctx, Stage::Stage1).expect("stage1 saved");
+    assert_eq!(stage1.steps, first_val);
+    assert_eq!(
+        metric(&whole, "joint", "loss").len(),
+        budget,
+        "one line per joint step"
+    );
+
+    // A run that holds Stage I's checkpoint (the reproduction copies the main run's) reads
+    // the count from it; interrupted after a checkpoint, it resumes to the same weights.
+    let split = root.join("split");
+    let mut ctx = context(&cfg, &split, false);
+    recipe::ensure(&mut ctx, Stage::Stage1, true).expect("stage1");
+    ctx.interrupt_after = Some(cfg.stage1.optim.checkpoint_every);
+    match recipe::ensure(&mut ctx, Stage::Joint, true) {
+        Err(TrainError::Interrupted { stage, step }) => {
+            assert_eq!(
+                (stage.as_str(), step),
+                ("joint", cfg.stage1.optim.checkpoint_every)
+            )
+        }
+        other => panic!("expected an interruption, got {other:?}"),
+    }
+    let mut ctx = context(&cfg, &split, true);
+    let resumed = recipe::ensure(&mut ctx, Stage::Joint, true).expect("resumed");
+    assert_eq!(resumed.summary().steps, budget);
+    for name in ["joint.safetensors", "joint-gaze.safetensors"] {
+        assert!(
+            tensors(&split.join(name)) == tensors(&whole.join(name)),
+            "{name}: the resumed joint run differs from the uninterrupted one"
+        );
+    }
+    std::fs::remove_dir_all(&root).ok();
+}
