@@ -8,6 +8,7 @@
 //! and Stage III, which take the same number of steps.
 
 use actgaze_core::Stage;
+use actgaze_core::convergence::Convergence;
 
 use crate::context::TrainContext;
 use crate::error::Result;
@@ -49,7 +50,8 @@ impl Outcome {
 
 /// Trains `stage` of `ctx`'s run, or, with `skip_saved` and its output on disk, reads back its
 /// summary. Stage I includes the perception pretraining it starts from; the joint ablation
-/// starts where Stage I starts.
+/// starts where Stage I starts and trains for the steps Stage I took plus Stage III's, so it
+/// needs the run's `stage1` checkpoint: a saved one is read, a missing one is trained first.
 ///
 /// # Errors
 /// Whatever the stage's method and checkpoints return.
@@ -85,8 +87,11 @@ pub fn ensure(ctx: &mut TrainContext, stage: Stage, skip_saved: bool) -> Result<
             run(ctx, &mut PolicyMethod::refine(ctx, stage, &align))?
         }
         Stage::Joint => {
+            // The staged policy's budget: the steps this run's Stage I took (saved here, or
+            // trained here first), not its cap.
+            let stage1 = ensure(ctx, Stage::Stage1, true)?.summary().steps;
             let init = stage1_init(ctx)?;
-            run(ctx, &mut JointMethod::new(ctx, init)?)?
+            run(ctx, &mut JointMethod::new(ctx, init, stage1)?)?
         }
         Stage::GroundingHead { .. } => run(ctx, &mut GroundingMethod::new(ctx, stage)?)?,
         Stage::Grounding { kind, labels } => {
@@ -109,7 +114,8 @@ pub fn train(ctx: &mut TrainContext, parts: &[Part]) -> Result<()> {
     for part in parts {
         match part {
             Part::One => {
-                ensure(ctx, Stage::Stage1, skip)?;
+                let stage1 = ensure(ctx, Stage::Stage1, skip)?;
+                say(ctx, stage1_convergence(ctx, stage1.summary()).line());
             }
             Part::Two => match ctx.cfg.method.grounding() {
                 None => {
@@ -150,6 +156,17 @@ pub fn method_stage(ctx: &TrainContext) -> Stage {
             labels: ctx.cfg.grounding.labels,
         },
     }
+}
+
+/// Stage I's convergence in `ctx`'s run: from its validation curve in `metrics.jsonl`, or from
+/// `summary` (steps and final validation loss, no slope) when the run holds no curve (its
+/// Stage I was copied from another run). The report carries the same
+/// (`actgaze_eval::report::Report::stage1_convergence`).
+pub fn stage1_convergence(ctx: &TrainContext, summary: &StageSummary) -> Convergence {
+    let (eps, cap) = (ctx.cfg.stage1.eps_act, ctx.cfg.stage1.optim.steps);
+    Convergence::of_run(&ctx.run, eps, cap).unwrap_or_else(|| {
+        Convergence::from_final(summary.steps, f64::from(summary.val_loss), eps, cap)
+    })
 }
 
 /// The line a finished stage prints.
