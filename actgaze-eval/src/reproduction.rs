@@ -11,10 +11,22 @@
 //! | table | experiment |
 //! |---|---|
 //! | I, II | `main-<task>`: the standard pipeline (Stage I, II, base, III, clean report) per task |
+//! | I | `literal-<task>`: the paper-literal Stage II loss (`gaze.camera_mass_weight = 0`, no camera-mass term) on `main-<task>`'s Stage I policy, scored by S_GT on the same held-out frames; planned only when the config's weight is not 0 already |
 //! | ablation | `nocf-<task>`: Stage II without counterfactual supervision (the head learns only through the frozen policy's action loss on tokens rescaled by its map, `actgaze_core::Stage::GazeActionOnly`), then Stage III with that head; Stage I and base are `main-<task>`'s |
-//! | ablation | `joint-<task>`: no staged training (`actgaze_core::Stage::Joint`) |
+//! | ablation | `joint-<task>`: no staged training (`actgaze_core::Stage::Joint`), for the steps `main-<task>`'s Stage I took plus Stage III's (its `stage1` checkpoint is copied in) |
 //! | robustness | `robust-<condition>`: `main-<task>`'s base and ActGaze under a condition |
 //! | refinement | `round-<k>`, k >= 2: Stage II and III again from round k-1's policy (`rounds-<task>/`); round 0 is the base, round 1 the standard ActGaze run |
+//!
+//! The robustness reports score S_GT on the held-out frames rendered under their condition
+//! (the same expert episodes and ground-truth boxes as the clean frames; only the images
+//! differ), so the S_GT of a condition's column is measured under that condition.
+//!
+//! The "without counterfactual supervision" ablation is one interpretation of the paper, which
+//! says only "train the gaze head only through the action objective": our head's map rescales
+//! the frozen policy's vision tokens (`tokens * N * g`, the identity for a uniform map) so that
+//! the action loss can reach the head at all. Other mechanisms (gating the tokens, cropping,
+//! an attention bias) would fit that sentence too; the reproduction's Markdown says so beside
+//! the table.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -39,6 +51,8 @@ pub enum Experiment {
     Robust(Condition),
     /// Refinement round `k >= 2`.
     Round(usize),
+    /// The paper-literal Stage II loss (camera-mass weight 0) on the main run's Stage I policy.
+    Literal(TaskName),
 }
 
 impl Experiment {
@@ -50,13 +64,17 @@ impl Experiment {
             Experiment::Joint(t) => format!("joint-{t}"),
             Experiment::Robust(c) => format!("robust-{c}"),
             Experiment::Round(k) => format!("round-{k}"),
+            Experiment::Literal(t) => format!("literal-{t}"),
         }
     }
 
     /// The task whose demonstrations and run the experiment uses.
     pub fn task(&self, cfg: &ExperimentConfig) -> TaskName {
         match self {
-            Experiment::Main(t) | Experiment::NoCf(t) | Experiment::Joint(t) => *t,
+            Experiment::Main(t)
+            | Experiment::NoCf(t)
+            | Experiment::Joint(t)
+            | Experiment::Literal(t) => *t,
             Experiment::Robust(_) => cfg.reproduce.robustness_task,
             Experiment::Round(_) => cfg.reproduce.refinement_task,
         }
@@ -95,8 +113,12 @@ impl Experiment {
     /// The experiments whose outputs this one reads.
     pub fn deps(&self, cfg: &ExperimentConfig) -> Vec<String> {
         match self {
-            Experiment::Main(_) | Experiment::Joint(_) => vec![],
-            Experiment::NoCf(t) => vec![Experiment::Main(*t).id()],
+            Experiment::Main(_) => vec![],
+            // The joint ablation's budget is the main run's Stage I steps (and its start the
+            // main run's pretraining).
+            Experiment::NoCf(t) | Experiment::Joint(t) | Experiment::Literal(t) => {
+                vec![Experiment::Main(*t).id()]
+            }
             Experiment::Robust(_) => vec![Experiment::Main(cfg.reproduce.robustness_task).id()],
             Experiment::Round(2) => vec![Experiment::Main(cfg.reproduce.refinement_task).id()],
             Experiment::Round(k) => vec![Experiment::Round(k - 1).id()],
@@ -135,7 +157,19 @@ pub fn plan(cfg: &ExperimentConfig) -> Vec<Experiment> {
             out.push(Experiment::Robust(*c));
         }
     }
+    if cfg.gaze.camera_mass_weight != 0.0 {
+        out.extend(cfg.tasks.iter().map(|t| Experiment::Literal(*t)));
+    }
     out
+}
+
+/// The config of [`Experiment::Literal`]'s run: `cfg` with the paper's Stage II loss, no
+/// camera-mass term (`gaze.camera_mass_weight = 0`); everything else, the Stage II seeds and
+/// steps included, is `cfg`'s, so the head differs from the main run's only by the loss.
+pub fn literal_config(cfg: &ExperimentConfig) -> ExperimentConfig {
+    let mut c = cfg.clone();
+    c.gaze.camera_mass_weight = 0.0;
+    c
 }
 
 /// The marker of a finished experiment.
@@ -166,6 +200,11 @@ pub struct SgtRow {
     pub task: String,
     /// S_GT of the three maps with the chance level (none before the task's run finished).
     pub s_gt: Option<SgtTable>,
+    /// S_GT of a gaze head trained with the paper's Stage II loss (camera-mass weight 0) on the
+    /// same Stage I policy, on the same frames (`literal-<task>`; the default head's when the
+    /// config's weight is 0; absent in older `reproduce.json` files).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gaze_head_paper_loss: Option<f64>,
 }
 
 /// A row of Table II.
@@ -277,9 +316,15 @@ pub fn combine(cfg: &ExperimentConfig, out: &Path) -> Combined {
     }
     for t in &cfg.tasks {
         let rep = main_reports.get(t);
+        let gaze_head_paper_loss = if cfg.gaze.camera_mass_weight == 0.0 {
+            rep.and_then(|r| r.s_gt.gaze_head)
+        } else {
+            get(&Experiment::Literal(*t)).and_then(|r| r.s_gt.gaze_head)
+        };
         table1.push(SgtRow {
             task: t.to_string(),
             s_gt: rep.map(|r| r.s_gt.clone()),
+            gaze_head_paper_loss,
         });
         table2.push(SuccessRow {
             task: t.to_string(),
@@ -403,6 +448,14 @@ fn rate(c: &Success) -> f64 {
     c.successes as f64 / c.episodes.max(1) as f64
 }
 
+/// The note under the ablation table of `reproduce.md`.
+pub const ABLATION_NOTE: &str = "*w/o CF supervision* is an interpretation: the paper says only \
+    \"train the gaze head only through the action objective\". Here the head's map rescales the \
+    frozen policy's vision tokens (`tokens * N * g`, the identity for a uniform map) so that the \
+    action loss can reach the head, one mechanism among others (`actgaze-train/src/stage2.rs`). \
+    *w/o staged training* trains for as many policy steps as ActGaze took: Stage I's actual \
+    steps plus Stage III's.\n\n";
+
 /// The combined report as Markdown, tables shaped like the paper's.
 pub fn to_markdown(c: &Combined) -> String {
     let mut s = format!(
@@ -417,7 +470,7 @@ pub fn to_markdown(c: &Combined) -> String {
         ));
     }
     s.push_str("## Table I: S_GT (%) on held-out expert frames\n\n");
-    s.push_str("| task | base attention | gaze head | refined attention | chance | frames |\n|---|---|---|---|---|---|\n");
+    s.push_str("| task | base attention | gaze head | gaze head (paper loss, camera-mass weight 0) | refined attention | chance | frames |\n|---|---|---|---|---|---|---|\n");
     let value = |s: &SgtTable, k: usize| match k {
         3 => Some(s.chance),
         _ => s.maps()[k].1,
@@ -429,6 +482,9 @@ pub fn to_markdown(c: &Combined) -> String {
                 " {} |",
                 pct(row.s_gt.as_ref().and_then(|t| value(t, k)))
             ));
+            if k == 1 {
+                s.push_str(&format!(" {} |", pct(row.gaze_head_paper_loss)));
+            }
         }
         s.push_str(&format!(
             " {} |\n",
@@ -447,8 +503,20 @@ pub fn to_markdown(c: &Combined) -> String {
                     .map(|r| r.s_gt.as_ref().and_then(|t| value(t, k)))
             ))
         ));
+        if k == 1 {
+            s.push_str(&format!(
+                " {} |",
+                pct(mean(c.table1.iter().map(|r| r.gaze_head_paper_loss)))
+            ));
+        }
     }
     s.push_str(" |\n\n");
+    s.push_str(
+        "The default gaze head's loss adds a camera-mass term (`gaze.camera_mass_weight`, 1 in \
+         every preset) to the paper's Stage II loss; the paper-loss column is a head trained \
+         with weight 0 from the same Stage I policy, seeds and steps (`literal-<task>`), \
+         scored on the same frames.\n\n",
+    );
 
     s.push_str(
         "## Table II: closed-loop success, base against ActGaze (paired seeds, Wilson 95%)\n\n",
@@ -527,6 +595,7 @@ pub fn to_markdown(c: &Combined) -> String {
         &["w/o CF supervision", "w/o staged training", "ActGaze"],
         &ablation_cols,
     );
+    s.push_str(ABLATION_NOTE);
     let robust_cols: Vec<String> =
         c.robustness
             .iter()
@@ -582,4 +651,125 @@ pub fn write_combined(cfg: &ExperimentConfig, out: &Path) -> Result<(PathBuf, Pa
     write_json(&json, &c)?;
     atomic_write(&md, to_markdown(&c).as_bytes())?;
     Ok((md, json))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::report::{Checkpoints, PValues, REPORT_SCHEMA, SuccessTable};
+
+    fn config() -> ExperimentConfig {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/smoke.toml");
+        ExperimentConfig::load(&path).expect("smoke preset")
+    }
+
+    fn report(task: &str, gaze_head: f64) -> Report {
+        Report {
+            schema: REPORT_SCHEMA,
+            task: task.into(),
+            condition: Condition::Clean,
+            episodes: 0,
+            seeds: vec![],
+            s_gt: SgtTable {
+                base_attention: Some(0.2),
+                gaze_head: Some(gaze_head),
+                refined_attention: None,
+                chance: 0.05,
+                frames: 6,
+            },
+            success: SuccessTable::default(),
+            p_values: PValues::default(),
+            steps: BTreeMap::new(),
+            checkpoints: Checkpoints::default(),
+            failures: Default::default(),
+            stage1_convergence: None,
+            wall_s: 0.0,
+            backend: "test".into(),
+        }
+    }
+
+    fn finish(cfg: &ExperimentConfig, out: &Path, exp: &Experiment, r: &Report) {
+        write_json(&out.join(exp.report_path(cfg)), r).expect("report");
+        let done = Done {
+            id: exp.id(),
+            wall_s: 1.0,
+            backend: "test".into(),
+        };
+        write_json(&marker(out, &exp.id()), &done).expect("marker");
+    }
+
+    #[test]
+    fn table1_carries_the_paper_loss_head_beside_the_default_one() {
+        let cfg = config();
+        assert!(cfg.gaze.camera_mass_weight > 0.0);
+        let all = plan(&cfg);
+        for t in &cfg.tasks {
+            assert!(all.contains(&Experiment::Literal(*t)), "{t}");
+            // It reads the main run's Stage I, as the joint ablation reads its step count.
+            assert_eq!(Experiment::Literal(*t).deps(&cfg), [format!("main-{t}")]);
+            assert_eq!(Experiment::Joint(*t).deps(&cfg), [format!("main-{t}")]);
+        }
+        assert_eq!(literal_config(&cfg).gaze.camera_mass_weight, 0.0);
+        assert_eq!(
+            ExperimentConfig {
+                gaze: cfg.gaze.clone(),
+                ..literal_config(&cfg)
+            },
+            cfg,
+            "the literal run differs in the camera-mass weight alone"
+        );
+
+        let out = std::env::temp_dir().join(format!("actgaze-table1-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let straw = TaskName::Straw;
+        finish(&cfg, &out, &Experiment::Main(straw), &report("straw", 0.30));
+        finish(
+            &cfg,
+            &out,
+            &Experiment::Literal(straw),
+            &report("straw", 0.25),
+        );
+        let c = combine(&cfg, &out);
+        let row = &c.table1[0];
+        assert_eq!(row.task, "straw");
+        assert_eq!(row.s_gt.as_ref().and_then(|s| s.gaze_head), Some(0.30));
+        assert_eq!(row.gaze_head_paper_loss, Some(0.25));
+        assert_eq!(c.sources["literal-straw"], "literal-straw/report.json");
+        assert!(
+            c.table1[1..]
+                .iter()
+                .all(|r| r.gaze_head_paper_loss.is_none())
+        );
+        let md = to_markdown(&c);
+        assert!(
+            md.contains("| gaze head | gaze head (paper loss, camera-mass weight 0) | refined"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| straw | 20.00 | 30.00 | 25.00 | — | 5.00 | 6 |"),
+            "{md}"
+        );
+        assert!(md.contains(ABLATION_NOTE), "{md}");
+
+        // With the weight at 0 already, the default head is the paper's: no extra experiment.
+        let mut paper = cfg.clone();
+        paper.gaze.camera_mass_weight = 0.0;
+        assert!(
+            !plan(&paper)
+                .iter()
+                .any(|e| matches!(e, Experiment::Literal(_)))
+        );
+        let c = combine(&paper, &out);
+        assert_eq!(c.table1[0].gaze_head_paper_loss, Some(0.30));
+
+        // A reproduce.json written before the column existed still loads.
+        let mut raw = serde_json::to_value(&c).expect("json");
+        raw["table1"][0]
+            .as_object_mut()
+            .expect("row")
+            .remove("gaze_head_paper_loss");
+        let old: Combined = serde_json::from_value(raw).expect("old reproduce.json");
+        assert_eq!(old.table1[0].gaze_head_paper_loss, None);
+        std::fs::remove_dir_all(&out).ok();
+    }
 }

@@ -18,10 +18,12 @@ use std::time::{Duration, Instant};
 
 use actgaze_core::Stage;
 use actgaze_core::run::{RunLayout, atomic_write, write_json};
-use actgaze_core::stage::{BASE, JOINT, JOINT_GAZE, STAGE1, STAGE3};
+use actgaze_core::stage::{BASE, GAZE, JOINT, JOINT_GAZE, PRETRAINED, STAGE1, STAGE3};
 use actgaze_core::{Condition, ExperimentConfig, TaskName};
 use actgaze_eval::report::{Methods, evaluate_and_report};
-use actgaze_eval::reproduction::{Done, Experiment, is_done, marker, plan, write_combined};
+use actgaze_eval::reproduction::{
+    Done, Experiment, is_done, literal_config, marker, plan, write_combined,
+};
 use actgaze_train::recipe;
 use actgaze_train::{RunInfo, TrainContext};
 use anyhow::{Context, bail};
@@ -400,7 +402,14 @@ fn run_one(
             Some(methods)
         }
         Experiment::Joint(_) => {
-            recipe::ensure(&mut prepare()?, Stage::Joint, true)?;
+            // The main run's Stage I (and the pretraining it started from): the joint run
+            // starts where it started and trains for the steps it took plus Stage III's.
+            let mut ctx = prepare()?;
+            copy_checkpoint(&main, STAGE1, &ctx.run, STAGE1)?;
+            if main.checkpoint_meta(PRETRAINED).is_file() {
+                copy_checkpoint(&main, PRETRAINED, &ctx.run, PRETRAINED)?;
+            }
+            recipe::ensure(&mut ctx, Stage::Joint, true)?;
             Some(Methods {
                 base: None,
                 gaze: Some((JOINT_GAZE.into(), JOINT.into())),
@@ -409,6 +418,22 @@ fn run_one(
             })
         }
         Experiment::Robust(_) => Some(Methods::standard(&dir)),
+        Experiment::Literal(_) => {
+            // The paper's Stage II loss on the main run's Stage I policy, in its own run
+            // directory (its config differs in `gaze.camera_mass_weight` alone).
+            let lc = literal_config(&c);
+            let mut ctx =
+                TrainContext::prepare(lc, &dir, backend.device.clone(), &info, true, true)?;
+            copy_checkpoint(&main, STAGE1, &ctx.run, STAGE1)?;
+            recipe::ensure(&mut ctx, Stage::Gaze { round: 1 }, true)?;
+            // S_GT of the head alone: no closed-loop episodes.
+            Some(Methods {
+                base: None,
+                gaze: Some((GAZE.into(), STAGE1.into())),
+                refined: None,
+                skip_base_episodes: true,
+            })
+        }
         Experiment::Round(k) => {
             let mut ctx = prepare()?;
             let (gaze, refine) = (Stage::Gaze { round: *k }, Stage::Refine { round: *k });

@@ -98,10 +98,40 @@ fn reproduce_stops_resumes_and_reports_only_recomputable_numbers() {
 
     // Table I and II cells are the main runs' numbers, for all four tasks.
     assert_eq!(combined.table1.len(), 4);
+    let mut literal_differs = false;
     for row in &combined.table1 {
         let main = &reports[&format!("main-{}", row.task)];
         assert_eq!(row.s_gt.as_ref(), Some(&main.s_gt), "{}", row.task);
+        // The paper-loss column: a head trained with camera-mass weight 0 on the same Stage I
+        // policy, scored on the same frames (same masks, so the same chance level).
+        let literal = &reports[&format!("literal-{}", row.task)];
+        assert!(row.gaze_head_paper_loss.is_some(), "{}", row.task);
+        assert_eq!(row.gaze_head_paper_loss, literal.s_gt.gaze_head);
+        assert_eq!(
+            (literal.s_gt.chance, literal.s_gt.frames),
+            (main.s_gt.chance, main.s_gt.frames)
+        );
+        assert_eq!(
+            literal.checkpoints.gaze_head.as_deref(),
+            Some("gaze on stage1")
+        );
+        assert!(literal.success.rows().is_empty(), "no closed-loop episodes");
+        let config = std::fs::read_to_string(out.join(format!("literal-{}/config.toml", row.task)))
+            .expect("literal config");
+        assert!(config.contains("camera_mass_weight = 0.0"), "{config}");
+        literal_differs |= row.gaze_head_paper_loss != main.s_gt.gaze_head;
+        // Every main report carries Stage I's convergence, from its own curve.
+        let c = main
+            .stage1_convergence
+            .as_ref()
+            .expect("stage1 convergence");
+        assert_eq!(c.steps, main.steps["stage1"], "{}", row.task);
+        assert!(c.slope_per_1000.is_some(), "{}", row.task);
     }
+    assert!(
+        literal_differs,
+        "the paper-loss heads score exactly as the default heads on every task"
+    );
     for row in &combined.table2 {
         let main = &reports[&format!("main-{}", row.task)];
         assert_eq!(row.actgaze, main.success.actgaze);
@@ -128,12 +158,41 @@ fn reproduce_stops_resumes_and_reports_only_recomputable_numbers() {
         .expect("joint cell");
     assert_eq!(Some(&cell.success), joint.success.actgaze.as_ref());
     assert_eq!(joint.checkpoints.actgaze.as_deref(), Some("joint"));
+    // The joint ablation's budget: the steps main-lego's Stage I took plus Stage III's.
+    assert_eq!(joint.steps["stage1"], reports["main-lego"].steps["stage1"]);
+    assert_eq!(
+        joint.steps["joint"],
+        reports["main-lego"].steps["stage1"] + reports["main-lego"].steps["stage3"]
+    );
+    let md = std::fs::read_to_string(out.join("reproduce.md")).expect("md");
+    assert!(
+        md.contains("gaze head (paper loss, camera-mass weight 0)"),
+        "{md}"
+    );
+    assert!(md.contains("is an interpretation"), "{md}");
     assert_eq!(
         reports["nocf-lego"].checkpoints.gaze_head.as_deref(),
         Some("gaze on stage1")
     );
     assert!(combined.robustness.iter().any(|c| c.column == "clutter"));
-    assert_eq!(reports["robust-clutter"].condition.as_str(), "clutter");
+    let (robust, clean) = (&reports["robust-clutter"], &reports["main-lego"]);
+    assert_eq!(robust.condition.as_str(), "clutter");
+    // Robustness S_GT is scored on frames rendered under clutter: the same frames and masks
+    // (the same chance level), other images, so the same policies' maps score differently.
+    assert_eq!(
+        (robust.s_gt.chance, robust.s_gt.frames),
+        (clean.s_gt.chance, clean.s_gt.frames)
+    );
+    assert_ne!(
+        robust.s_gt.base_attention, clean.s_gt.base_attention,
+        "S_GT under clutter equals the clean S_GT: were the frames rendered clean?"
+    );
+    let clutter_base = combined
+        .robustness
+        .iter()
+        .find(|c| c.method == "base" && c.column == "clutter")
+        .expect("clutter base cell");
+    assert_eq!(clutter_base.s_gt_attention, robust.s_gt.base_attention);
     assert_eq!(
         combined.rounds.len(),
         3,
