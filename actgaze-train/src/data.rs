@@ -78,6 +78,14 @@ pub fn ensure_dataset(cfg: &ExperimentConfig, task: TaskName, dir: &Path) -> Res
         // with them (the generator is deterministic; checked below), written over it.
         return upgrade_dataset(cfg, task, dir, &data);
     }
+    let data = generate(cfg, task)?;
+    data.write(dir)?;
+    Ok(data)
+}
+
+/// The task's demonstrations as the config asks for them (count, seed, simulator, statistics,
+/// shard size).
+fn generate(cfg: &ExperimentConfig, task: TaskName) -> Result<Dataset> {
     let mut data = Dataset::generate(
         task,
         cfg.data.demos_per_task,
@@ -86,7 +94,6 @@ pub fn ensure_dataset(cfg: &ExperimentConfig, task: TaskName, dir: &Path) -> Res
         cfg.data.norm,
     )?;
     data.episodes_per_shard = cfg.data.episodes_per_shard;
-    data.write(dir)?;
     Ok(data)
 }
 
@@ -102,7 +109,8 @@ fn upgrade_dataset(
         "{}: a format-1 dataset without object boxes; regenerating it with them",
         dir.display()
     );
-    let mut data = Dataset::generate(task, old.episodes.len(), old.seed, &cfg.sim, cfg.data.norm)?;
+    // The caller checked that `old` holds the config's task, episode count and simulator.
+    let data = generate(cfg, task)?;
     let same = data.episodes.len() == old.episodes.len()
         && data.episodes.iter().zip(&old.episodes).all(|(a, b)| {
             a.seed == b.seed
@@ -118,7 +126,6 @@ fn upgrade_dataset(
                 .into(),
         });
     }
-    data.episodes_per_shard = old.episodes_per_shard;
     data.write(dir)?;
     Ok(data)
 }
