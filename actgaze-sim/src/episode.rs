@@ -8,7 +8,9 @@
 //! closes, at or above it opens) and the fingers move towards fully closed or fully open by at
 //! most [`GRIP_SPEED`] per step; on any step on which the fingers close while still wider than
 //! the object, the object is grasped if its grasp point is within [`GRASP_TOLERANCE`] (the
-//! fingers centre it along their axis, the rest of the offset stays), and fingers that close past
+//! fingers centre it along their axis, the rest of the offset stays) and, for a flat-sided part,
+//! its yaw within [`GRASP_YAW_TOLERANCE`] of the jaws' (the jaws square it up, so it is held at
+//! the gripper's yaw modulo half a turn), and fingers that close past
 //! the object's width on nothing stay closed until they are opened; an open command while
 //! holding drops the object (a failure unless it is engaged in the target); the hose tip lags the
 //! motion; and when the tip reaches the target's top inside its footprint, the insertion engages
@@ -40,8 +42,10 @@ pub const TOUCH_RELEASE: f32 = 0.001;
 /// Largest TCP offset from the grasp point (x, y in the gripper frame; z) at which closing the
 /// fingers grasps the object, metres.
 pub const GRASP_TOLERANCE: [f32; 3] = [0.006, 0.006, 0.008];
-/// Largest yaw offset at which closing grasps a non-round object, radians (12 degrees).
-pub const GRASP_YAW_TOLERANCE: f32 = 0.21;
+/// Largest yaw offset at which closing grasps a flat-sided (keyed) part, radians (23 degrees):
+/// parallel jaws that close on a part turned by less than this square it up against their
+/// faces, so the part is then held at the gripper's yaw (modulo half a turn).
+pub const GRASP_YAW_TOLERANCE: f32 = 0.40;
 /// Where every episode's gripper starts, open.
 pub const HOME: [f32; 4] = [0.0, -0.08, 0.16, 0.0];
 
@@ -514,19 +518,23 @@ impl Episode {
             // between them?
             let g = self.gripper;
             let d = rot_z(self.grasp_point() - g.pos, -g.yaw);
-            let yaw_ok = match self.layout.symmetry {
-                crate::tasks::YawSymmetry::Any => true,
-                _ => {
-                    crate::tasks::YawSymmetry::Half
-                        .error(g.yaw, self.object_yaw)
-                        .abs()
-                        < GRASP_YAW_TOLERANCE
-                }
+            // The parallel jaws meet a flat-sided part the same way turned by half a turn.
+            let keyed = self.layout.symmetry != crate::tasks::YawSymmetry::Any;
+            let yaw_off = if keyed {
+                crate::tasks::YawSymmetry::Half.error(g.yaw, self.object_yaw)
+            } else {
+                0.0
             };
             let [tx, ty, tz] = GRASP_TOLERANCE;
-            if d.x.abs() <= tx && d.y.abs() <= ty && d.z.abs() <= tz && yaw_ok {
+            if d.x.abs() <= tx
+                && d.y.abs() <= ty
+                && d.z.abs() <= tz
+                && yaw_off.abs() < GRASP_YAW_TOLERANCE
+            {
                 self.gripper.opening = width;
-                // The fingers centre the object along their axis (gripper y).
+                // The closing jaws square a flat-sided part up against their faces, and they
+                // centre it along their axis (gripper y).
+                self.object_yaw = wrap_angle(self.object_yaw - yaw_off);
                 let rel_yaw = wrap_angle(self.object_yaw - g.yaw);
                 let rel = Vec3::new(d.x, 0.0, d.z) - rot_z(self.layout.grasp_offset, rel_yaw);
                 self.held = Some(Held { rel, rel_yaw });

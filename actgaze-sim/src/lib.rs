@@ -18,20 +18,24 @@
 //!
 //! # Tasks, capture ranges and pixel scales
 //!
-//! | task | object into target | randomization | paper clearance (`paper`) | default capture (2.5 wrist px at 64 px) | wrist px at 64 px |
+//! | task | object into target | randomization | paper clearance (`paper`) | default capture (2.5 wrist px, keyed parts 4, at 64 px) | wrist px at 64 px |
 //! |---|---|---|---|---|---|
 //! | straw | 11.8 mm straw into 13.8 mm lid opening, 20 mm deep | cup in 10 x 10 cm | 2.0 mm | 5.7 mm | 2.27 mm |
 //! | hose | 4.6 mm compliant hose into 5.0 mm opening, 12 mm deep | base shifted <= 10 cm, rotated <= 15 deg; bend 2-6 mm | 1.5 mm | 5.5 mm | 2.19 mm |
-//! | lego | 2x4 yellow brick onto 2x4 orange brick (1.7 mm studs) | yellow 5 x 5 cm, +-30 deg; orange 15 x 15 cm, +-15 deg | 1.6 mm, 3 deg | 3.4 mm, 6.3 deg | 1.35 mm |
-//! | connector | 24-pin plug (52 x 10 mm) into socket, 0.4 mm clearance, 6 mm deep | plug over 10 cm, +-15 deg; board +-1.5 cm, +-5 deg | 1.2 mm, 1.5 deg | 3.5 mm, 4.4 deg | 1.39 mm |
+//! | lego | 2x4 yellow brick onto 2x4 orange brick (1.7 mm studs) | yellow 5 x 5 cm, +-30 deg; orange 15 x 15 cm, +-15 deg | 1.6 mm, 3 deg | 5.4 mm, 10.1 deg | 1.35 mm |
+//! | connector | 24-pin plug (52 x 10 mm) into socket, 0.4 mm clearance, 6 mm deep | plug over 10 cm, +-15 deg; board +-1.5 cm, +-5 deg | 1.2 mm, 1.5 deg | 5.6 mm, 7.0 deg | 1.39 mm |
 //!
 //! "Wrist px" is the size of one wrist-camera pixel at the entry while the held tip hovers 12 mm
 //! above it ([`tasks::Layout::wrist_pixel`]); it shrinks as `sim.image_side` grows. The capture
 //! range is set by `sim.difficulty`:
-//! - `{ level = "wrist_pixels", pixels = 2.5 }` (the default): a capture radius of 2.5 wrist
-//!   pixels at every image side, and the keyed parts' yaw range grown by the same factor against
-//!   the paper's. The head camera's pixel at the target is 8-12 mm at 64 px, so it resolves less
-//!   than half a pixel of the range and looking at the wrist views matters.
+//! - `{ level = "wrist_pixels", pixels = 2.5, keyed_pixels = 4.0 }` (the default): a capture
+//!   radius of 2.5 wrist pixels for the round parts (straw, hose) and 4 for the keyed parts
+//!   (LEGO, connector) at every image side, and the keyed parts' yaw range grown by the same
+//!   factor against the paper's. The keyed parts' targets sit closer to the wrist cameras, so
+//!   their pixels are finer and 4 px is the round parts' 5.4-5.7 mm; at 2.5 px (3.4-3.5 mm,
+//!   plus a yaw range) their base policies succeeded 0-3 of 50 times (see below). The head
+//!   camera's pixel at the target is 8-12 mm at 64 px, so it resolves about half a pixel of the
+//!   range and looking at the wrist views matters.
 //! - `{ level = "paper" }`: the paper's millimetre clearances above (0.7 to 1.2 wrist pixels at
 //!   64 px; about 2.5 px at 224 px), for larger views.
 //!
@@ -42,7 +46,12 @@
 //! and 2 mm 26 / 10 / 9 / 2 %, so a learned policy with any error reads 0 %; at 2.5 wrist pixels
 //! 1.5 mm of noise costs nothing and 2 mm leaves 100 / 100 / 89 / 84 %. What remains hard is a
 //! steady localization error: the range is about 6 mm (straw, hose) and 3.5 mm (lego,
-//! connector) wide, while one head-camera pixel is 8-12 mm.
+//! connector) wide, while one head-camera pixel is 8-12 mm. The keyed parts' 4 px was chosen
+//! afterwards from their base policies on the development seeds (2000000..2000049; never on the
+//! evaluation seeds or on ActGaze's results): trained at 2.5 px, they end a median 3.8-7.6 mm
+//! from the entry when they touch it. Re-evaluated on those seeds, the connector's base succeeds
+//! 3/50 as trained, 8/50 with the squaring jaws below and 12/50 with the jaws and 4 px; LEGO's
+//! 1/50, 1/50 and 4/50.
 //!
 //! # Contact, jams and grasps
 //!
@@ -51,8 +60,10 @@
 //! engage). The episode fails as a jam at the `sim.jam_touches`-th blocked touch (3 by default;
 //! a touch ends when the tip is lifted 1 mm off). The grip command is binary (below 0.5
 //! closes); the object is grasped on any closing step while the fingers are wider than it and its
-//! grasp point is within the grasp tolerance (6 mm per axis, 8 mm in height), and an open command
-//! while holding drops it. Every episode reports an [`Outcome`] (success, never reached the
+//! grasp point is within the grasp tolerance (6 mm per axis, 8 mm in height) and, for a keyed part,
+//! its yaw within 23 degrees of the jaws'; the closing jaws square such a part up, so it is held
+//! at the gripper's yaw (modulo half a turn), as parallel jaws do with a flat-sided part. An open
+//! command while holding drops it. Every episode reports an [`Outcome`] (success, never reached the
 //! grasp zone, missed grasp, dropped, jam, timeout while holding, timeout while aligning), its
 //! furthest phase and its closest contact error ([`EpisodeDiagnostics`]).
 //!

@@ -449,7 +449,9 @@ fn clean_held_out_episodes_are_bit_identical_to_the_recordings_before_conditions
     let cfg = small();
     let seed = actgaze_sim::sgt_seeds(1_000_000, 1)[0];
     // Pinned from `record_episode` as it was before `record_episode_under` existed: the clean
-    // S_GT frames of every report stay what they were.
+    // S_GT frames of every report stay what they were. LEGO's was pinned again when the keyed
+    // parts got their own capture radius (`sim.difficulty.keyed_pixels`) and squaring jaws;
+    // straw's, a round part, did not change.
     let expected = [
         (
             TaskName::Straw,
@@ -457,7 +459,7 @@ fn clean_held_out_episodes_are_bit_identical_to_the_recordings_before_conditions
         ),
         (
             TaskName::Lego,
-            "8c6ce447fd40463ba45f46f92eaac06ebb914bef5423bca42c45ec252f335a10",
+            "3f0c87fdb26e8c2eb7da840fe0b9fc84e4772ef6b89000bdcab707adf9e31a1d",
         ),
     ];
     for (task, want) in expected {

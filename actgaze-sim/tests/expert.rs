@@ -208,7 +208,16 @@ fn a_yaw_error_beyond_the_capture_range_blocks_keyed_parts_until_they_jam() {
             ep.step(&expert_command(&ep));
         }
         let capture = ep.layout().capture_yaw;
-        ep.step(&[0.0, 0.0, 0.0, 1.5 * capture - ep.yaw_error(), 0.0]);
+        // A turn of 1.5 capture ranges, in steps: one is limited to MAX_STEP_YAW.
+        let mut turn = 1.5 * capture - ep.yaw_error();
+        while turn.abs() > 1e-6 {
+            let d = turn.clamp(
+                -actgaze_sim::observation::MAX_STEP_YAW,
+                actgaze_sim::observation::MAX_STEP_YAW,
+            );
+            ep.step(&[0.0, 0.0, 0.0, d, 0.0]);
+            turn -= d;
+        }
         // Re-centre the tip laterally (the turn moved it), keep the yaw error.
         shift_to(&mut ep, 0.0, 3);
         descend(&mut ep);
@@ -275,6 +284,48 @@ fn the_grip_is_binary_and_grasps_on_any_closing_step_within_tolerance() {
     assert!(ep.holding(), "re-opened and closed again: grasped");
 }
 
+/// Drives the open gripper onto `ep`'s grasp point with its yaw `yaw_off` away from the
+/// object's, then closes it.
+fn close_at_yaw_offset(ep: &mut Episode, yaw_off: f32) {
+    for _ in 0..60 {
+        let d = ep.grasp_point() - ep.gripper().pos;
+        let dyaw = actgaze_sim::world::wrap_angle(ep.object_yaw() + yaw_off - ep.gripper().yaw);
+        ep.step(&[d.x, d.y, d.z, dyaw, 1.0]);
+    }
+    for _ in 0..4 {
+        ep.step(&[0.0, 0.0, 0.0, 0.0, 0.0]);
+    }
+}
+
+#[test]
+fn closing_jaws_square_up_a_flat_sided_part_within_the_grasp_yaw_tolerance() {
+    use actgaze_sim::episode::GRASP_YAW_TOLERANCE;
+    let cfg = SimConfig {
+        expert_noise: 0.0,
+        ..SimConfig::default()
+    };
+    for task in [TaskName::Lego, TaskName::Connector] {
+        // 17 degrees off (beyond a rigid 12-degree rule, within the jaws' 23): held, and squared
+        // up to the gripper's yaw modulo half a turn.
+        let mut ep = Episode::new(task, Condition::Clean, 3, &cfg);
+        let before = ep.object_yaw();
+        close_at_yaw_offset(&mut ep, 0.30);
+        assert!(ep.holding(), "{task}: 17 degrees off is grasped");
+        let g = ep.gripper().yaw;
+        let off = actgaze_sim::world::wrap_angle(2.0 * (ep.object_yaw() - g)) / 2.0;
+        assert!(off.abs() < 1e-4, "{task}: held {off} rad off the jaws");
+        assert!(
+            (actgaze_sim::world::wrap_angle(ep.object_yaw() - before)).abs() > 0.25,
+            "{task}: the part turned"
+        );
+        // Beyond the tolerance the jaws close on nothing.
+        let mut ep = Episode::new(task, Condition::Clean, 3, &cfg);
+        close_at_yaw_offset(&mut ep, GRASP_YAW_TOLERANCE + 0.1);
+        assert!(!ep.holding(), "{task}: beyond the tolerance");
+        assert_eq!(ep.diagnostics().missed_closes, 1, "{task}");
+    }
+}
+
 #[test]
 fn capture_ranges_are_stated_in_wrist_pixels_and_the_paper_level_keeps_millimetres() {
     use actgaze_core::config::Difficulty;
@@ -287,7 +338,16 @@ fn capture_ranges_are_stated_in_wrist_pixels_and_the_paper_level_keeps_millimetr
             let ep = Episode::new(task, Condition::Clean, 4, &cfg);
             let px = ep.layout().wrist_pixel(side);
             let in_px = ep.layout().capture_xy / px;
-            assert!((in_px - 2.5).abs() < 1e-3, "{task} at {side}: {in_px} px");
+            // Round parts 2.5 px, keyed parts 4 px: 5.4-5.7 mm for every task at 64 px.
+            let want = match task {
+                TaskName::Straw | TaskName::Hose => 2.5,
+                TaskName::Lego | TaskName::Connector => 4.0,
+            };
+            assert!((in_px - want).abs() < 1e-3, "{task} at {side}: {in_px} px");
+            if side == 64 {
+                let mm = 1e3 * ep.layout().capture_xy;
+                assert!((5.3..5.8).contains(&mm), "{task}: {mm} mm");
+            }
             let paper = Episode::new(
                 task,
                 Condition::Clean,

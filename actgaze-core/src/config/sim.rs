@@ -43,8 +43,14 @@ pub enum Difficulty {
     /// keyed parts is scaled by the same factor against the paper's. At the default 2.5 px
     /// the head camera alone resolves less than half a pixel of it and the wrist views matter.
     WristPixels {
-        /// Capture radius in wrist pixels (> 0).
+        /// Capture radius in wrist pixels of the round parts, straw and hose (> 0).
         pixels: f32,
+        /// Capture radius in wrist pixels of the keyed parts, LEGO and connector (> 0); absent
+        /// means `pixels`. Their targets sit closer to the wrist cameras (1.35-1.39 mm per
+        /// wrist pixel against 2.19-2.27 mm), so the default 4.0 px gives them the round parts'
+        /// 5.4-5.7 mm, and they must meet a yaw range as well.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        keyed_pixels: Option<f32>,
     },
     /// The paper's millimetre clearances (0.7-1.2 wrist pixels at 64 px): for larger views.
     Paper,
@@ -52,7 +58,10 @@ pub enum Difficulty {
 
 impl Default for Difficulty {
     fn default() -> Self {
-        Difficulty::WristPixels { pixels: 2.5 }
+        Difficulty::WristPixels {
+            pixels: 2.5,
+            keyed_pixels: Some(4.0),
+        }
     }
 }
 
@@ -126,13 +135,24 @@ impl SimConfig {
         if self.expert_noise.is_nan() || self.expert_noise < 0.0 {
             return Err(CoreError::config("sim.expert_noise", "must be >= 0"));
         }
-        if let Difficulty::WristPixels { pixels } = self.difficulty
-            && !(pixels.is_finite() && pixels > 0.0)
+        if let Difficulty::WristPixels {
+            pixels,
+            keyed_pixels,
+        } = self.difficulty
         {
-            return Err(CoreError::config(
-                "sim.difficulty.pixels",
-                format!("{pixels} must be a finite number > 0"),
-            ));
+            for (field, v) in [
+                ("sim.difficulty.pixels", Some(pixels)),
+                ("sim.difficulty.keyed_pixels", keyed_pixels),
+            ] {
+                if let Some(v) = v
+                    && !(v.is_finite() && v > 0.0)
+                {
+                    return Err(CoreError::config(
+                        field,
+                        format!("{v} must be a finite number > 0"),
+                    ));
+                }
+            }
         }
         if self.jam_touches == 0 {
             return Err(CoreError::config("sim.jam_touches", "must be >= 1"));

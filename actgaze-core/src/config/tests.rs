@@ -85,6 +85,14 @@ fn impossible_values_name_their_fields() {
         ),
         ("[vision]\nd_model = 30\nheads = 4\n", "vision.heads"),
         ("[data]\nval_fraction = 1.5\n", "data.val_fraction"),
+        (
+            "[sim.difficulty]\nlevel = \"wrist_pixels\"\npixels = 2.5\nkeyed_pixels = 0.0\n",
+            "sim.difficulty.keyed_pixels",
+        ),
+        (
+            "[sim.difficulty]\nlevel = \"wrist_pixels\"\npixels = -1.0\n",
+            "sim.difficulty.pixels",
+        ),
         ("[gaze]\nblock = 0\n", "gaze.block"),
         (
             "[gaze]\nrelevance_norm = { kind = \"softmax\", temperature = 0.0 }\n",

@@ -151,11 +151,19 @@ impl Layout {
     }
 
     /// Sets the capture ranges for `difficulty` at images of `side` pixels: for
-    /// [`Difficulty::WristPixels`] the lateral range becomes `pixels` wrist pixels and the yaw
-    /// range of keyed parts grows by the same factor; [`Difficulty::Paper`] keeps the paper's
-    /// millimetres.
+    /// [`Difficulty::WristPixels`] the lateral range becomes `pixels` wrist pixels
+    /// (`keyed_pixels` for the keyed parts) and the yaw range of keyed parts grows by the same
+    /// factor; [`Difficulty::Paper`] keeps the paper's millimetres.
     pub fn apply_difficulty(&mut self, difficulty: Difficulty, side: usize) {
-        if let Difficulty::WristPixels { pixels } = difficulty {
+        if let Difficulty::WristPixels {
+            pixels,
+            keyed_pixels,
+        } = difficulty
+        {
+            let pixels = match self.symmetry {
+                YawSymmetry::Any => pixels,
+                _ => keyed_pixels.unwrap_or(pixels),
+            };
             let xy = pixels * self.wrist_pixel(side);
             let scale = xy / self.capture_xy;
             self.capture_xy = xy;
