@@ -1,0 +1,530 @@
+//! The reader: a LeRobot v3.0 dataset on disk as the actgaze [`Dataset`] the trainer uses, with
+//! the config's camera, state and action keys, frames resized to the config's side and the
+//! normalization statistics fitted as for the simulator's own data.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use actgaze_core::config::SimConfig;
+use actgaze_core::{NormKind, PixelBox, TaskName};
+use actgaze_sim::dataset::fit_norm_stats;
+use actgaze_sim::observation::{MAX_BOXES, VIEWS};
+use actgaze_sim::{
+    ACTION_DIM, CAMERA_NAMES, Dataset, EpisodeRecord, OBJECTS, ObjectBoxes, Phase, STATE_DIM,
+};
+
+use crate::error::{LeRobotError, Result};
+use crate::info::{Info, fill_template};
+use crate::table::Table;
+use crate::video::{Decoded, decode};
+use crate::{
+    ACTION_KEY, EPISODES_DIR, EXT_GT_BOXES, EXT_GT_COUNT, EXT_OBJECT_BOXES, EXT_PHASE, INFO_PATH,
+    STATE_KEY, TASKS_PATH, camera_key,
+};
+
+/// Which features of a dataset feed the model, and how the frames are prepared.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReadConfig {
+    /// The video feature of each model view, in [`CAMERA_NAMES`] order (`head`,
+    /// `wrist_left`, `wrist_right`), e.g. `observation.images.cam_high` for `head`.
+    pub cameras: [String; VIEWS],
+    /// The state feature (a float vector of [`STATE_DIM`] values).
+    pub state_key: String,
+    /// The action feature (a float vector of [`ACTION_DIM`] values).
+    pub action_key: String,
+    /// Frames are resized to `image_side x image_side`.
+    pub image_side: usize,
+    /// The state and action normalization fitted over every frame.
+    pub norm: NormKind,
+    /// The simulator settings recorded for a dataset that does not carry its own (any dataset
+    /// our writer did not produce); `image_side` and `control_hz` are replaced by the side
+    /// above and the dataset's fps.
+    pub sim: SimConfig,
+    /// The task recorded for such a dataset (it names the run; no simulator runs on it).
+    pub task: TaskName,
+}
+
+impl ReadConfig {
+    /// The keys our writer uses (`observation.images.<view>`, `observation.state`, `action`).
+    pub fn actgaze(sim: &SimConfig, task: TaskName, norm: NormKind) -> ReadConfig {
+        ReadConfig {
+            cameras: CAMERA_NAMES.map(camera_key),
+            state_key: STATE_KEY.into(),
+            action_key: ACTION_KEY.into(),
+            image_side: sim.image_side,
+            norm,
+            sim: sim.clone(),
+            task,
+        }
+    }
+}
+
+/// A LeRobot dataset read into memory.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LeRobotData {
+    /// The demonstrations as the trainer takes them. Without the simulator's extra columns,
+    /// the ground-truth and object boxes are empty and every phase is `approach`.
+    pub dataset: Dataset,
+    /// The dataset's directory.
+    pub dir: PathBuf,
+    /// `fps` of `info.json`.
+    pub fps: f64,
+    /// `robot_type` of `info.json`.
+    pub robot_type: Option<String>,
+    /// Whether the frames carry ground-truth relevance boxes (a dataset our writer produced),
+    /// so that S_GT can be computed.
+    pub has_gt_boxes: bool,
+    /// Whether the dataset was written by actgaze from the simulator (its `actgaze` block).
+    pub from_simulator: bool,
+    /// Each view's source size (width, height) before resizing.
+    pub source_sizes: [(u32, u32); VIEWS],
+}
+
+/// One episode's row in `meta/episodes`.
+#[derive(Debug, Clone)]
+struct EpisodeMeta {
+    index: i64,
+    length: usize,
+    from: i64,
+    data_file: (i64, i64),
+    /// Per view: (chunk, file, from_timestamp).
+    videos: Vec<(i64, i64, f64)>,
+    seed: Option<u64>,
+    success: Option<bool>,
+}
+
+/// The frame rows of one episode.
+#[derive(Debug, Clone, Default)]
+struct EpisodeRows {
+    timestamp: Vec<f64>,
+    frame_index: Vec<i64>,
+    task_index: Vec<i64>,
+    state: Vec<[f32; STATE_DIM]>,
+    action: Vec<[f32; ACTION_DIM]>,
+    phase: Vec<Phase>,
+    gt_boxes: Vec<[Vec<PixelBox>; VIEWS]>,
+    object_boxes: Vec<ObjectBoxes>,
+}
+
+fn sorted_parquet(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    let chunks = std::fs::read_dir(dir).map_err(|e| LeRobotError::io("list", dir, e))?;
+    for c in chunks.flatten() {
+        if !c.path().is_dir() {
+            continue;
+        }
+        let files =
+            std::fs::read_dir(c.path()).map_err(|e| LeRobotError::io("list", c.path(), e))?;
+        for f in files.flatten() {
+            if f.path().extension().is_some_and(|x| x == "parquet") {
+                out.push(f.path());
+            }
+        }
+    }
+    out.sort();
+    if out.is_empty() {
+        return Err(LeRobotError::io(
+            "find parquet files in",
+            dir,
+            std::io::Error::new(std::io::ErrorKind::NotFound, "no chunk-*/file-*.parquet"),
+        ));
+    }
+    Ok(out)
+}
+
+/// Reads the tasks: `task_index` and the task string (pandas' index column).
+fn read_tasks(root: &Path) -> Result<BTreeMap<i64, String>> {
+    let path = root.join(TASKS_PATH);
+    let t = Table::read(&path)?;
+    let index_col = t
+        .schema
+        .metadata()
+        .get("pandas")
+        .and_then(|m| serde_json::from_str::<serde_json::Value>(m).ok())
+        .and_then(|m| m["index_columns"][0].as_str().map(str::to_string));
+    let name = [
+        index_col.as_deref(),
+        Some("task"),
+        Some("__index_level_0__"),
+    ]
+    .into_iter()
+    .flatten()
+    .find(|n| t.has(n))
+    .ok_or_else(|| {
+        LeRobotError::field(
+            &path,
+            "task",
+            format!("no task string column (the file has {:?})", t.names()),
+        )
+    })?
+    .to_string();
+    let idx = t.i64s("task_index")?;
+    let text = t.strings(&name)?;
+    Ok(idx.into_iter().zip(text).collect())
+}
+
+fn read_episodes(root: &Path, info: &Info, cfg: &ReadConfig) -> Result<Vec<EpisodeMeta>> {
+    let mut out = Vec::new();
+    for path in sorted_parquet(&root.join(EPISODES_DIR))? {
+        let t = Table::read(&path)?;
+        let index = t.i64s("episode_index")?;
+        let length = t.i64s("length")?;
+        let from = t.i64s("dataset_from_index")?;
+        let chunk = t.i64s("data/chunk_index")?;
+        let file = t.i64s("data/file_index")?;
+        let mut videos = Vec::new();
+        for key in &cfg.cameras {
+            let c = t.i64s(&format!("videos/{key}/chunk_index"))?;
+            let f = t.i64s(&format!("videos/{key}/file_index"))?;
+            let s = t.f64s(&format!("videos/{key}/from_timestamp"))?;
+            videos.push((c, f, s));
+        }
+        let seed = if t.has("actgaze/seed") && info.actgaze.is_some() {
+            Some(t.i64s("actgaze/seed")?)
+        } else {
+            None
+        };
+        let success = if t.has("actgaze/success") && info.actgaze.is_some() {
+            Some(t.i64s("actgaze/success")?)
+        } else {
+            None
+        };
+        for i in 0..t.rows() {
+            if length[i] <= 0 {
+                return Err(LeRobotError::field(
+                    &path,
+                    "length",
+                    format!("episode {} has length {}", index[i], length[i]),
+                ));
+            }
+            out.push(EpisodeMeta {
+                index: index[i],
+                length: length[i] as usize,
+                from: from[i],
+                data_file: (chunk[i], file[i]),
+                videos: videos.iter().map(|(c, f, s)| (c[i], f[i], s[i])).collect(),
+                seed: seed.as_ref().map(|s| s[i] as u64),
+                success: success.as_ref().map(|s| s[i] != 0),
+            });
+        }
+    }
+    out.sort_by_key(|e| e.index);
+    Ok(out)
+}
+
+fn boxes_from(values: &[f32]) -> Option<PixelBox> {
+    (values[0] >= 0.0).then(|| PixelBox {
+        x0: values[0],
+        y0: values[1],
+        x1: values[2],
+        y1: values[3],
+    })
+}
+
+/// Reads one data file's rows, grouped by episode index.
+fn read_data_file(
+    path: &Path,
+    cfg: &ReadConfig,
+    with_ext: bool,
+    scale: f32,
+    out: &mut BTreeMap<i64, EpisodeRows>,
+) -> Result<()> {
+    let t = Table::read(path)?;
+    let n = t.rows();
+    let episode = t.i64s("episode_index")?;
+    let frame_index = t.i64s("frame_index")?;
+    let timestamp = t.f64s("timestamp")?;
+    let task_index = t.i64s("task_index")?;
+    let _index = t.i64s("index")?;
+    let state = t.f32_rows(&cfg.state_key, STATE_DIM)?;
+    let action = t.f32_rows(&cfg.action_key, ACTION_DIM)?;
+    let ext = if with_ext {
+        Some((
+            t.i64s(EXT_PHASE)?,
+            t.i64_rows(EXT_GT_COUNT, VIEWS)?,
+            t.f32_rows(EXT_GT_BOXES, VIEWS * MAX_BOXES * 4)?,
+            t.f32_rows(EXT_OBJECT_BOXES, VIEWS * OBJECTS * 4)?,
+        ))
+    } else {
+        None
+    };
+    for i in 0..n {
+        let rows = out.entry(episode[i]).or_default();
+        rows.timestamp.push(timestamp[i]);
+        rows.frame_index.push(frame_index[i]);
+        rows.task_index.push(task_index[i]);
+        let mut s = [0f32; STATE_DIM];
+        s.copy_from_slice(&state[i * STATE_DIM..(i + 1) * STATE_DIM]);
+        let mut a = [0f32; ACTION_DIM];
+        a.copy_from_slice(&action[i * ACTION_DIM..(i + 1) * ACTION_DIM]);
+        rows.state.push(s);
+        rows.action.push(a);
+        match &ext {
+            Some((phase, count, gt, obj)) => {
+                let p = u8::try_from(phase[i]).ok().and_then(Phase::from_index);
+                let p = p.ok_or_else(|| {
+                    LeRobotError::field(
+                        path,
+                        EXT_PHASE,
+                        format!("row {i}: {} is no phase", phase[i]),
+                    )
+                })?;
+                rows.phase.push(p);
+                let scaled = |b: PixelBox| PixelBox {
+                    x0: b.x0 * scale,
+                    y0: b.y0 * scale,
+                    x1: b.x1 * scale,
+                    y1: b.y1 * scale,
+                };
+                let gt_row: [Vec<PixelBox>; VIEWS] = std::array::from_fn(|v| {
+                    let k = (count[i * VIEWS + v].clamp(0, MAX_BOXES as i64)) as usize;
+                    (0..k)
+                        .filter_map(|j| {
+                            let o = ((i * VIEWS + v) * MAX_BOXES + j) * 4;
+                            boxes_from(&gt[o..o + 4]).map(scaled)
+                        })
+                        .collect()
+                });
+                rows.gt_boxes.push(gt_row);
+                let obj_row: ObjectBoxes = std::array::from_fn(|v| {
+                    std::array::from_fn(|j| {
+                        let o = ((i * VIEWS + v) * OBJECTS + j) * 4;
+                        boxes_from(&obj[o..o + 4]).map(scaled)
+                    })
+                });
+                rows.object_boxes.push(obj_row);
+            }
+            None => {
+                rows.phase.push(Phase::Approach);
+                rows.gt_boxes.push(std::array::from_fn(|_| Vec::new()));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Reads the LeRobot v3.0 dataset in `dir`.
+///
+/// Order of checks: `info.json` (version first, then its keys), the camera keys against its
+/// video features, the state and action features, the tasks, the episodes' metadata, the data
+/// files' columns (type and length), then each camera's video files, every frame located at
+/// the episode's `from_timestamp` plus the frame's `timestamp`.
+///
+/// # Errors
+/// [`LeRobotError`] naming the file and the field of the first problem.
+pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
+    let info_path = dir.join(INFO_PATH);
+    let info = Info::read(&info_path)?;
+    let videos = info.video_keys();
+    for (view, key) in CAMERA_NAMES.iter().zip(&cfg.cameras) {
+        if !videos.contains(key) {
+            return Err(LeRobotError::Camera {
+                path: info_path.clone(),
+                key: key.clone(),
+                view: view.to_string(),
+                available: videos.clone(),
+            });
+        }
+    }
+    let video_template = info
+        .video_path
+        .clone()
+        .ok_or_else(|| LeRobotError::MissingKey {
+            path: info_path.clone(),
+            key: "video_path".into(),
+        })?;
+    for (key, dim) in [(&cfg.state_key, STATE_DIM), (&cfg.action_key, ACTION_DIM)] {
+        let width = info.vector_width(key)?;
+        if width != dim {
+            return Err(LeRobotError::field(
+                &info_path,
+                format!("features.{key}.shape"),
+                format!(
+                    "[{width}]; this version of actgaze trains on {dim} dimensions (x, y, z, yaw, \
+                     gripper): map or select the dimensions before training"
+                ),
+            ));
+        }
+    }
+    let ours = info.actgaze.as_ref();
+    let with_ext = ours.is_some()
+        && [EXT_PHASE, EXT_GT_COUNT, EXT_GT_BOXES, EXT_OBJECT_BOXES]
+            .iter()
+            .all(|k| info.features.contains_key(*k));
+    let (task, sim, seed) = match ours {
+        Some(block) => {
+            let task: TaskName = serde_json::from_value(block["task"].clone())
+                .map_err(|e| LeRobotError::field(&info_path, "actgaze.task", e.to_string()))?;
+            let sim: SimConfig = serde_json::from_value(block["sim"].clone())
+                .map_err(|e| LeRobotError::field(&info_path, "actgaze.sim", e.to_string()))?;
+            let seed = block["seed"].as_u64().ok_or_else(|| {
+                LeRobotError::field(&info_path, "actgaze.seed", "expected an integer")
+            })?;
+            (task, sim, seed)
+        }
+        None => {
+            let mut sim = cfg.sim.clone();
+            sim.control_hz = info.fps as f32;
+            (cfg.task, sim, 0)
+        }
+    };
+    let side = cfg.image_side;
+    let scale = side as f32 / sim.image_side as f32;
+    let mut sim = sim;
+    sim.image_side = side;
+
+    let tasks = read_tasks(dir)?;
+    let episodes = read_episodes(dir, &info, cfg)?;
+    if episodes.is_empty() {
+        return Err(LeRobotError::field(
+            dir.join(EPISODES_DIR),
+            "episode_index",
+            "no episodes",
+        ));
+    }
+    let files: BTreeSet<(i64, i64)> = episodes.iter().map(|e| e.data_file).collect();
+    let mut rows: BTreeMap<i64, EpisodeRows> = BTreeMap::new();
+    for (c, f) in &files {
+        let path = dir.join(fill_template(&info.data_path, "", *c, *f));
+        read_data_file(&path, cfg, with_ext, scale, &mut rows)?;
+    }
+
+    // Decode each camera's files once.
+    let mut decoded: BTreeMap<(usize, i64, i64), (PathBuf, Decoded)> = BTreeMap::new();
+    for e in &episodes {
+        for (v, (c, f, _)) in e.videos.iter().enumerate() {
+            if let std::collections::btree_map::Entry::Vacant(slot) = decoded.entry((v, *c, *f)) {
+                let path = dir.join(fill_template(&video_template, &cfg.cameras[v], *c, *f));
+                let d = decode(&path, side)?;
+                slot.insert((path, d));
+            }
+        }
+    }
+    let mut source_sizes = [(0u32, 0u32); VIEWS];
+    for ((v, _, _), (_, d)) in &decoded {
+        source_sizes[*v] = d.source_size;
+    }
+
+    let tolerance = 0.4 / info.fps;
+    let plane = 3 * side * side;
+    let mut instructions = BTreeSet::new();
+    let mut records = Vec::with_capacity(episodes.len());
+    for e in &episodes {
+        let data_path = dir.join(fill_template(
+            &info.data_path,
+            "",
+            e.data_file.0,
+            e.data_file.1,
+        ));
+        let r = rows.remove(&e.index).ok_or_else(|| {
+            LeRobotError::field(
+                &data_path,
+                "episode_index",
+                format!(
+                    "no rows of episode {} (meta/episodes names this file)",
+                    e.index
+                ),
+            )
+        })?;
+        if r.state.len() != e.length {
+            return Err(LeRobotError::field(
+                &data_path,
+                "episode_index",
+                format!(
+                    "episode {} has {} rows, meta/episodes says length {}",
+                    e.index,
+                    r.state.len(),
+                    e.length
+                ),
+            ));
+        }
+        if let Some(t) = r
+            .frame_index
+            .iter()
+            .enumerate()
+            .find(|(t, f)| **f != *t as i64)
+        {
+            return Err(LeRobotError::field(
+                &data_path,
+                "frame_index",
+                format!(
+                    "episode {} row {}: frame_index {}, expected {}",
+                    e.index, t.0, t.1, t.0
+                ),
+            ));
+        }
+        for ti in &r.task_index {
+            let text = tasks.get(ti).ok_or_else(|| {
+                LeRobotError::field(
+                    &data_path,
+                    "task_index",
+                    format!(
+                        "episode {}: task_index {ti} is not in meta/tasks.parquet",
+                        e.index
+                    ),
+                )
+            })?;
+            instructions.insert(text.clone());
+        }
+        let mut images = vec![0u8; e.length * VIEWS * plane];
+        for (v, (c, f, from_ts)) in e.videos.iter().enumerate() {
+            let (path, d) = &decoded[&(v, *c, *f)];
+            for (t, ts) in r.timestamp.iter().enumerate() {
+                let time = from_ts + ts;
+                let frame = d
+                    .frame_at(time, tolerance)
+                    .ok_or_else(|| LeRobotError::Timestamp {
+                        path: path.clone(),
+                        episode: e.index,
+                        frame: t,
+                        timestamp: time,
+                        first: d.times.first().copied().unwrap_or(0.0),
+                        last: d.times.last().copied().unwrap_or(0.0),
+                    })?;
+                let o = (t * VIEWS + v) * plane;
+                images[o..o + plane].copy_from_slice(frame);
+            }
+        }
+        let _ = e.from;
+        records.push(EpisodeRecord {
+            seed: e.seed.unwrap_or(e.index as u64),
+            success: e.success.unwrap_or(true),
+            images,
+            states: r.state,
+            actions: r.action,
+            phases: r.phase,
+            gt_boxes: r.gt_boxes,
+            object_boxes: r.object_boxes,
+        });
+    }
+    if instructions.len() != 1 {
+        return Err(LeRobotError::field(
+            dir.join(TASKS_PATH),
+            "task",
+            format!(
+                "the episodes use {} tasks ({instructions:?}); this version of actgaze trains on \
+                 one instruction per dataset",
+                instructions.len()
+            ),
+        ));
+    }
+    let instruction = instructions.into_iter().next().expect("exactly one");
+    let norm_stats = fit_norm_stats(&records, cfg.norm)?;
+    Ok(LeRobotData {
+        dataset: Dataset {
+            task,
+            instruction,
+            seed,
+            sim,
+            norm_stats,
+            episodes: records,
+            episodes_per_shard: 10,
+        },
+        dir: dir.to_path_buf(),
+        fps: info.fps,
+        robot_type: info.robot_type,
+        has_gt_boxes: with_ext,
+        from_simulator: ours.is_some(),
+        source_sizes,
+    })
+}

@@ -1,0 +1,526 @@
+//! The writer: an actgaze [`Dataset`] (the simulator's demonstrations) as a LeRobot v3.0
+//! dataset, built in a temporary directory beside the output and renamed into place.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use actgaze_sim::observation::{ACTION_NAMES, MAX_BOXES, STATE_NAMES, VIEWS};
+use actgaze_sim::{CAMERA_NAMES, Dataset, OBJECTS};
+use arrow_array::builder::{ListBuilder, StringBuilder};
+use arrow_array::{Array, ArrayRef, Float32Array, Float64Array, Int64Array, LargeStringArray};
+use arrow_schema::{DataType, Field};
+use serde_json::{Map, Value, json};
+
+use crate::error::{LeRobotError, Result};
+use crate::stats::{image_stats, vector_stats};
+use crate::table::{Column, f32_rows, i64_rows, write_parquet};
+use crate::video::{VideoConfig, codec_name, encode};
+use crate::{
+    ACTION_KEY, CODEBASE_VERSION, DATA_PATH, EPISODES_PATH, EXT_GT_BOXES, EXT_GT_COUNT,
+    EXT_OBJECT_BOXES, EXT_PHASE, STATE_KEY, TASKS_PATH, VIDEO_PATH, camera_key,
+};
+
+/// How [`write_dataset`] writes.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct WriteConfig {
+    /// The video encoder settings.
+    pub video: VideoConfig,
+}
+
+/// What [`write_dataset`] wrote.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Written {
+    /// The dataset directory.
+    pub dir: PathBuf,
+    /// Episodes.
+    pub episodes: usize,
+    /// Frames.
+    pub frames: usize,
+    /// Bytes of every file.
+    pub bytes: u64,
+}
+
+fn names(list: &[&str]) -> Value {
+    json!(list)
+}
+
+fn box_names(per_view: usize, label: &str) -> Value {
+    let mut out = Vec::new();
+    for cam in CAMERA_NAMES {
+        for k in 0..per_view {
+            for c in ["x0", "y0", "x1", "y1"] {
+                out.push(format!("{cam}/{label}{k}/{c}"));
+            }
+        }
+    }
+    json!(out)
+}
+
+/// The `features` of a dataset written from the simulator at `side` pixels and `fps`.
+fn features(side: usize, fps: u32, cfg: &WriteConfig) -> Map<String, Value> {
+    let mut f = Map::new();
+    for cam in CAMERA_NAMES {
+        f.insert(
+            camera_key(cam),
+            json!({
+                "dtype": "video",
+                "shape": [side, side, 3],
+                "names": ["height", "width", "channels"],
+                "info": {
+                    "video.height": side,
+                    "video.width": side,
+                    "video.codec": codec_name(&cfg.video.encoder),
+                    "video.pix_fmt": "yuv420p",
+                    "video.is_depth_map": false,
+                    "video.fps": fps,
+                    "video.channels": 3,
+                    "has_audio": false,
+                },
+            }),
+        );
+    }
+    f.insert(
+        STATE_KEY.into(),
+        json!({"dtype": "float32", "shape": [STATE_NAMES.len()], "names": names(&STATE_NAMES)}),
+    );
+    f.insert(
+        ACTION_KEY.into(),
+        json!({"dtype": "float32", "shape": [ACTION_NAMES.len()], "names": names(&ACTION_NAMES)}),
+    );
+    f.insert(
+        EXT_PHASE.into(),
+        json!({"dtype": "int64", "shape": [1], "names": null}),
+    );
+    f.insert(
+        EXT_GT_COUNT.into(),
+        json!({"dtype": "int64", "shape": [VIEWS], "names": names(&CAMERA_NAMES)}),
+    );
+    f.insert(
+        EXT_GT_BOXES.into(),
+        json!({"dtype": "float32", "shape": [VIEWS * MAX_BOXES * 4], "names": box_names(MAX_BOXES, "box")}),
+    );
+    f.insert(
+        EXT_OBJECT_BOXES.into(),
+        json!({"dtype": "float32", "shape": [VIEWS * OBJECTS * 4], "names": box_names(OBJECTS, "object")}),
+    );
+    for (k, dtype) in [
+        ("timestamp", "float32"),
+        ("frame_index", "int64"),
+        ("episode_index", "int64"),
+        ("index", "int64"),
+        ("task_index", "int64"),
+    ] {
+        f.insert(
+            k.into(),
+            json!({"dtype": dtype, "shape": [1], "names": null}),
+        );
+    }
+    f
+}
+
+/// What the `actgaze` block of `info.json` says about the extra columns.
+fn extension_doc() -> Value {
+    json!({
+        EXT_PHASE: "the expert's task phase, an index into approach, grasp, lift, transport, align, insert",
+        EXT_GT_COUNT: "per camera view, how many of its ground-truth relevance boxes are used",
+        EXT_GT_BOXES: format!("per view, {MAX_BOXES} ground-truth relevance boxes x0, y0, x1, y1 in pixels of the stored frame (x1, y1 exclusive); unused slots are -1; what S_GT scores against"),
+        EXT_OBJECT_BOXES: format!("per view, the {OBJECTS} object boxes (manipulated object, then target) x0, y0, x1, y1 in pixels; -1 where the object is not visible"),
+    })
+}
+
+fn frames_of_camera(data: &Dataset, view: usize) -> Vec<u8> {
+    let side = data.image_side();
+    let plane = side * side;
+    let mut out = Vec::with_capacity(data.frames() * 3 * plane);
+    for ep in &data.episodes {
+        for t in 0..ep.len() {
+            let chw = &ep.frame_bytes(t, side)[view * 3 * plane..(view + 1) * 3 * plane];
+            for p in 0..plane {
+                for c in 0..3 {
+                    out.push(chw[c * plane + p]);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Writes `data` into `out` as a LeRobot v3.0 dataset: one data file, one video file per
+/// camera (AV1), the episodes' metadata, the task, the statistics and `info.json`, with the
+/// simulator's extra per-frame columns ([`crate::EXT_GT_BOXES`] and the others) described in
+/// `features` and in `info.json`'s `actgaze` block. The files are written into a temporary
+/// directory beside `out` and renamed into place at the end, so an interrupted write leaves no
+/// half-written dataset.
+///
+/// # Errors
+/// [`LeRobotError::InvalidArgument`] when `out` exists, the dataset is empty, an episode has no
+/// object boxes, or the fps is not a whole number; video, parquet and I/O errors naming the
+/// file.
+pub fn write_dataset(data: &Dataset, out: &Path, cfg: &WriteConfig) -> Result<Written> {
+    if out.exists() {
+        return Err(LeRobotError::invalid(
+            "out",
+            format!("{} exists; choose another directory", out.display()),
+        ));
+    }
+    if data.episodes.is_empty() {
+        return Err(LeRobotError::invalid("dataset", "has no episodes"));
+    }
+    if let Some(i) = data.episodes.iter().position(|e| !e.has_object_boxes()) {
+        return Err(LeRobotError::invalid(
+            "dataset",
+            format!("episode {i} has no object boxes (a format-1 dataset): regenerate it"),
+        ));
+    }
+    let fps_f = data.fps();
+    let fps = fps_f.round() as u32;
+    if (fps as f32 - fps_f).abs() > 1e-6 || fps == 0 {
+        return Err(LeRobotError::invalid(
+            "sim.control_hz",
+            format!("{fps_f} frames per second; LeRobot stores a whole number"),
+        ));
+    }
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "dataset".into());
+    let parent = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| LeRobotError::io("remove", &tmp, e))?;
+    }
+    let result = write_into(data, &tmp, fps, cfg);
+    if let Err(e) = result {
+        let _ = std::fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
+    std::fs::rename(&tmp, out).map_err(|e| LeRobotError::io("rename into place", out, e))?;
+    Ok(Written {
+        dir: out.to_path_buf(),
+        episodes: data.episodes.len(),
+        frames: data.frames(),
+        bytes: dir_bytes(out),
+    })
+}
+
+fn dir_bytes(dir: &Path) -> u64 {
+    let mut total = 0;
+    if let Ok(entries) = std::fs::read_dir(dir) {
+        for e in entries.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                total += dir_bytes(&p);
+            } else if let Ok(m) = e.metadata() {
+                total += m.len();
+            }
+        }
+    }
+    total
+}
+
+fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Result<()> {
+    let side = data.image_side();
+    let n_frames = data.frames();
+    let n_eps = data.episodes.len();
+
+    // Frame columns.
+    let (mut state, mut action) = (Vec::new(), Vec::new());
+    let (mut ts, mut frame_index, mut episode_index, mut index, mut task_index) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut phase, mut gt_count, mut gt_boxes, mut obj_boxes) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut g = 0i64;
+    for (e, ep) in data.episodes.iter().enumerate() {
+        for t in 0..ep.len() {
+            state.extend_from_slice(&ep.states[t]);
+            action.extend_from_slice(&ep.actions[t]);
+            ts.push(t as f32 / fps as f32);
+            frame_index.push(t as i64);
+            episode_index.push(e as i64);
+            index.push(g);
+            task_index.push(0i64);
+            phase.push(ep.phases[t].index() as i64);
+            for view in &ep.gt_boxes[t] {
+                gt_count.push(view.len().min(MAX_BOXES) as i64);
+                for k in 0..MAX_BOXES {
+                    match view.get(k) {
+                        Some(b) => gt_boxes.extend_from_slice(&[b.x0, b.y0, b.x1, b.y1]),
+                        None => gt_boxes.extend_from_slice(&[-1.0; 4]),
+                    }
+                }
+            }
+            for view in &ep.object_boxes[t] {
+                for b in view {
+                    match b {
+                        Some(b) => obj_boxes.extend_from_slice(&[b.x0, b.y0, b.x1, b.y1]),
+                        None => obj_boxes.extend_from_slice(&[-1.0; 4]),
+                    }
+                }
+            }
+            g += 1;
+        }
+    }
+    let f64s = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<f64>>();
+    let i64s = |v: &[i64]| v.iter().map(|&x| x as f64).collect::<Vec<f64>>();
+    let mut stats = Map::new();
+    stats.insert(
+        STATE_KEY.into(),
+        vector_stats(&f64s(&state), STATE_NAMES.len(), false),
+    );
+    stats.insert(
+        ACTION_KEY.into(),
+        vector_stats(&f64s(&action), ACTION_NAMES.len(), false),
+    );
+    stats.insert("timestamp".into(), vector_stats(&f64s(&ts), 1, false));
+    stats.insert(
+        "frame_index".into(),
+        vector_stats(&i64s(&frame_index), 1, true),
+    );
+    stats.insert(
+        "episode_index".into(),
+        vector_stats(&i64s(&episode_index), 1, true),
+    );
+    stats.insert("index".into(), vector_stats(&i64s(&index), 1, true));
+    stats.insert(
+        "task_index".into(),
+        vector_stats(&i64s(&task_index), 1, true),
+    );
+    stats.insert(EXT_PHASE.into(), vector_stats(&i64s(&phase), 1, true));
+    stats.insert(
+        EXT_GT_COUNT.into(),
+        vector_stats(&i64s(&gt_count), VIEWS, true),
+    );
+    stats.insert(
+        EXT_GT_BOXES.into(),
+        vector_stats(&f64s(&gt_boxes), VIEWS * MAX_BOXES * 4, false),
+    );
+    stats.insert(
+        EXT_OBJECT_BOXES.into(),
+        vector_stats(&f64s(&obj_boxes), VIEWS * OBJECTS * 4, false),
+    );
+    let data_file = root.join(crate::info::fill_template(DATA_PATH, "", 0, 0));
+    let columns: Vec<Column> = vec![
+        (STATE_KEY.into(), f32_rows(state, STATE_NAMES.len())),
+        (ACTION_KEY.into(), f32_rows(action, ACTION_NAMES.len())),
+        (
+            EXT_PHASE.into(),
+            Arc::new(Int64Array::from(phase)) as ArrayRef,
+        ),
+        (EXT_GT_COUNT.into(), i64_rows(gt_count, VIEWS)),
+        (
+            EXT_GT_BOXES.into(),
+            f32_rows(gt_boxes, VIEWS * MAX_BOXES * 4),
+        ),
+        (
+            EXT_OBJECT_BOXES.into(),
+            f32_rows(obj_boxes, VIEWS * OBJECTS * 4),
+        ),
+        ("timestamp".into(), Arc::new(Float32Array::from(ts))),
+        (
+            "frame_index".into(),
+            Arc::new(Int64Array::from(frame_index)),
+        ),
+        (
+            "episode_index".into(),
+            Arc::new(Int64Array::from(episode_index)),
+        ),
+        ("index".into(), Arc::new(Int64Array::from(index))),
+        ("task_index".into(), Arc::new(Int64Array::from(task_index))),
+    ];
+    let hf = huggingface_features(&columns);
+    write_parquet(
+        &data_file,
+        columns,
+        HashMap::from([("huggingface".to_string(), hf)]),
+    )?;
+
+    // Videos: every episode of a camera back to back in one file.
+    for (v, cam) in CAMERA_NAMES.iter().enumerate() {
+        let key = camera_key(cam);
+        let hwc = frames_of_camera(data, v);
+        let n = side * side * 3;
+        let frames: Vec<&[u8]> = hwc.chunks_exact(n).collect();
+        let path = root.join(crate::info::fill_template(VIDEO_PATH, &key, 0, 0));
+        encode(&path, &frames, side, side, fps, &cfg.video)?;
+        stats.insert(key, image_stats(&chw_frames(&hwc, side), side));
+    }
+
+    // Episodes.
+    let lengths: Vec<i64> = data.episodes.iter().map(|e| e.len() as i64).collect();
+    let mut from = Vec::with_capacity(n_eps);
+    let mut acc = 0i64;
+    for &l in &lengths {
+        from.push(acc);
+        acc += l;
+    }
+    let to: Vec<i64> = from.iter().zip(&lengths).map(|(a, l)| a + l).collect();
+    let mut tasks = ListBuilder::new(StringBuilder::new()).with_field(Arc::new(Field::new(
+        "element",
+        DataType::Utf8,
+        true,
+    )));
+    for _ in 0..n_eps {
+        tasks.values().append_value(&data.instruction);
+        tasks.append(true);
+    }
+    let zeros = || Arc::new(Int64Array::from(vec![0i64; n_eps])) as ArrayRef;
+    let mut ep_cols: Vec<Column> = vec![
+        (
+            "episode_index".into(),
+            Arc::new(Int64Array::from((0..n_eps as i64).collect::<Vec<_>>())),
+        ),
+        ("tasks".into(), Arc::new(tasks.finish())),
+        ("length".into(), Arc::new(Int64Array::from(lengths))),
+        ("data/chunk_index".into(), zeros()),
+        ("data/file_index".into(), zeros()),
+        (
+            "dataset_from_index".into(),
+            Arc::new(Int64Array::from(from.clone())),
+        ),
+        (
+            "dataset_to_index".into(),
+            Arc::new(Int64Array::from(to.clone())),
+        ),
+    ];
+    for cam in CAMERA_NAMES {
+        let key = camera_key(cam);
+        let secs = |v: &[i64]| -> ArrayRef {
+            Arc::new(Float64Array::from(
+                v.iter().map(|&x| x as f64 / fps as f64).collect::<Vec<_>>(),
+            ))
+        };
+        ep_cols.push((format!("videos/{key}/chunk_index"), zeros()));
+        ep_cols.push((format!("videos/{key}/file_index"), zeros()));
+        ep_cols.push((format!("videos/{key}/from_timestamp"), secs(&from)));
+        ep_cols.push((format!("videos/{key}/to_timestamp"), secs(&to)));
+    }
+    ep_cols.push(("meta/episodes/chunk_index".into(), zeros()));
+    ep_cols.push(("meta/episodes/file_index".into(), zeros()));
+    ep_cols.push((
+        "actgaze/seed".into(),
+        Arc::new(Int64Array::from(
+            data.episodes
+                .iter()
+                .map(|e| e.seed as i64)
+                .collect::<Vec<_>>(),
+        )),
+    ));
+    ep_cols.push((
+        "actgaze/success".into(),
+        Arc::new(Int64Array::from(
+            data.episodes
+                .iter()
+                .map(|e| e.success as i64)
+                .collect::<Vec<_>>(),
+        )),
+    ));
+    write_parquet(
+        &root.join(crate::info::fill_template(EPISODES_PATH, "", 0, 0)),
+        ep_cols,
+        HashMap::new(),
+    )?;
+
+    // Tasks: pandas' layout (what `DataFrame.to_parquet` writes), the task strings as the
+    // frame's unnamed index, so that LeRobot's `tasks.loc[task]` finds them.
+    let pandas = json!({
+        "index_columns": [PANDAS_INDEX],
+        "column_indexes": [{"name": null, "field_name": null, "pandas_type": "unicode", "numpy_type": "str", "metadata": {"encoding": "UTF-8"}}],
+        "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": null},
+            {"name": null, "field_name": PANDAS_INDEX, "pandas_type": "object", "numpy_type": "str", "metadata": null},
+        ],
+        "attributes": {},
+        "creator": {"library": "actgaze-lerobot", "version": env!("CARGO_PKG_VERSION")},
+        "pandas_version": "3.1.2",
+    });
+    write_parquet(
+        &root.join(TASKS_PATH),
+        vec![
+            (
+                "task_index".into(),
+                Arc::new(Int64Array::from(vec![0i64])) as ArrayRef,
+            ),
+            (
+                PANDAS_INDEX.into(),
+                Arc::new(LargeStringArray::from(vec![data.instruction.clone()])),
+            ),
+        ],
+        HashMap::from([("pandas".to_string(), pandas.to_string())]),
+    )?;
+
+    write_json(&root.join(crate::STATS_PATH), &Value::Object(stats))?;
+    let info = json!({
+        "codebase_version": CODEBASE_VERSION,
+        "robot_type": "actgaze_sim",
+        "total_episodes": n_eps,
+        "total_frames": n_frames,
+        "total_tasks": 1,
+        "chunks_size": 1000,
+        "data_files_size_in_mb": 100,
+        "video_files_size_in_mb": 200,
+        "fps": fps,
+        "splits": {"train": format!("0:{n_eps}")},
+        "data_path": DATA_PATH,
+        "video_path": VIDEO_PATH,
+        "features": Value::Object(features(side, fps, cfg)),
+        "actgaze": {
+            "task": data.task.to_string(),
+            "seed": data.seed,
+            "sim": serde_json::to_value(&data.sim).expect("the sim config serializes"),
+            "columns": extension_doc(),
+        },
+    });
+    write_json(&root.join(crate::INFO_PATH), &info)
+}
+
+/// pandas' name for an unnamed index column.
+const PANDAS_INDEX: &str = "__index_level_0__";
+
+/// The `huggingface` schema metadata `datasets` writes beside a data file's columns: each
+/// column's feature (`Value`, or `List` of a fixed length for a vector).
+fn huggingface_features(columns: &[Column]) -> String {
+    let dtype = |t: &DataType| match t {
+        DataType::Float32 => "float32",
+        DataType::Float64 => "float64",
+        DataType::Int64 => "int64",
+        _ => "string",
+    };
+    let mut f = Map::new();
+    for (name, a) in columns {
+        let v = match a.data_type() {
+            DataType::FixedSizeList(item, n) => json!({
+                "feature": {"dtype": dtype(item.data_type()), "_type": "Value"},
+                "length": n,
+                "_type": "List",
+            }),
+            t => json!({"dtype": dtype(t), "_type": "Value"}),
+        };
+        f.insert(name.clone(), v);
+    }
+    json!({"info": {"features": f}}).to_string()
+}
+
+fn chw_frames(hwc: &[u8], side: usize) -> Vec<u8> {
+    let plane = side * side;
+    let mut out = vec![0u8; hwc.len()];
+    for (f, frame) in hwc.chunks_exact(3 * plane).enumerate() {
+        for p in 0..plane {
+            for c in 0..3 {
+                out[f * 3 * plane + c * plane + p] = frame[p * 3 + c];
+            }
+        }
+    }
+    out
+}
+
+fn write_json(path: &Path, v: &Value) -> Result<()> {
+    let text = serde_json::to_string_pretty(v).expect("JSON values serialize");
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| LeRobotError::io("create directory", dir, e))?;
+    }
+    std::fs::write(path, text).map_err(|e| LeRobotError::io("write", path, e))
+}
