@@ -11,6 +11,9 @@
 //!   [`heatmap`]: PNG overlays.
 //! - [`failures`]: episodes per outcome and furthest phase, closest contact against the capture
 //!   range (the report's failure table).
+//! - [`dataset_report`]: the report of a run on a foreign LeRobot dataset (held-out
+//!   validation action loss and heatmaps; no S_GT without ground truth, no success without the
+//!   simulator).
 //! - [`plot`]: `loss-<stage>.svg` loss curves from a run's `metrics.jsonl`, and the contact plot.
 //!
 //! Architecture invariant: imports policy, gaze, sim and core, never train or xtask; it reads
@@ -24,6 +27,7 @@
 //! ```
 
 pub mod closed_loop;
+pub mod dataset_report;
 pub mod error;
 pub mod failures;
 pub mod heatmap;

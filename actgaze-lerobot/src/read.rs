@@ -85,7 +85,6 @@ pub struct LeRobotData {
 struct EpisodeMeta {
     index: i64,
     length: usize,
-    from: i64,
     data_file: (i64, i64),
     /// Per view: (chunk, file, from_timestamp).
     videos: Vec<(i64, i64, f64)>,
@@ -169,7 +168,6 @@ fn read_episodes(root: &Path, info: &Info, cfg: &ReadConfig) -> Result<Vec<Episo
         let t = Table::read(&path)?;
         let index = t.i64s("episode_index")?;
         let length = t.i64s("length")?;
-        let from = t.i64s("dataset_from_index")?;
         let chunk = t.i64s("data/chunk_index")?;
         let file = t.i64s("data/file_index")?;
         let mut videos = Vec::new();
@@ -200,7 +198,6 @@ fn read_episodes(root: &Path, info: &Info, cfg: &ReadConfig) -> Result<Vec<Episo
             out.push(EpisodeMeta {
                 index: index[i],
                 length: length[i] as usize,
-                from: from[i],
                 data_file: (chunk[i], file[i]),
                 videos: videos.iter().map(|(c, f, s)| (c[i], f[i], s[i])).collect(),
                 seed: seed.as_ref().map(|s| s[i] as u64),
@@ -235,7 +232,8 @@ fn read_data_file(
     let frame_index = t.i64s("frame_index")?;
     let timestamp = t.f64s("timestamp")?;
     let task_index = t.i64s("task_index")?;
-    let _index = t.i64s("index")?;
+    // Present and integer, as LeRobot requires; the trainer indexes frames by episode.
+    t.i64s("index")?;
     let state = t.f32_rows(&cfg.state_key, STATE_DIM)?;
     let action = t.f32_rows(&cfg.action_key, ACTION_DIM)?;
     let ext = if with_ext {
@@ -485,7 +483,6 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
                 images[o..o + plane].copy_from_slice(frame);
             }
         }
-        let _ = e.from;
         records.push(EpisodeRecord {
             seed: e.seed.unwrap_or(e.index as u64),
             success: e.success.unwrap_or(true),

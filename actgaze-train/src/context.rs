@@ -10,7 +10,7 @@ use actgaze_sim::{ACTION_DIM, STATE_DIM};
 use burn::tensor::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::data::{DemoData, dataset_dir, ensure_dataset};
+use crate::data::{DemoData, dataset_dir, ensure_dataset, read_lerobot};
 use crate::error::{Result, TrainError};
 use crate::metrics::MetricsLog;
 
@@ -30,6 +30,33 @@ pub struct RunInfo {
     pub threads: usize,
 }
 
+/// Where a run's demonstrations come from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DataSource {
+    /// The simulator's expert demonstrations, generated and cached under `data.dir`.
+    Simulator,
+    /// A LeRobot v3.0 dataset on disk (`data.source`).
+    LeRobot {
+        /// The dataset directory.
+        dir: std::path::PathBuf,
+        /// Whether its frames carry ground-truth relevance boxes (S_GT can be computed).
+        has_gt_boxes: bool,
+        /// Whether actgaze wrote it from the simulator (so closed-loop evaluation applies).
+        from_simulator: bool,
+    },
+}
+
+impl DataSource {
+    /// Whether the simulator can evaluate policies trained on this data in closed loop: its
+    /// own demonstrations, or a LeRobot dataset that actgaze exported from them.
+    pub fn simulated(&self) -> bool {
+        match self {
+            DataSource::Simulator => true,
+            DataSource::LeRobot { from_simulator, .. } => *from_simulator,
+        }
+    }
+}
+
 /// The shared state of a training run.
 pub struct TrainContext {
     /// The resolved config.
@@ -42,6 +69,8 @@ pub struct TrainContext {
     pub device: Device,
     /// The demonstrations.
     pub data: DemoData,
+    /// Where they came from.
+    pub source: DataSource,
     /// `metrics.jsonl`.
     pub metrics: MetricsLog,
     /// Whether stages continue from their resume slots.
@@ -73,6 +102,33 @@ impl TrainContext {
         cfg.validate()?;
         // Process-wide: every network this run builds uses the config's kernels.
         actgaze_vision::set_kernels(cfg.kernels);
+        // A LeRobot dataset is read before the run directory is touched, so a dataset that
+        // fails to read leaves no run behind.
+        let lerobot = match &cfg.data.source {
+            None => None,
+            Some(dir) => {
+                let started = std::time::Instant::now();
+                let read = read_lerobot(&cfg, dir)?;
+                if verbose {
+                    eprintln!(
+                        "data: LeRobot dataset {} ({} episodes, {} frames, {} fps, ground-truth \
+                         boxes: {}; read in {:.1} s)",
+                        dir.display(),
+                        read.dataset.episodes.len(),
+                        read.dataset.frames(),
+                        read.fps,
+                        if read.has_gt_boxes { "yes" } else { "no" },
+                        started.elapsed().as_secs_f64()
+                    );
+                }
+                let source = DataSource::LeRobot {
+                    dir: dir.clone(),
+                    has_gt_boxes: read.has_gt_boxes,
+                    from_simulator: read.from_simulator,
+                };
+                Some((read.dataset, source))
+            }
+        };
         let run = RunLayout::new(out);
         let resolved = cfg.to_toml_string();
         if run.config().is_file() {
@@ -105,11 +161,16 @@ impl TrainContext {
         };
         write_json(&run.metadata(), &meta)?;
         let task = cfg.task;
-        let dir = dataset_dir(&cfg, task);
-        if verbose {
-            eprintln!("data: {}", dir.display());
-        }
-        let dataset = ensure_dataset(&cfg, task, &dir)?;
+        let (dataset, source) = match lerobot {
+            None => {
+                let dir = dataset_dir(&cfg, task);
+                if verbose {
+                    eprintln!("data: {}", dir.display());
+                }
+                (ensure_dataset(&cfg, task, &dir)?, DataSource::Simulator)
+            }
+            Some(found) => found,
+        };
         let data = DemoData::new(dataset, &cfg);
         let metrics = MetricsLog::open(&run.metrics())?;
         Ok(TrainContext {
@@ -118,6 +179,7 @@ impl TrainContext {
             run,
             device,
             data,
+            source,
             metrics,
             resume,
             verbose,

@@ -132,11 +132,63 @@ fn upgrade_dataset(
 
 /// The tokenizer over every task's instruction, so one vocabulary serves all tasks.
 pub fn task_tokenizer(max_tokens: usize) -> Tokenizer {
-    let instructions: Vec<&str> = TaskName::ALL
+    dataset_tokenizer(
+        max_tokens,
+        actgaze_sim::tasks::instruction(TaskName::ALL[0]),
+    )
+}
+
+/// The tokenizer over every task's instruction and `instruction` (a LeRobot dataset's task);
+/// for the simulator's own data, whose instruction is one of the tasks', the same vocabulary
+/// as [`task_tokenizer`].
+pub fn dataset_tokenizer(max_tokens: usize, instruction: &str) -> Tokenizer {
+    let mut instructions: Vec<&str> = TaskName::ALL
         .iter()
         .map(|&t| actgaze_sim::tasks::instruction(t))
         .collect();
+    instructions.push(instruction);
     Tokenizer::fit(&instructions, max_tokens)
+}
+
+/// Reads the LeRobot v3.0 dataset `dir` with the config's `[data.lerobot]` keys, image side,
+/// normalization, and (for a dataset not exported by actgaze) `[sim]` and `task`.
+///
+/// A dataset that actgaze exported from the simulator must hold the config's task.
+///
+/// # Errors
+/// [`crate::TrainError::LeRobot`] naming the file and field;
+/// [`crate::TrainError::RunDir`] for a dataset of another task.
+pub fn read_lerobot(cfg: &ExperimentConfig, dir: &Path) -> Result<actgaze_lerobot::LeRobotData> {
+    let keys = &cfg.data.lerobot;
+    let read_cfg = actgaze_lerobot::ReadConfig {
+        cameras: keys.cameras(),
+        state_key: keys.state.clone(),
+        action_key: keys.action.clone(),
+        image_side: cfg.sim.image_side,
+        norm: cfg.data.norm,
+        sim: cfg.sim.clone(),
+        task: cfg.task,
+    };
+    let read = actgaze_lerobot::read_dataset(dir, &read_cfg)?;
+    if read.from_simulator && read.dataset.task != cfg.task {
+        return Err(crate::TrainError::RunDir {
+            path: dir.to_path_buf(),
+            reason: format!(
+                "the dataset holds task {}, the config's task is {}; pass --task {}",
+                read.dataset.task, cfg.task, read.dataset.task
+            ),
+        });
+    }
+    if read.dataset.episodes.len() < 2 {
+        return Err(crate::TrainError::RunDir {
+            path: dir.to_path_buf(),
+            reason: format!(
+                "holds {} episode; training needs at least 2 (one is held out for validation)",
+                read.dataset.episodes.len()
+            ),
+        });
+    }
+    Ok(read)
 }
 
 /// The absolute target of step `t` of `ep`: its state's pose plus its delta label on the first
@@ -272,7 +324,7 @@ impl DemoData {
         DemoData {
             norm,
             action_space: cfg.policy.action_space,
-            tokenizer: task_tokenizer(cfg.policy.max_language_tokens),
+            tokenizer: dataset_tokenizer(cfg.policy.max_language_tokens, &dataset.instruction),
             chunk: cfg.policy.chunk,
             split,
             train,
@@ -394,5 +446,22 @@ impl DemoData {
             .map(|f| format!("({}, {})", self.dataset.episodes[f.episode].seed, f.t))
             .collect::<Vec<_>>()
             .join(", ")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_task_instruction_leaves_the_vocabulary_unchanged_and_a_foreign_one_extends_it() {
+        let base = task_tokenizer(16);
+        for task in TaskName::ALL {
+            let instruction = actgaze_sim::tasks::instruction(task);
+            assert_eq!(dataset_tokenizer(16, instruction), base, "{task}");
+        }
+        let foreign = dataset_tokenizer(16, "push the red square onto the green target");
+        // "push", "red", "square", "green" and "target" are new ("the" and "onto" are not).
+        assert_eq!(foreign.vocab_size(), base.vocab_size() + 5);
     }
 }

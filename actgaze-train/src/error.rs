@@ -11,6 +11,9 @@ pub enum TrainError {
     /// Simulator or dataset error.
     #[error(transparent)]
     Sim(#[from] actgaze_sim::SimError),
+    /// A LeRobot dataset (`data.source`) that cannot be read, naming file and field.
+    #[error(transparent)]
+    LeRobot(#[from] actgaze_lerobot::LeRobotError),
     /// Policy network or checkpoint error.
     #[error(transparent)]
     Policy(#[from] actgaze_policy::PolicyError),

@@ -17,7 +17,11 @@
 //! - [`state`]: resumable state (network, optimizer, RNG, step) in alternating slots.
 //! - [`grads`]: whole-model gradient arithmetic (norms, dot products, clipping, combinations).
 //!
-//! Architecture invariant: imports policy, gaze, vision, sim and core, never eval or xtask; the
+//! Demonstrations come from the simulator or, with `data.source`, from a LeRobot v3.0 dataset
+//! read by `actgaze-lerobot` ([`DataSource`]); the format itself lives there, not here.
+//!
+//! Architecture invariant: imports policy, gaze, vision, sim, lerobot and core, never eval or
+//! xtask; the
 //! run-directory layout it writes is defined in `actgaze_core::run` so that eval reads runs
 //! without depending on this crate.
 //!
@@ -53,5 +57,5 @@ pub mod stage2;
 pub mod stage_loop;
 pub mod state;
 
-pub use context::{RunInfo, TrainContext, VIEWS};
+pub use context::{DataSource, RunInfo, TrainContext, VIEWS};
 pub use error::{Result, TrainError};

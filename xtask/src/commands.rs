@@ -114,7 +114,9 @@ pub fn train(
         })
         .collect();
     recipe::train(&mut ctx, &parts)?;
-    if steps.contains(&Step::Eval) {
+    if steps.contains(&Step::Eval) && !ctx.source.simulated() {
+        dataset_report(&ctx, out, backend)?;
+    } else if steps.contains(&Step::Eval) {
         if resume && out.join("report.json").is_file() {
             println!(
                 "eval: {} exists, skipped",
@@ -141,6 +143,160 @@ pub fn train(
     }
     loss_curves(out);
     println!("done in {:.0} s", started.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// The report of a run on a foreign LeRobot dataset: held-out validation action loss of
+/// Stage I, base and ActGaze, and heatmaps of held-out frames (no S_GT, no success).
+fn dataset_report(ctx: &TrainContext, out: &Path, backend: &SelectedBackend) -> anyhow::Result<()> {
+    let mut val_loss = Vec::new();
+    for name in ["stage1", "base", "stage3"] {
+        let net = ctx.load_policy(name, &backend.device)?;
+        let loss = actgaze_train::policy_stage::validation_loss(ctx, &net)?;
+        val_loss.push((name.to_string(), f64::from(loss)));
+    }
+    let frames = ctx.data.val_subset(4);
+    let side = ctx.data.dataset.image_side();
+    let heatmap_frames = frames
+        .iter()
+        .map(|f| {
+            let ep = &ctx.data.dataset.episodes[f.episode];
+            Ok(actgaze_eval::sgt::SgtFrame {
+                seed: ep.seed,
+                t: f.t,
+                phase: ep.phases[f.t],
+                images: ep.frame_image(f.t, side)?,
+                state: ep.states[f.t].to_vec(),
+                instruction: ctx.data.dataset.instruction.clone(),
+                mask: vec![false; actgaze_train::VIEWS * actgaze_core::PATCHES_PER_VIEW],
+            })
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let dir = match &ctx.source {
+        actgaze_train::DataSource::LeRobot { dir, .. } => dir.clone(),
+        actgaze_train::DataSource::Simulator => out.to_path_buf(),
+    };
+    let input = actgaze_eval::dataset_report::DatasetReportInput {
+        dataset: dir,
+        episodes: ctx.data.dataset.episodes.len(),
+        frames: ctx.data.dataset.frames(),
+        val_frames: ctx
+            .data
+            .val_frames()
+            .len()
+            .min(actgaze_train::policy_stage::VAL_FRAMES),
+        val_loss,
+        heatmap_frames,
+    };
+    let stem = actgaze_eval::report::free_stem(out, "report-dataset");
+    let (report, path) =
+        actgaze_eval::dataset_report::write_dataset_report(out, &stem, &input, &backend.device)?;
+    println!("\n{}", actgaze_eval::dataset_report::to_markdown(&report));
+    println!("wrote {} (and .md, -heatmaps/)", path.display());
+    Ok(())
+}
+
+/// Sets `[data.lerobot]`'s camera keys from `VIEW=KEY` arguments.
+pub fn apply_cameras(cfg: &mut ExperimentConfig, cameras: &[String]) -> anyhow::Result<()> {
+    for arg in cameras {
+        let (view, key) = arg
+            .split_once('=')
+            .with_context(|| format!("--camera `{arg}`: expected VIEW=KEY"))?;
+        let slot = match view.trim() {
+            "head" => &mut cfg.data.lerobot.head,
+            "wrist_left" => &mut cfg.data.lerobot.wrist_left,
+            "wrist_right" => &mut cfg.data.lerobot.wrist_right,
+            other => {
+                bail!("--camera `{arg}`: unknown view `{other}` (head, wrist_left, wrist_right)")
+            }
+        };
+        *slot = key.trim().to_string();
+    }
+    Ok(())
+}
+
+/// `cargo xtask demos --format lerobot`: the expert demonstrations as a LeRobot v3.0 dataset.
+pub fn demos_lerobot(
+    cfg: &ExperimentConfig,
+    task: TaskName,
+    episodes: usize,
+    seed: u64,
+    out: &Path,
+    crf: u32,
+) -> anyhow::Result<()> {
+    if out.exists() {
+        bail!("{} exists; choose another --out", out.display());
+    }
+    let started = Instant::now();
+    let data = Dataset::generate(task, episodes, seed, &cfg.sim, cfg.data.norm)?;
+    let generated = started.elapsed().as_secs_f64();
+    let write_cfg = actgaze_lerobot::WriteConfig {
+        video: actgaze_lerobot::VideoConfig {
+            crf,
+            ..Default::default()
+        },
+    };
+    let written = actgaze_lerobot::write_dataset(&data, out, &write_cfg)?;
+    println!(
+        "wrote LeRobot {} dataset {} ({} episodes, {} frames, 3 AV1 videos, {:.1} MB) in {:.1} s \
+         ({:.1} s generating)",
+        actgaze_lerobot::CODEBASE_VERSION,
+        out.display(),
+        written.episodes,
+        written.frames,
+        written.bytes as f64 / 1e6,
+        started.elapsed().as_secs_f64(),
+        generated
+    );
+    Ok(())
+}
+
+/// `cargo xtask dataset`: reads a LeRobot dataset as training would, prints what it holds and
+/// the read speed, and with `shards` the speed of reading actgaze's own format beside it.
+pub fn dataset(cfg: &ExperimentConfig, dir: &Path, shards: Option<&Path>) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let read = actgaze_train::data::read_lerobot(cfg, dir)?;
+    let secs = started.elapsed().as_secs_f64();
+    let d = &read.dataset;
+    let frames = d.frames();
+    println!(
+        "{}: LeRobot {}, {} episodes, {} frames, {} fps, robot {}, instruction \"{}\"",
+        dir.display(),
+        actgaze_lerobot::CODEBASE_VERSION,
+        d.episodes.len(),
+        frames,
+        read.fps,
+        read.robot_type.as_deref().unwrap_or("-"),
+        d.instruction
+    );
+    println!(
+        "views: {} (source sizes {:?}), resized to {} px; ground-truth boxes: {}; from the \
+         simulator: {}",
+        cfg.data.lerobot.cameras().join(", "),
+        read.source_sizes,
+        d.image_side(),
+        if read.has_gt_boxes { "yes" } else { "no" },
+        if read.from_simulator { "yes" } else { "no" }
+    );
+    println!("state mean {:?}", d.norm_stats.state);
+    println!(
+        "read in {secs:.2} s: {:.0} frames/s ({} images/s over 3 views)",
+        frames as f64 / secs,
+        (3.0 * frames as f64 / secs).round()
+    );
+    if let Some(shards) = shards {
+        let started = Instant::now();
+        let own = Dataset::read(shards)?;
+        let own_secs = started.elapsed().as_secs_f64();
+        println!(
+            "safetensors shards {}: {} frames in {own_secs:.2} s: {:.0} frames/s; LeRobot / \
+             shards time = {:.1}x",
+            shards.display(),
+            own.frames(),
+            own.frames() as f64 / own_secs,
+            secs / own_secs
+        );
+    }
     Ok(())
 }
 

@@ -45,6 +45,8 @@ enum Command {
     Render(RenderArgs),
     /// Generate an expert demonstration dataset.
     Demos(DemosArgs),
+    /// Read a LeRobot v3.0 dataset as training would and print what it holds and how fast.
+    Dataset(DatasetArgs),
     /// Run the speed benchmarks and write bench.json.
     Bench(BenchArgs),
     /// Check crate docs and formatting.
@@ -86,6 +88,15 @@ struct TrainArgs {
     /// overriding the config's `method`.
     #[arg(long)]
     method: Option<Method>,
+    /// A LeRobot v3.0 dataset to train on instead of the simulator's demonstrations (sets
+    /// `data.source`).
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    /// The dataset's video feature for a view, `VIEW=KEY` (views `head`, `wrist_left`,
+    /// `wrist_right`), e.g. `head=observation.images.cam_high`; repeatable (sets
+    /// `[data.lerobot]`).
+    #[arg(long = "camera", value_name = "VIEW=KEY")]
+    cameras: Vec<String>,
     #[command(flatten)]
     backend: BackendArgs,
 }
@@ -157,11 +168,26 @@ struct RenderArgs {
     config: PathBuf,
 }
 
+/// The on-disk format of `cargo xtask demos`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum DemosFormat {
+    /// actgaze's own: a JSON manifest and checksummed safetensors shards.
+    Safetensors,
+    /// LeRobot v3.0: parquet, AV1 video per camera, metadata.
+    Lerobot,
+}
+
 #[derive(Debug, Args)]
 struct DemosArgs {
     /// Task.
     #[arg(long)]
     task: TaskName,
+    /// Output format.
+    #[arg(long, value_enum, default_value = "safetensors")]
+    format: DemosFormat,
+    /// AV1 constant rate factor of the LeRobot videos (lower keeps more detail).
+    #[arg(long, default_value_t = actgaze_lerobot::VideoConfig::default().crf)]
+    crf: u32,
     /// Number of expert episodes.
     #[arg(long)]
     episodes: usize,
@@ -174,6 +200,22 @@ struct DemosArgs {
     /// Experiment config whose `[sim]` and `[data]` sections are used.
     #[arg(long, default_value = "configs/quick.toml")]
     config: PathBuf,
+}
+
+#[derive(Debug, Args)]
+struct DatasetArgs {
+    /// The LeRobot v3.0 dataset directory.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// The dataset's video feature for a view, `VIEW=KEY`; repeatable.
+    #[arg(long = "camera", value_name = "VIEW=KEY")]
+    cameras: Vec<String>,
+    /// Experiment config whose `[sim]`, `[data]` and `task` are used.
+    #[arg(long, default_value = "configs/quick.toml")]
+    config: PathBuf,
+    /// The same demonstrations in actgaze's safetensors format, read and timed beside it.
+    #[arg(long)]
+    shards: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -241,6 +283,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if let Some(method) = args.method {
                 cfg.method = method;
             }
+            commands::apply_cameras(&mut cfg, &args.cameras)?;
+            if let Some(dir) = &args.dataset {
+                cfg.data.source = Some(dir.clone());
+            }
+            cfg.validate()?;
             let stages = commands::parse_stages(&args.stages)?;
             backend::init_threads(args.backend.threads)?;
             let selected = backend::select(args.backend.backend)?;
@@ -250,7 +297,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     Method::Actgaze => String::new(),
                     other => format!("-{}", other.as_str()),
                 };
-                PathBuf::from("runs").join(format!("{}-{}{method}", cfg.name, cfg.task))
+                let data = match &cfg.data.source {
+                    Some(dir) => dir
+                        .file_name()
+                        .map(|n| n.to_string_lossy().into_owned())
+                        .unwrap_or_else(|| "dataset".into()),
+                    None => cfg.task.to_string(),
+                };
+                PathBuf::from("runs").join(format!("{}-{data}{method}", cfg.name))
             });
             commands::train(cfg, &out, &stages, args.resume, &selected)
         }
@@ -317,7 +371,24 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Demos(args) => {
             let cfg = load_config(&args.config)?;
-            commands::demos(&cfg, args.task, args.episodes, args.seed, &args.out)
+            match args.format {
+                DemosFormat::Safetensors => {
+                    commands::demos(&cfg, args.task, args.episodes, args.seed, &args.out)
+                }
+                DemosFormat::Lerobot => commands::demos_lerobot(
+                    &cfg,
+                    args.task,
+                    args.episodes,
+                    args.seed,
+                    &args.out,
+                    args.crf,
+                ),
+            }
+        }
+        Command::Dataset(args) => {
+            let mut cfg = load_config(&args.config)?;
+            commands::apply_cameras(&mut cfg, &args.cameras)?;
+            commands::dataset(&cfg, &args.dataset, args.shards.as_deref())
         }
         Command::Bench(args) => {
             backend::init_threads(args.backend.threads)?;

@@ -260,6 +260,12 @@ pub struct DataConfig {
     pub episodes_per_shard: usize,
     /// State and action normalization.
     pub norm: NormKind,
+    /// A LeRobot v3.0 dataset directory to train on instead of the simulator's demonstrations
+    /// (`cargo xtask train --dataset DIR`); unset, the default, generates and caches them.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub source: Option<PathBuf>,
+    /// `[data.lerobot]`: which features of a LeRobot dataset feed the model.
+    pub lerobot: LeRobotKeys,
 }
 
 impl Default for DataConfig {
@@ -270,7 +276,75 @@ impl Default for DataConfig {
             dir: PathBuf::from("data"),
             episodes_per_shard: 10,
             norm: NormKind::ZScore,
+            source: None,
+            lerobot: LeRobotKeys::default(),
         }
+    }
+}
+
+/// `[data.lerobot]`: the features of a LeRobot dataset (`data.source`) that feed the model's
+/// three views, its state and its action. The defaults are the keys actgaze's own writer uses
+/// (`cargo xtask demos --format lerobot`).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LeRobotKeys {
+    /// The video feature read as the `head` view, e.g. `observation.images.cam_high`.
+    pub head: String,
+    /// The video feature read as the `wrist_left` view.
+    pub wrist_left: String,
+    /// The video feature read as the `wrist_right` view.
+    pub wrist_right: String,
+    /// The state feature (5 float values: x, y, z, yaw, gripper).
+    pub state: String,
+    /// The action feature (5 float values).
+    pub action: String,
+}
+
+impl Default for LeRobotKeys {
+    fn default() -> Self {
+        LeRobotKeys {
+            head: "observation.images.head".into(),
+            wrist_left: "observation.images.wrist_left".into(),
+            wrist_right: "observation.images.wrist_right".into(),
+            state: "observation.state".into(),
+            action: "action".into(),
+        }
+    }
+}
+
+impl LeRobotKeys {
+    /// The camera keys in view order (`head`, `wrist_left`, `wrist_right`).
+    pub fn cameras(&self) -> [String; 3] {
+        [
+            self.head.clone(),
+            self.wrist_left.clone(),
+            self.wrist_right.clone(),
+        ]
+    }
+
+    fn validate(&self) -> Result<()> {
+        for (name, key) in [
+            ("head", &self.head),
+            ("wrist_left", &self.wrist_left),
+            ("wrist_right", &self.wrist_right),
+            ("state", &self.state),
+            ("action", &self.action),
+        ] {
+            if key.trim().is_empty() {
+                return Err(CoreError::config(
+                    format!("data.lerobot.{name}"),
+                    "must name a feature",
+                ));
+            }
+        }
+        let cams = self.cameras();
+        if cams[0] == cams[1] || cams[0] == cams[2] || cams[1] == cams[2] {
+            return Err(CoreError::config(
+                "data.lerobot.head",
+                format!("the three views need three different camera keys, got {cams:?}"),
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -802,6 +876,7 @@ impl ExperimentConfig {
             return Err(CoreError::config("tasks", "must name at least one task"));
         }
         let d = &self.data;
+        d.lerobot.validate()?;
         if d.demos_per_task < 2 {
             return Err(CoreError::config(
                 "data.demos_per_task",
