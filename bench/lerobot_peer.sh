@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # LeRobot as the peer of actgaze's LeRobot v3.0 reader and writer (issue 15), both ways:
-#   (a) LeRobot loads a dataset actgaze wrote (`cargo xtask demos --format lerobot`) with
+#   (a) LeRobot loads a dataset actgaze wrote (`cargo xtask-lerobot demos --format lerobot`) with
 #       `LeRobotDataset(repo_id, root=DIR)` and decodes every frame of every camera;
-#   (b) actgaze reads a dataset LeRobot's own writer produced (`cargo xtask dataset`), then
-#       trains the smoke preset on it (`cargo xtask train --dataset`), unless --no-train.
+#   (b) actgaze reads a dataset LeRobot's own writer produced (`cargo xtask-lerobot dataset`), then
+#       trains the smoke preset on it (`cargo xtask-lerobot train --dataset`), unless --no-train.
 #
 # Usage: bench/lerobot_peer.sh [--no-train] [WORKDIR]
 # Environment: LEROBOT_VENV (default /work/venv-lerobot, outside the repository: torch from
@@ -32,7 +32,7 @@ echo "== peer: lerobot $("$venv/bin/python" -c 'from importlib.metadata import v
 
 echo "== (a) actgaze writes, LeRobot reads"
 rm -rf "$work/ours"
-cargo xtask demos --format lerobot --task straw --episodes 4 --config configs/smoke.toml --out "$work/ours"
+cargo xtask-lerobot demos --format lerobot --task straw --episodes 4 --config configs/smoke.toml --out "$work/ours"
 "$venv/bin/python" bench/lerobot_peer.py read --root "$work/ours" 2>"$work/read.log" | tee "$work/read.json"
 
 echo "== (b) LeRobot writes, actgaze reads"
@@ -41,11 +41,11 @@ rm -rf "$work/theirs"
 cameras=(--camera head=observation.images.cam_high
          --camera wrist_left=observation.images.cam_left_wrist
          --camera wrist_right=observation.images.cam_right_wrist)
-cargo xtask dataset --dataset "$work/theirs" --config configs/smoke.toml "${cameras[@]}"
+cargo xtask-lerobot dataset --dataset "$work/theirs" --config configs/smoke.toml "${cameras[@]}"
 
 if [ "$train" = 1 ]; then
     echo "== training the smoke preset on LeRobot's dataset"
     rm -rf "$work/run"
-    cargo xtask train --config configs/smoke.toml --dataset "$work/theirs" "${cameras[@]}" --out "$work/run"
+    cargo xtask-lerobot train --config configs/smoke.toml --dataset "$work/theirs" "${cameras[@]}" --out "$work/run"
 fi
 echo "== done: $work"

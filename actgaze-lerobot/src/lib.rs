@@ -19,7 +19,8 @@
 //! [`LeRobotData`], [`WriteConfig`], [`LeRobotError`]. This crate knows nothing of burn, the
 //! policy or the trainer; it imports only core and sim.
 //!
-//! ```
+//! ```no_run
+//! // Needs the `video` feature to run (the system's FFmpeg); the round-trip test runs it.
 //! use actgaze_core::{NormKind, TaskName, config::SimConfig};
 //! use actgaze_lerobot::{ReadConfig, WriteConfig, read_dataset, write_dataset};
 //!

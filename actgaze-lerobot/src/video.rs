@@ -2,13 +2,19 @@
 //! `libsvtav1` encoder, yuv420p, what LeRobot writes by default) and decoding every frame of a
 //! file, resized to a square side, with its presentation time.
 
+//!
+//! The codec needs the crate's `video` feature (the system's FFmpeg libraries; `cargo xtask`
+//! enables it with `--features lerobot`). Without it the parquet side builds and reads, and
+//! [`encode`] and [`decode`] fail with an error that says how to build with it.
+
+#[cfg(not(feature = "video"))]
 use std::path::Path;
 
-use ffmpeg::format::Pixel;
-use ffmpeg::software::scaling;
-use ffmpeg_next as ffmpeg;
-
+#[cfg(not(feature = "video"))]
 use crate::error::{LeRobotError, Result};
+
+#[cfg(feature = "video")]
+pub use libav::{decode, encode};
 
 /// How the writer encodes a camera stream.
 #[derive(Debug, Clone, PartialEq)]
@@ -44,137 +50,6 @@ pub fn codec_name(encoder: &str) -> &str {
     }
 }
 
-fn init(path: &Path) -> Result<()> {
-    ffmpeg::init().map_err(|e| LeRobotError::video(path, format!("libav init: {e}")))?;
-    ffmpeg::util::log::set_level(ffmpeg::util::log::Level::Error);
-    Ok(())
-}
-
-/// Encodes `frames` (each `[height, width, 3]` RGB bytes, row-major) at `fps` into the mp4 file
-/// `path`; frame `i` is shown at `i / fps` seconds.
-///
-/// # Errors
-/// [`LeRobotError::Video`] naming the file when the encoder is missing or refuses the size, or
-/// writing fails.
-pub fn encode(
-    path: &Path,
-    frames: &[&[u8]],
-    width: usize,
-    height: usize,
-    fps: u32,
-    cfg: &VideoConfig,
-) -> Result<()> {
-    init(path)?;
-    let err = |what: &str, e: ffmpeg::Error| LeRobotError::video(path, format!("{what}: {e}"));
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| LeRobotError::io("create directory", dir, e))?;
-    }
-    let codec = ffmpeg::encoder::find_by_name(&cfg.encoder).ok_or_else(|| {
-        LeRobotError::video(
-            path,
-            format!(
-                "libav has no encoder `{}` (Debian's ffmpeg 5.1 has libsvtav1)",
-                cfg.encoder
-            ),
-        )
-    })?;
-    let mut octx = ffmpeg::format::output(&path).map_err(|e| err("open output", e))?;
-    let global = octx
-        .format()
-        .flags()
-        .contains(ffmpeg::format::Flags::GLOBAL_HEADER);
-    let stream_index = {
-        let ost = octx.add_stream(codec).map_err(|e| err("add stream", e))?;
-        ost.index()
-    };
-    let mut enc = ffmpeg::codec::context::Context::new_with_codec(codec)
-        .encoder()
-        .video()
-        .map_err(|e| err("video encoder", e))?;
-    let tb = ffmpeg::Rational(1, fps as i32);
-    enc.set_width(width as u32);
-    enc.set_height(height as u32);
-    enc.set_format(Pixel::YUV420P);
-    enc.set_time_base(tb);
-    enc.set_frame_rate(Some(ffmpeg::Rational(fps as i32, 1)));
-    enc.set_gop(cfg.gop);
-    if global {
-        enc.set_flags(ffmpeg::codec::Flags::GLOBAL_HEADER);
-    }
-    let mut opts = ffmpeg::Dictionary::new();
-    opts.set("crf", &cfg.crf.to_string());
-    opts.set("preset", &cfg.preset.to_string());
-    let mut enc = enc.open_with(opts).map_err(|e| {
-        err(
-            &format!("open encoder {} at {width}x{height}", cfg.encoder),
-            e,
-        )
-    })?;
-    octx.stream_mut(stream_index)
-        .expect("the stream was just added")
-        .set_parameters(&enc);
-    // The index (moov atom) first, as LeRobot writes it, so players can start at once.
-    let mut mux = ffmpeg::Dictionary::new();
-    mux.set("movflags", "faststart");
-    octx.write_header_with(mux)
-        .map_err(|e| err("write header", e))?;
-    let out_tb = octx
-        .stream(stream_index)
-        .expect("the stream was just added")
-        .time_base();
-    let mut scaler = scaling::Context::get(
-        Pixel::RGB24,
-        width as u32,
-        height as u32,
-        Pixel::YUV420P,
-        width as u32,
-        height as u32,
-        scaling::Flags::BICUBIC | scaling::Flags::ACCURATE_RND | scaling::Flags::FULL_CHR_H_INP,
-    )
-    .map_err(|e| err("scaler", e))?;
-    let mut rgb = ffmpeg::frame::Video::new(Pixel::RGB24, width as u32, height as u32);
-    let drain = |enc: &mut ffmpeg::encoder::Video,
-                 octx: &mut ffmpeg::format::context::Output|
-     -> Result<()> {
-        let mut packet = ffmpeg::Packet::empty();
-        while enc.receive_packet(&mut packet).is_ok() {
-            packet.set_stream(stream_index);
-            packet.rescale_ts(tb, out_tb);
-            packet
-                .write_interleaved(octx)
-                .map_err(|e| err("write packet", e))?;
-        }
-        Ok(())
-    };
-    for (i, frame) in frames.iter().enumerate() {
-        if frame.len() != width * height * 3 {
-            return Err(LeRobotError::invalid(
-                "frames",
-                format!(
-                    "frame {i} has {} bytes, a {width}x{height} RGB frame has {}",
-                    frame.len(),
-                    width * height * 3
-                ),
-            ));
-        }
-        let stride = rgb.stride(0);
-        let data = rgb.data_mut(0);
-        for y in 0..height {
-            data[y * stride..y * stride + width * 3]
-                .copy_from_slice(&frame[y * width * 3..(y + 1) * width * 3]);
-        }
-        let mut yuv = ffmpeg::frame::Video::empty();
-        scaler.run(&rgb, &mut yuv).map_err(|e| err("convert", e))?;
-        yuv.set_pts(Some(i as i64));
-        enc.send_frame(&yuv).map_err(|e| err("encode", e))?;
-        drain(&mut enc, &mut octx)?;
-    }
-    enc.send_eof().map_err(|e| err("flush encoder", e))?;
-    drain(&mut enc, &mut octx)?;
-    octx.write_trailer().map_err(|e| err("write trailer", e))?;
-    Ok(())
-}
-
 /// Every frame of a video file, decoded and resized.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Decoded {
@@ -198,107 +73,308 @@ impl Decoded {
     }
 }
 
-/// Decodes every frame of the first video stream of `path`, resized to `side x side` (area
-/// averaging when shrinking, bicubic when growing) and converted to RGB.
-///
-/// # Errors
-/// [`LeRobotError::Video`] naming the file when it cannot be opened, has no video stream, or a
-/// packet does not decode.
-pub fn decode(path: &Path, side: usize) -> Result<Decoded> {
-    init(path)?;
-    let err = |what: &str, e: ffmpeg::Error| LeRobotError::video(path, format!("{what}: {e}"));
-    let mut ictx = ffmpeg::format::input(&path).map_err(|e| err("open", e))?;
-    let (index, tb, params) = {
-        let stream = ictx
-            .streams()
-            .best(ffmpeg::media::Type::Video)
-            .ok_or_else(|| LeRobotError::video(path, "no video stream"))?;
-        (stream.index(), stream.time_base(), stream.parameters())
-    };
-    let mut dec = ffmpeg::codec::context::Context::from_parameters(params)
-        .map_err(|e| err("decoder parameters", e))?
-        .decoder()
-        .video()
-        .map_err(|e| err("open decoder", e))?;
-    let source_size = (dec.width(), dec.height());
-    let mut out = Decoded {
-        times: Vec::new(),
-        frames: Vec::new(),
-        side,
-        source_size,
-    };
-    let mut scaler: Option<scaling::Context> = None;
-    let secs = f64::from(tb);
-    let mut receive = |dec: &mut ffmpeg::decoder::Video, out: &mut Decoded| -> Result<()> {
-        let mut frame = ffmpeg::frame::Video::empty();
-        while dec.receive_frame(&mut frame).is_ok() {
-            let pts = frame
-                .timestamp()
-                .or(frame.pts())
-                .ok_or_else(|| LeRobotError::video(path, "a frame without a timestamp"))?;
-            if scaler.is_none() {
-                let flags = if (frame.width() as usize) < side {
-                    scaling::Flags::BICUBIC
-                } else {
-                    scaling::Flags::AREA
-                };
-                scaler = Some(
-                    scaling::Context::get(
-                        frame.format(),
-                        frame.width(),
-                        frame.height(),
-                        Pixel::RGB24,
-                        side as u32,
-                        side as u32,
-                        flags | scaling::Flags::ACCURATE_RND | scaling::Flags::FULL_CHR_H_INT,
-                    )
-                    .map_err(|e| err("scaler", e))?,
-                );
+/// The codec, through `ffmpeg-next`.
+#[cfg(feature = "video")]
+mod libav {
+    use std::path::Path;
+
+    use ffmpeg::format::Pixel;
+    use ffmpeg::software::scaling;
+    use ffmpeg_next as ffmpeg;
+
+    use super::{Decoded, VideoConfig};
+    use crate::error::{LeRobotError, Result};
+
+    fn init(path: &Path) -> Result<()> {
+        ffmpeg::init().map_err(|e| LeRobotError::video(path, format!("libav init: {e}")))?;
+        ffmpeg::util::log::set_level(ffmpeg::util::log::Level::Error);
+        Ok(())
+    }
+
+    /// Encodes `frames` (each `[height, width, 3]` RGB bytes, row-major) at `fps` into the mp4 file
+    /// `path`; frame `i` is shown at `i / fps` seconds.
+    ///
+    /// # Errors
+    /// [`LeRobotError::Video`] naming the file when the encoder is missing or refuses the size, or
+    /// writing fails.
+    pub fn encode(
+        path: &Path,
+        frames: &[&[u8]],
+        width: usize,
+        height: usize,
+        fps: u32,
+        cfg: &VideoConfig,
+    ) -> Result<()> {
+        init(path)?;
+        let err = |what: &str, e: ffmpeg::Error| LeRobotError::video(path, format!("{what}: {e}"));
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir)
+                .map_err(|e| LeRobotError::io("create directory", dir, e))?;
+        }
+        let codec = ffmpeg::encoder::find_by_name(&cfg.encoder).ok_or_else(|| {
+            LeRobotError::video(
+                path,
+                format!(
+                    "libav has no encoder `{}` (Debian's ffmpeg 5.1 has libsvtav1)",
+                    cfg.encoder
+                ),
+            )
+        })?;
+        let mut octx = ffmpeg::format::output(&path).map_err(|e| err("open output", e))?;
+        let global = octx
+            .format()
+            .flags()
+            .contains(ffmpeg::format::Flags::GLOBAL_HEADER);
+        let stream_index = {
+            let ost = octx.add_stream(codec).map_err(|e| err("add stream", e))?;
+            ost.index()
+        };
+        let mut enc = ffmpeg::codec::context::Context::new_with_codec(codec)
+            .encoder()
+            .video()
+            .map_err(|e| err("video encoder", e))?;
+        let tb = ffmpeg::Rational(1, fps as i32);
+        enc.set_width(width as u32);
+        enc.set_height(height as u32);
+        enc.set_format(Pixel::YUV420P);
+        enc.set_time_base(tb);
+        enc.set_frame_rate(Some(ffmpeg::Rational(fps as i32, 1)));
+        enc.set_gop(cfg.gop);
+        if global {
+            enc.set_flags(ffmpeg::codec::Flags::GLOBAL_HEADER);
+        }
+        let mut opts = ffmpeg::Dictionary::new();
+        opts.set("crf", &cfg.crf.to_string());
+        opts.set("preset", &cfg.preset.to_string());
+        let mut enc = enc.open_with(opts).map_err(|e| {
+            err(
+                &format!("open encoder {} at {width}x{height}", cfg.encoder),
+                e,
+            )
+        })?;
+        octx.stream_mut(stream_index)
+            .expect("the stream was just added")
+            .set_parameters(&enc);
+        // The index (moov atom) first, as LeRobot writes it, so players can start at once.
+        let mut mux = ffmpeg::Dictionary::new();
+        mux.set("movflags", "faststart");
+        octx.write_header_with(mux)
+            .map_err(|e| err("write header", e))?;
+        let out_tb = octx
+            .stream(stream_index)
+            .expect("the stream was just added")
+            .time_base();
+        let mut scaler = scaling::Context::get(
+            Pixel::RGB24,
+            width as u32,
+            height as u32,
+            Pixel::YUV420P,
+            width as u32,
+            height as u32,
+            scaling::Flags::BICUBIC | scaling::Flags::ACCURATE_RND | scaling::Flags::FULL_CHR_H_INP,
+        )
+        .map_err(|e| err("scaler", e))?;
+        let mut rgb = ffmpeg::frame::Video::new(Pixel::RGB24, width as u32, height as u32);
+        let drain = |enc: &mut ffmpeg::encoder::Video,
+                     octx: &mut ffmpeg::format::context::Output|
+         -> Result<()> {
+            let mut packet = ffmpeg::Packet::empty();
+            while enc.receive_packet(&mut packet).is_ok() {
+                packet.set_stream(stream_index);
+                packet.rescale_ts(tb, out_tb);
+                packet
+                    .write_interleaved(octx)
+                    .map_err(|e| err("write packet", e))?;
             }
-            let mut rgb = ffmpeg::frame::Video::empty();
-            scaler
-                .as_mut()
-                .expect("created above")
-                .run(&frame, &mut rgb)
-                .map_err(|e| err("convert", e))?;
+            Ok(())
+        };
+        for (i, frame) in frames.iter().enumerate() {
+            if frame.len() != width * height * 3 {
+                return Err(LeRobotError::invalid(
+                    "frames",
+                    format!(
+                        "frame {i} has {} bytes, a {width}x{height} RGB frame has {}",
+                        frame.len(),
+                        width * height * 3
+                    ),
+                ));
+            }
             let stride = rgb.stride(0);
-            let data = rgb.data(0);
-            let plane = side * side;
-            let base = out.frames.len();
-            out.frames.resize(base + 3 * plane, 0);
-            let dst = &mut out.frames[base..];
-            for y in 0..side {
-                for x in 0..side {
-                    for c in 0..3 {
-                        dst[c * plane + y * side + x] = data[y * stride + x * 3 + c];
+            let data = rgb.data_mut(0);
+            for y in 0..height {
+                data[y * stride..y * stride + width * 3]
+                    .copy_from_slice(&frame[y * width * 3..(y + 1) * width * 3]);
+            }
+            let mut yuv = ffmpeg::frame::Video::empty();
+            scaler.run(&rgb, &mut yuv).map_err(|e| err("convert", e))?;
+            yuv.set_pts(Some(i as i64));
+            enc.send_frame(&yuv).map_err(|e| err("encode", e))?;
+            drain(&mut enc, &mut octx)?;
+        }
+        enc.send_eof().map_err(|e| err("flush encoder", e))?;
+        drain(&mut enc, &mut octx)?;
+        octx.write_trailer().map_err(|e| err("write trailer", e))?;
+        Ok(())
+    }
+
+    /// Decodes every frame of the first video stream of `path`, resized to `side x side` (area
+    /// averaging when shrinking, bicubic when growing) and converted to RGB.
+    ///
+    /// # Errors
+    /// [`LeRobotError::Video`] naming the file when it cannot be opened, has no video stream, or a
+    /// packet does not decode.
+    pub fn decode(path: &Path, side: usize) -> Result<Decoded> {
+        init(path)?;
+        let err = |what: &str, e: ffmpeg::Error| LeRobotError::video(path, format!("{what}: {e}"));
+        let mut ictx = ffmpeg::format::input(&path).map_err(|e| err("open", e))?;
+        let (index, tb, params) = {
+            let stream = ictx
+                .streams()
+                .best(ffmpeg::media::Type::Video)
+                .ok_or_else(|| LeRobotError::video(path, "no video stream"))?;
+            (stream.index(), stream.time_base(), stream.parameters())
+        };
+        let mut dec = ffmpeg::codec::context::Context::from_parameters(params)
+            .map_err(|e| err("decoder parameters", e))?
+            .decoder()
+            .video()
+            .map_err(|e| err("open decoder", e))?;
+        let source_size = (dec.width(), dec.height());
+        let mut out = Decoded {
+            times: Vec::new(),
+            frames: Vec::new(),
+            side,
+            source_size,
+        };
+        let mut scaler: Option<scaling::Context> = None;
+        let secs = f64::from(tb);
+        let mut receive = |dec: &mut ffmpeg::decoder::Video, out: &mut Decoded| -> Result<()> {
+            let mut frame = ffmpeg::frame::Video::empty();
+            while dec.receive_frame(&mut frame).is_ok() {
+                let pts = frame
+                    .timestamp()
+                    .or(frame.pts())
+                    .ok_or_else(|| LeRobotError::video(path, "a frame without a timestamp"))?;
+                if scaler.is_none() {
+                    let flags = if (frame.width() as usize) < side {
+                        scaling::Flags::BICUBIC
+                    } else {
+                        scaling::Flags::AREA
+                    };
+                    scaler = Some(
+                        scaling::Context::get(
+                            frame.format(),
+                            frame.width(),
+                            frame.height(),
+                            Pixel::RGB24,
+                            side as u32,
+                            side as u32,
+                            flags | scaling::Flags::ACCURATE_RND | scaling::Flags::FULL_CHR_H_INT,
+                        )
+                        .map_err(|e| err("scaler", e))?,
+                    );
+                }
+                let mut rgb = ffmpeg::frame::Video::empty();
+                scaler
+                    .as_mut()
+                    .expect("created above")
+                    .run(&frame, &mut rgb)
+                    .map_err(|e| err("convert", e))?;
+                let stride = rgb.stride(0);
+                let data = rgb.data(0);
+                let plane = side * side;
+                let base = out.frames.len();
+                out.frames.resize(base + 3 * plane, 0);
+                let dst = &mut out.frames[base..];
+                for y in 0..side {
+                    for x in 0..side {
+                        for c in 0..3 {
+                            dst[c * plane + y * side + x] = data[y * stride + x * 3 + c];
+                        }
                     }
                 }
+                out.times.push(pts as f64 * secs);
             }
-            out.times.push(pts as f64 * secs);
+            Ok(())
+        };
+        for (stream, packet) in ictx.packets() {
+            if stream.index() != index {
+                continue;
+            }
+            dec.send_packet(&packet).map_err(|e| err("decode", e))?;
+            receive(&mut dec, &mut out)?;
         }
-        Ok(())
-    };
-    for (stream, packet) in ictx.packets() {
-        if stream.index() != index {
-            continue;
-        }
-        dec.send_packet(&packet).map_err(|e| err("decode", e))?;
+        dec.send_eof().map_err(|e| err("flush decoder", e))?;
         receive(&mut dec, &mut out)?;
+        // Frames come out in presentation order from a decoder; sort anyway (stable, by time).
+        if out.times.windows(2).any(|w| w[1] < w[0]) {
+            let n = 3 * side * side;
+            let mut order: Vec<usize> = (0..out.times.len()).collect();
+            order.sort_by(|&a, &b| out.times[a].total_cmp(&out.times[b]));
+            let times = order.iter().map(|&i| out.times[i]).collect();
+            let frames = order
+                .iter()
+                .flat_map(|&i| out.frames[i * n..(i + 1) * n].iter().copied())
+                .collect();
+            out.times = times;
+            out.frames = frames;
+        }
+        Ok(out)
     }
-    dec.send_eof().map_err(|e| err("flush decoder", e))?;
-    receive(&mut dec, &mut out)?;
-    // Frames come out in presentation order from a decoder; sort anyway (stable, by time).
-    if out.times.windows(2).any(|w| w[1] < w[0]) {
-        let n = 3 * side * side;
-        let mut order: Vec<usize> = (0..out.times.len()).collect();
-        order.sort_by(|&a, &b| out.times[a].total_cmp(&out.times[b]));
-        let times = order.iter().map(|&i| out.times[i]).collect();
-        let frames = order
-            .iter()
-            .flat_map(|&i| out.frames[i * n..(i + 1) * n].iter().copied())
-            .collect();
-        out.times = times;
-        out.frames = frames;
+}
+
+/// Without the `video` feature: an error naming the file and how to build with the codec.
+#[cfg(not(feature = "video"))]
+fn no_codec(path: &Path) -> LeRobotError {
+    LeRobotError::video(
+        path,
+        "this build has no video codec: build with the `video` feature of actgaze-lerobot \
+         (`cargo xtask-lerobot ...`, or `cargo run --release -p xtask --features lerobot -- ...`), \
+         which links the system's FFmpeg libraries",
+    )
+}
+
+/// Encodes `frames` into the mp4 file `path` (needs the `video` feature).
+///
+/// # Errors
+/// Always, without the `video` feature: [`LeRobotError::Video`] naming the file.
+#[cfg(not(feature = "video"))]
+pub fn encode(
+    path: &Path,
+    _frames: &[&[u8]],
+    _width: usize,
+    _height: usize,
+    _fps: u32,
+    _cfg: &VideoConfig,
+) -> Result<()> {
+    Err(no_codec(path))
+}
+
+/// Decodes every frame of `path` (needs the `video` feature).
+///
+/// # Errors
+/// Always, without the `video` feature: [`LeRobotError::Video`] naming the file.
+#[cfg(not(feature = "video"))]
+pub fn decode(path: &Path, _side: usize) -> Result<Decoded> {
+    Err(no_codec(path))
+}
+
+#[cfg(all(test, not(feature = "video")))]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn without_the_video_feature_the_codec_fails_naming_the_file_and_the_feature() {
+        let path = Path::new("videos/observation.images.head/chunk-000/file-000.mp4");
+        for err in [
+            decode(path, 64).expect_err("no codec"),
+            encode(path, &[], 64, 64, 10, &VideoConfig::default()).expect_err("no codec"),
+        ] {
+            let msg = err.to_string();
+            assert!(
+                msg.contains("file-000.mp4") && msg.contains("--features lerobot"),
+                "{msg}"
+            );
+        }
     }
-    Ok(out)
 }

@@ -1,6 +1,9 @@
 //! A dataset written from the simulator reads back exactly (states, actions, indices,
 //! instruction, boxes) and its frames within the AV1 codec's loss; each kind of bad input is
 //! refused with an error naming the file and the field.
+//!
+//! Needs the `video` feature (the system's FFmpeg): `cargo test -p actgaze-lerobot --features video`.
+#![cfg(feature = "video")]
 
 use std::path::{Path, PathBuf};
 

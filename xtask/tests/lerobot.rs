@@ -2,6 +2,9 @@
 //! `cargo xtask train --dataset` trains the smoke preset on it as a foreign dataset (no
 //! simulator, no ground truth) and reports the held-out validation action loss and heatmaps,
 //! and bad input fails with the file and field named.
+//!
+//! Needs xtask's `lerobot` feature (the system's FFmpeg): `cargo test -p xtask --features lerobot --test lerobot`.
+#![cfg(feature = "lerobot")]
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
