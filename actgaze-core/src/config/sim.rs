@@ -40,8 +40,9 @@ pub struct SimConfig {
 pub enum Difficulty {
     /// Capture radius of `pixels` wrist-camera pixels at the target (measured while the tip
     /// hovers 12 mm above it), so it scales with `image_side`; the yaw capture range of the
-    /// keyed parts is scaled by the same factor against the paper's. At the default 2.5 px
-    /// the head camera alone resolves less than half a pixel of it and the wrist views matter.
+    /// keyed parts is scaled by the same factor against the paper's. At the defaults (2.5 px
+    /// for the round parts, 4 for the keyed ones: 5.4-5.7 mm at 64 px) the head camera's
+    /// 8-12 mm pixel resolves about half a pixel of it and the wrist views matter.
     WristPixels {
         /// Capture radius in wrist pixels of the round parts, straw and hose (> 0).
         pixels: f32,
