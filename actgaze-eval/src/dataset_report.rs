@@ -13,7 +13,7 @@ use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{EvalError, Result};
-use crate::heatmap::{GAP, MIN_VIEW_PIXELS, enlarge, labelled_sheet_svg, overlay, write_png};
+use crate::heatmap::write_sheet;
 use crate::sgt::{Reader, SgtFrame, attention_maps, gaze_maps};
 
 /// `report-dataset.json`.
@@ -111,30 +111,13 @@ pub fn write_dataset_report(
     let mut heatmaps = Vec::new();
     for (i, f) in frames.iter().enumerate() {
         let rows: Vec<(&str, &[f32])> = maps.iter().map(|(n, m)| (*n, m[i].as_slice())).collect();
-        let (rgb, w, h) = overlay(&f.images, &rows, &f.mask);
-        let factor = MIN_VIEW_PIXELS.div_ceil(f.images.side());
-        let (rgb, w, h) = enlarge(&rgb, w, h, factor);
-        let name = format!("episode{}-t{:03}", f.seed, f.t);
-        write_png(&heat_dir.join(format!("{name}.png")), &rgb, w, h)?;
-        let png = actgaze_core::run::encode_png(&rgb, w, h).map_err(|reason| EvalError::Run {
-            path: heat_dir.clone(),
-            reason,
-        })?;
         let labels: Vec<&str> = maps.iter().map(|(n, _)| *n).collect();
-        let svg = labelled_sheet_svg(
-            &png,
-            w,
-            h,
-            f.images.side() * factor,
-            GAP * factor,
-            &labels,
-            &actgaze_sim::CAMERA_NAMES,
-            &format!(
-                "held-out frame: episode {}, step {} (no ground truth)",
-                f.seed, f.t
-            ),
+        let name = format!("episode{}-t{:03}", f.seed, f.t);
+        let title = format!(
+            "held-out frame: episode {}, step {} (no ground truth)",
+            f.seed, f.t
         );
-        actgaze_core::run::atomic_write(&heat_dir.join(format!("{name}.svg")), svg.as_bytes())?;
+        write_sheet(&heat_dir, &name, &f.images, &f.mask, &rows, &labels, &title)?;
         heatmaps.push(format!("{stem}-heatmaps/{name}.png"));
     }
     let val_loss: BTreeMap<String, f64> = input.val_loss.iter().cloned().collect();

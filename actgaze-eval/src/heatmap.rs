@@ -6,7 +6,7 @@ use std::path::Path;
 
 use actgaze_core::{GRID, MultiViewImage, PATCHES_PER_VIEW};
 
-use crate::error::Result;
+use crate::error::{EvalError, Result};
 
 /// A dark-blue to yellow ramp (viridis-like) for `x` in [0, 1].
 fn ramp(x: f32) -> [f32; 3] {
@@ -220,6 +220,43 @@ pub fn enlarge(rgb: &[u8], width: usize, height: usize, factor: usize) -> (Vec<u
 /// [`EvalError::Run`] naming the file on an encoding or write failure.
 pub fn write_png(path: &Path, rgb: &[u8], width: usize, height: usize) -> Result<()> {
     actgaze_core::run::write_png(path, rgb, width, height)?;
+    Ok(())
+}
+
+/// Writes one frame's heatmap sheet into `dir`: `<name>.png`, the overlay of `rows` on `image`
+/// (enlarged to at least [`MIN_VIEW_PIXELS`] per view), and `<name>.svg`, the same sheet with
+/// `labels` per row, the camera per column, `title` and the colour bar.
+///
+/// # Errors
+/// [`EvalError::Run`] naming the directory on an encoding failure; write errors.
+pub fn write_sheet(
+    dir: &Path,
+    name: &str,
+    image: &MultiViewImage,
+    mask: &[bool],
+    rows: &[(&str, &[f32])],
+    labels: &[&str],
+    title: &str,
+) -> Result<()> {
+    let (rgb, w, h) = overlay(image, rows, mask);
+    let factor = MIN_VIEW_PIXELS.div_ceil(image.side());
+    let (rgb, w, h) = enlarge(&rgb, w, h, factor);
+    write_png(&dir.join(format!("{name}.png")), &rgb, w, h)?;
+    let png = actgaze_core::run::encode_png(&rgb, w, h).map_err(|reason| EvalError::Run {
+        path: dir.to_path_buf(),
+        reason,
+    })?;
+    let svg = labelled_sheet_svg(
+        &png,
+        w,
+        h,
+        image.side() * factor,
+        GAP * factor,
+        labels,
+        &actgaze_sim::CAMERA_NAMES,
+        title,
+    );
+    actgaze_core::run::atomic_write(&dir.join(format!("{name}.svg")), svg.as_bytes())?;
     Ok(())
 }
 

@@ -37,7 +37,7 @@ use serde::{Deserialize, Serialize};
 use crate::closed_loop::evaluate;
 use crate::error::{EvalError, Result};
 use crate::failures::{CaptureRange, Failures, lateral_errors_mm};
-use crate::heatmap::{GAP, MIN_VIEW_PIXELS, enlarge, labelled_sheet_svg, overlay, write_png};
+use crate::heatmap::write_sheet;
 use crate::plot::{ContactRow, contact_svg};
 use crate::sgt::{Reader, SgtRecord, attention_maps, gaze_maps, recompute, score, sgt_frames};
 use crate::stats::{discordant, mcnemar_exact, wilson95};
@@ -436,34 +436,16 @@ pub fn evaluate_and_report(
         }
         seen.push(f.phase);
         let rows: Vec<(&str, &[f32])> = maps.iter().map(|(n, m)| (*n, m[i].as_slice())).collect();
-        let (rgb, w, h) = overlay(&f.images, &rows, &f.mask);
-        let factor = MIN_VIEW_PIXELS.div_ceil(f.images.side());
-        let (rgb, w, h) = enlarge(&rgb, w, h, factor);
-        let name = format!("{}-seed{}-t{:03}", f.phase.as_str(), f.seed, f.t);
-        write_png(&heat_dir.join(format!("{name}.png")), &rgb, w, h)?;
-        // The same sheet with the map per row, the camera per column and the colour bar.
-        let png = actgaze_core::run::encode_png(&rgb, w, h).map_err(|reason| EvalError::Run {
-            path: heat_dir.clone(),
-            reason,
-        })?;
         let labels: Vec<&str> = maps.iter().map(|(n, _)| map_label(n)).collect();
-        let svg = labelled_sheet_svg(
-            &png,
-            w,
-            h,
-            f.images.side() * factor,
-            GAP * factor,
-            &labels,
-            &actgaze_sim::CAMERA_NAMES,
-            &format!(
-                "{}, held-out expert frame: phase {}, seed {}, step {}",
-                cfg.task,
-                f.phase.as_str(),
-                f.seed,
-                f.t
-            ),
+        let name = format!("{}-seed{}-t{:03}", f.phase.as_str(), f.seed, f.t);
+        let title = format!(
+            "{}, held-out expert frame: phase {}, seed {}, step {}",
+            cfg.task,
+            f.phase.as_str(),
+            f.seed,
+            f.t
         );
-        actgaze_core::run::atomic_write(&heat_dir.join(format!("{name}.svg")), svg.as_bytes())?;
+        write_sheet(&heat_dir, &name, &f.images, &f.mask, &rows, &labels, &title)?;
     }
 
     // Closed-loop success on paired seeds.

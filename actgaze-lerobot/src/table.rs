@@ -129,6 +129,15 @@ impl Table {
             .collect()
     }
 
+    /// [`Table::chunks`], refusing a column that holds nulls.
+    fn non_null_chunks(&self, name: &str) -> Result<Vec<ArrayRef>> {
+        let chunks = self.chunks(name)?;
+        if chunks.iter().any(|a| a.null_count() > 0) {
+            return Err(LeRobotError::field(&self.path, name, "holds nulls"));
+        }
+        Ok(chunks)
+    }
+
     fn chunks(&self, name: &str) -> Result<Vec<ArrayRef>> {
         if !self.has(name) {
             return Err(LeRobotError::field(
@@ -159,10 +168,7 @@ impl Table {
     /// or a null.
     pub fn i64s(&self, name: &str) -> Result<Vec<i64>> {
         let mut out = Vec::with_capacity(self.rows());
-        for a in self.chunks(name)? {
-            if a.null_count() > 0 {
-                return Err(LeRobotError::field(&self.path, name, "holds nulls"));
-            }
+        for a in self.non_null_chunks(name)? {
             if let Some(v) = a.as_any().downcast_ref::<Int64Array>() {
                 out.extend(v.values().iter().copied());
             } else if let Some(v) = a.as_any().downcast_ref::<Int32Array>() {
@@ -180,10 +186,7 @@ impl Table {
     /// As [`Table::i64s`].
     pub fn f64s(&self, name: &str) -> Result<Vec<f64>> {
         let mut out = Vec::with_capacity(self.rows());
-        for a in self.chunks(name)? {
-            if a.null_count() > 0 {
-                return Err(LeRobotError::field(&self.path, name, "holds nulls"));
-            }
+        for a in self.non_null_chunks(name)? {
             if let Some(v) = a.as_any().downcast_ref::<Float32Array>() {
                 out.extend(v.values().iter().map(|&x| x as f64));
             } else if let Some(v) = a.as_any().downcast_ref::<Float64Array>() {
@@ -201,10 +204,7 @@ impl Table {
     /// As [`Table::i64s`].
     pub fn strings(&self, name: &str) -> Result<Vec<String>> {
         let mut out = Vec::with_capacity(self.rows());
-        for a in self.chunks(name)? {
-            if a.null_count() > 0 {
-                return Err(LeRobotError::field(&self.path, name, "holds nulls"));
-            }
+        for a in self.non_null_chunks(name)? {
             if let Some(v) = a.as_any().downcast_ref::<StringArray>() {
                 out.extend(v.iter().map(|s| s.unwrap_or_default().to_string()));
             } else if let Some(v) = a.as_any().downcast_ref::<LargeStringArray>() {
