@@ -1,6 +1,8 @@
-//! A policy's closed-loop actions against the expert's command, step by step, for the first two
-//! of N evaluation episodes: where the gripper is, how far the grasp point is, what the policy
-//! commands and what the expert would. With `PROBE=1` it also shows, at step 12, how the first
+//! A policy's closed-loop actions against the expert's command, step by step, for the first
+//! `SHOW` (default 2) of N episodes from seed `SEED_START` (default the development seeds,
+//! 2000000; never tune on the evaluation seeds), over at most `STEPS` (default 40) steps:
+//! where the gripper is, how far the grasp point is, what the policy commands and what the
+//! expert would. With `PROBE=1` it also shows, at step 12, how the first
 //! action changes when only the state moves by 5 cm, and on grey images (does the policy use
 //! its state and its views?).
 //!
@@ -28,12 +30,25 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         &device,
         0,
     )?;
-    let seeds: Vec<u64> = (0..n as u64).map(|i| 1_000_000 + i).collect();
+    // The development seeds by default; `SEED_START` picks others.
+    let start: u64 = std::env::var("SEED_START")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(2_000_000);
+    let shown: usize = std::env::var("SHOW")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(2);
+    let steps: usize = std::env::var("STEPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(40);
+    let seeds: Vec<u64> = (0..n as u64).map(|i| start + i).collect();
     let mut env = VecEnv::new(cfg.task, Condition::Clean, &seeds, &cfg.sim)?;
     let mut obs = env.reset();
     policy.reset();
     let mut t = 0;
-    while !env.all_done() && t < 40 {
+    while !env.all_done() && t < steps {
         let frames = policy_frames(&obs);
         if t == 12 && std::env::var("PROBE").is_ok() {
             for dx in [-0.05f32, 0.0, 0.05] {
@@ -68,7 +83,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         let acts = policy.select_action(&frames)?;
         let acts: Vec<[f32; 5]> = acts.iter().map(|a| std::array::from_fn(|k| a[k])).collect();
-        for (i, ep) in env.episodes().iter().enumerate().take(2) {
+        for (i, ep) in env.episodes().iter().enumerate().take(shown) {
+            if ep.done() {
+                continue;
+            }
             let g = ep.gripper();
             let gp = ep.grasp_point();
             let e = expert_command(ep);
