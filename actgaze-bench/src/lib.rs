@@ -14,12 +14,17 @@
 //! - [`Fixture::relevance_parts`]: where the time of one relevance estimate goes.
 //! - [`policy_config`] and [`param_table`]: the network of a config and its parameter names and
 //!   shapes, which `xtask/tests/twin.rs` compares with the PyTorch twin (`bench/twin.py`).
+//! - [`suite`]: all of `cargo xtask bench` behind its argument parsing and backend choice (every
+//!   size's groups, the table, `bench.json`), with [`twin`], the PyTorch twin's process driver.
 //!
 //! The timed closures `expect` on errors: their inputs were built and checked by
 //! [`Fixture::new`], so an error inside a timed step is a bug, not a bad input. Nothing here
 //! asserts a time.
 
 use std::time::Instant;
+
+pub mod suite;
+pub mod twin;
 
 use actgaze_core::{ExperimentConfig, MultiViewImage};
 use actgaze_gaze::{GazeHead, GazeHeadConfig};

@@ -74,17 +74,9 @@ pub enum CoreError {
         /// The encoder's message.
         message: String,
     },
-    /// Reading or writing a file failed.
-    #[error("{op} {path}: {source}")]
-    Io {
-        /// What was being done ("read", "write", "rename", ...).
-        op: &'static str,
-        /// The file involved.
-        path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: std::io::Error,
-    },
+    /// Reading or writing a file failed, naming the operation and the file.
+    #[error(transparent)]
+    Io(#[from] crate::io::IoError),
     /// A JSON document (metadata, manifest, statistics) that cannot be parsed.
     #[error("cannot parse JSON {path}: {message}")]
     Json {

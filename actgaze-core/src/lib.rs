@@ -3,8 +3,10 @@
 //! interventions (camera mask, region blur), the normalizations that turn relevance responses
 //! `r_t(S)` into distributions `q_{t,v}` and camera weights `w_{t,v}`, the Ground-Truth Alignment
 //! Score `S_GT`, per-dimension state/action normalizers, the noise model of an external object
-//! detector on exact boxes ([`detector`]), the experiment configuration, and the run-directory
-//! layout, training stages and Stage I's convergence check shared by training and evaluation.
+//! detector on exact boxes ([`detector`]), the experiment configuration, the run-directory
+//! layout, training stages and Stage I's convergence check shared by training and evaluation,
+//! and the one file-I/O error of the workspace ([`IoError`], in [`io`]) with the checkpoint files'
+//! shared checks ([`checkpoint`]).
 //!
 //! Architecture invariant: this crate depends on no other actgaze crate and never on burn. The
 //! pure-Rust functions here are the reference that tensor implementations are tested against.
@@ -26,12 +28,14 @@
 //! ```
 
 pub mod candidates;
+pub mod checkpoint;
 pub mod config;
 pub mod convergence;
 pub mod detector;
 pub mod error;
 pub mod grid;
 pub mod image;
+pub mod io;
 pub mod normalizer;
 pub mod relevance_norm;
 pub mod run;
@@ -44,6 +48,7 @@ pub use detector::{DetectorNoise, NormBox, box_iou};
 pub use error::{CoreError, Result};
 pub use grid::{GRID, PATCHES_PER_VIEW, PatchGrid, PatchIndex};
 pub use image::{Intervention, MaskFill, MultiViewImage};
+pub use io::IoError;
 pub use normalizer::{NormKind, NormStats, Normalizer};
 pub use sgt::PixelBox;
 pub use stage::Stage;

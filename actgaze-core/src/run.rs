@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{CoreError, Result};
+use crate::io::IoContext;
 
 /// Paths inside a run directory `runs/NAME/`.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -60,6 +61,24 @@ impl RunLayout {
     /// Directory of PNG heatmap overlays.
     pub fn heatmaps(&self) -> PathBuf {
         self.root.join("heatmaps")
+    }
+
+    /// Copies checkpoint `from` of run `src` (weights and JSON, each written atomically) to `to`
+    /// in this run, unless this run already has `to`'s JSON.
+    ///
+    /// # Errors
+    /// [`CoreError::Io`] naming the file that cannot be read or written.
+    pub fn copy_checkpoint_from(&self, src: &RunLayout, from: &str, to: &str) -> Result<()> {
+        if self.checkpoint_meta(to).is_file() {
+            return Ok(());
+        }
+        for (a, b) in [
+            (src.checkpoint(from), self.checkpoint(to)),
+            (src.checkpoint_meta(from), self.checkpoint_meta(to)),
+        ] {
+            atomic_write(&b, &crate::io::read(&a)?)?;
+        }
+        Ok(())
     }
 }
 
@@ -221,33 +240,21 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(|source| CoreError::Io {
-        op: "create directory",
-        path: dir.to_path_buf(),
-        source,
-    })?;
+    crate::io::create_dir_all(dir)?;
     let file_name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
     let tmp = dir.join(format!(".{file_name}.{}.tmp", std::process::id()));
-    let io = |op, source| CoreError::Io {
-        op,
-        path: tmp.clone(),
-        source,
-    };
-    let mut f = std::fs::File::create(&tmp).map_err(|e| io("create", e))?;
-    f.write_all(bytes).map_err(|e| io("write", e))?;
-    f.sync_all().map_err(|e| io("sync", e))?;
+    let mut f = std::fs::File::create(&tmp).io("create", &tmp)?;
+    f.write_all(bytes).io("write", &tmp)?;
+    f.sync_all().io("sync", &tmp)?;
     drop(f);
-    std::fs::rename(&tmp, path).map_err(|source| {
+    let renamed = std::fs::rename(&tmp, path).io("rename into", path);
+    if renamed.is_err() {
         let _ = std::fs::remove_file(&tmp);
-        CoreError::Io {
-            op: "rename into",
-            path: path.to_path_buf(),
-            source,
-        }
-    })
+    }
+    Ok(renamed?)
 }
 
 /// Lowercase hex SHA-256 of `bytes` (the checksum every manifest and checkpoint JSON records).
@@ -293,11 +300,7 @@ pub fn verify_weights(
 /// # Errors
 /// [`CoreError::Io`] or [`CoreError::Json`].
 pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
-    let text = std::fs::read_to_string(path).map_err(|source| CoreError::Io {
-        op: "read",
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let text = crate::io::read_to_string(path)?;
     serde_json::from_str(&text).map_err(|e| CoreError::Json {
         path: path.to_path_buf(),
         message: e.to_string(),

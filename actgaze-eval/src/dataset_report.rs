@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{EvalError, Result};
 use crate::heatmap::write_sheet;
+use crate::markdown::Table;
 use crate::sgt::{Reader, SgtFrame, attention_maps, gaze_maps};
 
 /// `report-dataset.json`.
@@ -153,16 +154,17 @@ pub fn to_markdown(r: &DatasetReport) -> String {
         "# Report: LeRobot dataset {}\n\n{} episodes, {} frames; {} held-out validation frames.\n\n",
         r.dataset, r.episodes, r.frames, r.val_frames
     );
-    s.push_str("| checkpoint | held-out validation action loss |\n|---|---|\n");
+    let mut losses = Table::new(["checkpoint", "held-out validation action loss"]);
     for (name, label) in [
         ("stage1", "Stage I"),
         ("base", "base (Stage I continued)"),
         ("stage3", "ActGaze (Stage III)"),
     ] {
         if let Some(loss) = r.val_loss.get(name) {
-            s.push_str(&format!("| {label} | {loss:.5} |\n"));
+            losses.row([label.to_string(), format!("{loss:.5}")]);
         }
     }
+    s.push_str(&losses.to_string());
     if let Some(d) = r.actgaze_minus_base {
         s.push_str(&format!("\nActGaze - base: {d:+.5}\n"));
     }

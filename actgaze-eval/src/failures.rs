@@ -21,6 +21,8 @@ use actgaze_sim::tasks::YawSymmetry;
 use actgaze_sim::{Episode, EpisodeOutcome, Outcome, Phase};
 use serde::{Deserialize, Serialize};
 
+use crate::markdown::Table;
+
 /// Episodes per [`Outcome`], one field per outcome (named as [`Outcome::as_str`]).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct OutcomeCounts {
@@ -283,21 +285,20 @@ impl Failures {
         if self.methods.is_empty() {
             return String::new();
         }
-        let mut s =
-            format!("\nHow the episodes ended ({condition}), episodes per outcome:\n\n| method |");
-        for o in Outcome::ALL {
-            let _ = write!(s, " {} |", o.describe());
-        }
-        s.push_str(" total |\n|---|");
-        s.push_str(&"---|".repeat(Outcome::ALL.len() + 1));
-        s.push('\n');
+        let mut s = format!("\nHow the episodes ended ({condition}), episodes per outcome:\n\n");
+        let header = std::iter::once("method".to_string())
+            .chain(Outcome::ALL.iter().map(|o| o.describe().to_string()))
+            .chain(std::iter::once("total".to_string()));
+        let mut table = Table::new(header);
         for (k, m) in &self.methods {
-            let _ = write!(s, "| {k} |");
-            for o in Outcome::ALL {
-                let _ = write!(s, " {} |", m.outcomes.get(o));
-            }
-            let _ = writeln!(s, " {} |", m.episodes);
+            let counts = Outcome::ALL.iter().map(|&o| m.outcomes.get(o).to_string());
+            table.row(
+                std::iter::once(k.clone())
+                    .chain(counts)
+                    .chain(std::iter::once(m.episodes.to_string())),
+            );
         }
+        s.push_str(&table.to_string());
         let capture = match &self.capture {
             Some(c) if c.varies() => format!(
                 "capture range {:.2} mm, the median of {:.2}-{:.2} mm over the seeds",

@@ -14,6 +14,7 @@
 //! - [`dataset_report`]: the report of a run on a foreign LeRobot dataset (held-out
 //!   validation action loss and heatmaps; no S_GT without ground truth, no success without the
 //!   simulator).
+//! - [`markdown`]: the reports' Markdown tables.
 //! - [`plot`]: `loss-<stage>.svg` loss curves from a run's `metrics.jsonl`, and the contact plot.
 //!
 //! Architecture invariant: imports policy, gaze, sim and core, never train or xtask; it reads
@@ -31,6 +32,7 @@ pub mod dataset_report;
 pub mod error;
 pub mod failures;
 pub mod heatmap;
+pub mod markdown;
 pub mod plot;
 pub mod report;
 pub mod reproduction;

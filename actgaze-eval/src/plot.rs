@@ -41,11 +41,7 @@ pub struct MetricRow {
 /// 1-based line number when a line is not a [`MetricLine`] (a JSON object with a string
 /// `stage`, a non-negative integer `step` and numeric or `null` values).
 pub fn read_metrics(path: &Path) -> Result<BTreeMap<String, Vec<MetricRow>>> {
-    let text = std::fs::read_to_string(path).map_err(|source| CoreError::Io {
-        op: "read",
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let text = actgaze_core::io::read_to_string(path).map_err(CoreError::from)?;
     parse_metrics(&text, path)
 }
 
@@ -95,17 +91,10 @@ pub fn write_loss_curves(run_dir: &Path) -> Result<Vec<PathBuf>> {
 /// As [`read_metrics`]; [`CoreError::Io`] when a file cannot be written.
 pub fn write_loss_curves_into(run_dir: &Path, out_dir: &Path) -> Result<Vec<PathBuf>> {
     let metrics = run_dir.join("metrics.jsonl");
-    let text = match std::fs::read_to_string(&metrics) {
+    let text = match actgaze_core::io::read_to_string(&metrics) {
         Ok(text) => text,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
-        Err(source) => {
-            return Err(CoreError::Io {
-                op: "read",
-                path: metrics,
-                source,
-            }
-            .into());
-        }
+        Err(e) if e.is_not_found() => return Ok(Vec::new()),
+        Err(e) => return Err(CoreError::from(e).into()),
     };
     let mut written = Vec::new();
     for (stage, rows) in parse_metrics(&text, &metrics)? {

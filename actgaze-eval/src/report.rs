@@ -38,6 +38,7 @@ use crate::closed_loop::evaluate;
 use crate::error::{EvalError, Result};
 use crate::failures::{CaptureRange, Failures, lateral_errors_mm};
 use crate::heatmap::write_sheet;
+use crate::markdown::Table;
 use crate::plot::{ContactRow, contact_svg};
 use crate::sgt::{Reader, SgtRecord, attention_maps, gaze_maps, recompute, score, sgt_frames};
 use crate::stats::{discordant, mcnemar_exact, wilson95};
@@ -612,37 +613,43 @@ pub fn free_stem(dir: &Path, stem: &str) -> String {
 pub fn to_markdown(r: &Report) -> String {
     let mut s = format!("# ActGaze report: {} ({})\n\n", r.task, r.condition);
     s.push_str(&format!(
-        "S_GT over {} held-out expert frames rendered under `{}` (higher is better):\n\n| map | S_GT |\n|---|---|\n",
+        "S_GT over {} held-out expert frames rendered under `{}` (higher is better):\n\n",
         r.s_gt.frames, r.condition
     ));
+    let mut maps = Table::new(["map", "S_GT"]);
     for (key, v) in r.s_gt.maps() {
         if let Some(v) = v {
-            s.push_str(&format!("| {key} | {v:.4} |\n"));
+            maps.row([key.to_string(), format!("{v:.4}")]);
         }
     }
-    s.push_str(&format!("| chance | {:.4} |\n", r.s_gt.chance));
+    maps.row(["chance".to_string(), format!("{:.4}", r.s_gt.chance)]);
+    s.push_str(&maps.to_string());
     s.push_str(&format!(
-        "\nClosed-loop success, {} paired episodes (seeds {}..={}):\n\n| method | success | Wilson 95% |\n|---|---|---|\n",
+        "\nClosed-loop success, {} paired episodes (seeds {}..={}):\n\n",
         r.episodes,
         r.seeds.first().copied().unwrap_or(0),
         r.seeds.last().copied().unwrap_or(0)
     ));
     let grounding = r.method.grounding();
+    let mut success = Table::new(["method", "success", "Wilson 95%"]);
     for (k, v) in r.success.rows() {
         // A grounding baseline's run fills the `actgaze` rows with its own policy.
         let k = match grounding {
             Some(_) if k == ACTGAZE => r.method.as_str(),
             _ => k,
         };
-        s.push_str(&format!(
-            "| {k} | {}/{} ({:.1}%) | [{:.1}%, {:.1}%] |\n",
-            v.successes,
-            v.episodes,
-            100.0 * v.successes as f64 / v.episodes.max(1) as f64,
-            100.0 * v.ci95.0,
-            100.0 * v.ci95.1
-        ));
+        success.row([
+            k.to_string(),
+            format!(
+                "{}/{} ({:.1}%)",
+                v.successes,
+                v.episodes,
+                100.0 * v.successes as f64 / v.episodes.max(1) as f64
+            ),
+            format!("[{:.1}%, {:.1}%]", 100.0 * v.ci95.0, 100.0 * v.ci95.1),
+        ]);
     }
+    s.push_str(&success.to_string());
     if let Some(v) = r.p_values.actgaze_vs_base {
         let name = if grounding.is_some() {
             r.method.as_str()

@@ -32,13 +32,15 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use actgaze_core::config::{BoxLabels, GroundingKind};
+use actgaze_core::config::{BoxLabels, GroundingKind, Method};
 use actgaze_core::run::{atomic_write, read_json, write_json};
+use actgaze_core::stage;
 use actgaze_core::{Condition, ExperimentConfig, Stage, TaskName};
 use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
-use crate::report::{ACTGAZE, BASE, Records, Report, SgtTable, Success};
+use crate::markdown::Table;
+use crate::report::{ACTGAZE, BASE, Methods, Records, Report, SgtTable, Success};
 use crate::stats::{discordant, mcnemar_exact};
 
 /// One experiment of the reproduction.
@@ -157,6 +159,121 @@ impl Experiment {
             Experiment::Round(k) => vec![Experiment::Round(k - 1).id()],
         }
     }
+}
+
+impl Experiment {
+    /// The config the experiment trains with: `cfg` on the experiment's task, and for
+    /// `literal-<task>` the paper's Stage II loss ([`literal_config`]).
+    pub fn config(&self, cfg: &ExperimentConfig) -> ExperimentConfig {
+        let mut c = cfg.clone();
+        c.task = self.task(cfg);
+        match self {
+            Experiment::Literal(_) => literal_config(&c),
+            _ => c,
+        }
+    }
+
+    /// The checkpoints the experiment takes from its task's `main-<task>` run before it trains,
+    /// in order.
+    pub fn inherits(&self) -> Vec<Inherit> {
+        let same = |name: &str, required: bool| Inherit {
+            from: name.into(),
+            to: name.into(),
+            required,
+        };
+        match self {
+            Experiment::Main(_) | Experiment::Robust(_) => vec![],
+            Experiment::NoCf(_) => vec![same(stage::STAGE1, true), same(stage::BASE, true)],
+            // The joint run starts where the main run's Stage I started (its pretraining, when
+            // there is one) and trains for the steps it took plus Stage III's.
+            Experiment::Joint(_) => vec![same(stage::STAGE1, true), same(stage::PRETRAINED, false)],
+            Experiment::Literal(_) | Experiment::Grounding { .. } => {
+                vec![same(stage::STAGE1, true)]
+            }
+            // Round 2 refines the main run's Stage III policy.
+            Experiment::Round(2) => vec![Inherit {
+                from: stage::STAGE3.into(),
+                to: Stage::Refine { round: 2 }.source(),
+                required: true,
+            }],
+            Experiment::Round(_) => vec![],
+        }
+    }
+
+    /// The stages the experiment trains in its run directory, in order (`main-<task>` trains the
+    /// whole pipeline instead; a robustness condition trains nothing).
+    pub fn stages(&self) -> Vec<Stage> {
+        match self {
+            Experiment::Main(_) | Experiment::Robust(_) => vec![],
+            Experiment::NoCf(_) => vec![Stage::GazeActionOnly, Stage::Refine { round: 1 }],
+            Experiment::Joint(_) => vec![Stage::Joint],
+            Experiment::Literal(_) => vec![Stage::Gaze { round: 1 }],
+            Experiment::Round(k) => vec![Stage::Gaze { round: *k }, Stage::Refine { round: *k }],
+            Experiment::Grounding { .. } => self.stage().into_iter().collect(),
+        }
+    }
+
+    /// The condition of the experiment's report.
+    pub fn condition(&self) -> Condition {
+        match self {
+            Experiment::Robust(c) => *c,
+            _ => Condition::Clean,
+        }
+    }
+
+    /// The checkpoints the experiment's report evaluates in `run_dir` (none for `main-<task>`,
+    /// whose pipeline writes its own report).
+    pub fn methods(&self, run_dir: &Path) -> Option<Methods> {
+        let only = |gaze: Option<(&str, &str)>, refined: Option<String>, method| Methods {
+            base: None,
+            gaze: gaze.map(|(g, p)| (g.to_string(), p.to_string())),
+            refined,
+            skip_base_episodes: true,
+            method,
+        };
+        match self {
+            Experiment::Main(_) => None,
+            Experiment::Robust(_) => Some(Methods::standard(run_dir)),
+            Experiment::NoCf(_) => Some(Methods {
+                skip_base_episodes: true,
+                ..Methods::standard(run_dir)
+            }),
+            Experiment::Joint(_) => Some(only(
+                Some((stage::JOINT_GAZE, stage::JOINT)),
+                Some(stage::JOINT.into()),
+                Method::Actgaze,
+            )),
+            // S_GT of the head alone: no closed-loop episodes.
+            Experiment::Literal(_) => Some(only(
+                Some((stage::GAZE, stage::STAGE1)),
+                None,
+                Method::Actgaze,
+            )),
+            Experiment::Round(k) => {
+                let (gaze, refine) = (Stage::Gaze { round: *k }, Stage::Refine { round: *k });
+                Some(Methods {
+                    gaze: Some((gaze.output(), gaze.source())),
+                    ..only(None, Some(refine.output()), Method::Actgaze)
+                })
+            }
+            Experiment::Grounding { kind, .. } => Some(only(
+                None,
+                self.stage().map(|s| s.output()),
+                Method::of(*kind),
+            )),
+        }
+    }
+}
+
+/// A checkpoint an experiment takes from its task's main run ([`Experiment::inherits`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Inherit {
+    /// The checkpoint's name in the main run.
+    pub from: String,
+    /// Its name in the experiment's run.
+    pub to: String,
+    /// Whether the main run must have it (otherwise it is taken only when present).
+    pub required: bool,
 }
 
 /// Every experiment of `cfg`, in scheduling priority: the long chains first (the refinement
@@ -596,47 +713,51 @@ pub fn to_markdown(c: &Combined) -> String {
         ));
     }
     s.push_str("## Table I: S_GT (%) on held-out expert frames\n\n");
-    s.push_str("| task | base attention | gaze head | gaze head (paper loss, camera-mass weight 0) | refined attention | chance | frames |\n|---|---|---|---|---|---|---|\n");
+    let mut t1 = Table::new([
+        "task",
+        "base attention",
+        "gaze head",
+        "gaze head (paper loss, camera-mass weight 0)",
+        "refined attention",
+        "chance",
+        "frames",
+    ]);
     let value = |s: &SgtTable, k: usize| match k {
         3 => Some(s.chance),
         _ => s.maps()[k].1,
     };
+    // The four maps' columns with the paper-loss head's after the gaze head's.
+    let columns = |of: &dyn Fn(usize) -> Option<f64>, paper: Option<f64>| {
+        let mut cells: Vec<String> = (0..4).map(|k| pct(of(k))).collect();
+        cells.insert(2, pct(paper));
+        cells
+    };
     for row in &c.table1 {
-        s.push_str(&format!("| {} |", row.task));
-        for k in 0..4 {
-            s.push_str(&format!(
-                " {} |",
-                pct(row.s_gt.as_ref().and_then(|t| value(t, k)))
-            ));
-            if k == 1 {
-                s.push_str(&format!(" {} |", pct(row.gaze_head_paper_loss)));
-            }
-        }
-        s.push_str(&format!(
-            " {} |\n",
+        let mut cells = vec![row.task.to_string()];
+        cells.extend(columns(
+            &|k| row.s_gt.as_ref().and_then(|t| value(t, k)),
+            row.gaze_head_paper_loss,
+        ));
+        cells.push(
             row.s_gt
                 .as_ref()
-                .map_or("—".into(), |t| t.frames.to_string())
-        ));
+                .map_or("—".into(), |t| t.frames.to_string()),
+        );
+        t1.row(cells);
     }
-    s.push_str("| **avg** |");
-    for k in 0..4 {
-        s.push_str(&format!(
-            " {} |",
-            pct(mean(
+    let mut avg = vec!["**avg**".to_string()];
+    avg.extend(columns(
+        &|k| {
+            mean(
                 c.table1
                     .iter()
-                    .map(|r| r.s_gt.as_ref().and_then(|t| value(t, k)))
-            ))
-        ));
-        if k == 1 {
-            s.push_str(&format!(
-                " {} |",
-                pct(mean(c.table1.iter().map(|r| r.gaze_head_paper_loss)))
-            ));
-        }
-    }
-    s.push_str(" |\n\n");
+                    .map(|r| r.s_gt.as_ref().and_then(|t| value(t, k))),
+            )
+        },
+        mean(c.table1.iter().map(|r| r.gaze_head_paper_loss)),
+    ));
+    t1.row(avg);
+    s.push_str(&format!("{t1}\n"));
     s.push_str(
         "The default gaze head's loss adds a camera-mass term (`gaze.camera_mass_weight`, 1 in \
          every preset) to the paper's Stage II loss; the paper-loss column is a head trained \
@@ -647,49 +768,39 @@ pub fn to_markdown(c: &Combined) -> String {
     s.push_str(
         "## Table II: closed-loop success, base against ActGaze (paired seeds, Wilson 95%)\n\n",
     );
-    s.push_str("| task | base | ActGaze | McNemar p |\n|---|---|---|---|\n");
+    let mut t2 = Table::new(["task", "base", "ActGaze", "McNemar p"]);
     for row in &c.table2 {
-        s.push_str(&format!(
-            "| {} | {} | {} | {} |\n",
-            row.task,
+        t2.row([
+            row.task.to_string(),
             cell(row.base.as_ref()),
             cell(row.actgaze.as_ref()),
-            row.p.map_or("—".into(), |p| format!("{p:.3}"))
-        ));
+            row.p.map_or("—".into(), |p| format!("{p:.3}")),
+        ]);
     }
-    s.push_str(&format!(
-        "| **avg** | {} | {} | |\n\n",
+    t2.row([
+        "**avg**".to_string(),
         pct(mean(c.table2.iter().map(|r| r.base.as_ref().map(rate)))),
-        pct(mean(c.table2.iter().map(|r| r.actgaze.as_ref().map(rate))))
-    ));
+        pct(mean(c.table2.iter().map(|r| r.actgaze.as_ref().map(rate)))),
+    ]);
+    s.push_str(&format!("{t2}\n"));
 
     let table = |s: &mut String,
                  title: &str,
                  cells: &[VariantCell],
                  methods: &[&str],
                  columns: &[String]| {
-        s.push_str(&format!("## {title}\n\n| method |"));
-        for col in columns {
-            s.push_str(&format!(" {col} |"));
-        }
-        s.push_str(" avg | S_GT gaze / attention |\n|---|");
-        for _ in columns {
-            s.push_str("---|");
-        }
-        s.push_str("---|---|\n");
+        let header = std::iter::once("method".to_string())
+            .chain(columns.iter().cloned())
+            .chain(["avg".to_string(), "S_GT gaze / attention".to_string()]);
+        let mut t = Table::new(header);
         for m in methods {
-            s.push_str(&format!("| {m} |"));
             let found: Vec<Option<&VariantCell>> = columns
                 .iter()
                 .map(|col| cells.iter().find(|v| v.method == *m && v.column == *col))
                 .collect();
-            for f in &found {
-                s.push_str(&format!(" {} |", cell(f.map(|v| &v.success))));
-            }
-            s.push_str(&format!(
-                " {} |",
-                pct(mean(found.iter().map(|f| f.map(|v| rate(&v.success)))))
-            ));
+            let mut row = vec![m.to_string()];
+            row.extend(found.iter().map(|f| cell(f.map(|v| &v.success))));
+            row.push(pct(mean(found.iter().map(|f| f.map(|v| rate(&v.success))))));
             let sg: Vec<String> = found
                 .iter()
                 .map(|f| {
@@ -700,9 +811,10 @@ pub fn to_markdown(c: &Combined) -> String {
                     )
                 })
                 .collect();
-            s.push_str(&format!(" {} |\n", sg.join("; ")));
+            row.push(sg.join("; "));
+            t.row(row);
         }
-        s.push('\n');
+        s.push_str(&format!("## {title}\n\n{t}\n"));
     };
     let ablation_cols: Vec<String> =
         c.ablation
@@ -745,16 +857,16 @@ pub fn to_markdown(c: &Combined) -> String {
          distractors never count as relevant).\n\n",
     );
     s.push_str("## Iterative refinement: S_GT (%) and success per round\n\n");
-    s.push_str("| round | S_GT gaze | S_GT attention | success |\n|---|---|---|---|\n");
+    let mut rounds = Table::new(["round", "S_GT gaze", "S_GT attention", "success"]);
     for r in &c.rounds {
-        s.push_str(&format!(
-            "| {} | {} | {} | {} |\n",
-            r.round,
+        rounds.row([
+            r.round.to_string(),
             pct(r.s_gt_gaze),
             pct(r.s_gt_attention),
-            cell(r.success.as_ref())
-        ));
+            cell(r.success.as_ref()),
+        ]);
     }
+    s.push_str(&rounds.to_string());
     s.push_str("\nRound 0 is the base policy, round 1 the standard ActGaze run; S_GT attention is the round's policy attention.\n\n");
     table3_markdown(&mut s, &c.table3);
     s.push_str("## Sources\n\n");
@@ -785,54 +897,48 @@ fn table3_markdown(s: &mut String, rows: &[GroundingRow]) {
         }
     }
     let find = |m: &str, t: &str| rows.iter().find(|r| r.method == m && r.task == t);
-    s.push_str(
-        "## Table III: ActGaze against the visual-grounding baselines (closed-loop success, paired seeds, Wilson 95%)\n\n| method |",
+    let header = std::iter::once("method".to_string())
+        .chain(tasks.iter().map(|t| t.to_string()))
+        .chain(std::iter::once("avg (%)".to_string()));
+    let mut success = Table::new(header);
+    let header = std::iter::once("method".to_string()).chain(
+        tasks
+            .iter()
+            .flat_map(|t| [format!("{t}: p"), format!("{t}: S_GT")]),
     );
-    for t in &tasks {
-        s.push_str(&format!(" {t} |"));
-    }
-    s.push_str(" avg (%) |\n|---|");
-    for _ in &tasks {
-        s.push_str("---|");
-    }
-    s.push_str("---|\n");
+    let mut tests = Table::new(header);
     for m in &methods {
-        s.push_str(&format!("| {m} |"));
         let found: Vec<Option<&GroundingRow>> = tasks.iter().map(|t| find(m, t)).collect();
-        for f in &found {
-            s.push_str(&format!(" {} |", cell(f.and_then(|r| r.success.as_ref()))));
-        }
-        s.push_str(&format!(
-            " {} |\n",
-            pct(mean(
-                found
-                    .iter()
-                    .map(|f| f.and_then(|r| r.success.as_ref()).map(rate))
-            ))
-        ));
-    }
-    s.push_str("\nExact McNemar p against ActGaze on the same seeds, and S_GT (%) of each policy's attention:\n\n| method |");
-    for t in &tasks {
-        s.push_str(&format!(" {t}: p | {t}: S_GT |"));
-    }
-    s.push_str("\n|---|");
-    for _ in &tasks {
-        s.push_str("---|---|");
-    }
-    s.push('\n');
-    for m in &methods {
-        s.push_str(&format!("| {m} |"));
-        for t in &tasks {
-            let r = find(m, t);
-            s.push_str(&format!(
-                " {} | {} |",
+        let mut row = vec![m.to_string()];
+        row.extend(
+            found
+                .iter()
+                .map(|f| cell(f.and_then(|r| r.success.as_ref()))),
+        );
+        row.push(pct(mean(
+            found
+                .iter()
+                .map(|f| f.and_then(|r| r.success.as_ref()).map(rate)),
+        )));
+        success.row(row);
+        let mut row = vec![m.to_string()];
+        for r in &found {
+            row.push(
                 r.and_then(|r| r.p_vs_actgaze)
                     .map_or("—".into(), |p| format!("{p:.3}")),
-                pct(r.and_then(|r| r.s_gt_attention))
-            ));
+            );
+            row.push(pct(r.and_then(|r| r.s_gt_attention)));
         }
-        s.push('\n');
+        tests.row(row);
     }
+    s.push_str(&format!(
+        "## Table III: ActGaze against the visual-grounding baselines (closed-loop success, \
+         paired seeds, Wilson 95%)\n\n{success}"
+    ));
+    s.push_str(&format!(
+        "\nExact McNemar p against ActGaze on the same seeds, and S_GT (%) of each policy's \
+         attention:\n\n{tests}"
+    ));
     s.push_str(
         "\nEach baseline starts from the task's Stage I policy and trains for Stage III's steps on Stage III's batches; its boxes are the object-level boxes of the two objects the instruction names, through the detector-noise model (`grounding.detector`) or exact (oracle).\n\n",
     );

@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::closed_loop::evaluate;
 use crate::error::{EvalError, Result};
+use crate::markdown::Table;
 use crate::stats::{discordant, mcnemar_exact, wilson95};
 
 /// Stage outputs evaluated when present, in report order.
@@ -168,26 +169,30 @@ pub fn to_markdown(r: &SuccessReport) -> String {
         r.seeds.last().copied().unwrap_or(0),
         r.seeds.len()
     );
-    s.push_str("| method | success | rate | Wilson 95% |\n|---|---|---|---|\n");
+    let mut methods = Table::new(["method", "success", "rate", "Wilson 95%"]);
     for m in &r.methods {
-        s.push_str(&format!(
-            "| {} | {}/{} | {:.1}% | [{:.1}%, {:.1}%] |\n",
-            m.method,
-            m.successes,
-            m.episodes,
-            100.0 * m.successes as f64 / m.episodes.max(1) as f64,
-            100.0 * m.ci95.0,
-            100.0 * m.ci95.1
-        ));
+        methods.row([
+            m.method.clone(),
+            format!("{}/{}", m.successes, m.episodes),
+            format!(
+                "{:.1}%",
+                100.0 * m.successes as f64 / m.episodes.max(1) as f64
+            ),
+            format!("[{:.1}%, {:.1}%]", 100.0 * m.ci95.0, 100.0 * m.ci95.1),
+        ]);
     }
+    s.push_str(&methods.to_string());
     if !r.tests.is_empty() {
-        s.push_str("\n| pair | only first | only second | exact McNemar p |\n|---|---|---|---|\n");
+        let mut tests = Table::new(["pair", "only first", "only second", "exact McNemar p"]);
         for t in &r.tests {
-            s.push_str(&format!(
-                "| {} vs {} | {} | {} | {:.4} |\n",
-                t.a, t.b, t.only_a, t.only_b, t.p_value
-            ));
+            tests.row([
+                format!("{} vs {}", t.a, t.b),
+                t.only_a.to_string(),
+                t.only_b.to_string(),
+                format!("{:.4}", t.p_value),
+            ]);
         }
+        s.push_str(&format!("\n{tests}"));
     }
     s
 }

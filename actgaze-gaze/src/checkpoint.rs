@@ -1,13 +1,15 @@
 //! Checkpoints of the gaze head: the weights as safetensors (burn's store) and a JSON beside them
 //! with the head's configuration, the weights' length and SHA-256, and free-form trainer fields.
 //! Both files are written atomically (temporary file, then rename; weights first). Loading
-//! validates the JSON, the weights' length and checksum, and that every parameter was found with
-//! the right shape; every failure names the offending file.
+//! validates the JSON, the weights' length and checksum (the file half shared with the policy's
+//! checkpoints, [`actgaze_core::checkpoint::read_checkpoint`]), and that every parameter was
+//! found with the right shape; every failure names the offending file.
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use actgaze_core::run::{atomic_write, sha256_hex, verify_weights};
+use actgaze_core::checkpoint::{self, WeightsMeta};
+use actgaze_core::run::{atomic_write, sha256_hex};
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
@@ -35,6 +37,22 @@ pub struct GazeCheckpointMeta {
 impl GazeCheckpointMeta {
     /// The current schema version.
     pub const SCHEMA: u32 = 1;
+}
+
+impl WeightsMeta for GazeCheckpointMeta {
+    const SCHEMA: u32 = GazeCheckpointMeta::SCHEMA;
+
+    fn schema(&self) -> u32 {
+        self.schema
+    }
+
+    fn weights_bytes(&self) -> u64 {
+        self.weights_bytes
+    }
+
+    fn weights_sha256(&self) -> &str {
+        &self.weights_sha256
+    }
 }
 
 fn checkpoint_error(path: &Path, reason: impl Into<String>) -> GazeError {
@@ -83,28 +101,12 @@ pub fn save_gaze_head(
 /// [`GazeError::Io`] when it cannot be read; [`GazeError::Checkpoint`] naming `meta` when it does
 /// not parse, has another schema, or holds an impossible configuration.
 pub fn read_gaze_meta(meta: &Path) -> Result<GazeCheckpointMeta> {
-    let text = std::fs::read_to_string(meta).map_err(|source| GazeError::Io {
-        op: "read",
-        path: meta.to_path_buf(),
-        source,
-    })?;
-    let record: GazeCheckpointMeta = serde_json::from_str(&text)
-        .map_err(|e| checkpoint_error(meta, format!("cannot parse JSON: {e}")))?;
-    if record.schema != GazeCheckpointMeta::SCHEMA {
-        return Err(checkpoint_error(
-            meta,
-            format!(
-                "schema {} (expected {})",
-                record.schema,
-                GazeCheckpointMeta::SCHEMA
-            ),
-        ));
-    }
-    record
-        .config
-        .validate()
-        .map_err(|e| checkpoint_error(meta, e.to_string()))?;
-    Ok(record)
+    Ok(checkpoint::read_meta(meta, check_meta)?)
+}
+
+/// The gaze head's own check of its JSON: the configuration can build a head.
+fn check_meta(record: &GazeCheckpointMeta) -> std::result::Result<(), String> {
+    record.config.validate().map_err(|e| e.to_string())
 }
 
 /// Loads a gaze head onto `device` (use `device.autodiff()` to continue training, or call
@@ -118,14 +120,7 @@ pub fn load_gaze_head(
     meta: &Path,
     device: &Device,
 ) -> Result<(GazeHead, GazeCheckpointMeta)> {
-    let record = read_gaze_meta(meta)?;
-    let bytes = std::fs::read(weights).map_err(|source| GazeError::Io {
-        op: "read",
-        path: weights.to_path_buf(),
-        source,
-    })?;
-    verify_weights(&bytes, record.weights_bytes, &record.weights_sha256, meta)
-        .map_err(|reason| checkpoint_error(weights, reason))?;
+    let (record, bytes) = checkpoint::read_checkpoint(weights, meta, check_meta)?;
     let mut head = record.config.init(device)?;
     let mut store = SafetensorsStore::from_bytes(Some(bytes));
     let applied = head

@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use actgaze_core::CoreError;
+use actgaze_core::checkpoint::CheckpointFileError;
 
 /// Everything the gaze head, its losses and its checkpoints reject.
 #[derive(Debug, thiserror::Error)]
@@ -37,17 +38,9 @@ pub enum GazeError {
     /// An error from `actgaze-core` (candidate sets, atomic writes), passed through.
     #[error(transparent)]
     Core(#[from] CoreError),
-    /// Reading a checkpoint file failed.
-    #[error("{op} {path}: {source}")]
-    Io {
-        /// What was being done ("read", ...).
-        op: &'static str,
-        /// The file involved.
-        path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: std::io::Error,
-    },
+    /// Reading a checkpoint file failed, naming the operation and the file.
+    #[error(transparent)]
+    Io(#[from] actgaze_core::IoError),
     /// A checkpoint file that exists but cannot be used: truncated or corrupt weights, JSON that
     /// does not parse, another schema, weights that do not fit the recorded configuration.
     #[error("gaze checkpoint {path}: {reason}")]
@@ -57,6 +50,15 @@ pub enum GazeError {
         /// What is wrong with it.
         reason: String,
     },
+}
+
+impl From<CheckpointFileError> for GazeError {
+    fn from(e: CheckpointFileError) -> Self {
+        match e {
+            CheckpointFileError::Io(e) => GazeError::Io(e),
+            CheckpointFileError::Invalid { path, reason } => GazeError::Checkpoint { path, reason },
+        }
+    }
 }
 
 impl GazeError {

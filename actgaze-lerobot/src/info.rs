@@ -183,11 +183,12 @@ impl Info {
             .collect()
     }
 
-    /// The width of the vector feature `key` (`shape = [n]`) of a float dtype.
+    /// The width `n` of the vector feature `key` (`shape = [n]`, `n >= 1`) of a float dtype.
     ///
     /// # Errors
-    /// [`LeRobotError::MissingKey`] for no such feature, [`LeRobotError::Field`] for another
-    /// dtype or shape.
+    /// [`LeRobotError::MissingKey`] for no such feature, [`LeRobotError::Field`] naming
+    /// `features.<key>.dtype` for another dtype and `features.<key>.shape` for a shape that is
+    /// not one-dimensional (`[]`, `[7, 2]`) or is empty (`[0]`).
     pub fn vector_width(&self, key: &str) -> Result<usize> {
         let f = self.feature(key)?;
         if f.dtype != "float32" && f.dtype != "float64" {
@@ -198,6 +199,11 @@ impl Info {
             ));
         }
         match f.shape.as_slice() {
+            [0] => Err(LeRobotError::field(
+                &self.path,
+                format!("features.{key}.shape"),
+                "[0]: an empty vector, expected at least one value",
+            )),
             [n] => Ok(*n),
             other => Err(LeRobotError::field(
                 &self.path,
@@ -205,6 +211,23 @@ impl Info {
                 format!("{other:?}, expected one dimension [n]"),
             )),
         }
+    }
+}
+
+impl Feature {
+    /// The `width` dimension names of a vector feature: `names` as a list of `width` strings,
+    /// or a one-entry object holding such a list (`{"motors": [...]}`, as some LeRobot
+    /// datasets write); otherwise `<key>.0`, `<key>.1`, ...
+    pub fn vector_names(&self, key: &str, width: usize) -> Vec<String> {
+        let list = match &self.names {
+            Value::Object(m) if m.len() == 1 => m.values().next(),
+            v => Some(v),
+        };
+        let names: Option<Vec<String>> = list
+            .and_then(Value::as_array)
+            .filter(|a| a.len() == width)
+            .and_then(|a| a.iter().map(|n| n.as_str().map(str::to_string)).collect());
+        names.unwrap_or_else(|| (0..width).map(|i| format!("{key}.{i}")).collect())
     }
 }
 
@@ -219,6 +242,26 @@ pub fn fill_template(template: &str, video_key: &str, chunk: i64, file: i64) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn vector_names_come_from_a_list_or_a_one_entry_object_or_are_numbered() {
+        let feature = |names: Value| Feature {
+            dtype: "float32".into(),
+            shape: vec![2],
+            names,
+        };
+        let listed = feature(serde_json::json!(["shoulder", "gripper"]));
+        assert_eq!(listed.vector_names("s", 2), ["shoulder", "gripper"]);
+        let nested = feature(serde_json::json!({"motors": ["shoulder", "gripper"]}));
+        assert_eq!(nested.vector_names("s", 2), ["shoulder", "gripper"]);
+        for other in [
+            Value::Null,
+            serde_json::json!(["only one"]),
+            serde_json::json!([1, 2]),
+        ] {
+            assert_eq!(feature(other).vector_names("s", 2), ["s.0", "s.1"]);
+        }
+    }
 
     #[test]
     fn templates_fill_like_python_format() {

@@ -1,6 +1,7 @@
 //! The reader: a LeRobot v3.0 dataset on disk as the actgaze [`Dataset`] the trainer uses, with
-//! the config's camera, state and action keys, frames resized to the config's side and the
-//! normalization statistics fitted as for the simulator's own data.
+//! the config's camera, state and action keys, the state and action widths of `info.json`,
+//! frames resized to the config's side and the normalization statistics fitted as for the
+//! simulator's own data.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -10,7 +11,7 @@ use actgaze_core::{NormKind, PixelBox, TaskName};
 use actgaze_sim::dataset::fit_norm_stats;
 use actgaze_sim::observation::{MAX_BOXES, VIEWS};
 use actgaze_sim::{
-    ACTION_DIM, CAMERA_NAMES, Dataset, EpisodeRecord, OBJECTS, ObjectBoxes, Phase, STATE_DIM,
+    ACTION_DIM, CAMERA_NAMES, Dataset, EpisodeRecord, OBJECTS, ObjectBoxes, Phase, Rows, STATE_DIM,
 };
 
 use crate::error::{LeRobotError, Result};
@@ -23,14 +24,25 @@ use crate::{
 };
 
 /// Which features of a dataset feed the model, and how the frames are prepared.
+///
+/// The state and action widths are the dataset's own, taken from `info.json`
+/// (`features[state_key].shape = [n]`, `features[action_key].shape = [m]`, any `n, m >= 1`:
+/// a 7-DoF arm and gripper, a bimanual robot's 14) and checked against every parquet row; the
+/// policy trained on it has those widths ([`Dataset::state_names`], [`Dataset::action_names`]).
+/// The simulator's action transforms (the trainer's `policy.action_space = "absolute"` or
+/// `"relative"`, built on its `[x, y, z, yaw, opening]` state and `[dx, dy, dz, dyaw, grip]`
+/// action) apply only to a dataset of the simulator's widths, 5 and 5
+/// ([`Dataset::has_sim_widths`]); the trainer uses any other dataset's actions as recorded. A
+/// dataset exported from the simulator (its `info.json` has the `actgaze` block) must have
+/// the simulator's widths.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ReadConfig {
     /// The video feature of each model view, in [`CAMERA_NAMES`] order (`head`,
     /// `wrist_left`, `wrist_right`), e.g. `observation.images.cam_high` for `head`.
     pub cameras: [String; VIEWS],
-    /// The state feature (a float vector of [`STATE_DIM`] values).
+    /// The state feature: a float vector, as wide as its `info.json` shape says.
     pub state_key: String,
-    /// The action feature (a float vector of [`ACTION_DIM`] values).
+    /// The action feature: a float vector, as wide as its `info.json` shape says.
     pub action_key: String,
     /// Frames are resized to `image_side x image_side`.
     pub image_side: usize,
@@ -98,8 +110,10 @@ struct EpisodeRows {
     timestamp: Vec<f64>,
     frame_index: Vec<i64>,
     task_index: Vec<i64>,
-    state: Vec<[f32; STATE_DIM]>,
-    action: Vec<[f32; ACTION_DIM]>,
+    /// Row-major, `[rows, state width]`.
+    state: Vec<f32>,
+    /// Row-major, `[rows, action width]`.
+    action: Vec<f32>,
     phase: Vec<Phase>,
     gt_boxes: Vec<[Vec<PixelBox>; VIEWS]>,
     object_boxes: Vec<ObjectBoxes>,
@@ -218,10 +232,12 @@ fn boxes_from(values: &[f32]) -> Option<PixelBox> {
     })
 }
 
-/// Reads one data file's rows, grouped by episode index.
+/// Reads one data file's rows, grouped by episode index, with states and actions `widths`
+/// wide.
 fn read_data_file(
     path: &Path,
     cfg: &ReadConfig,
+    (state_dim, action_dim): (usize, usize),
     with_ext: bool,
     scale: f32,
     out: &mut BTreeMap<i64, EpisodeRows>,
@@ -234,8 +250,8 @@ fn read_data_file(
     let task_index = t.i64s("task_index")?;
     // Present and integer, as LeRobot requires; the trainer indexes frames by episode.
     t.i64s("index")?;
-    let state = t.f32_rows(&cfg.state_key, STATE_DIM)?;
-    let action = t.f32_rows(&cfg.action_key, ACTION_DIM)?;
+    let state = t.f32_rows(&cfg.state_key, state_dim)?;
+    let action = t.f32_rows(&cfg.action_key, action_dim)?;
     let ext = if with_ext {
         Some((
             t.i64s(EXT_PHASE)?,
@@ -251,12 +267,10 @@ fn read_data_file(
         rows.timestamp.push(timestamp[i]);
         rows.frame_index.push(frame_index[i]);
         rows.task_index.push(task_index[i]);
-        let mut s = [0f32; STATE_DIM];
-        s.copy_from_slice(&state[i * STATE_DIM..(i + 1) * STATE_DIM]);
-        let mut a = [0f32; ACTION_DIM];
-        a.copy_from_slice(&action[i * ACTION_DIM..(i + 1) * ACTION_DIM]);
-        rows.state.push(s);
-        rows.action.push(a);
+        rows.state
+            .extend_from_slice(&state[i * state_dim..(i + 1) * state_dim]);
+        rows.action
+            .extend_from_slice(&action[i * action_dim..(i + 1) * action_dim]);
         match &ext {
             Some((phase, count, gt, obj)) => {
                 let p = u8::try_from(phase[i]).ok().and_then(Phase::from_index);
@@ -304,9 +318,11 @@ fn read_data_file(
 /// Reads the LeRobot v3.0 dataset in `dir`.
 ///
 /// Order of checks: `info.json` (version first, then its keys), the camera keys against its
-/// video features, the state and action features, the tasks, the episodes' metadata, the data
-/// files' columns (type and length), then each camera's video files, every frame located at
-/// the episode's `from_timestamp` plus the frame's `timestamp`.
+/// video features, the state and action features (a float dtype and a one-dimensional,
+/// non-empty shape `[n]`: the width), the tasks, the episodes' metadata, the data files'
+/// columns (type, and every state and action row as wide as `info.json` says), then each
+/// camera's video files, every frame located at the episode's `from_timestamp` plus the
+/// frame's `timestamp`.
 ///
 /// # Errors
 /// [`LeRobotError`] naming the file and the field of the first problem.
@@ -331,20 +347,33 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
             path: info_path.clone(),
             key: "video_path".into(),
         })?;
-    for (key, dim) in [(&cfg.state_key, STATE_DIM), (&cfg.action_key, ACTION_DIM)] {
-        let width = info.vector_width(key)?;
-        if width != dim {
-            return Err(LeRobotError::field(
-                &info_path,
-                format!("features.{key}.shape"),
-                format!(
-                    "[{width}]; this version of actgaze trains on {dim} dimensions (x, y, z, yaw, \
-                     gripper): map or select the dimensions before training"
-                ),
-            ));
+    let state_dim = info.vector_width(&cfg.state_key)?;
+    let action_dim = info.vector_width(&cfg.action_key)?;
+    let ours = info.actgaze.as_ref();
+    if ours.is_some() {
+        // The simulator's export: its closed-loop evaluation needs the simulator's widths.
+        for (key, width, dim) in [
+            (&cfg.state_key, state_dim, STATE_DIM),
+            (&cfg.action_key, action_dim, ACTION_DIM),
+        ] {
+            if width != dim {
+                return Err(LeRobotError::field(
+                    &info_path,
+                    format!("features.{key}.shape"),
+                    format!(
+                        "[{width}] in a dataset exported from the simulator (its `actgaze` \
+                         block), whose states and actions are {dim} wide"
+                    ),
+                ));
+            }
         }
     }
-    let ours = info.actgaze.as_ref();
+    let state_names = info
+        .feature(&cfg.state_key)?
+        .vector_names(&cfg.state_key, state_dim);
+    let action_names = info
+        .feature(&cfg.action_key)?
+        .vector_names(&cfg.action_key, action_dim);
     let with_ext = ours.is_some()
         && [EXT_PHASE, EXT_GT_COUNT, EXT_GT_BOXES, EXT_OBJECT_BOXES]
             .iter()
@@ -384,7 +413,14 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
     let mut rows: BTreeMap<i64, EpisodeRows> = BTreeMap::new();
     for (c, f) in &files {
         let path = dir.join(fill_template(&info.data_path, "", *c, *f));
-        read_data_file(&path, cfg, with_ext, scale, &mut rows)?;
+        read_data_file(
+            &path,
+            cfg,
+            (state_dim, action_dim),
+            with_ext,
+            scale,
+            &mut rows,
+        )?;
     }
 
     // Decode each camera's files once.
@@ -424,14 +460,14 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
                 ),
             )
         })?;
-        if r.state.len() != e.length {
+        if r.timestamp.len() != e.length {
             return Err(LeRobotError::field(
                 &data_path,
                 "episode_index",
                 format!(
                     "episode {} has {} rows, meta/episodes says length {}",
                     e.index,
-                    r.state.len(),
+                    r.timestamp.len(),
                     e.length
                 ),
             ));
@@ -487,8 +523,8 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
             seed: e.seed.unwrap_or(e.index as u64),
             success: e.success.unwrap_or(true),
             images,
-            states: r.state,
-            actions: r.action,
+            states: Rows::from_flat(state_dim, r.state)?,
+            actions: Rows::from_flat(action_dim, r.action)?,
             phases: r.phase,
             gt_boxes: r.gt_boxes,
             object_boxes: r.object_boxes,
@@ -511,6 +547,8 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
         dataset: Dataset {
             task,
             instruction,
+            state_names,
+            action_names,
             seed,
             sim,
             norm_stats,

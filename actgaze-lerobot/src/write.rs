@@ -1,11 +1,12 @@
-//! The writer: an actgaze [`Dataset`] (the simulator's demonstrations) as a LeRobot v3.0
-//! dataset, built in a temporary directory beside the output and renamed into place.
+//! The writer: an actgaze [`Dataset`] (the simulator's demonstrations, or states and actions of
+//! any widths) as a LeRobot v3.0 dataset, built in a temporary directory beside the output and
+//! renamed into place.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use actgaze_sim::observation::{ACTION_NAMES, MAX_BOXES, STATE_NAMES, VIEWS};
+use actgaze_sim::observation::{MAX_BOXES, VIEWS};
 use actgaze_sim::{CAMERA_NAMES, Dataset, OBJECTS};
 use arrow_array::builder::{ListBuilder, StringBuilder};
 use arrow_array::{Array, ArrayRef, Float32Array, Float64Array, Int64Array, LargeStringArray};
@@ -57,8 +58,9 @@ fn box_names(per_view: usize, label: &str) -> Value {
     json!(out)
 }
 
-/// The `features` of a dataset written from the simulator at `side` pixels and `fps`.
-fn features(side: usize, fps: u32, cfg: &WriteConfig) -> Map<String, Value> {
+/// The `features` of `data` written at `fps`.
+fn features(data: &Dataset, fps: u32, cfg: &WriteConfig) -> Map<String, Value> {
+    let side = data.image_side();
     let mut f = Map::new();
     for cam in CAMERA_NAMES {
         f.insert(
@@ -82,11 +84,11 @@ fn features(side: usize, fps: u32, cfg: &WriteConfig) -> Map<String, Value> {
     }
     f.insert(
         STATE_KEY.into(),
-        json!({"dtype": "float32", "shape": [STATE_NAMES.len()], "names": names(&STATE_NAMES)}),
+        json!({"dtype": "float32", "shape": [data.state_dim()], "names": data.state_names}),
     );
     f.insert(
         ACTION_KEY.into(),
-        json!({"dtype": "float32", "shape": [ACTION_NAMES.len()], "names": names(&ACTION_NAMES)}),
+        json!({"dtype": "float32", "shape": [data.action_dim()], "names": data.action_names}),
     );
     f.insert(
         EXT_PHASE.into(),
@@ -149,14 +151,17 @@ fn frames_of_camera(data: &Dataset, view: usize) -> Vec<u8> {
 /// Writes `data` into `out` as a LeRobot v3.0 dataset: one data file, one video file per
 /// camera (AV1), the episodes' metadata, the task, the statistics and `info.json`, with the
 /// simulator's extra per-frame columns ([`crate::EXT_GT_BOXES`] and the others) described in
-/// `features` and in `info.json`'s `actgaze` block. The files are written into a temporary
-/// directory beside `out` and renamed into place at the end, so an interrupted write leaves no
-/// half-written dataset.
+/// `features` and in `info.json`'s `actgaze` block. The state and action features are as wide
+/// as [`Dataset::state_names`] and [`Dataset::action_names`]; a dataset of other widths than
+/// the simulator's ([`Dataset::has_sim_widths`]) is not the simulator's demonstrations, so it
+/// gets no `actgaze` block and reads back as a foreign dataset (no boxes, no simulator). The
+/// files are written into a temporary directory beside `out` and renamed into place at the end,
+/// so an interrupted write leaves no half-written dataset.
 ///
 /// # Errors
 /// [`LeRobotError::InvalidArgument`] when `out` exists, the dataset is empty, an episode has no
-/// object boxes, or the fps is not a whole number; video, parquet and I/O errors naming the
-/// file.
+/// object boxes or states or actions of another width than the dataset's names, or the fps is
+/// not a whole number; video, parquet and I/O errors naming the file.
 pub fn write_dataset(data: &Dataset, out: &Path, cfg: &WriteConfig) -> Result<Written> {
     if out.exists() {
         return Err(LeRobotError::invalid(
@@ -171,6 +176,23 @@ pub fn write_dataset(data: &Dataset, out: &Path, cfg: &WriteConfig) -> Result<Wr
         return Err(LeRobotError::invalid(
             "dataset",
             format!("episode {i} has no object boxes (a format-1 dataset): regenerate it"),
+        ));
+    }
+    let widths = (data.state_dim(), data.action_dim());
+    if let Some(i) = data
+        .episodes
+        .iter()
+        .position(|e| (e.states.width(), e.actions.width()) != widths)
+    {
+        return Err(LeRobotError::invalid(
+            "dataset",
+            format!(
+                "episode {i} has states {} and actions {} wide, the dataset's names say {} and {}",
+                data.episodes[i].states.width(),
+                data.episodes[i].actions.width(),
+                widths.0,
+                widths.1
+            ),
         ));
     }
     let fps_f = data.fps();
@@ -269,11 +291,11 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
     let mut stats = Map::new();
     stats.insert(
         STATE_KEY.into(),
-        vector_stats(&f64s(&state), STATE_NAMES.len(), false),
+        vector_stats(&f64s(&state), data.state_dim(), false),
     );
     stats.insert(
         ACTION_KEY.into(),
-        vector_stats(&f64s(&action), ACTION_NAMES.len(), false),
+        vector_stats(&f64s(&action), data.action_dim(), false),
     );
     stats.insert("timestamp".into(), vector_stats(&f64s(&ts), 1, false));
     stats.insert(
@@ -304,8 +326,8 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
     );
     let data_file = root.join(crate::info::fill_template(DATA_PATH, "", 0, 0));
     let columns: Vec<Column> = vec![
-        (STATE_KEY.into(), f32_rows(state, STATE_NAMES.len())),
-        (ACTION_KEY.into(), f32_rows(action, ACTION_NAMES.len())),
+        (STATE_KEY.into(), f32_rows(state, data.state_dim())),
+        (ACTION_KEY.into(), f32_rows(action, data.action_dim())),
         (
             EXT_PHASE.into(),
             Arc::new(Int64Array::from(phase)) as ArrayRef,
@@ -453,7 +475,7 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
     )?;
 
     write_json(&root.join(crate::STATS_PATH), &Value::Object(stats))?;
-    let info = json!({
+    let mut info = json!({
         "codebase_version": CODEBASE_VERSION,
         "robot_type": "actgaze_sim",
         "total_episodes": n_eps,
@@ -466,14 +488,16 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
         "splits": {"train": format!("0:{n_eps}")},
         "data_path": DATA_PATH,
         "video_path": VIDEO_PATH,
-        "features": Value::Object(features(side, fps, cfg)),
-        "actgaze": {
+        "features": Value::Object(features(data, fps, cfg)),
+    });
+    if data.has_sim_widths() {
+        info["actgaze"] = json!({
             "task": data.task.to_string(),
             "seed": data.seed,
             "sim": serde_json::to_value(&data.sim).expect("the sim config serializes"),
             "columns": extension_doc(),
-        },
-    });
+        });
+    }
     write_json(&root.join(crate::INFO_PATH), &info)
 }
 

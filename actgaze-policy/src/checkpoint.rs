@@ -4,14 +4,16 @@
 //! SHA-256, and free-form extra fields for the trainer (step, optimizer position, ...).
 //!
 //! Both files are written atomically (temporary file, then rename), weights first. Loading
-//! validates the JSON, the config, the weights' length and checksum, and that every parameter was
-//! found with the right shape; any failure names the offending file.
+//! validates the JSON, the config, the weights' length and checksum (the file half shared with
+//! the gaze head's checkpoints, [`actgaze_core::checkpoint::read_checkpoint`]), and that every
+//! parameter was found with the right shape; any failure names the offending file.
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
 use actgaze_core::NormStats;
-use actgaze_core::run::{atomic_write, sha256_hex, verify_weights};
+use actgaze_core::checkpoint::{self, WeightsMeta};
+use actgaze_core::run::{atomic_write, sha256_hex};
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
@@ -45,6 +47,22 @@ pub struct CheckpointMeta {
 impl CheckpointMeta {
     /// The current schema version.
     pub const SCHEMA: u32 = 1;
+}
+
+impl WeightsMeta for CheckpointMeta {
+    const SCHEMA: u32 = CheckpointMeta::SCHEMA;
+
+    fn schema(&self) -> u32 {
+        self.schema
+    }
+
+    fn weights_bytes(&self) -> u64 {
+        self.weights_bytes
+    }
+
+    fn weights_sha256(&self) -> &str {
+        &self.weights_sha256
+    }
 }
 
 /// What a checkpoint stores besides the weights.
@@ -151,26 +169,12 @@ pub fn save_checkpoint(
 /// [`PolicyError::Io`] when it cannot be read, [`PolicyError::Checkpoint`] (naming `meta`) when
 /// it does not parse, has another schema, or holds an impossible configuration.
 pub fn read_meta(meta: &Path) -> Result<CheckpointMeta> {
-    let text = std::fs::read_to_string(meta).map_err(|source| PolicyError::Io {
-        op: "read",
-        path: meta.to_path_buf(),
-        source,
-    })?;
-    let record: CheckpointMeta = serde_json::from_str(&text)
-        .map_err(|e| checkpoint_error(meta, format!("cannot parse JSON: {e}")))?;
-    if record.schema != CheckpointMeta::SCHEMA {
-        return Err(checkpoint_error(
-            meta,
-            format!(
-                "schema {} (expected {})",
-                record.schema,
-                CheckpointMeta::SCHEMA
-            ),
-        ));
-    }
-    check_contents(&record.config, &record.tokenizer, &record.norm)
-        .map_err(|e| checkpoint_error(meta, e.to_string()))?;
-    Ok(record)
+    Ok(checkpoint::read_meta(meta, check_meta)?)
+}
+
+/// The policy's own check of its JSON: the config, tokenizer and statistics fit each other.
+fn check_meta(record: &CheckpointMeta) -> std::result::Result<(), String> {
+    check_contents(&record.config, &record.tokenizer, &record.norm).map_err(|e| e.to_string())
 }
 
 /// Loads a checkpoint onto `device` (use `device.autodiff()` to continue training).
@@ -183,14 +187,7 @@ pub fn load_checkpoint(
     meta: &Path,
     device: &Device,
 ) -> Result<(PolicyNet, CheckpointMeta)> {
-    let record = read_meta(meta)?;
-    let bytes = std::fs::read(weights).map_err(|source| PolicyError::Io {
-        op: "read",
-        path: weights.to_path_buf(),
-        source,
-    })?;
-    verify_weights(&bytes, record.weights_bytes, &record.weights_sha256, meta)
-        .map_err(|reason| checkpoint_error(weights, reason))?;
+    let (record, bytes) = checkpoint::read_checkpoint(weights, meta, check_meta)?;
     let mut net = record.config.init(device)?;
     // Partial: a mismatch comes back as lists of paths, reported below with a hint.
     let mut store = SafetensorsStore::from_bytes(Some(bytes)).allow_partial(true);

@@ -2,6 +2,8 @@
 
 use std::path::PathBuf;
 
+use actgaze_core::checkpoint::CheckpointFileError;
+
 /// Everything the policy rejects at its public entry points.
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyError {
@@ -26,17 +28,10 @@ pub enum PolicyError {
         /// The shape that arrived.
         got: String,
     },
-    /// Reading or writing a checkpoint file failed at the operating-system level.
-    #[error("{op} {path}: {source}")]
-    Io {
-        /// What was being done.
-        op: &'static str,
-        /// The file.
-        path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: std::io::Error,
-    },
+    /// Reading or writing a checkpoint file failed at the operating-system level, naming the
+    /// operation and the file.
+    #[error(transparent)]
+    Io(#[from] actgaze_core::IoError),
     /// A checkpoint file that exists but is truncated, corrupt, or does not match its metadata.
     #[error("invalid checkpoint {path}: {reason}")]
     Checkpoint {
@@ -48,6 +43,17 @@ pub enum PolicyError {
     /// An error of `actgaze-core` (atomic writes, normalizers).
     #[error(transparent)]
     Core(#[from] actgaze_core::CoreError),
+}
+
+impl From<CheckpointFileError> for PolicyError {
+    fn from(e: CheckpointFileError) -> Self {
+        match e {
+            CheckpointFileError::Io(e) => PolicyError::Io(e),
+            CheckpointFileError::Invalid { path, reason } => {
+                PolicyError::Checkpoint { path, reason }
+            }
+        }
+    }
 }
 
 impl PolicyError {

@@ -11,7 +11,8 @@
 //! renders and contact sheets ([`viz`]).
 //!
 //! Main types: [`Episode`], [`Expert`], [`Observation`], [`Phase`], [`Dataset`] /
-//! [`EpisodeRecord`], [`VecEnv`] / [`EpisodeOutcome`], [`SimError`].
+//! [`EpisodeRecord`] (states and actions as [`Rows`] of the dataset's widths), [`VecEnv`] /
+//! [`EpisodeOutcome`], [`SimError`].
 //!
 //! Architecture invariant: this crate depends on `actgaze-core` only among the actgaze crates,
 //! and never on burn; it knows nothing about policies, training or evaluation reports.
@@ -120,7 +121,7 @@ pub mod viz;
 pub mod world;
 
 pub use dataset::{
-    DEMO_SEED_LIMIT, Dataset, EpisodeRecord, Manifest, SGT_SEED_OFFSET, Split, demo_seed,
+    DEMO_SEED_LIMIT, Dataset, EpisodeRecord, Manifest, Rows, SGT_SEED_OFFSET, Split, demo_seed,
     eval_seeds, sgt_seeds,
 };
 pub use demonstrator::{Expert, ExpertAction, aligned_episodes, expert_chunk, expert_command};

@@ -7,7 +7,7 @@ use actgaze_core::config::SimConfig;
 use actgaze_core::run::sha256_hex;
 use actgaze_core::{NormKind, TaskName};
 use actgaze_sim::dataset::FORMAT_VERSION;
-use actgaze_sim::{DEMO_SEED_LIMIT, Dataset, OBJECTS, SimError, eval_seeds};
+use actgaze_sim::{DEMO_SEED_LIMIT, Dataset, OBJECTS, Rows, SimError, eval_seeds};
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 
 fn tmp(name: &str) -> PathBuf {
@@ -53,6 +53,57 @@ fn a_dataset_round_trips_exactly_and_generation_is_deterministic() {
         .expect("frame 0");
     assert_eq!(obs.images.as_slice().len(), 3 * 3 * 32 * 32);
     std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn states_and_actions_of_other_widths_round_trip_through_the_shards_and_the_manifest() {
+    let cfg = small();
+    let mut data =
+        Dataset::generate(TaskName::Straw, 2, 3, &cfg, NormKind::ZScore).expect("generates");
+    // A 7-wide state and an 8-wide action: the simulator's values, cycled and shifted per
+    // dimension, so that a dropped or swapped column shows.
+    for ep in &mut data.episodes {
+        let widen = |width: usize, rows: &Rows| {
+            let values = rows
+                .iter()
+                .flat_map(|r| (0..width).map(move |d| r[d % r.len()] + d as f32))
+                .collect();
+            Rows::from_flat(width, values).expect("whole rows")
+        };
+        ep.states = widen(7, &ep.states);
+        ep.actions = widen(8, &ep.actions);
+    }
+    data.state_names = (0..7).map(|i| format!("q{i}")).collect();
+    data.action_names = (0..8).map(|i| format!("a{i}")).collect();
+    data.norm_stats =
+        actgaze_sim::dataset::fit_norm_stats(&data.episodes, NormKind::ZScore).expect("fits");
+    assert_eq!(data.norm_stats.state.dims(), 7);
+    assert_eq!(data.norm_stats.action.dims(), 8);
+    assert!(!data.has_sim_widths());
+    data.episodes_per_shard = 1;
+    let dir = tmp("widths");
+    let manifest = data.write(&dir).expect("writes");
+    assert_eq!(manifest.shapes["state"], "f32 [T, 7]");
+    assert_eq!(manifest.shapes["action"], "f32 [T, 8]");
+    let back = Dataset::read(&dir).expect("reads");
+    assert_eq!(back, data);
+    assert_eq!((back.state_dim(), back.action_dim()), (7, 8));
+    // The simulator's observation holds its own 5-wide state, so a 7-wide one is refused.
+    let err = back.episodes[0]
+        .observation(0, 32, &back.instruction)
+        .expect_err("7 wide");
+    assert!(err.to_string().contains("7 wide"), "{err}");
+    // Episodes of different widths are not one dataset.
+    let mut mixed = data.clone();
+    mixed.episodes[1].actions =
+        Rows::from_flat(5, vec![0.0; 5 * mixed.episodes[1].len()]).expect("whole rows");
+    let err = actgaze_sim::dataset::fit_norm_stats(&mixed.episodes, NormKind::ZScore)
+        .expect_err("mixed widths");
+    assert!(err.to_string().contains("episode 1"), "{err}");
+    let err = mixed.write(&tmp("mixed")).expect_err("mixed widths");
+    assert!(err.to_string().contains("episode 1"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+    std::fs::remove_dir_all(tmp("mixed")).ok();
 }
 
 #[test]

@@ -6,7 +6,6 @@ use std::path::Path;
 use actgaze_core::run::{RunLayout, RunMetadata, write_json};
 use actgaze_core::{ExperimentConfig, TaskName};
 use actgaze_policy::{PolicyNet, PolicyNetConfig, load_checkpoint};
-use actgaze_sim::{ACTION_DIM, STATE_DIM};
 use burn::tensor::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -111,15 +110,33 @@ impl TrainContext {
                 let read = read_lerobot(&cfg, dir)?;
                 if verbose {
                     eprintln!(
-                        "data: LeRobot dataset {} ({} episodes, {} frames, {} fps, ground-truth \
-                         boxes: {}; read in {:.1} s)",
+                        "data: LeRobot dataset {} ({} episodes, {} frames, {} fps, state {} and \
+                         action {} wide, ground-truth boxes: {}; read in {:.1} s)",
                         dir.display(),
                         read.dataset.episodes.len(),
                         read.dataset.frames(),
                         read.fps,
+                        read.dataset.state_dim(),
+                        read.dataset.action_dim(),
                         if read.has_gt_boxes { "yes" } else { "no" },
                         started.elapsed().as_secs_f64()
                     );
+                }
+                if !read.from_simulator && cfg.pretrain.optim.steps > 0 {
+                    // Pretraining regresses the simulator's object poses, replayed from the
+                    // demonstrations; a foreign dataset has neither.
+                    return Err(actgaze_core::CoreError::config(
+                        "pretrain.optim.steps",
+                        format!(
+                            "is {}, but perception pretraining regresses the simulator's object \
+                             poses and {} was not exported from the simulator; set it to 0 (and \
+                             stage1.freeze_vision = false, so Stage I trains the encoder), as \
+                             configs/smoke.toml does",
+                            cfg.pretrain.optim.steps,
+                            dir.display()
+                        ),
+                    )
+                    .into());
                 }
                 let source = DataSource::LeRobot {
                     dir: dir.clone(),
@@ -172,6 +189,17 @@ impl TrainContext {
             Some(found) => found,
         };
         let data = DemoData::new(dataset, &cfg);
+        if verbose && data.recorded_actions && data.action_space.is_target() {
+            let space = format!("{:?}", cfg.policy.action_space).to_lowercase();
+            eprintln!(
+                "data: the actions are used as recorded: policy.action_space = \"{}\" turns the \
+                 simulator's 5-wide pose deltas into targets, and this dataset's state and \
+                 action are {} and {} wide",
+                space,
+                data.dataset.state_dim(),
+                data.dataset.action_dim()
+            );
+        }
         let metrics = MetricsLog::open(&run.metrics())?;
         Ok(TrainContext {
             cfg,
@@ -187,15 +215,23 @@ impl TrainContext {
         })
     }
 
-    /// The policy network configuration of this run.
+    /// The policy network configuration of this run, at the dataset's state and action widths
+    /// (the simulator's 5 and 5, or a LeRobot dataset's own). A dataset whose actions are used as
+    /// recorded ([`DemoData::recorded_actions`]) records `policy.action_space = "delta"` in the
+    /// checkpoint, so that executing the policy returns the actions as they were recorded
+    /// rather than subtracting the state from them as a target-pose policy would.
     pub fn policy_config(&self) -> PolicyNetConfig {
-        PolicyNetConfig::from_experiment(
+        let mut config = PolicyNetConfig::from_experiment(
             &self.cfg,
             VIEWS,
-            STATE_DIM,
-            ACTION_DIM,
+            self.data.dataset.state_dim(),
+            self.data.dataset.action_dim(),
             self.data.tokenizer.vocab_size(),
-        )
+        );
+        if self.data.recorded_actions {
+            config.policy.action_space = actgaze_core::config::ActionSpace::Delta;
+        }
+        config
     }
 
     /// Loads the saved stage output `name` (e.g. `stage1`) onto `device`.

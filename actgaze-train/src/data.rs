@@ -1,13 +1,13 @@
 //! Demonstration data for training: the dataset (generated on first use and cached on disk),
 //! the train/validation split by episode, the instruction tokenizer, and batches of frames with
-//! their normalized action chunks.
+//! their normalized action chunks, at the dataset's state and action widths.
 
 use std::path::{Path, PathBuf};
 
 use actgaze_core::config::{ABSOLUTE_DIMS, ActionSpace};
 use actgaze_core::{Condition, ExperimentConfig, MultiViewImage, NormStats, Normalizer, TaskName};
 use actgaze_policy::{Frame, Observation, Tokenizer, build_observation};
-use actgaze_sim::{ACTION_DIM, Dataset, Episode, EpisodeRecord, Expert, Split};
+use actgaze_sim::{Dataset, Episode, EpisodeRecord, Expert, Split};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng;
 
@@ -25,9 +25,10 @@ pub struct FrameRef {
 /// A training batch.
 #[derive(Debug, Clone)]
 pub struct TrainBatch {
-    /// Images `[batch, views, 3, side, side]`, normalized state `[batch, S]`, instruction tokens.
+    /// Images `[batch, views, 3, side, side]`, normalized state `[batch, S]` (`S` the dataset's
+    /// state width), instruction tokens.
     pub obs: Observation,
-    /// Normalized target action chunks `[batch, chunk, A]`.
+    /// Normalized target action chunks `[batch, chunk, A]` (`A` the dataset's action width).
     pub actions: Tensor<3>,
     /// Which frames the batch holds (named in errors).
     pub frames: Vec<FrameRef>,
@@ -191,40 +192,48 @@ pub fn read_lerobot(cfg: &ExperimentConfig, dir: &Path) -> Result<actgaze_lerobo
     Ok(read)
 }
 
-/// The absolute target of step `t` of `ep`: its state's pose plus its delta label on the first
-/// [`ABSOLUTE_DIMS`] dimensions, the label as it is on the others.
-pub fn absolute_action(ep: &EpisodeRecord, t: usize) -> [f32; ACTION_DIM] {
-    let mut a = ep.actions[t];
-    for (v, s) in a.iter_mut().zip(ep.states[t]).take(ABSOLUTE_DIMS) {
+/// The absolute target of step `t` of `ep` (a simulator episode): its state's pose plus its
+/// delta label on the first [`ABSOLUTE_DIMS`] dimensions, the label as it is on the others.
+pub fn absolute_action(ep: &EpisodeRecord, t: usize) -> Vec<f32> {
+    let mut a = ep.actions[t].to_vec();
+    for (v, s) in a.iter_mut().zip(&ep.states[t]).take(ABSOLUTE_DIMS) {
         *v += s;
     }
     a
 }
 
-/// Step `k` of the chunk that starts at step `t` of `ep` in `space` (unnormalized): the delta
-/// label (a hold past the end), the absolute target, or the target relative to `state_t`.
-pub fn chunk_action(
-    ep: &EpisodeRecord,
-    t: usize,
-    k: usize,
-    space: ActionSpace,
-) -> [f32; ACTION_DIM] {
+/// Step `k` of the chunk that starts at step `t` of `ep` (a simulator episode: 5-wide
+/// `[x, y, z, yaw, opening]` states and `[dx, dy, dz, dyaw, grip]` deltas) in `space`
+/// (unnormalized): the delta label (a hold past the end), the absolute target, or the target
+/// relative to `state_t`. A dataset of other widths takes [`recorded_action`] instead.
+pub fn chunk_action(ep: &EpisodeRecord, t: usize, k: usize, space: ActionSpace) -> Vec<f32> {
     let end = ep.len() - 1;
     match space {
-        ActionSpace::Delta => {
-            let mut hold = [0.0; ACTION_DIM];
-            hold[ACTION_DIM - 1] = ep.actions[end][ACTION_DIM - 1];
-            ep.actions.get(t + k).copied().unwrap_or(hold)
-        }
+        ActionSpace::Delta => match ep.actions.get(t + k) {
+            Some(a) => a.to_vec(),
+            None => {
+                let last = ep.actions.width() - 1;
+                let mut hold = vec![0.0; ep.actions.width()];
+                hold[last] = ep.actions[end][last];
+                hold
+            }
+        },
         ActionSpace::Absolute => absolute_action(ep, (t + k).min(end)),
         ActionSpace::Relative => {
             let mut a = absolute_action(ep, (t + k).min(end));
-            for (v, s) in a.iter_mut().zip(ep.states[t]).take(ABSOLUTE_DIMS) {
+            for (v, s) in a.iter_mut().zip(&ep.states[t]).take(ABSOLUTE_DIMS) {
                 *v -= s;
             }
             a
         }
     }
+}
+
+/// Step `k` of the chunk that starts at step `t` of `ep` as recorded: the action of step
+/// `t + k`, the episode's last action past its end (LeRobot's padding). What the chunks of a
+/// dataset whose widths are not the simulator's hold, whatever `policy.action_space` says.
+pub fn recorded_action(ep: &EpisodeRecord, t: usize, k: usize) -> &[f32] {
+    &ep.actions[(t + k).min(ep.len() - 1)]
 }
 
 /// `at(episode)` at every step of every demonstration, by replaying its recorded expert (the
@@ -247,7 +256,7 @@ pub fn replay_demos<T>(
             let mut expert = Expert::new(rec.seed, &data.sim);
             let mut rows = Vec::with_capacity(rec.len());
             for (t, s) in rec.states.iter().enumerate() {
-                if ep.state() != *s {
+                if ep.state().as_slice() != s {
                     return Err(crate::TrainError::RunDir {
                         path: dir.to_path_buf(),
                         reason: format!(
@@ -279,14 +288,21 @@ pub struct DemoData {
     pub norm: NormStats,
     /// Action chunk length `H`.
     pub chunk: usize,
-    /// What the chunks' actions mean (`policy.action_space`).
+    /// What the chunks' actions mean (`policy.action_space`), for a dataset of the simulator's
+    /// widths; see [`DemoData::recorded_actions`].
     pub action_space: ActionSpace,
+    /// Whether the chunks are the recorded actions ([`recorded_action`]) whatever
+    /// `action_space` says: a dataset whose state or action width is not the simulator's 5
+    /// ([`Dataset::has_sim_widths`]), to which the simulator's pose transforms do not apply.
+    pub recorded_actions: bool,
     train: Vec<FrameRef>,
     val: Vec<FrameRef>,
 }
 
 impl DemoData {
-    /// Prepares `dataset` with the config's split, chunk length and tokenizer.
+    /// Prepares `dataset` with the config's split, chunk length and tokenizer. The chunks are
+    /// in `policy.action_space` for a dataset of the simulator's widths and the recorded
+    /// actions for any other ([`DemoData::recorded_actions`]).
     pub fn new(dataset: Dataset, cfg: &ExperimentConfig) -> Self {
         let split = dataset.split(cfg.data.val_fraction);
         let frames = |eps: &[usize]| -> Vec<FrameRef> {
@@ -299,7 +315,9 @@ impl DemoData {
         let (train, val) = (frames(&split.train), frames(&split.val));
         let mut norm = dataset.norm_stats.clone();
         let space = cfg.policy.action_space;
-        if space.is_target() {
+        // Recorded actions are what the dataset's own statistics were fitted over.
+        let recorded_actions = !dataset.has_sim_widths();
+        if space.is_target() && !recorded_actions {
             // The statistics of what the network outputs: the absolute targets, or every step
             // of every chunk relative to its first state.
             let steps = if space == ActionSpace::Relative {
@@ -307,7 +325,7 @@ impl DemoData {
             } else {
                 1
             };
-            let rows: Vec<[f32; ACTION_DIM]> = dataset
+            let rows: Vec<Vec<f32>> = dataset
                 .episodes
                 .iter()
                 .flat_map(|e| {
@@ -317,13 +335,14 @@ impl DemoData {
                 .collect();
             // The dataset's own statistics were fitted over the same (validated, finite) states
             // and labels, so this fit cannot meet an empty or non-finite row.
-            if let Ok(action) = Normalizer::fit(cfg.data.norm, &rows, ACTION_DIM) {
+            if let Ok(action) = Normalizer::fit(cfg.data.norm, &rows, dataset.action_dim()) {
                 norm.action = action;
             }
         }
         DemoData {
             norm,
             action_space: cfg.policy.action_space,
+            recorded_actions,
             tokenizer: dataset_tokenizer(cfg.policy.max_language_tokens, &dataset.instruction),
             chunk: cfg.policy.chunk,
             split,
@@ -365,12 +384,18 @@ impl DemoData {
     ///
     /// With [`ActionSpace::Absolute`] step `k` is the target pose `state_{t+k} + delta_{t+k}`
     /// (and the grip command), and the hold past the end is the last target; with
-    /// [`ActionSpace::Relative`] the same target minus `state_t` (see [`chunk_action`]).
+    /// [`ActionSpace::Relative`] the same target minus `state_t` (see [`chunk_action`]). With
+    /// [`DemoData::recorded_actions`] step `k` is the recorded action of step `t + k`, the last
+    /// one past the end ([`recorded_action`]).
     pub fn action_chunk(&self, frame: FrameRef) -> Vec<f32> {
         let ep = &self.dataset.episodes[frame.episode];
-        let mut out = Vec::with_capacity(self.chunk * ACTION_DIM);
+        let mut out = Vec::with_capacity(self.chunk * ep.actions.width());
         for k in 0..self.chunk {
-            out.extend_from_slice(&chunk_action(ep, frame.t, k, self.action_space));
+            if self.recorded_actions {
+                out.extend_from_slice(recorded_action(ep, frame.t, k));
+            } else {
+                out.extend_from_slice(&chunk_action(ep, frame.t, k, self.action_space));
+            }
         }
         self.norm.action.normalize(&mut out);
         out
@@ -429,7 +454,10 @@ impl DemoData {
         let obs = build_observation(&host, &self.tokenizer, &self.norm.state, device)?;
         let actions: Vec<f32> = frames.iter().flat_map(|&f| self.action_chunk(f)).collect();
         let actions = Tensor::from_data(
-            TensorData::new(actions, [frames.len(), self.chunk, ACTION_DIM]),
+            TensorData::new(
+                actions,
+                [frames.len(), self.chunk, self.dataset.action_dim()],
+            ),
             device,
         );
         Ok(TrainBatch {

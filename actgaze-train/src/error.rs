@@ -63,17 +63,9 @@ pub enum TrainError {
         /// Why.
         reason: String,
     },
-    /// A file operation failed.
-    #[error("{op} {path}: {source}")]
-    Io {
-        /// What was being done.
-        op: &'static str,
-        /// The file.
-        path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: std::io::Error,
-    },
+    /// A file operation failed, naming the operation and the file.
+    #[error(transparent)]
+    Io(#[from] actgaze_core::IoError),
 }
 
 /// Result alias of this crate.

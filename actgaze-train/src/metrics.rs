@@ -5,7 +5,9 @@ use std::path::{Path, PathBuf};
 
 pub use actgaze_core::run::MetricLine;
 
-use crate::error::{Result, TrainError};
+use actgaze_core::io::IoContext;
+
+use crate::error::Result;
 
 /// Append-only metric log of a run.
 #[derive(Debug)]
@@ -18,17 +20,13 @@ impl MetricsLog {
     /// Opens (creating) the log for appending.
     ///
     /// # Errors
-    /// [`TrainError::Io`].
+    /// [`crate::TrainError::Io`].
     pub fn open(path: &Path) -> Result<Self> {
         let file = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
             .open(path)
-            .map_err(|source| TrainError::Io {
-                op: "open",
-                path: path.to_path_buf(),
-                source,
-            })?;
+            .io("open", path)?;
         Ok(MetricsLog {
             path: path.to_path_buf(),
             file,
@@ -39,7 +37,7 @@ impl MetricsLog {
     /// checkpoint), so a resumed run logs each step once.
     ///
     /// # Errors
-    /// [`TrainError::Io`].
+    /// [`crate::TrainError::Io`].
     pub fn truncate_stage_after(path: &Path, stage: &str, step: usize) -> Result<()> {
         let Ok(text) = std::fs::read_to_string(path) else {
             return Ok(());
@@ -62,27 +60,19 @@ impl MetricsLog {
     /// Appends one line.
     ///
     /// # Errors
-    /// [`TrainError::Io`].
+    /// [`crate::TrainError::Io`].
     pub fn log(&mut self, line: &MetricLine) -> Result<()> {
         let text = serde_json::to_string(line).expect("a metric line serializes");
-        writeln!(self.file, "{text}").map_err(|source| TrainError::Io {
-            op: "append to",
-            path: self.path.clone(),
-            source,
-        })
+        Ok(writeln!(self.file, "{text}").io("append to", &self.path)?)
     }
 }
 
 /// Reads every line of `stage` from a metrics file (lines that do not parse are skipped).
 ///
 /// # Errors
-/// [`TrainError::Io`].
+/// [`crate::TrainError::Io`].
 pub fn read_stage(path: &Path, stage: &str) -> Result<Vec<MetricLine>> {
-    let text = std::fs::read_to_string(path).map_err(|source| TrainError::Io {
-        op: "read",
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let text = actgaze_core::io::read_to_string(path)?;
     Ok(text
         .lines()
         .filter_map(|l| MetricLine::parse(l).ok())

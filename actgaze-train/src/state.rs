@@ -221,11 +221,7 @@ fn load_slot<M>(
         path: meta.clone(),
         reason: "no trainer state in `extra`".into(),
     })?;
-    let bytes = std::fs::read(&optim_path).map_err(|source| TrainError::Io {
-        op: "read",
-        path: optim_path.clone(),
-        source,
-    })?;
+    let bytes = actgaze_core::io::read(&optim_path)?;
     if state.optim_sha256.as_deref() != Some(sha256_hex(&bytes).as_str()) {
         return Err(TrainError::Resume {
             path: optim_path,

@@ -1,10 +1,12 @@
 //! What the action chunks a policy learns from mean in each `policy.action_space`: delta labels
 //! with a hold past the end, absolute targets, and targets relative to the chunk's first state;
-//! and the normalization fitted over what the network outputs.
+//! the normalization fitted over what the network outputs; and a dataset of other widths than
+//! the simulator's, whose actions are used as recorded.
 
 use actgaze_core::config::{ABSOLUTE_DIMS, ActionSpace};
 use actgaze_core::{ExperimentConfig, TaskName};
-use actgaze_sim::{ACTION_DIM, Dataset};
+use actgaze_sim::dataset::fit_norm_stats;
+use actgaze_sim::{ACTION_DIM, Dataset, Rows};
 use actgaze_train::data::{DemoData, FrameRef, absolute_action, chunk_action};
 
 fn config(space: ActionSpace) -> ExperimentConfig {
@@ -104,4 +106,68 @@ fn chunks_are_normalized_over_what_the_network_outputs() {
             }
         }
     }
+}
+
+/// The simulator's episodes with a 7-wide state and an 8-wide action (a foreign robot's).
+fn wide(cfg: &ExperimentConfig) -> Dataset {
+    let mut data = dataset(cfg);
+    for ep in &mut data.episodes {
+        let widen = |width: usize, rows: &Rows| {
+            let values = rows
+                .iter()
+                .enumerate()
+                .flat_map(|(t, r)| (0..width).map(move |d| r[d % r.len()] + (d + t) as f32))
+                .collect();
+            Rows::from_flat(width, values).expect("whole rows")
+        };
+        ep.states = widen(7, &ep.states);
+        ep.actions = widen(8, &ep.actions);
+    }
+    data.state_names = (0..7).map(|i| format!("q{i}")).collect();
+    data.action_names = (0..8).map(|i| format!("a{i}")).collect();
+    data.norm_stats = fit_norm_stats(&data.episodes, cfg.data.norm).expect("fits");
+    data
+}
+
+#[test]
+fn a_dataset_of_other_widths_is_batched_at_its_widths_with_its_actions_as_recorded() {
+    for space in [
+        ActionSpace::Delta,
+        ActionSpace::Absolute,
+        ActionSpace::Relative,
+    ] {
+        let cfg = config(space);
+        let data = DemoData::new(wide(&cfg), &cfg);
+        assert!(data.recorded_actions, "{space:?}");
+        // The dataset's own statistics: nothing is refitted over transformed chunks.
+        assert_eq!(data.norm, data.dataset.norm_stats, "{space:?}");
+        let h = cfg.policy.chunk;
+        let ep = &data.dataset.episodes[1];
+        let end = ep.len() - 1;
+        // Inside the episode and past its end (the last action repeated).
+        for t in [0, 4, end] {
+            let mut chunk = data.action_chunk(FrameRef { episode: 1, t });
+            assert_eq!(chunk.len(), h * 8);
+            data.norm.action.denormalize(&mut chunk);
+            for (k, step) in chunk.chunks(8).enumerate() {
+                let want = &ep.actions[(t + k).min(end)];
+                for d in 0..8 {
+                    assert!(
+                        (step[d] - want[d]).abs() < 1e-4,
+                        "{space:?} t {t} k {k} dim {d}: {} against {}",
+                        step[d],
+                        want[d]
+                    );
+                }
+            }
+        }
+        let device = burn::tensor::Device::flex();
+        let frames = [FrameRef { episode: 0, t: 1 }, FrameRef { episode: 1, t: 2 }];
+        let batch = data.batch(&frames, &device).expect("batch");
+        assert_eq!(batch.actions.dims(), [2, h, 8], "{space:?}");
+        assert_eq!(batch.obs.state.dims(), [2, 7], "{space:?}");
+    }
+    // The simulator's widths keep the simulator's transforms.
+    let cfg = config(ActionSpace::Absolute);
+    assert!(!DemoData::new(dataset(&cfg), &cfg).recorded_actions);
 }

@@ -278,6 +278,13 @@ pub fn dataset(cfg: &ExperimentConfig, dir: &Path, shards: Option<&Path>) -> any
         if read.has_gt_boxes { "yes" } else { "no" },
         if read.from_simulator { "yes" } else { "no" }
     );
+    println!(
+        "state {} wide ({}), action {} wide ({})",
+        d.state_dim(),
+        d.state_names.join(", "),
+        d.action_dim(),
+        d.action_names.join(", ")
+    );
     println!("state mean {:?}", d.norm_stats.state);
     println!(
         "read in {secs:.2} s: {:.0} frames/s ({} images/s over 3 views)",

@@ -5,7 +5,6 @@
 //! Nothing imports this crate; it is the only place that uses `anyhow`.
 
 mod backend;
-mod bench;
 mod commands;
 mod reproduce;
 mod tidy;
@@ -231,12 +230,30 @@ struct BenchArgs {
     iters: usize,
     /// Model sizes: `quick` (configs/quick.toml) and `probe` (configs/bench-probe.toml).
     #[arg(long, value_enum, value_delimiter = ',', default_value = "quick,probe")]
-    sizes: Vec<bench::Size>,
+    sizes: Vec<BenchSize>,
     /// Skip the PyTorch twin (bench/twin.py; it installs torch into bench/.venv on first use).
     #[arg(long)]
     no_twin: bool,
     #[command(flatten)]
     backend: BackendArgs,
+}
+
+/// A model size of `cargo xtask bench` ([`actgaze_bench::suite::Size`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum BenchSize {
+    /// The quick preset (`configs/quick.toml`).
+    Quick,
+    /// The small probe model (`configs/bench-probe.toml`).
+    Probe,
+}
+
+impl From<BenchSize> for actgaze_bench::suite::Size {
+    fn from(size: BenchSize) -> Self {
+        match size {
+            BenchSize::Quick => Self::Quick,
+            BenchSize::Probe => Self::Probe,
+        }
+    }
 }
 
 /// The workspace root (the parent of this crate's manifest directory).
@@ -394,14 +411,25 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             backend::init_threads(args.backend.threads)?;
             let selected = backend::select(args.backend.backend)?;
             println!("{}", selected.banner());
-            let opts = bench::Options {
+            let opts = actgaze_bench::suite::Options {
                 out: args.out,
                 rounds: args.rounds,
                 iters: args.iters,
-                sizes: args.sizes,
+                sizes: args.sizes.into_iter().map(Into::into).collect(),
                 twin: !args.no_twin,
             };
-            bench::run(&opts, &selected, &workspace_root())
+            let backend = actgaze_bench::suite::Backend {
+                device: selected.device.clone(),
+                name: selected.name,
+                description: selected.description.clone(),
+                threads: selected.threads,
+                banner: selected.banner(),
+            };
+            Ok(actgaze_bench::suite::run(
+                &opts,
+                &backend,
+                &workspace_root(),
+            )?)
         }
         Command::Tidy => tidy::run(&workspace_root()),
     }

@@ -16,15 +16,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use actgaze_core::Stage;
-use actgaze_core::config::Method;
 use actgaze_core::run::{RunLayout, atomic_write, write_json};
-use actgaze_core::stage::{BASE, GAZE, JOINT, JOINT_GAZE, PRETRAINED, STAGE1, STAGE3};
 use actgaze_core::{Condition, ExperimentConfig, TaskName};
 use actgaze_eval::report::{Methods, evaluate_and_report};
-use actgaze_eval::reproduction::{
-    Done, Experiment, is_done, literal_config, marker, plan, write_combined,
-};
+use actgaze_eval::reproduction::{Done, Experiment, is_done, marker, plan, write_combined};
 use actgaze_train::recipe;
 use actgaze_train::{RunInfo, TrainContext};
 use anyhow::{Context, bail};
@@ -308,22 +303,6 @@ fn run_info(backend: &SelectedBackend) -> RunInfo {
     }
 }
 
-/// Copies checkpoint `from` of run `src` to `to` in run `dst` (weights and JSON, each written
-/// atomically) unless `dst` already has it.
-fn copy_checkpoint(src: &RunLayout, from: &str, dst: &RunLayout, to: &str) -> anyhow::Result<()> {
-    if dst.checkpoint_meta(to).is_file() {
-        return Ok(());
-    }
-    for (a, b) in [
-        (src.checkpoint(from), dst.checkpoint(to)),
-        (src.checkpoint_meta(from), dst.checkpoint_meta(to)),
-    ] {
-        let bytes = std::fs::read(&a).with_context(|| format!("reading {}", a.display()))?;
-        atomic_write(&b, &bytes)?;
-    }
-    Ok(())
-}
-
 fn seeds(cfg: &ExperimentConfig) -> anyhow::Result<Vec<u64>> {
     Ok(actgaze_sim::eval_seeds(
         cfg.eval.seed_start,
@@ -380,99 +359,34 @@ fn run_one(
         }
     }
     println!("{}", backend.banner());
-    let info = run_info(backend);
-    let c = task_config(cfg, exp.task(cfg));
+    let c = exp.config(cfg);
     let dir = exp.run_dir(cfg, out);
-    let stem = exp.report_stem();
-    let prepare =
-        || TrainContext::prepare(c.clone(), &dir, backend.device.clone(), &info, true, true);
-    let main = RunLayout::new(out.join(Experiment::Main(exp.task(cfg)).id()));
-    let methods = match &exp {
-        Experiment::Main(_) => {
-            train(c.clone(), &dir, &ALL, true, backend)?;
-            None
-        }
-        Experiment::NoCf(_) => {
-            let mut ctx = prepare()?;
-            copy_checkpoint(&main, STAGE1, &ctx.run, STAGE1)?;
-            copy_checkpoint(&main, BASE, &ctx.run, BASE)?;
-            recipe::ensure(&mut ctx, Stage::GazeActionOnly, true)?;
-            recipe::ensure(&mut ctx, Stage::Refine { round: 1 }, true)?;
-            let mut methods = Methods::standard(&dir);
-            methods.skip_base_episodes = true;
-            Some(methods)
-        }
-        Experiment::Joint(_) => {
-            // The main run's Stage I (and the pretraining it started from): the joint run
-            // starts where it started and trains for the steps it took plus Stage III's.
-            let mut ctx = prepare()?;
-            copy_checkpoint(&main, STAGE1, &ctx.run, STAGE1)?;
-            if main.checkpoint_meta(PRETRAINED).is_file() {
-                copy_checkpoint(&main, PRETRAINED, &ctx.run, PRETRAINED)?;
+    if let Experiment::Main(_) = exp {
+        train(c.clone(), &dir, &ALL, true, backend)?;
+    } else if !exp.stages().is_empty() {
+        let info = run_info(backend);
+        let mut ctx =
+            TrainContext::prepare(c.clone(), &dir, backend.device.clone(), &info, true, true)?;
+        let main = RunLayout::new(out.join(Experiment::Main(exp.task(cfg)).id()));
+        for inherit in exp.inherits() {
+            if inherit.required || main.checkpoint_meta(&inherit.from).is_file() {
+                ctx.run
+                    .copy_checkpoint_from(&main, &inherit.from, &inherit.to)?;
             }
-            recipe::ensure(&mut ctx, Stage::Joint, true)?;
-            Some(Methods {
-                base: None,
-                gaze: Some((JOINT_GAZE.into(), JOINT.into())),
-                refined: Some(JOINT.into()),
-                skip_base_episodes: true,
-                method: Method::Actgaze,
-            })
         }
-        Experiment::Robust(_) => Some(Methods::standard(&dir)),
-        Experiment::Literal(_) => {
-            // The paper's Stage II loss on the main run's Stage I policy, in its own run
-            // directory (its config differs in `gaze.camera_mass_weight` alone).
-            let lc = literal_config(&c);
-            let mut ctx =
-                TrainContext::prepare(lc, &dir, backend.device.clone(), &info, true, true)?;
-            copy_checkpoint(&main, STAGE1, &ctx.run, STAGE1)?;
-            recipe::ensure(&mut ctx, Stage::Gaze { round: 1 }, true)?;
-            // S_GT of the head alone: no closed-loop episodes.
-            Some(Methods {
-                base: None,
-                gaze: Some((GAZE.into(), STAGE1.into())),
-                refined: None,
-                skip_base_episodes: true,
-                method: Method::Actgaze,
-            })
-        }
-        Experiment::Round(k) => {
-            let mut ctx = prepare()?;
-            let (gaze, refine) = (Stage::Gaze { round: *k }, Stage::Refine { round: *k });
-            if *k == 2 {
-                copy_checkpoint(&main, STAGE3, &ctx.run, &refine.source())?;
-            }
-            recipe::ensure(&mut ctx, gaze, true)?;
-            recipe::ensure(&mut ctx, refine, true)?;
-            Some(Methods {
-                base: None,
-                gaze: Some((gaze.output(), gaze.source())),
-                refined: Some(refine.output()),
-                skip_base_episodes: true,
-                method: Method::Actgaze,
-            })
-        }
-        Experiment::Grounding { kind, .. } => {
-            let mut ctx = prepare()?;
-            let stage = exp.stage().expect("a grounding experiment has a stage");
-            copy_checkpoint(&main, STAGE1, &ctx.run, STAGE1)?;
+        for stage in exp.stages() {
             recipe::ensure(&mut ctx, stage, true)?;
-            Some(Methods {
-                base: None,
-                gaze: None,
-                refined: Some(stage.output()),
-                skip_base_episodes: true,
-                method: Method::of(*kind),
-            })
         }
-    };
-    if let Some(methods) = methods {
-        let condition = match exp {
-            Experiment::Robust(condition) => condition,
-            _ => Condition::Clean,
-        };
-        report(&dir, &stem, condition, &c, &methods, backend)?;
+    }
+    if let Some(methods) = exp.methods(&dir) {
+        report(
+            &dir,
+            &exp.report_stem(),
+            exp.condition(),
+            &c,
+            &methods,
+            backend,
+        )?;
     }
     if !matches!(exp, Experiment::Robust(_)) {
         crate::commands::loss_curves(&dir);

@@ -1,7 +1,8 @@
 //! LeRobot datasets on the command line: `cargo xtask demos --format lerobot` writes one,
 //! `cargo xtask train --dataset` trains the smoke preset on it as a foreign dataset (no
 //! simulator, no ground truth) and reports the held-out validation action loss and heatmaps,
-//! and bad input fails with the file and field named.
+//! a dataset with a 7-wide state and an 8-wide action trains a policy of those widths, and bad
+//! input fails with the file and field named.
 //!
 //! Needs xtask's `lerobot` feature (the system's FFmpeg): `cargo test -p xtask --features lerobot --test lerobot`.
 #![cfg(feature = "lerobot")]
@@ -9,9 +10,11 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use actgaze_core::ExperimentConfig;
-use actgaze_core::run::read_json;
+use actgaze_core::run::{RunLayout, read_json};
+use actgaze_core::{ExperimentConfig, NormKind, TaskName};
 use actgaze_eval::dataset_report::DatasetReport;
+use actgaze_sim::dataset::fit_norm_stats;
+use actgaze_sim::{Dataset, Rows};
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -113,6 +116,110 @@ fn a_foreign_lerobot_dataset_trains_and_reports_validation_loss_and_heatmaps() {
     assert!(
         !dir.join("run2").exists(),
         "a dataset that fails to read leaves no run behind"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `data` with its states widened to 7 and its actions to 8 values per frame (the simulator's
+/// values cycled, each dimension shifted), named like a 7-DoF arm's joints and joint targets
+/// plus a gripper, with `norm` statistics fitted at those widths.
+fn widened(mut data: Dataset, norm: NormKind) -> Dataset {
+    for ep in &mut data.episodes {
+        let widen = |width: usize, rows: &Rows| {
+            let values = rows
+                .iter()
+                .flat_map(|r| (0..width).map(move |d| r[d % r.len()] + 0.1 * d as f32))
+                .collect();
+            Rows::from_flat(width, values).expect("whole rows")
+        };
+        ep.states = widen(7, &ep.states);
+        ep.actions = widen(8, &ep.actions);
+    }
+    data.state_names = (1..=7).map(|i| format!("joint{i}")).collect();
+    data.action_names = (1..=7)
+        .map(|i| format!("joint{i}_target"))
+        .chain(["gripper".to_string()])
+        .collect();
+    data.norm_stats = fit_norm_stats(&data.episodes, norm).expect("statistics");
+    data
+}
+
+#[test]
+fn a_dataset_with_a_7_wide_state_and_an_8_wide_action_trains_a_policy_of_those_widths() {
+    let dir = std::env::temp_dir().join(format!("actgaze-xtask-widths-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let cfg = ExperimentConfig::load(&root().join("configs/smoke.toml")).expect("smoke preset");
+    assert!(
+        cfg.policy.action_space.is_target(),
+        "the preset asks for targets, which do not apply to these widths"
+    );
+    let config = dir.join("smoke.toml");
+    std::fs::write(&config, cfg.to_toml_string()).expect("config");
+    let sim = Dataset::generate(TaskName::Straw, 4, cfg.seed, &cfg.sim, cfg.data.norm)
+        .expect("demonstrations");
+    let data = dir.join("arm7");
+    actgaze_lerobot::write_dataset(
+        &widened(sim, cfg.data.norm),
+        &data,
+        &actgaze_lerobot::WriteConfig::default(),
+    )
+    .expect("writes");
+
+    let run = dir.join("run");
+    let (out, text) = xtask(
+        &["train", "--backend", "cpu"],
+        &[("--config", &config), ("--dataset", &data), ("--out", &run)],
+    );
+    assert!(out.status.success(), "train failed:\n{text}");
+    assert!(text.contains("state 7 and action 8 wide"), "{text}");
+    assert!(text.contains("used as recorded"), "{text}");
+    let layout = RunLayout::new(&run);
+    for name in ["stage1", "base", "stage3"] {
+        let meta: serde_json::Value = read_json(&layout.checkpoint_meta(name)).expect("metadata");
+        assert_eq!(meta["config"]["state_dim"], 7, "{name}");
+        assert_eq!(meta["config"]["action_dim"], 8, "{name}");
+        // Executing it returns the actions as recorded, not targets minus the state.
+        assert_eq!(meta["config"]["policy"]["action_space"], "delta", "{name}");
+        let widths = |v: &serde_json::Value| v.as_array().map_or(0, Vec::len);
+        assert_eq!(widths(&meta["norm"]["state"]["offset"]), 7, "{name}");
+        assert_eq!(widths(&meta["norm"]["action"]["offset"]), 8, "{name}");
+    }
+    let report: DatasetReport = read_json(&run.join("report-dataset.json")).expect("report");
+    for name in ["stage1", "base", "stage3"] {
+        let loss = report.val_loss.get(name).copied().unwrap_or(f64::NAN);
+        assert!(loss.is_finite() && loss > 0.0, "{name}: {loss}");
+    }
+    assert!(!report.heatmaps.is_empty());
+    assert!(
+        !run.join("report.json").exists(),
+        "no simulator on foreign data"
+    );
+
+    // The quick preset pretrains on the simulator's object poses, which this dataset lacks:
+    // refused before a run directory exists.
+    let quick_run = dir.join("quick-run");
+    let (out, text) = xtask(
+        &["train", "--backend", "cpu"],
+        &[
+            ("--config", &root().join("configs/quick.toml")),
+            ("--dataset", &data),
+            ("--out", &quick_run),
+        ],
+    );
+    assert!(
+        !out.status.success(),
+        "pretraining on foreign data:\n{text}"
+    );
+    assert!(text.contains("pretrain.optim.steps"), "{text}");
+    assert!(!quick_run.exists(), "a refused run leaves no directory");
+
+    // `dataset` reads it as training does and says its widths.
+    let (out, text) = xtask(&["dataset"], &[("--config", &config), ("--dataset", &data)]);
+    assert!(out.status.success(), "dataset failed:\n{text}");
+    assert!(
+        text.contains("state 7 wide (joint1, ") && text.contains("action 8 wide (joint1_target, "),
+        "{text}"
     );
     std::fs::remove_dir_all(&dir).ok();
 }

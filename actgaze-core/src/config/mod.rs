@@ -446,7 +446,11 @@ pub struct PolicyConfig {
     /// the same targets minus the state the chunk was planned from (openpi's delta actions).
     /// The default is
     /// `"delta"`, so configs and checkpoints written before this field keep their meaning; the
-    /// presets ask for `"absolute"`.
+    /// presets ask for `"absolute"`. These are transforms of the simulator's layout (`[x, y, z,
+    /// yaw, opening]` states, `[dx, dy, dz, dyaw, grip]` actions): on a dataset whose state or
+    /// action is not 5 wide (a LeRobot dataset of another robot), none of them applies and
+    /// the chunks are its actions as recorded, the episode's last action repeated past its end,
+    /// whatever this field says.
     pub action_space: ActionSpace,
 }
 
@@ -827,11 +831,7 @@ impl ExperimentConfig {
     /// [`CoreError::Io`] when the file cannot be read, [`CoreError::ConfigParse`] when it does
     /// not parse, [`CoreError::Config`] (with the file named) when a value is impossible.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|source| CoreError::Io {
-            op: "read",
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text = crate::io::read_to_string(path)?;
         let cfg = Self::from_toml_str(&text, path)?;
         cfg.validate().map_err(|e| match e {
             CoreError::Config { field, reason, .. } => CoreError::Config {

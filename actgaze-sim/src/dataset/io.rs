@@ -1,13 +1,16 @@
 //! The on-disk dataset format: `manifest.json` plus shards `shard-00000.safetensors`, ...
 //!
 //! Each shard holds, for each of its episodes `ep{index:06}`, the tensors
-//! `.images` u8 `[T, 3, 3, side, side]`, `.state` f32 `[T, 5]`, `.action` f32 `[T, 5]`,
+//! `.images` u8 `[T, 3, 3, side, side]`, `.state` f32 `[T, S]`, `.action` f32 `[T, A]` (`S` and
+//! `A` the lengths of the manifest's `state_names` and `action_names`: 5 and 5 for the
+//! simulator's demonstrations, a foreign dataset's own widths otherwise),
 //! `.phase` u8 `[T]` (index into [`Phase::ALL`]), `.gt_count` u8 `[T, 3]`, `.gt_boxes` f32
 //! `[T, 3, MAX_BOXES, 4]` (`x0, y0, x1, y1`; unused slots are zero), and, from format 2 on, the
 //! object-level boxes ([`crate::objects`]): `.object_visible` u8 `[T, 3, OBJECTS = 2]` (0 or 1)
 //! and `.object_boxes` f32 `[T, 3, 2, 4]` (`x0, y0, x1, y1` in pixels; zero where not visible),
 //! the manipulated object first. The manifest records the format version, task, counts, shapes,
-//! camera names, fps, state/action statistics, the sim config, and per shard its size and
+//! camera names, fps, the state and action names (so their widths), state/action statistics,
+//! the sim config, and per shard its size and
 //! SHA-256. Every file is written atomically and the manifest last (an older manifest is removed
 //! first), so an interrupted write never leaves a dataset that reads as valid.
 //!
@@ -23,12 +26,10 @@ use actgaze_core::run::{atomic_write, read_json, sha256_hex, write_json};
 use actgaze_core::{NormStats, PixelBox, TaskName};
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 
-use super::{Dataset, EpisodeRecord};
+use super::{Dataset, EpisodeRecord, Rows};
 use crate::error::{Result, SimError};
 use crate::objects::{OBJECTS, ObjectBoxes};
-use crate::observation::{
-    ACTION_DIM, ACTION_NAMES, CAMERA_NAMES, MAX_BOXES, Phase, STATE_DIM, STATE_NAMES, VIEWS,
-};
+use crate::observation::{CAMERA_NAMES, MAX_BOXES, Phase, VIEWS};
 
 /// The format version this crate writes (and reads, besides [`FORMAT_VERSION_NO_OBJECTS`]).
 pub const FORMAT_VERSION: u32 = 2;
@@ -57,9 +58,9 @@ pub struct Manifest {
     pub camera_names: Vec<String>,
     /// Frames per second (control frequency).
     pub fps: f32,
-    /// State dimension and names.
+    /// The state's dimension names; their number is the width of every `.state` row.
     pub state_names: Vec<String>,
-    /// Action dimension and names.
+    /// The action's dimension names; their number is the width of every `.action` row.
     pub action_names: Vec<String>,
     /// Most ground-truth boxes per view and frame.
     pub max_boxes: usize,
@@ -107,19 +108,19 @@ fn f32_bytes(values: impl Iterator<Item = f32>) -> Vec<u8> {
     values.flat_map(f32::to_le_bytes).collect()
 }
 
-fn shapes() -> HashMap<String, String> {
+fn shapes(state_dim: usize, action_dim: usize) -> HashMap<String, String> {
     [
-        ("images", "u8 [T, 3, 3, side, side]"),
-        ("state", "f32 [T, 5]"),
-        ("action", "f32 [T, 5]"),
-        ("phase", "u8 [T]"),
-        ("gt_count", "u8 [T, 3]"),
-        ("gt_boxes", "f32 [T, 3, 2, 4]"),
-        ("object_visible", "u8 [T, 3, 2]"),
-        ("object_boxes", "f32 [T, 3, 2, 4]"),
+        ("images", "u8 [T, 3, 3, side, side]".to_string()),
+        ("state", format!("f32 [T, {state_dim}]")),
+        ("action", format!("f32 [T, {action_dim}]")),
+        ("phase", "u8 [T]".into()),
+        ("gt_count", "u8 [T, 3]".into()),
+        ("gt_boxes", "f32 [T, 3, 2, 4]".into()),
+        ("object_visible", "u8 [T, 3, 2]".into()),
+        ("object_boxes", "f32 [T, 3, 2, 4]".into()),
     ]
     .into_iter()
-    .map(|(k, v)| (k.to_string(), v.to_string()))
+    .map(|(k, v)| (k.to_string(), v))
     .collect()
 }
 
@@ -153,14 +154,14 @@ fn encode_shard(
         buffers.push((
             format!("{name}.state"),
             Dtype::F32,
-            vec![t, STATE_DIM],
-            f32_bytes(e.states.iter().flatten().copied()),
+            vec![t, e.states.width()],
+            f32_bytes(e.states.as_flat().iter().copied()),
         ));
         buffers.push((
             format!("{name}.action"),
             Dtype::F32,
-            vec![t, ACTION_DIM],
-            f32_bytes(e.actions.iter().flatten().copied()),
+            vec![t, e.actions.width()],
+            f32_bytes(e.actions.as_flat().iter().copied()),
         ));
         buffers.push((
             format!("{name}.phase"),
@@ -210,9 +211,29 @@ impl Dataset {
     ///
     /// # Errors
     /// [`SimError::InvalidArgument`] when an episode has no object boxes (it was read from a
-    /// format-1 dataset: regenerate it); [`SimError::Io`] / [`SimError::Core`] naming the file on
-    /// I/O failure.
+    /// format-1 dataset: regenerate it) or states or actions of another width than
+    /// [`Dataset::state_names`] and [`Dataset::action_names`] say; [`SimError::Io`] /
+    /// [`SimError::Core`] naming the file on I/O failure.
     pub fn write(&self, dir: &Path) -> Result<Manifest> {
+        let widths = (self.state_dim(), self.action_dim());
+        if let Some(i) = self
+            .episodes
+            .iter()
+            .position(|e| (e.states.width(), e.actions.width()) != widths)
+        {
+            let e = &self.episodes[i];
+            return Err(SimError::invalid(
+                "episodes",
+                format!(
+                    "episode {i} has states {} and actions {} wide, the dataset's names say {} \
+                     and {}",
+                    e.states.width(),
+                    e.actions.width(),
+                    widths.0,
+                    widths.1
+                ),
+            ));
+        }
         if let Some(i) = self.episodes.iter().position(|e| !e.has_object_boxes()) {
             return Err(SimError::invalid(
                 "episodes",
@@ -269,10 +290,10 @@ impl Dataset {
             image_side: side,
             camera_names: CAMERA_NAMES.iter().map(|s| s.to_string()).collect(),
             fps: self.fps(),
-            state_names: STATE_NAMES.iter().map(|s| s.to_string()).collect(),
-            action_names: ACTION_NAMES.iter().map(|s| s.to_string()).collect(),
+            state_names: self.state_names.clone(),
+            action_names: self.action_names.clone(),
             max_boxes: MAX_BOXES,
-            shapes: shapes(),
+            shapes: shapes(widths.0, widths.1),
             seed: self.seed,
             sim: self.sim.clone(),
             norm_stats: self.norm_stats.clone(),
@@ -282,7 +303,8 @@ impl Dataset {
         Ok(manifest)
     }
 
-    /// Reads and validates the dataset in `dir`: format version, camera names, dimensions, every
+    /// Reads and validates the dataset in `dir`: format version, camera names, the state and
+    /// action widths (the number of their names, at least one each), every
     /// shard's size and SHA-256, every tensor's dtype and shape, the object boxes' flags and
     /// extents, and the episode and frame counts. A format-1 dataset reads without object boxes.
     ///
@@ -313,14 +335,15 @@ impl Dataset {
         )?;
         expect(
             "state_names",
-            m.state_names == STATE_NAMES,
-            format!("{:?}, expected {STATE_NAMES:?}", m.state_names),
+            !m.state_names.is_empty(),
+            "empty, expected a name per state dimension".into(),
         )?;
         expect(
             "action_names",
-            m.action_names == ACTION_NAMES,
-            format!("{:?}, expected {ACTION_NAMES:?}", m.action_names),
+            !m.action_names.is_empty(),
+            "empty, expected a name per action dimension".into(),
         )?;
+        let (state_dim, action_dim) = (m.state_names.len(), m.action_names.len());
         expect(
             "max_boxes",
             m.max_boxes == MAX_BOXES,
@@ -333,8 +356,12 @@ impl Dataset {
         )?;
         expect(
             "norm_stats",
-            m.norm_stats.state.dims() == STATE_DIM && m.norm_stats.action.dims() == ACTION_DIM,
-            "wrong dimensions".into(),
+            m.norm_stats.state.dims() == state_dim && m.norm_stats.action.dims() == action_dim,
+            format!(
+                "state {} and action {} dimensions, the names say {state_dim} and {action_dim}",
+                m.norm_stats.state.dims(),
+                m.norm_stats.action.dims()
+            ),
         )?;
         let side = m.image_side;
         let with_objects = m.format_version >= FORMAT_VERSION;
@@ -382,7 +409,8 @@ impl Dataset {
                         format!("{}, expected {}", entry.index, episodes.len()),
                     ));
                 }
-                episodes.push(read_episode(&st, &path, entry, side, with_objects)?);
+                let widths = (state_dim, action_dim);
+                episodes.push(read_episode(&st, &path, entry, side, widths, with_objects)?);
             }
         }
         let frames: usize = episodes.iter().map(EpisodeRecord::len).sum();
@@ -399,6 +427,8 @@ impl Dataset {
         Ok(Dataset {
             task: m.task,
             instruction: m.instruction,
+            state_names: m.state_names,
+            action_names: m.action_names,
             seed: m.seed,
             sim: m.sim,
             norm_stats: m.norm_stats,
@@ -449,6 +479,7 @@ fn read_episode(
     path: &Path,
     entry: &EpisodeEntry,
     side: usize,
+    (state_dim, action_dim): (usize, usize),
     with_objects: bool,
 ) -> Result<EpisodeRecord> {
     let name = format!("ep{:06}", entry.index);
@@ -461,7 +492,7 @@ fn read_episode(
         &[t, VIEWS, 3, side, side],
     )?
     .to_vec();
-    let rows = |field: &str, dims: usize| -> Result<Vec<Vec<f32>>> {
+    let rows = |field: &str, dims: usize| -> Result<Rows> {
         let key = format!("{name}.{field}");
         let v = floats(tensor(st, path, &key, Dtype::F32, &[t, dims])?);
         if let Some(i) = v.iter().position(|x| !x.is_finite()) {
@@ -471,16 +502,10 @@ fn read_episode(
                 format!("non-finite value at {i}"),
             ));
         }
-        Ok(v.chunks_exact(dims).map(<[f32]>::to_vec).collect())
+        Rows::from_flat(dims, v).map_err(|e| SimError::corrupt(path, key, e.to_string()))
     };
-    let states = rows("state", STATE_DIM)?
-        .into_iter()
-        .map(|r| std::array::from_fn(|i| r[i]))
-        .collect();
-    let actions = rows("action", ACTION_DIM)?
-        .into_iter()
-        .map(|r| std::array::from_fn(|i| r[i]))
-        .collect();
+    let states = rows("state", state_dim)?;
+    let actions = rows("action", action_dim)?;
     let key = format!("{name}.phase");
     let phases = tensor(st, path, &key, Dtype::U8, &[t])?
         .iter()

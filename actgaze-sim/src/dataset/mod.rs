@@ -8,6 +8,7 @@
 //! evaluation episode is ever a demonstration.
 
 pub mod io;
+mod rows;
 
 use actgaze_core::config::SimConfig;
 use actgaze_core::{
@@ -19,10 +20,13 @@ use crate::demonstrator::Expert;
 use crate::episode::{Episode, Status};
 use crate::error::{Result, SimError};
 use crate::objects::ObjectBoxes;
-use crate::observation::{ACTION_DIM, Observation, Phase, STATE_DIM, VIEWS, image_from_bytes};
+use crate::observation::{
+    ACTION_DIM, ACTION_NAMES, Observation, Phase, STATE_DIM, STATE_NAMES, VIEWS, image_from_bytes,
+};
 use crate::tasks::instruction;
 
 pub use io::{EpisodeEntry, FORMAT_VERSION, FORMAT_VERSION_NO_OBJECTS, Manifest, ShardEntry};
+pub use rows::Rows;
 
 /// Every demonstration episode seed lies below this; evaluation seeds start at or above it.
 pub const DEMO_SEED_LIMIT: u64 = 1_000_000;
@@ -69,10 +73,12 @@ pub struct EpisodeRecord {
     pub success: bool,
     /// Images `[T, views = 3, 3, side, side]`, bytes (value / 255 is the f32 image).
     pub images: Vec<u8>,
-    /// Robot states `[T, STATE_DIM]`.
-    pub states: Vec<[f32; STATE_DIM]>,
-    /// Expert action labels `[T, ACTION_DIM]`.
-    pub actions: Vec<[f32; ACTION_DIM]>,
+    /// Robot states `[T, state width]`: the simulator's [`STATE_DIM`] (`[x, y, z, yaw,
+    /// opening]`), or a foreign dataset's own width ([`Dataset::state_names`]).
+    pub states: Rows,
+    /// Expert action labels `[T, action width]`: the simulator's [`ACTION_DIM`] (`[dx, dy, dz,
+    /// dyaw, grip]`), or a foreign dataset's own width ([`Dataset::action_names`]).
+    pub actions: Rows,
     /// Phases `[T]`.
     pub phases: Vec<Phase>,
     /// Ground-truth relevance boxes `[T][views]`, pixel coordinates of each view.
@@ -125,11 +131,22 @@ impl EpisodeRecord {
     /// Frame `t` as the [`Observation`] the closed-loop environment would give.
     ///
     /// # Errors
-    /// As [`EpisodeRecord::frame_image`].
+    /// As [`EpisodeRecord::frame_image`]; [`SimError::InvalidArgument`] when the states are not
+    /// the simulator's [`STATE_DIM`] wide (a foreign dataset's).
     pub fn observation(&self, t: usize, side: usize, instruction: &str) -> Result<Observation> {
+        let images = self.frame_image(t, side)?;
+        let state = <[f32; STATE_DIM]>::try_from(&self.states[t]).map_err(|_| {
+            SimError::invalid(
+                "states",
+                format!(
+                    "{} wide; the simulator's observation holds {STATE_DIM}",
+                    self.states.width()
+                ),
+            )
+        })?;
         Ok(Observation {
-            images: self.frame_image(t, side)?,
-            state: self.states[t],
+            images,
+            state,
             instruction: instruction.to_string(),
             phase: self.phases[t],
             gt_boxes: self.gt_boxes[t].clone(),
@@ -144,6 +161,12 @@ pub struct Dataset {
     pub task: TaskName,
     /// The task's instruction.
     pub instruction: String,
+    /// The name of each state dimension, so its length is the state width of every episode:
+    /// the simulator's [`STATE_NAMES`], or a foreign dataset's.
+    pub state_names: Vec<String>,
+    /// The name of each action dimension, so its length is the action width of every episode:
+    /// the simulator's [`ACTION_NAMES`], or a foreign dataset's.
+    pub action_names: Vec<String>,
     /// The dataset seed.
     pub seed: u64,
     /// The simulator settings it was generated with.
@@ -189,8 +212,8 @@ pub fn record_episode_under(
         seed,
         success: false,
         images: Vec::new(),
-        states: Vec::new(),
-        actions: Vec::new(),
+        states: Rows::new(STATE_DIM),
+        actions: Rows::new(ACTION_DIM),
         phases: Vec::new(),
         gt_boxes: Vec::new(),
         object_boxes: Vec::new(),
@@ -199,8 +222,8 @@ pub fn record_episode_under(
         let frame = ep.frame();
         let action = expert.act(&ep);
         rec.images.extend_from_slice(&frame.rgb);
-        rec.states.push(frame.state);
-        rec.actions.push(action.label);
+        rec.states.push(&frame.state);
+        rec.actions.push(&action.label);
         rec.phases.push(frame.phase);
         rec.gt_boxes.push(frame.gt_boxes);
         rec.object_boxes.push(frame.object_boxes);
@@ -210,22 +233,38 @@ pub fn record_episode_under(
     rec
 }
 
-/// Fits the state and action normalizers of `kind` over every frame of `episodes`.
+/// Fits the state and action normalizers of `kind` over every frame of `episodes`, at the
+/// episodes' state and action widths (the first episode's; every other must have the same).
 ///
 /// # Errors
-/// Core errors for no frames or non-finite values.
+/// [`SimError::InvalidArgument`] for episodes of different widths; core errors for no frames
+/// or non-finite values.
 pub fn fit_norm_stats<'a>(
     episodes: impl IntoIterator<Item = &'a EpisodeRecord>,
     kind: NormKind,
 ) -> Result<NormStats> {
-    let (mut s, mut a) = (Vec::new(), Vec::new());
-    for e in episodes {
-        s.extend_from_slice(&e.states);
-        a.extend_from_slice(&e.actions);
+    let (mut s, mut a): (Vec<&[f32]>, Vec<&[f32]>) = (Vec::new(), Vec::new());
+    let mut widths = None;
+    for (i, e) in episodes.into_iter().enumerate() {
+        let w = (e.states.width(), e.actions.width());
+        let first = *widths.get_or_insert(w);
+        if first != w {
+            return Err(SimError::invalid(
+                "episodes",
+                format!(
+                    "episode {i} has states {} and actions {} wide, the first episode {} and {}",
+                    w.0, w.1, first.0, first.1
+                ),
+            ));
+        }
+        s.extend(e.states.iter());
+        a.extend(e.actions.iter());
     }
+    // No episodes: no frames, which the fit refuses.
+    let (ws, wa) = widths.unwrap_or((STATE_DIM, ACTION_DIM));
     Ok(NormStats {
-        state: Normalizer::fit(kind, &s, STATE_DIM)?,
-        action: Normalizer::fit(kind, &a, ACTION_DIM)?,
+        state: Normalizer::fit(kind, &s, ws)?,
+        action: Normalizer::fit(kind, &a, wa)?,
     })
 }
 
@@ -278,6 +317,8 @@ impl Dataset {
         Ok(Dataset {
             task,
             instruction: instruction(task).to_string(),
+            state_names: STATE_NAMES.map(String::from).to_vec(),
+            action_names: ACTION_NAMES.map(String::from).to_vec(),
             seed,
             sim: cfg.clone(),
             norm_stats,
@@ -294,6 +335,23 @@ impl Dataset {
     /// Frames per second of the recordings (the control frequency).
     pub fn fps(&self) -> f32 {
         self.sim.control_hz
+    }
+
+    /// Values per state: the length of [`Dataset::state_names`].
+    pub fn state_dim(&self) -> usize {
+        self.state_names.len()
+    }
+
+    /// Values per action: the length of [`Dataset::action_names`].
+    pub fn action_dim(&self) -> usize {
+        self.action_names.len()
+    }
+
+    /// Whether states and actions have the simulator's widths ([`STATE_DIM`], [`ACTION_DIM`]),
+    /// so the simulator's action transforms (`policy.action_space`: targets from its `[x, y,
+    /// z, yaw]` state and `[dx, dy, dz, dyaw]` deltas) apply to them.
+    pub fn has_sim_widths(&self) -> bool {
+        self.state_dim() == STATE_DIM && self.action_dim() == ACTION_DIM
     }
 
     /// Total number of frames.

@@ -1,11 +1,12 @@
 //! `cargo xtask bench`: the speed ratios (Rust against the PyTorch twin, Stage II against a clean
-//! forward, fused against decomposed kernels, ...), measured in one process.
+//! forward, fused against decomposed kernels, ...), measured in one process. The command line
+//! parses the arguments into [`Options`], picks the backend ([`Backend`]) and calls [`run`].
 //!
 //! For every size (`quick`: `configs/quick.toml`; `probe`: `configs/bench-probe.toml`), on a
 //! [`Fixture`] of that config (real demonstration frames generated in memory):
 //!
-//! - the Rust Stage I training step against the PyTorch twin's (`bench/twin.py serve`, a
-//!   persistent subprocess that times its own steps, so each round times Rust and torch back to
+//! - the Rust Stage I training step against the PyTorch twin's ([`Twin`], `bench/twin.py serve`,
+//!   a persistent subprocess that times its own steps, so each round times Rust and torch back to
 //!   back), with the same batch and thread count;
 //! - the training step's achieved GFLOP/s against a 1024^3 matmul on the same backend;
 //! - the Stage II step (and its relevance estimate) against a clean forward pass;
@@ -14,37 +15,67 @@
 //!
 //! and once, the simulator's three-view frames per second (one thread and the whole pool).
 //! Every comparison is one [`alternate`] group: the cases alternate in rounds, the first case
-//! rotating, and medians are compared. The measurement code is `actgaze_bench`, shared
-//! with `cargo bench -p actgaze-bench --bench stages`. Writes `bench.json` atomically and prints
-//! a table with the machine. A missing or failing twin is reported (with the reason) and the
-//! rest still runs.
+//! rotating, and medians are compared; the same code as `cargo bench -p actgaze-bench --bench
+//! stages`. Writes `bench.json` atomically and prints a table with the machine. A missing or
+//! failing twin is reported (with the reason) and the rest still runs.
 
-use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
-use std::process::{Child, ChildStdin, Command, Stdio};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, channel};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
-use actgaze_bench::{Case, Fixture, MATMUL_N, Timing, alternate, matmul, matmul_gflops, median};
 use actgaze_core::ExperimentConfig;
 use actgaze_core::config::Kernels;
 use actgaze_core::config::SimConfig;
 use actgaze_sim::aligned_episodes;
-use anyhow::Context;
+use burn::tensor::Device;
 use rayon::prelude::*;
 use serde_json::{Value, json};
 
-use crate::backend::SelectedBackend;
+use crate::twin::Twin;
+use crate::{Case, Fixture, MATMUL_N, Timing, alternate, matmul, matmul_gflops, median};
 
 /// Episodes whose frames the simulator case renders per iteration.
 const SIM_EPISODES: usize = 16;
-/// How long the twin may take to start (the first start installs torch into bench/.venv).
-const TWIN_START: Duration = Duration::from_secs(3600);
-/// How long one twin training step may take before the twin counts as hung.
-const TWIN_STEP: Duration = Duration::from_secs(120);
+
+/// Why the benchmark stopped (a twin that cannot run is a result, not an error).
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    /// [`Options`] that ask for nothing to measure.
+    #[error("{0}")]
+    Options(&'static str),
+    /// A config that cannot be loaded, or a `bench.json` that cannot be written.
+    #[error(transparent)]
+    Core(#[from] actgaze_core::CoreError),
+    /// A [`Fixture`] that cannot be built for a size.
+    #[error("preparing the {size} size")]
+    Fixture {
+        /// The size's name.
+        size: &'static str,
+        /// What failed.
+        #[source]
+        source: actgaze_train::TrainError,
+    },
+    /// A timed step that cannot be set up (gaze head, data).
+    #[error(transparent)]
+    Train(#[from] actgaze_train::TrainError),
+}
+
+/// The backend the command line selected, and what it prints and records about it.
+#[derive(Debug, Clone)]
+pub struct Backend {
+    /// The inference device (`.autodiff()` gives the training device).
+    pub device: Device,
+    /// `flex` or `wgpu` (`wgpu` runs the twin on `cuda`).
+    pub name: &'static str,
+    /// Device description, recorded in `bench.json`.
+    pub description: String,
+    /// Worker threads of the host pool, the twin's thread count.
+    pub threads: usize,
+    /// The line the command line printed before it worked, repeated above the table.
+    pub banner: String,
+}
 
 /// A model size of the benchmark.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Size {
     /// The quick preset (`configs/quick.toml`).
     Quick,
@@ -53,14 +84,16 @@ pub enum Size {
 }
 
 impl Size {
-    fn name(self) -> &'static str {
+    /// `quick` or `probe`, as `bench.json` and the table name it.
+    pub fn name(self) -> &'static str {
         match self {
             Size::Quick => "quick",
             Size::Probe => "probe",
         }
     }
 
-    fn config(self) -> &'static str {
+    /// The config file, relative to the workspace root.
+    pub fn config(self) -> &'static str {
         match self {
             Size::Quick => "configs/quick.toml",
             Size::Probe => "configs/bench-probe.toml",
@@ -81,140 +114,6 @@ pub struct Options {
     pub sizes: Vec<Size>,
     /// Run the PyTorch twin.
     pub twin: bool,
-}
-
-/// The PyTorch twin in its persistent mode: `step N` in, one JSON line of timings out.
-struct Twin {
-    child: Child,
-    stdin: ChildStdin,
-    lines: Receiver<String>,
-    /// The twin's `ready` line (torch version, threads, device, parameters).
-    info: Value,
-    /// Why it stopped answering, once it has.
-    error: Option<String>,
-}
-
-impl Twin {
-    /// Starts `python3 bench/twin.py serve` for `config` and waits for it to be ready.
-    fn start(
-        root: &Path,
-        config: &Path,
-        batch: usize,
-        threads: usize,
-        device: &str,
-    ) -> Result<Self, String> {
-        let script = root.join("bench/twin.py");
-        let mut child = Command::new("python3")
-            .arg(&script)
-            .arg("serve")
-            .arg("--config")
-            .arg(config)
-            .args(["--batch", &batch.to_string()])
-            .args(["--threads", &threads.to_string()])
-            .args(["--device", device])
-            .current_dir(root)
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .map_err(|e| match e.kind() {
-                std::io::ErrorKind::NotFound => "python3 is not on PATH".to_string(),
-                _ => format!("cannot start python3 {}: {e}", script.display()),
-            })?;
-        let stdin = child.stdin.take().ok_or("the twin has no stdin")?;
-        let stdout = child.stdout.take().ok_or("the twin has no stdout")?;
-        let (tx, lines) = channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines() {
-                let Ok(line) = line else { break };
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        let mut twin = Twin {
-            child,
-            stdin,
-            lines,
-            info: Value::Null,
-            error: None,
-        };
-        let ready = twin.answer(TWIN_START)?;
-        if ready.get("ready").and_then(Value::as_bool) != Some(true) {
-            return Err(format!("unexpected first line from the twin: {ready}"));
-        }
-        twin.info = ready;
-        Ok(twin)
-    }
-
-    /// The next JSON line, or why there is none.
-    fn answer(&mut self, timeout: Duration) -> Result<Value, String> {
-        let line = match self.lines.recv_timeout(timeout) {
-            Ok(line) => line,
-            Err(RecvTimeoutError::Timeout) => {
-                return Err(format!(
-                    "no answer from the twin within {} s",
-                    timeout.as_secs()
-                ));
-            }
-            Err(RecvTimeoutError::Disconnected) => {
-                let status = self
-                    .child
-                    .wait()
-                    .map_or_else(|e| e.to_string(), |s| s.to_string());
-                return Err(format!(
-                    "the twin exited ({status}); see its messages above"
-                ));
-            }
-        };
-        let value: Value = serde_json::from_str(&line)
-            .map_err(|e| format!("the twin printed `{line}`, not JSON: {e}"))?;
-        if let Some(error) = value.get("error").and_then(Value::as_str) {
-            return Err(error.to_string());
-        }
-        Ok(value)
-    }
-
-    /// Runs `n` twin training steps; their seconds as the twin timed them (empty once failed).
-    fn steps(&mut self, n: usize) -> Vec<f64> {
-        if self.error.is_some() {
-            return Vec::new();
-        }
-        let result = writeln!(self.stdin, "step {n}")
-            .and_then(|()| self.stdin.flush())
-            .map_err(|e| format!("cannot write to the twin: {e}"))
-            .and_then(|()| self.answer(TWIN_STEP * n.max(1) as u32));
-        let times = result.and_then(|v| {
-            v.get("times_s")
-                .and_then(Value::as_array)
-                .map(|a| a.iter().filter_map(Value::as_f64).collect::<Vec<_>>())
-                .filter(|t| t.len() == n)
-                .ok_or_else(|| format!("unexpected answer from the twin: {v}"))
-        });
-        match times {
-            Ok(t) => t,
-            Err(e) => {
-                eprintln!("twin: {e}");
-                self.error = Some(e);
-                Vec::new()
-            }
-        }
-    }
-}
-
-impl Drop for Twin {
-    fn drop(&mut self) {
-        let _ = writeln!(self.stdin, "quit").and_then(|()| self.stdin.flush());
-        let deadline = Instant::now() + Duration::from_secs(10);
-        while Instant::now() < deadline {
-            if let Ok(Some(_)) = self.child.try_wait() {
-                return;
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
 }
 
 /// How the twin fared at one size.
@@ -323,14 +222,16 @@ fn bench_size(
     size: Size,
     root: &Path,
     opts: &Options,
-    selected: &SelectedBackend,
-) -> anyhow::Result<SizeResult> {
+    selected: &Backend,
+) -> Result<SizeResult, BenchError> {
     let path = root.join(size.config());
     let cfg = ExperimentConfig::load(&path)?;
     actgaze_vision::set_kernels(cfg.kernels);
     let started = Instant::now();
-    let fx = Fixture::new(cfg, selected.device.clone())
-        .with_context(|| format!("preparing the {} size", size.name()))?;
+    let fx = Fixture::new(cfg, selected.device.clone()).map_err(|source| BenchError::Fixture {
+        size: size.name(),
+        source,
+    })?;
     eprintln!(
         "{}: {} parameters, batch {}, fixture ready in {:.1} s",
         size.name(),
@@ -401,8 +302,8 @@ fn finish(
     versus: Option<(f64, f64)>,
     rounds: usize,
     iters: usize,
-    selected: &SelectedBackend,
-) -> anyhow::Result<SizeResult> {
+    selected: &Backend,
+) -> Result<SizeResult, BenchError> {
     let name = size.name();
     let peak = medians(&alternate(
         &format!("{name}: training step vs matmul {MATMUL_N}^3"),
@@ -538,10 +439,10 @@ fn cell(v: f64, unit: &str) -> String {
     }
 }
 
-fn print_table(results: &[SizeResult], sim: (f64, f64), machine: &str, selected: &SelectedBackend) {
+fn print_table(results: &[SizeResult], sim: (f64, f64), machine: &str, selected: &Backend) {
     println!();
     println!("cargo xtask bench | {machine}");
-    println!("{}", selected.banner());
+    println!("{}", selected.banner);
     for r in results {
         let twin = match &r.twin {
             TwinOutcome::Off => "off (--no-twin)".to_string(),
@@ -649,14 +550,17 @@ fn print_table(results: &[SizeResult], sim: (f64, f64), machine: &str, selected:
 /// Runs the benchmark (see the module docs).
 ///
 /// # Errors
-/// Config, data or network errors, and a `bench.json` that cannot be written; a twin that
-/// cannot run is reported in the results instead.
-pub fn run(opts: &Options, selected: &SelectedBackend, root: &Path) -> anyhow::Result<()> {
+/// [`BenchError`]: options that ask for nothing, config, data or network errors, and a
+/// `bench.json` that cannot be written; a twin that cannot run is reported in the results
+/// instead.
+pub fn run(opts: &Options, selected: &Backend, root: &Path) -> Result<(), BenchError> {
     if opts.rounds == 0 || opts.iters == 0 {
-        anyhow::bail!("--rounds and --iters must be at least 1");
+        return Err(BenchError::Options(
+            "--rounds and --iters must be at least 1",
+        ));
     }
     if opts.sizes.is_empty() {
-        anyhow::bail!("--sizes names no size (quick, probe)");
+        return Err(BenchError::Options("--sizes names no size (quick, probe)"));
     }
     let started = Instant::now();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
