@@ -6,17 +6,10 @@ use std::path::PathBuf;
 /// Everything that can go wrong reading or writing a LeRobot dataset.
 #[derive(Debug, thiserror::Error)]
 pub enum LeRobotError {
-    /// Reading, writing, renaming or listing a file or directory failed.
-    #[error("{op} {path}: {source}")]
-    Io {
-        /// What was being done ("read", "create directory", ...).
-        op: &'static str,
-        /// The file or directory involved.
-        path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: std::io::Error,
-    },
+    /// Reading, writing, renaming or listing a file or directory failed (the operation and the
+    /// file are named).
+    #[error(transparent)]
+    Io(#[from] actgaze_core::io::IoError),
     /// A JSON file that does not parse.
     #[error("{path}: not valid JSON: {message}")]
     Json {
@@ -142,11 +135,7 @@ impl LeRobotError {
 
     /// A [`LeRobotError::Io`] error.
     pub fn io(op: &'static str, path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        LeRobotError::Io {
-            op,
-            path: path.into(),
-            source,
-        }
+        LeRobotError::Io(actgaze_core::io::IoError::new(op, path, source))
     }
 
     /// A [`LeRobotError::Video`] error.

@@ -24,19 +24,12 @@ const MEAN_BOUND: f64 = 3.0;
 const P99_BOUND: u8 = 32;
 const MAX_BOUND: u8 = 128;
 
-fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("actgaze-lerobot-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    dir
-}
+mod common;
+
+use common::edit_info;
 
 fn sim() -> SimConfig {
-    SimConfig {
-        image_side: 64,
-        supersample: 1,
-        max_steps: 60,
-        ..SimConfig::default()
-    }
+    common::sim(60)
 }
 
 fn dataset() -> Dataset {
@@ -44,14 +37,13 @@ fn dataset() -> Dataset {
 }
 
 fn read_cfg() -> ReadConfig {
-    ReadConfig::actgaze(&sim(), TaskName::Straw, NormKind::ZScore)
+    common::read_cfg(&sim())
 }
 
 /// Writes a small dataset once per test into its own directory.
 fn written(name: &str) -> (Dataset, PathBuf) {
     let data = dataset();
-    let dir = tmp(name);
-    write_dataset(&data, &dir, &WriteConfig::default()).expect("writes");
+    let dir = common::write_to(&data, name);
     (data, dir)
 }
 
@@ -215,21 +207,9 @@ fn writing_over_an_existing_directory_is_refused() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-fn edit_info(dir: &Path, f: impl FnOnce(&mut serde_json::Value)) {
-    let path = dir.join("meta/info.json");
-    let mut v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&path).expect("reads")).expect("json");
-    f(&mut v);
-    std::fs::write(&path, serde_json::to_string_pretty(&v).expect("json")).expect("writes");
-}
-
 /// One dataset for the error tests; each test breaks its own copy.
 fn broken(name: &str, breaker: impl FnOnce(&Path)) -> LeRobotError {
-    let (_, dir) = written(name);
-    breaker(&dir);
-    let err = read_dataset(&dir, &read_cfg()).expect_err("broken dataset is refused");
-    std::fs::remove_dir_all(&dir).ok();
-    err
+    common::refused(&dataset(), name, &read_cfg(), breaker)
 }
 
 #[test]

@@ -20,24 +20,16 @@ use arrow_array::{ArrayRef, ListArray, types::Float32Type};
 const STATE_WIDTH: usize = 7;
 const ACTION_WIDTH: usize = 8;
 
-fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("actgaze-widths-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    dir
-}
+mod common;
+
+use common::{edit_info, tmp};
 
 fn sim() -> SimConfig {
-    SimConfig {
-        // The AV1 encoder takes 64 px and more.
-        image_side: 64,
-        supersample: 1,
-        max_steps: 40,
-        ..SimConfig::default()
-    }
+    common::sim(40)
 }
 
 fn read_cfg() -> ReadConfig {
-    ReadConfig::actgaze(&sim(), TaskName::Straw, NormKind::ZScore)
+    common::read_cfg(&sim())
 }
 
 /// The simulator's episodes (their frames) with 7-wide states and 8-wide actions: every value
@@ -67,8 +59,7 @@ fn wide_dataset() -> Dataset {
 
 fn written(name: &str) -> (Dataset, PathBuf) {
     let data = wide_dataset();
-    let dir = tmp(name);
-    write_dataset(&data, &dir, &WriteConfig::default()).expect("writes");
+    let dir = common::write_to(&data, name);
     (data, dir)
 }
 
@@ -109,20 +100,8 @@ fn a_7_wide_state_and_8_wide_action_read_back_at_their_widths_and_values() {
     assert_eq!(b.norm_stats, data.norm_stats);
 }
 
-fn edit_info(dir: &Path, f: impl FnOnce(&mut serde_json::Value)) {
-    let path = dir.join("meta/info.json");
-    let mut v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&path).expect("reads")).expect("json");
-    f(&mut v);
-    std::fs::write(&path, serde_json::to_string_pretty(&v).expect("json")).expect("writes");
-}
-
 fn refused(name: &str, breaker: impl FnOnce(&Path)) -> LeRobotError {
-    let (_, dir) = written(name);
-    breaker(&dir);
-    let err = read_dataset(&dir, &read_cfg()).expect_err("refused");
-    std::fs::remove_dir_all(&dir).ok();
-    err
+    common::refused(&wide_dataset(), name, &read_cfg(), breaker)
 }
 
 #[test]

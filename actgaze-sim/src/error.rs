@@ -8,17 +8,9 @@ pub enum SimError {
     /// An error of the core crate (config validation, image shapes, JSON, file I/O there).
     #[error(transparent)]
     Core(#[from] actgaze_core::CoreError),
-    /// Reading, writing or listing a file failed.
-    #[error("{op} {path}: {source}")]
-    Io {
-        /// What was being done ("read", "create directory", ...).
-        op: &'static str,
-        /// The file or directory involved.
-        path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: std::io::Error,
-    },
+    /// Reading, writing or listing a file failed (the operation and the file are named).
+    #[error(transparent)]
+    Io(#[from] actgaze_core::io::IoError),
     /// A dataset file whose content disagrees with its manifest or is not what was written:
     /// a wrong checksum, size, tensor shape or dtype, a missing tensor, an invalid value.
     #[error("corrupt dataset file {path}, field `{field}`: {reason}")]

@@ -9,7 +9,7 @@ use actgaze_core::{Condition, PixelBox, TaskName};
 
 use crate::demonstrator::Expert;
 use crate::episode::{Episode, Frame};
-use crate::error::{Result, SimError};
+use crate::error::Result;
 use crate::observation::{CAMERA_NAMES, Phase, VIEWS};
 
 /// An RGB image, interleaved `[height, width, 3]` bytes.
@@ -103,7 +103,7 @@ impl RgbImage {
     /// Encodes the image as PNG and writes it atomically.
     ///
     /// # Errors
-    /// [`SimError::Core`] (PNG encoding or I/O) naming the file.
+    /// [`crate::SimError::Core`] (PNG encoding or I/O) naming the file.
     pub fn write_png(&self, path: &Path) -> Result<()> {
         actgaze_core::run::write_png(path, &self.data, self.width, self.height)?;
         Ok(())
@@ -166,7 +166,8 @@ pub fn expert_frames(
 /// 128 pixels. Returns the paths written.
 ///
 /// # Errors
-/// [`SimError::Core`] for an invalid config, PNG or I/O errors naming the file.
+/// [`crate::SimError::Core`] for an invalid config or a PNG that cannot be written,
+/// [`crate::SimError::Io`] for a directory that cannot be made, naming the file.
 pub fn write_render(
     task: TaskName,
     condition: Condition,
@@ -175,11 +176,7 @@ pub fn write_render(
     cfg: &SimConfig,
 ) -> Result<Vec<PathBuf>> {
     cfg.validate()?;
-    std::fs::create_dir_all(out_dir).map_err(|source| SimError::Io {
-        op: "create directory",
-        path: out_dir.to_path_buf(),
-        source,
-    })?;
+    actgaze_core::io::create_dir_all(out_dir)?;
     let side = cfg.image_side;
     let (frames, _) = expert_frames(task, condition, seed, cfg);
     let stem = format!("{task}_{condition}_s{seed}");

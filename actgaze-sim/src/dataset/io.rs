@@ -22,6 +22,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use actgaze_core::config::SimConfig;
+use actgaze_core::io::IoContext;
 use actgaze_core::run::{atomic_write, read_json, sha256_hex, write_json};
 use actgaze_core::{NormStats, PixelBox, TaskName};
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
@@ -243,18 +244,10 @@ impl Dataset {
                 ),
             ));
         }
-        std::fs::create_dir_all(dir).map_err(|source| SimError::Io {
-            op: "create directory",
-            path: dir.to_path_buf(),
-            source,
-        })?;
+        actgaze_core::io::create_dir_all(dir)?;
         let manifest_path = dir.join(MANIFEST);
         if manifest_path.exists() {
-            std::fs::remove_file(&manifest_path).map_err(|source| SimError::Io {
-                op: "remove",
-                path: manifest_path.clone(),
-                source,
-            })?;
+            std::fs::remove_file(&manifest_path).io("remove", &manifest_path)?;
         }
         let side = self.image_side();
         let per = self.episodes_per_shard.max(1);
@@ -375,11 +368,7 @@ impl Dataset {
                 ));
             }
             let path = dir.join(&shard.file);
-            let bytes = std::fs::read(&path).map_err(|source| SimError::Io {
-                op: "read",
-                path: path.clone(),
-                source,
-            })?;
+            let bytes = actgaze_core::io::read(&path)?;
             if bytes.len() as u64 != shard.bytes {
                 return Err(SimError::corrupt(
                     &path,
