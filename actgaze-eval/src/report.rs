@@ -595,16 +595,33 @@ pub fn write_report(
     Ok(paths)
 }
 
-/// The first free report stem `report`, `report-2`, ... in `dir`: one for which none of the
-/// [`ReportPaths`] exists (reports are never overwritten).
-pub fn free_stem(dir: &Path, stem: &str) -> String {
+/// Takes the first free report stem `report`, `report-2`, ... in `dir`: one for which neither
+/// any of the [`ReportPaths`] nor `<stem>-heatmaps/` exists (reports are never overwritten).
+/// It reserves the stem by creating `<stem>-heatmaps/` (`create_dir` fails on a directory that
+/// exists, atomically), so two evaluations of one run started together take different stems
+/// instead of both writing the first free one.
+///
+/// # Errors
+/// [`EvalError::Core`] naming the directory when it cannot be created for another reason
+/// than that it exists.
+pub fn free_stem(dir: &Path, stem: &str) -> Result<String> {
     let mut name = stem.to_string();
     let mut k = 2;
-    while ReportPaths::new(dir, &name).any_exists() {
+    loop {
+        if !ReportPaths::new(dir, &name).any_exists() {
+            let heatmaps = dir.join(format!("{name}-heatmaps"));
+            match std::fs::create_dir(&heatmaps) {
+                Ok(()) => return Ok(name),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+                Err(e) => {
+                    let e = actgaze_core::io::IoError::new("create directory", heatmaps, e);
+                    return Err(EvalError::Core(e.into()));
+                }
+            }
+        }
         name = format!("{stem}-{k}");
         k += 1;
     }
-    name
 }
 
 /// The report as Markdown: the S_GT table (with chance), the success table, and the failure

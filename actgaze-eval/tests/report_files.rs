@@ -288,7 +288,7 @@ fn the_contact_plot_has_one_mark_per_touching_episode_and_never_overwrites() {
     assert!(svg.contains("actgaze: 22 touched") && svg.contains("6 never touched"));
 
     // A second evaluation goes to `report-2.*`, contact plot included; the first stays.
-    let stem = free_stem(&dir.0, "report");
+    let stem = free_stem(&dir.0, "report").expect("reserve a stem");
     assert_eq!(stem, "report-2");
     let mut second = report.clone();
     second.failures.methods.remove("actgaze");
@@ -301,7 +301,11 @@ fn the_contact_plot_has_one_mark_per_touching_episode_and_never_overwrites() {
     assert_eq!(std::fs::read_to_string(&first.contact).expect("first"), svg);
     // A stem is taken as soon as any of its files exists, the plot too.
     std::fs::write(dir.0.join("report-3-contact.svg"), "<svg/>").expect("write stray plot");
-    assert_eq!(free_stem(&dir.0, "report"), "report-4");
+    assert_eq!(free_stem(&dir.0, "report").expect("reserve"), "report-4");
+    // Taking a stem reserves it (its heatmaps directory): the next caller gets the one after,
+    // as two evaluations of one run started together do.
+    assert!(dir.0.join("report-4-heatmaps").is_dir());
+    assert_eq!(free_stem(&dir.0, "report").expect("reserve"), "report-5");
 }
 
 #[test]

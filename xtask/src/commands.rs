@@ -124,7 +124,7 @@ pub fn train(
             );
         } else {
             let seeds = actgaze_sim::eval_seeds(cfg.eval.seed_start, cfg.eval.episodes)?;
-            let stem = actgaze_eval::report::free_stem(out, "report");
+            let stem = actgaze_eval::report::free_stem(out, "report")?;
             let (report, path) = actgaze_eval::report::evaluate_and_report(
                 out,
                 &stem,
@@ -188,7 +188,7 @@ fn dataset_report(ctx: &TrainContext, out: &Path, backend: &SelectedBackend) -> 
         val_loss,
         heatmap_frames,
     };
-    let stem = actgaze_eval::report::free_stem(out, "report-dataset");
+    let stem = actgaze_eval::report::free_stem(out, "report-dataset")?;
     let (report, path) =
         actgaze_eval::dataset_report::write_dataset_report(out, &stem, &input, &backend.device)?;
     println!("\n{}", actgaze_eval::dataset_report::to_markdown(&report));
@@ -328,7 +328,7 @@ pub fn eval(
         }
         (None, n) => actgaze_sim::eval_seeds(cfg.eval.seed_start, n.unwrap_or(cfg.eval.episodes))?,
     };
-    let stem = actgaze_eval::report::free_stem(run, "report");
+    let stem = actgaze_eval::report::free_stem(run, "report")?;
     let (report, path) = actgaze_eval::report::evaluate_and_report(
         run,
         &stem,
