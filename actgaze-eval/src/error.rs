@@ -20,6 +20,14 @@ pub enum EvalError {
     /// An argument that cannot be evaluated.
     #[error("invalid evaluation request: {0}")]
     Invalid(String),
+    /// A plot that plotters failed to draw.
+    #[error("drawing {what}: {message}")]
+    Plot {
+        /// The plot.
+        what: String,
+        /// plotters' error.
+        message: String,
+    },
     /// A run directory that lacks what the evaluation needs.
     #[error("run directory {path}: {reason}")]
     Run {

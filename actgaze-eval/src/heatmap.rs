@@ -125,7 +125,7 @@ pub fn labelled_sheet_svg(
     let _ = writeln!(
         s,
         "<text x=\"{left}\" y=\"18\" font-size=\"15\" font-weight=\"bold\">{}</text>",
-        crate::plot::escape(title)
+        escape(title)
     );
     for (v, name) in cameras.iter().enumerate() {
         let x = left + v * (cell + gap) + cell / 2;
@@ -133,7 +133,7 @@ pub fn labelled_sheet_svg(
             s,
             "<text x=\"{x}\" y=\"{}\" text-anchor=\"middle\">{}</text>",
             top - 8,
-            crate::plot::escape(name)
+            escape(name)
         );
     }
     for (r, name) in rows.iter().enumerate() {
@@ -142,7 +142,7 @@ pub fn labelled_sheet_svg(
             s,
             "<text x=\"{}\" y=\"{y}\" text-anchor=\"end\" dominant-baseline=\"middle\">{}</text>",
             left - 10,
-            crate::plot::escape(name)
+            escape(name)
         );
     }
     let data = base64::engine::general_purpose::STANDARD.encode(png);
@@ -258,6 +258,22 @@ pub fn write_sheet(
     );
     actgaze_core::run::atomic_write(&dir.join(format!("{name}.svg")), svg.as_bytes())?;
     Ok(())
+}
+
+/// `text` with the five XML special characters escaped.
+fn escape(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    for c in text.chars() {
+        match c {
+            '&' => out.push_str("&amp;"),
+            '<' => out.push_str("&lt;"),
+            '>' => out.push_str("&gt;"),
+            '"' => out.push_str("&quot;"),
+            '\'' => out.push_str("&apos;"),
+            _ => out.push(c),
+        }
+    }
+    out
 }
 
 #[cfg(test)]

@@ -1,24 +1,29 @@
-//! Loss curves of a run as SVG: one `loss-<stage>.svg` per stage of `metrics.jsonl`.
+//! Loss curves of a run as SVG, drawn with `plotters`: one `loss-<stage>.svg` per stage of
+//! `metrics.jsonl`.
 //!
 //! The upper panel holds the training `loss` (thin), its centred moving average (thick) and
 //! `val_loss` (markers joined by a line); a lower panel, where the stage logs them, holds the
 //! other loss terms (`align_loss`, `candidate_term`, `camera_term`, `clean_action_loss`,
 //! `gaze_loss`, any `*_loss` / `*_term`), never `lr`, `grad_norm` or `grad_cosine`. Each panel
 //! picks a log10 y axis when all its values are positive and span more than a factor 10, else a
-//! linear one. The SVG text is written by hand with fixed precision, so the same metrics give the
-//! same bytes.
+//! linear one. Text is SVG text (plotters' SVG backend with no font feature), so no system font
+//! is needed to write a plot, and the same metrics give the same bytes.
 //!
 //! [`contact_svg`] draws `report-contact.svg` (the report's closest lateral errors at contact
-//! against the capture range) with the same axes, ticks and escaping.
+//! against the capture range) with the same backend.
 
 use std::collections::BTreeMap;
-use std::fmt::Write as _;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use actgaze_core::CoreError;
 use actgaze_core::run::MetricLine;
+use plotters::coord::Shift;
+use plotters::coord::ranged1d::{AsRangedCoord, ValueFormatter};
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 
-use crate::error::Result;
+use crate::error::{EvalError, Result};
 
 mod contact;
 pub use contact::{ContactRow, contact_svg};
@@ -99,7 +104,7 @@ pub fn write_loss_curves_into(run_dir: &Path, out_dir: &Path) -> Result<Vec<Path
     let mut written = Vec::new();
     for (stage, rows) in parse_metrics(&text, &metrics)? {
         let path = out_dir.join(format!("loss-{}.svg", file_stem(&stage)));
-        actgaze_core::run::atomic_write(&path, loss_curve_svg(&stage, &rows).as_bytes())?;
+        actgaze_core::run::atomic_write(&path, loss_curve_svg(&stage, &rows)?.as_bytes())?;
         written.push(path);
     }
     Ok(written)
@@ -118,24 +123,61 @@ fn file_stem(stage: &str) -> String {
         .collect()
 }
 
-// Layout in SVG user units.
-const WIDTH: f64 = 890.0;
-const LEFT: f64 = 78.0;
-const PLOT_W: f64 = 590.0;
-const LEGEND_X: f64 = LEFT + PLOT_W + 18.0;
-const TITLE_H: f64 = 46.0;
-const MAIN_H: f64 = 300.0;
-const TERMS_H: f64 = 200.0;
-const PANEL_GAP: f64 = 58.0;
-const BOTTOM: f64 = 52.0;
-const LEGEND_CHARS: usize = 24;
+/// Width of every plot, pixels.
+const WIDTH: u32 = 890;
+/// Height of the title band.
+const TITLE_H: u32 = 40;
+/// Height of the loss panel, its axes included.
+const MAIN_H: u32 = 360;
+/// Height of the loss-terms panel, its axes included.
+const TERMS_H: u32 = 260;
+/// Legend labels are cut to this many characters.
+const LEGEND_CHARS: usize = 30;
+/// A series is thinned to its envelope over this many columns of the x range.
+const COLUMNS: usize = 600;
+/// The font of every label: a generic family, resolved by whoever displays the SVG.
+const FONT: &str = "sans-serif";
 
-const LOSS_RAW: &str = "#9ecae1";
-const LOSS_AVG: &str = "#1f5fa8";
-const VAL: &str = "#d62728";
-const TERM_COLOURS: [&str; 8] = [
-    "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f",
+const LOSS_RAW: RGBColor = RGBColor(0x9e, 0xca, 0xe1);
+const LOSS_AVG: RGBColor = RGBColor(0x1f, 0x5f, 0xa8);
+const VAL: RGBColor = RGBColor(0xd6, 0x27, 0x28);
+const TERM_COLOURS: [RGBColor; 8] = [
+    RGBColor(0x2c, 0xa0, 0x2c),
+    RGBColor(0x94, 0x67, 0xbd),
+    RGBColor(0xff, 0x7f, 0x0e),
+    RGBColor(0x8c, 0x56, 0x4b),
+    RGBColor(0xe3, 0x77, 0xc2),
+    RGBColor(0x17, 0xbe, 0xcf),
+    RGBColor(0xbc, 0xbd, 0x22),
+    RGBColor(0x7f, 0x7f, 0x7f),
 ];
+/// The colour of notes such as "no finite values".
+const NOTE: RGBColor = RGBColor(0x88, 0x88, 0x88);
+
+/// What drawing on plotters' SVG backend returns.
+type Drawn = std::result::Result<(), Box<dyn std::error::Error>>;
+
+/// Renders `draw` on a white SVG canvas `WIDTH` x `height` and returns the document.
+fn render_svg(
+    what: &str,
+    height: u32,
+    draw: impl FnOnce(&DrawingArea<SVGBackend<'_>, Shift>) -> Drawn,
+) -> Result<String> {
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (WIDTH, height)).into_drawing_area();
+        root.fill(&WHITE)
+            .map_err(|e| e.into())
+            .and_then(|()| draw(&root))
+            .and_then(|()| root.present().map_err(|e| e.into()))
+            .map_err(|e| EvalError::Plot {
+                what: what.to_owned(),
+                message: e.to_string(),
+            })?;
+    }
+    svg.push('\n');
+    Ok(svg)
+}
 
 /// Whether `key` goes to the lower panel: a loss-like term other than `loss` and `val_loss`.
 fn is_term(key: &str) -> bool {
@@ -146,14 +188,14 @@ fn is_term(key: &str) -> bool {
 #[derive(Clone, Copy)]
 enum Style {
     /// A line of the given width.
-    Line(f64),
-    /// Markers joined by a line.
+    Line(u32),
+    /// Markers joined by a thin line.
     Markers,
 }
 
 struct Series {
     label: String,
-    colour: &'static str,
+    colour: RGBColor,
     style: Style,
     points: Vec<(f64, f64)>,
 }
@@ -172,10 +214,13 @@ struct Series {
 ///         values: BTreeMap::from([("loss".to_string(), 1.0 / step as f64)]),
 ///     })
 ///     .collect();
-/// let svg = loss_curve_svg("stage1", &rows);
+/// let svg = loss_curve_svg("stage1", &rows).expect("drawn");
 /// assert!(svg.starts_with("<svg") && svg.contains("stage1: loss curves"));
 /// ```
-pub fn loss_curve_svg(stage: &str, rows: &[MetricRow]) -> String {
+///
+/// # Errors
+/// [`EvalError::Plot`] when plotters fails to draw.
+pub fn loss_curve_svg(stage: &str, rows: &[MetricRow]) -> Result<String> {
     let mut rows: Vec<&MetricRow> = rows.iter().collect();
     rows.sort_by_key(|r| r.step);
     let series_of = |key: &str| -> Vec<(f64, f64)> {
@@ -195,13 +240,13 @@ pub fn loss_curve_svg(stage: &str, rows: &[MetricRow]) -> String {
         main.push(Series {
             label: "loss".into(),
             colour: LOSS_RAW,
-            style: Style::Line(1.0),
+            style: Style::Line(1),
             points: loss,
         });
         main.push(Series {
             label: format!("loss, moving avg ({window})"),
             colour: LOSS_AVG,
-            style: Style::Line(2.4),
+            style: Style::Line(3),
             points: avg,
         });
     }
@@ -225,46 +270,31 @@ pub fn loss_curve_svg(stage: &str, rows: &[MetricRow]) -> String {
         .map(|k| (k, series_of(k)))
         .filter(|(_, p)| !p.is_empty())
         .zip(TERM_COLOURS.iter().cycle())
-        .map(|((k, points), colour)| Series {
+        .map(|((k, points), &colour)| Series {
             label: k.to_owned(),
             colour,
-            style: Style::Line(1.3),
+            style: Style::Line(1),
             points,
         })
         .collect();
 
     let steps = rows.iter().map(|r| r.step as f64);
-    let x_axis = match (steps.clone().reduce(f64::min), steps.reduce(f64::max)) {
-        (Some(lo), Some(hi)) => Axis::linear(lo, hi, 1.0),
-        _ => Axis::linear(0.0, 1.0, 1.0),
+    let x = match (steps.clone().reduce(f64::min), steps.reduce(f64::max)) {
+        (Some(lo), Some(hi)) if hi > lo => lo..hi,
+        (Some(at), _) => at - 0.5..at + 0.5,
+        _ => 0.0..1.0,
     };
-
-    let mut height = TITLE_H + MAIN_H + BOTTOM;
-    if !terms.is_empty() {
-        height += PANEL_GAP + TERMS_H;
-    }
-    let mut svg = String::new();
-    open_svg(&mut svg, height);
-    let _ = writeln!(
-        svg,
-        "<text x=\"{LEFT:.1}\" y=\"28.0\" font-size=\"16\" font-weight=\"bold\">{}: loss curves</text>",
-        escape(stage)
-    );
-    panel(&mut svg, TITLE_H, MAIN_H, &x_axis, &main, "loss");
-    let mut bottom = TITLE_H + MAIN_H;
-    if !terms.is_empty() {
-        let top = bottom + PANEL_GAP;
-        panel(&mut svg, top, TERMS_H, &x_axis, &terms, "loss terms");
-        bottom = top + TERMS_H;
-    }
-    let _ = writeln!(
-        svg,
-        "<text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\" font-size=\"12\">step</text>",
-        LEFT + PLOT_W / 2.0,
-        bottom + 38.0
-    );
-    svg.push_str("</svg>\n");
-    svg
+    let height = TITLE_H + MAIN_H + if terms.is_empty() { 0 } else { TERMS_H };
+    render_svg(&format!("the loss curves of {stage}"), height, |root| {
+        let root = root.titled(&format!("{stage}: loss curves"), (FONT, 20))?;
+        if terms.is_empty() {
+            panel(&root, x, &main, "loss")
+        } else {
+            let (upper, lower) = root.split_vertically(MAIN_H);
+            panel(&upper, x.clone(), &main, "loss")?;
+            panel(&lower, x, &terms, "loss terms")
+        }
+    })
 }
 
 /// Centred moving average over `window` points (fewer at the ends).
@@ -288,318 +318,158 @@ fn moving_average(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
         .collect()
 }
 
-/// One axis: the data range mapped onto [0, 1], with its ticks.
-struct Axis {
-    log: bool,
-    /// Range in axis units (log10 of the value on a log axis).
-    lo: f64,
-    hi: f64,
-    /// Tick positions in axis units and their labels.
-    ticks: Vec<(f64, String)>,
-}
-
-impl Axis {
-    /// A linear axis over `[lo, hi]` widened to whole multiples of a 1-2-5 tick step of at least
-    /// `min_step`.
-    fn linear(lo: f64, hi: f64, min_step: f64) -> Axis {
-        let (lo, hi) = if hi > lo {
-            (lo, hi)
-        } else {
-            let pad = if lo == 0.0 { 1.0 } else { lo.abs() * 0.1 };
-            (lo - pad, hi + pad)
-        };
-        let step = nice_step((hi - lo) / 5.0).max(min_step);
-        let (k0, k1) = ((lo / step).floor() as i64, (hi / step).ceil() as i64);
-        let decimals = (-step.log10().floor()).clamp(0.0, 12.0) as usize;
-        let largest = k0.abs().max(k1.abs()) as f64 * step;
-        // Very large or very small values get a mantissa precise enough to tell ticks apart.
-        let exponent = !(1e-3..1e6).contains(&largest);
-        let precision = (largest.log10().floor() - step.log10().floor()).clamp(0.0, 6.0) as usize;
-        let ticks = (k0..=k1)
-            .map(|k| {
-                let v = k as f64 * step;
-                let label = if exponent && k != 0 {
-                    format!("{v:.precision$e}")
-                } else if exponent {
-                    "0".to_owned()
-                } else {
-                    format!("{v:.decimals$}")
-                };
-                (v, label)
-            })
-            .collect();
-        Axis {
-            log: false,
-            lo: k0 as f64 * step,
-            hi: k1 as f64 * step,
-            ticks,
-        }
+/// Draws one panel of `series` over steps `x` with `y_label` on its y axis: log10 when all
+/// values are positive and span more than a factor 10 (the label then says so), else linear;
+/// "no finite values" when there are none.
+fn panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    x: Range<f64>,
+    series: &[Series],
+    y_label: &str,
+) -> Drawn
+where
+    DB::ErrorType: 'static,
+{
+    let values = series.iter().flat_map(|s| s.points.iter().map(|p| p.1));
+    let lo = values.clone().fold(f64::INFINITY, f64::min);
+    let hi = values.fold(f64::NEG_INFINITY, f64::max);
+    if !lo.is_finite() {
+        return chart(area, x, 0.0..1.0, 1, series, y_label, "no finite values");
     }
-
-    /// A log10 axis over positive `[lo, hi]` with a little padding; decades are labelled, and
-    /// also 2x and 5x when fewer than three decades are in range.
-    fn log(lo: f64, hi: f64) -> Axis {
-        let (a, b) = (lo.log10(), hi.log10());
-        let pad = 0.04 * (b - a);
-        let (a, b) = (a - pad, b + pad);
-        let decades = (a.floor() as i32)..=(b.ceil() as i32);
-        let inside = decades
-            .clone()
-            .filter(|&e| f64::from(e) >= a && f64::from(e) <= b)
-            .count();
-        let mantissas: &[f64] = if inside < 3 { &[1.0, 2.0, 5.0] } else { &[1.0] };
-        let every = inside.div_ceil(8).max(1) as i32;
-        let ticks = decades
-            .filter(|e| e.rem_euclid(every) == 0)
-            .flat_map(|e| mantissas.iter().map(move |&m| (m, e)))
-            .map(|(m, e)| (m.log10() + f64::from(e), log_label(m, e)))
-            .filter(|(t, _)| *t >= a && *t <= b)
-            .collect();
-        Axis {
-            log: true,
-            lo: a,
-            hi: b,
-            ticks,
-        }
+    if lo > 0.0 && hi / lo > 10.0 {
+        // A twentieth of the span as margin on both sides, in log space.
+        let pad = (hi / lo).powf(0.05);
+        let y = (lo / pad..hi * pad).log_scale();
+        // Tick labels show each power of ten exactly (see tick_label).
+        let label = format!("{y_label} (log scale)");
+        return chart(area, x, y, 0, series, &label, "");
     }
-
-    /// The axis for `values` (finite): log10 when all are positive and span more than a factor
-    /// 10, else linear.
-    fn for_values(values: impl Iterator<Item = f64> + Clone) -> Axis {
-        let lo = values.clone().fold(f64::INFINITY, f64::min);
-        let hi = values.fold(f64::NEG_INFINITY, f64::max);
-        if !lo.is_finite() {
-            Axis::linear(0.0, 1.0, 0.0)
-        } else if lo > 0.0 && hi / lo > 10.0 {
-            Axis::log(lo, hi)
-        } else {
-            Axis::linear(lo, hi, 0.0)
-        }
-    }
-
-    /// Position of `value` on [0, 1].
-    fn frac(&self, value: f64) -> f64 {
-        let t = if self.log { value.log10() } else { value };
-        (t - self.lo) / (self.hi - self.lo)
-    }
-
-    /// Position of a tick (already in axis units) on [0, 1].
-    fn tick_frac(&self, t: f64) -> f64 {
-        (t - self.lo) / (self.hi - self.lo)
-    }
-}
-
-/// The 1-2-5 multiple of a power of ten at or above `raw`.
-fn nice_step(raw: f64) -> f64 {
-    if raw <= 0.0 || !raw.is_finite() {
-        return 1.0;
-    }
-    let exp = raw.log10().floor() as i32;
-    let base = 10f64.powi(exp);
-    let f = raw / base;
-    let m = if f <= 1.0 + 1e-9 {
-        1.0
-    } else if f <= 2.0 + 1e-9 {
-        2.0
-    } else if f <= 5.0 + 1e-9 {
-        5.0
+    let pad = if hi > lo {
+        0.05 * (hi - lo)
     } else {
-        10.0
+        0.1 * lo.abs().max(1e-6)
     };
-    m * base
+    let decimals = decimals_for(hi - lo + 2.0 * pad);
+    chart(area, x, lo - pad..hi + pad, decimals, series, y_label, "")
 }
 
-fn log_label(mantissa: f64, exp: i32) -> String {
+/// One chart on `area`: the mesh with its tick labels (`decimals` on the y axis), every series
+/// with its legend entry, and `note` in the middle when it is not empty.
+fn chart<DB: DrawingBackend, Y>(
+    area: &DrawingArea<DB, Shift>,
+    x: Range<f64>,
+    y: Y,
+    decimals: usize,
+    series: &[Series],
+    y_label: &str,
+    note: &str,
+) -> Drawn
+where
+    DB::ErrorType: 'static,
+    Y: AsRangedCoord<Value = f64>,
+    Y::CoordDescType: ValueFormatter<f64>,
+{
+    let mut chart = ChartBuilder::on(area)
+        .margin(8)
+        .margin_right(28)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
+        .build_cartesian_2d(x.clone(), y)?;
+    chart
+        .configure_mesh()
+        .x_desc("step")
+        .y_desc(y_label)
+        .x_labels(8)
+        .y_labels(6)
+        .x_label_formatter(&|v| format!("{v:.0}"))
+        .y_label_formatter(&|v| tick_label(*v, decimals))
+        .label_style((FONT, 12))
+        .axis_desc_style((FONT, 14))
+        .draw()?;
+    if !note.is_empty() {
+        let (cx, cy) = (
+            (x.start + x.end) / 2.0,
+            (chart.y_range().start + chart.y_range().end) / 2.0,
+        );
+        let style = TextStyle::from((FONT, 16).into_font())
+            .color(&NOTE)
+            .pos(Pos::new(HPos::Center, VPos::Center));
+        chart
+            .plotting_area()
+            .draw(&Text::new(note, (cx, cy), style))?;
+    }
+    for s in series {
+        let colour = s.colour;
+        let points = thin_out(&s.points, &x);
+        let drawn = match s.style {
+            Style::Line(width) => chart
+                .draw_series(LineSeries::new(points, colour.stroke_width(width)))?
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(width))
+                }),
+            Style::Markers => chart
+                .draw_series(LineSeries::new(points, colour.stroke_width(1)).point_size(3))?
+                .legend(move |(x, y)| Circle::new((x + 10, y), 3, colour.filled())),
+        };
+        drawn.label(shorten(&s.label));
+    }
+    if !series.is_empty() {
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .label_font((FONT, 12))
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK.mix(0.3))
+            .draw()?;
+    }
+    Ok(())
+}
+
+/// Decimals that tell apart the ticks of an axis spanning `span` (about six ticks).
+fn decimals_for(span: f64) -> usize {
+    if !(span > 0.0 && span.is_finite()) {
+        return 2;
+    }
+    (-(span / 6.0).log10().floor()).clamp(0.0, 8.0) as usize
+}
+
+/// A tick label: `v` with `decimals` decimals, or a short exponent form when it is very large
+/// or very small (as on a log axis spanning several decades).
+fn tick_label(v: f64, decimals: usize) -> String {
+    if v == 0.0 {
+        return "0".to_owned();
+    }
+    let exp = v.abs().log10().floor() as i32;
     if (-4..=5).contains(&exp) {
-        let v = mantissa * 10f64.powi(exp);
-        let decimals = (-exp).max(0) as usize;
+        // On a log axis the ticks are 10^k (and multiples), so k decimals show them exactly.
+        let decimals = decimals.max((-exp).max(0) as usize);
         format!("{v:.decimals$}")
     } else {
-        format!("{mantissa:.0}e{exp}")
+        format!("{:.0}e{exp}", v / 10f64.powi(exp))
     }
 }
 
-/// Light grid lines at the ticks of `x` (vertical) and of `y` (horizontal, when given) over a
-/// panel `h` high at `top`.
-/// Opens an SVG document `WIDTH` wide and `height` high on a white background.
-fn open_svg(svg: &mut String, height: f64) {
-    let _ = writeln!(
-        svg,
-        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{WIDTH:.0}\" height=\"{height:.0}\" \
-         viewBox=\"0 0 {WIDTH:.0} {height:.0}\" font-family=\"DejaVu Sans, Arial, sans-serif\" \
-         font-size=\"11\">"
-    );
-    let _ = writeln!(
-        svg,
-        "<rect x=\"0\" y=\"0\" width=\"{WIDTH:.0}\" height=\"{height:.0}\" fill=\"white\"/>"
-    );
-}
-
-fn grid(svg: &mut String, top: f64, h: f64, x: &Axis, y: Option<&Axis>) {
-    let bottom = top + h;
-    let right = LEFT + PLOT_W;
-    let _ = writeln!(svg, "<g stroke=\"#e4e4e4\" stroke-width=\"1\">");
-    for (t, _) in &x.ticks {
-        let xx = LEFT + x.tick_frac(*t) * PLOT_W;
-        let _ = writeln!(
-            svg,
-            "<line x1=\"{xx:.1}\" y1=\"{top:.1}\" x2=\"{xx:.1}\" y2=\"{bottom:.1}\"/>"
-        );
-    }
-    if let Some(y) = y {
-        for (t, _) in &y.ticks {
-            let yy = bottom - y.tick_frac(*t) * h;
-            let _ = writeln!(
-                svg,
-                "<line x1=\"{LEFT:.1}\" y1=\"{yy:.1}\" x2=\"{right:.1}\" y2=\"{yy:.1}\"/>"
-            );
-        }
-    }
-    svg.push_str("</g>\n");
-}
-
-/// The frame of a panel `h` high at `top`.
-fn frame(svg: &mut String, top: f64, h: f64) {
-    let _ = writeln!(
-        svg,
-        "<rect x=\"{LEFT:.1}\" y=\"{top:.1}\" width=\"{PLOT_W:.1}\" height=\"{h:.1}\" \
-         fill=\"none\" stroke=\"#444\" stroke-width=\"1\"/>"
-    );
-}
-
-/// The tick labels of `x` below a panel whose bottom edge is at `bottom`.
-fn x_tick_labels(svg: &mut String, bottom: f64, x: &Axis) {
-    let _ = writeln!(svg, "<g fill=\"#333\" text-anchor=\"middle\">");
-    for (t, label) in &x.ticks {
-        let xx = LEFT + x.tick_frac(*t) * PLOT_W;
-        let _ = writeln!(
-            svg,
-            "<text x=\"{xx:.1}\" y=\"{:.1}\">{label}</text>",
-            bottom + 16.0
-        );
-    }
-    svg.push_str("</g>\n");
-}
-
-/// Draws one panel: frame, grid, tick labels, the series and their legend.
-fn panel(svg: &mut String, top: f64, h: f64, x: &Axis, series: &[Series], y_label: &str) {
-    let bottom = top + h;
-    let y = Axis::for_values(series.iter().flat_map(|s| s.points.iter().map(|p| p.1)));
-    let px = |step: f64| LEFT + x.frac(step) * PLOT_W;
-    let py = |v: f64| bottom - y.frac(v) * h;
-
-    grid(svg, top, h, x, (!series.is_empty()).then_some(&y));
-    frame(svg, top, h);
-    x_tick_labels(svg, bottom, x);
-    let scale = if y.log { " (log scale)" } else { "" };
-    let _ = writeln!(
-        svg,
-        "<text x=\"18.0\" y=\"{cy:.1}\" text-anchor=\"middle\" font-size=\"12\" \
-         transform=\"rotate(-90 18.0 {cy:.1})\">{}{scale}</text>",
-        escape(y_label),
-        cy = top + h / 2.0
-    );
-
-    if series.is_empty() {
-        let _ = writeln!(
-            svg,
-            "<text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\" fill=\"#888\">no finite values</text>",
-            LEFT + PLOT_W / 2.0,
-            top + h / 2.0
-        );
-        return;
-    }
-
-    let _ = writeln!(svg, "<g fill=\"#333\" text-anchor=\"end\">");
-    for (t, label) in &y.ticks {
-        let yy = bottom - y.tick_frac(*t) * h;
-        let _ = writeln!(
-            svg,
-            "<text x=\"{:.1}\" y=\"{:.1}\">{label}</text>",
-            LEFT - 6.0,
-            yy + 4.0
-        );
-    }
-    svg.push_str("</g>\n");
-
-    for s in series {
-        let pixels: Vec<(f64, f64)> = s.points.iter().map(|&(a, b)| (px(a), py(b))).collect();
-        let width = match s.style {
-            Style::Line(w) => w,
-            Style::Markers => 1.4,
-        };
-        let _ = write!(
-            svg,
-            "<polyline fill=\"none\" stroke=\"{}\" stroke-width=\"{width:.1}\" \
-             stroke-linejoin=\"round\" points=\"",
-            s.colour
-        );
-        for (i, (a, b)) in thin_out(&pixels).into_iter().enumerate() {
-            if i > 0 {
-                svg.push(' ');
-            }
-            let _ = write!(svg, "{a:.1},{b:.1}");
-        }
-        svg.push_str("\"/>\n");
-        if let Style::Markers = s.style {
-            let _ = writeln!(svg, "<g fill=\"{}\">", s.colour);
-            for (a, b) in &pixels {
-                let _ = writeln!(svg, "<circle cx=\"{a:.1}\" cy=\"{b:.1}\" r=\"2.8\"/>");
-            }
-            svg.push_str("</g>\n");
-        }
-    }
-
-    let spacing = ((h - 12.0) / series.len() as f64).min(18.0);
-    for (i, s) in series.iter().enumerate() {
-        let ly = top + 12.0 + spacing * i as f64;
-        let (x0, x1) = (LEGEND_X, LEGEND_X + 24.0);
-        let width = match s.style {
-            Style::Line(w) => w,
-            Style::Markers => 1.4,
-        };
-        let _ = writeln!(
-            svg,
-            "<line x1=\"{x0:.1}\" y1=\"{ly:.1}\" x2=\"{x1:.1}\" y2=\"{ly:.1}\" stroke=\"{}\" \
-             stroke-width=\"{width:.1}\"/>",
-            s.colour
-        );
-        if let Style::Markers = s.style {
-            let _ = writeln!(
-                svg,
-                "<circle cx=\"{:.1}\" cy=\"{ly:.1}\" r=\"2.8\" fill=\"{}\"/>",
-                x0 + 12.0,
-                s.colour
-            );
-        }
-        let _ = writeln!(
-            svg,
-            "<text x=\"{:.1}\" y=\"{:.1}\" fill=\"#222\">{}</text>",
-            x1 + 6.0,
-            ly + 4.0,
-            escape(&shorten(&s.label))
-        );
-    }
-}
-
-/// Keeps at most four points per pixel column (first, lowest, highest, last) so that a long run
-/// draws the same envelope with a bounded number of points.
-fn thin_out(pixels: &[(f64, f64)]) -> Vec<(f64, f64)> {
-    let mut out = Vec::with_capacity(pixels.len().min(4 * PLOT_W as usize + 8));
+/// Keeps at most four points per column of the x range (first, lowest, highest, last; at most
+/// [`COLUMNS`] columns) so that a long run draws the same envelope with a bounded number of
+/// points. `points` are in ascending x.
+fn thin_out(points: &[(f64, f64)], x: &Range<f64>) -> Vec<(f64, f64)> {
+    let width = (x.end - x.start).max(f64::MIN_POSITIVE);
+    let column = |p: &(f64, f64)| ((p.0 - x.start) / width * COLUMNS as f64).floor() as i64;
+    let mut out = Vec::with_capacity(points.len().min(4 * COLUMNS + 8));
     let mut start = 0;
-    while start < pixels.len() {
-        let column = pixels[start].0.floor();
+    while start < points.len() {
+        let c = column(&points[start]);
         let mut end = start + 1;
-        while end < pixels.len() && pixels[end].0.floor() == column {
+        while end < points.len() && column(&points[end]) == c {
             end += 1;
         }
-        let group = &pixels[start..end];
+        let group = &points[start..end];
         if group.len() <= 4 {
             out.extend_from_slice(group);
         } else {
-            let by_y = |a: &&(f64, f64), b: &&(f64, f64)| a.1.total_cmp(&b.1);
-            let lo = group.iter().enumerate().min_by(|a, b| by_y(&a.1, &b.1));
-            let hi = group.iter().enumerate().max_by(|a, b| by_y(&a.1, &b.1));
+            let by_y = |a: &(usize, &(f64, f64)), b: &(usize, &(f64, f64))| a.1.1.total_cmp(&b.1.1);
+            let lo = group.iter().enumerate().min_by(by_y);
+            let hi = group.iter().enumerate().max_by(by_y);
             let mut keep = vec![0, group.len() - 1];
             keep.extend(lo.map(|(i, _)| i));
             keep.extend(hi.map(|(i, _)| i));
@@ -627,24 +497,8 @@ fn shorten_to(label: &str, chars: usize) -> String {
     }
 }
 
-/// `text` with the five XML special characters escaped.
-pub(crate) fn escape(text: &str) -> String {
-    let mut out = String::with_capacity(text.len());
-    for c in text.chars() {
-        match c {
-            '&' => out.push_str("&amp;"),
-            '<' => out.push_str("&lt;"),
-            '>' => out.push_str("&gt;"),
-            '"' => out.push_str("&quot;"),
-            '\'' => out.push_str("&apos;"),
-            _ => out.push(c),
-        }
-    }
-    out
-}
-
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// A fresh directory under the system temp dir, removed on drop.
@@ -669,6 +523,25 @@ mod tests {
         }
     }
 
+    /// The text of every `<text>` element, trimmed (the SVG backend puts it on its own line).
+    pub(crate) fn texts(svg: &str) -> Vec<String> {
+        svg.split("<text")
+            .skip(1)
+            .filter_map(|t| {
+                let body = &t[t.find('>')? + 1..];
+                Some(body[..body.find("</text>")?].trim().to_owned())
+            })
+            .collect()
+    }
+
+    /// How many `<tag` elements are drawn in `colour` (as stroke or fill).
+    pub(crate) fn count(svg: &str, tag: &str, colour: RGBColor) -> usize {
+        let hex = format!("\"#{:02X}{:02X}{:02X}\"", colour.0, colour.1, colour.2);
+        svg.lines()
+            .filter(|l| l.starts_with(&format!("<{tag} ")) && l.contains(&hex))
+            .count()
+    }
+
     fn row(step: usize, values: &[(&str, f64)]) -> MetricRow {
         MetricRow {
             step,
@@ -684,6 +557,10 @@ mod tests {
                 row(i + 1, &[("loss", first * (last / first).powf(f))])
             })
             .collect()
+    }
+
+    fn svg(stage: &str, rows: &[MetricRow]) -> String {
+        loss_curve_svg(stage, rows).expect("drawn")
     }
 
     const METRICS: &str = r#"{"stage":"stage1","step":2,"loss":0.8,"lr":0.001,"grad_norm":1.5}
@@ -737,59 +614,85 @@ mod tests {
     }
 
     #[test]
-    fn the_svg_has_a_title_and_one_polyline_per_series() {
+    fn the_svg_has_a_title_one_line_per_series_and_a_legend() {
         let rows = read_metrics_text(METRICS);
-        let svg = loss_curve_svg("stage1", &rows["stage1"]);
-        assert!(svg.starts_with("<svg"), "{svg}");
-        assert!(svg.trim_end().ends_with("</svg>"), "{svg}");
-        assert!(svg.contains("stage1: loss curves"));
-        // loss, its moving average, val_loss; no lower panel without loss terms.
-        assert_eq!(svg.matches("<polyline").count(), 3, "{svg}");
-        assert_eq!(
-            svg.matches("<circle").count(),
-            2,
-            "one marker and its legend"
-        );
-        assert!(!svg.contains("loss terms"));
-        assert!(!svg.contains("grad_norm") && !svg.contains(">lr<"));
+        let s = svg("stage1", &rows["stage1"]);
+        assert!(s.starts_with("<svg"), "{s}");
+        assert!(s.trim_end().ends_with("</svg>"), "{s}");
+        let labels = texts(&s);
+        for label in [
+            "stage1: loss curves",
+            "step",
+            "loss",
+            "loss, moving avg (1)",
+            "val_loss",
+        ] {
+            assert!(labels.iter().any(|t| t == label), "{label}: {labels:?}");
+        }
+        // Each line series is one polyline in the plot and one in the legend.
+        assert_eq!(count(&s, "polyline", LOSS_RAW), 2, "{s}");
+        assert_eq!(count(&s, "polyline", LOSS_AVG), 2, "{s}");
+        // val_loss: its line, a marker per value and one in the legend.
+        assert_eq!(count(&s, "polyline", VAL), 1, "{s}");
+        assert_eq!(count(&s, "circle", VAL), 2, "{s}");
+        assert!(!labels.iter().any(|t| t == "loss terms"));
+        assert!(!s.contains("grad_norm") && !labels.iter().any(|t| t == "lr"));
 
-        let svg = loss_curve_svg("gaze", &rows["gaze"]);
-        // loss, average, val_loss, then candidate_term, camera_term, clean_action_loss.
-        assert_eq!(svg.matches("<polyline").count(), 6, "{svg}");
+        let s = svg("gaze", &rows["gaze"]);
+        let labels = texts(&s);
+        // Then candidate_term, camera_term and clean_action_loss in the lower panel.
         for term in [
             "candidate_term",
             "camera_term",
             "clean_action_loss",
             "loss terms",
         ] {
-            assert!(svg.contains(term), "{term}");
+            assert!(labels.iter().any(|t| t == term), "{term}: {labels:?}");
         }
+        for colour in &TERM_COLOURS[..3] {
+            assert_eq!(count(&s, "polyline", *colour), 2, "{s}");
+        }
+        assert_eq!(count(&s, "polyline", TERM_COLOURS[3]), 0);
     }
 
     #[test]
     fn the_stage_name_is_escaped_in_the_title() {
-        let svg = loss_curve_svg("a<b&c", &curve(1.0, 0.5, 5));
-        assert!(svg.contains("a&lt;b&amp;c: loss curves"), "{svg}");
+        let s = svg("a<b&c", &curve(1.0, 0.5, 5));
+        assert!(s.contains("a&lt;b&amp;c: loss curves"), "{s}");
         assert_eq!(file_stem("stage3/r2 x"), "stage3_r2_x");
     }
 
     #[test]
     fn log_scale_for_a_thousandfold_drop_and_linear_for_a_small_one() {
-        let svg = loss_curve_svg("stage1", &curve(1.0, 0.001, 100));
-        assert!(svg.contains("loss (log scale)"), "{svg}");
-        for label in [">1<", ">0.1<", ">0.01<", ">0.001<"] {
-            assert!(svg.contains(label), "{label}");
+        let labels = texts(&svg("stage1", &curve(1.0, 0.001, 100)));
+        assert!(labels.iter().any(|t| t == "loss (log scale)"), "{labels:?}");
+        for tick in ["1", "0.1", "0.01", "0.001"] {
+            assert!(labels.iter().any(|t| t == tick), "{tick}: {labels:?}");
         }
-        let svg = loss_curve_svg("stage1", &curve(0.5, 0.4, 100));
-        assert!(!svg.contains("log scale"), "{svg}");
-        assert!(svg.contains(">0.40<") && svg.contains(">0.50<"), "{svg}");
+        let labels = texts(&svg("stage1", &curve(0.5, 0.4, 100)));
+        assert!(
+            !labels.iter().any(|t| t.contains("log scale")),
+            "{labels:?}"
+        );
+        assert!(labels.iter().any(|t| t == "0.40"), "{labels:?}");
+        assert!(labels.iter().any(|t| t == "0.50"), "{labels:?}");
         // Positive but not more than a factor 10: still linear.
         let tenfold = [row(1, &[("loss", 1.0)]), row(2, &[("loss", 0.1)])];
-        assert!(!loss_curve_svg("s", &tenfold).contains("log scale"));
+        assert!(!svg("s", &tenfold).contains("log scale"));
         // A value at or below zero rules out the log axis.
         let mut rows = curve(1.0, 0.001, 10);
         rows.push(row(11, &[("loss", 0.0)]));
-        assert!(!loss_curve_svg("s", &rows).contains("log scale"));
+        assert!(!svg("s", &rows).contains("log scale"));
+    }
+
+    #[test]
+    fn tick_labels_tell_the_ticks_apart() {
+        assert_eq!(tick_label(0.0, 3), "0");
+        assert_eq!(tick_label(0.45, decimals_for(0.1)), "0.45");
+        assert_eq!(tick_label(2500.0, decimals_for(3000.0)), "2500");
+        assert_eq!(tick_label(0.001, 0), "0.001");
+        assert_eq!(tick_label(2e-7, 0), "2e-7");
+        assert_eq!(tick_label(3e8, 0), "3e8");
     }
 
     #[test]
@@ -800,32 +703,31 @@ mod tests {
             12,
             &[("loss", f64::INFINITY), ("align_loss", f64::NAN)],
         ));
-        let svg = loss_curve_svg("s", &rows);
-        assert!(!svg.contains("NaN") && !svg.contains("inf"), "{svg}");
+        let s = svg("s", &rows);
+        assert!(!s.contains("NaN") && !s.contains("inf"), "{s}");
         assert!(
-            !svg.contains("loss terms"),
+            !texts(&s).iter().any(|t| t == "loss terms"),
             "an all-NaN term draws no panel"
         );
-        assert_eq!(svg.matches("<polyline").count(), 2);
+        assert_eq!(count(&s, "polyline", LOSS_RAW), 2);
     }
 
     #[test]
     fn a_single_row_or_a_stage_without_loss_still_renders_finite_coordinates() {
-        let one = loss_curve_svg("s", &[row(5, &[("loss", 0.3), ("val_loss", 0.3)])]);
+        let one = svg("s", &[row(5, &[("loss", 0.3), ("val_loss", 0.3)])]);
         assert!(!one.contains("NaN") && !one.contains("inf"), "{one}");
-        assert_eq!(one.matches("<polyline").count(), 3);
-        let none = loss_curve_svg(
+        assert_eq!(count(&one, "circle", VAL), 2);
+        let none = svg(
             "s",
             &[row(1, &[("gaze_loss", 0.2)]), row(2, &[("lr", 1.0)])],
         );
-        assert!(none.contains("no finite values"), "{none}");
-        assert!(
-            none.contains("gaze_loss") && !none.contains("NaN"),
-            "{none}"
-        );
-        assert_eq!(none.matches("<polyline").count(), 1);
-        let empty = loss_curve_svg("s", &[]);
-        assert!(empty.starts_with("<svg") && empty.contains("no finite values"));
+        let labels = texts(&none);
+        assert!(labels.iter().any(|t| t == "no finite values"), "{none}");
+        assert!(labels.iter().any(|t| t == "gaze_loss") && !none.contains("NaN"));
+        assert_eq!(count(&none, "polyline", TERM_COLOURS[0]), 2);
+        let empty = svg("s", &[]);
+        assert!(empty.starts_with("<svg"));
+        assert!(texts(&empty).iter().any(|t| t == "no finite values"));
     }
 
     #[test]
@@ -840,10 +742,18 @@ mod tests {
     }
 
     #[test]
-    fn long_runs_draw_a_bounded_number_of_points() {
+    fn long_runs_draw_a_bounded_number_of_points_and_keep_the_envelope() {
         let rows = curve(1.0, 0.01, 50_000);
-        let svg = loss_curve_svg("stage1", &rows);
-        assert!(svg.len() < 200_000, "{} bytes", svg.len());
+        let s = svg("stage1", &rows);
+        assert!(s.len() < 200_000, "{} bytes", s.len());
+        let points: Vec<(f64, f64)> = (0..10_000)
+            .map(|i| (i as f64, if i == 5_003 { 9.0 } else { 1.0 }))
+            .collect();
+        let thin = thin_out(&points, &(0.0..9_999.0));
+        assert!(thin.len() <= 4 * COLUMNS + 8, "{}", thin.len());
+        assert!(thin.contains(&(5_003.0, 9.0)), "the spike is kept");
+        assert_eq!(thin.first(), points.first());
+        assert_eq!(thin.last(), points.last());
     }
 
     #[test]
@@ -861,7 +771,7 @@ mod tests {
         assert_eq!(std::fs::read(&paths[1]).expect("read svg"), first);
         let rows = read_metrics_text(METRICS);
         assert_eq!(
-            loss_curve_svg("stage1", &rows["stage1"]).into_bytes(),
+            svg("stage1", &rows["stage1"]).into_bytes(),
             first,
             "file equals the rendered string"
         );

@@ -574,7 +574,8 @@ pub fn contact_rows(records: &Records) -> Vec<ContactRow> {
 /// stem from [`free_stem`] so that no earlier report is overwritten.
 ///
 /// # Errors
-/// [`actgaze_core::CoreError`] when a file cannot be written.
+/// [`actgaze_core::CoreError`] when a file cannot be written; [`crate::EvalError::Plot`] when
+/// the contact plot cannot be drawn.
 pub fn write_report(
     dir: &Path,
     stem: &str,
@@ -590,7 +591,7 @@ pub fn write_report(
         report.condition,
         report.failures.capture.as_ref(),
         &contact_rows(records),
-    );
+    )?;
     actgaze_core::run::atomic_write(&paths.contact, svg.as_bytes())?;
     Ok(paths)
 }

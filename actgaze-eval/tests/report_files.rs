@@ -282,8 +282,11 @@ fn the_contact_plot_has_one_mark_per_touching_episode_and_never_overwrites() {
     assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
     assert_eq!(svg.matches("<svg").count(), 1);
     assert!(svg.contains("straw (clean): closest lateral error at contact"));
-    assert_eq!(svg.matches("class=\"contact\"").count(), 13 + 22);
-    assert_eq!(svg.matches("class=\"capture\"").count(), 1);
+    // One dot per touching episode and one legend mark per method.
+    assert_eq!(svg.matches("<circle").count(), 13 + 22 + 2);
+    let capture = report.failures.capture.as_ref().expect("capture range");
+    let label = format!("capture range {:.2} mm", capture.lateral_mm);
+    assert!(svg.contains(&label), "{svg}");
     assert!(svg.contains("base: 13 touched") && svg.contains("15 never touched"));
     assert!(svg.contains("actgaze: 22 touched") && svg.contains("6 never touched"));
 
@@ -297,7 +300,7 @@ fn the_contact_plot_has_one_mark_per_touching_episode_and_never_overwrites() {
     let paths = write_report(&dir.0, &stem, &second, &fewer).expect("write again");
     assert_eq!(paths.contact, dir.0.join("report-2-contact.svg"));
     let svg2 = std::fs::read_to_string(&paths.contact).expect("read svg");
-    assert_eq!(svg2.matches("class=\"contact\"").count(), 13);
+    assert_eq!(svg2.matches("<circle").count(), 13 + 1);
     assert_eq!(std::fs::read_to_string(&first.contact).expect("first"), svg);
     // A stem is taken as soon as any of its files exists, the plot too.
     std::fs::write(dir.0.join("report-3-contact.svg"), "<svg/>").expect("write stray plot");

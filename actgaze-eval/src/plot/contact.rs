@@ -1,23 +1,36 @@
 //! `report-contact.svg`: how close each method's episodes came at contact, against the capture
 //! range.
 
-use std::fmt::Write as _;
-
 use actgaze_core::Condition;
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 
-use super::{Axis, LEFT, LEGEND_X, PLOT_W, TITLE_H};
-use super::{escape, frame, grid, open_svg, shorten, shorten_to, x_tick_labels};
+use super::tick_label;
+use super::{Drawn, FONT, NOTE, TITLE_H, WIDTH, decimals_for, render_svg, shorten, shorten_to};
+use crate::error::Result;
 use crate::failures::{CaptureRange, percentile};
 
-/// Height of one method's strip, SVG units.
-const ROW_H: f64 = 56.0;
-/// Space below the strips for tick labels and the axis title.
-const BOTTOM: f64 = 60.0;
+/// Height of one method's strip, pixels.
+const ROW_H: u32 = 56;
+/// Space above the strips (the capture label) and below them (tick labels, axis title).
+const ABOVE: u32 = 26;
+const BELOW: u32 = 56;
+/// Width of the legend column on the right.
+const LEGEND_W: u32 = 220;
 /// Radius of one episode's mark.
-const MARK_R: f64 = 3.2;
-const CAPTURE: &str = "#d62728";
+const MARK_R: i32 = 3;
+const CAPTURE: RGBColor = RGBColor(0xd6, 0x27, 0x28);
+/// The colour of the never-touched counts.
+const GREY: RGBColor = RGBColor(0x66, 0x66, 0x66);
+const MEDIAN: RGBColor = RGBColor(0x11, 0x11, 0x11);
 /// Colours of the methods, in row order.
-const METHOD_COLOURS: [&str; 4] = ["#1f5fa8", "#ff7f0e", "#2ca02c", "#9467bd"];
+const METHOD_COLOURS: [RGBColor; 4] = [
+    RGBColor(0x1f, 0x5f, 0xa8),
+    RGBColor(0xff, 0x7f, 0x0e),
+    RGBColor(0x2c, 0xa0, 0x2c),
+    RGBColor(0x94, 0x67, 0xbd),
+];
 
 /// What [`contact_svg`] draws for one method.
 #[derive(Debug, Clone, PartialEq)]
@@ -28,6 +41,21 @@ pub struct ContactRow {
     pub lateral_mm: Vec<f64>,
     /// Episodes that never touched the target.
     pub never_touched: usize,
+}
+
+impl ContactRow {
+    /// The finite errors.
+    fn errors(&self) -> Vec<f64> {
+        self.lateral_mm
+            .iter()
+            .copied()
+            .filter(|v| v.is_finite())
+            .collect()
+    }
+}
+
+fn colour(i: usize) -> RGBColor {
+    METHOD_COLOURS[i % METHOD_COLOURS.len()]
 }
 
 /// Renders the closest lateral error at contact as a standalone SVG document: title
@@ -42,200 +70,192 @@ pub struct ContactRow {
 /// use actgaze_core::Condition;
 /// use actgaze_eval::plot::{ContactRow, contact_svg};
 /// let rows = [ContactRow { method: "base".into(), lateral_mm: vec![0.4, 2.0], never_touched: 1 }];
-/// let svg = contact_svg("straw", Condition::Clean, None, &rows);
+/// let svg = contact_svg("straw", Condition::Clean, None, &rows).expect("drawn");
 /// assert!(svg.starts_with("<svg") && svg.contains("1 never touched"));
-/// assert_eq!(svg.matches("class=\"contact\"").count(), 2);
 /// ```
+///
+/// # Errors
+/// [`crate::EvalError::Plot`] when plotters fails to draw.
 pub fn contact_svg(
     task: &str,
     condition: Condition,
     capture: Option<&CaptureRange>,
     rows: &[ContactRow],
-) -> String {
-    let values = |r: &ContactRow| -> Vec<f64> {
-        r.lateral_mm
-            .iter()
-            .copied()
-            .filter(|v| v.is_finite())
-            .collect()
-    };
+) -> Result<String> {
+    let strips = rows.len().max(1);
+    let height = TITLE_H + ABOVE + ROW_H * strips as u32 + BELOW;
+    let legend_h = TITLE_H + 18 * (2 * rows.len() as u32 + 4);
+    let title = format!("{task} ({condition}): closest lateral error at contact");
+    render_svg(
+        &format!("the contact plot of {task}"),
+        height.max(legend_h),
+        |root| {
+            let root = root.titled(&title, (FONT, 18))?;
+            let (plot, legend) = root.split_horizontally(WIDTH - LEGEND_W);
+            strips_chart(&plot, capture, rows)?;
+            legend_column(&legend, capture.is_some(), rows)
+        },
+    )
+}
+
+/// The strips, the capture range and the x axis.
+fn strips_chart<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    capture: Option<&CaptureRange>,
+    rows: &[ContactRow],
+) -> Drawn
+where
+    DB::ErrorType: 'static,
+{
+    let n = rows.len().max(1) as f64;
     let hi = rows
         .iter()
-        .flat_map(values)
+        .flat_map(ContactRow::errors)
         .chain(capture.map(|c| c.lateral_mm_span.1))
         .fold(0.0, f64::max);
-    let x = Axis::linear(0.0, hi, 0.0);
-    let px = |mm: f64| LEFT + x.frac(mm) * PLOT_W;
+    let hi = if hi > 0.0 { hi * 1.04 } else { 1.0 };
+    let mut chart = ChartBuilder::on(area)
+        .margin(8)
+        .margin_top(ABOVE)
+        .x_label_area_size(46)
+        .y_label_area_size(90)
+        .build_cartesian_2d(0.0..hi, 0.0..n)?;
+    let decimals = decimals_for(hi);
+    chart
+        .configure_mesh()
+        .disable_y_mesh()
+        .y_labels(0)
+        .x_labels(8)
+        .x_desc("closest lateral error at contact (mm)")
+        .x_label_formatter(&|v| tick_label(*v, decimals))
+        .label_style((FONT, 12))
+        .axis_desc_style((FONT, 14))
+        .draw()?;
+    // Row i's strip spans y in [n - i - 1, n - i]: the first row on top.
+    let mid = |i: usize| n - i as f64 - 0.5;
 
-    let top = TITLE_H;
-    let h = ROW_H * rows.len().max(1) as f64;
-    let bottom = top + h;
-    let legend_h = 18.0 * (2 * rows.len() + 3) as f64;
-    let height = (bottom + BOTTOM).max(top + legend_h);
-    let mut svg = String::new();
-    open_svg(&mut svg, height);
-    let _ = writeln!(
-        svg,
-        "<text x=\"{LEFT:.1}\" y=\"24.0\" font-size=\"16\" font-weight=\"bold\">{} ({}): closest \
-         lateral error at contact</text>",
-        escape(task),
-        escape(&condition.to_string())
-    );
-    grid(&mut svg, top, h, &x, None);
-
-    // The capture range: a band over its spread between seeds, then the line at its median.
     if let Some(c) = capture {
         if c.varies() {
-            let (a, b) = (px(c.lateral_mm_span.0), px(c.lateral_mm_span.1));
-            let _ = writeln!(
-                svg,
-                "<rect x=\"{a:.1}\" y=\"{top:.1}\" width=\"{:.1}\" height=\"{h:.1}\" \
-                 fill=\"{CAPTURE}\" fill-opacity=\"0.08\"/>",
-                b - a
-            );
+            let (a, b) = c.lateral_mm_span;
+            chart.draw_series(std::iter::once(Rectangle::new(
+                [(a, 0.0), (b, n)],
+                CAPTURE.mix(0.08).filled(),
+            )))?;
         }
-        let cx = px(c.lateral_mm);
+        let cx = c.lateral_mm;
+        chart.draw_series(DashedLineSeries::new(
+            [(cx, 0.0), (cx, n)],
+            5,
+            3,
+            CAPTURE.stroke_width(2),
+        ))?;
         let span = if c.varies() {
             format!(" ({:.2}-{:.2})", c.lateral_mm_span.0, c.lateral_mm_span.1)
         } else {
             String::new()
         };
-        let _ = writeln!(
-            svg,
-            "<line class=\"capture\" x1=\"{cx:.1}\" y1=\"{top:.1}\" x2=\"{cx:.1}\" \
-             y2=\"{bottom:.1}\" stroke=\"{CAPTURE}\" stroke-width=\"1.6\" \
-             stroke-dasharray=\"5 3\"/>"
-        );
-        let _ = writeln!(
-            svg,
-            "<text x=\"{cx:.1}\" y=\"{:.1}\" text-anchor=\"middle\" fill=\"{CAPTURE}\">capture \
-             range {:.2} mm{span}</text>",
-            top - 5.0,
-            c.lateral_mm
-        );
+        let (px, py) = chart.backend_coord(&(cx, n));
+        let base = area.get_base_pixel();
+        let style = TextStyle::from((FONT, 12).into_font())
+            .color(&CAPTURE)
+            .pos(Pos::new(HPos::Center, VPos::Bottom));
+        area.draw(&Text::new(
+            format!("capture range {:.2} mm{span}", c.lateral_mm),
+            (px - base.0, py - base.1 - 4),
+            style,
+        ))?;
     }
 
-    // One strip per method: separators, the method's name, its dots and its median.
-    let colour = |i: usize| METHOD_COLOURS[i % METHOD_COLOURS.len()];
+    let label_style = TextStyle::from((FONT, 12).into_font())
+        .color(&BLACK)
+        .pos(Pos::new(HPos::Right, VPos::Center));
     for (i, row) in rows.iter().enumerate() {
-        let mid = top + ROW_H * (i as f64 + 0.5);
         if i > 0 {
-            let y = top + ROW_H * i as f64;
-            let _ = writeln!(
-                svg,
-                "<line x1=\"{LEFT:.1}\" y1=\"{y:.1}\" x2=\"{:.1}\" y2=\"{y:.1}\" stroke=\"#ccc\"/>",
-                LEFT + PLOT_W
-            );
+            let y = n - i as f64;
+            chart.draw_series(std::iter::once(PathElement::new(
+                vec![(0.0, y), (hi, y)],
+                BLACK.mix(0.2),
+            )))?;
         }
-        let _ = writeln!(
-            svg,
-            "<text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"end\" fill=\"#333\">{}</text>",
-            LEFT - 6.0,
-            mid + 4.0,
-            escape(&shorten_to(&row.method, 11))
-        );
-        let errors = values(row);
-        let _ = writeln!(svg, "<g fill=\"{}\" fill-opacity=\"0.7\">", colour(i));
-        for (k, &mm) in errors.iter().enumerate() {
+        let (px, py) = chart.backend_coord(&(0.0, mid(i)));
+        let base = area.get_base_pixel();
+        area.draw(&Text::new(
+            shorten_to(&row.method, 11),
+            (px - base.0 - 6, py - base.1),
+            label_style.clone(),
+        ))?;
+        let errors = row.errors();
+        let dot = colour(i).mix(0.7).filled();
+        chart.draw_series(errors.iter().enumerate().map(|(k, &mm)| {
             // The golden-ratio sequence spreads the dots over the middle 60% of the strip.
-            let jitter = ((k as f64 * 0.618_034).fract() - 0.5) * 0.6 * ROW_H;
-            let _ = writeln!(
-                svg,
-                "<circle class=\"contact\" cx=\"{:.1}\" cy=\"{:.1}\" r=\"{MARK_R:.1}\"/>",
-                px(mm),
-                mid + jitter
-            );
-        }
-        svg.push_str("</g>\n");
+            let jitter = ((k as f64 * 0.618_034).fract() - 0.5) * 0.6;
+            Circle::new((mm, mid(i) + jitter), MARK_R, dot)
+        }))?;
         if let Some(median) = percentile(&errors, 0.5) {
-            let mx = px(median);
-            let _ = writeln!(
-                svg,
-                "<line class=\"median\" x1=\"{mx:.1}\" y1=\"{:.1}\" x2=\"{mx:.1}\" y2=\"{:.1}\" \
-                 stroke=\"#111\" stroke-width=\"2.4\"/>",
-                mid - 0.4 * ROW_H,
-                mid + 0.4 * ROW_H
-            );
+            chart.draw_series(std::iter::once(PathElement::new(
+                vec![(median, mid(i) - 0.4), (median, mid(i) + 0.4)],
+                MEDIAN.stroke_width(3),
+            )))?;
         }
     }
-    if rows.iter().all(|r| values(r).is_empty()) {
-        let _ = writeln!(
-            svg,
-            "<text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\" fill=\"#888\">no episode \
-             touched the target</text>",
-            LEFT + PLOT_W / 2.0,
-            top + h / 2.0
-        );
+    if rows.iter().all(|r| r.errors().is_empty()) {
+        let style = TextStyle::from((FONT, 16).into_font())
+            .color(&NOTE)
+            .pos(Pos::new(HPos::Center, VPos::Center));
+        chart.plotting_area().draw(&Text::new(
+            "no episode touched the target",
+            (hi / 2.0, n / 2.0),
+            style,
+        ))?;
     }
-    frame(&mut svg, top, h);
-    x_tick_labels(&mut svg, bottom, &x);
-    let _ = writeln!(
-        svg,
-        "<text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\" font-size=\"12\">closest lateral \
-         error at contact (mm)</text>",
-        LEFT + PLOT_W / 2.0,
-        bottom + 38.0
-    );
+    Ok(())
+}
 
-    // Legend: each method's touched / never-touched episodes, then the median and the capture.
-    let mut ly = top + 12.0;
+/// The legend: each method's touched and never-touched episodes, then the median and the
+/// capture range.
+fn legend_column<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    capture: bool,
+    rows: &[ContactRow],
+) -> Drawn
+where
+    DB::ErrorType: 'static,
+{
+    let text = |s: String, (x, y): (i32, i32), colour: &'static RGBColor| {
+        let style = TextStyle::from((FONT, 12).into_font())
+            .color(colour)
+            .pos(Pos::new(HPos::Left, VPos::Center));
+        Text::new(s, (x, y), style)
+    };
+    let mut y = ABOVE as i32 + 12;
     for (i, row) in rows.iter().enumerate() {
-        let touched = values(row).len();
-        let _ = writeln!(
-            svg,
-            "<circle cx=\"{:.1}\" cy=\"{ly:.1}\" r=\"{MARK_R:.1}\" fill=\"{}\"/>",
-            LEGEND_X + 12.0,
-            colour(i)
-        );
-        let _ = writeln!(
-            svg,
-            "<text x=\"{:.1}\" y=\"{:.1}\" fill=\"#222\">{}</text>",
-            LEGEND_X + 30.0,
-            ly + 4.0,
-            escape(&shorten(&format!("{}: {touched} touched", row.method)))
-        );
-        let _ = writeln!(
-            svg,
-            "<text x=\"{:.1}\" y=\"{:.1}\" fill=\"#666\">{} never touched</text>",
-            LEGEND_X + 30.0,
-            ly + 22.0,
-            row.never_touched
-        );
-        ly += 36.0;
+        area.draw(&Circle::new((12, y), MARK_R, colour(i).filled()))?;
+        let touched = row.errors().len();
+        let label = shorten(&format!("{}: {touched} touched", row.method));
+        area.draw(&text(label, (30, y), &BLACK))?;
+        let never = format!("{} never touched", row.never_touched);
+        area.draw(&text(never, (30, y + 18), &GREY))?;
+        y += 38;
     }
-    let _ = writeln!(
-        svg,
-        "<line x1=\"{LEGEND_X:.1}\" y1=\"{ly:.1}\" x2=\"{:.1}\" y2=\"{ly:.1}\" stroke=\"#111\" \
-         stroke-width=\"2.4\"/>",
-        LEGEND_X + 24.0
-    );
-    let _ = writeln!(
-        svg,
-        "<text x=\"{:.1}\" y=\"{:.1}\" fill=\"#222\">median</text>",
-        LEGEND_X + 30.0,
-        ly + 4.0
-    );
-    if capture.is_some() {
-        ly += 18.0;
-        let _ = writeln!(
-            svg,
-            "<line x1=\"{LEGEND_X:.1}\" y1=\"{ly:.1}\" x2=\"{:.1}\" y2=\"{ly:.1}\" \
-             stroke=\"{CAPTURE}\" stroke-width=\"1.6\" stroke-dasharray=\"5 3\"/>",
-            LEGEND_X + 24.0
-        );
-        let _ = writeln!(
-            svg,
-            "<text x=\"{:.1}\" y=\"{:.1}\" fill=\"#222\">capture range</text>",
-            LEGEND_X + 30.0,
-            ly + 4.0
-        );
+    area.draw(&PathElement::new(
+        vec![(0, y), (24, y)],
+        MEDIAN.stroke_width(3),
+    ))?;
+    area.draw(&text("median".into(), (30, y), &BLACK))?;
+    if capture {
+        y += 18;
+        for x in [0, 8, 16] {
+            let dash = PathElement::new(vec![(x, y), (x + 5, y)], CAPTURE.stroke_width(2));
+            area.draw(&dash)?;
+        }
+        area.draw(&text("capture range".into(), (30, y), &BLACK))?;
     }
-    svg.push_str("</svg>\n");
-    svg
+    Ok(())
 }
 
 #[cfg(test)]
 mod tests {
+    use super::super::tests::{count, texts};
     use super::*;
 
     /// Checks that every tag of `svg` is closed in order and that `&` only starts an entity.
@@ -273,14 +293,16 @@ mod tests {
         assert!(rest.trim().is_empty(), "text after the root: {rest:?}");
     }
 
-    /// The `name="..."` values of the elements of `svg` with class `class`.
-    fn attribute(svg: &str, class: &str, name: &str) -> Vec<f64> {
+    /// The `cx` of the circles drawn in `colour` left of the legend column (the episodes' dots).
+    fn dots(svg: &str, colour: RGBColor) -> Vec<f64> {
+        let hex = format!("\"#{:02X}{:02X}{:02X}\"", colour.0, colour.1, colour.2);
         svg.lines()
-            .filter(|l| l.contains(&format!("class=\"{class}\"")))
+            .filter(|l| l.starts_with("<circle ") && l.contains(&hex))
             .filter_map(|l| {
-                let at = l.find(&format!(" {name}=\""))? + name.len() + 3;
+                let at = l.find(" cx=\"")? + 5;
                 l[at..].split('"').next()?.parse().ok()
             })
+            .filter(|&x: &f64| x < f64::from(WIDTH - LEGEND_W))
             .collect()
     }
 
@@ -305,37 +327,60 @@ mod tests {
         yaw_deg: None,
     };
 
+    fn svg(capture: Option<&CaptureRange>, rows: &[ContactRow]) -> String {
+        contact_svg("straw", Condition::Glare, capture, rows).expect("drawn")
+    }
+
     #[test]
     fn one_mark_per_touching_episode_and_the_capture_line_at_its_millimetres() {
-        let svg = contact_svg("straw", Condition::Glare, Some(&CAPTURE_RANGE), &rows());
-        assert_well_formed(&svg);
-        assert!(svg.contains("straw (glare): closest lateral error at contact"));
-        assert!(svg.contains("closest lateral error at contact (mm)"));
-        assert!(svg.contains("capture range 2.50 mm (2.40-2.60)"), "{svg}");
-        // Four finite errors and two: one dot each, the NaN left out.
-        assert_eq!(svg.matches("class=\"contact\"").count(), 6);
-        let xs = attribute(&svg, "contact", "cx");
-        // The axis runs 0..10 mm (ticks of 2 mm) over PLOT_W units from LEFT.
-        let at = |mm: f64| LEFT + mm / 10.0 * PLOT_W;
-        let expected = [0.5, 1.0, 1.0, 7.5, 3.0, 10.0].map(|mm| (at(mm) * 10.0).round() / 10.0);
-        assert_eq!(xs, expected.to_vec());
-        assert_eq!(
-            attribute(&svg, "capture", "x1"),
-            vec![(at(2.5) * 10.0).round() / 10.0]
-        );
-        assert_eq!(attribute(&svg, "capture", "x1"), vec![225.5]);
-        // Medians 1.0 (actgaze) and 6.5 (base).
-        assert_eq!(attribute(&svg, "median", "x1"), vec![at(1.0), at(6.5)]);
-        for legend in [
+        let s = svg(Some(&CAPTURE_RANGE), &rows());
+        assert_well_formed(&s);
+        let labels = texts(&s);
+        for label in [
+            "straw (glare): closest lateral error at contact",
+            "closest lateral error at contact (mm)",
+            "capture range 2.50 mm (2.40-2.60)",
             "actgaze: 4 touched",
             "2 never touched",
             "base: 2 touched",
             "5 never touched",
+            "median",
+            "capture range",
+            "actgaze",
+            "base",
         ] {
-            assert!(svg.contains(legend), "{legend}");
+            assert!(labels.iter().any(|t| t == label), "{label}: {labels:?}");
         }
-        // Two distinct colours for the two methods.
-        assert!(svg.contains(METHOD_COLOURS[0]) && svg.contains(METHOD_COLOURS[1]));
+        // Four finite errors and two: one dot each (the NaN left out), on one linear mm axis.
+        let (a, b) = (dots(&s, METHOD_COLOURS[0]), dots(&s, METHOD_COLOURS[1]));
+        assert_eq!((a.len(), b.len()), (4, 2), "{s}");
+        let px_per_mm = (b[1] - b[0]) / 7.0;
+        assert!(px_per_mm > 20.0, "{px_per_mm}");
+        for (x, mm) in a.iter().zip([0.5, 1.0, 1.0, 7.5]) {
+            let expected = b[0] + (mm - 3.0) * px_per_mm;
+            assert!(
+                (x - expected).abs() <= 1.5,
+                "{mm} mm at {x}, not {expected}"
+            );
+        }
+        // One legend mark per method, on the right.
+        assert_eq!(count(&s, "circle", METHOD_COLOURS[0]), 5);
+        // The capture line's dashes sit at 2.5 mm.
+        let dash_x: Vec<f64> = s
+            .lines()
+            .filter(|l| l.starts_with("<polyline ") && l.contains("\"#D62728\""))
+            .filter_map(|l| {
+                let at = l.find("points=\"")? + 8;
+                l[at..].split(',').next()?.parse().ok()
+            })
+            .filter(|&x: &f64| x < f64::from(WIDTH - LEGEND_W))
+            .collect();
+        assert!(dash_x.len() >= 5, "{s}");
+        let expected = b[0] - 0.5 * px_per_mm;
+        assert!(
+            dash_x.iter().all(|x| (x - expected).abs() <= 1.5),
+            "{dash_x:?} against {expected}"
+        );
     }
 
     #[test]
@@ -345,15 +390,25 @@ mod tests {
             lateral_mm: vec![],
             never_touched: 3,
         }];
-        let svg = contact_svg("t&k", Condition::Clean, None, &rows);
-        assert_well_formed(&svg);
-        assert!(svg.contains("no episode touched the target"));
-        assert!(svg.contains("3 never touched"));
-        assert!(!svg.contains("class=\"contact\"") && !svg.contains("class=\"capture\""));
-        assert!(!svg.contains("NaN") && !svg.contains("inf"));
-        let empty = contact_svg("straw", Condition::Clean, Some(&CAPTURE_RANGE), &[]);
+        let s = contact_svg("t&k", Condition::Clean, None, &rows).expect("drawn");
+        assert_well_formed(&s);
+        let labels = texts(&s);
+        assert!(labels.iter().any(|t| t == "no episode touched the target"));
+        assert!(labels.iter().any(|t| t == "3 never touched"));
+        assert!(
+            labels.iter().any(|t| t == "a&lt;b&gt;&amp;&quot;c&quot;"),
+            "{labels:?}"
+        );
+        assert!(dots(&s, METHOD_COLOURS[0]).is_empty());
+        assert!(!s.contains("#D62728"), "no capture range drawn");
+        assert!(!s.contains("NaN") && !s.contains("inf"));
+        let empty = svg(Some(&CAPTURE_RANGE), &[]);
         assert_well_formed(&empty);
-        assert_eq!(empty.matches("class=\"capture\"").count(), 1);
+        assert!(
+            texts(&empty)
+                .iter()
+                .any(|t| t == "capture range 2.50 mm (2.40-2.60)")
+        );
     }
 
     #[test]
