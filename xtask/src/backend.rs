@@ -4,6 +4,7 @@
 //! feature (`cargo xtask-gpu ...`). `auto` takes wgpu when it is compiled in and an adapter
 //! initializes, and otherwise the CPU backend with a one-line notice.
 
+use actgaze_pipeline::Compute;
 use burn::tensor::Device;
 
 /// The backend asked for on the command line.
@@ -17,28 +18,8 @@ pub enum BackendChoice {
     Wgpu,
 }
 
-/// The backend a run uses, with what it prints and records in its metadata.
-#[derive(Debug, Clone)]
-pub struct SelectedBackend {
-    /// The inference device; `.autodiff()` gives the training device.
-    pub device: Device,
-    /// `flex` or `wgpu`.
-    pub name: &'static str,
-    /// Device description.
-    pub description: String,
-    /// Worker threads of the host pool (the CPU backend's compute threads).
-    pub threads: usize,
-}
-
-impl SelectedBackend {
-    /// The line every command prints before it works.
-    pub fn banner(&self) -> String {
-        format!(
-            "backend: {} | device: {} | threads: {}",
-            self.name, self.description, self.threads
-        )
-    }
-}
+/// The backend a run uses: the pipeline's [`Compute`].
+pub type SelectedBackend = Compute;
 
 /// Sets the size of the global compute pool (burn-flex runs on rayon's global pool). `0` keeps
 /// rayon's default: `RAYON_NUM_THREADS`, or one thread per core.

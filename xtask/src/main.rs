@@ -1,11 +1,11 @@
 //! The actgaze command line: `cargo xtask train | eval | reproduce | render | demos | bench | tidy`.
 //!
 //! A thin layer: it parses arguments into one validated `ExperimentConfig`, picks the backend
-//! and device, and calls the library crates (`actgaze-train`, `actgaze-eval`, `actgaze-sim`).
+//! and device, schedules `reproduce`'s child processes, and calls the library crates for the
+//! rest (`actgaze-pipeline` for the jobs, `actgaze-sim` for renders, `actgaze-bench`).
 //! Nothing imports this crate; it is the only place that uses `anyhow`.
 
 mod backend;
-mod commands;
 mod reproduce;
 mod tidy;
 
@@ -14,6 +14,8 @@ use std::process::ExitCode;
 
 use actgaze_core::config::{Kernels, Method};
 use actgaze_core::{Condition, ExperimentConfig, TaskName};
+use actgaze_pipeline::demos::{apply_cameras, demos, demos_lerobot, describe_dataset};
+use actgaze_pipeline::main_job::{self, Step};
 use anyhow::{Context, bail};
 use clap::{Args, Parser, Subcommand};
 
@@ -300,30 +302,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if let Some(method) = args.method {
                 cfg.method = method;
             }
-            commands::apply_cameras(&mut cfg, &args.cameras)?;
+            apply_cameras(&mut cfg, &args.cameras)?;
             if let Some(dir) = &args.dataset {
                 cfg.data.source = Some(dir.clone());
             }
             cfg.validate()?;
-            let stages = commands::parse_stages(&args.stages)?;
+            let stages = Step::parse_list(&args.stages)?;
             backend::init_threads(args.backend.threads)?;
             let selected = backend::select(args.backend.backend)?;
             println!("{}", selected.banner());
-            let out = args.out.unwrap_or_else(|| {
-                let method = match cfg.method {
-                    Method::Actgaze => String::new(),
-                    other => format!("-{}", other.as_str()),
-                };
-                let data = match &cfg.data.source {
-                    Some(dir) => dir
-                        .file_name()
-                        .map(|n| n.to_string_lossy().into_owned())
-                        .unwrap_or_else(|| "dataset".into()),
-                    None => cfg.task.to_string(),
-                };
-                PathBuf::from("runs").join(format!("{}-{data}{method}", cfg.name))
-            });
-            commands::train(cfg, &out, &stages, args.resume, &selected)
+            let out = args.out.unwrap_or_else(|| main_job::default_run_dir(&cfg));
+            Ok(main_job::train(cfg, &out, &stages, args.resume, &selected)?)
         }
         Command::Eval(args) => {
             backend::init_threads(args.backend.threads)?;
@@ -333,14 +322,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 Some(text) => Some(parse_seed_range(text)?),
                 None => None,
             };
-            commands::eval(
+            Ok(main_job::evaluate(
                 &args.run,
                 args.condition,
                 args.episodes,
                 seeds,
                 args.untrained,
                 &selected,
-            )
+            )?)
         }
         Command::Reproduce(args) => {
             if !matches!(args.preset.as_str(), "quick" | "paper" | "smoke") && args.config.is_none()
@@ -388,11 +377,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Demos(args) => {
             let cfg = load_config(&args.config)?;
-            match args.format {
+            Ok(match args.format {
                 DemosFormat::Safetensors => {
-                    commands::demos(&cfg, args.task, args.episodes, args.seed, &args.out)
+                    demos(&cfg, args.task, args.episodes, args.seed, &args.out)
                 }
-                DemosFormat::Lerobot => commands::demos_lerobot(
+                DemosFormat::Lerobot => demos_lerobot(
                     &cfg,
                     args.task,
                     args.episodes,
@@ -400,12 +389,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     &args.out,
                     args.crf,
                 ),
-            }
+            }?)
         }
         Command::Dataset(args) => {
             let mut cfg = load_config(&args.config)?;
-            commands::apply_cameras(&mut cfg, &args.cameras)?;
-            commands::dataset(&cfg, &args.dataset, args.shards.as_deref())
+            apply_cameras(&mut cfg, &args.cameras)?;
+            Ok(describe_dataset(
+                &cfg,
+                &args.dataset,
+                args.shards.as_deref(),
+            )?)
         }
         Command::Bench(args) => {
             backend::init_threads(args.backend.threads)?;

@@ -1,7 +1,7 @@
 //! `cargo xtask reproduce`: the paper's experiments on the simulator, in one resumable command
 //! that writes one combined report (`reproduce.md`, `reproduce.json`). The experiments, their
-//! directories and the tables are `actgaze_eval::reproduction`'s; this module trains and
-//! evaluates them and schedules them.
+//! directories and the tables are `actgaze_eval::reproduction`'s, one experiment's training and
+//! evaluation is `actgaze_pipeline::experiment`'s; this module schedules them.
 //!
 //! Experiments run as child processes of this binary (`--only <id>`), `reproduce.jobs` at once,
 //! each with one compute thread (burn-flex gains nothing from a second thread at these sizes,
@@ -16,16 +16,13 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use actgaze_core::run::{RunLayout, atomic_write, write_json};
-use actgaze_core::{Condition, ExperimentConfig, TaskName};
-use actgaze_eval::report::{Methods, evaluate_and_report};
-use actgaze_eval::reproduction::{Done, Experiment, is_done, marker, plan, write_combined};
-use actgaze_train::recipe;
-use actgaze_train::{RunInfo, TrainContext};
+use actgaze_core::run::atomic_write;
+use actgaze_core::{ExperimentConfig, TaskName};
+use actgaze_eval::reproduction::{Experiment, is_done, plan, write_combined};
+use actgaze_pipeline::experiment::run_experiment;
 use anyhow::{Context, bail};
 
 use crate::backend::SelectedBackend;
-use crate::commands::{ALL, git_commit, train};
 
 /// Options of `cargo xtask reproduce`.
 #[derive(Debug, Clone)]
@@ -56,7 +53,7 @@ pub fn run(opts: &Options, backend: &SelectedBackend) -> anyhow::Result<()> {
     let saved = opts.out.join(SAVED_CONFIG);
     let cfg = if let Some(id) = &opts.only {
         let cfg = ExperimentConfig::load(&saved)?;
-        return run_one(&cfg, &opts.out, id, backend);
+        return Ok(run_experiment(&cfg, &opts.out, id, backend)?);
     } else {
         let cfg = ExperimentConfig::load(&opts.config)?;
         if saved.is_file() {
@@ -292,113 +289,4 @@ fn task_config(cfg: &ExperimentConfig, task: TaskName) -> ExperimentConfig {
     let mut c = cfg.clone();
     c.task = task;
     c
-}
-
-fn run_info(backend: &SelectedBackend) -> RunInfo {
-    RunInfo {
-        git_commit: git_commit(),
-        backend: backend.name.into(),
-        device: backend.description.clone(),
-        threads: backend.threads,
-    }
-}
-
-fn seeds(cfg: &ExperimentConfig) -> anyhow::Result<Vec<u64>> {
-    Ok(actgaze_sim::eval_seeds(
-        cfg.eval.seed_start,
-        cfg.eval.episodes,
-    )?)
-}
-
-fn report(
-    dir: &Path,
-    stem: &str,
-    condition: Condition,
-    cfg: &ExperimentConfig,
-    methods: &Methods,
-    backend: &SelectedBackend,
-) -> anyhow::Result<()> {
-    if dir.join(format!("{stem}.json")).is_file() {
-        return Ok(());
-    }
-    let (r, path) = evaluate_and_report(
-        dir,
-        stem,
-        condition,
-        &seeds(cfg)?,
-        methods,
-        &backend.device,
-        backend.name,
-    )?;
-    println!("{}", actgaze_eval::report::to_markdown(&r));
-    println!("wrote {}", path.display());
-    Ok(())
-}
-
-/// Runs one experiment in this process and writes its marker.
-fn run_one(
-    cfg: &ExperimentConfig,
-    out: &Path,
-    id: &str,
-    backend: &SelectedBackend,
-) -> anyhow::Result<()> {
-    let started = Instant::now();
-    let Some(exp) = plan(cfg).into_iter().find(|e| e.id() == id) else {
-        bail!(
-            "--only {id}: no such experiment (the plan has {})",
-            plan(cfg)
-                .iter()
-                .map(Experiment::id)
-                .collect::<Vec<_>>()
-                .join(", ")
-        );
-    };
-    for d in exp.deps(cfg) {
-        if !is_done(out, &d) {
-            bail!("{id} needs {d}, which has not finished");
-        }
-    }
-    println!("{}", backend.banner());
-    let c = exp.config(cfg);
-    let dir = exp.run_dir(cfg, out);
-    if let Experiment::Main(_) = exp {
-        train(c.clone(), &dir, &ALL, true, backend)?;
-    } else if !exp.stages().is_empty() {
-        let info = run_info(backend);
-        let mut ctx =
-            TrainContext::prepare(c.clone(), &dir, backend.device.clone(), &info, true, true)?;
-        let main = RunLayout::new(out.join(Experiment::Main(exp.task(cfg)).id()));
-        for inherit in exp.inherits() {
-            if inherit.required || main.checkpoint_meta(&inherit.from).is_file() {
-                ctx.run
-                    .copy_checkpoint_from(&main, &inherit.from, &inherit.to)?;
-            }
-        }
-        for stage in exp.stages() {
-            recipe::ensure(&mut ctx, stage, true)?;
-        }
-    }
-    if let Some(methods) = exp.methods(&dir) {
-        report(
-            &dir,
-            &exp.report_stem(),
-            exp.condition(),
-            &c,
-            &methods,
-            backend,
-        )?;
-    }
-    if !matches!(exp, Experiment::Robust(_)) {
-        crate::commands::loss_curves(&dir);
-    }
-    write_json(
-        &marker(out, id),
-        &Done {
-            id: id.to_string(),
-            wall_s: started.elapsed().as_secs_f64(),
-            backend: backend.name.into(),
-        },
-    )?;
-    println!("{id}: done in {:.0} s", started.elapsed().as_secs_f64());
-    Ok(())
 }

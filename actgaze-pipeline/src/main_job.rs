@@ -1,0 +1,306 @@
+//! The main job (`cargo xtask train`): the training recipe's parts, then the report; and the
+//! report of a finished run (`cargo xtask eval`).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use actgaze_core::config::Method;
+use actgaze_core::{Condition, ExperimentConfig};
+use actgaze_eval::report::{Methods, evaluate_and_report, free_stem, to_markdown};
+use actgaze_train::recipe::{self, Part};
+use actgaze_train::{DataSource, TrainContext};
+
+use crate::Compute;
+use crate::error::{PipelineError, Result};
+
+/// A step of the main job (`cargo xtask train --stages`): a training part, or the evaluation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Step {
+    /// Training: perception pretraining and Stage I, Stage II, or the base and Stage III.
+    Train(Part),
+    /// Closed-loop evaluation and the report.
+    Eval,
+}
+
+impl Step {
+    /// Every step, in order.
+    pub const ALL: [Step; 4] = [
+        Step::Train(Part::One),
+        Step::Train(Part::Two),
+        Step::Train(Part::Three),
+        Step::Eval,
+    ];
+
+    /// Parses `all` or a comma-separated list of `1`, `2`, `3`, `eval`, into steps in order.
+    ///
+    /// # Errors
+    /// [`PipelineError::Invalid`] naming an unknown step.
+    pub fn parse_list(text: &str) -> Result<Vec<Step>> {
+        if text.trim() == "all" {
+            return Ok(Step::ALL.to_vec());
+        }
+        let mut steps = Vec::new();
+        for part in text.split(',').map(str::trim) {
+            steps.push(match part {
+                "1" => Step::Train(Part::One),
+                "2" => Step::Train(Part::Two),
+                "3" => Step::Train(Part::Three),
+                "eval" => Step::Eval,
+                other => {
+                    return Err(PipelineError::Invalid(format!(
+                        "--stages: unknown stage `{other}` (use 1, 2, 3, eval or all)"
+                    )));
+                }
+            });
+        }
+        steps.sort();
+        steps.dedup();
+        Ok(steps)
+    }
+}
+
+/// The run directory of the main job when none is given: `runs/<preset>-<task or dataset>`,
+/// with `-<method>` for a method other than ActGaze.
+pub fn default_run_dir(cfg: &ExperimentConfig) -> PathBuf {
+    let method = match cfg.method {
+        Method::Actgaze => String::new(),
+        other => format!("-{}", other.as_str()),
+    };
+    let data = match &cfg.data.source {
+        Some(dir) => dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "dataset".into()),
+        None => cfg.task.to_string(),
+    };
+    PathBuf::from("runs").join(format!("{}-{data}{method}", cfg.name))
+}
+
+/// Writes the run's loss-curve plots (`loss-<stage>.svg`); a failure is reported, not fatal.
+pub fn loss_curves(dir: &Path) {
+    match actgaze_eval::plot::write_loss_curves(dir) {
+        Ok(files) if !files.is_empty() => println!(
+            "loss curves: {}",
+            files
+                .iter()
+                .map(|f| f.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+        Ok(_) => {}
+        Err(e) => eprintln!("warning: no loss-curve plots for {}: {e}", dir.display()),
+    }
+}
+
+/// The main job: the recipe's training parts among `steps` into `out`, then (with
+/// [`Step::Eval`]) the report: S_GT and paired success on the simulator, or on a foreign
+/// dataset the held-out validation loss and heatmaps; then the loss curves.
+///
+/// # Errors
+/// Config, data, training, evaluation and I/O errors.
+pub fn train(
+    cfg: ExperimentConfig,
+    out: &Path,
+    steps: &[Step],
+    resume: bool,
+    compute: &Compute,
+) -> Result<()> {
+    let started = Instant::now();
+    println!(
+        "run: {} (task {}, preset {})",
+        out.display(),
+        cfg.task,
+        cfg.name
+    );
+    let verbose = true;
+    let mut ctx = TrainContext::prepare(
+        cfg.clone(),
+        out,
+        compute.device.clone(),
+        &compute.run_info(),
+        resume,
+        verbose,
+    )?;
+    let parts: Vec<Part> = steps
+        .iter()
+        .filter_map(|s| match s {
+            Step::Train(p) => Some(*p),
+            Step::Eval => None,
+        })
+        .collect();
+    recipe::train(&mut ctx, &parts)?;
+    if steps.contains(&Step::Eval) && !ctx.source.simulated() {
+        dataset_report(&ctx, out, compute)?;
+    } else if steps.contains(&Step::Eval) {
+        if resume && out.join("report.json").is_file() {
+            println!(
+                "eval: {} exists, skipped",
+                out.join("report.json").display()
+            );
+        } else {
+            let seeds = actgaze_sim::eval_seeds(cfg.eval.seed_start, cfg.eval.episodes)?;
+            let stem = free_stem(out, "report")?;
+            let (report, path) = evaluate_and_report(
+                out,
+                &stem,
+                Condition::Clean,
+                &seeds,
+                &Methods::standard(out),
+                &compute.device,
+                compute.name,
+            )?;
+            println!("\n{}", to_markdown(&report));
+            println!(
+                "wrote {} (and .md, -records.json, -heatmaps/)",
+                path.display()
+            );
+        }
+    }
+    loss_curves(out);
+    println!("done in {:.0} s", started.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// The report of a run on a foreign LeRobot dataset: held-out validation action loss of
+/// Stage I, base and ActGaze, and heatmaps of held-out frames (no S_GT, no success).
+fn dataset_report(ctx: &TrainContext, out: &Path, compute: &Compute) -> Result<()> {
+    let mut val_loss = Vec::new();
+    for name in ["stage1", "base", "stage3"] {
+        let net = ctx.load_policy(name, &compute.device)?;
+        let loss = actgaze_train::policy_stage::validation_loss(ctx, &net)?;
+        val_loss.push((name.to_string(), f64::from(loss)));
+    }
+    let frames = ctx.data.val_subset(4);
+    let side = ctx.data.dataset.image_side();
+    let heatmap_frames = frames
+        .iter()
+        .map(|f| {
+            let ep = &ctx.data.dataset.episodes[f.episode];
+            Ok(actgaze_eval::sgt::SgtFrame {
+                seed: ep.seed,
+                t: f.t,
+                phase: ep.phases[f.t],
+                images: ep.frame_image(f.t, side)?,
+                state: ep.states[f.t].to_vec(),
+                instruction: ctx.data.dataset.instruction.clone(),
+                mask: vec![false; actgaze_train::VIEWS * actgaze_core::PATCHES_PER_VIEW],
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let dir = match &ctx.source {
+        DataSource::LeRobot { dir, .. } => dir.clone(),
+        DataSource::Simulator => out.to_path_buf(),
+    };
+    let input = actgaze_eval::dataset_report::DatasetReportInput {
+        dataset: dir,
+        episodes: ctx.data.dataset.episodes.len(),
+        frames: ctx.data.dataset.frames(),
+        val_frames: ctx
+            .data
+            .val_frames()
+            .len()
+            .min(actgaze_train::policy_stage::VAL_FRAMES),
+        val_loss,
+        heatmap_frames,
+    };
+    let stem = free_stem(out, "report-dataset")?;
+    let (report, path) =
+        actgaze_eval::dataset_report::write_dataset_report(out, &stem, &input, &compute.device)?;
+    println!("\n{}", actgaze_eval::dataset_report::to_markdown(&report));
+    println!("wrote {} (and .md, -heatmaps/)", path.display());
+    Ok(())
+}
+
+/// `cargo xtask eval`: the full report (S_GT, paired success, heatmaps, records) of a finished
+/// run under a new stem beside the old reports, on `seeds` (default: the config's evaluation
+/// seeds, `episodes` of them when given), and with `untrained` also the success of a freshly
+/// initialized policy on the same seeds (`eval-<condition>.json`).
+///
+/// # Errors
+/// [`PipelineError::Dir`] for a directory without a run's config; evaluation and I/O errors.
+pub fn evaluate(
+    run: &Path,
+    condition: Condition,
+    episodes: Option<usize>,
+    seeds: Option<std::ops::Range<u64>>,
+    untrained: bool,
+    compute: &Compute,
+) -> Result<()> {
+    let cfg =
+        ExperimentConfig::load(&actgaze_core::run::RunLayout::new(run).config()).map_err(|e| {
+            PipelineError::Dir {
+                path: run.to_path_buf(),
+                reason: format!("not a run directory: {e}"),
+            }
+        })?;
+    actgaze_vision::set_kernels(cfg.kernels);
+    let seeds: Vec<u64> = match (seeds, episodes) {
+        (Some(range), _) => actgaze_sim::eval_seeds(range.start, range.count())?,
+        (None, n) => actgaze_sim::eval_seeds(cfg.eval.seed_start, n.unwrap_or(cfg.eval.episodes))?,
+    };
+    let stem = free_stem(run, "report")?;
+    let (report, path) = evaluate_and_report(
+        run,
+        &stem,
+        condition,
+        &seeds,
+        &Methods::standard(run),
+        &compute.device,
+        compute.name,
+    )?;
+    println!("{}", to_markdown(&report));
+    println!(
+        "wrote {} (and .md, -records.json, -heatmaps/)",
+        path.display()
+    );
+    if untrained {
+        let report =
+            actgaze_eval::success::evaluate_run(run, condition, &seeds, &compute.device, true)?;
+        let path = actgaze_eval::success::write_new(run, &format!("eval-{condition}"), &report)?;
+        println!("{}", actgaze_eval::success::to_markdown(&report));
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stages_parse() {
+        assert_eq!(Step::parse_list("all").expect("valid").len(), 4);
+        assert_eq!(
+            Step::parse_list("3,1").expect("valid"),
+            vec![Step::Train(Part::One), Step::Train(Part::Three)]
+        );
+        assert_eq!(
+            Step::parse_list("eval, 2").expect("valid"),
+            vec![Step::Train(Part::Two), Step::Eval]
+        );
+        let err = Step::parse_list("4").expect_err("unknown").to_string();
+        assert!(err.contains("`4`"), "{err}");
+    }
+
+    #[test]
+    fn the_default_run_dir_names_preset_data_and_method() {
+        let mut cfg = ExperimentConfig {
+            name: "quick".into(),
+            ..ExperimentConfig::default()
+        };
+        let task = cfg.task;
+        assert_eq!(
+            default_run_dir(&cfg),
+            PathBuf::from(format!("runs/quick-{task}"))
+        );
+        cfg.method = Method::CotGrounding;
+        cfg.data.source = Some(PathBuf::from("/data/my_set"));
+        assert_eq!(
+            default_run_dir(&cfg),
+            PathBuf::from(format!(
+                "runs/quick-my_set-{}",
+                Method::CotGrounding.as_str()
+            ))
+        );
+    }
+}
