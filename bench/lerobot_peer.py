@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""LeRobot itself as the peer of actgaze's LeRobot v3.0 reader and writer (issue 15).
+"""LeRobot itself as the peer of actgaze's LeRobot v3.0 reader and writer.
 
 Run it through `bench/lerobot_peer.sh`, which makes the venv and calls both halves:
 
