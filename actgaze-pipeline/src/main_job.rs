@@ -139,25 +139,33 @@ pub fn train(
             );
         } else {
             let seeds = actgaze_sim::eval_seeds(cfg.eval.seed_start, cfg.eval.episodes)?;
-            let stem = free_stem(out, "report")?;
-            let (report, path) = evaluate_and_report(
-                out,
-                &stem,
-                Condition::Clean,
-                &seeds,
-                &Methods::standard(out),
-                &compute.device,
-                compute.name,
-            )?;
-            println!("\n{}", to_markdown(&report));
-            println!(
-                "wrote {} (and .md, -records.json, -heatmaps/)",
-                path.display()
-            );
+            println!();
+            report(out, Condition::Clean, &seeds, compute)?;
         }
     }
     loss_curves(out);
     println!("done in {:.0} s", started.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// The standard report of the simulator run `run` on `seeds` under `condition`, under the next
+/// free stem, printed and written.
+fn report(run: &Path, condition: Condition, seeds: &[u64], compute: &Compute) -> Result<()> {
+    let stem = free_stem(run, "report")?;
+    let (report, path) = evaluate_and_report(
+        run,
+        &stem,
+        condition,
+        seeds,
+        &Methods::standard(run),
+        &compute.device,
+        compute.name,
+    )?;
+    println!("{}", to_markdown(&report));
+    println!(
+        "wrote {} (and .md, -records.json, -heatmaps/)",
+        path.display()
+    );
     Ok(())
 }
 
@@ -238,21 +246,7 @@ pub fn evaluate(
         (Some(range), _) => actgaze_sim::eval_seeds(range.start, range.count())?,
         (None, n) => actgaze_sim::eval_seeds(cfg.eval.seed_start, n.unwrap_or(cfg.eval.episodes))?,
     };
-    let stem = free_stem(run, "report")?;
-    let (report, path) = evaluate_and_report(
-        run,
-        &stem,
-        condition,
-        &seeds,
-        &Methods::standard(run),
-        &compute.device,
-        compute.name,
-    )?;
-    println!("{}", to_markdown(&report));
-    println!(
-        "wrote {} (and .md, -records.json, -heatmaps/)",
-        path.display()
-    );
+    report(run, condition, &seeds, compute)?;
     if untrained {
         let report =
             actgaze_eval::success::evaluate_run(run, condition, &seeds, &compute.device, true)?;
