@@ -62,9 +62,26 @@ pub struct DatasetReportInput {
 /// Draws the heatmaps of `input.heatmap_frames` (base attention, gaze head on Stage I, refined
 /// attention) and writes `<stem>.json`, `<stem>.md` and `<stem>-heatmaps/` into `run_dir`.
 ///
+/// A failed report leaves nothing behind: the empty `<stem>-heatmaps/` that
+/// [`crate::report::free_stem`] reserved is removed again.
+///
 /// # Errors
 /// [`EvalError::Run`] when a checkpoint is missing; checkpoint, policy and I/O errors.
 pub fn write_dataset_report(
+    run_dir: &Path,
+    stem: &str,
+    input: &DatasetReportInput,
+    device: &Device,
+) -> Result<(DatasetReport, PathBuf)> {
+    let done = write_into(run_dir, stem, input, device);
+    if done.is_err() {
+        crate::report::release_stem(run_dir, stem);
+    }
+    done
+}
+
+/// The body of [`write_dataset_report`].
+fn write_into(
     run_dir: &Path,
     stem: &str,
     input: &DatasetReportInput,

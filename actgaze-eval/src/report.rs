@@ -348,10 +348,30 @@ pub fn stage1_convergence(run: &RunLayout, cfg: &ExperimentConfig) -> Option<Con
 /// convergence ([`stage1_convergence`]). Writes the report files under
 /// `stem` (`report` gives `report.json`, `report.md`, `report-records.json`) and heatmaps.
 ///
+/// A failed evaluation leaves nothing behind: the empty `<stem>-heatmaps/` that [`free_stem`]
+/// reserved is removed again ([`release_stem`]).
+///
 /// # Errors
 /// [`EvalError::Run`] when the run lacks the Stage I policy; checkpoint, simulator, policy and
 /// write errors.
 pub fn evaluate_and_report(
+    run_dir: &Path,
+    stem: &str,
+    condition: Condition,
+    seeds: &[u64],
+    methods: &Methods,
+    device: &Device,
+    backend: &str,
+) -> Result<(Report, PathBuf)> {
+    let done = evaluate_into(run_dir, stem, condition, seeds, methods, device, backend);
+    if done.is_err() {
+        release_stem(run_dir, stem);
+    }
+    done
+}
+
+/// The body of [`evaluate_and_report`].
+fn evaluate_into(
     run_dir: &Path,
     stem: &str,
     condition: Condition,
@@ -623,6 +643,14 @@ pub fn free_stem(dir: &Path, stem: &str) -> Result<String> {
         name = format!("{stem}-{k}");
         k += 1;
     }
+}
+
+/// Gives back a stem that [`free_stem`] reserved and nothing was written under: removes
+/// `<stem>-heatmaps/` in `dir` when it is empty, and leaves it (and everything else) alone
+/// otherwise.
+pub fn release_stem(dir: &Path, stem: &str) {
+    // `remove_dir` refuses a directory that holds anything, so written heatmaps stay.
+    let _ = std::fs::remove_dir(dir.join(format!("{stem}-heatmaps")));
 }
 
 /// The report as Markdown: the S_GT table (with chance), the success table, and the failure

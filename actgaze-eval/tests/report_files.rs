@@ -349,3 +349,32 @@ fn stage1_convergence_is_printed_with_its_warning_and_old_reports_load_without_i
     assert_eq!(old.stage1_convergence, None);
     assert!(actgaze_eval::report::to_markdown(&old).contains("Stage I convergence: not recorded"));
 }
+
+#[test]
+fn a_failed_evaluation_gives_its_reserved_stem_back() {
+    let dir = TempDir::new("failed");
+    let stem = free_stem(&dir.0, "report").expect("reserve a stem");
+    assert!(dir.0.join("report-heatmaps").is_dir());
+    // Not a run directory: no config.toml, so the evaluation fails before it writes anything.
+    let seeds = [1_000_000u64];
+    let err = actgaze_eval::report::evaluate_and_report(
+        &dir.0,
+        &stem,
+        Condition::Clean,
+        &seeds,
+        &actgaze_eval::report::Methods::standard(&dir.0),
+        &burn::tensor::Device::flex(),
+        "flex",
+    )
+    .expect_err("not a run");
+    assert!(err.to_string().contains("config.toml"), "{err}");
+    assert!(
+        !dir.0.join("report-heatmaps").exists(),
+        "the stem is free again"
+    );
+    assert_eq!(free_stem(&dir.0, "report").expect("reserve"), "report");
+    // A stem with written heatmaps is kept.
+    std::fs::write(dir.0.join("report-heatmaps").join("a.png"), b"png").expect("write");
+    actgaze_eval::report::release_stem(&dir.0, "report");
+    assert!(dir.0.join("report-heatmaps").join("a.png").is_file());
+}
