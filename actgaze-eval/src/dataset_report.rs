@@ -73,11 +73,8 @@ pub fn write_dataset_report(
     input: &DatasetReportInput,
     device: &Device,
 ) -> Result<(DatasetReport, PathBuf)> {
-    let done = write_into(run_dir, stem, input, device);
-    if done.is_err() {
-        crate::report::release_stem(run_dir, stem);
-    }
-    done
+    write_into(run_dir, stem, input, device)
+        .inspect_err(|_| crate::report::release_stem(run_dir, stem))
 }
 
 /// The body of [`write_dataset_report`].

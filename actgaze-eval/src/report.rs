@@ -363,11 +363,8 @@ pub fn evaluate_and_report(
     device: &Device,
     backend: &str,
 ) -> Result<(Report, PathBuf)> {
-    let done = evaluate_into(run_dir, stem, condition, seeds, methods, device, backend);
-    if done.is_err() {
-        release_stem(run_dir, stem);
-    }
-    done
+    evaluate_into(run_dir, stem, condition, seeds, methods, device, backend)
+        .inspect_err(|_| release_stem(run_dir, stem))
 }
 
 /// The body of [`evaluate_and_report`].

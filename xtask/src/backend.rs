@@ -18,9 +18,6 @@ pub enum BackendChoice {
     Wgpu,
 }
 
-/// The backend a run uses: the pipeline's [`Compute`].
-pub type SelectedBackend = Compute;
-
 /// Sets the size of the global compute pool (burn-flex runs on rayon's global pool). `0` keeps
 /// rayon's default: `RAYON_NUM_THREADS`, or one thread per core.
 pub fn init_threads(threads: usize) -> anyhow::Result<()> {
@@ -37,9 +34,9 @@ pub fn init_threads(threads: usize) -> anyhow::Result<()> {
 ///
 /// # Errors
 /// `wgpu` in a build without the `wgpu` feature, or when no adapter initializes.
-pub fn select(choice: BackendChoice) -> anyhow::Result<SelectedBackend> {
+pub fn select(choice: BackendChoice) -> anyhow::Result<Compute> {
     let threads = rayon::current_num_threads();
-    let cpu = || SelectedBackend {
+    let cpu = || Compute {
         device: Device::flex(),
         name: "flex",
         description: format!("cpu ({} logical cores)", num_cores()),
@@ -65,11 +62,11 @@ fn num_cores() -> usize {
 }
 
 #[cfg(feature = "wgpu")]
-fn wgpu(threads: usize) -> anyhow::Result<SelectedBackend> {
+fn wgpu(threads: usize) -> anyhow::Result<Compute> {
     let device = Device::wgpu_options()
         .init()
         .map_err(|e| anyhow::anyhow!("no wgpu adapter could be initialized: {e}"))?;
-    Ok(SelectedBackend {
+    Ok(Compute {
         description: format!("{device:?}"),
         device,
         name: "wgpu",
@@ -78,7 +75,7 @@ fn wgpu(threads: usize) -> anyhow::Result<SelectedBackend> {
 }
 
 #[cfg(not(feature = "wgpu"))]
-fn wgpu(_threads: usize) -> anyhow::Result<SelectedBackend> {
+fn wgpu(_threads: usize) -> anyhow::Result<Compute> {
     anyhow::bail!(
         "this build has no wgpu backend; run `cargo xtask-gpu ...` (cargo feature `wgpu`) for GPUs"
     )

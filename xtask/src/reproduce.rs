@@ -22,7 +22,7 @@ use actgaze_eval::reproduction::{Experiment, is_done, plan, write_combined};
 use actgaze_pipeline::experiment::run_experiment;
 use anyhow::{Context, bail};
 
-use crate::backend::SelectedBackend;
+use actgaze_pipeline::Compute;
 
 /// Options of `cargo xtask reproduce`.
 #[derive(Debug, Clone)]
@@ -49,7 +49,7 @@ const SAVED_CONFIG: &str = "reproduce-config.toml";
 ///
 /// # Errors
 /// Config, training, evaluation and I/O errors; a failed experiment (named, with its log).
-pub fn run(opts: &Options, backend: &SelectedBackend) -> anyhow::Result<()> {
+pub fn run(opts: &Options, backend: &Compute) -> anyhow::Result<()> {
     let saved = opts.out.join(SAVED_CONFIG);
     let cfg = if let Some(id) = &opts.only {
         let cfg = ExperimentConfig::load(&saved)?;
@@ -92,11 +92,7 @@ struct Running {
     started: Instant,
 }
 
-fn schedule(
-    cfg: &ExperimentConfig,
-    opts: &Options,
-    backend: &SelectedBackend,
-) -> anyhow::Result<()> {
+fn schedule(cfg: &ExperimentConfig, opts: &Options, backend: &Compute) -> anyhow::Result<()> {
     let all = plan(cfg);
     let out = &opts.out;
     let jobs = opts.jobs.unwrap_or(cfg.reproduce.jobs).max(1);

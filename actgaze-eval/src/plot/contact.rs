@@ -7,7 +7,10 @@ use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use super::tick_label;
-use super::{Drawn, FONT, NOTE, TITLE_H, WIDTH, decimals_for, render_svg, shorten, shorten_to};
+use super::{
+    Drawn, FONT, LOSS_AVG, NOTE, TERM_COLOURS, TITLE_H, WIDTH, decimals_for, render_svg, shorten,
+    shorten_to,
+};
 use crate::error::Result;
 use crate::failures::{CaptureRange, percentile};
 
@@ -24,13 +27,8 @@ const CAPTURE: RGBColor = RGBColor(0xd6, 0x27, 0x28);
 /// The colour of the never-touched counts.
 const GREY: RGBColor = RGBColor(0x66, 0x66, 0x66);
 const MEDIAN: RGBColor = RGBColor(0x11, 0x11, 0x11);
-/// Colours of the methods, in row order.
-const METHOD_COLOURS: [RGBColor; 4] = [
-    RGBColor(0x1f, 0x5f, 0xa8),
-    RGBColor(0xff, 0x7f, 0x0e),
-    RGBColor(0x2c, 0xa0, 0x2c),
-    RGBColor(0x94, 0x67, 0xbd),
-];
+/// Colours of the methods, in row order: the loss curves' palette.
+const METHOD_COLOURS: [RGBColor; 4] = [LOSS_AVG, TERM_COLOURS[2], TERM_COLOURS[0], TERM_COLOURS[1]];
 
 /// What [`contact_svg`] draws for one method.
 #[derive(Debug, Clone, PartialEq)]
