@@ -23,7 +23,7 @@
 //! |---|---|---|---|---|---|
 //! | straw | 11.8 mm straw into 13.8 mm lid opening, 20 mm deep | cup in 10 x 10 cm | 2.0 mm | 5.7 mm | 2.27 mm |
 //! | hose | 4.6 mm compliant hose into 5.0 mm opening, 12 mm deep | base shifted <= 10 cm, rotated <= 15 deg; bend 2-6 mm | 1.5 mm | 5.5 mm | 2.19 mm |
-//! | lego | 2x4 yellow brick onto 2x4 orange brick (1.7 mm studs) | yellow 5 x 5 cm, +-30 deg; orange 15 x 15 cm, +-15 deg | 1.6 mm, 3 deg | 5.4 mm, 10.1 deg | 1.35 mm |
+//! | lego | 2x4 yellow brick onto 2x4 orange brick (1.7 mm studs) | yellow 5 x 5 cm, +-30 deg; orange 15 x 15 cm, square to the table | 1.6 mm, 3 deg | 5.4 mm, 10.1 deg | 1.35 mm |
 //! | connector | 24-pin plug (52 x 10 mm) into socket, 0.4 mm clearance, 6 mm deep | plug over 10 cm, +-15 deg; board +-1.5 cm, +-5 deg | 1.2 mm, 1.5 deg | 5.6 mm, 7.0 deg | 1.39 mm |
 //!
 //! "Wrist px" is the size of one wrist-camera pixel at the entry while the held tip hovers 12 mm

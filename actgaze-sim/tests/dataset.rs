@@ -501,8 +501,9 @@ fn clean_held_out_episodes_are_bit_identical_to_the_recordings_before_conditions
     let seed = actgaze_sim::sgt_seeds(1_000_000, 1)[0];
     // Pinned from `record_episode` as it was before `record_episode_under` existed: the clean
     // S_GT frames of every report stay what they were. LEGO's was pinned again when the keyed
-    // parts got their own capture radius (`sim.difficulty.keyed_pixels`) and squaring jaws;
-    // straw's, a round part, did not change.
+    // parts got their own capture radius (`sim.difficulty.keyed_pixels`) and squaring jaws,
+    // and again when its mating brick was set square to the table; straw's, a round part, did
+    // not change.
     let expected = [
         (
             TaskName::Straw,
@@ -510,7 +511,7 @@ fn clean_held_out_episodes_are_bit_identical_to_the_recordings_before_conditions
         ),
         (
             TaskName::Lego,
-            "3f0c87fdb26e8c2eb7da840fe0b9fc84e4772ef6b89000bdcab707adf9e31a1d",
+            "dbf589ee88f7278afc252f89247cb388dbb903f54dd8b8bcd51dda5691dcf2b0",
         ),
     ];
     for (task, want) in expected {

@@ -1,6 +1,7 @@
 //! LEGO assembly: an eight-stud (2x4) yellow brick, drawn within a 5 x 5 cm square with a yaw of
-//! up to +-30 degrees, assembled onto an orange 2x4 brick drawn within a 15 x 15 cm square (and,
-//! our choice, a yaw of up to +-15 degrees), so the brick's yaw must be aligned.
+//! up to +-30 degrees, assembled onto an orange 2x4 brick drawn within a 15 x 15 cm square, as in
+//! the paper (which randomizes the orange brick's position only, so it sits square to the table):
+//! the yellow brick's yaw must be seen to grasp it, and the held brick turned square to place it.
 
 use rand_chacha::ChaCha8Rng;
 
@@ -34,7 +35,10 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
         ORANGE_NOMINAL[1] + sym(rng, 0.075),
         0.0,
     );
-    let orange_yaw = sym(rng, 15f32.to_radians());
+    // The paper randomizes the mating brick's position only. An earlier calibration also turned
+    // it by up to +-15 degrees, which made the held brick's rotation depend on two yaws seen at
+    // 64 px; the base policy then never learned to turn it (see README, "lego's mating brick").
+    let orange_yaw = 0.0;
     let mut statics = vec![table()];
     let place = crate::world::pose(orange, orange_yaw);
     statics.extend(
