@@ -149,12 +149,26 @@ mod tests {
         }
     }
 
-    fn files(name: &str, json: &str, weights: &[u8]) -> (PathBuf, PathBuf) {
+    /// A checkpoint's two files in a scratch directory that is removed when this is dropped.
+    struct Files {
+        w: PathBuf,
+        m: PathBuf,
+    }
+
+    impl Drop for Files {
+        fn drop(&mut self) {
+            if let Some(dir) = self.w.parent() {
+                let _ = std::fs::remove_dir_all(dir);
+            }
+        }
+    }
+
+    fn files(name: &str, json: &str, weights: &[u8]) -> Files {
         let dir = std::env::temp_dir().join(format!("actgaze-ckpt-{name}-{}", std::process::id()));
         let (w, m) = (dir.join("w.safetensors"), dir.join("w.json"));
         atomic_write(&w, weights).expect("writable");
         atomic_write(&m, json.as_bytes()).expect("writable");
-        (w, m)
+        Files { w, m }
     }
 
     fn json(schema: u32, len: usize, sha: &str) -> String {
@@ -173,8 +187,8 @@ mod tests {
 
     #[test]
     fn a_good_checkpoint_reads_back_its_bytes() {
-        let (w, m) = files("good", &json(2, 3, &sha256_hex(b"abc")), b"abc");
-        let (meta, bytes) = read_checkpoint::<Meta>(&w, &m, |_| Ok(())).expect("valid");
+        let f = files("good", &json(2, 3, &sha256_hex(b"abc")), b"abc");
+        let (meta, bytes) = read_checkpoint::<Meta>(&f.w, &f.m, |_| Ok(())).expect("valid");
         assert_eq!(meta.weights_bytes, 3);
         assert_eq!(bytes, b"abc");
     }
@@ -182,29 +196,29 @@ mod tests {
     #[test]
     fn each_failure_names_its_file() {
         let sha = sha256_hex(b"abc");
-        let (w, m) = files("schema", &json(1, 3, &sha), b"abc");
-        let e = read_checkpoint::<Meta>(&w, &m, |_| Ok(())).expect_err("schema 1");
-        assert_eq!(reason(e, &m), "schema 1 (expected 2)");
+        let f = files("schema", &json(1, 3, &sha), b"abc");
+        let e = read_checkpoint::<Meta>(&f.w, &f.m, |_| Ok(())).expect_err("schema 1");
+        assert_eq!(reason(e, &f.m), "schema 1 (expected 2)");
 
-        let (w, m) = files("check", &json(2, 3, &sha), b"abc");
-        let e = read_checkpoint::<Meta>(&w, &m, |_| Err("too wide".into())).expect_err("check");
-        assert_eq!(reason(e, &m), "too wide");
+        let f = files("check", &json(2, 3, &sha), b"abc");
+        let e = read_checkpoint::<Meta>(&f.w, &f.m, |_| Err("too wide".into())).expect_err("check");
+        assert_eq!(reason(e, &f.m), "too wide");
 
-        let (w, m) = files("json", "{", b"abc");
-        let e = read_checkpoint::<Meta>(&w, &m, |_| Ok(())).expect_err("bad JSON");
-        assert!(reason(e, &m).starts_with("cannot parse JSON: "));
+        let f = files("json", "{", b"abc");
+        let e = read_checkpoint::<Meta>(&f.w, &f.m, |_| Ok(())).expect_err("bad JSON");
+        assert!(reason(e, &f.m).starts_with("cannot parse JSON: "));
 
-        let (w, m) = files("short", &json(2, 4, &sha), b"abc");
-        let e = read_checkpoint::<Meta>(&w, &m, |_| Ok(())).expect_err("truncated");
-        assert!(reason(e, &w).contains("truncated"));
+        let f = files("short", &json(2, 4, &sha), b"abc");
+        let e = read_checkpoint::<Meta>(&f.w, &f.m, |_| Ok(())).expect_err("truncated");
+        assert!(reason(e, &f.w).contains("truncated"));
 
-        let (w, m) = files("sha", &json(2, 3, &sha256_hex(b"abd")), b"abc");
-        let e = read_checkpoint::<Meta>(&w, &m, |_| Ok(())).expect_err("corrupt");
-        assert!(reason(e, &w).contains("corrupt"));
+        let f = files("sha", &json(2, 3, &sha256_hex(b"abd")), b"abc");
+        let e = read_checkpoint::<Meta>(&f.w, &f.m, |_| Ok(())).expect_err("corrupt");
+        assert!(reason(e, &f.w).contains("corrupt"));
 
-        let missing = w.with_file_name("missing.safetensors");
-        let (_, m) = files("missing", &json(2, 3, &sha), b"abc");
-        match read_checkpoint::<Meta>(&missing, &m, |_| Ok(())).expect_err("missing") {
+        let missing = f.w.with_file_name("missing.safetensors");
+        let f = files("missing", &json(2, 3, &sha), b"abc");
+        match read_checkpoint::<Meta>(&missing, &f.m, |_| Ok(())).expect_err("missing") {
             CheckpointFileError::Io(e) => {
                 assert_eq!((e.op, e.path.as_path()), ("read", missing.as_path()))
             }

@@ -78,6 +78,7 @@ fn targets_replay_every_demonstration_and_say_where_things_are_from_the_gripper(
         msg.contains("data/stale") && msg.contains("step 2"),
         "{msg}"
     );
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
