@@ -171,6 +171,14 @@ pub struct MetricLine {
     /// Stage II: the camera-mass term of `L_gaze`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub camera_term: Option<f64>,
+    /// Stage II: the smallest value the candidate term can take on the step's targets
+    /// (`mean_t sum_v w_{t,v} H(q_{t,v})`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub candidate_floor: Option<f64>,
+    /// Stage II: the smallest value the camera-mass term can take on the step's targets
+    /// (`mean_t H(w_t)`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_floor: Option<f64>,
     /// Stage II: the frozen policy's action loss on the clean batch.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clean_action_loss: Option<f64>,
@@ -207,6 +215,8 @@ impl MetricLine {
             ("grad_cosine", self.grad_cosine),
             ("candidate_term", self.candidate_term),
             ("camera_term", self.camera_term),
+            ("candidate_floor", self.candidate_floor),
+            ("camera_floor", self.camera_floor),
             ("clean_action_loss", self.clean_action_loss),
             ("gaze_entropy", self.gaze_entropy),
             ("gaze_loss", self.gaze_loss),

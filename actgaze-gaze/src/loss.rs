@@ -100,6 +100,35 @@ impl GazeTargets {
         self.k
     }
 
+    /// The smallest values the two terms of [`GazeLoss`] can take on these targets, batch means:
+    /// `(candidate floor, camera floor)` = `(mean_t sum_v w_{t,v} H(q_{t,v}), mean_t H(w_t))`,
+    /// natural log. A cross-entropy is its target's entropy plus the KL divergence from the
+    /// target to the prediction, so a term minus its floor is what the head still gets wrong;
+    /// a term near `ln K` or `ln 3` says nothing by itself when the targets are that flat.
+    pub fn entropy_floors(&self) -> (f64, f64) {
+        let entropy = |row: &[f32]| -> f64 {
+            row.iter()
+                .filter(|&&p| p > 0.0)
+                .map(|&p| -f64::from(p) * f64::from(p).ln())
+                .sum()
+        };
+        let (mut candidate, mut camera) = (0.0, 0.0);
+        for (q_t, w_t) in self
+            .q
+            .chunks(self.views * self.k)
+            .zip(self.w.chunks(self.views))
+        {
+            camera += entropy(w_t);
+            candidate += q_t
+                .chunks(self.k)
+                .zip(w_t)
+                .map(|(q_v, &w_v)| f64::from(w_v) * entropy(q_v))
+                .sum::<f64>();
+        }
+        let n = self.batch as f64;
+        (candidate / n, camera / n)
+    }
+
     /// `q` as a tensor.
     ///
     /// # Shapes

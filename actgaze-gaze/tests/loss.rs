@@ -115,6 +115,67 @@ fn hand_worked_example() {
 }
 
 #[test]
+fn the_entropy_floors_are_what_a_head_that_matches_its_targets_scores() {
+    let device = Device::flex();
+    let set = CandidateSet::new(2, 2).expect("valid");
+    // By hand (the weights are f32, so to 1e-6): frame 0, w = (0.6, 0.4), q_0 = (1, 0) (entropy 0), q_1 = (1/2, 1/2) (ln 2);
+    // frame 1, w = (1/2, 1/2), q_0 = q_1 = (1/4, 3/4).
+    let h = |p: &[f64]| -> f64 { p.iter().filter(|&&x| x > 0.0).map(|x| -x * x.ln()).sum() };
+    let targets = GazeTargets::new(
+        2,
+        2,
+        2,
+        vec![1.0, 0.0, 0.5, 0.5, 0.25, 0.75, 0.25, 0.75],
+        vec![0.6, 0.4, 0.5, 0.5],
+    )
+    .expect("valid");
+    let (candidate, camera) = targets.entropy_floors();
+    let want_candidate = (0.4 * 2.0f64.ln() + h(&[0.25, 0.75])) / 2.0;
+    let want_camera = (h(&[0.6, 0.4]) + 2.0f64.ln()) / 2.0;
+    assert!((candidate - want_candidate).abs() < 1e-6, "{candidate}");
+    assert!((camera - want_camera).abs() < 1e-6, "{camera}");
+
+    // A head whose q_hat and view masses equal the targets scores exactly the floors: one
+    // frame, view 0's candidates at logits giving q_hat = (1/4, 3/4) as in the hand-worked
+    // example, view 1's the same, so both views have the same mass (w = (1/2, 1/2)).
+    let mut logits = vec![0.0f32; 2 * P];
+    for v in 0..2 {
+        for p in [2, 3, 18, 19] {
+            logits[v * P + p] = 3.0f32.ln();
+        }
+    }
+    let sampled = SampledCandidates::new(&set, &[vec![vec![0, 1], vec![0, 1]]]).expect("valid");
+    let one =
+        GazeTargets::new(1, 2, 2, vec![0.25, 0.75, 0.25, 0.75], vec![0.5, 0.5]).expect("valid");
+    let out = GazeLossConfig::new()
+        .with_camera_mass_weight(1.0)
+        .init()
+        .expect("valid")
+        .forward(
+            GazeLossInput::new(logits_tensor(&logits, 1, &device), &sampled, &one).expect("shapes"),
+        )
+        .expect("loss");
+    let (floor_candidate, floor_camera) = one.entropy_floors();
+    let got = |t: Tensor<1>| to_vec(t)[0] as f64;
+    assert!((got(out.candidate_term) - floor_candidate).abs() < 1e-5);
+    assert!((got(out.camera_term) - floor_camera).abs() < 1e-5);
+    // Any other prediction scores above them (the hand-worked example's head on these targets).
+    let other =
+        GazeTargets::new(1, 2, 2, vec![0.25, 0.75, 0.25, 0.75], vec![0.9, 0.1]).expect("valid");
+    let out = GazeLossConfig::new()
+        .with_camera_mass_weight(1.0)
+        .init()
+        .expect("valid")
+        .forward(
+            GazeLossInput::new(logits_tensor(&logits, 1, &device), &sampled, &other)
+                .expect("shapes"),
+        )
+        .expect("loss");
+    let (_, floor_camera) = other.entropy_floors();
+    assert!(got(out.camera_term) > floor_camera + 0.1);
+}
+
+#[test]
 fn agrees_with_the_core_reference_on_random_inputs_with_missing_views() {
     let device = Device::flex();
     let mut rng = ChaCha8Rng::seed_from_u64(3);

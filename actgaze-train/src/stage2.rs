@@ -94,18 +94,26 @@ pub fn gaze_loss(
     let context = batch.context.clone().to_device(&device);
     let out = head.forward(GazeInput::new(tokens, context))?;
     let candidates = SampledCandidates::new(&spec.candidates, &r.sampled)?;
-    let (b, v, k) = (r.q.len(), r.q[0].len(), spec.k);
-    let targets = GazeTargets::new(
-        b,
-        v,
-        k,
-        r.q.iter().flatten().flatten().copied().collect(),
-        r.w.iter().flatten().copied().collect(),
-    )?;
+    let targets = gaze_targets(r, spec)?;
     let loss = GazeLossConfig::new()
         .with_camera_mass_weight(camera_mass_weight)
         .init()?;
     Ok(loss.forward(GazeLossInput::new(out.logits, &candidates, &targets)?)?)
+}
+
+/// The targets `q` and `w` of a relevance estimate.
+///
+/// # Errors
+/// [`actgaze_gaze::GazeError`] when they are not distributions.
+pub fn gaze_targets(r: &Relevance, spec: &InterventionSpec) -> Result<GazeTargets> {
+    let (b, v) = (r.q.len(), r.q.first().map_or(0, Vec::len));
+    Ok(GazeTargets::new(
+        b,
+        v,
+        spec.k,
+        r.q.iter().flatten().flatten().copied().collect(),
+        r.w.iter().flatten().copied().collect(),
+    )?)
 }
 
 /// The fixed validation batch of a Stage II run.
@@ -309,9 +317,13 @@ impl Method for GazeMethod {
                 let out = gaze_loss(&t.model, &self.spec, &batch, self.camera_mass_weight)?;
                 let clean = &batch.relevance.clean_loss;
                 let clean: f32 = clean.iter().sum::<f32>() / clean.len() as f32;
+                let (candidate_floor, camera_floor) =
+                    gaze_targets(&batch.relevance, &self.spec)?.entropy_floors();
                 let terms = MetricLine {
                     candidate_term: Some(f64::from(ScalarF32::into_scalar_f32(out.candidate_term))),
                     camera_term: Some(f64::from(ScalarF32::into_scalar_f32(out.camera_term))),
+                    candidate_floor: Some(candidate_floor),
+                    camera_floor: Some(camera_floor),
                     clean_action_loss: Some(f64::from(clean)),
                     ..MetricLine::default()
                 };
