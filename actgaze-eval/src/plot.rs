@@ -4,9 +4,9 @@
 //! The upper panel holds the training `loss` (thin), its centred moving average (thick) and
 //! `val_loss` (markers joined by a line); a lower panel, where the stage logs them, holds the
 //! other loss terms (`align_loss`, `candidate_term`, `camera_term`, `clean_action_loss`,
-//! `gaze_loss`, any `*_loss` / `*_term`), never `lr`, `grad_norm` or `grad_cosine`. Each panel
-//! picks a log10 y axis when all its values are positive and span more than a factor 10, else a
-//! linear one. Text is SVG text (plotters' SVG backend with no font feature), so no system font
+//! `gaze_loss`, any `*_loss` / `*_term`, and Stage II's `candidate_floor` / `camera_floor`),
+//! never `lr`, `grad_norm` or `grad_cosine`. Each panel picks a log10 y axis when all its values
+//! are positive and span more than a factor 10, else a linear one. Text is SVG text (plotters' SVG backend with no font feature), so no system font
 //! is needed to write a plot, and the same metrics give the same bytes.
 //!
 //! [`contact_svg`] draws `report-contact.svg` (the report's closest lateral errors at contact
@@ -179,9 +179,11 @@ fn render_svg(
     Ok(svg)
 }
 
-/// Whether `key` goes to the lower panel: a loss-like term other than `loss` and `val_loss`.
+/// Whether `key` goes to the lower panel: a loss-like term other than `loss` and `val_loss`,
+/// or the floor a Stage II term can reach (`candidate_floor`, `camera_floor`).
 fn is_term(key: &str) -> bool {
-    key != "val_loss" && (key.ends_with("_loss") || key.ends_with("_term"))
+    key != "val_loss"
+        && (key.ends_with("_loss") || key.ends_with("_term") || key.ends_with("_floor"))
 }
 
 /// How a series is drawn.
@@ -653,6 +655,28 @@ pub(crate) mod tests {
             assert_eq!(count(&s, "polyline", *colour), 2, "{s}");
         }
         assert_eq!(count(&s, "polyline", TERM_COLOURS[3]), 0);
+    }
+
+    #[test]
+    fn stage2_floors_are_drawn_in_the_lower_panel_beside_their_terms() {
+        let rows = read_metrics_text(
+            r#"{"stage":"stage2","step":1,"loss":2.9,"candidate_term":2.7,"camera_term":1.1,"candidate_floor":0.7,"camera_floor":1.0}
+{"stage":"stage2","step":2,"loss":2.5,"candidate_term":2.3,"camera_term":1.05,"candidate_floor":0.8,"camera_floor":1.0}
+"#,
+        );
+        let s = svg("stage2", &rows["stage2"]);
+        let labels = texts(&s);
+        for term in [
+            "candidate_term",
+            "camera_term",
+            "candidate_floor",
+            "camera_floor",
+        ] {
+            assert!(labels.iter().any(|t| t == term), "{term}: {labels:?}");
+        }
+        for colour in &TERM_COLOURS[..4] {
+            assert_eq!(count(&s, "polyline", *colour), 2, "{s}");
+        }
     }
 
     #[test]
