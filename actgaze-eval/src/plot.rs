@@ -641,19 +641,17 @@ pub(crate) mod tests {
         assert!(!s.contains("grad_norm") && !labels.iter().any(|t| t == "lr"));
 
         let s = svg("gaze", &rows["gaze"]);
-        let labels = texts(&s);
         // Then candidate_term, camera_term and clean_action_loss in the lower panel.
-        for term in [
-            "candidate_term",
-            "camera_term",
-            "clean_action_loss",
-            "loss terms",
-        ] {
-            assert!(labels.iter().any(|t| t == term), "{term}: {labels:?}");
-        }
-        for colour in &TERM_COLOURS[..3] {
-            assert_eq!(count(&s, "polyline", *colour), 2, "{s}");
-        }
+        assert_lower_panel(
+            &s,
+            &[
+                "candidate_term",
+                "camera_term",
+                "clean_action_loss",
+                "loss terms",
+            ],
+            3,
+        );
         assert_eq!(count(&s, "polyline", TERM_COLOURS[3]), 0);
     }
 
@@ -665,17 +663,27 @@ pub(crate) mod tests {
 "#,
         );
         let s = svg("stage2", &rows["stage2"]);
-        let labels = texts(&s);
-        for term in [
-            "candidate_term",
-            "camera_term",
-            "candidate_floor",
-            "camera_floor",
-        ] {
-            assert!(labels.iter().any(|t| t == term), "{term}: {labels:?}");
+        assert_lower_panel(
+            &s,
+            &[
+                "candidate_term",
+                "camera_term",
+                "candidate_floor",
+                "camera_floor",
+            ],
+            4,
+        );
+    }
+
+    /// `s` shows every label of `labels`, and the first `series` term colours each draw one
+    /// polyline in the plot and one in the legend.
+    fn assert_lower_panel(s: &str, labels: &[&str], series: usize) {
+        let drawn = texts(s);
+        for label in labels {
+            assert!(drawn.iter().any(|t| t == label), "{label}: {drawn:?}");
         }
-        for colour in &TERM_COLOURS[..4] {
-            assert_eq!(count(&s, "polyline", *colour), 2, "{s}");
+        for colour in &TERM_COLOURS[..series] {
+            assert_eq!(count(s, "polyline", *colour), 2, "{s}");
         }
     }
 

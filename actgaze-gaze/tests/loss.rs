@@ -5,7 +5,7 @@
 use actgaze_core::CandidateSet;
 use actgaze_core::relevance_norm::{candidate_logsumexp, softmax, view_mass};
 use actgaze_gaze::{
-    GazeError, GazeLossConfig, GazeLossInput, GazeTargets, SampledCandidates,
+    GazeError, GazeLossConfig, GazeLossInput, GazeLossOutput, GazeTargets, SampledCandidates,
     candidate_distribution, candidate_scores,
 };
 use burn::tensor::{Bool, Device, Tensor, TensorData};
@@ -23,6 +23,16 @@ fn logits_tensor(values: &[f32], batch: usize, device: &Device) -> Tensor<2> {
         TensorData::new(values.to_vec(), [batch, values.len() / batch]),
         device,
     )
+}
+
+/// The loss with camera-mass weight `weight` on `input`.
+fn loss(weight: f32, input: GazeLossInput) -> GazeLossOutput {
+    GazeLossConfig::new()
+        .with_camera_mass_weight(weight)
+        .init()
+        .expect("valid")
+        .forward(input)
+        .expect("loss")
 }
 
 /// The loss computed on the host from core's reference functions, per frame.
@@ -91,15 +101,10 @@ fn hand_worked_example() {
     let sampled = SampledCandidates::new(&set, &[vec![vec![0, 1], vec![0, 63]]]).expect("valid");
     let targets =
         GazeTargets::new(1, 2, 2, vec![1.0, 0.0, 0.5, 0.5], vec![0.6, 0.4]).expect("valid");
-    let out = GazeLossConfig::new()
-        .with_camera_mass_weight(0.5)
-        .init()
-        .expect("valid")
-        .forward(
-            GazeLossInput::new(logits_tensor(&logits, 1, &device), &sampled, &targets)
-                .expect("shapes"),
-        )
-        .expect("loss");
+    let out = loss(
+        0.5,
+        GazeLossInput::new(logits_tensor(&logits, 1, &device), &sampled, &targets).expect("shapes"),
+    );
     let q_hat = to_vec(out.q_hat);
     for (got, want) in q_hat.iter().zip([0.25, 0.75, 0.5, 0.5]) {
         assert!((got - want).abs() < 1e-6, "{q_hat:?}");
@@ -147,14 +152,10 @@ fn the_entropy_floors_are_what_a_head_that_matches_its_targets_scores() {
     let sampled = SampledCandidates::new(&set, &[vec![vec![0, 1], vec![0, 1]]]).expect("valid");
     let one =
         GazeTargets::new(1, 2, 2, vec![0.25, 0.75, 0.25, 0.75], vec![0.5, 0.5]).expect("valid");
-    let out = GazeLossConfig::new()
-        .with_camera_mass_weight(1.0)
-        .init()
-        .expect("valid")
-        .forward(
-            GazeLossInput::new(logits_tensor(&logits, 1, &device), &sampled, &one).expect("shapes"),
-        )
-        .expect("loss");
+    let out = loss(
+        1.0,
+        GazeLossInput::new(logits_tensor(&logits, 1, &device), &sampled, &one).expect("shapes"),
+    );
     let (floor_candidate, floor_camera) = one.entropy_floors();
     let got = |t: Tensor<1>| to_vec(t)[0] as f64;
     assert!((got(out.candidate_term) - floor_candidate).abs() < 1e-5);
@@ -162,15 +163,10 @@ fn the_entropy_floors_are_what_a_head_that_matches_its_targets_scores() {
     // Any other prediction scores above them (the hand-worked example's head on these targets).
     let other =
         GazeTargets::new(1, 2, 2, vec![0.25, 0.75, 0.25, 0.75], vec![0.9, 0.1]).expect("valid");
-    let out = GazeLossConfig::new()
-        .with_camera_mass_weight(1.0)
-        .init()
-        .expect("valid")
-        .forward(
-            GazeLossInput::new(logits_tensor(&logits, 1, &device), &sampled, &other)
-                .expect("shapes"),
-        )
-        .expect("loss");
+    let out = loss(
+        1.0,
+        GazeLossInput::new(logits_tensor(&logits, 1, &device), &sampled, &other).expect("shapes"),
+    );
     let (_, floor_camera) = other.entropy_floors();
     assert!(got(out.camera_term) > floor_camera + 0.1);
 }
@@ -220,16 +216,12 @@ fn agrees_with_the_core_reference_on_random_inputs_with_missing_views() {
         let mask =
             Tensor::<2, Bool>::from_data(TensorData::new(valid.clone(), [b, views]), &device);
         for weight in [0.0f32, 1.0, 2.5] {
-            let out = GazeLossConfig::new()
-                .with_camera_mass_weight(weight)
-                .init()
-                .expect("valid")
-                .forward(
-                    GazeLossInput::new(logits_tensor(&logits, b, &device), &s, &t)
-                        .expect("shapes")
-                        .with_valid_views(mask.clone()),
-                )
-                .expect("loss");
+            let out = loss(
+                weight,
+                GazeLossInput::new(logits_tensor(&logits, b, &device), &s, &t)
+                    .expect("shapes")
+                    .with_valid_views(mask.clone()),
+            );
             let reference = host_loss(&logits, &set, &sampled, &q, &w, &valid, weight as f64);
             let per_sample = to_vec(out.per_sample);
             for (got, (_, want)) in per_sample.iter().zip(&reference) {
@@ -269,14 +261,10 @@ fn camera_mass_weight_zero_is_exactly_the_paper_term() {
     )
     .expect("valid");
     let run = |weight: f32| {
-        GazeLossConfig::new()
-            .with_camera_mass_weight(weight)
-            .init()
-            .expect("valid")
-            .forward(
-                GazeLossInput::new(logits_tensor(&logits, 2, &device), &s, &t).expect("shapes"),
-            )
-            .expect("loss")
+        loss(
+            weight,
+            GazeLossInput::new(logits_tensor(&logits, 2, &device), &s, &t).expect("shapes"),
+        )
     };
     let paper = run(0.0);
     let loss = to_vec(paper.loss.clone())[0];
@@ -337,12 +325,10 @@ fn paper_loss_gradient_reaches_only_the_sampled_patches() {
     }
     let grad_of = |weight: f32| -> Vec<f32> {
         let logits = logits_tensor(&host, b, &device).require_grad();
-        let out = GazeLossConfig::new()
-            .with_camera_mass_weight(weight)
-            .init()
-            .expect("valid")
-            .forward(GazeLossInput::new(logits.clone(), &s, &t).expect("shapes"))
-            .expect("loss");
+        let out = loss(
+            weight,
+            GazeLossInput::new(logits.clone(), &s, &t).expect("shapes"),
+        );
         let grads = out.loss.backward();
         to_vec(
             logits

@@ -88,17 +88,31 @@ pub fn gaze_loss(
     batch: &RelevanceBatch,
     camera_mass_weight: f32,
 ) -> Result<actgaze_gaze::GazeLossOutput> {
+    let targets = gaze_targets(&batch.relevance, spec)?;
+    gaze_loss_on(head, spec, batch, &targets, camera_mass_weight)
+}
+
+/// [`gaze_loss`] with the batch's targets already built ([`gaze_targets`]).
+///
+/// # Errors
+/// Gaze errors.
+pub fn gaze_loss_on(
+    head: &GazeHead,
+    spec: &InterventionSpec,
+    batch: &RelevanceBatch,
+    targets: &GazeTargets,
+    camera_mass_weight: f32,
+) -> Result<actgaze_gaze::GazeLossOutput> {
     let device = head.devices().first().cloned().unwrap_or_default();
     let r = &batch.relevance;
     let tokens = r.clean_tokens.clone().to_device(&device);
     let context = batch.context.clone().to_device(&device);
     let out = head.forward(GazeInput::new(tokens, context))?;
     let candidates = SampledCandidates::new(&spec.candidates, &r.sampled)?;
-    let targets = gaze_targets(r, spec)?;
     let loss = GazeLossConfig::new()
         .with_camera_mass_weight(camera_mass_weight)
         .init()?;
-    Ok(loss.forward(GazeLossInput::new(out.logits, &candidates, &targets)?)?)
+    Ok(loss.forward(GazeLossInput::new(out.logits, &candidates, targets)?)?)
 }
 
 /// The targets `q` and `w` of a relevance estimate.
@@ -314,11 +328,17 @@ impl Method for GazeMethod {
         let (loss, terms) = match &self.policy_ad {
             None => {
                 let batch = relevance_batch(ctx, &self.policy, &self.spec, at.frames, rng)?;
-                let out = gaze_loss(&t.model, &self.spec, &batch, self.camera_mass_weight)?;
+                let targets = gaze_targets(&batch.relevance, &self.spec)?;
+                let (candidate_floor, camera_floor) = targets.entropy_floors();
+                let out = gaze_loss_on(
+                    &t.model,
+                    &self.spec,
+                    &batch,
+                    &targets,
+                    self.camera_mass_weight,
+                )?;
                 let clean = &batch.relevance.clean_loss;
                 let clean: f32 = clean.iter().sum::<f32>() / clean.len() as f32;
-                let (candidate_floor, camera_floor) =
-                    gaze_targets(&batch.relevance, &self.spec)?.entropy_floors();
                 let terms = MetricLine {
                     candidate_term: Some(f64::from(ScalarF32::into_scalar_f32(out.candidate_term))),
                     camera_term: Some(f64::from(ScalarF32::into_scalar_f32(out.camera_term))),
