@@ -189,6 +189,10 @@ pub struct Report {
     /// before it existed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stage1_convergence: Option<Convergence>,
+    /// Actions executed per chunk when the evaluation overrode the checkpoints'
+    /// `policy.execute_steps` ([`Methods::execute_steps`]); absent when it did not.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub execute_steps: Option<usize>,
     /// Wall time of the evaluation, seconds.
     pub wall_s: f64,
     /// Backend.
@@ -210,6 +214,9 @@ pub struct Methods {
     /// The method behind `refined`: ActGaze, or a grounding baseline (Table III) whose policy
     /// then fills the `actgaze` rows of the report under its own name in `report.md`.
     pub method: Method,
+    /// Actions executed per chunk in the closed-loop episodes, instead of each checkpoint's
+    /// `policy.execute_steps` (`cargo xtask eval --execute-steps`).
+    pub execute_steps: Option<usize>,
 }
 
 impl Methods {
@@ -247,6 +254,7 @@ impl Methods {
                 refined: have(&stage.output()).then(|| stage.output()),
                 skip_base_episodes: false,
                 method: cfg.method,
+                execute_steps: None,
             };
         }
         Methods {
@@ -255,6 +263,7 @@ impl Methods {
             refined: have("stage3").then(|| "stage3".into()),
             skip_base_episodes: false,
             method: Method::Actgaze,
+            execute_steps: None,
         }
     }
 }
@@ -475,6 +484,9 @@ fn evaluate_into(
             device,
             cfg.seed,
         )?;
+        if let Some(n) = methods.execute_steps {
+            policy.set_execute_steps(n)?;
+        }
         let outcomes = evaluate(
             &mut policy,
             cfg.task,
@@ -531,6 +543,7 @@ fn evaluate_into(
         failures,
         method: methods.method,
         stage1_convergence: stage1_convergence(&run, &cfg),
+        execute_steps: methods.execute_steps,
         wall_s: started.elapsed().as_secs_f64(),
         backend: backend.to_string(),
     };
@@ -700,6 +713,12 @@ pub fn to_markdown(r: &Report) -> String {
             ACTGAZE
         };
         s.push_str(&format!("\n{name}_vs_base: exact McNemar p = {v:.4}\n"));
+    }
+    if let Some(n) = r.execute_steps {
+        s.push_str(&format!(
+            "\nReplanning: {n} actions of each chunk executed (`--execute-steps`, not the \
+             checkpoints' `policy.execute_steps`).\n"
+        ));
     }
     if let Some(kind) = grounding {
         s.push_str(&format!(

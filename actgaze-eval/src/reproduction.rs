@@ -230,6 +230,7 @@ impl Experiment {
             refined,
             skip_base_episodes: true,
             method,
+            execute_steps: None,
         };
         match self {
             Experiment::Main(_) => None,
@@ -988,6 +989,7 @@ mod tests {
             failures: Default::default(),
             stage1_convergence: None,
             method: Default::default(),
+            execute_steps: None,
             wall_s: 0.0,
             backend: "test".into(),
         }

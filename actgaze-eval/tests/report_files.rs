@@ -106,6 +106,7 @@ fn report_and_records() -> (Report, Records) {
         failures: Failures::of(&records.episodes, capture),
         method: Default::default(),
         stage1_convergence: None,
+        execute_steps: None,
         wall_s: 0.0,
         backend: "test".into(),
     };
@@ -270,6 +271,24 @@ fn report_json_carries_the_counts_as_named_fields() {
     let mut bad = raw.clone();
     bad["s_gt"]["frames"] = serde_json::json!(2.5);
     assert!(serde_json::from_value::<Report>(bad).is_err());
+}
+
+#[test]
+fn an_execute_steps_override_is_recorded_and_printed_and_absent_otherwise() {
+    let (mut report, records) = report_and_records();
+    let dir = TempDir::new("replan");
+    let paths = write_report(&dir.0, "report", &report, &records).expect("write");
+    let raw: serde_json::Value = actgaze_core::run::read_json(&paths.json).expect("read json");
+    assert!(raw.get("execute_steps").is_none(), "no override, no field");
+    assert!(!actgaze_eval::report::to_markdown(&report).contains("Replanning"));
+    report.execute_steps = Some(4);
+    let paths = write_report(&dir.0, "report-replan", &report, &records).expect("write");
+    let back: Report = actgaze_core::run::read_json(&paths.json).expect("read report");
+    assert_eq!(back.execute_steps, Some(4));
+    assert!(
+        actgaze_eval::report::to_markdown(&back)
+            .contains("Replanning: 4 actions of each chunk executed")
+    );
 }
 
 #[test]

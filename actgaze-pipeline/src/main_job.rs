@@ -140,7 +140,7 @@ pub fn train(
         } else {
             let seeds = actgaze_sim::eval_seeds(cfg.eval.seed_start, cfg.eval.episodes)?;
             println!();
-            report(out, Condition::Clean, &seeds, compute)?;
+            report(out, Condition::Clean, &seeds, None, compute)?;
         }
     }
     loss_curves(out);
@@ -150,14 +150,23 @@ pub fn train(
 
 /// The standard report of the simulator run `run` on `seeds` under `condition`, under the next
 /// free stem, printed and written.
-fn report(run: &Path, condition: Condition, seeds: &[u64], compute: &Compute) -> Result<()> {
+fn report(
+    run: &Path,
+    condition: Condition,
+    seeds: &[u64],
+    execute_steps: Option<usize>,
+    compute: &Compute,
+) -> Result<()> {
     let stem = free_stem(run, "report")?;
     let (report, path) = evaluate_and_report(
         run,
         &stem,
         condition,
         seeds,
-        &Methods::standard(run),
+        &Methods {
+            execute_steps,
+            ..Methods::standard(run)
+        },
         &compute.device,
         compute.name,
     )?;
@@ -222,15 +231,19 @@ fn dataset_report(ctx: &TrainContext, out: &Path, compute: &Compute) -> Result<(
 /// `cargo xtask eval`: the full report (S_GT, paired success, heatmaps, records) of a finished
 /// run under a new stem beside the old reports, on `seeds` (default: the config's evaluation
 /// seeds, `episodes` of them when given), and with `untrained` also the success of a freshly
-/// initialized policy on the same seeds (`eval-<condition>.json`).
+/// initialized policy on the same seeds (`eval-<condition>.json`). With `execute_steps` every
+/// policy executes that many actions of each chunk before replanning, whatever its checkpoint
+/// says (the report records it).
 ///
 /// # Errors
-/// [`PipelineError::Dir`] for a directory without a run's config; evaluation and I/O errors.
+/// [`PipelineError::Dir`] for a directory without a run's config; [`PipelineError::Invalid`]
+/// for `execute_steps` outside `1..=policy.chunk`; evaluation and I/O errors.
 pub fn evaluate(
     run: &Path,
     condition: Condition,
     episodes: Option<usize>,
     seeds: Option<std::ops::Range<u64>>,
+    execute_steps: Option<usize>,
     untrained: bool,
     compute: &Compute,
 ) -> Result<()> {
@@ -242,11 +255,20 @@ pub fn evaluate(
             }
         })?;
     actgaze_vision::set_kernels(cfg.kernels);
+    if let Some(n) = execute_steps
+        && !(1..=cfg.policy.chunk).contains(&n)
+    {
+        return Err(PipelineError::Invalid(format!(
+            "--execute-steps {n}: must be in 1..={} (policy.chunk of {})",
+            cfg.policy.chunk,
+            run.display()
+        )));
+    }
     let seeds: Vec<u64> = match (seeds, episodes) {
         (Some(range), _) => actgaze_sim::eval_seeds(range.start, range.count())?,
         (None, n) => actgaze_sim::eval_seeds(cfg.eval.seed_start, n.unwrap_or(cfg.eval.episodes))?,
     };
-    report(run, condition, &seeds, compute)?;
+    report(run, condition, &seeds, execute_steps, compute)?;
     if untrained {
         let report =
             actgaze_eval::success::evaluate_run(run, condition, &seeds, &compute.device, true)?;

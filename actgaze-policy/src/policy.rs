@@ -180,6 +180,24 @@ impl Policy {
         save_checkpoint(&self.net, &contents, weights, meta)
     }
 
+    /// Executes `execute_steps` actions of every chunk before replanning, instead of the
+    /// checkpoint's `policy.execute_steps` (clears the queues).
+    ///
+    /// # Errors
+    /// [`PolicyError::Config`] unless `1 <= execute_steps <= policy.chunk`.
+    pub fn set_execute_steps(&mut self, execute_steps: usize) -> Result<()> {
+        let chunk = self.config.policy.chunk;
+        if !(1..=chunk).contains(&execute_steps) {
+            return Err(PolicyError::config(
+                "policy.execute_steps",
+                format!("{execute_steps} is not in 1..={chunk} (policy.chunk)"),
+            ));
+        }
+        self.config.policy.execute_steps = execute_steps;
+        self.queue = ActionQueue::new(execute_steps);
+        Ok(())
+    }
+
     /// The network (inference copy).
     pub fn net(&self) -> &PolicyNet {
         &self.net

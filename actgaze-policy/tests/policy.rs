@@ -50,6 +50,38 @@ fn select_action_replans_every_execute_steps_and_reset_clears_the_queue() {
 }
 
 #[test]
+fn an_execute_steps_override_sets_the_replanning_and_is_checked_against_the_chunk() {
+    let device = Device::flex();
+    let net = config(0).init(&device).expect("valid config");
+    let frames = Frames::random(1, 43);
+    let mut policy = Policy::new(&net, config(0), tokenizer(), identity_norm(), 1).expect("fits");
+    let chunk = config(0).policy.chunk;
+    assert_ne!(
+        config(0).policy.execute_steps,
+        1,
+        "the override must change something"
+    );
+    for bad in [0, chunk + 1] {
+        let err = policy.set_execute_steps(bad).expect_err("out of range");
+        assert!(
+            err.to_string().contains("policy.execute_steps"),
+            "{bad}: {err}"
+        );
+    }
+    policy.set_execute_steps(1).expect("in range");
+    assert_eq!(policy.config().policy.execute_steps, 1);
+    for step in 1..=3 {
+        policy.select_action(&frames.frames()).expect("acts");
+        assert_eq!(policy.chunks_planned(), step, "a new chunk on every step");
+    }
+    policy.set_execute_steps(chunk).expect("in range");
+    for _ in 0..chunk {
+        policy.select_action(&frames.frames()).expect("acts");
+    }
+    assert_eq!(policy.chunks_planned(), 4, "one chunk for the whole of it");
+}
+
+#[test]
 fn actions_are_denormalized_with_the_checkpoint_statistics() {
     let device = Device::flex();
     let net = config(0).init(&device).expect("valid config");

@@ -116,6 +116,10 @@ struct EvalArgs {
     /// Seed range `A..B` (B exclusive).
     #[arg(long)]
     seeds: Option<String>,
+    /// Actions of each chunk executed before replanning, instead of the checkpoints'
+    /// `policy.execute_steps` (1 to `policy.chunk`; recorded in the report).
+    #[arg(long)]
+    execute_steps: Option<usize>,
     /// Also evaluate a freshly initialized (untrained) policy on the same seeds.
     #[arg(long)]
     untrained: bool,
@@ -327,6 +331,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 args.condition,
                 args.episodes,
                 seeds,
+                args.execute_steps,
                 args.untrained,
                 &selected,
             )?)
