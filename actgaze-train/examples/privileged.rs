@@ -6,8 +6,16 @@
 //! ```text
 //! cargo run --release -p actgaze-train --example privileged -- \
 //!     [--config configs/quick.toml] [--task straw|all] [--steps N] [--lr X] [--batch B] \
-//!     [--episodes E] [--features privileged|state]
+//!     [--episodes E] [--features privileged|state] [--seed-start S[,S...]] \
+//!     [--sampling SCALE:EXECUTE[:fixed],...]
 //! ```
+//!
+//! `--seed-start` picks the first of `--episodes` seeds, a comma list evaluates each range in
+//! turn (the config's `eval.seed_start` by default; the development seeds start at 2000000). `--sampling` evaluates the one trained expert once per
+//! entry: the initial flow noise scaled by `SCALE` (1 is the sampler's own draw, 0 the
+//! deterministic flow from zero), `EXECUTE` actions of each chunk executed before the next
+//! replan, and with `fixed` one noise draw per episode reused at every replan instead of a fresh
+//! draw per chunk. The default is the config's: `1:<policy.execute_steps>`.
 //!
 //! `--features state` is the control: the robot state alone, which cannot know where the object
 //! is and should fail. Defaults come from the config (`[stage1.optim]`, `eval.episodes`,
@@ -79,6 +87,42 @@ struct Args {
     batch: Option<usize>,
     episodes: Option<usize>,
     features: Features,
+    seed_starts: Vec<u64>,
+    sampling: Vec<Sampling>,
+}
+
+/// How chunks are drawn from the trained expert at evaluation.
+#[derive(Clone, Copy, Debug)]
+struct Sampling {
+    /// Scale of the initial flow noise.
+    scale: f32,
+    /// Actions executed per chunk.
+    execute: usize,
+    /// One noise draw per episode, reused at every replan.
+    fixed: bool,
+}
+
+impl std::str::FromStr for Sampling {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let parts: Vec<&str> = s.split(':').collect();
+        let bad = || format!("--sampling {s}: expected SCALE:EXECUTE[:fixed]");
+        if !(2..=3).contains(&parts.len()) || parts.get(2).is_some_and(|p| *p != "fixed") {
+            return Err(bad());
+        }
+        Ok(Sampling {
+            scale: parts[0].parse().map_err(|_| bad())?,
+            execute: parts[1].parse().map_err(|_| bad())?,
+            fixed: parts.len() == 3,
+        })
+    }
+}
+
+impl std::fmt::Display for Sampling {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let fixed = if self.fixed { ", fixed noise" } else { "" };
+        write!(f, "noise x{}, execute {}{fixed}", self.scale, self.execute)
+    }
 }
 
 fn parse_args() -> Result<Args, Box<dyn std::error::Error>> {
@@ -90,6 +134,8 @@ fn parse_args() -> Result<Args, Box<dyn std::error::Error>> {
         batch: None,
         episodes: None,
         features: Features::Privileged,
+        seed_starts: Vec::new(),
+        sampling: Vec::new(),
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -102,6 +148,15 @@ fn parse_args() -> Result<Args, Box<dyn std::error::Error>> {
             "--lr" => a.lr = Some(value.parse()?),
             "--batch" => a.batch = Some(value.parse()?),
             "--episodes" => a.episodes = Some(value.parse()?),
+            "--seed-start" => {
+                a.seed_starts = value.split(',').map(str::parse).collect::<Result<_, _>>()?
+            }
+            "--sampling" => {
+                a.sampling = value
+                    .split(',')
+                    .map(str::parse)
+                    .collect::<Result<_, String>>()?
+            }
             "--features" => {
                 a.features = match value.as_str() {
                     "privileged" => Features::Privileged,
@@ -248,7 +303,8 @@ fn evaluate(
     data: &DemoData,
     model: &Trained,
     which: Features,
-    episodes: usize,
+    (seed_start, episodes): (u64, usize),
+    sampling: Sampling,
     device: &Device,
 ) -> Result<Vec<Outcome>, Box<dyn std::error::Error>> {
     let task = data.dataset.task;
@@ -259,22 +315,32 @@ fn evaluate(
         ACTION_DIM,
         data.tokenizer.vocab_size(),
     );
-    let seeds = eval_seeds(cfg.eval.seed_start, episodes)?;
+    let seeds = eval_seeds(seed_start, episodes)?;
     let mut eps: Vec<Episode> = seeds
         .iter()
         .map(|&s| Episode::new(task, Condition::Clean, s, &cfg.sim))
         .collect();
     let instr = vec![data.dataset.instruction.as_str(); episodes];
     let lang = data.tokenizer.encode_batch(&instr, device);
-    let mut queue = ActionQueue::new(cfg.policy.execute_steps);
+    let mut queue = ActionQueue::new(sampling.execute);
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xE7A1);
     let (h, a) = (cfg.policy.chunk, ACTION_DIM);
+    // Its own stream, so that fresh draws are the same with and without `fixed` entries.
+    let mut fixed_rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xF1CE);
+    let per_episode: Vec<Vec<f32>> = (0..episodes)
+        .map(|_| sample_noise(h * a, &mut fixed_rng))
+        .collect();
     while eps.iter().any(|e| !e.done()) {
         let rows: Vec<Vec<f32>> = eps.iter().map(|e| features(e, which)).collect();
         let actions = queue.next(eps.len(), |empty| {
             let sub: Vec<Vec<f32>> = empty.iter().map(|&i| rows[i].clone()).collect();
             let obs = token_obs(&sub, &model.state_norm, &lang, &net_cfg, device);
-            let noise = sample_noise(sub.len() * h * a, &mut rng);
+            let mut noise = if sampling.fixed {
+                empty.iter().flat_map(|&i| per_episode[i].clone()).collect()
+            } else {
+                sample_noise(sub.len() * h * a, &mut rng)
+            };
+            noise.iter_mut().for_each(|x| *x *= sampling.scale);
             let noise = Tensor::<3>::from_data(TensorData::new(noise, [sub.len(), h, a]), device);
             let out = model.net.sample_from_tokens(&obs, noise)?;
             let mut v = out.actions.try_into_vec_as::<f32>().expect("f32");
@@ -323,6 +389,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         cfg.stage1.optim.batch_size = b;
     }
     let episodes = args.episodes.unwrap_or(cfg.eval.episodes);
+    let seed_starts = if args.seed_starts.is_empty() {
+        vec![cfg.eval.seed_start]
+    } else {
+        args.seed_starts.clone()
+    };
+    let sampling = if args.sampling.is_empty() {
+        vec![Sampling {
+            scale: 1.0,
+            execute: cfg.policy.execute_steps,
+            fixed: false,
+        }]
+    } else {
+        args.sampling.clone()
+    };
     let device = Device::flex();
     let label = match args.features {
         Features::Privileged => "state + true object/target poses",
@@ -345,17 +425,36 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let feats = demo_features(&data, &cfg, args.features)?;
         debug_assert!(feats[0][0].len() >= STATE_DIM);
         let model = train(&cfg, &data, &feats, &device)?;
-        let outcomes = evaluate(&cfg, &data, &model, args.features, episodes, &device)?;
-        let mut counts = std::collections::BTreeMap::<&str, usize>::new();
-        for o in &outcomes {
-            *counts.entry(o.as_str()).or_default() += 1;
-        }
-        let wins = counts.get(Outcome::Success.as_str()).copied().unwrap_or(0);
         println!(
-            "{task}: success {wins}/{episodes}, val {:.4}, outcomes {counts:?}, {:.0} s",
+            "{task}: trained, val {:.4}, {:.0} s",
             model.val,
             started.elapsed().as_secs_f64()
         );
+        for (&seed_start, &s) in seed_starts
+            .iter()
+            .flat_map(|a| sampling.iter().map(move |s| (a, s)))
+        {
+            let started = Instant::now();
+            let outcomes = evaluate(
+                &cfg,
+                &data,
+                &model,
+                args.features,
+                (seed_start, episodes),
+                s,
+                &device,
+            )?;
+            let mut counts = std::collections::BTreeMap::<&str, usize>::new();
+            for o in &outcomes {
+                *counts.entry(o.as_str()).or_default() += 1;
+            }
+            let wins = counts.get(Outcome::Success.as_str()).copied().unwrap_or(0);
+            println!(
+                "{task} [{s}], seeds {seed_start}..: success {wins}/{episodes}, outcomes \
+                 {counts:?}, {:.0} s",
+                started.elapsed().as_secs_f64()
+            );
+        }
     }
     Ok(())
 }
