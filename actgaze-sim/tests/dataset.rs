@@ -560,3 +560,32 @@ fn a_condition_changes_the_images_of_the_held_out_frames_and_nothing_else() {
         }
     }
 }
+
+#[test]
+fn a_written_dataset_of_one_instruction_is_byte_for_byte_what_it_was() {
+    let mut data =
+        Dataset::generate(TaskName::Straw, 2, 3, &small(), NormKind::ZScore).expect("generates");
+    data.episodes_per_shard = 1;
+    let dir = tmp("bytes");
+    data.write(&dir).expect("writes");
+    // The manifest's `shapes` map is written in hash order, so it is compared as a value
+    // (serde_json's map sorts its keys); every shard byte for byte.
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).expect("manifest"))
+            .expect("json");
+    let mut got = vec![sha256_hex(manifest.to_string().as_bytes())];
+    for s in 0..2 {
+        let shard = std::fs::read(dir.join(format!("shard-{s:05}.safetensors"))).expect("shard");
+        got.push(sha256_hex(&shard));
+    }
+    std::fs::remove_dir_all(&dir).ok();
+    // Pinned at the commit before episodes carried their own instruction.
+    assert_eq!(
+        got,
+        [
+            "2d540e19415e0e90c85a2d9fe41180c15c9902dab1d3460a5f87877013a40228",
+            "2151eb65aa7e56f5ba2cc8552ffd917c8a4f3da3a602099168304366bfc4b50d",
+            "b87f14a1542b0a716b6c7fbe8253b63d694ad17a1874070206249b7436d01d34",
+        ]
+    );
+}
