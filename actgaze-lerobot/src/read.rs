@@ -521,6 +521,8 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
         }
         records.push(EpisodeRecord {
             seed: e.seed.unwrap_or(e.index as u64),
+            // The dataset's one instruction, set below.
+            instruction: String::new(),
             success: e.success.unwrap_or(true),
             images,
             states: Rows::from_flat(state_dim, r.state)?,
@@ -542,6 +544,9 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
         ));
     }
     let instruction = instructions.into_iter().next().expect("exactly one");
+    for r in &mut records {
+        r.instruction = instruction.clone();
+    }
     let norm_stats = fit_norm_stats(&records, cfg.norm)?;
     Ok(LeRobotData {
         dataset: Dataset {

@@ -190,7 +190,7 @@ fn dataset_report(ctx: &TrainContext, out: &Path, compute: &Compute) -> Result<(
                 phase: ep.phases[f.t],
                 images: ep.frame_image(f.t, side)?,
                 state: ep.states[f.t].to_vec(),
-                instruction: ctx.data.dataset.instruction.clone(),
+                instruction: ep.instruction.clone(),
                 mask: vec![false; actgaze_train::VIEWS * actgaze_core::PATCHES_PER_VIEW],
             })
         })

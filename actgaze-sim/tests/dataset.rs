@@ -589,3 +589,35 @@ fn a_written_dataset_of_one_instruction_is_byte_for_byte_what_it_was() {
         ]
     );
 }
+
+#[test]
+fn episodes_of_their_own_instructions_round_trip_and_only_those_are_recorded_per_episode() {
+    let mut data =
+        Dataset::generate(TaskName::Straw, 3, 3, &small(), NormKind::ZScore).expect("generates");
+    assert!(
+        data.episodes
+            .iter()
+            .all(|e| e.instruction == data.instruction),
+        "the simulator's episodes follow their task's instruction"
+    );
+    data.episodes[1].instruction = "pick up the cup".into();
+    data.episodes_per_shard = 3;
+    assert_eq!(
+        data.instructions(),
+        [data.instruction.as_str(), "pick up the cup"]
+    );
+    let dir = tmp("instructions");
+    let manifest = data.write(&dir).expect("writes");
+    let own: Vec<Option<&str>> = manifest.shards[0]
+        .episodes
+        .iter()
+        .map(|e| e.instruction.as_deref())
+        .collect();
+    assert_eq!(own, [None, Some("pick up the cup"), None]);
+    let text = std::fs::read_to_string(dir.join("manifest.json")).expect("manifest");
+    assert_eq!(text.matches("\"instruction\"").count(), 2, "{text}");
+    let back = Dataset::read(&dir).expect("reads");
+    std::fs::remove_dir_all(&dir).ok();
+    assert!(back == data, "the dataset reads back as written");
+    assert_eq!(back.episodes[1].instruction, "pick up the cup");
+}

@@ -133,22 +133,19 @@ fn upgrade_dataset(
 
 /// The tokenizer over every task's instruction, so one vocabulary serves all tasks.
 pub fn task_tokenizer(max_tokens: usize) -> Tokenizer {
-    dataset_tokenizer(
-        max_tokens,
-        actgaze_sim::tasks::instruction(TaskName::ALL[0]),
-    )
+    dataset_tokenizer(max_tokens, &[])
 }
 
-/// The tokenizer over every task's instruction and `instruction` (a LeRobot dataset's task);
-/// for the simulator's own data, whose instruction is one of the tasks', the same vocabulary
-/// as [`task_tokenizer`].
-pub fn dataset_tokenizer(max_tokens: usize, instruction: &str) -> Tokenizer {
-    let mut instructions: Vec<&str> = TaskName::ALL
+/// The tokenizer over every task's instruction and `instructions` (a dataset's:
+/// [`Dataset::instructions`], every task of a LeRobot dataset); for the simulator's own data,
+/// whose instruction is one of the tasks', the same vocabulary as [`task_tokenizer`].
+pub fn dataset_tokenizer(max_tokens: usize, instructions: &[&str]) -> Tokenizer {
+    let all: Vec<&str> = TaskName::ALL
         .iter()
         .map(|&t| actgaze_sim::tasks::instruction(t))
+        .chain(instructions.iter().copied())
         .collect();
-    instructions.push(instruction);
-    Tokenizer::fit(&instructions, max_tokens)
+    Tokenizer::fit(&all, max_tokens)
 }
 
 /// Reads the LeRobot v3.0 dataset `dir` with the config's `[data.lerobot]` keys, image side,
@@ -343,7 +340,7 @@ impl DemoData {
             norm,
             action_space: cfg.policy.action_space,
             recorded_actions,
-            tokenizer: dataset_tokenizer(cfg.policy.max_language_tokens, &dataset.instruction),
+            tokenizer: dataset_tokenizer(cfg.policy.max_language_tokens, &dataset.instructions()),
             chunk: cfg.policy.chunk,
             split,
             train,
@@ -448,7 +445,7 @@ impl DemoData {
             .map(|(f, img)| Frame {
                 images: img,
                 state: &self.dataset.episodes[f.episode].states[f.t],
-                instruction: &self.dataset.instruction,
+                instruction: &self.dataset.episodes[f.episode].instruction,
             })
             .collect();
         let obs = build_observation(&host, &self.tokenizer, &self.norm.state, device)?;
@@ -486,10 +483,23 @@ mod tests {
         let base = task_tokenizer(16);
         for task in TaskName::ALL {
             let instruction = actgaze_sim::tasks::instruction(task);
-            assert_eq!(dataset_tokenizer(16, instruction), base, "{task}");
+            assert_eq!(dataset_tokenizer(16, &[instruction]), base, "{task}");
         }
-        let foreign = dataset_tokenizer(16, "push the red square onto the green target");
+        let foreign = dataset_tokenizer(16, &["push the red square onto the green target"]);
         // "push", "red", "square", "green" and "target" are new ("the" and "onto" are not).
         assert_eq!(foreign.vocab_size(), base.vocab_size() + 5);
+        // Every instruction of a dataset of several tasks is in the vocabulary.
+        let two = dataset_tokenizer(
+            16,
+            &[
+                "push the red square onto the green target",
+                "stack the blue cube",
+            ],
+        );
+        // "stack", "blue" and "cube" are new as well.
+        assert_eq!(two.vocab_size(), base.vocab_size() + 8);
+        for word in ["push", "stack", "cube"] {
+            assert_ne!(two.id(word), Tokenizer::UNK, "{word}");
+        }
     }
 }

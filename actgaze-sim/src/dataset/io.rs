@@ -10,8 +10,9 @@
 //! and `.object_boxes` f32 `[T, 3, 2, 4]` (`x0, y0, x1, y1` in pixels; zero where not visible),
 //! the manipulated object first. The manifest records the format version, task, counts, shapes,
 //! camera names, fps, the state and action names (so their widths), state/action statistics,
-//! the sim config, and per shard its size and
-//! SHA-256. Every file is written atomically and the manifest last (an older manifest is removed
+//! the sim config, per shard its size and SHA-256, and per episode its seed, steps, outcome and,
+//! only where it is not the manifest's, its instruction (a dataset of several tasks; a dataset
+//! of one is written byte for byte as before episodes had their own). Every file is written atomically and the manifest last (an older manifest is removed
 //! first), so an interrupted write never leaves a dataset that reads as valid.
 //!
 //! Versions: this crate writes [`FORMAT_VERSION`] = 2 and reads 2 and 1. A format-1 dataset (no
@@ -103,6 +104,11 @@ pub struct EpisodeEntry {
     pub steps: usize,
     /// Whether the expert succeeded.
     pub success: bool,
+    /// The episode's instruction, where it is not the manifest's `instruction` (a dataset of
+    /// several tasks); absent, and not written, otherwise, so a dataset of one instruction is
+    /// written as before this field existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub instruction: Option<String>,
 }
 
 fn f32_bytes(values: impl Iterator<Item = f32>) -> Vec<u8> {
@@ -270,6 +276,8 @@ impl Dataset {
                         seed: e.seed,
                         steps: e.len(),
                         success: e.success,
+                        instruction: (e.instruction != self.instruction)
+                            .then(|| e.instruction.clone()),
                     })
                     .collect(),
             });
@@ -399,7 +407,15 @@ impl Dataset {
                     ));
                 }
                 let widths = (state_dim, action_dim);
-                episodes.push(read_episode(&st, &path, entry, side, widths, with_objects)?);
+                let instruction = entry.instruction.as_ref().unwrap_or(&m.instruction);
+                episodes.push(read_episode(
+                    &st,
+                    &path,
+                    (entry, instruction),
+                    side,
+                    widths,
+                    with_objects,
+                )?);
             }
         }
         let frames: usize = episodes.iter().map(EpisodeRecord::len).sum();
@@ -463,10 +479,11 @@ fn floats(bytes: &[u8]) -> Vec<f32> {
         .collect()
 }
 
+/// Episode `entry` of the shard `st`, following `instruction` (its own, or the manifest's).
 fn read_episode(
     st: &SafeTensors<'_>,
     path: &Path,
-    entry: &EpisodeEntry,
+    (entry, instruction): (&EpisodeEntry, &String),
     side: usize,
     (state_dim, action_dim): (usize, usize),
     with_objects: bool,
@@ -544,6 +561,7 @@ fn read_episode(
     };
     Ok(EpisodeRecord {
         seed: entry.seed,
+        instruction: instruction.clone(),
         success: entry.success,
         images,
         states,

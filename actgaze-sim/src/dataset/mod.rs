@@ -69,6 +69,10 @@ pub fn eval_seeds(start: u64, n: usize) -> Result<Vec<u64>> {
 pub struct EpisodeRecord {
     /// The episode seed.
     pub seed: u64,
+    /// The instruction this episode follows: its task's for the simulator's demonstrations,
+    /// the episode's task string for a LeRobot dataset of several tasks. Usually
+    /// [`Dataset::instruction`]; the on-disk manifest records it only where it differs.
+    pub instruction: String,
     /// Whether the expert completed the task.
     pub success: bool,
     /// Images `[T, views = 3, 3, side, side]`, bytes (value / 255 is the f32 image).
@@ -159,7 +163,10 @@ impl EpisodeRecord {
 pub struct Dataset {
     /// The task.
     pub task: TaskName,
-    /// The task's instruction.
+    /// The dataset's instruction: the task's for the simulator's demonstrations, the first
+    /// task (the lowest `task_index`) of a LeRobot dataset. Each episode carries its own
+    /// ([`EpisodeRecord::instruction`], which the trainer feeds the policy); for a dataset of
+    /// one task they are all this one ([`Dataset::instructions`]).
     pub instruction: String,
     /// The name of each state dimension, so its length is the state width of every episode:
     /// the simulator's [`STATE_NAMES`], or a foreign dataset's.
@@ -210,6 +217,7 @@ pub fn record_episode_under(
     let mut expert = Expert::new(seed, cfg);
     let mut rec = EpisodeRecord {
         seed,
+        instruction: instruction(task).to_string(),
         success: false,
         images: Vec::new(),
         states: Rows::new(STATE_DIM),
@@ -352,6 +360,18 @@ impl Dataset {
     /// z, yaw]` state and `[dx, dy, dz, dyaw]` deltas) apply to them.
     pub fn has_sim_widths(&self) -> bool {
         self.state_dim() == STATE_DIM && self.action_dim() == ACTION_DIM
+    }
+
+    /// Every distinct instruction: the dataset's first, then the episodes' others in the order
+    /// they first appear.
+    pub fn instructions(&self) -> Vec<&str> {
+        let mut out = vec![self.instruction.as_str()];
+        for e in &self.episodes {
+            if !out.contains(&e.instruction.as_str()) {
+                out.push(&e.instruction);
+            }
+        }
+        out
     }
 
     /// Total number of frames.
