@@ -15,8 +15,15 @@
 //! relevance boxes S_GT needs) and [`EXT_OBJECT_BOXES`]; the reader uses them when present and
 //! otherwise reads a foreign dataset without boxes ([`LeRobotData::has_gt_boxes`]).
 //!
-//! Main types: [`ReadConfig`] (camera keys per view, state and action keys, side, norm),
-//! [`LeRobotData`], [`WriteConfig`], [`LeRobotError`]. This crate knows nothing of burn, the
+//! A dataset may hold several tasks, one per episode (each [`actgaze_sim::EpisodeRecord`] carries
+//! its instruction), and may be split into several `chunk-XXX/file-YYY` data, video and
+//! episodes files; the reader follows each episode's metadata, the writer splits by episode
+//! counts ([`WriteConfig`]). Frames that are not square are padded to the model's side keeping
+//! their aspect ratio (openpi's `resize_with_pad`) or stretched ([`video::ResizeMode`]).
+//!
+//! Main types: [`ReadConfig`] (camera keys per view, state and action keys, side, resize mode,
+//! norm), [`LeRobotData`], [`WriteConfig`] (video settings, episodes per file, files per chunk),
+//! [`LeRobotError`]. This crate knows nothing of burn, the
 //! policy or the trainer; it imports only core and sim.
 //!
 //! ```no_run

@@ -1,7 +1,9 @@
 //! The reader: a LeRobot v3.0 dataset on disk as the actgaze [`Dataset`] the trainer uses, with
 //! the config's camera, state and action keys, the state and action widths of `info.json`,
-//! frames resized to the config's side and the normalization statistics fitted as for the
-//! simulator's own data.
+//! one instruction per episode (its rows' `task_index` in `meta/tasks.parquet`), frames resized
+//! to the config's side (padded or stretched, [`ResizeMode`]), the data and video files each
+//! episode's metadata names (however the dataset is split into `chunk-XXX/file-YYY`), and the
+//! normalization statistics fitted as for the simulator's own data.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -17,7 +19,7 @@ use actgaze_sim::{
 use crate::error::{LeRobotError, Result};
 use crate::info::{Info, fill_template};
 use crate::table::Table;
-use crate::video::{Decoded, decode};
+use crate::video::{Decoded, ResizeMode, decode};
 use crate::{
     ACTION_KEY, EPISODES_DIR, EXT_GT_BOXES, EXT_GT_COUNT, EXT_OBJECT_BOXES, EXT_PHASE, INFO_PATH,
     STATE_KEY, TASKS_PATH, camera_key,
@@ -46,6 +48,10 @@ pub struct ReadConfig {
     pub action_key: String,
     /// Frames are resized to `image_side x image_side`.
     pub image_side: usize,
+    /// How a frame that is not square gets there: padded, keeping its aspect ratio (the
+    /// default), or stretched. The ground-truth and object boxes of our own exports move with
+    /// their frames ([`crate::video::Placement::map_box`]).
+    pub resize: ResizeMode,
     /// The state and action normalization fitted over every frame.
     pub norm: NormKind,
     /// The simulator settings recorded for a dataset that does not carry its own (any dataset
@@ -64,6 +70,7 @@ impl ReadConfig {
             state_key: STATE_KEY.into(),
             action_key: ACTION_KEY.into(),
             image_side: sim.image_side,
+            resize: ResizeMode::Pad,
             norm,
             sim: sim.clone(),
             task,
@@ -90,6 +97,9 @@ pub struct LeRobotData {
     pub from_simulator: bool,
     /// Each view's source size (width, height) before resizing.
     pub source_sizes: [(u32, u32); VIEWS],
+    /// Every task of `meta/tasks.parquet` by `task_index` (the episodes' instructions are
+    /// among them).
+    pub tasks: BTreeMap<i64, String>,
 }
 
 /// One episode's row in `meta/episodes`.
@@ -220,6 +230,16 @@ fn read_episodes(root: &Path, info: &Info, cfg: &ReadConfig) -> Result<Vec<Episo
         }
     }
     out.sort_by_key(|e| e.index);
+    if let Some(w) = out.windows(2).find(|w| w[0].index == w[1].index) {
+        return Err(LeRobotError::field(
+            root.join(EPISODES_DIR),
+            "episode_index",
+            format!(
+                "episode {} is listed twice (its files may be split, but each episode once)",
+                w[0].index
+            ),
+        ));
+    }
     Ok(out)
 }
 
@@ -232,15 +252,15 @@ fn boxes_from(values: &[f32]) -> Option<PixelBox> {
     })
 }
 
-/// Reads one data file's rows, grouped by episode index, with states and actions `widths`
-/// wide.
+/// Reads one data file's rows, grouped by episode index (each episode's rows from one file,
+/// which `out` records), with states and actions `widths` wide and the boxes (of our own
+/// exports) in the pixels of the stored frames.
 fn read_data_file(
     path: &Path,
     cfg: &ReadConfig,
     (state_dim, action_dim): (usize, usize),
     with_ext: bool,
-    scale: f32,
-    out: &mut BTreeMap<i64, EpisodeRows>,
+    out: &mut BTreeMap<i64, (PathBuf, EpisodeRows)>,
 ) -> Result<()> {
     let t = Table::read(path)?;
     let n = t.rows();
@@ -263,7 +283,20 @@ fn read_data_file(
         None
     };
     for i in 0..n {
-        let rows = out.entry(episode[i]).or_default();
+        let (file, rows) = out
+            .entry(episode[i])
+            .or_insert_with(|| (path.to_path_buf(), EpisodeRows::default()));
+        if file != path {
+            return Err(LeRobotError::field(
+                path,
+                "episode_index",
+                format!(
+                    "rows of episode {} here and in {} (an episode lies in one data file)",
+                    episode[i],
+                    file.display()
+                ),
+            ));
+        }
         rows.timestamp.push(timestamp[i]);
         rows.frame_index.push(frame_index[i]);
         rows.task_index.push(task_index[i]);
@@ -282,18 +315,12 @@ fn read_data_file(
                     )
                 })?;
                 rows.phase.push(p);
-                let scaled = |b: PixelBox| PixelBox {
-                    x0: b.x0 * scale,
-                    y0: b.y0 * scale,
-                    x1: b.x1 * scale,
-                    y1: b.y1 * scale,
-                };
                 let gt_row: [Vec<PixelBox>; VIEWS] = std::array::from_fn(|v| {
                     let k = (count[i * VIEWS + v].clamp(0, MAX_BOXES as i64)) as usize;
                     (0..k)
                         .filter_map(|j| {
                             let o = ((i * VIEWS + v) * MAX_BOXES + j) * 4;
-                            boxes_from(&gt[o..o + 4]).map(scaled)
+                            boxes_from(&gt[o..o + 4])
                         })
                         .collect()
                 });
@@ -301,7 +328,7 @@ fn read_data_file(
                 let obj_row: ObjectBoxes = std::array::from_fn(|v| {
                     std::array::from_fn(|j| {
                         let o = ((i * VIEWS + v) * OBJECTS + j) * 4;
-                        boxes_from(&obj[o..o + 4]).map(scaled)
+                        boxes_from(&obj[o..o + 4])
                     })
                 });
                 rows.object_boxes.push(obj_row);
@@ -319,10 +346,15 @@ fn read_data_file(
 ///
 /// Order of checks: `info.json` (version first, then its keys), the camera keys against its
 /// video features, the state and action features (a float dtype and a one-dimensional,
-/// non-empty shape `[n]`: the width), the tasks, the episodes' metadata, the data files'
-/// columns (type, and every state and action row as wide as `info.json` says), then each
-/// camera's video files, every frame located at the episode's `from_timestamp` plus the
-/// frame's `timestamp`.
+/// non-empty shape `[n]`: the width), the tasks, the episodes' metadata (every file under
+/// `meta/episodes/`, each episode once), the data files the episodes name (column types, and
+/// every state and action row as wide as `info.json` says), then each camera's video files the
+/// episodes name, and per episode its rows (count, `frame_index`, one `task_index` that
+/// `meta/tasks.parquet` lists) and its frames, each located at the episode's `from_timestamp`
+/// in its own video file plus the frame's `timestamp`.
+///
+/// The dataset's [`Dataset::instruction`] is the task of the lowest `task_index`; every
+/// episode carries its own ([`actgaze_sim::EpisodeRecord::instruction`]).
 ///
 /// # Errors
 /// [`LeRobotError`] naming the file and the field of the first problem.
@@ -396,11 +428,14 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
         }
     };
     let side = cfg.image_side;
-    let scale = side as f32 / sim.image_side as f32;
     let mut sim = sim;
     sim.image_side = side;
 
     let tasks = read_tasks(dir)?;
+    let (_, instruction) = tasks
+        .first_key_value()
+        .ok_or_else(|| LeRobotError::field(dir.join(TASKS_PATH), "task_index", "no tasks"))?;
+    let instruction = instruction.clone();
     let episodes = read_episodes(dir, &info, cfg)?;
     if episodes.is_empty() {
         return Err(LeRobotError::field(
@@ -410,17 +445,10 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
         ));
     }
     let files: BTreeSet<(i64, i64)> = episodes.iter().map(|e| e.data_file).collect();
-    let mut rows: BTreeMap<i64, EpisodeRows> = BTreeMap::new();
+    let mut rows: BTreeMap<i64, (PathBuf, EpisodeRows)> = BTreeMap::new();
     for (c, f) in &files {
         let path = dir.join(fill_template(&info.data_path, "", *c, *f));
-        read_data_file(
-            &path,
-            cfg,
-            (state_dim, action_dim),
-            with_ext,
-            scale,
-            &mut rows,
-        )?;
+        read_data_file(&path, cfg, (state_dim, action_dim), with_ext, &mut rows)?;
     }
 
     // Decode each camera's files once.
@@ -429,7 +457,7 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
         for (v, (c, f, _)) in e.videos.iter().enumerate() {
             if let std::collections::btree_map::Entry::Vacant(slot) = decoded.entry((v, *c, *f)) {
                 let path = dir.join(fill_template(&video_template, &cfg.cameras[v], *c, *f));
-                let d = decode(&path, side)?;
+                let d = decode(&path, side, cfg.resize)?;
                 slot.insert((path, d));
             }
         }
@@ -441,7 +469,6 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
 
     let tolerance = 0.4 / info.fps;
     let plane = 3 * side * side;
-    let mut instructions = BTreeSet::new();
     let mut records = Vec::with_capacity(episodes.len());
     for e in &episodes {
         let data_path = dir.join(fill_template(
@@ -450,7 +477,7 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
             e.data_file.0,
             e.data_file.1,
         ));
-        let r = rows.remove(&e.index).ok_or_else(|| {
+        let (file, mut r) = rows.remove(&e.index).ok_or_else(|| {
             LeRobotError::field(
                 &data_path,
                 "episode_index",
@@ -460,6 +487,17 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
                 ),
             )
         })?;
+        if file != data_path {
+            return Err(LeRobotError::field(
+                &data_path,
+                "episode_index",
+                format!(
+                    "no rows of episode {} (meta/episodes names this file); they are in {}",
+                    e.index,
+                    file.display()
+                ),
+            ));
+        }
         if r.timestamp.len() != e.length {
             return Err(LeRobotError::field(
                 &data_path,
@@ -487,22 +525,12 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
                 ),
             ));
         }
-        for ti in &r.task_index {
-            let text = tasks.get(ti).ok_or_else(|| {
-                LeRobotError::field(
-                    &data_path,
-                    "task_index",
-                    format!(
-                        "episode {}: task_index {ti} is not in meta/tasks.parquet",
-                        e.index
-                    ),
-                )
-            })?;
-            instructions.insert(text.clone());
-        }
+        let episode_instruction = episode_task(&r.task_index, &tasks, &data_path, e.index)?;
         let mut images = vec![0u8; e.length * VIEWS * plane];
+        let mut placements = Vec::with_capacity(VIEWS);
         for (v, (c, f, from_ts)) in e.videos.iter().enumerate() {
             let (path, d) = &decoded[&(v, *c, *f)];
+            placements.push(d.placement);
             for (t, ts) in r.timestamp.iter().enumerate() {
                 let time = from_ts + ts;
                 let frame = d
@@ -519,10 +547,24 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
                 images[o..o + plane].copy_from_slice(frame);
             }
         }
+        // The boxes are in the stored frame's pixels: they move as the frame did.
+        for frame in &mut r.gt_boxes {
+            for (v, boxes) in frame.iter_mut().enumerate() {
+                for b in boxes {
+                    *b = placements[v].map_box(*b);
+                }
+            }
+        }
+        for frame in &mut r.object_boxes {
+            for (v, slots) in frame.iter_mut().enumerate() {
+                for b in slots.iter_mut().flatten() {
+                    *b = placements[v].map_box(*b);
+                }
+            }
+        }
         records.push(EpisodeRecord {
             seed: e.seed.unwrap_or(e.index as u64),
-            // The dataset's one instruction, set below.
-            instruction: String::new(),
+            instruction: episode_instruction,
             success: e.success.unwrap_or(true),
             images,
             states: Rows::from_flat(state_dim, r.state)?,
@@ -531,21 +573,6 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
             gt_boxes: r.gt_boxes,
             object_boxes: r.object_boxes,
         });
-    }
-    if instructions.len() != 1 {
-        return Err(LeRobotError::field(
-            dir.join(TASKS_PATH),
-            "task",
-            format!(
-                "the episodes use {} tasks ({instructions:?}); this version of actgaze trains on \
-                 one instruction per dataset",
-                instructions.len()
-            ),
-        ));
-    }
-    let instruction = instructions.into_iter().next().expect("exactly one");
-    for r in &mut records {
-        r.instruction = instruction.clone();
     }
     let norm_stats = fit_norm_stats(&records, cfg.norm)?;
     Ok(LeRobotData {
@@ -566,5 +593,42 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
         has_gt_boxes: with_ext,
         from_simulator: ours.is_some(),
         source_sizes,
+        tasks,
+    })
+}
+
+/// The one instruction of an episode whose rows carry `task_index`: every row the same task,
+/// which `meta/tasks.parquet` lists.
+fn episode_task(
+    task_index: &[i64],
+    tasks: &BTreeMap<i64, String>,
+    data_path: &Path,
+    episode: i64,
+) -> Result<String> {
+    let used: BTreeSet<i64> = task_index.iter().copied().collect();
+    if used.len() > 1 {
+        return Err(LeRobotError::field(
+            data_path,
+            "task_index",
+            format!(
+                "episode {episode} uses {} tasks ({used:?}); actgaze trains on one instruction \
+                 per episode",
+                used.len()
+            ),
+        ));
+    }
+    let ti = used.first().copied().ok_or_else(|| {
+        LeRobotError::field(
+            data_path,
+            "task_index",
+            format!("episode {episode} has no rows"),
+        )
+    })?;
+    tasks.get(&ti).cloned().ok_or_else(|| {
+        LeRobotError::field(
+            data_path,
+            "task_index",
+            format!("episode {episode}: task_index {ti} is not in meta/tasks.parquet"),
+        )
     })
 }

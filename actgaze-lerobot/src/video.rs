@@ -1,6 +1,7 @@
 //! Video through the system's libav (`ffmpeg-next`): encoding RGB frames as an AV1 mp4 (the
 //! `libsvtav1` encoder, yuv420p, what LeRobot writes by default) and decoding every frame of a
-//! file, resized to a square side, with its presentation time.
+//! file, resized to a square side ([`Placement`]: padded to keep the aspect ratio, or
+//! stretched), with its presentation time.
 
 //!
 //! The codec needs the crate's `video` feature (the system's FFmpeg libraries; `cargo xtask`
@@ -9,6 +10,9 @@
 
 #[cfg(not(feature = "video"))]
 use std::path::Path;
+
+use actgaze_core::PixelBox;
+pub use actgaze_core::config::ResizeMode;
 
 #[cfg(not(feature = "video"))]
 use crate::error::{LeRobotError, Result};
@@ -50,6 +54,56 @@ pub fn codec_name(encoder: &str) -> &str {
     }
 }
 
+/// Where a `width x height` source frame lands in the `side x side` frame the model sees: scaled
+/// to `resized` and drawn at `offset`, the rest black.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Placement {
+    /// The source frame's width and height.
+    pub source: (u32, u32),
+    /// The output side.
+    pub side: usize,
+    /// The scaled frame's width and height inside the output.
+    pub resized: (usize, usize),
+    /// The scaled frame's top-left corner (x, y) in the output.
+    pub offset: (usize, usize),
+}
+
+impl Placement {
+    /// The placement of a `source` (width, height) frame in a `side x side` output under `mode`:
+    /// [`ResizeMode::Stretch`] fills the output; [`ResizeMode::Pad`] is openpi's
+    /// `resize_with_pad`: the longer side becomes `side`, the shorter `floor(short * side /
+    /// long)` (at least 1), and the padding `side - resized` splits as `floor(pad / 2)` before
+    /// and the rest after.
+    pub fn new(source: (u32, u32), side: usize, mode: ResizeMode) -> Placement {
+        let (w, h) = (source.0 as usize, source.1 as usize);
+        let resized = match mode {
+            ResizeMode::Stretch => (side, side),
+            ResizeMode::Pad if w >= h => (side, (h * side / w.max(1)).max(1)),
+            ResizeMode::Pad => ((w * side / h.max(1)).max(1), side),
+        };
+        Placement {
+            source,
+            side,
+            resized,
+            offset: ((side - resized.0) / 2, (side - resized.1) / 2),
+        }
+    }
+
+    /// A box in the source frame's pixels (`x1`, `y1` exclusive) in the output's: scaled as the
+    /// frame was and moved by the offset.
+    pub fn map_box(&self, b: PixelBox) -> PixelBox {
+        let sx = self.resized.0 as f32 / self.source.0 as f32;
+        let sy = self.resized.1 as f32 / self.source.1 as f32;
+        let (ox, oy) = (self.offset.0 as f32, self.offset.1 as f32);
+        PixelBox {
+            x0: b.x0 * sx + ox,
+            y0: b.y0 * sy + oy,
+            x1: b.x1 * sx + ox,
+            y1: b.y1 * sy + oy,
+        }
+    }
+}
+
 /// Every frame of a video file, decoded and resized.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Decoded {
@@ -61,6 +115,8 @@ pub struct Decoded {
     pub side: usize,
     /// The stream's own size, width and height.
     pub source_size: (u32, u32),
+    /// Where the source frame lies in each output frame (all of it, stretched, or padded).
+    pub placement: Placement,
 }
 
 impl Decoded {
@@ -82,7 +138,7 @@ mod libav {
     use ffmpeg::software::scaling;
     use ffmpeg_next as ffmpeg;
 
-    use super::{Decoded, VideoConfig};
+    use super::{Decoded, Placement, ResizeMode, VideoConfig};
     use crate::error::{LeRobotError, Result};
 
     fn init(path: &Path) -> Result<()> {
@@ -217,13 +273,14 @@ mod libav {
         Ok(())
     }
 
-    /// Decodes every frame of the first video stream of `path`, resized to `side x side` (area
-    /// averaging when shrinking, bicubic when growing) and converted to RGB.
+    /// Decodes every frame of the first video stream of `path`, converted to RGB and resized to
+    /// `side x side` under `mode` ([`Placement::new`]: area averaging when shrinking, bicubic
+    /// when growing; black around a padded frame).
     ///
     /// # Errors
     /// [`LeRobotError::Video`] naming the file when it cannot be opened, has no video stream, or a
     /// packet does not decode.
-    pub fn decode(path: &Path, side: usize) -> Result<Decoded> {
+    pub fn decode(path: &Path, side: usize, mode: ResizeMode) -> Result<Decoded> {
         init(path)?;
         let err = |what: &str, e: ffmpeg::Error| LeRobotError::video(path, format!("{what}: {e}"));
         let mut ictx = ffmpeg::format::input(&path).map_err(|e| err("open", e))?;
@@ -240,11 +297,21 @@ mod libav {
             .video()
             .map_err(|e| err("open decoder", e))?;
         let source_size = (dec.width(), dec.height());
+        if source_size.0 == 0 || source_size.1 == 0 {
+            return Err(LeRobotError::video(
+                path,
+                format!("a {}x{} video stream", source_size.0, source_size.1),
+            ));
+        }
+        let placement = Placement::new(source_size, side, mode);
+        let (rw, rh) = placement.resized;
+        let (ox, oy) = placement.offset;
         let mut out = Decoded {
             times: Vec::new(),
             frames: Vec::new(),
             side,
             source_size,
+            placement,
         };
         let mut scaler: Option<scaling::Context> = None;
         let secs = f64::from(tb);
@@ -255,8 +322,20 @@ mod libav {
                     .timestamp()
                     .or(frame.pts())
                     .ok_or_else(|| LeRobotError::video(path, "a frame without a timestamp"))?;
+                if (frame.width(), frame.height()) != source_size {
+                    return Err(LeRobotError::video(
+                        path,
+                        format!(
+                            "a {}x{} frame in a {}x{} stream",
+                            frame.width(),
+                            frame.height(),
+                            source_size.0,
+                            source_size.1
+                        ),
+                    ));
+                }
                 if scaler.is_none() {
-                    let flags = if (frame.width() as usize) < side {
+                    let flags = if (frame.width() as usize) < rw {
                         scaling::Flags::BICUBIC
                     } else {
                         scaling::Flags::AREA
@@ -267,8 +346,8 @@ mod libav {
                             frame.width(),
                             frame.height(),
                             Pixel::RGB24,
-                            side as u32,
-                            side as u32,
+                            rw as u32,
+                            rh as u32,
                             flags | scaling::Flags::ACCURATE_RND | scaling::Flags::FULL_CHR_H_INT,
                         )
                         .map_err(|e| err("scaler", e))?,
@@ -284,12 +363,14 @@ mod libav {
                 let data = rgb.data(0);
                 let plane = side * side;
                 let base = out.frames.len();
+                // Black where the scaled frame does not reach.
                 out.frames.resize(base + 3 * plane, 0);
                 let dst = &mut out.frames[base..];
-                for y in 0..side {
-                    for x in 0..side {
+                for y in 0..rh {
+                    for x in 0..rw {
                         for c in 0..3 {
-                            dst[c * plane + y * side + x] = data[y * stride + x * 3 + c];
+                            dst[c * plane + (y + oy) * side + x + ox] =
+                                data[y * stride + x * 3 + c];
                         }
                     }
                 }
@@ -355,7 +436,7 @@ pub fn encode(
 /// # Errors
 /// Always, without the `video` feature: [`LeRobotError::Video`] naming the file.
 #[cfg(not(feature = "video"))]
-pub fn decode(path: &Path, _side: usize) -> Result<Decoded> {
+pub fn decode(path: &Path, _side: usize, _mode: ResizeMode) -> Result<Decoded> {
     Err(no_codec(path))
 }
 
@@ -367,7 +448,7 @@ mod tests {
     fn without_the_video_feature_the_codec_fails_naming_the_file_and_the_feature() {
         let path = Path::new("videos/observation.images.head/chunk-000/file-000.mp4");
         for err in [
-            decode(path, 64).expect_err("no codec"),
+            decode(path, 64, ResizeMode::Pad).expect_err("no codec"),
             encode(path, &[], 64, 64, 10, &VideoConfig::default()).expect_err("no codec"),
         ] {
             let msg = err.to_string();
@@ -375,6 +456,74 @@ mod tests {
                 msg.contains("file-000.mp4") && msg.contains("--features lerobot"),
                 "{msg}"
             );
+        }
+    }
+}
+
+#[cfg(test)]
+mod placement_tests {
+    use super::*;
+
+    fn b(x0: f32, y0: f32, x1: f32, y1: f32) -> PixelBox {
+        PixelBox { x0, y0, x1, y1 }
+    }
+
+    #[test]
+    fn pad_keeps_the_aspect_ratio_and_centres_like_openpis_resize_with_pad() {
+        // A 640x480 camera at 64 px: 64x48, 8 black rows above and below.
+        let p = Placement::new((640, 480), 64, ResizeMode::Pad);
+        assert_eq!((p.resized, p.offset), ((64, 48), (0, 8)));
+        // Portrait: the height is the longer side.
+        let p = Placement::new((480, 640), 64, ResizeMode::Pad);
+        assert_eq!((p.resized, p.offset), ((48, 64), (8, 0)));
+        // 96x72 (LeRobot peer's cameras) at 64: 72 * 64 / 96 = 48.
+        let p = Placement::new((96, 72), 64, ResizeMode::Pad);
+        assert_eq!((p.resized, p.offset), ((64, 48), (0, 8)));
+        // An odd padding: 100x33 at 64 is 64x21 (floor of 21.12), 43 rows of padding, 21 above.
+        let p = Placement::new((100, 33), 64, ResizeMode::Pad);
+        assert_eq!((p.resized, p.offset), ((64, 21), (0, 21)));
+        // An extreme strip keeps at least one row.
+        let p = Placement::new((1000, 1), 16, ResizeMode::Pad);
+        assert_eq!((p.resized, p.offset), ((16, 1), (0, 7)));
+    }
+
+    #[test]
+    fn stretch_fills_the_side_and_a_square_source_is_placed_alike_in_both_modes() {
+        let p = Placement::new((640, 480), 64, ResizeMode::Stretch);
+        assert_eq!((p.resized, p.offset), ((64, 64), (0, 0)));
+        for (source, side) in [(64, 64), (64, 128), (96, 32), (33, 64)] {
+            let pad = Placement::new((source, source), side, ResizeMode::Pad);
+            let stretch = Placement::new((source, source), side, ResizeMode::Stretch);
+            assert_eq!(pad, stretch, "{source} px at {side}");
+            assert_eq!((pad.resized, pad.offset), ((side, side), (0, 0)));
+        }
+    }
+
+    #[test]
+    fn boxes_move_with_the_frame_scale_and_offset() {
+        let pad = Placement::new((640, 480), 64, ResizeMode::Pad);
+        // The whole source is the scaled frame's rectangle.
+        assert_eq!(
+            pad.map_box(b(0.0, 0.0, 640.0, 480.0)),
+            b(0.0, 8.0, 64.0, 56.0)
+        );
+        assert_eq!(
+            pad.map_box(b(320.0, 240.0, 330.0, 250.0)),
+            b(32.0, 32.0, 33.0, 33.0)
+        );
+        let stretch = Placement::new((640, 480), 64, ResizeMode::Stretch);
+        assert_eq!(
+            stretch.map_box(b(0.0, 0.0, 640.0, 480.0)),
+            b(0.0, 0.0, 64.0, 64.0)
+        );
+        assert_eq!(
+            stretch.map_box(b(320.0, 240.0, 330.0, 247.5)),
+            b(32.0, 32.0, 33.0, 33.0)
+        );
+        // Square: both modes scale by side / source and move nothing.
+        for mode in [ResizeMode::Pad, ResizeMode::Stretch] {
+            let p = Placement::new((64, 64), 128, mode);
+            assert_eq!(p.map_box(b(1.5, 2.0, 10.0, 63.5)), b(3.0, 4.0, 20.0, 127.0));
         }
     }
 }

@@ -22,11 +22,38 @@ use crate::{
     EXT_OBJECT_BOXES, EXT_PHASE, STATE_KEY, TASKS_PATH, VIDEO_PATH, camera_key,
 };
 
-/// How [`write_dataset`] writes.
-#[derive(Debug, Clone, PartialEq, Default)]
+/// How [`write_dataset`] writes: the video settings, and how the dataset is split into files.
+///
+/// LeRobot starts a new data or video file when one grows past `data_files_size_in_mb` or
+/// `video_files_size_in_mb`, between episodes, and a new `chunk-XXX` directory after
+/// `chunks_size` files; this writer splits by episode counts instead, so that a split is
+/// exact and small datasets can be split too. An episode always lies in one data file and,
+/// per camera, one video file. The default writes one file of each kind.
+#[derive(Debug, Clone, PartialEq)]
 pub struct WriteConfig {
     /// The video encoder settings.
     pub video: VideoConfig,
+    /// Episodes per `data/chunk-XXX/file-YYY.parquet` (at least 1).
+    pub episodes_per_data_file: usize,
+    /// Episodes per `videos/<camera>/chunk-XXX/file-YYY.mp4`, for every camera (at least 1).
+    pub episodes_per_video_file: usize,
+    /// Episodes per `meta/episodes/chunk-XXX/file-YYY.parquet` (at least 1).
+    pub episodes_per_meta_file: usize,
+    /// Files per `chunk-XXX` directory, of each kind (`chunks_size` of `info.json`; LeRobot's
+    /// default is 1000; at least 1).
+    pub files_per_chunk: usize,
+}
+
+impl Default for WriteConfig {
+    fn default() -> Self {
+        WriteConfig {
+            video: VideoConfig::default(),
+            episodes_per_data_file: usize::MAX,
+            episodes_per_video_file: usize::MAX,
+            episodes_per_meta_file: usize::MAX,
+            files_per_chunk: 1000,
+        }
+    }
 }
 
 /// What [`write_dataset`] wrote.
@@ -148,8 +175,11 @@ fn frames_of_camera(data: &Dataset, view: usize) -> Vec<u8> {
     out
 }
 
-/// Writes `data` into `out` as a LeRobot v3.0 dataset: one data file, one video file per
-/// camera (AV1), the episodes' metadata, the task, the statistics and `info.json`, with the
+/// Writes `data` into `out` as a LeRobot v3.0 dataset: the data files, the video files of each
+/// camera (AV1) and the episodes' metadata files, as many as `cfg` splits them into (one each
+/// by default), the tasks (the dataset's instruction as `task_index` 0, then every other
+/// instruction of its episodes, each episode's rows carrying its own), the statistics and
+/// `info.json`, with the
 /// simulator's extra per-frame columns ([`crate::EXT_GT_BOXES`] and the others) described in
 /// `features` and in `info.json`'s `actgaze` block. The state and action features are as wide
 /// as [`Dataset::state_names`] and [`Dataset::action_names`]; a dataset of other widths than
@@ -159,10 +189,24 @@ fn frames_of_camera(data: &Dataset, view: usize) -> Vec<u8> {
 /// so an interrupted write leaves no half-written dataset.
 ///
 /// # Errors
-/// [`LeRobotError::InvalidArgument`] when `out` exists, the dataset is empty, an episode has no
-/// object boxes or states or actions of another width than the dataset's names, or the fps is
-/// not a whole number; video, parquet and I/O errors naming the file.
+/// [`LeRobotError::InvalidArgument`] when `out` exists, a split of `cfg` is 0, the dataset is
+/// empty, an episode has no object boxes or states or actions of another width than the
+/// dataset's names, or the fps is not a whole number; video, parquet and I/O errors naming the
+/// file.
 pub fn write_dataset(data: &Dataset, out: &Path, cfg: &WriteConfig) -> Result<Written> {
+    for (name, n) in [
+        ("episodes_per_data_file", cfg.episodes_per_data_file),
+        ("episodes_per_video_file", cfg.episodes_per_video_file),
+        ("episodes_per_meta_file", cfg.episodes_per_meta_file),
+        ("files_per_chunk", cfg.files_per_chunk),
+    ] {
+        if n == 0 {
+            return Err(LeRobotError::invalid(
+                format!("WriteConfig.{name}"),
+                "must be at least 1",
+            ));
+        }
+    }
     if out.exists() {
         return Err(LeRobotError::invalid(
             "out",
@@ -244,10 +288,34 @@ fn dir_bytes(dir: &Path) -> u64 {
     total
 }
 
+/// Where episode `e` goes when every file holds `per_file` episodes and every chunk directory
+/// `per_chunk` files: `(chunk_index, file_index)`, LeRobot's numbering (the file index starts
+/// again at 0 in each chunk).
+fn file_of(e: usize, per_file: usize, per_chunk: usize) -> (i64, i64) {
+    let k = e / per_file;
+    ((k / per_chunk) as i64, (k % per_chunk) as i64)
+}
+
+/// The episodes `0..n` in runs of `per_file`: each run's first episode and its end.
+fn runs(n: usize, per_file: usize) -> impl Iterator<Item = std::ops::Range<usize>> {
+    (0..n)
+        .step_by(per_file)
+        .map(move |a| a..a.saturating_add(per_file).min(n))
+}
+
 fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Result<()> {
     let side = data.image_side();
     let n_frames = data.frames();
     let n_eps = data.episodes.len();
+    let per_chunk = cfg.files_per_chunk;
+    // The tasks: the dataset's instruction first (task_index 0), then the episodes' others.
+    let instructions = data.instructions();
+    let task_of = |e: &actgaze_sim::EpisodeRecord| -> i64 {
+        instructions
+            .iter()
+            .position(|i| *i == e.instruction)
+            .expect("every episode's instruction is listed") as i64
+    };
 
     // Frame columns.
     let (mut state, mut action) = (Vec::new(), Vec::new());
@@ -257,6 +325,7 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut g = 0i64;
     for (e, ep) in data.episodes.iter().enumerate() {
+        let task = task_of(ep);
         for t in 0..ep.len() {
             state.extend_from_slice(&ep.states[t]);
             action.extend_from_slice(&ep.actions[t]);
@@ -264,7 +333,7 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
             frame_index.push(t as i64);
             episode_index.push(e as i64);
             index.push(g);
-            task_index.push(0i64);
+            task_index.push(task);
             phase.push(ep.phases[t].index() as i64);
             for view in &ep.gt_boxes[t] {
                 gt_count.push(view.len().min(MAX_BOXES) as i64);
@@ -324,7 +393,6 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
         EXT_OBJECT_BOXES.into(),
         vector_stats(&f64s(&obj_boxes), VIEWS * OBJECTS * 4, false),
     );
-    let data_file = root.join(crate::info::fill_template(DATA_PATH, "", 0, 0));
     let columns: Vec<Column> = vec![
         (STATE_KEY.into(), f32_rows(state, data.state_dim())),
         (ACTION_KEY.into(), f32_rows(action, data.action_dim())),
@@ -354,24 +422,8 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
         ("task_index".into(), Arc::new(Int64Array::from(task_index))),
     ];
     let hf = huggingface_features(&columns);
-    write_parquet(
-        &data_file,
-        columns,
-        HashMap::from([("huggingface".to_string(), hf)]),
-    )?;
 
-    // Videos: every episode of a camera back to back in one file.
-    for (v, cam) in CAMERA_NAMES.iter().enumerate() {
-        let key = camera_key(cam);
-        let hwc = frames_of_camera(data, v);
-        let n = side * side * 3;
-        let frames: Vec<&[u8]> = hwc.chunks_exact(n).collect();
-        let path = root.join(crate::info::fill_template(VIDEO_PATH, &key, 0, 0));
-        encode(&path, &frames, side, side, fps, &cfg.video)?;
-        stats.insert(key, image_stats(&chw_frames(&hwc, side), side));
-    }
-
-    // Episodes.
+    // Each episode's frames in the whole dataset: `from[e]..to[e]`.
     let lengths: Vec<i64> = data.episodes.iter().map(|e| e.len() as i64).collect();
     let mut from = Vec::with_capacity(n_eps);
     let mut acc = 0i64;
@@ -380,71 +432,125 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
         acc += l;
     }
     let to: Vec<i64> = from.iter().zip(&lengths).map(|(a, l)| a + l).collect();
+
+    // Data files: runs of `episodes_per_data_file` episodes, each its rows of every column.
+    let mut data_file = Vec::with_capacity(n_eps);
+    for run in runs(n_eps, cfg.episodes_per_data_file) {
+        let (c, f) = file_of(run.start, cfg.episodes_per_data_file, per_chunk);
+        data_file.extend(std::iter::repeat_n((c, f), run.len()));
+        let first = from[run.start] as usize;
+        let rows = (to[run.end - 1] - from[run.start]) as usize;
+        let sliced = columns
+            .iter()
+            .map(|(name, a)| (name.clone(), a.slice(first, rows)))
+            .collect();
+        write_parquet(
+            &root.join(crate::info::fill_template(DATA_PATH, "", c, f)),
+            sliced,
+            HashMap::from([("huggingface".to_string(), hf.clone())]),
+        )?;
+    }
+
+    // Videos: per camera, runs of `episodes_per_video_file` episodes back to back in one file;
+    // an episode starts at `from_timestamp`, its frames before it in that file over fps.
+    let mut video_file = Vec::with_capacity(n_eps);
+    let mut video_from = Vec::with_capacity(n_eps);
+    for run in runs(n_eps, cfg.episodes_per_video_file) {
+        let (c, f) = file_of(run.start, cfg.episodes_per_video_file, per_chunk);
+        for e in run.clone() {
+            video_file.push((c, f));
+            video_from.push(from[e] - from[run.start]);
+        }
+    }
+    let frame_bytes = side * side * 3;
+    for (v, cam) in CAMERA_NAMES.iter().enumerate() {
+        let key = camera_key(cam);
+        let hwc = frames_of_camera(data, v);
+        for run in runs(n_eps, cfg.episodes_per_video_file) {
+            let (c, f) = video_file[run.start];
+            let bytes =
+                from[run.start] as usize * frame_bytes..to[run.end - 1] as usize * frame_bytes;
+            let frames: Vec<&[u8]> = hwc[bytes].chunks_exact(frame_bytes).collect();
+            let path = root.join(crate::info::fill_template(VIDEO_PATH, &key, c, f));
+            encode(&path, &frames, side, side, fps, &cfg.video)?;
+        }
+        stats.insert(key, image_stats(&chw_frames(&hwc, side), side));
+    }
+
+    // Episodes: runs of `episodes_per_meta_file` rows.
+    let meta_file: Vec<(i64, i64)> = (0..n_eps)
+        .map(|e| file_of(e, cfg.episodes_per_meta_file, per_chunk))
+        .collect();
     let mut tasks = ListBuilder::new(StringBuilder::new()).with_field(Arc::new(Field::new(
         "element",
         DataType::Utf8,
         true,
     )));
-    for _ in 0..n_eps {
-        tasks.values().append_value(&data.instruction);
+    for ep in &data.episodes {
+        tasks.values().append_value(&ep.instruction);
         tasks.append(true);
     }
-    let zeros = || Arc::new(Int64Array::from(vec![0i64; n_eps])) as ArrayRef;
+    let ints = |v: Vec<i64>| Arc::new(Int64Array::from(v)) as ArrayRef;
+    let part = |files: &[(i64, i64)], which: fn(&(i64, i64)) -> i64| {
+        ints(files.iter().map(which).collect())
+    };
+    let secs = |v: &[i64]| -> ArrayRef {
+        Arc::new(Float64Array::from(
+            v.iter().map(|&x| x as f64 / fps as f64).collect::<Vec<_>>(),
+        ))
+    };
     let mut ep_cols: Vec<Column> = vec![
-        (
-            "episode_index".into(),
-            Arc::new(Int64Array::from((0..n_eps as i64).collect::<Vec<_>>())),
-        ),
+        ("episode_index".into(), ints((0..n_eps as i64).collect())),
         ("tasks".into(), Arc::new(tasks.finish())),
-        ("length".into(), Arc::new(Int64Array::from(lengths))),
-        ("data/chunk_index".into(), zeros()),
-        ("data/file_index".into(), zeros()),
-        (
-            "dataset_from_index".into(),
-            Arc::new(Int64Array::from(from.clone())),
-        ),
-        (
-            "dataset_to_index".into(),
-            Arc::new(Int64Array::from(to.clone())),
-        ),
+        ("length".into(), ints(lengths.clone())),
+        ("data/chunk_index".into(), part(&data_file, |p| p.0)),
+        ("data/file_index".into(), part(&data_file, |p| p.1)),
+        ("dataset_from_index".into(), ints(from.clone())),
+        ("dataset_to_index".into(), ints(to.clone())),
     ];
+    let video_to: Vec<i64> = video_from
+        .iter()
+        .zip(&lengths)
+        .map(|(a, l)| a + l)
+        .collect();
     for cam in CAMERA_NAMES {
         let key = camera_key(cam);
-        let secs = |v: &[i64]| -> ArrayRef {
-            Arc::new(Float64Array::from(
-                v.iter().map(|&x| x as f64 / fps as f64).collect::<Vec<_>>(),
-            ))
-        };
-        ep_cols.push((format!("videos/{key}/chunk_index"), zeros()));
-        ep_cols.push((format!("videos/{key}/file_index"), zeros()));
-        ep_cols.push((format!("videos/{key}/from_timestamp"), secs(&from)));
-        ep_cols.push((format!("videos/{key}/to_timestamp"), secs(&to)));
+        ep_cols.push((
+            format!("videos/{key}/chunk_index"),
+            part(&video_file, |p| p.0),
+        ));
+        ep_cols.push((
+            format!("videos/{key}/file_index"),
+            part(&video_file, |p| p.1),
+        ));
+        ep_cols.push((format!("videos/{key}/from_timestamp"), secs(&video_from)));
+        ep_cols.push((format!("videos/{key}/to_timestamp"), secs(&video_to)));
     }
-    ep_cols.push(("meta/episodes/chunk_index".into(), zeros()));
-    ep_cols.push(("meta/episodes/file_index".into(), zeros()));
+    ep_cols.push((
+        "meta/episodes/chunk_index".into(),
+        part(&meta_file, |p| p.0),
+    ));
+    ep_cols.push(("meta/episodes/file_index".into(), part(&meta_file, |p| p.1)));
     ep_cols.push((
         "actgaze/seed".into(),
-        Arc::new(Int64Array::from(
-            data.episodes
-                .iter()
-                .map(|e| e.seed as i64)
-                .collect::<Vec<_>>(),
-        )),
+        ints(data.episodes.iter().map(|e| e.seed as i64).collect()),
     ));
     ep_cols.push((
         "actgaze/success".into(),
-        Arc::new(Int64Array::from(
-            data.episodes
-                .iter()
-                .map(|e| e.success as i64)
-                .collect::<Vec<_>>(),
-        )),
+        ints(data.episodes.iter().map(|e| e.success as i64).collect()),
     ));
-    write_parquet(
-        &root.join(crate::info::fill_template(EPISODES_PATH, "", 0, 0)),
-        ep_cols,
-        HashMap::new(),
-    )?;
+    for run in runs(n_eps, cfg.episodes_per_meta_file) {
+        let (c, f) = meta_file[run.start];
+        let sliced = ep_cols
+            .iter()
+            .map(|(name, a)| (name.clone(), a.slice(run.start, run.len())))
+            .collect();
+        write_parquet(
+            &root.join(crate::info::fill_template(EPISODES_PATH, "", c, f)),
+            sliced,
+            HashMap::new(),
+        )?;
+    }
 
     // Tasks: pandas' layout (what `DataFrame.to_parquet` writes), the task strings as the
     // frame's unnamed index, so that LeRobot's `tasks.loc[task]` finds them.
@@ -464,11 +570,11 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
         vec![
             (
                 "task_index".into(),
-                Arc::new(Int64Array::from(vec![0i64])) as ArrayRef,
+                ints((0..instructions.len() as i64).collect()),
             ),
             (
                 PANDAS_INDEX.into(),
-                Arc::new(LargeStringArray::from(vec![data.instruction.clone()])),
+                Arc::new(LargeStringArray::from(instructions.clone())),
             ),
         ],
         HashMap::from([("pandas".to_string(), pandas.to_string())]),
@@ -480,8 +586,8 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
         "robot_type": "actgaze_sim",
         "total_episodes": n_eps,
         "total_frames": n_frames,
-        "total_tasks": 1,
-        "chunks_size": 1000,
+        "total_tasks": instructions.len(),
+        "chunks_size": per_chunk,
         "data_files_size_in_mb": 100,
         "video_files_size_in_mb": 200,
         "fps": fps,

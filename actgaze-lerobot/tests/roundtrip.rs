@@ -26,7 +26,7 @@ const MAX_BOUND: u8 = 128;
 
 mod common;
 
-use common::edit_info;
+use common::{edit_info, rewrite};
 
 fn sim() -> SimConfig {
     common::sim(60)
@@ -306,25 +306,4 @@ fn rewrite_data(
     f: impl Fn(&str, &arrow_array::ArrayRef) -> Option<arrow_array::ArrayRef>,
 ) {
     rewrite(&dir.join("data/chunk-000/file-000.parquet"), f)
-}
-
-fn rewrite(path: &Path, f: impl Fn(&str, &arrow_array::ArrayRef) -> Option<arrow_array::ArrayRef>) {
-    let t = Table::read(path).expect("reads");
-    let batch = arrow_select_concat(&t);
-    let columns = t
-        .names()
-        .into_iter()
-        .zip(batch)
-        .map(|(name, col)| {
-            let new = f(&name, &col).unwrap_or(col);
-            (name, new)
-        })
-        .collect();
-    actgaze_lerobot::table::write_parquet(path, columns, Default::default()).expect("writes");
-}
-
-/// The file's columns (our writer writes one record batch per file).
-fn arrow_select_concat(t: &Table) -> Vec<arrow_array::ArrayRef> {
-    assert_eq!(t.batches.len(), 1, "one batch per file");
-    t.batches[0].columns().to_vec()
 }

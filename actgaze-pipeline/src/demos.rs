@@ -92,6 +92,7 @@ pub fn demos_lerobot(
             crf,
             ..Default::default()
         },
+        ..Default::default()
     };
     let written = actgaze_lerobot::write_dataset(&data, out, &write_cfg)?;
     println!(
@@ -119,22 +120,33 @@ pub fn describe_dataset(cfg: &ExperimentConfig, dir: &Path, shards: Option<&Path
     let secs = started.elapsed().as_secs_f64();
     let d = &read.dataset;
     let frames = d.frames();
+    let instructions = d.instructions();
     println!(
-        "{}: LeRobot {}, {} episodes, {} frames, {} fps, robot {}, instruction \"{}\"",
+        "{}: LeRobot {}, {} episodes, {} frames, {} fps, robot {}, {} instruction{}: {}",
         dir.display(),
         actgaze_lerobot::CODEBASE_VERSION,
         d.episodes.len(),
         frames,
         read.fps,
         read.robot_type.as_deref().unwrap_or("-"),
-        d.instruction
+        instructions.len(),
+        if instructions.len() == 1 { "" } else { "s" },
+        instructions
+            .iter()
+            .map(|i| format!("\"{i}\""))
+            .collect::<Vec<_>>()
+            .join(", ")
     );
     println!(
-        "views: {} (source sizes {:?}), resized to {} px; ground-truth boxes: {}; from the \
-         simulator: {}",
+        "views: {} (source sizes {:?}), resized to {} px ({}); ground-truth boxes: {}; from \
+         the simulator: {}",
         cfg.data.lerobot.cameras().join(", "),
         read.source_sizes,
         d.image_side(),
+        match cfg.data.lerobot.resize {
+            actgaze_core::config::ResizeMode::Pad => "padded",
+            actgaze_core::config::ResizeMode::Stretch => "stretched",
+        },
         if read.has_gt_boxes { "yes" } else { "no" },
         if read.from_simulator { "yes" } else { "no" }
     );

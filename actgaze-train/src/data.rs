@@ -163,6 +163,7 @@ pub fn read_lerobot(cfg: &ExperimentConfig, dir: &Path) -> Result<actgaze_lerobo
         state_key: keys.state.clone(),
         action_key: keys.action.clone(),
         image_side: cfg.sim.image_side,
+        resize: keys.resize,
         norm: cfg.data.norm,
         sim: cfg.sim.clone(),
         task: cfg.task,

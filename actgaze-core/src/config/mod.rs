@@ -283,8 +283,9 @@ impl Default for DataConfig {
 }
 
 /// `[data.lerobot]`: the features of a LeRobot dataset (`data.source`) that feed the model's
-/// three views, its state and its action. The defaults are the keys actgaze's own writer uses
-/// (`cargo xtask demos --format lerobot`).
+/// three views, its state and its action, and how its frames are resized to `sim.image_side`.
+/// The default keys are the ones actgaze's own writer uses (`cargo xtask demos --format
+/// lerobot`).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LeRobotKeys {
@@ -298,6 +299,26 @@ pub struct LeRobotKeys {
     pub state: String,
     /// The action feature (5 float values).
     pub action: String,
+    /// How a frame is brought to `sim.image_side x sim.image_side`: `pad` (the default) keeps
+    /// its aspect ratio and pads with black, `stretch` scales each axis on its own. Square
+    /// frames (every dataset `demos --format lerobot` writes) come out the same either way.
+    pub resize: ResizeMode,
+}
+
+/// How the LeRobot reader brings a camera's frames to the model's square side
+/// (`data.lerobot.resize`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ResizeMode {
+    /// openpi's `resize_with_pad`: the longer side scaled to the side, the shorter one by the
+    /// same factor (rounded down), the frame centred (the odd pixel of padding at the bottom
+    /// or right) on black. A 640x480 camera at 64 px is 64x48 with 8 black rows above and
+    /// below.
+    #[default]
+    Pad,
+    /// Each axis scaled to the side on its own, distorting a non-square frame (640x480 at 64 px:
+    /// 10x across, 7.5x down).
+    Stretch,
 }
 
 impl Default for LeRobotKeys {
@@ -308,6 +329,7 @@ impl Default for LeRobotKeys {
             wrist_right: "observation.images.wrist_right".into(),
             state: "observation.state".into(),
             action: "action".into(),
+            resize: ResizeMode::Pad,
         }
     }
 }

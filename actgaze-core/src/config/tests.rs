@@ -244,3 +244,24 @@ fn the_method_and_the_grounding_section_parse_and_bad_values_name_their_fields()
         vec![TaskName::Lego]
     );
 }
+
+#[test]
+fn the_lerobot_resize_mode_is_pad_by_default_stretch_on_request_and_anything_else_is_named() {
+    assert_eq!(
+        parse("").expect("defaults").data.lerobot.resize,
+        ResizeMode::Pad
+    );
+    let cfg = parse("[data.lerobot]\nresize = \"stretch\"\n").expect("stretch");
+    assert_eq!(cfg.data.lerobot.resize, ResizeMode::Stretch);
+    let again = parse(&cfg.to_toml_string()).expect("round trip");
+    assert_eq!(again, cfg);
+    let cfg = parse("[data.lerobot]\nresize = \"pad\"\n").expect("pad");
+    assert_eq!(cfg.data.lerobot.resize, ResizeMode::Pad);
+    let err = parse("[data.lerobot]\nresize = \"crop\"\n").expect_err("no crop mode");
+    assert!(matches!(err, CoreError::ConfigParse { .. }), "{err}");
+    let msg = err.to_string();
+    assert!(
+        msg.contains("resize") && msg.contains("crop") && msg.contains("test.toml"),
+        "{msg}"
+    );
+}

@@ -1,6 +1,8 @@
 //! Helpers shared by the dataset tests: a scratch directory per test, the small simulator
 //! config they record with, writing a dataset, editing its `info.json`, and reading back a
 //! copy that a test has broken.
+// Each test binary uses its own part of these helpers.
+#![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
 
@@ -34,8 +36,13 @@ pub fn read_cfg(sim: &SimConfig) -> ReadConfig {
 
 /// `data` written with the default settings into the scratch directory `name`.
 pub fn write_to(data: &Dataset, name: &str) -> PathBuf {
+    write_with(data, name, &WriteConfig::default())
+}
+
+/// `data` written with `cfg` into the scratch directory `name`.
+pub fn write_with(data: &Dataset, name: &str, cfg: &WriteConfig) -> PathBuf {
     let dir = tmp(name);
-    write_dataset(data, &dir, &WriteConfig::default()).expect("writes");
+    write_dataset(data, &dir, cfg).expect("writes");
     dir
 }
 
@@ -57,7 +64,29 @@ pub fn refused(
 ) -> LeRobotError {
     let dir = write_to(data, name);
     breaker(&dir);
-    let err = read_dataset(&dir, cfg).expect_err("a broken dataset is refused");
+    let read = read_dataset(&dir, cfg);
     std::fs::remove_dir_all(&dir).ok();
-    err
+    match read {
+        Ok(_) => panic!("{name}: the broken dataset was read"),
+        Err(e) => e,
+    }
+}
+
+/// Rewrites the parquet file `path`, replacing the columns `f` returns a new array for.
+pub fn rewrite(
+    path: &Path,
+    f: impl Fn(&str, &arrow_array::ArrayRef) -> Option<arrow_array::ArrayRef>,
+) {
+    let t = actgaze_lerobot::table::Table::read(path).expect("reads");
+    assert_eq!(t.batches.len(), 1, "our writer writes one batch per file");
+    let columns = t
+        .names()
+        .into_iter()
+        .zip(t.batches[0].columns().to_vec())
+        .map(|(name, col)| {
+            let new = f(&name, &col).unwrap_or(col);
+            (name, new)
+        })
+        .collect();
+    actgaze_lerobot::table::write_parquet(path, columns, Default::default()).expect("writes");
 }
