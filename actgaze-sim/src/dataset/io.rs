@@ -12,8 +12,9 @@
 //! camera names, fps, the state and action names (so their widths), state/action statistics,
 //! the sim config, per shard its size and SHA-256, and per episode its seed, steps, outcome and,
 //! only where it is not the manifest's, its instruction (a dataset of several tasks; a dataset
-//! of one is written byte for byte as before episodes had their own). Every file is written atomically and the manifest last (an older manifest is removed
-//! first), so an interrupted write never leaves a dataset that reads as valid.
+//! of one is written byte for byte as before episodes had their own). Every file is written
+//! atomically and the manifest last (an older manifest is removed first), so an interrupted
+//! write never leaves a dataset that reads as valid.
 //!
 //! Versions: this crate writes [`FORMAT_VERSION`] = 2 and reads 2 and 1. A format-1 dataset (no
 //! object tensors) reads with empty [`EpisodeRecord::object_boxes`], so
