@@ -66,17 +66,19 @@ pub fn demos(
     Ok(())
 }
 
-/// The same demonstrations as [`demos`], written as a LeRobot v3.0 dataset (AV1 at `crf`).
+/// The same demonstrations as [`demos`], written as a LeRobot v3.0 dataset as `write_cfg`
+/// says (its video settings and episodes per file).
 ///
 /// # Errors
-/// [`PipelineError::Dir`] when `out` exists; simulator, encoding and I/O errors.
+/// [`PipelineError::Dir`] when `out` exists; simulator, encoding and I/O errors, and a split
+/// of `write_cfg` that is 0.
 pub fn demos_lerobot(
     cfg: &ExperimentConfig,
     task: TaskName,
     episodes: usize,
     seed: u64,
     out: &Path,
-    crf: u32,
+    write_cfg: &actgaze_lerobot::WriteConfig,
 ) -> Result<()> {
     if out.exists() {
         return Err(PipelineError::Dir {
@@ -87,21 +89,27 @@ pub fn demos_lerobot(
     let started = Instant::now();
     let data = Dataset::generate(task, episodes, seed, &cfg.sim, cfg.data.norm)?;
     let generated = started.elapsed().as_secs_f64();
-    let write_cfg = actgaze_lerobot::WriteConfig {
-        video: actgaze_lerobot::VideoConfig {
-            crf,
-            ..Default::default()
-        },
-        ..Default::default()
-    };
-    let written = actgaze_lerobot::write_dataset(&data, out, &write_cfg)?;
+    let written = actgaze_lerobot::write_dataset(&data, out, write_cfg)?;
+    let files = |per_file: usize| written.episodes.div_ceil(per_file);
     println!(
-        "wrote LeRobot {} dataset {} ({} episodes, {} frames, 3 AV1 videos, {:.1} MB) in {:.1} s \
-         ({:.1} s generating)",
+        "wrote LeRobot {} dataset {} ({} episodes, {} frames, {} data file{}, {} AV1 video{} \
+         per camera, {:.1} MB) in {:.1} s ({:.1} s generating)",
         actgaze_lerobot::CODEBASE_VERSION,
         out.display(),
         written.episodes,
         written.frames,
+        files(write_cfg.episodes_per_data_file),
+        if files(write_cfg.episodes_per_data_file) == 1 {
+            ""
+        } else {
+            "s"
+        },
+        files(write_cfg.episodes_per_video_file),
+        if files(write_cfg.episodes_per_video_file) == 1 {
+            ""
+        } else {
+            "s"
+        },
         written.bytes as f64 / 1e6,
         started.elapsed().as_secs_f64(),
         generated

@@ -193,6 +193,11 @@ struct DemosArgs {
     /// AV1 constant rate factor of the LeRobot videos (lower keeps more detail).
     #[arg(long, default_value_t = actgaze_lerobot::VideoConfig::default().crf)]
     crf: u32,
+    /// Split the LeRobot dataset: at most N episodes a data file, a video file per camera and
+    /// an episodes file (`data/chunk-000/file-000.parquet`, `file-001`, ...); one file of each
+    /// kind when not given.
+    #[arg(long, value_name = "N")]
+    episodes_per_file: Option<std::num::NonZeroUsize>,
     /// Number of expert episodes.
     #[arg(long)]
     episodes: usize,
@@ -384,16 +389,32 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let cfg = load_config(&args.config)?;
             Ok(match args.format {
                 DemosFormat::Safetensors => {
+                    if args.episodes_per_file.is_some() {
+                        bail!("--episodes-per-file splits a LeRobot dataset: add --format lerobot");
+                    }
                     demos(&cfg, args.task, args.episodes, args.seed, &args.out)
                 }
-                DemosFormat::Lerobot => demos_lerobot(
-                    &cfg,
-                    args.task,
-                    args.episodes,
-                    args.seed,
-                    &args.out,
-                    args.crf,
-                ),
+                DemosFormat::Lerobot => {
+                    let per_file = args.episodes_per_file.map_or(usize::MAX, |n| n.get());
+                    let write_cfg = actgaze_lerobot::WriteConfig {
+                        video: actgaze_lerobot::VideoConfig {
+                            crf: args.crf,
+                            ..Default::default()
+                        },
+                        episodes_per_data_file: per_file,
+                        episodes_per_video_file: per_file,
+                        episodes_per_meta_file: per_file,
+                        ..Default::default()
+                    };
+                    demos_lerobot(
+                        &cfg,
+                        args.task,
+                        args.episodes,
+                        args.seed,
+                        &args.out,
+                        &write_cfg,
+                    )
+                }
             }?)
         }
         Command::Dataset(args) => {

@@ -1,4 +1,5 @@
-//! LeRobot datasets on the command line: `cargo xtask demos --format lerobot` writes one,
+//! LeRobot datasets on the command line: `cargo xtask demos --format lerobot` writes one (split
+//! into several files with `--episodes-per-file`),
 //! `cargo xtask train --dataset` trains the smoke preset on it as a foreign dataset (no
 //! simulator, no ground truth) and reports the held-out validation action loss and heatmaps,
 //! a dataset with a 7-wide state and an 8-wide action trains a policy of those widths, and bad
@@ -117,6 +118,53 @@ fn a_foreign_lerobot_dataset_trains_and_reports_validation_loss_and_heatmaps() {
         !dir.join("run2").exists(),
         "a dataset that fails to read leaves no run behind"
     );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn demos_episodes_per_file_splits_the_export_and_it_reads_back_whole() {
+    let dir = std::env::temp_dir().join(format!("actgaze-xtask-split-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let config = root().join("configs/smoke.toml");
+    let data = dir.join("demos");
+    let demos = |extra: &[&str], out: &Path| {
+        let mut args = vec!["demos", "--task", "straw", "--episodes", "3"];
+        args.extend_from_slice(extra);
+        xtask(&args, &[("--config", &config), ("--out", out)])
+    };
+    let (out, text) = demos(&["--format", "lerobot", "--episodes-per-file", "2"], &data);
+    assert!(out.status.success(), "demos failed:\n{text}");
+    assert!(
+        text.contains("2 data files, 2 AV1 videos per camera"),
+        "{text}"
+    );
+    // Episodes 0-1 in file-000, episode 2 in file-001, of every kind.
+    for f in [
+        "data/chunk-000/file-000.parquet",
+        "data/chunk-000/file-001.parquet",
+        "meta/episodes/chunk-000/file-000.parquet",
+        "meta/episodes/chunk-000/file-001.parquet",
+        "videos/observation.images.head/chunk-000/file-000.mp4",
+        "videos/observation.images.wrist_right/chunk-000/file-001.mp4",
+    ] {
+        assert!(data.join(f).is_file(), "{f}:\n{text}");
+    }
+    assert!(!data.join("data/chunk-000/file-002.parquet").exists());
+    let (out, text) = xtask(&["dataset"], &[("--config", &config), ("--dataset", &data)]);
+    assert!(out.status.success(), "dataset failed:\n{text}");
+    assert!(text.contains("3 episodes"), "{text}");
+
+    // 0 episodes a file, and a split of the safetensors format, are refused naming the flag.
+    for extra in [
+        &["--format", "lerobot", "--episodes-per-file", "0"][..],
+        &["--episodes-per-file", "2"][..],
+    ] {
+        let (out, text) = demos(extra, &dir.join("refused"));
+        assert!(!out.status.success(), "{extra:?}: {text}");
+        assert!(text.contains("--episodes-per-file"), "{extra:?}: {text}");
+        assert!(!dir.join("refused").exists(), "{extra:?}");
+    }
     std::fs::remove_dir_all(&dir).ok();
 }
 
