@@ -403,6 +403,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     } else {
         args.sampling.clone()
     };
+    if let Some(s) = sampling
+        .iter()
+        .find(|s| !(1..=cfg.policy.chunk).contains(&s.execute))
+    {
+        return Err(format!(
+            "--sampling [{s}]: EXECUTE must be in 1..={} (policy.chunk)",
+            cfg.policy.chunk
+        )
+        .into());
+    }
     let device = Device::flex();
     let label = match args.features {
         Features::Privileged => "state + true object/target poses",
