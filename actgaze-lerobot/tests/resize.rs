@@ -9,7 +9,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use actgaze_core::config::{ResizeMode, SimConfig};
+use actgaze_core::config::ResizeMode;
 use actgaze_core::{NormKind, PixelBox, TaskName};
 use actgaze_lerobot::table::{f32_rows, i64_rows};
 use actgaze_lerobot::video::encode;
@@ -21,12 +21,10 @@ mod common;
 
 use common::{edit_info, rewrite};
 
-fn sim() -> SimConfig {
-    common::sim(40)
-}
+use common::short_sim as sim;
 
 fn dataset() -> Dataset {
-    Dataset::generate(TaskName::Straw, 2, 13, &sim(), NormKind::ZScore).expect("generates")
+    common::straw(2, 13, &sim())
 }
 
 fn read(dir: &Path, side: usize, resize: ResizeMode) -> LeRobotData {

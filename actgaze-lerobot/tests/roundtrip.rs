@@ -8,7 +8,6 @@
 use std::path::{Path, PathBuf};
 
 use actgaze_core::config::SimConfig;
-use actgaze_core::{NormKind, TaskName};
 use actgaze_lerobot::table::Table;
 use actgaze_lerobot::{LeRobotError, ReadConfig, WriteConfig, read_dataset, write_dataset};
 use actgaze_sim::observation::VIEWS;
@@ -33,7 +32,7 @@ fn sim() -> SimConfig {
 }
 
 fn dataset() -> Dataset {
-    Dataset::generate(TaskName::Straw, 2, 3, &sim(), NormKind::ZScore).expect("generates")
+    common::straw(2, 3, &sim())
 }
 
 fn read_cfg() -> ReadConfig {

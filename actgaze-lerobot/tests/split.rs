@@ -9,10 +9,8 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use actgaze_core::config::SimConfig;
-use actgaze_core::{NormKind, TaskName};
 use actgaze_lerobot::table::Table;
-use actgaze_lerobot::{LeRobotError, ReadConfig, WriteConfig, read_dataset, write_dataset};
+use actgaze_lerobot::{LeRobotError, WriteConfig, read_dataset, write_dataset};
 use actgaze_sim::observation::VIEWS;
 use actgaze_sim::{CAMERA_NAMES, Dataset};
 use arrow_array::{ArrayRef, Int64Array};
@@ -21,18 +19,11 @@ mod common;
 
 use common::rewrite;
 
-fn sim() -> SimConfig {
-    common::sim(40)
-}
-
-fn read_cfg() -> ReadConfig {
-    common::read_cfg(&sim())
-}
+use common::{short_read_cfg as read_cfg, short_sim as sim};
 
 /// Seven episodes, every other one of another task.
 fn dataset() -> Dataset {
-    let mut data =
-        Dataset::generate(TaskName::Straw, 7, 17, &sim(), NormKind::ZScore).expect("generates");
+    let mut data = common::straw(7, 17, &sim());
     for e in data.episodes.iter_mut().skip(1).step_by(2) {
         e.instruction = "pick up the cup".into();
     }

@@ -9,10 +9,8 @@
 
 use std::sync::Arc;
 
-use actgaze_core::config::SimConfig;
-use actgaze_core::{NormKind, TaskName};
 use actgaze_lerobot::table::Table;
-use actgaze_lerobot::{LeRobotError, ReadConfig, read_dataset};
+use actgaze_lerobot::{LeRobotError, read_dataset};
 use actgaze_sim::Dataset;
 use arrow_array::{ArrayRef, Int64Array};
 
@@ -23,19 +21,12 @@ use common::rewrite;
 const PICK: &str = "pick up the cup";
 const PLACE: &str = "place the cup on the saucer";
 
-fn sim() -> SimConfig {
-    common::sim(40)
-}
-
-fn read_cfg() -> ReadConfig {
-    common::read_cfg(&sim())
-}
+use common::{short_read_cfg as read_cfg, short_sim as sim};
 
 /// Four straw episodes following three instructions: the task's, then two others, the first of
 /// them twice.
 fn multi_task() -> Dataset {
-    let mut data =
-        Dataset::generate(TaskName::Straw, 4, 11, &sim(), NormKind::ZScore).expect("generates");
+    let mut data = common::straw(4, 11, &sim());
     data.episodes[1].instruction = PICK.into();
     data.episodes[2].instruction = PLACE.into();
     data.episodes[3].instruction = PICK.into();

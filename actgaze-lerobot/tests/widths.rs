@@ -9,10 +9,9 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use actgaze_core::config::SimConfig;
-use actgaze_core::{NormKind, TaskName};
+use actgaze_core::NormKind;
 use actgaze_lerobot::table::Table;
-use actgaze_lerobot::{LeRobotError, ReadConfig, WriteConfig, read_dataset, write_dataset};
+use actgaze_lerobot::{LeRobotError, WriteConfig, read_dataset, write_dataset};
 use actgaze_sim::dataset::fit_norm_stats;
 use actgaze_sim::{Dataset, Rows};
 use arrow_array::{ArrayRef, ListArray, types::Float32Type};
@@ -24,19 +23,12 @@ mod common;
 
 use common::{edit_info, tmp};
 
-fn sim() -> SimConfig {
-    common::sim(40)
-}
-
-fn read_cfg() -> ReadConfig {
-    common::read_cfg(&sim())
-}
+use common::{short_read_cfg as read_cfg, short_sim as sim};
 
 /// The simulator's episodes (their frames) with 7-wide states and 8-wide actions: every value
 /// distinct per dimension, frame and episode, so a swapped or dropped column shows.
 fn wide_dataset() -> Dataset {
-    let mut data =
-        Dataset::generate(TaskName::Straw, 2, 5, &sim(), NormKind::ZScore).expect("generates");
+    let mut data = common::straw(2, 5, &sim());
     for (e, ep) in data.episodes.iter_mut().enumerate() {
         let widen = |width: usize, rows: &Rows| {
             let values = (0..rows.len())

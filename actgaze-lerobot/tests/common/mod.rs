@@ -29,6 +29,21 @@ pub fn sim(max_steps: usize) -> SimConfig {
     }
 }
 
+/// [`sim`] with episodes of at most 40 steps, what most dataset tests record.
+pub fn short_sim() -> SimConfig {
+    sim(40)
+}
+
+/// [`read_cfg`] at [`short_sim`].
+pub fn short_read_cfg() -> ReadConfig {
+    read_cfg(&short_sim())
+}
+
+/// `episodes` straw demonstrations from `seed` at `sim`, z-scored.
+pub fn straw(episodes: usize, seed: u64, sim: &SimConfig) -> Dataset {
+    Dataset::generate(TaskName::Straw, episodes, seed, sim, NormKind::ZScore).expect("generates")
+}
+
 /// How our reader reads a dataset written from the straw task at `sim`'s side.
 pub fn read_cfg(sim: &SimConfig) -> ReadConfig {
     ReadConfig::actgaze(sim, TaskName::Straw, NormKind::ZScore)
