@@ -147,15 +147,15 @@ pub fn softmax<const D: usize>(x: Tensor<D>, dim: usize) -> Tensor<D> {
     }
 }
 
-/// Whether [`attention`] runs for these queries (burn-flex under autodiff with
-/// [`Kernels::Fused`]); otherwise the caller takes the decomposed path.
+/// Whether [`attention`] runs for these queries (burn-flex with [`Kernels::Fused`], with or
+/// without autodiff); otherwise the caller takes the decomposed path.
 pub(crate) fn attention_applies(q: &Tensor<4>) -> bool {
-    route(&q.device()) == Route::FlexAutodiff
+    route(&q.device()) != Route::Decomposed
 }
 
-/// Scaled dot-product attention over `[batch, heads, n, d_k]` as one autodiff op;
-/// `key_padding` `[batch, n_keys]` marks keys no query may attend to. Only where
-/// [`attention_applies`].
+/// Scaled dot-product attention over `[batch, heads, n, d_k]` as one op (under autodiff, with
+/// its own backward); `key_padding` `[batch, n_keys]` marks keys no query may attend to. Only
+/// where [`attention_applies`].
 pub(crate) fn attention(
     q: Tensor<4>,
     k: Tensor<4>,
@@ -169,6 +169,14 @@ pub(crate) fn attention(
             .try_into_vec_as::<f32>()
             .expect("an f32 mask")
     });
+    if route(&q.device()) == Route::Flex {
+        return Tensor::from_primitive::<Flex>(ops::attention_flex(
+            flex(q),
+            flex(k),
+            flex(v),
+            bias,
+        ));
+    }
     Tensor::from_primitive::<AdFlex>(ops::attention_autodiff(
         ad(q),
         ad(lift(k)),
@@ -283,6 +291,28 @@ mod tests {
                 let d = rel_diff(&fused[i], &reference[i]);
                 prop_assert!(d < 2e-5, "gradient of {}: {}", name, d);
             }
+        }
+
+        /// Without autodiff (the inference device) the fused forward is within 2e-6 of burn's
+        /// own attention, masked keys included. Every row keeps its first key: a row with every
+        /// key masked is the mean of the values here (the masked score is finite) and zero in
+        /// burn's, and no caller pads every key.
+        #[test]
+        fn fused_inference_attention_equals_burns(
+            b in 1usize..4, h in 1usize..4, n in 1usize..21, dk in 1usize..10,
+            masked in any::<bool>(), bits in any::<u64>(), seed in 0u64..1000,
+        ) {
+            let inference = |t: Tensor<4>| t.without_autodiff();
+            let q = inference(random([b, h, n, dk], seed, 1.0));
+            let k = inference(random([b, h, n, dk], seed + 1, 1.0));
+            let v = inference(random([b, h, n, dk], seed + 2, 1.0));
+            let first_keys = (0..b).fold(0u64, |acc, r| acc | 1 << (r * n % 64));
+            let pad = masked.then(|| mask(b, n, bits & !first_keys).without_autodiff());
+            prop_assert!(attention_applies(&q));
+            let fused = to_vec(attention(q.clone(), k.clone(), v.clone(), pad.clone()));
+            let reference = to_vec(attention_decomposed(q, k, v, pad));
+            let d = rel_diff(&fused, &reference);
+            prop_assert!(d < 2e-6, "output: {}", d);
         }
 
         /// Value within 1e-6 and gradient within 1e-5 of the decomposed softmax, over every dim.

@@ -324,6 +324,16 @@ impl Backward<Flex, 3> for AttentionBackward {
     }
 }
 
+/// Attention on burn-flex without autodiff: [`attention_forward`]'s output.
+pub(super) fn attention_flex(
+    q: FlexTensor,
+    k: FlexTensor,
+    v: FlexTensor,
+    bias: Option<Vec<f32>>,
+) -> FlexTensor {
+    attention_forward(&q, &k, &v, bias.as_deref()).0
+}
+
 pub(super) fn attention_autodiff(
     q: FloatTensor<AdFlex>,
     k: FloatTensor<AdFlex>,
