@@ -28,7 +28,7 @@ pub mod twin;
 
 use actgaze_core::{ExperimentConfig, MultiViewImage};
 use actgaze_gaze::{GazeHead, GazeHeadConfig};
-use actgaze_policy::{FlowSample, PolicyNet, PolicyNetConfig};
+use actgaze_policy::{FlowSample, PolicyNet, PolicyNetConfig, TokenObservation};
 use actgaze_sim::{ACTION_DIM, Dataset, STATE_DIM};
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{GradientsParams, ModuleOptimizer};
@@ -387,6 +387,47 @@ impl Fixture {
             let (grads, _) = clip_global_norm(&net, grads, o.grad_clip);
             net = optim.step(lr, net.clone(), grads);
         }
+    }
+
+    /// A Stage I step with the ViT frozen (`stage1.freeze_vision`), as [`Fixture::stage1_step`]
+    /// otherwise: with `cached`, from the batch's vision tokens encoded once beforehand (what
+    /// `actgaze_train::token_cache` gives every step after a frame's first), else from the
+    /// images, the frozen ViT's forward pass at every step.
+    ///
+    /// # Errors
+    /// ViT errors.
+    pub fn stage1_frozen_step(&self, cached: bool) -> Result<impl FnMut() + '_> {
+        let o = &self.cfg.stage1.optim;
+        let lr = learning_rate(o.warmup_steps, o);
+        let mut net = self.init.clone();
+        net.prefix.vit = net.prefix.vit.no_grad();
+        let mut optim = make_optimizer(o);
+        let obs = &self.batch_train.obs;
+        let tokens = if cached {
+            let t = self
+                .frozen
+                .encode_vision(self.batch_inf.obs.images.clone())?;
+            Some(TokenObservation {
+                vision_tokens: t.to_device(&self.train_device),
+                state: obs.state.clone(),
+                language: obs.language.clone(),
+            })
+        } else {
+            None
+        };
+        Ok(move || {
+            let (grads, _) = match &tokens {
+                Some(t) => {
+                    actgaze_train::parallel::action_grads(&net, t, &self.flow_train, o.shards)
+                }
+                None => {
+                    actgaze_train::parallel::action_grads(&net, obs, &self.flow_train, o.shards)
+                }
+            }
+            .expect("loss of the fixture's batch");
+            let (grads, _) = clip_global_norm(&net, grads, o.grad_clip);
+            net = optim.step(lr, net.clone(), grads);
+        })
     }
 
     /// A clean forward pass (`net.loss` on the inference device).

@@ -10,6 +10,8 @@
 //!   back), with the same batch and thread count;
 //! - the training step's achieved GFLOP/s against a 1024^3 matmul on the same backend;
 //! - the Stage II step (and its relevance estimate) against a clean forward pass;
+//! - the training step and the clean forward with the fused kernels against burn's ops;
+//! - the training step with the ViT frozen from cached vision tokens against from the images;
 //! - the Stage III step with PCGrad against the plain sum;
 //! - chunk inference at batch 1 with the prefix recomputed every step against cached;
 //!
@@ -153,6 +155,10 @@ struct SizeResult {
     step_decomposed: f64,
     forward_fused: f64,
     forward_decomposed: f64,
+    /// Median seconds: the training step with the ViT frozen, from cached vision tokens and
+    /// from the images.
+    frozen_cached: f64,
+    frozen_images: f64,
 }
 
 impl SizeResult {
@@ -174,6 +180,7 @@ impl SizeResult {
             "inference_uncached_over_cached": self.inference_uncached / self.inference_cached,
             "train_step_fused_over_decomposed": self.step_fused / self.step_decomposed,
             "clean_forward_fused_over_decomposed": self.forward_fused / self.forward_decomposed,
+            "frozen_vit_step_cached_over_images": self.frozen_cached / self.frozen_images,
         })
     }
 
@@ -206,6 +213,8 @@ impl SizeResult {
                 "train_step_decomposed": ms(self.step_decomposed),
                 "clean_forward_fused": ms(self.forward_fused),
                 "clean_forward_decomposed": ms(self.forward_decomposed),
+                "frozen_vit_step_cached_tokens": ms(self.frozen_cached),
+                "frozen_vit_step_images": ms(self.frozen_images),
             },
             "gflops": {"train_step": self.gflops(), "matmul_1024": self.matmul_gflops()},
             "ratios": self.ratios(),
@@ -338,6 +347,18 @@ fn finish(
     ));
     actgaze_vision::set_kernels(configured);
 
+    // The ViT frozen (`stage1.freeze_vision`): vision tokens from the cache against the ViT's
+    // forward pass at every step.
+    let frozen = medians(&alternate(
+        &format!("{name}: training step with the ViT frozen, cached tokens vs images"),
+        vec![
+            Case::new("cached tokens", fx.stage1_frozen_step(true)?),
+            Case::new("images", fx.stage1_frozen_step(false)?),
+        ],
+        rounds,
+        iters,
+    ));
+
     let mut parts: Vec<(f64, f64)> = Vec::new();
     let mut stage2 = fx.stage2_step()?;
     let s2 = medians(&alternate(
@@ -393,6 +414,8 @@ fn finish(
         step_decomposed: kernel_step[1],
         forward_fused: kernel_forward[0],
         forward_decomposed: kernel_forward[1],
+        frozen_cached: frozen[0],
+        frozen_images: frozen[1],
     })
 }
 
@@ -489,6 +512,15 @@ fn print_table(results: &[SizeResult], sim: (f64, f64), machine: &str, selected:
         }),
         ("clean forward, fused / decomposed kernels", |r| {
             cell(r.forward_fused / r.forward_decomposed, "x")
+        }),
+        ("training step, ViT frozen, cached tokens (ms)", |r| {
+            cell(r.frozen_cached * 1e3, "")
+        }),
+        ("training step, ViT frozen, images (ms)", |r| {
+            cell(r.frozen_images * 1e3, "")
+        }),
+        ("  ratio cached tokens / images", |r| {
+            cell(r.frozen_cached / r.frozen_images, "x")
         }),
         ("training step, achieved GFLOP/s", |r| cell(r.gflops(), "")),
         ("matmul 1024^3 f32, GFLOP/s", |r| {

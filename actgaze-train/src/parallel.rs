@@ -16,7 +16,9 @@
 //! deadlocked inside burn's autodiff, as rayon tasks and as OS threads alike.
 
 use actgaze_gaze::alignment_loss;
-use actgaze_policy::{FlowSample, LanguageTokens, Observation, PolicyNet};
+use actgaze_policy::{
+    FlowSample, LanguageTokens, LossOutput, Observation, PolicyNet, TokenObservation,
+};
 use burn::module::{Module, ModuleMapper, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
@@ -56,6 +58,45 @@ pub fn slice_flow(flow: &FlowSample, start: usize, len: usize) -> FlowSample {
         actions: flow.actions.clone().narrow(0, start, len),
         t: flow.t.clone().narrow(0, start, len),
         noise: flow.noise.clone().narrow(0, start, len),
+    }
+}
+
+/// What a policy's training step reads: an [`Observation`] (the ViT encodes its images) or a
+/// [`TokenObservation`] (vision tokens a frozen ViT made earlier, [`crate::token_cache`]).
+pub trait StepInput: Clone + Sync {
+    /// Frames `[start, start + len)`.
+    fn part(&self, start: usize, len: usize) -> Self;
+    /// `L_act` per sample and `alpha` of `net` on these frames.
+    ///
+    /// # Errors
+    /// Policy shape errors.
+    fn loss(&self, net: &PolicyNet, flow: &FlowSample) -> Result<LossOutput>;
+}
+
+impl StepInput for Observation {
+    fn part(&self, start: usize, len: usize) -> Self {
+        slice_observation(self, start, len)
+    }
+
+    fn loss(&self, net: &PolicyNet, flow: &FlowSample) -> Result<LossOutput> {
+        Ok(net.loss(self, flow)?)
+    }
+}
+
+impl StepInput for TokenObservation {
+    fn part(&self, start: usize, len: usize) -> Self {
+        TokenObservation {
+            vision_tokens: self.vision_tokens.clone().narrow(0, start, len),
+            state: self.state.clone().narrow(0, start, len),
+            language: LanguageTokens {
+                ids: self.language.ids.clone().narrow(0, start, len),
+                padding: self.language.padding.clone().narrow(0, start, len),
+            },
+        }
+    }
+
+    fn loss(&self, net: &PolicyNet, flow: &FlowSample) -> Result<LossOutput> {
+        Ok(net.loss_from_tokens(self, flow)?)
     }
 }
 
@@ -145,7 +186,7 @@ pub fn mean_terms_grads<M: Module + Sync>(
 /// Policy shape errors.
 pub fn action_grads(
     net: &PolicyNet,
-    obs: &Observation,
+    obs: &impl StepInput,
     flow: &FlowSample,
     shards: usize,
 ) -> Result<(GradientsParams, f32)> {
@@ -155,9 +196,9 @@ pub fn action_grads(
         let (o, f) = if whole {
             (obs.clone(), flow.clone())
         } else {
-            slice(obs, flow, start, len)
+            (obs.part(start, len), slice_flow(flow, start, len))
         };
-        Ok(net.loss(&o, &f)?.mean())
+        Ok(o.loss(net, &f)?.mean())
     })
 }
 
@@ -266,7 +307,7 @@ pub struct AlignStep {
 /// Policy and gaze shape errors.
 pub fn refine_grads(
     net: &PolicyNet,
-    obs: &Observation,
+    obs: &impl StepInput,
     flow: &FlowSample,
     g_hat: Tensor<2>,
     lambda: f32,
@@ -282,12 +323,15 @@ pub fn refine_grads(
         let (o, f, g) = if parts.len() == 1 {
             (obs.clone(), flow.clone(), g_hat.clone())
         } else {
-            let (o, f) = slice(obs, flow, start, len);
-            (o, f, g_hat.clone().narrow(0, start, len))
+            (
+                obs.part(start, len),
+                slice_flow(flow, start, len),
+                g_hat.clone().narrow(0, start, len),
+            )
         };
         let scale = len as f32 / batch as f32;
         let terms = || -> Result<(Tensor<1>, Tensor<1>)> {
-            let out = net.loss(&o, &f)?;
+            let out = o.loss(net, &f)?;
             let l_act = out.per_sample.mean().mul_scalar(scale);
             let l_align = alignment_loss(out.alpha, g.clone())?
                 .mean()

@@ -17,6 +17,8 @@
 //! with warm-up + cosine learning rate. A non-finite loss stops the run with the step and the
 //! batch's frames named.
 
+use std::sync::Mutex;
+
 use actgaze_core::Stage;
 use actgaze_core::config::OptimConfig;
 use actgaze_gaze::{GazeHead, GazeInput};
@@ -32,9 +34,10 @@ use rand_chacha::ChaCha8Rng;
 use crate::context::TrainContext;
 use crate::error::Result;
 use crate::metrics::MetricLine;
-use crate::parallel::refine_grads;
+use crate::parallel::{StepInput, refine_grads};
 use crate::stage_loop::{Begin, Method, StepAt, StepOutput, Trainee, Validated, make_optimizer};
 use crate::state::{PolicySaver, TrainerState, start_or_resume};
+use crate::token_cache::TokenCache;
 
 /// Validation frames per pass (spread evenly over the validation episodes).
 pub const VAL_FRAMES: usize = 128;
@@ -54,13 +57,38 @@ pub enum PolicyInit {
 /// # Errors
 /// Batch or loss errors.
 pub fn validation_loss(ctx: &TrainContext, net: &PolicyNet) -> Result<f32> {
+    cached_validation_loss(ctx, net, None)
+}
+
+/// [`validation_loss`] with the vision tokens of a frozen ViT taken from (and added to)
+/// `cache`; `net` is on the inference device.
+///
+/// # Errors
+/// Batch or loss errors.
+pub fn cached_validation_loss(
+    ctx: &TrainContext,
+    net: &PolicyNet,
+    cache: Option<&Mutex<TokenCache>>,
+) -> Result<f32> {
     let frames = ctx.data.val_subset(VAL_FRAMES);
     let mut rng = ChaCha8Rng::seed_from_u64(ctx.cfg.seed ^ 0x5EED_0000_0000_0001);
     let mut total = 0.0f64;
     for chunk in frames.chunks(32) {
         let batch = ctx.data.batch(chunk, &ctx.device)?;
         let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, &mut rng)?;
-        let loss = net.loss(&batch.obs, &flow)?;
+        let loss = match cache {
+            None => net.loss(&batch.obs, &flow)?,
+            Some(cache) => {
+                let tokens = lock(cache).tokens(
+                    &ctx.data,
+                    || net.clone(),
+                    &ctx.device,
+                    chunk,
+                    &ctx.device,
+                )?;
+                with_tokens(&batch.obs, tokens).loss(net, &flow)?
+            }
+        };
         let values = loss
             .per_sample
             .try_into_vec_as::<f32>()
@@ -68,6 +96,20 @@ pub fn validation_loss(ctx: &TrainContext, net: &PolicyNet) -> Result<f32> {
         total += values.iter().map(|&v| v as f64).sum::<f64>();
     }
     Ok((total / frames.len().max(1) as f64) as f32)
+}
+
+/// `obs` with its images replaced by their vision tokens.
+fn with_tokens(obs: &Observation, vision_tokens: Tensor<3>) -> TokenObservation {
+    TokenObservation {
+        vision_tokens,
+        state: obs.state.clone(),
+        language: obs.language.clone(),
+    }
+}
+
+/// The cache, whichever thread poisoned it (a panic there has already failed the run).
+fn lock(cache: &Mutex<TokenCache>) -> std::sync::MutexGuard<'_, TokenCache> {
+    cache.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// The checkpoint contents of this run's policy (config, tokenizer, statistics).
@@ -191,6 +233,9 @@ pub struct PolicyMethod<'a> {
     eps_act: Option<f32>,
     align: Option<&'a Alignment>,
     saver: PolicySaver,
+    /// The frozen ViT's tokens per frame (`stage1.freeze_vision` with a cache budget), made
+    /// when the stage starts.
+    cache: Option<Mutex<TokenCache>>,
 }
 
 impl<'a> PolicyMethod<'a> {
@@ -248,7 +293,16 @@ impl<'a> PolicyMethod<'a> {
             eps_act,
             align,
             saver: PolicySaver(policy_contents(ctx, &ctx.policy_config())),
+            cache: None,
         }
+    }
+}
+
+impl PolicyMethod<'_> {
+    /// Frames whose frozen-ViT tokens the stage has cached, `None` when it runs without a
+    /// cache ([`TokenCache::for_stage`]).
+    pub fn cached_frames(&self) -> Option<usize> {
+        self.cache.as_ref().map(|c| lock(c).len())
     }
 }
 
@@ -264,6 +318,7 @@ impl Method for PolicyMethod<'_> {
     }
 
     fn start(&mut self, ctx: &mut TrainContext) -> Result<Begin<Self::Models>> {
+        self.cache = TokenCache::for_stage(ctx, ctx.verbose);
         start_policy(ctx, &self.saver, self.stage, &self.optim, &self.init)
     }
 
@@ -277,19 +332,37 @@ impl Method for PolicyMethod<'_> {
         let shards = self.optim.shards;
         let batch = at.ctx.data.batch(at.frames, &train_device)?;
         let flow = FlowSample::draw(batch.actions.clone(), &at.ctx.cfg.policy, rng)?;
+        let tokens = match &self.cache {
+            None => None,
+            Some(cache) => Some(with_tokens(
+                &batch.obs,
+                lock(cache).tokens(
+                    &at.ctx.data,
+                    || t.model.valid(),
+                    &at.ctx.device,
+                    at.frames,
+                    &train_device,
+                )?,
+            )),
+        };
         let (mut align_loss, mut grad_cosine) = (None, None);
         let (grads, value) = match self.align {
             None => {
-                let (grads, value) =
-                    crate::parallel::action_grads(&t.model, &batch.obs, &flow, shards)?;
+                let (grads, value) = match &tokens {
+                    None => crate::parallel::action_grads(&t.model, &batch.obs, &flow, shards)?,
+                    Some(o) => crate::parallel::action_grads(&t.model, o, &flow, shards)?,
+                };
                 at.finite("action loss", value)?;
                 (grads, value)
             }
             Some(a) => {
                 let g_hat = a.g_hat(&batch.obs, &train_device)?;
-                let s = refine_grads(
-                    &t.model, &batch.obs, &flow, g_hat, a.lambda, a.pcgrad, shards,
-                )?;
+                let s = match &tokens {
+                    None => refine_grads(
+                        &t.model, &batch.obs, &flow, g_hat, a.lambda, a.pcgrad, shards,
+                    )?,
+                    Some(o) => refine_grads(&t.model, o, &flow, g_hat, a.lambda, a.pcgrad, shards)?,
+                };
                 at.finite("action loss", s.act)?;
                 at.finite("alignment loss", s.align)?;
                 align_loss = Some(f64::from(s.align));
@@ -313,7 +386,7 @@ impl Method for PolicyMethod<'_> {
     }
 
     fn validate(&self, ctx: &TrainContext, t: &Self::Models) -> Result<Validated> {
-        Ok(validation_loss(ctx, &t.model.valid())?.into())
+        Ok(cached_validation_loss(ctx, &t.model.valid(), self.cache.as_ref())?.into())
     }
 
     fn stop(&self, val_loss: f32) -> bool {

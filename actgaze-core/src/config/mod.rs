@@ -719,6 +719,11 @@ pub struct Stage1Config {
     /// embeddings and the action expert learn (openpi's freeze filters do the same for a
     /// pretrained backbone). Off by default.
     pub freeze_vision: bool,
+    /// With `freeze_vision`, the host memory (MiB) the frozen ViT's tokens may take when each
+    /// frame's are cached after its first encoding, so that later steps skip the ViT; the
+    /// cache is used only when every frame of the dataset fits, and 0 turns it off. 4096 by
+    /// default (the quick preset's 120 demonstrations take about 2.5 GiB).
+    pub vision_cache_mib: usize,
 }
 
 impl Default for Stage1Config {
@@ -727,6 +732,7 @@ impl Default for Stage1Config {
             optim: OptimConfig::with_steps(1500, 1e-3),
             eps_act: 0.002,
             freeze_vision: false,
+            vision_cache_mib: 4096,
         }
     }
 }

@@ -1,0 +1,140 @@
+//! The vision tokens of a frozen ViT, encoded once per frame and reused by every later step
+//! that draws the frame (`[stage1] vision_cache_mib`).
+//!
+//! With `stage1.freeze_vision` on, no gradient reaches the ViT in Stage I, the base
+//! continuation or Stage III, so the tokens it makes of a demonstration frame are the same at
+//! every step of the stage. A step then needs only the prefix's language and state embeddings
+//! and the action expert: the cache encodes each frame the first time a batch draws it (on the
+//! inference device, one frame per ViT call, the missing frames spread over the threads),
+//! keeps its `[views * 256, d_vision]` tokens as `f32` on the host, and hands a batch its
+//! tokens as a constant tensor. Over Stage I's 6,000 steps of 16 frames at the quick preset a
+//! frame is drawn about eight times, so the ViT runs about an eighth as often, and never under
+//! autodiff.
+//!
+//! A frame is encoded alone, so its tokens depend only on the frame and the frozen weights:
+//! not on which step first drew it, the thread count, or where an interrupted run resumed.
+
+use std::collections::HashMap;
+use std::sync::Mutex;
+
+use actgaze_core::PATCHES_PER_VIEW;
+use actgaze_policy::PolicyNet;
+use burn::tensor::{Device, Tensor, TensorData};
+
+use crate::context::TrainContext;
+use crate::data::{DemoData, FrameRef};
+use crate::error::Result;
+use crate::parallel::run_parts;
+
+/// Host copies of a frozen ViT's tokens, one entry per frame.
+#[derive(Debug)]
+pub struct TokenCache {
+    /// `views * 256`.
+    tokens: usize,
+    /// `d_vision`.
+    width: usize,
+    slots: HashMap<FrameRef, Vec<f32>>,
+}
+
+impl TokenCache {
+    /// The cache of a policy stage of `ctx`, or `None` when the ViT trains
+    /// (`stage1.freeze_vision` off), the budget `stage1.vision_cache_mib` is 0, or every frame of
+    /// the dataset would not fit in it (then the stage encodes the images at every step, as
+    /// without a cache). With `verbose`, says which.
+    pub fn for_stage(ctx: &TrainContext, verbose: bool) -> Option<Mutex<TokenCache>> {
+        let cfg = &ctx.cfg.stage1;
+        if !cfg.freeze_vision || cfg.vision_cache_mib == 0 {
+            return None;
+        }
+        let net = ctx.policy_config();
+        let tokens = net.views * PATCHES_PER_VIEW;
+        let width = net.vision.d_model;
+        let frames = ctx.data.train_frames().len() + ctx.data.val_frames().len();
+        let mib = (frames * tokens * width * 4) as f64 / (1024.0 * 1024.0);
+        if mib > cfg.vision_cache_mib as f64 {
+            if verbose {
+                println!(
+                    "vision tokens: not cached ({frames} frames would take {mib:.0} MiB, over \
+                     stage1.vision_cache_mib = {}); the frozen ViT runs at every step",
+                    cfg.vision_cache_mib
+                );
+            }
+            return None;
+        }
+        if verbose {
+            println!(
+                "vision tokens: the frozen ViT's tokens are cached per frame (at most {mib:.0} \
+                 MiB for {frames} frames)"
+            );
+        }
+        Some(Mutex::new(TokenCache {
+            tokens,
+            width,
+            slots: HashMap::new(),
+        }))
+    }
+
+    /// Frames encoded so far.
+    pub fn len(&self) -> usize {
+        self.slots.len()
+    }
+
+    /// Whether no frame is encoded yet.
+    pub fn is_empty(&self) -> bool {
+        self.slots.is_empty()
+    }
+
+    /// The vision tokens `[frames.len(), views * 256, d_vision]` of `frames`, a constant on
+    /// `device`. Frames not cached yet are encoded first by `encoder` (a network on the
+    /// inference device; `encoder()` is called only when some frame is missing).
+    ///
+    /// # Errors
+    /// Frame decoding and ViT errors.
+    pub fn tokens(
+        &mut self,
+        data: &DemoData,
+        encoder: impl FnOnce() -> PolicyNet,
+        inference: &Device,
+        frames: &[FrameRef],
+        device: &Device,
+    ) -> Result<Tensor<3>> {
+        let mut missing: Vec<FrameRef> = Vec::new();
+        for f in frames {
+            if !self.slots.contains_key(f) && !missing.contains(f) {
+                missing.push(*f);
+            }
+        }
+        if !missing.is_empty() {
+            let net = encoder();
+            // One frame per ViT call (the module docs say why).
+            let parts: Vec<(usize, usize)> = (0..missing.len()).map(|i| (i, 1)).collect();
+            let encoded = run_parts(&parts, |start, len| {
+                let chunk = &missing[start..start + len];
+                let images = data.batch(chunk, inference)?.obs.images;
+                let tokens = net.encode_vision(images)?;
+                Ok(tokens
+                    .into_data()
+                    .try_into_vec::<f32>()
+                    .expect("f32 tokens"))
+            })?;
+            let per = self.tokens * self.width;
+            for (&(start, len), values) in parts.iter().zip(encoded) {
+                debug_assert_eq!(values.len(), len * per, "tokens of a chunk");
+                for (f, v) in missing[start..start + len]
+                    .iter()
+                    .zip(values.chunks_exact(per))
+                {
+                    self.slots.insert(*f, v.to_vec());
+                }
+            }
+        }
+        let mut out = Vec::with_capacity(frames.len() * self.tokens * self.width);
+        for f in frames {
+            out.extend_from_slice(&self.slots[f]);
+        }
+        Ok(Tensor::from_data(
+            TensorData::new(out, [frames.len(), self.tokens, self.width]),
+            device,
+        ))
+    }
+}
