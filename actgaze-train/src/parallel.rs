@@ -45,10 +45,15 @@ pub fn slice_observation(obs: &Observation, start: usize, len: usize) -> Observa
     Observation {
         images: obs.images.clone().narrow(0, start, len),
         state: obs.state.clone().narrow(0, start, len),
-        language: LanguageTokens {
-            ids: obs.language.ids.clone().narrow(0, start, len),
-            padding: obs.language.padding.clone().narrow(0, start, len),
-        },
+        language: slice_language(&obs.language, start, len),
+    }
+}
+
+/// The `[start, start + len)` slice of a batch's instruction tokens.
+fn slice_language(language: &LanguageTokens, start: usize, len: usize) -> LanguageTokens {
+    LanguageTokens {
+        ids: language.ids.clone().narrow(0, start, len),
+        padding: language.padding.clone().narrow(0, start, len),
     }
 }
 
@@ -88,10 +93,7 @@ impl StepInput for TokenObservation {
         TokenObservation {
             vision_tokens: self.vision_tokens.clone().narrow(0, start, len),
             state: self.state.clone().narrow(0, start, len),
-            language: LanguageTokens {
-                ids: self.language.ids.clone().narrow(0, start, len),
-                padding: self.language.padding.clone().narrow(0, start, len),
-            },
+            language: slice_language(&self.language, start, len),
         }
     }
 

@@ -61,6 +61,8 @@ fn stage1(data: &Path, out: &Path, mib: usize) -> Run {
     o.warmup_steps = 5;
     o.val_every = 10;
     o.checkpoint_every = STEPS;
+    // Two micro-batches, so that both inputs are sliced (`StepInput::part`).
+    o.shards = 2;
     let info = RunInfo {
         git_commit: "test".into(),
         backend: "flex".into(),
@@ -107,7 +109,8 @@ fn a_cached_frozen_vit_trains_stage1_as_encoding_every_batch_does() {
     assert_eq!(plain.losses.len(), STEPS);
     // The same weights and batches: only the rounding of a frame's tokens may differ (the ViT
     // runs on the inference device, on other batch compositions). Measured 1.4e-7 at most
-    // (relative); the bound leaves a factor of 70.
+    // (relative) with the batch in one piece and 0 in two micro-batches; the bound leaves a
+    // factor of 70.
     let worst = cached
         .losses
         .iter()
