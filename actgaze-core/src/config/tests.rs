@@ -189,13 +189,9 @@ fn the_vision_encoder_trains_in_stage1_unless_frozen() {
     // The frozen ViT's token cache: 4 GiB by default, 0 turns it off, a negative budget is
     // refused naming the field.
     assert_eq!(cfg.stage1.vision_cache_mib, 4096);
-    let off = parse("[stage1]
-vision_cache_mib = 0
-").expect("valid");
+    let off = parse("[stage1]\nvision_cache_mib = 0\n").expect("valid");
     assert_eq!(off.stage1.vision_cache_mib, 0);
-    let err = parse("[stage1]
-vision_cache_mib = -1
-").expect_err("negative");
+    let err = parse("[stage1]\nvision_cache_mib = -1\n").expect_err("negative");
     assert!(err.to_string().contains("vision_cache_mib"), "{err}");
 }
 
