@@ -7,9 +7,9 @@
 //! and the action expert: the cache encodes each frame the first time a batch draws it (on the
 //! inference device, one frame per ViT call, the missing frames spread over the threads),
 //! keeps its `[views * 256, d_vision]` tokens as `f32` on the host, and hands a batch its
-//! tokens as a constant tensor. Over Stage I's 6,000 steps of 16 frames at the quick preset a
-//! frame is drawn about eight times, so the ViT runs about an eighth as often, and never under
-//! autodiff.
+//! tokens as a constant tensor. Over Stage I's 6,000 steps of 16 frames at the quick preset
+//! (3,000-3,700 frames per task) a frame is drawn about 30 times, so the ViT runs about a
+//! thirtieth as often, and never under autodiff.
 //!
 //! A frame is encoded alone, so its tokens depend only on the frame and the frozen weights:
 //! not on which step first drew it, the thread count, or where an interrupted run resumed.

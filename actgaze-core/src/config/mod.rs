@@ -722,7 +722,7 @@ pub struct Stage1Config {
     /// With `freeze_vision`, the host memory (MiB) the frozen ViT's tokens may take when each
     /// frame's are cached after its first encoding, so that later steps skip the ViT; the
     /// cache is used only when every frame of the dataset fits, and 0 turns it off. 4096 by
-    /// default (the quick preset's 120 demonstrations take about 2.5 GiB).
+    /// default (the quick preset's 120 demonstrations take 560-690 MiB).
     pub vision_cache_mib: usize,
 }
 
