@@ -27,6 +27,7 @@ use actgaze_policy::{
     TokenObservation,
 };
 use burn::module::Module;
+use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -105,6 +106,31 @@ fn with_tokens(obs: &Observation, vision_tokens: Tensor<3>) -> TokenObservation 
         state: obs.state.clone(),
         language: obs.language.clone(),
     }
+}
+
+/// Stage III's `lambda * L_align` and the cosine of its gradient with `L_act`'s (PCGrad only).
+type AlignTerms = (f32, Option<f64>);
+
+/// One policy step's gradient and `L_act` from `input` (images or cached tokens): the action
+/// loss alone, or with `align` (the guidance and its `g_hat`) Stage III's refinement, whose
+/// alignment loss and gradient cosine come back as well.
+fn policy_grads(
+    net: &PolicyNet,
+    input: &impl StepInput,
+    flow: &FlowSample,
+    align: Option<(&Alignment, Tensor<2>)>,
+    shards: usize,
+) -> Result<(GradientsParams, f32, Option<AlignTerms>)> {
+    Ok(match align {
+        None => {
+            let (grads, value) = crate::parallel::action_grads(net, input, flow, shards)?;
+            (grads, value, None)
+        }
+        Some((a, g_hat)) => {
+            let s = refine_grads(net, input, flow, g_hat, a.lambda, a.pcgrad, shards)?;
+            (s.grads, s.act, Some((s.align, s.cosine)))
+        }
+    })
 }
 
 /// The cache, whichever thread poisoned it (a panic there has already failed the run).
@@ -345,31 +371,21 @@ impl Method for PolicyMethod<'_> {
                 )?,
             )),
         };
-        let (mut align_loss, mut grad_cosine) = (None, None);
-        let (grads, value) = match self.align {
-            None => {
-                let (grads, value) = match &tokens {
-                    None => crate::parallel::action_grads(&t.model, &batch.obs, &flow, shards)?,
-                    Some(o) => crate::parallel::action_grads(&t.model, o, &flow, shards)?,
-                };
-                at.finite("action loss", value)?;
-                (grads, value)
-            }
-            Some(a) => {
-                let g_hat = a.g_hat(&batch.obs, &train_device)?;
-                let s = match &tokens {
-                    None => refine_grads(
-                        &t.model, &batch.obs, &flow, g_hat, a.lambda, a.pcgrad, shards,
-                    )?,
-                    Some(o) => refine_grads(&t.model, o, &flow, g_hat, a.lambda, a.pcgrad, shards)?,
-                };
-                at.finite("action loss", s.act)?;
-                at.finite("alignment loss", s.align)?;
-                align_loss = Some(f64::from(s.align));
-                grad_cosine = s.cosine;
-                (s.grads, s.act)
-            }
+        let align = match self.align {
+            Some(a) => Some((a, a.g_hat(&batch.obs, &train_device)?)),
+            None => None,
         };
+        let (grads, value, aligned) = match &tokens {
+            None => policy_grads(&t.model, &batch.obs, &flow, align, shards)?,
+            Some(o) => policy_grads(&t.model, o, &flow, align, shards)?,
+        };
+        at.finite("action loss", value)?;
+        let (mut align_loss, mut grad_cosine) = (None, None);
+        if let Some((align, cosine)) = aligned {
+            at.finite("alignment loss", align)?;
+            align_loss = Some(f64::from(align));
+            grad_cosine = cosine;
+        }
         let (t, u) = t.update(grads, at.step, &self.optim);
         Ok((
             t,
