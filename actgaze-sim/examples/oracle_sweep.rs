@@ -11,7 +11,7 @@ use rand_distr::{Distribution, Normal};
 fn main() {
     for (name, difficulty) in [
         ("paper", Difficulty::Paper),
-        ("wrist 2.5 px", Difficulty::default()),
+        ("default", Difficulty::default()),
     ] {
         let cfg = SimConfig {
             difficulty,

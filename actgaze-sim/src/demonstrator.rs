@@ -40,9 +40,10 @@ const GRASP_FUNNEL_XY: f32 = 0.002;
 /// Height allowed above the grasp point per radian of yaw error beyond 0.05 rad, metres.
 const FUNNEL_YAW: f32 = 0.1;
 /// The expert closes the fingers within this lateral distance of the grasp point, metres
-/// (the grasp tolerance is 6 mm per axis).
+/// (the default grasp tolerance is 6 mm per axis), and within two thirds of a tighter tolerance.
 const CLOSE_XY: f32 = 0.004;
-/// ... and within this height of it, metres (the tolerance is 8 mm).
+/// ... and within this height of it, metres (the default tolerance is 8 mm), and within half of
+/// a tighter one.
 const CLOSE_Z: f32 = 0.004;
 /// Slope of the funnel over the entry: metres of hover height per metre of lateral error
 /// beyond 3 mm.
@@ -181,7 +182,10 @@ fn command(ep: &Episode, grasp_off: Vec3, entry_off: Vec3) -> [f32; ACTION_DIM] 
         let allowed = (FUNNEL_SLOPE * (xy - GRASP_FUNNEL_XY).max(0.0)
             + FUNNEL_YAW * (dyaw.abs() - 0.05).max(0.0))
         .min(PRE_GRASP);
-        let close = xy < CLOSE_XY && d.z.abs() < CLOSE_Z && dyaw.abs() < 0.1;
+        let [tol_xy, _, tol_z] = l.grasp_tolerance;
+        let close = xy < CLOSE_XY.min(tol_xy * 2.0 / 3.0)
+            && d.z.abs() < CLOSE_Z.min(0.5 * tol_z)
+            && dyaw.abs() < (0.5 * l.grasp_yaw_tolerance).min(0.1);
         return [
             clip(d.x, m),
             clip(d.y, m),

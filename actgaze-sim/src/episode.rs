@@ -7,9 +7,9 @@
 //! object's tip, stays above the table); the grip command is binary (below [`GRIP_THRESHOLD`]
 //! closes, at or above it opens) and the fingers move towards fully closed or fully open by at
 //! most [`GRIP_SPEED`] per step; on any step on which the fingers close while still wider than
-//! the object, the object is grasped if its grasp point is within [`GRASP_TOLERANCE`] (the
+//! the object, the object is grasped if its grasp point is within the task's grasp tolerance (the
 //! fingers centre it along their axis, the rest of the offset stays) and, for a flat-sided part,
-//! its yaw within [`GRASP_YAW_TOLERANCE`] of the jaws' (the jaws square it up, so it is held at
+//! its yaw within the task's yaw tolerance (default [`GRASP_YAW_TOLERANCE`]) of the jaws' (the jaws square it up, so it is held at
 //! the gripper's yaw modulo half a turn), and fingers that close past
 //! the object's width on nothing stay closed until they are opened; an open command while
 //! holding drops the object (a failure unless it is engaged in the target); the hose tip lags the
@@ -40,7 +40,9 @@ pub const GRIP_THRESHOLD: f32 = 0.5;
 /// How far the tip must rise above the target's top to end a blocked touch, metres.
 pub const TOUCH_RELEASE: f32 = 0.001;
 /// Largest TCP offset from the grasp point (x, y in the gripper frame; z) at which closing the
-/// fingers grasps the object, metres.
+/// fingers grasps the object, metres: the default of every task's
+/// [`Layout::grasp_tolerance`](crate::tasks::Layout::grasp_tolerance), which
+/// `sim.difficulty.tasks.<task>.grasp_mm` overrides.
 pub const GRASP_TOLERANCE: [f32; 3] = [0.006, 0.006, 0.008];
 /// Largest yaw offset at which closing grasps a flat-sided (keyed) part, radians (23 degrees):
 /// parallel jaws that close on a part turned by less than this square it up against their
@@ -525,11 +527,11 @@ impl Episode {
             } else {
                 0.0
             };
-            let [tx, ty, tz] = GRASP_TOLERANCE;
+            let [tx, ty, tz] = self.layout.grasp_tolerance;
             if d.x.abs() <= tx
                 && d.y.abs() <= ty
                 && d.z.abs() <= tz
-                && yaw_off.abs() < GRASP_YAW_TOLERANCE
+                && yaw_off.abs() < self.layout.grasp_yaw_tolerance
             {
                 self.gripper.opening = width;
                 // The closing jaws square a flat-sided part up against their faces, and they

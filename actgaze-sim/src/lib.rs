@@ -19,9 +19,9 @@
 //!
 //! # Tasks, capture ranges and pixel scales
 //!
-//! | task | object into target | randomization | paper clearance (`paper`) | default capture (2.5 wrist px, keyed parts 4, at 64 px) | wrist px at 64 px |
+//! | task | object into target | randomization | paper clearance (`paper`) | default capture at 64 px (straw 1 wrist px, hose 2.5, keyed parts 4) | wrist px at 64 px |
 //! |---|---|---|---|---|---|
-//! | straw | 11.8 mm straw into 13.8 mm lid opening, 20 mm deep | cup in 10 x 10 cm | 2.0 mm | 5.7 mm | 2.27 mm |
+//! | straw | 11.8 mm straw into 13.8 mm lid opening, 20 mm deep | cup in 10 x 10 cm | 2.0 mm | 2.3 mm | 2.27 mm |
 //! | hose | 4.6 mm compliant hose into 5.0 mm opening, 12 mm deep | base shifted <= 10 cm, rotated <= 15 deg; bend 2-6 mm | 1.5 mm | 5.5 mm | 2.19 mm |
 //! | lego | 2x4 yellow brick onto 2x4 orange brick (1.7 mm studs) | yellow 5 x 5 cm, +-30 deg; orange 15 x 15 cm, square to the table | 1.6 mm, 3 deg | 5.4 mm, 10.1 deg | 1.35 mm |
 //! | connector | 24-pin plug (52 x 10 mm) into socket, 0.4 mm clearance, 6 mm deep | plug over 10 cm, +-15 deg; board +-1.5 cm, +-5 deg | 1.2 mm, 1.5 deg | 5.6 mm, 7.0 deg | 1.39 mm |
@@ -29,11 +29,15 @@
 //! "Wrist px" is the size of one wrist-camera pixel at the entry while the held tip hovers 12 mm
 //! above it ([`tasks::Layout::wrist_pixel`]); it shrinks as `sim.image_side` grows. The capture
 //! range is set by `sim.difficulty`:
-//! - `{ level = "wrist_pixels", pixels = 2.5, keyed_pixels = 4.0 }` (the default): a capture
-//!   radius of 2.5 wrist pixels for the round parts (straw, hose) and 4 for the keyed parts
-//!   (LEGO, connector) at every image side, and the keyed parts' yaw range grown by the same
-//!   factor against the paper's. The keyed parts' targets sit closer to the wrist cameras, so
-//!   their pixels are finer and 4 px is the round parts' 5.4-5.7 mm; at 2.5 px (3.4-3.5 mm,
+//! - `{ level = "wrist_pixels", pixels = 2.5, keyed_pixels = 4.0, tasks = { straw = { pixels =
+//!   1.0 }, lego = { grasp_yaw_deg = 15.0 } } }` (the default): a capture radius of 2.5 wrist
+//!   pixels for the round parts (straw, hose) and 4 for the keyed parts (LEGO, connector) at
+//!   every image side, and the keyed parts' yaw range grown by the same factor against the
+//!   paper's; a task's own entry under `tasks` overrides its radius (`pixels`), its grasp
+//!   tolerance (`grasp_mm`, default 6) or a keyed part's yaw grasp tolerance (`grasp_yaw_deg`,
+//!   default 23). Straw's 1 px and LEGO's 15 degrees bring their bases back into the 30-80 %
+//!   band (below). The keyed parts' targets sit closer to the wrist cameras, so
+//!   their pixels are finer and 4 px is the round parts' 2.5 px in millimetres (5.4-5.7 mm); at 2.5 px (3.4-3.5 mm,
 //!   plus a yaw range) their base policies succeeded 0-3 of 50 times (see below). The head
 //!   camera's pixel at the target is 8-12 mm at 64 px, so it resolves about half a pixel of the
 //!   range and looking at the wrist views matters.
@@ -45,7 +49,10 @@
 //! plus white per-axis position noise on every step, 200 evaluation seeds per task). With the
 //! paper's ranges, 1.5 mm of noise leaves 82 / 55 / 52 / 18 % (straw, hose, lego, connector)
 //! and 2 mm 26 / 10 / 9 / 2 %, so a learned policy with any error reads 0 %; at 2.5 wrist pixels
-//! 1.5 mm of noise costs nothing and 2 mm leaves 100 / 100 / 89 / 84 %. What remains hard is a
+//! 1.5 mm of noise costs nothing and 2 mm leaves 100 / 100 / 89 / 84 %. (With today's blocked
+//! touches, on which a part may slide in, the same sweep reads 88 / 64 / 64 / 27 % and
+//! 47 / 22 / 21 / 4 % at the paper's ranges, and 94 / 100 / 100 / 100 % and 64 / 100 / 100 /
+//! 100 % at the default, straw's 1 px included.) What remains hard is a
 //! steady localization error: the range is about 6 mm (straw, hose) and 3.5 mm (lego,
 //! connector) wide, while one head-camera pixel is 8-12 mm. The keyed parts' 4 px was chosen
 //! afterwards from their base policies on the development seeds (2000000..2000049; never on the
@@ -54,6 +61,14 @@
 //! 3/50 as trained, 8/50 with the squaring jaws below and 12/50 with the jaws and 4 px; LEGO's
 //! 1/50, 1/50 and 4/50.
 //!
+//! Straw's 1 px and LEGO's 15-degree yaw grasp tolerance were chosen the same way, once the
+//! bases at relative action targets and 6000 Stage I steps had become too good to leave
+//! ActGaze headroom (straw 46/50 and LEGO 42/50 on the development seeds). Re-evaluated there
+//! with only the evaluation's `[sim]` changed, straw's base succeeds 37/50 at 1.25 px and 34/50
+//! at 1 px; LEGO's stays at 39-40/50 at any capture radius down to 1.25 px (its insertions end a
+//! median 2.1 mm off, and a blocked part slides in) and at a 3-4 mm grasp tolerance, but falls
+//! to 31/50 at a 15-degree yaw grasp tolerance and 24/50 at 10. LEGO's demonstrations do not
+//! change at 15 degrees (the expert closes within 5.7), so its trained policies are the same.
 //! # Contact, jams and grasps
 //!
 //! Within the capture range the tip self-centres when it reaches the entry. Outside it the touch
@@ -61,8 +76,9 @@
 //! engage). The episode fails as a jam at the `sim.jam_touches`-th blocked touch (3 by default;
 //! a touch ends when the tip is lifted 1 mm off). The grip command is binary (below 0.5
 //! closes); the object is grasped on any closing step while the fingers are wider than it and its
-//! grasp point is within the grasp tolerance (6 mm per axis, 8 mm in height) and, for a keyed part,
-//! its yaw within 23 degrees of the jaws'; the closing jaws square such a part up, so it is held
+//! grasp point is within the grasp tolerance (6 mm per axis, 8 mm in height, by default) and,
+//! for a keyed part, its yaw within 23 degrees of the jaws' (LEGO's 15 by default); the closing
+//! jaws square such a part up, so it is held
 //! at the gripper's yaw (modulo half a turn), as parallel jaws do with a flat-sided part. An open
 //! command while holding drops it. Every episode reports an [`Outcome`] (success, never reached the
 //! grasp zone, missed grasp, dropped, jam, timeout while holding, timeout while aligning), its

@@ -503,11 +503,13 @@ fn clean_held_out_episodes_are_bit_identical_to_the_recordings_before_conditions
     // S_GT frames of every report stay what they were. LEGO's was pinned again when the keyed
     // parts got their own capture radius (`sim.difficulty.keyed_pixels`) and squaring jaws,
     // and again when its mating brick was set square to the table; straw's, a round part, did
-    // not change.
+    // not change then, and was pinned again when straw got its own capture radius
+    // (`sim.difficulty.tasks.straw.pixels`). LEGO's own yaw grasp tolerance
+    // (`sim.difficulty.tasks.lego.grasp_yaw_deg = 15`) left its recording as it was.
     let expected = [
         (
             TaskName::Straw,
-            "7f8384b5a4eeadd1f1fef83f7ed58e89a77cea52c9a95ceacc22f3524ef544a0",
+            "97e0580d05e05f83a73bb6d99e1e8a96d6175914d2241ca7644bdcb199ee1f3a",
         ),
         (
             TaskName::Lego,
@@ -579,11 +581,12 @@ fn a_written_dataset_of_one_instruction_is_byte_for_byte_what_it_was() {
         got.push(sha256_hex(&shard));
     }
     std::fs::remove_dir_all(&dir).ok();
-    // Pinned at the commit before episodes carried their own instruction.
+    // Pinned at the commit before episodes carried their own instruction. The manifest's pin
+    // moved when the `[sim]` it records gained straw's own capture radius; the shards did not.
     assert_eq!(
         got,
         [
-            "2d540e19415e0e90c85a2d9fe41180c15c9902dab1d3460a5f87877013a40228",
+            "b933ac20663017cb08ee3d888aa854e3816587b8b260cc920be0fab9f2272fdf",
             "2151eb65aa7e56f5ba2cc8552ffd917c8a4f3da3a602099168304366bfc4b50d",
             "b87f14a1542b0a716b6c7fbe8253b63d694ad17a1874070206249b7436d01d34",
         ]

@@ -305,22 +305,32 @@ fn closing_jaws_square_up_a_flat_sided_part_within_the_grasp_yaw_tolerance() {
         ..SimConfig::default()
     };
     for task in [TaskName::Lego, TaskName::Connector] {
-        // 17 degrees off (beyond a rigid 12-degree rule, within the jaws' 23): held, and squared
-        // up to the gripper's yaw modulo half a turn.
+        let tolerance = Episode::new(task, Condition::Clean, 3, &cfg)
+            .layout()
+            .grasp_yaw_tolerance;
+        // The connector keeps the jaws' 23 degrees; LEGO's default is 15
+        // (`sim.difficulty.tasks.lego.grasp_yaw_deg`).
+        let want = match task {
+            TaskName::Lego => 15f32.to_radians(),
+            _ => GRASP_YAW_TOLERANCE,
+        };
+        assert!((tolerance - want).abs() < 1e-6, "{task}: {tolerance} rad");
+        // 0.8 of the tolerance off (17 degrees for the connector, beyond a rigid 12-degree
+        // rule): held, and squared up to the gripper's yaw modulo half a turn.
         let mut ep = Episode::new(task, Condition::Clean, 3, &cfg);
         let before = ep.object_yaw();
-        close_at_yaw_offset(&mut ep, 0.30);
-        assert!(ep.holding(), "{task}: 17 degrees off is grasped");
+        close_at_yaw_offset(&mut ep, 0.8 * tolerance);
+        assert!(ep.holding(), "{task}: 0.8 of the tolerance off is grasped");
         let g = ep.gripper().yaw;
         let off = actgaze_sim::world::wrap_angle(2.0 * (ep.object_yaw() - g)) / 2.0;
         assert!(off.abs() < 1e-4, "{task}: held {off} rad off the jaws");
         assert!(
-            (actgaze_sim::world::wrap_angle(ep.object_yaw() - before)).abs() > 0.25,
+            (actgaze_sim::world::wrap_angle(ep.object_yaw() - before)).abs() > 0.7 * tolerance,
             "{task}: the part turned"
         );
         // Beyond the tolerance the jaws close on nothing.
         let mut ep = Episode::new(task, Condition::Clean, 3, &cfg);
-        close_at_yaw_offset(&mut ep, GRASP_YAW_TOLERANCE + 0.1);
+        close_at_yaw_offset(&mut ep, tolerance + 0.1);
         assert!(!ep.holding(), "{task}: beyond the tolerance");
         assert_eq!(ep.diagnostics().missed_closes, 1, "{task}");
     }
@@ -338,15 +348,22 @@ fn capture_ranges_are_stated_in_wrist_pixels_and_the_paper_level_keeps_millimetr
             let ep = Episode::new(task, Condition::Clean, 4, &cfg);
             let px = ep.layout().wrist_pixel(side);
             let in_px = ep.layout().capture_xy / px;
-            // Round parts 2.5 px, keyed parts 4 px: 5.4-5.7 mm for every task at 64 px.
+            // Hose 2.5 px, the keyed parts 4 px: 5.4-5.6 mm at 64 px; straw 1 px, 2.3 mm (its
+            // own `sim.difficulty.tasks.straw.pixels`).
             let want = match task {
-                TaskName::Straw | TaskName::Hose => 2.5,
+                TaskName::Straw => 1.0,
+                TaskName::Hose => 2.5,
                 TaskName::Lego | TaskName::Connector => 4.0,
             };
             assert!((in_px - want).abs() < 1e-3, "{task} at {side}: {in_px} px");
             if side == 64 {
                 let mm = 1e3 * ep.layout().capture_xy;
-                assert!((5.3..5.8).contains(&mm), "{task}: {mm} mm");
+                let range = if task == TaskName::Straw {
+                    2.2..2.4
+                } else {
+                    5.3..5.8
+                };
+                assert!(range.contains(&mm), "{task}: {mm} mm");
             }
             let paper = Episode::new(
                 task,
@@ -361,6 +378,68 @@ fn capture_ranges_are_stated_in_wrist_pixels_and_the_paper_level_keeps_millimetr
             let paper_px = paper.layout().capture_xy / ep.layout().wrist_pixel(64);
             assert!((0.6..1.3).contains(&paper_px), "{task}: {paper_px} px");
         }
+    }
+}
+
+#[test]
+fn a_tasks_own_difficulty_overrides_its_capture_radius_and_grasp_tolerances_only() {
+    use actgaze_core::config::{Difficulty, TaskDifficulties, TaskDifficulty};
+    let shared = SimConfig::default();
+    let Difficulty::WristPixels {
+        pixels,
+        keyed_pixels,
+        tasks,
+    } = shared.difficulty
+    else {
+        panic!("the default is wrist_pixels");
+    };
+    let cfg = SimConfig {
+        difficulty: Difficulty::WristPixels {
+            pixels,
+            keyed_pixels,
+            tasks: TaskDifficulties {
+                hose: TaskDifficulty {
+                    pixels: Some(1.5),
+                    grasp_mm: Some(3.0),
+                    grasp_yaw_deg: None,
+                },
+                connector: TaskDifficulty {
+                    pixels: None,
+                    grasp_mm: None,
+                    grasp_yaw_deg: Some(12.0),
+                },
+                ..tasks
+            },
+        },
+        ..shared.clone()
+    };
+    for task in TaskName::ALL {
+        let base = Episode::new(task, Condition::Clean, 5, &shared);
+        let own = Episode::new(task, Condition::Clean, 5, &cfg);
+        let (b, o) = (base.layout(), own.layout());
+        let px = o.capture_xy / o.wrist_pixel(64);
+        match task {
+            TaskName::Hose => {
+                assert!((px - 1.5).abs() < 1e-3, "{task}: {px} px");
+                assert_eq!(o.grasp_tolerance[..2], [0.003, 0.003]);
+                assert!((o.grasp_tolerance[2] - 0.004).abs() < 1e-6);
+                assert_eq!(o.grasp_yaw_tolerance, b.grasp_yaw_tolerance);
+            }
+            TaskName::Connector => {
+                assert_eq!(o.capture_xy, b.capture_xy);
+                assert_eq!(o.grasp_tolerance, b.grasp_tolerance);
+                assert!((o.grasp_yaw_tolerance - 12f32.to_radians()).abs() < 1e-6);
+            }
+            _ => assert_eq!(o, b, "{task}: not overridden"),
+        }
+    }
+    // The noisy expert still succeeds under the tighter tolerances: it closes within two thirds of the
+    // lateral one and half the yaw one.
+    for task in [TaskName::Hose, TaskName::Connector] {
+        let ok = (0..20)
+            .filter(|&seed| run_expert(task, seed, &cfg).status() == Status::Success)
+            .count();
+        assert!(ok >= 19, "{task}: the expert succeeded {ok}/20");
     }
 }
 

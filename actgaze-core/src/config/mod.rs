@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 pub use grounding::{BoxLabels, GroundingConfig, GroundingKind, Method};
-pub use sim::{ConditionStrengths, Difficulty, SimConfig};
+pub use sim::{ConditionStrengths, Difficulty, SimConfig, TaskDifficulties, TaskDifficulty};
 
 use crate::candidates::CandidateSet;
 use crate::error::{CoreError, Result};

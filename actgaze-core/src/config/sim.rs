@@ -2,6 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::TaskName;
 use crate::error::{CoreError, Result};
 
 /// Settings of the simulated benchmark (`actgaze-sim`).
@@ -52,9 +53,71 @@ pub enum Difficulty {
         /// 5.4-5.7 mm, and they must meet a yaw range as well.
         #[serde(default, skip_serializing_if = "Option::is_none")]
         keyed_pixels: Option<f32>,
+        /// Per-task overrides of the capture radius and the grasp tolerance; absent means none.
+        #[serde(default, skip_serializing_if = "TaskDifficulties::is_empty")]
+        tasks: TaskDifficulties,
     },
     /// The paper's millimetre clearances (0.7-1.2 wrist pixels at 64 px): for larger views.
     Paper,
+}
+
+/// One task's own settings under `sim.difficulty.tasks`, each overriding the shared value.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TaskDifficulty {
+    /// Capture radius in wrist pixels (> 0), instead of `pixels` or `keyed_pixels`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pixels: Option<f32>,
+    /// Grasp tolerance in millimetres (> 0): the largest offset of the grasp point from the
+    /// fingers' centre, along the gripper's x and y, at which closing grasps; the height
+    /// tolerance scales with it. Absent means the default 6 mm (8 mm in height).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub grasp_mm: Option<f32>,
+    /// Yaw grasp tolerance of a keyed part in degrees (> 0): the largest yaw offset from the
+    /// jaws' at which closing grasps (and squares the part up). Absent means the default 23.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub grasp_yaw_deg: Option<f32>,
+}
+
+impl TaskDifficulty {
+    fn is_default(&self) -> bool {
+        *self == TaskDifficulty::default()
+    }
+}
+
+/// Per-task overrides (`sim.difficulty.tasks.<task>`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TaskDifficulties {
+    /// Straw's.
+    #[serde(skip_serializing_if = "TaskDifficulty::is_default")]
+    pub straw: TaskDifficulty,
+    /// Hose's.
+    #[serde(skip_serializing_if = "TaskDifficulty::is_default")]
+    pub hose: TaskDifficulty,
+    /// LEGO's.
+    #[serde(skip_serializing_if = "TaskDifficulty::is_default")]
+    pub lego: TaskDifficulty,
+    /// The connector's.
+    #[serde(skip_serializing_if = "TaskDifficulty::is_default")]
+    pub connector: TaskDifficulty,
+}
+
+impl TaskDifficulties {
+    /// The overrides of `task`.
+    pub fn get(&self, task: TaskName) -> TaskDifficulty {
+        match task {
+            TaskName::Straw => self.straw,
+            TaskName::Hose => self.hose,
+            TaskName::Lego => self.lego,
+            TaskName::Connector => self.connector,
+        }
+    }
+
+    /// Whether no task is overridden.
+    pub fn is_empty(&self) -> bool {
+        TaskName::ALL.iter().all(|&t| self.get(t).is_default())
+    }
 }
 
 impl Default for Difficulty {
@@ -62,6 +125,17 @@ impl Default for Difficulty {
         Difficulty::WristPixels {
             pixels: 2.5,
             keyed_pixels: Some(4.0),
+            tasks: TaskDifficulties {
+                straw: TaskDifficulty {
+                    pixels: Some(1.0),
+                    ..TaskDifficulty::default()
+                },
+                lego: TaskDifficulty {
+                    grasp_yaw_deg: Some(15.0),
+                    ..TaskDifficulty::default()
+                },
+                ..TaskDifficulties::default()
+            },
         }
     }
 }
@@ -139,12 +213,21 @@ impl SimConfig {
         if let Difficulty::WristPixels {
             pixels,
             keyed_pixels,
+            tasks,
         } = self.difficulty
         {
-            for (field, v) in [
-                ("sim.difficulty.pixels", Some(pixels)),
-                ("sim.difficulty.keyed_pixels", keyed_pixels),
-            ] {
+            let mut fields = vec![
+                ("sim.difficulty.pixels".to_string(), Some(pixels)),
+                ("sim.difficulty.keyed_pixels".to_string(), keyed_pixels),
+            ];
+            for task in TaskName::ALL {
+                let t = tasks.get(task);
+                let prefix = format!("sim.difficulty.tasks.{task}");
+                fields.push((format!("{prefix}.pixels"), t.pixels));
+                fields.push((format!("{prefix}.grasp_mm"), t.grasp_mm));
+                fields.push((format!("{prefix}.grasp_yaw_deg"), t.grasp_yaw_deg));
+            }
+            for (field, v) in fields {
                 if let Some(v) = v
                     && !(v.is_finite() && v > 0.0)
                 {

@@ -124,6 +124,38 @@ fn a_file_error_names_the_file() {
 }
 
 #[test]
+fn a_task_overrides_the_capture_radius_and_the_grasp_tolerance_and_bad_values_are_named() {
+    let cfg = parse(concat!(
+        "[sim.difficulty]\nlevel = \"wrist_pixels\"\npixels = 2.5\nkeyed_pixels = 4.0\n",
+        "[sim.difficulty.tasks]\nstraw = { pixels = 1.0 }\nlego = { grasp_mm = 4.0 }\n",
+    ))
+    .expect("valid overrides");
+    let Difficulty::WristPixels { tasks, .. } = cfg.sim.difficulty else {
+        panic!("wrist_pixels expected");
+    };
+    assert_eq!(tasks.get(TaskName::Straw).pixels, Some(1.0));
+    assert_eq!(tasks.get(TaskName::Lego).grasp_mm, Some(4.0));
+    assert_eq!(tasks.get(TaskName::Hose), TaskDifficulty::default());
+    assert_eq!(parse(&cfg.to_toml_string()).expect("round trip"), cfg);
+    let head = "[sim.difficulty]\nlevel = \"wrist_pixels\"\npixels = 2.5\n";
+    let err = parse(&format!(
+        "{head}[sim.difficulty.tasks.lego]\ngrasp_mm = 0.0\n"
+    ))
+    .expect_err("zero tolerance");
+    assert_eq!(field_of(&err), "sim.difficulty.tasks.lego.grasp_mm");
+    let err = parse(&format!(
+        "{head}[sim.difficulty.tasks.hose]\npixels = -2.0\n"
+    ))
+    .expect_err("negative radius");
+    assert_eq!(field_of(&err), "sim.difficulty.tasks.hose.pixels");
+    let err = parse(&format!(
+        "{head}[sim.difficulty.tasks.strawberry]\npixels = 1.0\n"
+    ))
+    .expect_err("unknown task");
+    assert!(err.to_string().contains("strawberry"), "{err}");
+}
+
+#[test]
 fn the_resolved_config_round_trips_through_toml() {
     let cfg = ExperimentConfig::default();
     let back = parse(&cfg.to_toml_string()).expect("round trip");

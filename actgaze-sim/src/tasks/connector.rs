@@ -157,5 +157,7 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
         compliance: None,
         target_centre: entry,
         target_radius: 0.04,
+        grasp_tolerance: crate::episode::GRASP_TOLERANCE,
+        grasp_yaw_tolerance: crate::episode::GRASP_YAW_TOLERANCE,
     }
 }

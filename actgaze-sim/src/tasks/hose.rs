@@ -117,6 +117,8 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
         compliance: Some(compliance),
         target_centre: opening,
         target_radius: 0.05,
+        grasp_tolerance: crate::episode::GRASP_TOLERANCE,
+        grasp_yaw_tolerance: crate::episode::GRASP_YAW_TOLERANCE,
     }
 }
 

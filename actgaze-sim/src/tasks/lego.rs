@@ -79,5 +79,7 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
         compliance: None,
         target_centre: orange,
         target_radius: 0.025,
+        grasp_tolerance: crate::episode::GRASP_TOLERANCE,
+        grasp_yaw_tolerance: crate::episode::GRASP_YAW_TOLERANCE,
     }
 }

@@ -114,6 +114,11 @@ pub struct Layout {
     pub target_centre: Vec3,
     /// Radius of the target's keep-out zone for clutter, metres.
     pub target_radius: f32,
+    /// Largest offset of the grasp point from the TCP (x, y in the gripper frame; z) at which
+    /// closing the fingers grasps the object, metres.
+    pub grasp_tolerance: [f32; 3],
+    /// Largest yaw offset at which closing grasps a flat-sided (keyed) part, radians.
+    pub grasp_yaw_tolerance: f32,
 }
 
 impl Layout {
@@ -151,19 +156,31 @@ impl Layout {
     }
 
     /// Sets the capture ranges for `difficulty` at images of `side` pixels: for
-    /// [`Difficulty::WristPixels`] the lateral range becomes `pixels` wrist pixels
-    /// (`keyed_pixels` for the keyed parts) and the yaw range of keyed parts grows by the same
-    /// factor; [`Difficulty::Paper`] keeps the paper's millimetres.
+    /// [`Difficulty::WristPixels`] the lateral range becomes the task's own `tasks` entry in
+    /// wrist pixels, or else `pixels` (`keyed_pixels` for the keyed parts), and the yaw range of
+    /// keyed parts grows by the same factor, and a task's `grasp_mm` and `grasp_yaw_deg` set its
+    /// grasp tolerances;
+    /// [`Difficulty::Paper`] keeps the paper's millimetres and the default grasp tolerance.
     pub fn apply_difficulty(&mut self, difficulty: Difficulty, side: usize) {
         if let Difficulty::WristPixels {
             pixels,
             keyed_pixels,
+            tasks,
         } = difficulty
         {
-            let pixels = match self.symmetry {
+            let own = tasks.get(self.task);
+            if let Some(mm) = own.grasp_mm {
+                let [x, _, z] = crate::episode::GRASP_TOLERANCE;
+                let xy = 1e-3 * mm;
+                self.grasp_tolerance = [xy, xy, xy * z / x];
+            }
+            if let Some(deg) = own.grasp_yaw_deg {
+                self.grasp_yaw_tolerance = deg.to_radians();
+            }
+            let pixels = own.pixels.unwrap_or(match self.symmetry {
                 YawSymmetry::Any => pixels,
                 _ => keyed_pixels.unwrap_or(pixels),
-            };
+            });
             let xy = pixels * self.wrist_pixel(side);
             let scale = xy / self.capture_xy;
             self.capture_xy = xy;

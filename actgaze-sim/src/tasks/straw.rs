@@ -117,5 +117,7 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
         compliance: None,
         target_centre: cup,
         target_radius: CUP_RADIUS + 0.01,
+        grasp_tolerance: crate::episode::GRASP_TOLERANCE,
+        grasp_yaw_tolerance: crate::episode::GRASP_YAW_TOLERANCE,
     }
 }
