@@ -35,11 +35,17 @@ pub struct TrainBatch {
 }
 
 /// The cache directory of a task's demonstrations under `cfg.data.dir`: one directory per task,
-/// size, seed and image side, so that presets never read each other's data.
+/// size, seed, image side and `[sim]` (the first 8 hex digits of its JSON's SHA-256), so that
+/// presets and calibrations never read each other's data.
 pub fn dataset_dir(cfg: &ExperimentConfig, task: TaskName) -> PathBuf {
+    let sim = serde_json::to_vec(&cfg.sim).expect("the [sim] section serializes");
+    let digest = actgaze_core::run::sha256_hex(&sim);
     cfg.data.dir.join(format!(
-        "{task}-n{}-s{}-px{}",
-        cfg.data.demos_per_task, cfg.seed, cfg.sim.image_side
+        "{task}-n{}-s{}-px{}-sim{}",
+        cfg.data.demos_per_task,
+        cfg.seed,
+        cfg.sim.image_side,
+        &digest[..8]
     ))
 }
 
