@@ -7,10 +7,11 @@
 //! object's tip, stays above the table); the grip command is binary (below [`GRIP_THRESHOLD`]
 //! closes, at or above it opens) and the fingers move towards fully closed or fully open by at
 //! most [`GRIP_SPEED`] per step; on any step on which the fingers close while still wider than
-//! the object, the object is grasped if its grasp point is within the task's grasp tolerance (the
-//! fingers centre it along their axis, the rest of the offset stays) and, for a flat-sided part,
-//! its yaw within the task's yaw tolerance (default [`GRASP_YAW_TOLERANCE`]) of the jaws' (the jaws square it up, so it is held at
-//! the gripper's yaw modulo half a turn), and fingers that close past
+//! the object, the object is grasped if its grasp point is within the task's grasp tolerance
+//! (default [`GRASP_TOLERANCE`]; the fingers centre it along their axis, the rest of the offset
+//! stays) and, for a flat-sided part, its yaw within the task's yaw tolerance (default
+//! [`GRASP_YAW_TOLERANCE`]) of the jaws' (the jaws square it up, so it is held at the gripper's
+//! yaw modulo half a turn), and fingers that close past
 //! the object's width on nothing stay closed until they are opened; an open command while
 //! holding drops the object (a failure unless it is engaged in the target); the hose tip lags the
 //! motion; and when the tip reaches the target's top inside its footprint, the insertion engages

@@ -53,7 +53,10 @@ pub enum Difficulty {
         /// 5.4-5.7 mm, and they must meet a yaw range as well.
         #[serde(default, skip_serializing_if = "Option::is_none")]
         keyed_pixels: Option<f32>,
-        /// Per-task overrides of the capture radius and the grasp tolerance; absent means none.
+        /// Per-task overrides of the capture radius and the grasp tolerances. Absent means none,
+        /// so a `[sim.difficulty]` table that names no `tasks` (an older run's `config.toml`)
+        /// keeps straw's 2.5 px and LEGO's 23 degrees; the default (no `[sim.difficulty]` at
+        /// all) has straw's 1 px and LEGO's 15 degrees.
         #[serde(default, skip_serializing_if = "TaskDifficulties::is_empty")]
         tasks: TaskDifficulties,
     },
@@ -226,6 +229,17 @@ impl SimConfig {
                 fields.push((format!("{prefix}.pixels"), t.pixels));
                 fields.push((format!("{prefix}.grasp_mm"), t.grasp_mm));
                 fields.push((format!("{prefix}.grasp_yaw_deg"), t.grasp_yaw_deg));
+            }
+            for task in [TaskName::Straw, TaskName::Hose] {
+                if tasks.get(task).grasp_yaw_deg.is_some() {
+                    return Err(CoreError::config(
+                        format!("sim.difficulty.tasks.{task}.grasp_yaw_deg"),
+                        format!(
+                            "{task} is round (it grasps at any yaw); \
+                             only lego and connector take a yaw grasp tolerance"
+                        ),
+                    ));
+                }
             }
             for (field, v) in fields {
                 if let Some(v) = v

@@ -149,6 +149,11 @@ fn a_task_overrides_the_capture_radius_and_the_grasp_tolerance_and_bad_values_ar
     .expect_err("negative radius");
     assert_eq!(field_of(&err), "sim.difficulty.tasks.hose.pixels");
     let err = parse(&format!(
+        "{head}[sim.difficulty.tasks.hose]\ngrasp_yaw_deg = 10.0\n"
+    ))
+    .expect_err("a round part has no yaw grasp tolerance");
+    assert_eq!(field_of(&err), "sim.difficulty.tasks.hose.grasp_yaw_deg");
+    let err = parse(&format!(
         "{head}[sim.difficulty.tasks.strawberry]\npixels = 1.0\n"
     ))
     .expect_err("unknown task");
