@@ -93,6 +93,28 @@ fn impossible_values_name_their_fields() {
             "[sim.difficulty]\nlevel = \"wrist_pixels\"\npixels = -1.0\n",
             "sim.difficulty.pixels",
         ),
+        (
+            concat!(
+                "[sim.difficulty]\nlevel = \"wrist_pixels\"\npixels = 2.5\n",
+                "[sim.difficulty.tasks.lego]\ngrasp_mm = 0.0\n"
+            ),
+            "sim.difficulty.tasks.lego.grasp_mm",
+        ),
+        (
+            concat!(
+                "[sim.difficulty]\nlevel = \"wrist_pixels\"\npixels = 2.5\n",
+                "[sim.difficulty.tasks.hose]\npixels = -2.0\n"
+            ),
+            "sim.difficulty.tasks.hose.pixels",
+        ),
+        (
+            // A round part has no yaw grasp tolerance.
+            concat!(
+                "[sim.difficulty]\nlevel = \"wrist_pixels\"\npixels = 2.5\n",
+                "[sim.difficulty.tasks.hose]\ngrasp_yaw_deg = 10.0\n"
+            ),
+            "sim.difficulty.tasks.hose.grasp_yaw_deg",
+        ),
         ("[gaze]\nblock = 0\n", "gaze.block"),
         (
             "[gaze]\nrelevance_norm = { kind = \"softmax\", temperature = 0.0 }\n",
@@ -137,24 +159,10 @@ fn a_task_overrides_the_capture_radius_and_the_grasp_tolerance_and_bad_values_ar
     assert_eq!(tasks.get(TaskName::Lego).grasp_mm, Some(4.0));
     assert_eq!(tasks.get(TaskName::Hose), TaskDifficulty::default());
     assert_eq!(parse(&cfg.to_toml_string()).expect("round trip"), cfg);
-    let head = "[sim.difficulty]\nlevel = \"wrist_pixels\"\npixels = 2.5\n";
-    let err = parse(&format!(
-        "{head}[sim.difficulty.tasks.lego]\ngrasp_mm = 0.0\n"
-    ))
-    .expect_err("zero tolerance");
-    assert_eq!(field_of(&err), "sim.difficulty.tasks.lego.grasp_mm");
-    let err = parse(&format!(
-        "{head}[sim.difficulty.tasks.hose]\npixels = -2.0\n"
-    ))
-    .expect_err("negative radius");
-    assert_eq!(field_of(&err), "sim.difficulty.tasks.hose.pixels");
-    let err = parse(&format!(
-        "{head}[sim.difficulty.tasks.hose]\ngrasp_yaw_deg = 10.0\n"
-    ))
-    .expect_err("a round part has no yaw grasp tolerance");
-    assert_eq!(field_of(&err), "sim.difficulty.tasks.hose.grasp_yaw_deg");
-    let err = parse(&format!(
-        "{head}[sim.difficulty.tasks.strawberry]\npixels = 1.0\n"
+    // Bad values are in `impossible_values_name_their_fields`.
+    let err = parse(concat!(
+        "[sim.difficulty]\nlevel = \"wrist_pixels\"\npixels = 2.5\n",
+        "[sim.difficulty.tasks.strawberry]\npixels = 1.0\n"
     ))
     .expect_err("unknown task");
     assert!(err.to_string().contains("strawberry"), "{err}");
