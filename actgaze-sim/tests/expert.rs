@@ -433,8 +433,8 @@ fn a_tasks_own_difficulty_overrides_its_capture_radius_and_grasp_tolerances_only
             _ => assert_eq!(o, b, "{task}: not overridden"),
         }
     }
-    // The noisy expert still succeeds under the tighter tolerances: it closes within two thirds of the
-    // lateral one and half the yaw one.
+    // The noisy expert still succeeds under the tighter tolerances: it closes within two thirds
+    // of the lateral one and half the yaw one.
     for task in [TaskName::Hose, TaskName::Connector] {
         let ok = (0..20)
             .filter(|&seed| run_expert(task, seed, &cfg).status() == Status::Success)
