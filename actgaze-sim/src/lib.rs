@@ -36,11 +36,11 @@
 //!   paper's; a task's own entry under `tasks` overrides its radius (`pixels`), its grasp
 //!   tolerance (`grasp_mm`, default 6) or a keyed part's yaw grasp tolerance (`grasp_yaw_deg`,
 //!   default 23). Straw's 1 px and LEGO's 15 degrees bring their bases back into the 30-80 %
-//!   band (below). The keyed parts' targets sit closer to the wrist cameras, so
-//!   their pixels are finer and 4 px is the round parts' 2.5 px in millimetres (5.4-5.7 mm); at 2.5 px (3.4-3.5 mm,
-//!   plus a yaw range) their base policies succeeded 0-3 of 50 times (see below). The head
-//!   camera's pixel at the target is 8-12 mm at 64 px, so it resolves about half a pixel of the
-//!   range and looking at the wrist views matters.
+//!   band (below). The keyed parts' targets sit closer to the wrist cameras, so their pixels
+//!   are finer and 4 px is the round parts' 2.5 px in millimetres (5.4-5.7 mm); at 2.5 px
+//!   (3.4-3.5 mm, plus a yaw range) their base policies succeeded 0-3 of 50 times (see below).
+//!   The head camera's pixel at the target is 8-12 mm at 64 px, so it resolves about half a
+//!   pixel of the range and looking at the wrist views matters.
 //! - `{ level = "paper" }`: the paper's millimetre clearances above (0.7 to 1.2 wrist pixels at
 //!   64 px; about 2.5 px at 224 px), for larger views.
 //!
