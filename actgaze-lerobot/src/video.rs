@@ -161,6 +161,15 @@ mod libav {
         fps: u32,
         cfg: &VideoConfig,
     ) -> Result<()> {
+        // libsvtav1 (1.4 in Debian's FFmpeg 5.1, and later releases) keeps process-global state
+        // (its CPU topology and static tables) that an encoder's start writes and its teardown
+        // frees without synchronisation, so two encoders alive at once in one process can
+        // crash it (SIGSEGV). One encoder at a time, from open to teardown; each uses its own
+        // threads, so little is lost.
+        static ONE_ENCODER: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        let _one = ONE_ENCODER
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
         init(path)?;
         let err = |what: &str, e: ffmpeg::Error| LeRobotError::video(path, format!("{what}: {e}"));
         if let Some(dir) = path.parent() {
