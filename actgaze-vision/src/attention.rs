@@ -65,6 +65,48 @@ pub fn attention(
     }
 }
 
+/// Multi-head attention of a packed projection: `qkv` is `[batch, n, 3 * d]`, laid out as
+/// `[batch, n, 3, heads, d / heads]` (queries, keys, values, each split into heads, as one
+/// linear layer of width `3 d` writes them); the result is the heads' outputs side by side,
+/// `[batch, n, d]`. On the fused route one op ([`crate::fused`]); otherwise
+/// [`attention_packed_decomposed`].
+///
+/// # Panics
+/// When the last dimension is not `3 * heads * d_k`.
+pub fn attention_packed(
+    qkv: Tensor<3>,
+    heads: usize,
+    key_padding: Option<Tensor<2, Bool>>,
+) -> Tensor<3> {
+    let width = qkv.dims()[2];
+    assert!(
+        heads > 0 && width.is_multiple_of(3 * heads),
+        "attention_packed: width {width} is not 3 * {heads} heads * d_k"
+    );
+    if crate::fused::attention_applies_to(&qkv.device()) {
+        crate::fused::attention_packed(qkv, heads, key_padding)
+    } else {
+        attention_packed_decomposed(qkv, heads, key_padding)
+    }
+}
+
+/// [`attention_packed`] from burn's ops alone: reshape, permute and slice around
+/// [`attention_decomposed`].
+pub fn attention_packed_decomposed(
+    qkv: Tensor<3>,
+    heads: usize,
+    key_padding: Option<Tensor<2, Bool>>,
+) -> Tensor<3> {
+    let [b, n, width] = qkv.dims();
+    let (h, d) = (heads, width / 3);
+    let dk = d / h;
+    // [b, n, 3d] -> [3, b, h, n, dk]
+    let qkv = qkv.reshape([b, n, 3, h, dk]).permute([2, 0, 3, 1, 4]);
+    let part = |i: usize| qkv.clone().narrow(0, i, 1).reshape([b, h, n, dk]);
+    let context = attention_decomposed(part(0), part(1), part(2), key_padding);
+    context.swap_dims(1, 2).reshape([b, n, d])
+}
+
 /// [`attention`] from burn's ops alone: [`module::attention`] without autodiff, the explicit
 /// product with [`softmax_decomposed`] under it (the fused op's reference).
 pub fn attention_decomposed(

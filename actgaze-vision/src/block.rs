@@ -1,5 +1,6 @@
 //! A pre-norm transformer block, shared by the ViT and by the policy's optional prefix layers.
-//! Its attention is [`crate::attention::attention`]: burn's fused kernel at inference, one fused
+//! Its attention is [`crate::attention::attention_packed`] of the one `3 d`-wide projection:
+//! burn's kernel or the fused one at inference, one fused
 //! op with its own backward under autodiff on burn-flex ([`crate::fused`]); its LayerNorms and
 //! GELU are the fused ones too.
 
@@ -8,7 +9,7 @@ use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::{Bool, Device, Tensor};
 
-use crate::attention::attention;
+use crate::attention::attention_packed;
 use crate::fused::{gelu, layer_norm};
 
 /// Configuration of a [`Block`].
@@ -65,17 +66,8 @@ impl Block {
     /// - `key_padding`: `[batch, tokens]`, `true` marks a padding key no query may attend to
     /// - output: `[batch, tokens, d_model]`
     pub fn forward(&self, x: Tensor<3>, key_padding: Option<Tensor<2, Bool>>) -> Tensor<3> {
-        let [b, n, d] = x.dims();
-        let (h, dk) = (self.heads, d / self.heads);
-        // [b, n, 3d] -> [3, b, h, n, dk]
-        let qkv = self
-            .qkv
-            .forward(layer_norm(&self.norm_attn, x.clone()))
-            .reshape([b, n, 3, h, dk])
-            .permute([2, 0, 3, 1, 4]);
-        let part = |i: usize| qkv.clone().narrow(0, i, 1).reshape([b, h, n, dk]);
-        let context = attention(part(0), part(1), part(2), key_padding);
-        let context = context.swap_dims(1, 2).reshape([b, n, d]);
+        let qkv = self.qkv.forward(layer_norm(&self.norm_attn, x.clone()));
+        let context = attention_packed(qkv, self.heads, key_padding);
         let x = x + self.proj.forward(context);
         let hidden = gelu(self.mlp_in.forward(layer_norm(&self.norm_mlp, x.clone())));
         x + self.mlp_out.forward(hidden)

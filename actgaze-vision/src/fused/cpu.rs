@@ -551,6 +551,64 @@ fn row_dots_chunk(a: &[f32], b: &[f32], out: &mut [f32]) {
     }
 }
 
+/// Part `part` of a packed projection `x`, `[b, n, parts, h, dk]` (a row-major `[b, n, parts *
+/// h * dk]`, as a linear layer writes it), as heads first: `[b, h, n, dk]`.
+pub fn heads_first(x: &[f32], [b, n, h, dk]: [usize; 4], parts: usize, part: usize) -> Vec<f32> {
+    assert_eq!(
+        x.len(),
+        b * n * parts * h * dk,
+        "a packed [b, n, parts, h, dk] tensor"
+    );
+    let mut out = vec![0.0; b * h * n * dk];
+    if out.is_empty() {
+        return out;
+    }
+    out.par_chunks_mut(n * dk).enumerate().for_each(|(c, dst)| {
+        let (bi, hi) = (c / h, c % h);
+        for (ni, row) in dst.chunks_exact_mut(dk).enumerate() {
+            let src = ((bi * n + ni) * parts + part) * h * dk + hi * dk;
+            row.copy_from_slice(&x[src..src + dk]);
+        }
+    });
+    out
+}
+
+/// The inverse of [`heads_first`] for all parts at once: `parts[p]` is `[b, h, n, dk]`, the
+/// result `[b, n, parts.len(), h, dk]` (row-major `[b, n, parts.len() * h * dk]`).
+pub fn heads_last(parts: &[&[f32]], dims @ [b, n, h, dk]: [usize; 4]) -> Vec<f32> {
+    let mut out = vec![0.0; b * n * parts.len() * h * dk];
+    heads_last_into(parts, dims, &mut out);
+    out
+}
+
+/// [`heads_last`] into `out`, which holds exactly `b * n * parts.len() * h * dk` values.
+pub fn heads_last_into(parts: &[&[f32]], [b, n, h, dk]: [usize; 4], out: &mut [f32]) {
+    let count = parts.len();
+    for p in parts {
+        assert_eq!(p.len(), b * h * n * dk, "a [b, h, n, dk] tensor");
+    }
+    assert_eq!(
+        out.len(),
+        b * n * count * h * dk,
+        "a [b, n, parts, h, dk] output"
+    );
+    if out.is_empty() {
+        return;
+    }
+    out.par_chunks_mut(count * h * dk)
+        .enumerate()
+        .for_each(|(r, dst)| {
+            let (bi, ni) = (r / n, r % n);
+            for (pi, part) in parts.iter().enumerate() {
+                for hi in 0..h {
+                    let src = ((bi * h + hi) * n + ni) * dk;
+                    let at = (pi * h + hi) * dk;
+                    dst[at..at + dk].copy_from_slice(&part[src..src + dk]);
+                }
+            }
+        });
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -732,6 +790,24 @@ mod tests {
             assert!((a - scale * b).abs() < 1e-6);
             assert!((p2 - p1).abs() < 1e-6, "the recomputed probabilities");
         }
+    }
+
+    #[test]
+    fn head_layouts_are_inverse_and_index_as_reshape_and_permute() {
+        let dims @ [b, n, h, dk] = [2, 5, 3, 4];
+        let x: Vec<f32> = (0..b * n * 3 * h * dk).map(|i| i as f32).collect();
+        let parts: Vec<Vec<f32>> = (0..3).map(|p| heads_first(&x, dims, 3, p)).collect();
+        // Element (bi, hi, ni, di) of part p is x[bi, ni, p, hi, di].
+        for (p, part) in parts.iter().enumerate() {
+            for (bi, hi, ni, di) in [(0, 0, 0, 0), (1, 2, 4, 3), (1, 0, 3, 1), (0, 1, 2, 2)] {
+                let at = ((bi * h + hi) * n + ni) * dk + di;
+                let src = (((bi * n + ni) * 3 + p) * h + hi) * dk + di;
+                assert_eq!(part[at], x[src]);
+            }
+        }
+        let refs: Vec<&[f32]> = parts.iter().map(Vec::as_slice).collect();
+        assert_eq!(heads_last(&refs, dims), x);
+        assert!(heads_first(&[], [0, 3, 2, 1], 3, 0).is_empty());
     }
 
     #[test]

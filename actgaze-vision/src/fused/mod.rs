@@ -9,8 +9,13 @@
 //! - attention ([`crate::attention::attention`]): `softmax(q k^T / sqrt(d_k) + mask) v`. The
 //!   forward keeps only the output and each query row's softmax maximum and normalizer; the
 //!   backward recomputes the probabilities from them (the flash-attention recipe: no
-//!   probability matrix is stored between the passes). The four
-//!   products are burn-flex's matmuls (gemm); the row passes are fused and multi-threaded.
+//!   probability matrix is stored between the passes). The products are burn-flex's matmuls
+//!   (gemm); the row passes are fused and multi-threaded. The transformer block calls it as
+//!   [`crate::attention::attention_packed`] on its `3 d`-wide projection: the head split and
+//!   merge happen inside the op (no reshape, permute or slice nodes), and the batch runs in
+//!   chunks of about 2 MiB of scores, so the buffers stay in cache and are reused instead of
+//!   being page-faulted, zeroed and copied at full batch size (14-16 % of a Stage I step at
+//!   both bench sizes, 2026-12-18).
 //! - [`softmax`]: over any dimension, its backward `p (dy - sum(p dy))` in one pass.
 //! - [`layer_norm`]: one pass per row forward, one backward (input, scale and shift gradients).
 //! - [`gelu`]: exact GELU with a vectorizable `erf` (absolute error below `6e-7`, see
@@ -150,7 +155,11 @@ pub fn softmax<const D: usize>(x: Tensor<D>, dim: usize) -> Tensor<D> {
 /// Whether [`attention`] runs for these queries (burn-flex with [`Kernels::Fused`], with or
 /// without autodiff); otherwise the caller takes the decomposed path.
 pub(crate) fn attention_applies(q: &Tensor<4>) -> bool {
-    route(&q.device()) != Route::Decomposed
+    attention_applies_to(&q.device())
+}
+
+pub(crate) fn attention_applies_to(device: &Device) -> bool {
+    route(device) != Route::Decomposed
 }
 
 /// Scaled dot-product attention over `[batch, heads, n, d_k]` as one op (under autodiff, with
@@ -187,6 +196,27 @@ pub(crate) fn attention(
 
 /// `t` on the autodiff device: a tensor of the inference device beside autodiff inputs is a
 /// constant of the op.
+/// [`crate::attention::attention_packed`] on the fused route: the head split, the attention and
+/// the head merge in one op with one backward, so the graph holds no reshape, permute or slice
+/// of the projection (each a copy forward and a full-size buffer backward).
+pub(crate) fn attention_packed(
+    qkv: Tensor<3>,
+    heads: usize,
+    key_padding: Option<Tensor<2, Bool>>,
+) -> Tensor<3> {
+    let bias = key_padding.map(|m| {
+        m.float()
+            .mul_scalar(crate::attention::MASKED_SCORE)
+            .without_autodiff()
+            .try_into_vec_as::<f32>()
+            .expect("an f32 mask")
+    });
+    if route(&qkv.device()) == Route::Flex {
+        return Tensor::from_primitive::<Flex>(ops::attention_packed_flex(flex(qkv), heads, bias));
+    }
+    Tensor::from_primitive::<AdFlex>(ops::attention_packed_autodiff(ad(qkv), heads, bias))
+}
+
 fn lift<const D: usize>(t: Tensor<D>) -> Tensor<D> {
     if t.is_autodiff() { t } else { t.autodiff() }
 }
@@ -261,6 +291,32 @@ mod tests {
         assert!("fast".parse::<Kernels>().is_err());
     }
 
+    #[test]
+    fn packed_attention_over_several_batch_chunks_equals_the_decomposed_op() {
+        use crate::attention::{attention_packed, attention_packed_decomposed};
+        // 520 keys: one batch element's scores are over 1 MiB, so each element is its own chunk
+        // (`ops::chunk_of`), and the masks and row statistics are sliced per chunk.
+        let (b, n, h, dk) = (3, 520, 1, 3);
+        let qkv = random([b, n, 3 * h * dk], 7, 1.0);
+        let w = random([b, n, h * dk], 8, 1.0);
+        let m = Some(mask(b, n, 0x0F0F_00FF_1234_5678));
+        let run = |fused: bool| {
+            let x = qkv.clone().detach().require_grad();
+            let out = if fused {
+                attention_packed(x.clone(), h, m.clone())
+            } else {
+                attention_packed_decomposed(x.clone(), h, m.clone())
+            };
+            let value = to_vec(out.clone());
+            let grads = (out * w.clone()).sum().backward();
+            (value, to_vec(x.grad(&grads).expect("a gradient")))
+        };
+        let ((v, g), (v_ref, g_ref)) = (run(true), run(false));
+        assert!(rel_diff(&v, &v_ref) < 2e-6, "output");
+        assert!(rel_diff(&g, &g_ref) < 2e-5, "gradient of qkv");
+        assert!(g.iter().any(|x| x.abs() > 1e-4), "a non-trivial gradient");
+    }
+
     proptest! {
         // A fixed seed: the same cases on every run (passed with 400 cases and random seeds).
         #![proptest_config(ProptestConfig {
@@ -297,6 +353,39 @@ mod tests {
         /// own attention, masked keys included. Every row keeps its first key: a row with every
         /// key masked is the mean of the values here (the masked score is finite) and zero in
         /// burn's, and no caller pads every key.
+        #[test]
+        fn fused_packed_attention_equals_the_decomposed_op(
+            b in 1usize..4, h in 1usize..4, n in 1usize..21, dk in 1usize..10,
+            masked in any::<bool>(), bits in any::<u64>(), seed in 0u64..1000,
+        ) {
+            use crate::attention::{attention_packed, attention_packed_decomposed};
+            let qkv = random([b, n, 3 * h * dk], seed, 1.0);
+            let w = random([b, n, h * dk], seed + 1, 1.0);
+            let m = masked.then(|| mask(b, n, bits));
+            let run = |fused: bool| {
+                let x = qkv.clone().detach().require_grad();
+                let out = if fused {
+                    attention_packed(x.clone(), h, m.clone())
+                } else {
+                    attention_packed_decomposed(x.clone(), h, m.clone())
+                };
+                let value = to_vec(out.clone());
+                let grads = (out * w.clone()).sum().backward();
+                (value, to_vec(x.grad(&grads).expect("a gradient")))
+            };
+            let ((v, g), (v_ref, g_ref)) = (run(true), run(false));
+            prop_assert!(rel_diff(&v, &v_ref) < 2e-6, "output");
+            let d = rel_diff(&g, &g_ref);
+            prop_assert!(d < 2e-5, "gradient of qkv: {}", d);
+            // And at inference, against burn's kernel.
+            let x = qkv.clone().without_autodiff();
+            let first_keys = (0..b).fold(0u64, |acc, r| acc | 1 << (r * n % 64));
+            let pad = masked.then(|| mask(b, n, bits & !first_keys).without_autodiff());
+            let fused = to_vec(attention_packed(x.clone(), h, pad.clone()));
+            let reference = to_vec(attention_packed_decomposed(x, h, pad));
+            prop_assert!(rel_diff(&fused, &reference) < 2e-6, "inference output");
+        }
+
         #[test]
         fn fused_inference_attention_equals_burns(
             b in 1usize..4, h in 1usize..4, n in 1usize..21, dk in 1usize..10,

@@ -289,37 +289,49 @@ fn attention_forward(
     (matmul(p, v.clone()), rows)
 }
 
+/// The gradients of the queries, keys and values (each `[b, h, n, dk]`) given the output's,
+/// `d_out`, from the inputs, the output and its row statistics.
+fn attention_grads(
+    [q, k, v]: [&FlexTensor; 3],
+    out: &FlexTensor,
+    rows: &[cpu::RowSoftmax],
+    bias: Option<&[f32]>,
+    d_out: FlexTensor,
+) -> [FlexTensor; 3] {
+    let [_, h, n, dk] = dims4(q);
+    let m = dims4(k)[2];
+    let d_out = contiguous(d_out);
+    let mut probs = owned(matmul(q.clone(), transposed(k.clone())));
+    let mut ds = owned(matmul(d_out.clone(), transposed(v.clone())));
+    let delta = cpu::row_dots(read(&d_out), read(&contiguous(out.clone())), dk);
+    cpu::attention_backward_rows(
+        write(&mut probs),
+        write(&mut ds),
+        rows,
+        &delta,
+        m,
+        scale_of(dk),
+        bias,
+        h * n,
+    );
+    let dv = matmul(transposed(probs), d_out);
+    let dq = matmul(ds.clone(), k.clone());
+    let dk = matmul(transposed(ds), q.clone());
+    [dq, dk, dv]
+}
+
 impl Backward<Flex, 3> for AttentionBackward {
     type State = AttentionState;
 
     fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let [pq, pk, pv] = ops.parents;
         let d_out = grads.consume::<Flex>(&ops.node);
         let st = ops.state;
-        let [_, h, n, dk] = dims4(&st.q);
-        let m = dims4(&st.k)[2];
-        let d_out = contiguous(d_out);
-        let mut probs = owned(matmul(st.q.clone(), transposed(st.k.clone())));
-        let mut ds = owned(matmul(d_out.clone(), transposed(st.v.clone())));
-        let delta = cpu::row_dots(read(&d_out), read(&contiguous(st.out)), dk);
-        cpu::attention_backward_rows(
-            write(&mut probs),
-            write(&mut ds),
-            &st.rows,
-            &delta,
-            m,
-            scale_of(dk),
-            st.bias.as_deref().map(Vec::as_slice),
-            h * n,
-        );
-        if let Some(p) = pv {
-            grads.register::<Flex>(p.id, matmul(transposed(probs), d_out));
-        }
-        if let Some(p) = pq {
-            grads.register::<Flex>(p.id, matmul(ds.clone(), st.k));
-        }
-        if let Some(p) = pk {
-            grads.register::<Flex>(p.id, matmul(transposed(ds), st.q));
+        let bias = st.bias.as_deref().map(Vec::as_slice);
+        let grads_qkv = attention_grads([&st.q, &st.k, &st.v], &st.out, &st.rows, bias, d_out);
+        for (parent, g) in ops.parents.into_iter().zip(grads_qkv) {
+            if let Some(p) = parent {
+                grads.register::<Flex>(p.id, g);
+            }
         }
     }
 }
@@ -366,6 +378,153 @@ pub(super) fn attention_autodiff(
             let out =
                 attention_forward(q.primitive(), k.primitive(), v.primitive(), bias.as_deref()).0;
             prep.finish(out)
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Attention on a packed projection: `[b, n, 3, h, dk]` in, `[b, n, h * dk]` out
+// ---------------------------------------------------------------------------------------------
+
+/// Batch elements per chunk of the packed op: one chunk's `[c, h, n, n_keys]` score buffer is
+/// about 2 MiB, so it stays in cache and the allocator hands the same memory back to the next
+/// chunk, where a whole batch's (48 MiB at the quick preset) went to fresh, page-faulted memory
+/// and was zeroed and copied by every matmul that wrote it.
+fn chunk_of(h: usize, n: usize) -> usize {
+    const SCORE_BYTES: usize = 2 << 20;
+    (SCORE_BYTES / (h * n * n * std::mem::size_of::<f32>()).max(1)).max(1)
+}
+
+/// The shape `[b, n, heads, dk]` of a packed `[b, n, 3 * heads * dk]` projection.
+fn packed_dims(qkv: &FlexTensor, heads: usize) -> [usize; 4] {
+    let s = qkv.shape();
+    [s[0], s[1], heads, s[2] / (3 * heads)]
+}
+
+/// Part `part` of `parts` of batch elements `b0..b0 + cb` of the packed `x` (`[b, n, parts, h,
+/// dk]`), as `[cb, h, n, dk]`.
+fn heads_of(
+    x: &[f32],
+    [_, n, h, dk]: [usize; 4],
+    (b0, cb): (usize, usize),
+    parts: usize,
+    part: usize,
+) -> FlexTensor {
+    let row = n * parts * h * dk;
+    let sub = &x[b0 * row..(b0 + cb) * row];
+    from_values(
+        cpu::heads_first(sub, [cb, n, h, dk], parts, part),
+        Shape::new([cb, h, n, dk]),
+    )
+}
+
+/// The chunks `(first batch element, count)` of a batch of `b`.
+fn chunks(b: usize, c: usize) -> impl Iterator<Item = (usize, usize)> {
+    (0..b).step_by(c).map(move |b0| (b0, c.min(b - b0)))
+}
+
+/// The output `[b, n, h * dk]` and the row statistics (`[b, h, n]`) of a packed projection.
+fn packed_forward(
+    qkv: &FlexTensor,
+    dims @ [b, n, h, dk]: [usize; 4],
+    bias: Option<&[f32]>,
+) -> (FlexTensor, Vec<cpu::RowSoftmax>) {
+    let x = read(qkv);
+    let mut out = vec![0.0; b * n * h * dk];
+    let mut rows = Vec::with_capacity(b * h * n);
+    for (b0, cb) in chunks(b, chunk_of(h, n)) {
+        let [q, k, v] = [0, 1, 2].map(|p| heads_of(x, dims, (b0, cb), 3, p));
+        let bias = bias.map(|m| &m[b0 * n..(b0 + cb) * n]);
+        let (o, r) = attention_forward(&q, &k, &v, bias);
+        rows.extend(r);
+        let o = contiguous(o);
+        let dst = &mut out[b0 * n * h * dk..(b0 + cb) * n * h * dk];
+        cpu::heads_last_into(&[read(&o)], [cb, n, h, dk], dst);
+    }
+    (from_values(out, Shape::new([b, n, h * dk])), rows)
+}
+
+/// What the packed op's backward keeps: its input and output (shared, not copied) and the row
+/// statistics; the heads are split again, one chunk at a time.
+#[derive(Debug, Clone)]
+struct PackedAttentionState {
+    qkv: FlexTensor,
+    out: FlexTensor,
+    rows: Arc<Vec<cpu::RowSoftmax>>,
+    bias: Option<Arc<Vec<f32>>>,
+    dims: [usize; 4],
+}
+
+#[derive(Debug)]
+struct PackedAttentionBackward;
+
+impl Backward<Flex, 1> for PackedAttentionBackward {
+    type State = PackedAttentionState;
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [parent] = ops.parents;
+        let d_out = contiguous(grads.consume::<Flex>(&ops.node));
+        let Some(parent) = parent else { return };
+        let st = ops.state;
+        let dims @ [b, n, h, dk] = st.dims;
+        let (x, out, d_out) = (read(&st.qkv), read(&st.out), read(&d_out));
+        let mut d_qkv = vec![0.0; b * n * 3 * h * dk];
+        for (b0, cb) in chunks(b, chunk_of(h, n)) {
+            let [q, k, v] = [0, 1, 2].map(|p| heads_of(x, dims, (b0, cb), 3, p));
+            let o = heads_of(out, dims, (b0, cb), 1, 0);
+            let d_o = heads_of(d_out, dims, (b0, cb), 1, 0);
+            let rows = &st.rows[b0 * h * n..(b0 + cb) * h * n];
+            let bias = st.bias.as_deref().map(|m| &m[b0 * n..(b0 + cb) * n]);
+            let g = attention_grads([&q, &k, &v], &o, rows, bias, d_o).map(contiguous);
+            let dst = &mut d_qkv[b0 * n * 3 * h * dk..(b0 + cb) * n * 3 * h * dk];
+            cpu::heads_last_into(
+                &[read(&g[0]), read(&g[1]), read(&g[2])],
+                [cb, n, h, dk],
+                dst,
+            );
+        }
+        grads.register::<Flex>(
+            parent.id,
+            from_values(d_qkv, Shape::new([b, n, 3 * h * dk])),
+        );
+    }
+}
+
+/// Attention of a packed projection on burn-flex without autodiff.
+pub(super) fn attention_packed_flex(
+    qkv: FlexTensor,
+    heads: usize,
+    bias: Option<Vec<f32>>,
+) -> FlexTensor {
+    let qkv = contiguous(qkv);
+    packed_forward(&qkv, packed_dims(&qkv, heads), bias.as_deref()).0
+}
+
+pub(super) fn attention_packed_autodiff(
+    qkv: FloatTensor<AdFlex>,
+    heads: usize,
+    bias: Option<Vec<f32>>,
+) -> FloatTensor<AdFlex> {
+    match PackedAttentionBackward
+        .prepare::<NoCheckpointing>([qkv.node()])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => {
+            let qkv = contiguous(qkv.primitive().clone());
+            let dims = packed_dims(&qkv, heads);
+            let (out, rows) = packed_forward(&qkv, dims, bias.as_deref());
+            let state = PackedAttentionState {
+                qkv,
+                out: out.clone(),
+                rows: Arc::new(rows),
+                bias: bias.map(Arc::new),
+                dims,
+            };
+            prep.finish(state, out)
+        }
+        OpsKind::UnTracked(prep) => {
+            prep.finish(attention_packed_flex(qkv.into_primitive(), heads, bias))
         }
     }
 }
