@@ -496,6 +496,41 @@ impl Fixture {
         })
     }
 
+    /// One relevance estimate on the frozen policy, alone (no context vector, no gaze head),
+    /// with `k` candidate blocks per view and `draws` flow draws in place of the config's, so
+    /// that one workload can be timed at every preset (#16 set its goal at `k = 2, draws = 1`).
+    ///
+    /// # Errors
+    /// Core errors when `k` exceeds the candidate set.
+    pub fn relevance_estimate(&self, k: usize, draws: usize) -> Result<impl FnMut() + '_> {
+        let spec = InterventionSpec {
+            k,
+            draws,
+            ..self.spec.clone()
+        };
+        spec.candidates
+            .sample(k, &mut ChaCha8Rng::seed_from_u64(0))?;
+        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed.wrapping_add(22));
+        Ok(move || {
+            let flows = (0..spec.draws)
+                .map(|_| {
+                    FlowSample::draw(self.batch_inf.actions.clone(), &self.cfg.policy, &mut rng)
+                })
+                .collect::<std::result::Result<Vec<_>, _>>()
+                .expect("flow draw of a validated config");
+            let relevance = estimate(
+                &self.frozen,
+                &self.batch_inf.obs,
+                &self.images,
+                &flows,
+                &spec,
+                &mut rng,
+            )
+            .expect("relevance of the fixture's batch");
+            sync(relevance.clean_tokens);
+        })
+    }
+
     /// A Stage III step (the alignment target `g_hat` from a freshly initialized, frozen gaze
     /// head; the gradient by PCGrad or by the plain sum; clip; AdamW). Each returned closure
     /// trains its own copy of the network.

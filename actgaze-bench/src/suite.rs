@@ -38,6 +38,12 @@ use crate::{Case, Fixture, MATMUL_N, Timing, alternate, matmul, matmul_gflops, m
 /// Episodes whose frames the simulator case renders per iteration.
 const SIM_EPISODES: usize = 16;
 
+/// The relevance workload timed at every size whatever its config says: `K` candidate blocks
+/// per view and `M` flow draws of the quick preset when #16 set its goal (the probe config's
+/// `[gaze]` still), so the ratio compares across presets and over time.
+const FIXED_K: usize = 2;
+const FIXED_DRAWS: usize = 1;
+
 /// Why the benchmark stopped (a twin that cannot run is a result, not an error).
 #[derive(Debug, thiserror::Error)]
 pub enum BenchError {
@@ -145,6 +151,10 @@ struct SizeResult {
     stage2: f64,
     relevance: f64,
     clean_forward: f64,
+    /// Median seconds: the relevance estimate alone at [`FIXED_K`] and [`FIXED_DRAWS`], and the
+    /// clean forward timed beside it.
+    relevance_fixed: f64,
+    clean_forward_fixed: f64,
     stage3_pcgrad: f64,
     stage3_plain: f64,
     inference_cached: f64,
@@ -176,6 +186,7 @@ impl SizeResult {
             "train_step_percent_of_matmul_gflops": 100.0 * self.gflops() / self.matmul_gflops(),
             "stage2_step_over_clean_forward": self.stage2 / self.clean_forward,
             "stage2_relevance_over_clean_forward": self.relevance / self.clean_forward,
+            "relevance_k2_m1_over_clean_forward": self.relevance_fixed / self.clean_forward_fixed,
             "stage3_pcgrad_over_plain": self.stage3_pcgrad / self.stage3_plain,
             "inference_uncached_over_cached": self.inference_uncached / self.inference_cached,
             "train_step_fused_over_decomposed": self.step_fused / self.step_decomposed,
@@ -374,6 +385,19 @@ fn finish(
     let measured = &parts[1.min(parts.len())..];
     let relevance = median(&measured.iter().map(|p| p.0).collect::<Vec<_>>());
 
+    let fixed = medians(&alternate(
+        &format!("{name}: relevance estimate at K = {FIXED_K}, M = {FIXED_DRAWS} vs clean forward"),
+        vec![
+            Case::new(
+                "relevance estimate",
+                fx.relevance_estimate(FIXED_K, FIXED_DRAWS)?,
+            ),
+            Case::new("clean forward", fx.clean_forward()),
+        ],
+        rounds,
+        iters,
+    ));
+
     let s3 = medians(&alternate(
         &format!("{name}: Stage III step, PCGrad vs plain sum"),
         vec![
@@ -406,6 +430,8 @@ fn finish(
         stage2: s2[0],
         relevance,
         clean_forward: s2[1],
+        relevance_fixed: fixed[0],
+        clean_forward_fixed: fixed[1],
         stage3_pcgrad: s3[0],
         stage3_plain: s3[1],
         inference_cached: inf[0],
@@ -537,6 +563,9 @@ fn print_table(results: &[SizeResult], sim: (f64, f64), machine: &str, selected:
         }),
         ("  ratio relevance estimate / clean forward", |r| {
             cell(r.relevance / r.clean_forward, "x")
+        }),
+        ("relevance estimate at K = 2, M = 1 / clean forward", |r| {
+            cell(r.relevance_fixed / r.clean_forward_fixed, "x")
         }),
         ("Stage III step, PCGrad (ms)", |r| {
             cell(r.stage3_pcgrad * 1e3, "")
