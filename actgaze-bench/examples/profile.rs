@@ -8,7 +8,8 @@
 //! ```
 //!
 //! Steps: `stage1` (a Stage I step with the config's micro-batches), `stage1-whole` (the same
-//! batch in one piece), `stage2` (relevance estimate and gaze-head step), `stage3` (PCGrad),
+//! batch in one piece), `stage1-cached` (a Stage I step with the ViT frozen, from cached vision
+//! tokens, as the quick preset trains), `stage2` (relevance estimate and gaze-head step), `stage3` (PCGrad),
 //! `forward` (a clean inference forward pass). The fixture is built before the loop, so the
 //! profile is dominated by the step.
 
@@ -24,7 +25,8 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
-    let usage = "usage: profile stage1|stage1-whole|stage2|stage3|forward [CONFIG] [SECONDS]";
+    let usage =
+        "usage: profile stage1|stage1-whole|stage1-cached|stage2|stage3|forward [CONFIG] [SECONDS]";
     let which = args.get(1).ok_or(usage)?.clone();
     let config = args.get(2).map_or("configs/quick.toml", String::as_str);
     let seconds: f64 = args.get(3).map_or(Ok(20.0), |s| s.parse())?;
@@ -39,6 +41,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 let _ = s();
             })
         }
+        "stage1-cached" => Box::new(fx.stage1_frozen_step(true)?),
         "stage3" => Box::new(fx.stage3_step(true)?),
         "forward" => Box::new(fx.clean_forward()),
         _ => return Err(usage.into()),
