@@ -171,13 +171,7 @@ pub(crate) fn attention(
     v: Tensor<4>,
     key_padding: Option<Tensor<2, Bool>>,
 ) -> Tensor<4> {
-    let bias = key_padding.map(|m| {
-        m.float()
-            .mul_scalar(crate::attention::MASKED_SCORE)
-            .without_autodiff()
-            .try_into_vec_as::<f32>()
-            .expect("an f32 mask")
-    });
+    let bias = key_padding.map(key_bias);
     if route(&q.device()) == Route::Flex {
         return Tensor::from_primitive::<Flex>(ops::attention_flex(
             flex(q),
@@ -204,17 +198,23 @@ pub(crate) fn attention_packed(
     heads: usize,
     key_padding: Option<Tensor<2, Bool>>,
 ) -> Tensor<3> {
-    let bias = key_padding.map(|m| {
-        m.float()
-            .mul_scalar(crate::attention::MASKED_SCORE)
-            .without_autodiff()
-            .try_into_vec_as::<f32>()
-            .expect("an f32 mask")
-    });
+    let bias = key_padding.map(key_bias);
     if route(&qkv.device()) == Route::Flex {
         return Tensor::from_primitive::<Flex>(ops::attention_packed_flex(flex(qkv), heads, bias));
     }
     Tensor::from_primitive::<AdFlex>(ops::attention_packed_autodiff(ad(qkv), heads, bias))
+}
+
+/// The additive score bias of a key-padding mask `[batch, n]` on the host: [`MASKED_SCORE`]
+/// at padding keys, 0 elsewhere.
+///
+/// [`MASKED_SCORE`]: crate::attention::MASKED_SCORE
+fn key_bias(mask: Tensor<2, Bool>) -> Vec<f32> {
+    mask.float()
+        .mul_scalar(crate::attention::MASKED_SCORE)
+        .without_autodiff()
+        .try_into_vec_as::<f32>()
+        .expect("an f32 mask")
 }
 
 fn lift<const D: usize>(t: Tensor<D>) -> Tensor<D> {
@@ -291,26 +291,36 @@ mod tests {
         assert!("fast".parse::<Kernels>().is_err());
     }
 
+    /// The packed op's output and the gradient of `qkv` under the loss `sum(out * w)`, fused or
+    /// from burn's ops.
+    fn packed_run(
+        fused: bool,
+        qkv: &Tensor<3>,
+        w: &Tensor<3>,
+        heads: usize,
+        key_padding: Option<Tensor<2, Bool>>,
+    ) -> (Vec<f32>, Vec<f32>) {
+        use crate::attention::{attention_packed, attention_packed_decomposed};
+        let x = qkv.clone().detach().require_grad();
+        let out = if fused {
+            attention_packed(x.clone(), heads, key_padding)
+        } else {
+            attention_packed_decomposed(x.clone(), heads, key_padding)
+        };
+        let value = to_vec(out.clone());
+        let grads = (out * w.clone()).sum().backward();
+        (value, to_vec(x.grad(&grads).expect("a gradient")))
+    }
+
     #[test]
     fn packed_attention_over_several_batch_chunks_equals_the_decomposed_op() {
-        use crate::attention::{attention_packed, attention_packed_decomposed};
         // 520 keys: one batch element's scores are over 1 MiB, so each element is its own chunk
         // (`ops::chunk_of`), and the masks and row statistics are sliced per chunk.
         let (b, n, h, dk) = (3, 520, 1, 3);
         let qkv = random([b, n, 3 * h * dk], 7, 1.0);
         let w = random([b, n, h * dk], 8, 1.0);
         let m = Some(mask(b, n, 0x0F0F_00FF_1234_5678));
-        let run = |fused: bool| {
-            let x = qkv.clone().detach().require_grad();
-            let out = if fused {
-                attention_packed(x.clone(), h, m.clone())
-            } else {
-                attention_packed_decomposed(x.clone(), h, m.clone())
-            };
-            let value = to_vec(out.clone());
-            let grads = (out * w.clone()).sum().backward();
-            (value, to_vec(x.grad(&grads).expect("a gradient")))
-        };
+        let run = |fused| packed_run(fused, &qkv, &w, h, m.clone());
         let ((v, g), (v_ref, g_ref)) = (run(true), run(false));
         assert!(rel_diff(&v, &v_ref) < 2e-6, "output");
         assert!(rel_diff(&g, &g_ref) < 2e-5, "gradient of qkv");
@@ -362,17 +372,7 @@ mod tests {
             let qkv = random([b, n, 3 * h * dk], seed, 1.0);
             let w = random([b, n, h * dk], seed + 1, 1.0);
             let m = masked.then(|| mask(b, n, bits));
-            let run = |fused: bool| {
-                let x = qkv.clone().detach().require_grad();
-                let out = if fused {
-                    attention_packed(x.clone(), h, m.clone())
-                } else {
-                    attention_packed_decomposed(x.clone(), h, m.clone())
-                };
-                let value = to_vec(out.clone());
-                let grads = (out * w.clone()).sum().backward();
-                (value, to_vec(x.grad(&grads).expect("a gradient")))
-            };
+            let run = |fused| packed_run(fused, &qkv, &w, h, m.clone());
             let ((v, g), (v_ref, g_ref)) = (run(true), run(false));
             prop_assert!(rel_diff(&v, &v_ref) < 2e-6, "output");
             let d = rel_diff(&g, &g_ref);
