@@ -43,8 +43,8 @@ use actgaze_train::grads::clip_global_norm;
 use actgaze_train::parallel::refine_grads;
 use actgaze_train::policy_stage::Alignment;
 use actgaze_train::relevance::{
-    InterventionSpec, VariantPath, blurred_changes, blurred_views, estimate, masked_changes,
-    sample_candidates, variant_losses,
+    InterventionSpec, Relevance, VariantPath, blurred_changes, blurred_views, estimate,
+    masked_changes, sample_candidates, variant_losses,
 };
 use actgaze_train::schedule::learning_rate;
 use actgaze_train::stage_loop::make_optimizer;
@@ -430,6 +430,24 @@ impl Fixture {
         })
     }
 
+    /// One relevance estimate of the fixture's batch on the frozen policy under `spec`, with
+    /// `spec.draws` fresh flow draws from `rng`.
+    fn estimate_once(&self, spec: &InterventionSpec, rng: &mut ChaCha8Rng) -> Relevance {
+        let flows = (0..spec.draws)
+            .map(|_| FlowSample::draw(self.batch_inf.actions.clone(), &self.cfg.policy, rng))
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .expect("flow draw of a validated config");
+        estimate(
+            &self.frozen,
+            &self.batch_inf.obs,
+            &self.images,
+            &flows,
+            spec,
+            rng,
+        )
+        .expect("relevance of the fixture's batch")
+    }
+
     /// A clean forward pass (`net.loss` on the inference device).
     pub fn clean_forward(&self) -> impl FnMut() + '_ {
         move || {
@@ -457,21 +475,7 @@ impl Fixture {
         let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed.wrapping_add(21));
         Ok(move || {
             let t0 = Instant::now();
-            let flows = (0..self.spec.draws)
-                .map(|_| {
-                    FlowSample::draw(self.batch_inf.actions.clone(), &self.cfg.policy, &mut rng)
-                })
-                .collect::<std::result::Result<Vec<_>, _>>()
-                .expect("flow draw of a validated config");
-            let relevance = estimate(
-                &self.frozen,
-                &self.batch_inf.obs,
-                &self.images,
-                &flows,
-                &self.spec,
-                &mut rng,
-            )
-            .expect("relevance of the fixture's batch");
+            let relevance = self.estimate_once(&self.spec, &mut rng);
             let prefix = self
                 .frozen
                 .prefix_from_tokens(
@@ -512,21 +516,7 @@ impl Fixture {
             .sample(k, &mut ChaCha8Rng::seed_from_u64(0))?;
         let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed.wrapping_add(22));
         Ok(move || {
-            let flows = (0..spec.draws)
-                .map(|_| {
-                    FlowSample::draw(self.batch_inf.actions.clone(), &self.cfg.policy, &mut rng)
-                })
-                .collect::<std::result::Result<Vec<_>, _>>()
-                .expect("flow draw of a validated config");
-            let relevance = estimate(
-                &self.frozen,
-                &self.batch_inf.obs,
-                &self.images,
-                &flows,
-                &spec,
-                &mut rng,
-            )
-            .expect("relevance of the fixture's batch");
+            let relevance = self.estimate_once(&spec, &mut rng);
             sync(relevance.clean_tokens);
         })
     }

@@ -573,15 +573,9 @@ pub fn heads_first(x: &[f32], [b, n, h, dk]: [usize; 4], parts: usize, part: usi
     out
 }
 
-/// The inverse of [`heads_first`] for all parts at once: `parts[p]` is `[b, h, n, dk]`, the
-/// result `[b, n, parts.len(), h, dk]` (row-major `[b, n, parts.len() * h * dk]`).
-pub fn heads_last(parts: &[&[f32]], dims @ [b, n, h, dk]: [usize; 4]) -> Vec<f32> {
-    let mut out = vec![0.0; b * n * parts.len() * h * dk];
-    heads_last_into(parts, dims, &mut out);
-    out
-}
-
-/// [`heads_last`] into `out`, which holds exactly `b * n * parts.len() * h * dk` values.
+/// The inverse of [`heads_first`] for all parts at once: `parts[p]` is `[b, h, n, dk]`, `out`
+/// is `[b, n, parts.len(), h, dk]` (row-major `[b, n, parts.len() * h * dk]`) and holds exactly
+/// that many values.
 pub fn heads_last_into(parts: &[&[f32]], [b, n, h, dk]: [usize; 4], out: &mut [f32]) {
     let count = parts.len();
     for p in parts {
@@ -806,7 +800,9 @@ mod tests {
             }
         }
         let refs: Vec<&[f32]> = parts.iter().map(Vec::as_slice).collect();
-        assert_eq!(heads_last(&refs, dims), x);
+        let mut back = vec![0.0; x.len()];
+        heads_last_into(&refs, dims, &mut back);
+        assert_eq!(back, x);
         assert!(heads_first(&[], [0, 3, 2, 1], 3, 0).is_empty());
     }
 
