@@ -43,8 +43,8 @@ use actgaze_train::grads::clip_global_norm;
 use actgaze_train::parallel::refine_grads;
 use actgaze_train::policy_stage::Alignment;
 use actgaze_train::relevance::{
-    InterventionSpec, Relevance, VariantPath, blurred_changes, blurred_views, estimate,
-    masked_changes, sample_candidates, variant_losses,
+    EstimateOptions, InterventionSpec, Relevance, VariantPath, blurred_changes, blurred_views,
+    estimate_with, masked_changes, sample_candidates, variant_losses,
 };
 use actgaze_train::schedule::learning_rate;
 use actgaze_train::stage_loop::make_optimizer;
@@ -290,6 +290,9 @@ pub struct Fixture {
     pub flow_train: FlowSample,
     /// A flow draw for `batch_inf`.
     pub flow_inf: FlowSample,
+    /// The frozen policy's vision tokens of `batch_inf`, as a run's token cache holds them once
+    /// Stage I has drawn the frames (`actgaze_train::token_cache`).
+    pub clean_tokens: Tensor<3>,
     /// Stage II's interventions.
     pub spec: InterventionSpec,
     /// The gaze head.
@@ -324,6 +327,7 @@ impl Fixture {
         let batch_inf = data.batch(&frames, &device)?;
         let flow_train = FlowSample::draw(batch_train.actions.clone(), &cfg.policy, &mut rng)?;
         let flow_inf = FlowSample::draw(batch_inf.actions.clone(), &cfg.policy, &mut rng)?;
+        let clean_tokens = frozen.encode_vision(batch_inf.obs.images.clone())?;
         let spec =
             InterventionSpec::from_config(&cfg.gaze, cfg.sim.image_side, data.mean_colour())?;
         let head_cfg =
@@ -342,6 +346,7 @@ impl Fixture {
             batch_inf,
             flow_train,
             flow_inf,
+            clean_tokens,
             spec,
             head_cfg,
         })
@@ -431,19 +436,30 @@ impl Fixture {
     }
 
     /// One relevance estimate of the fixture's batch on the frozen policy under `spec`, with
-    /// `spec.draws` fresh flow draws from `rng`.
-    fn estimate_once(&self, spec: &InterventionSpec, rng: &mut ChaCha8Rng) -> Relevance {
+    /// `spec.draws` fresh flow draws from `rng`; its clean tokens from [`Fixture::clean_tokens`]
+    /// (as Stage II reads them from the run's token cache) when `cached`, else encoded.
+    fn estimate_once(
+        &self,
+        spec: &InterventionSpec,
+        rng: &mut ChaCha8Rng,
+        cached: bool,
+    ) -> Relevance {
         let flows = (0..spec.draws)
             .map(|_| FlowSample::draw(self.batch_inf.actions.clone(), &self.cfg.policy, rng))
             .collect::<std::result::Result<Vec<_>, _>>()
             .expect("flow draw of a validated config");
-        estimate(
+        let mut options = EstimateOptions::for_net(&self.frozen);
+        if cached {
+            options.clean_tokens = Some(self.clean_tokens.clone());
+        }
+        estimate_with(
             &self.frozen,
             &self.batch_inf.obs,
             &self.images,
             &flows,
             spec,
             rng,
+            options,
         )
         .expect("relevance of the fixture's batch")
     }
@@ -460,8 +476,9 @@ impl Fixture {
     }
 
     /// A Stage II step: the counterfactual relevance estimate on the frozen policy (with the
-    /// context vector), then the gaze head's forward, backward and step. Each call returns the
-    /// seconds of its two parts, `(relevance estimate, head)`.
+    /// context vector; the clean tokens from the run's token cache, as Stage II reads them), then
+    /// the gaze head's forward, backward and step. Each call returns the seconds of its two
+    /// parts, `(relevance estimate, head)`.
     ///
     /// # Errors
     /// Gaze head errors.
@@ -475,7 +492,7 @@ impl Fixture {
         let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed.wrapping_add(21));
         Ok(move || {
             let t0 = Instant::now();
-            let relevance = self.estimate_once(&self.spec, &mut rng);
+            let relevance = self.estimate_once(&self.spec, &mut rng, true);
             let prefix = self
                 .frozen
                 .prefix_from_tokens(
@@ -502,11 +519,17 @@ impl Fixture {
 
     /// One relevance estimate on the frozen policy, alone (no context vector, no gaze head),
     /// with `k` candidate blocks per view and `draws` flow draws in place of the config's, so
-    /// that one workload can be timed at every preset (#16 set its goal at `k = 2, draws = 1`).
+    /// that one workload can be timed at every preset (#16 set its goal at `k = 2, draws = 1`);
+    /// the clean tokens from the token cache when `cached`, else encoded.
     ///
     /// # Errors
     /// Core errors when `k` exceeds the candidate set.
-    pub fn relevance_estimate(&self, k: usize, draws: usize) -> Result<impl FnMut() + '_> {
+    pub fn relevance_estimate(
+        &self,
+        k: usize,
+        draws: usize,
+        cached: bool,
+    ) -> Result<impl FnMut() + '_> {
         let spec = InterventionSpec {
             k,
             draws,
@@ -516,7 +539,7 @@ impl Fixture {
             .sample(k, &mut ChaCha8Rng::seed_from_u64(0))?;
         let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed.wrapping_add(22));
         Ok(move || {
-            let relevance = self.estimate_once(&spec, &mut rng);
+            let relevance = self.estimate_once(&spec, &mut rng, cached);
             sync(relevance.clean_tokens);
         })
     }
@@ -542,7 +565,7 @@ impl Fixture {
         let mut optim: ModuleOptimizer = make_optimizer(o);
         Ok(move || {
             let g_hat = align
-                .g_hat(&self.batch_train.obs, &self.train_device)
+                .g_hat(&self.batch_train.obs, None, &self.train_device)
                 .expect("g_hat of the fixture's batch");
             let grads = refine_grads(
                 &net,

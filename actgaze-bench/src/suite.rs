@@ -151,9 +151,10 @@ struct SizeResult {
     stage2: f64,
     relevance: f64,
     clean_forward: f64,
-    /// Median seconds: the relevance estimate alone at [`FIXED_K`] and [`FIXED_DRAWS`], and the
-    /// clean forward timed beside it.
+    /// Median seconds: the relevance estimate alone at [`FIXED_K`] and [`FIXED_DRAWS`], its clean
+    /// tokens encoded and read from the token cache, and the clean forward timed beside them.
     relevance_fixed: f64,
+    relevance_fixed_cached: f64,
     clean_forward_fixed: f64,
     stage3_pcgrad: f64,
     stage3_plain: f64,
@@ -187,6 +188,8 @@ impl SizeResult {
             "stage2_step_over_clean_forward": self.stage2 / self.clean_forward,
             "stage2_relevance_over_clean_forward": self.relevance / self.clean_forward,
             "relevance_k2_m1_over_clean_forward": self.relevance_fixed / self.clean_forward_fixed,
+            "relevance_k2_m1_cached_clean_over_clean_forward":
+                self.relevance_fixed_cached / self.clean_forward_fixed,
             "stage3_pcgrad_over_plain": self.stage3_pcgrad / self.stage3_plain,
             "inference_uncached_over_cached": self.inference_uncached / self.inference_cached,
             "train_step_fused_over_decomposed": self.step_fused / self.step_decomposed,
@@ -216,6 +219,9 @@ impl SizeResult {
                 "stage2_step": ms(self.stage2),
                 "stage2_relevance": ms(self.relevance),
                 "clean_forward": ms(self.clean_forward),
+                "relevance_k2_m1": ms(self.relevance_fixed),
+                "relevance_k2_m1_cached_clean": ms(self.relevance_fixed_cached),
+                "clean_forward_beside_k2_m1": ms(self.clean_forward_fixed),
                 "stage3_pcgrad": ms(self.stage3_pcgrad),
                 "stage3_plain": ms(self.stage3_plain),
                 "inference_b1_cached": ms(self.inference_cached),
@@ -389,8 +395,12 @@ fn finish(
         &format!("{name}: relevance estimate at K = {FIXED_K}, M = {FIXED_DRAWS} vs clean forward"),
         vec![
             Case::new(
-                "relevance estimate",
-                fx.relevance_estimate(FIXED_K, FIXED_DRAWS)?,
+                "relevance estimate, clean views encoded",
+                fx.relevance_estimate(FIXED_K, FIXED_DRAWS, false)?,
+            ),
+            Case::new(
+                "relevance estimate, clean tokens cached",
+                fx.relevance_estimate(FIXED_K, FIXED_DRAWS, true)?,
             ),
             Case::new("clean forward", fx.clean_forward()),
         ],
@@ -431,7 +441,8 @@ fn finish(
         relevance,
         clean_forward: s2[1],
         relevance_fixed: fixed[0],
-        clean_forward_fixed: fixed[1],
+        relevance_fixed_cached: fixed[1],
+        clean_forward_fixed: fixed[2],
         stage3_pcgrad: s3[0],
         stage3_plain: s3[1],
         inference_cached: inf[0],
@@ -566,6 +577,9 @@ fn print_table(results: &[SizeResult], sim: (f64, f64), machine: &str, selected:
         }),
         ("relevance estimate at K = 2, M = 1 / clean forward", |r| {
             cell(r.relevance_fixed / r.clean_forward_fixed, "x")
+        }),
+        ("  the same, clean tokens from the cache", |r| {
+            cell(r.relevance_fixed_cached / r.clean_forward_fixed, "x")
         }),
         ("Stage III step, PCGrad (ms)", |r| {
             cell(r.stage3_pcgrad * 1e3, "")

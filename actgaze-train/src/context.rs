@@ -79,6 +79,9 @@ pub struct TrainContext {
     /// Stop with [`TrainError::Interrupted`] right after the resume checkpoint of this step, as
     /// if the process had been killed there (for tests of `--resume`).
     pub interrupt_after: Option<usize>,
+    /// The frozen ViT's tokens per frame, shared by the stages that read them
+    /// ([`crate::token_cache::TokenCache::shared`]); `None` until a stage makes it.
+    pub vision_tokens: Option<crate::token_cache::SharedTokenCache>,
 }
 
 impl TrainContext {
@@ -212,6 +215,7 @@ impl TrainContext {
             resume,
             verbose,
             interrupt_after: None,
+            vision_tokens: None,
         })
     }
 

@@ -156,7 +156,8 @@ impl Method for JointMethod {
         let JointModels { policy, head } = m;
         // 1-2: relevance under the current policy, then one head step.
         let current = policy.model.valid();
-        let rb = relevance_batch(ctx, &current, &self.spec, at.frames, rng)?;
+        // The joint ablation keeps no token cache: it encodes the clean views at every step.
+        let rb = relevance_batch(ctx, &current, &self.spec, at.frames, None, rng)?;
         let out = gaze_loss(&head.model, &self.spec, &rb, self.camera_mass_weight)?;
         let gaze_value = ScalarF32::into_scalar_f32(out.loss.clone());
         at.finite("gaze loss", gaze_value)?;

@@ -38,7 +38,7 @@ use crate::metrics::MetricLine;
 use crate::parallel::{StepInput, refine_grads};
 use crate::stage_loop::{Begin, Method, StepAt, StepOutput, Trainee, Validated, make_optimizer};
 use crate::state::{PolicySaver, TrainerState, start_or_resume};
-use crate::token_cache::TokenCache;
+use crate::token_cache::{SharedTokenCache, TokenCache, lock};
 
 /// Validation frames per pass (spread evenly over the validation episodes).
 pub const VAL_FRAMES: usize = 128;
@@ -133,11 +133,6 @@ fn policy_grads(
     })
 }
 
-/// The cache, whichever thread poisoned it (a panic there has already failed the run).
-fn lock(cache: &Mutex<TokenCache>) -> std::sync::MutexGuard<'_, TokenCache> {
-    cache.lock().unwrap_or_else(|e| e.into_inner())
-}
-
 /// The checkpoint contents of this run's policy (config, tokenizer, statistics).
 pub fn policy_contents(ctx: &TrainContext, config: &PolicyNetConfig) -> CheckpointContents {
     CheckpointContents {
@@ -181,13 +176,24 @@ impl Alignment {
     }
 
     /// `g_hat` `[B, V * 256]` of a training batch, computed on the inference device and returned
-    /// as a constant on `device`.
+    /// as a constant on `device`. `tokens` are the frozen policy's vision tokens of `obs` on the
+    /// inference device when the caller has them (a run's token cache); `None` encodes the
+    /// images.
     ///
     /// # Errors
     /// Policy and gaze errors.
-    pub fn g_hat(&self, obs: &Observation, device: &Device) -> Result<Tensor<2>> {
-        let images = obs.images.clone().without_autodiff();
-        let tokens = self.frozen.encode_vision(images)?;
+    pub fn g_hat(
+        &self,
+        obs: &Observation,
+        tokens: Option<Tensor<3>>,
+        device: &Device,
+    ) -> Result<Tensor<2>> {
+        let tokens = match tokens {
+            Some(t) => t,
+            None => self
+                .frozen
+                .encode_vision(obs.images.clone().without_autodiff())?,
+        };
         let inner = TokenObservation {
             vision_tokens: tokens.clone(),
             state: obs.state.clone().without_autodiff(),
@@ -259,9 +265,12 @@ pub struct PolicyMethod<'a> {
     eps_act: Option<f32>,
     align: Option<&'a Alignment>,
     saver: PolicySaver,
-    /// The frozen ViT's tokens per frame (`stage1.freeze_vision` with a cache budget), made
-    /// when the stage starts.
-    cache: Option<Mutex<TokenCache>>,
+    /// The frozen ViT's tokens per frame (`stage1.freeze_vision` with a cache budget), the
+    /// run's shared cache, taken when the stage starts.
+    cache: Option<SharedTokenCache>,
+    /// Whether Stage III's frozen policy has the cache's ViT, so that `g_hat` reads the cached
+    /// tokens too.
+    align_cached: bool,
 }
 
 impl<'a> PolicyMethod<'a> {
@@ -320,13 +329,14 @@ impl<'a> PolicyMethod<'a> {
             align,
             saver: PolicySaver(policy_contents(ctx, &ctx.policy_config())),
             cache: None,
+            align_cached: false,
         }
     }
 }
 
 impl PolicyMethod<'_> {
     /// Frames whose frozen-ViT tokens the stage has cached, `None` when it runs without a
-    /// cache ([`TokenCache::for_stage`]).
+    /// cache ([`TokenCache::shared`]).
     pub fn cached_frames(&self) -> Option<usize> {
         self.cache.as_ref().map(|c| lock(c).len())
     }
@@ -344,8 +354,14 @@ impl Method for PolicyMethod<'_> {
     }
 
     fn start(&mut self, ctx: &mut TrainContext) -> Result<Begin<Self::Models>> {
-        self.cache = TokenCache::for_stage(ctx, ctx.verbose);
-        start_policy(ctx, &self.saver, self.stage, &self.optim, &self.init)
+        let begin = start_policy(ctx, &self.saver, self.stage, &self.optim, &self.init)?;
+        let verbose = ctx.verbose;
+        self.cache = TokenCache::shared(ctx, &begin.models.model, verbose);
+        self.align_cached = match (&self.cache, self.align) {
+            (Some(cache), Some(align)) => lock(cache).made_by(&align.frozen),
+            _ => false,
+        };
+        Ok(begin)
     }
 
     fn step(
@@ -372,7 +388,19 @@ impl Method for PolicyMethod<'_> {
             )),
         };
         let align = match self.align {
-            Some(a) => Some((a, a.g_hat(&batch.obs, &train_device)?)),
+            Some(a) => {
+                let frozen_tokens = match &self.cache {
+                    Some(cache) if self.align_cached => Some(lock(cache).tokens(
+                        &at.ctx.data,
+                        || a.frozen.clone(),
+                        &at.ctx.device,
+                        at.frames,
+                        &at.ctx.device,
+                    )?),
+                    _ => None,
+                };
+                Some((a, a.g_hat(&batch.obs, frozen_tokens, &train_device)?))
+            }
             None => None,
         };
         let (grads, value, aligned) = match &tokens {
@@ -402,7 +430,7 @@ impl Method for PolicyMethod<'_> {
     }
 
     fn validate(&self, ctx: &TrainContext, t: &Self::Models) -> Result<Validated> {
-        Ok(cached_validation_loss(ctx, &t.model.valid(), self.cache.as_ref())?.into())
+        Ok(cached_validation_loss(ctx, &t.model.valid(), self.cache.as_deref())?.into())
     }
 
     fn stop(&self, val_loss: f32) -> bool {

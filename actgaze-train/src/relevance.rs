@@ -97,6 +97,27 @@ pub enum VariantPath {
     FullPrefix,
 }
 
+/// How [`estimate_with`] runs.
+#[derive(Debug, Clone)]
+pub struct EstimateOptions {
+    /// How the action expert scores the variants.
+    pub path: VariantPath,
+    /// The clean frames' vision tokens `[B, V * 256, D]`, made by the same frozen ViT (a run's
+    /// [`crate::token_cache`]); the estimate then encodes only the blurred views. `None`
+    /// encodes the clean views too.
+    pub clean_tokens: Option<Tensor<3>>,
+}
+
+impl EstimateOptions {
+    /// The faster path `net` allows, the clean views encoded.
+    pub fn for_net(net: &PolicyNet) -> Self {
+        EstimateOptions {
+            path: VariantPath::for_net(net),
+            clean_tokens: None,
+        }
+    }
+}
+
 impl VariantPath {
     /// The faster path the network allows.
     pub fn for_net(net: &PolicyNet) -> Self {
@@ -308,11 +329,12 @@ pub fn estimate(
         flows,
         spec,
         rng,
-        VariantPath::for_net(net),
+        EstimateOptions::for_net(net),
     )
 }
 
-/// [`estimate`] by a chosen [`VariantPath`].
+/// [`estimate`] with chosen [`EstimateOptions`]: a [`VariantPath`], and clean tokens a cache
+/// already holds.
 ///
 /// # Errors
 /// Policy and intervention errors.
@@ -325,8 +347,9 @@ pub fn estimate_with(
     flows: &[FlowSample],
     spec: &InterventionSpec,
     rng: &mut impl Rng,
-    path: VariantPath,
+    options: EstimateOptions,
 ) -> Result<Relevance> {
+    let EstimateOptions { path, clean_tokens } = options;
     let b = images.len();
     let views = net.views();
     let [_, _, _, side, _] = obs.images.dims();
@@ -346,7 +369,11 @@ pub fn estimate_with(
                 flows.iter().map(|f| slice_flow(f, start, len)).collect(),
             )
         };
-        let clean = net.encode_vision(o.images.clone())?;
+        let clean = match &clean_tokens {
+            Some(t) if whole => t.clone(),
+            Some(t) => t.clone().narrow(0, start, len),
+            None => net.encode_vision(o.images.clone())?,
+        };
         let range = start..start + len;
         let blurred = blurred_views(
             &images[range.clone()],

@@ -20,9 +20,10 @@ use crate::data::FrameRef;
 use crate::error::Result;
 use crate::metrics::MetricLine;
 use crate::parallel::ScalarF32;
-use crate::relevance::{InterventionSpec, Relevance, estimate};
+use crate::relevance::{EstimateOptions, InterventionSpec, Relevance, estimate_with};
 use crate::stage_loop::{Begin, Method, StepAt, StepOutput, Trainee, Validated, make_optimizer};
 use crate::state::{GazeSaver, TrainerState, start_or_resume};
+use crate::token_cache::{SharedTokenCache, TokenCache, lock};
 
 /// Frames of the fixed validation batch of Stage II.
 pub const VAL_FRAMES: usize = 32;
@@ -53,7 +54,8 @@ pub struct RelevanceBatch {
     pub context: burn::tensor::Tensor<2>,
 }
 
-/// Estimates the relevance of `frames` with the frozen `policy`.
+/// Estimates the relevance of `frames` with the frozen `policy`, its clean vision tokens read
+/// from (and added to) `cache` when one is given: a cache of `policy`'s own ViT.
 ///
 /// # Errors
 /// Data, policy and intervention errors.
@@ -62,6 +64,7 @@ pub fn relevance_batch(
     policy: &PolicyNet,
     spec: &InterventionSpec,
     frames: &[FrameRef],
+    cache: Option<&SharedTokenCache>,
     rng: &mut ChaCha8Rng,
 ) -> Result<RelevanceBatch> {
     let batch = ctx.data.batch(frames, &ctx.device)?;
@@ -69,7 +72,17 @@ pub fn relevance_batch(
     let flows = (0..spec.draws)
         .map(|_| FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, rng))
         .collect::<std::result::Result<Vec<_>, _>>()?;
-    let relevance = estimate(policy, &batch.obs, &images, &flows, spec, rng)?;
+    let mut options = EstimateOptions::for_net(policy);
+    if let Some(cache) = cache {
+        options.clean_tokens = Some(lock(cache).tokens(
+            &ctx.data,
+            || policy.clone(),
+            &ctx.device,
+            frames,
+            &ctx.device,
+        )?);
+    }
+    let relevance = estimate_with(policy, &batch.obs, &images, &flows, spec, rng, options)?;
     let prefix =
         policy.prefix_from_tokens(&batch.obs.with_tokens(relevance.clean_tokens.clone()))?;
     Ok(RelevanceBatch {
@@ -256,6 +269,8 @@ pub struct GazeMethod {
     camera_mass_weight: f32,
     /// The fixed validation batch (built after the head's initialization, in [`Method::start`]).
     val: Option<Validation>,
+    /// The run's cache of the frozen policy's vision tokens, taken in [`Method::start`].
+    cache: Option<SharedTokenCache>,
 }
 
 impl GazeMethod {
@@ -281,6 +296,7 @@ impl GazeMethod {
             spec: intervention_spec(ctx)?,
             camera_mass_weight: ctx.cfg.gaze.camera_mass_weight,
             val: None,
+            cache: None,
         })
     }
 }
@@ -298,6 +314,10 @@ impl Method for GazeMethod {
 
     fn start(&mut self, ctx: &mut TrainContext) -> Result<Begin<Self::Models>> {
         let start = start_head(ctx, &self.stage.name(), &self.optim)?;
+        if self.policy_ad.is_none() {
+            let verbose = ctx.verbose;
+            self.cache = TokenCache::shared(ctx, &self.policy, verbose);
+        }
         // A fixed validation batch: the same frames, candidates and (t, noise) at every pass.
         let val_frames = ctx.data.val_subset(VAL_FRAMES);
         let mut val_rng = ChaCha8Rng::seed_from_u64(ctx.cfg.seed ^ 0x5EED_0000_0000_0002);
@@ -307,6 +327,7 @@ impl Method for GazeMethod {
                 &self.policy,
                 &self.spec,
                 &val_frames,
+                self.cache.as_ref(),
                 &mut val_rng,
             )?),
             Some(_) => {
@@ -327,7 +348,14 @@ impl Method for GazeMethod {
         let ctx = at.ctx;
         let (loss, terms) = match &self.policy_ad {
             None => {
-                let batch = relevance_batch(ctx, &self.policy, &self.spec, at.frames, rng)?;
+                let batch = relevance_batch(
+                    ctx,
+                    &self.policy,
+                    &self.spec,
+                    at.frames,
+                    self.cache.as_ref(),
+                    rng,
+                )?;
                 let targets = gaze_targets(&batch.relevance, &self.spec)?;
                 let (candidate_floor, camera_floor) = targets.entropy_floors();
                 let out = gaze_loss_on(

@@ -13,12 +13,22 @@
 //!
 //! A frame is encoded alone, so its tokens depend only on the frame and the frozen weights:
 //! not on which step first drew it, the thread count, or where an interrupted run resumed.
+//!
+//! One cache serves the whole run ([`TokenCache::shared`]): it is keyed by a fingerprint of the
+//! ViT's weights, and every later stage whose network has the same ViT (the base
+//! continuation, Stage II's frozen policy, Stage III and its `g_hat`) reads the tokens Stage I
+//! encoded instead of encoding the frames again. A network with another ViT starts a new cache.
+//! On burn-flex the ViT's tokens of a frame do not depend on the batch it is encoded in (on this
+//! machine they are the same to the bit at batch 1, 2, 4, 8 and 16), so reading them from the
+//! cache gives the numbers that encoding the batch gives.
 
 use std::collections::HashMap;
-use std::sync::Mutex;
+use std::hash::Hasher;
+use std::sync::{Arc, Mutex};
 
 use actgaze_core::PATCHES_PER_VIEW;
 use actgaze_policy::PolicyNet;
+use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::context::TrainContext;
@@ -29,6 +39,8 @@ use crate::parallel::run_parts;
 /// Host copies of a frozen ViT's tokens, one entry per frame.
 #[derive(Debug)]
 pub struct TokenCache {
+    /// [`vit_fingerprint`] of the ViT that made the tokens.
+    fingerprint: u64,
     /// `views * 256`.
     tokens: usize,
     /// `d_vision`.
@@ -36,19 +48,54 @@ pub struct TokenCache {
     slots: HashMap<FrameRef, Vec<f32>>,
 }
 
+/// A cache shared by the stages of a run.
+pub type SharedTokenCache = Arc<Mutex<TokenCache>>;
+
+/// Hashes every float parameter of a module, bit for bit, in visiting order.
+struct Fingerprint(std::collections::hash_map::DefaultHasher);
+
+impl ModuleVisitor for Fingerprint {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let value = param.val();
+        for d in value.dims() {
+            self.0.write_usize(d);
+        }
+        for v in value
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("f32 parameters")
+        {
+            self.0.write_u32(v.to_bits());
+        }
+    }
+}
+
+/// A hash of `net`'s ViT weights (shapes and bits): two networks with the same fingerprint
+/// make the same tokens of a frame.
+pub fn vit_fingerprint(net: &PolicyNet) -> u64 {
+    let mut f = Fingerprint(std::collections::hash_map::DefaultHasher::new());
+    net.prefix.vit.visit(&mut f);
+    f.0.finish()
+}
+
 impl TokenCache {
-    /// The cache of a policy stage of `ctx`, or `None` when the ViT trains
+    /// The run's cache for the ViT of `net` (any device), or `None` when the ViT trains
     /// (`stage1.freeze_vision` off), the budget `stage1.vision_cache_mib` is 0, or every frame of
     /// the dataset would not fit in it (then the stage encodes the images at every step, as
-    /// without a cache). With `verbose`, says which.
-    pub fn for_stage(ctx: &TrainContext, verbose: bool) -> Option<Mutex<TokenCache>> {
+    /// without a cache). The cache `ctx` holds is handed out again when its ViT is `net`'s
+    /// (same [`vit_fingerprint`]), else replaced by an empty one. With `verbose`, says which.
+    pub fn shared(
+        ctx: &mut TrainContext,
+        net: &PolicyNet,
+        verbose: bool,
+    ) -> Option<SharedTokenCache> {
         let cfg = &ctx.cfg.stage1;
         if !cfg.freeze_vision || cfg.vision_cache_mib == 0 {
             return None;
         }
-        let net = ctx.policy_config();
-        let tokens = net.views * PATCHES_PER_VIEW;
-        let width = net.vision.d_model;
+        let config = ctx.policy_config();
+        let tokens = config.views * PATCHES_PER_VIEW;
+        let width = config.vision.d_model;
         let frames = ctx.data.train_frames().len() + ctx.data.val_frames().len();
         let mib = (frames * tokens * width * 4) as f64 / (1024.0 * 1024.0);
         if mib > cfg.vision_cache_mib as f64 {
@@ -61,17 +108,38 @@ impl TokenCache {
             }
             return None;
         }
+        let fingerprint = vit_fingerprint(net);
+        if let Some(cache) = &ctx.vision_tokens {
+            let held = lock(cache);
+            if held.fingerprint == fingerprint {
+                if verbose {
+                    println!(
+                        "vision tokens: the same frozen ViT as before, {} frames already cached",
+                        held.len()
+                    );
+                }
+                return Some(Arc::clone(cache));
+            }
+        }
         if verbose {
             println!(
                 "vision tokens: the frozen ViT's tokens are cached per frame (at most {mib:.0} \
                  MiB for {frames} frames)"
             );
         }
-        Some(Mutex::new(TokenCache {
+        let cache = Arc::new(Mutex::new(TokenCache {
+            fingerprint,
             tokens,
             width,
             slots: HashMap::new(),
-        }))
+        }));
+        ctx.vision_tokens = Some(Arc::clone(&cache));
+        Some(cache)
+    }
+
+    /// Whether `net`'s ViT is the one that made these tokens.
+    pub fn made_by(&self, net: &PolicyNet) -> bool {
+        self.fingerprint == vit_fingerprint(net)
     }
 
     /// Frames encoded so far.
@@ -137,4 +205,9 @@ impl TokenCache {
             device,
         ))
     }
+}
+
+/// The cache, whichever thread poisoned it (a panic there has already failed the run).
+pub fn lock(cache: &Mutex<TokenCache>) -> std::sync::MutexGuard<'_, TokenCache> {
+    cache.lock().unwrap_or_else(|e| e.into_inner())
 }

@@ -14,7 +14,9 @@ use actgaze_policy::{
 };
 use actgaze_train::grads::{combine, dot, scale};
 use actgaze_train::pcgrad::{clone_grads, pcgrad, project_conflicting};
-use actgaze_train::relevance::{InterventionSpec, VariantPath, estimate, estimate_with};
+use actgaze_train::relevance::{
+    EstimateOptions, InterventionSpec, VariantPath, estimate, estimate_with,
+};
 use actgaze_train::stage_loop::make_optimizer;
 use burn::module::Module;
 use burn::optim::GradientsParams;
@@ -196,7 +198,19 @@ fn spliced_keys_give_the_full_prefix_relevance() {
     let flows = vec![first, second];
     let run = |path| {
         let mut rng = ChaCha8Rng::seed_from_u64(13);
-        estimate_with(&net, &b.obs, &b.images, &flows, &spec(3), &mut rng, path).expect("relevance")
+        estimate_with(
+            &net,
+            &b.obs,
+            &b.images,
+            &flows,
+            &spec(3),
+            &mut rng,
+            EstimateOptions {
+                path,
+                clean_tokens: None,
+            },
+        )
+        .expect("relevance")
     };
     let (fast, full) = (run(VariantPath::SplicedKeys), run(VariantPath::FullPrefix));
     assert_eq!(fast.sampled, full.sampled);

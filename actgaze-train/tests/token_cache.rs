@@ -1,17 +1,24 @@
 //! With `stage1.freeze_vision`, Stage I takes the frozen ViT's tokens from a per-frame cache
 //! (`stage1.vision_cache_mib`) instead of encoding every batch's images: the losses are those
 //! of the uncached stage within rounding, the ViT's weights do not move, and a budget too
-//! small for the dataset turns the cache off.
+//! small for the dataset turns the cache off. The later stages of the run read the same cache,
+//! and Stage II's relevance from cached clean tokens is the relevance from encoded ones.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use actgaze_core::ExperimentConfig;
 use actgaze_core::Stage;
 use actgaze_train::policy_stage::{PolicyInit, PolicyMethod};
+use actgaze_train::relevance::Relevance;
 use actgaze_train::stage_loop;
+use actgaze_train::stage2::{intervention_spec, relevance_batch};
+use actgaze_train::token_cache::{SharedTokenCache, TokenCache, lock};
 use actgaze_train::{RunInfo, TrainContext};
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Device, Tensor};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 
 const STEPS: usize = 30;
 
@@ -48,8 +55,8 @@ fn vit_weights(ctx: &TrainContext, name: &str) -> Vec<f32> {
     values.0
 }
 
-/// Stage I, from the pretrained network, with a cache budget of `mib` (0: none).
-fn stage1(data: &Path, out: &Path, mib: usize) -> Run {
+/// A smoke-preset run with the ViT frozen and a cache budget of `mib` (0: none), pretrained.
+fn pretrained(data: &Path, out: &Path, mib: usize) -> TrainContext {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/smoke.toml");
     let mut cfg = ExperimentConfig::load(&path).expect("smoke preset");
     cfg.data.dir = data.to_path_buf();
@@ -69,9 +76,15 @@ fn stage1(data: &Path, out: &Path, mib: usize) -> Run {
         device: "cpu".into(),
         threads: 1,
     };
-    let mut ctx = TrainContext::prepare(cfg.clone(), out, Device::flex(), &info, false, false)
-        .expect("prepare");
+    let mut ctx =
+        TrainContext::prepare(cfg, out, Device::flex(), &info, false, false).expect("prepare");
     actgaze_train::recipe::ensure(&mut ctx, Stage::Pretrain, false).expect("pretraining");
+    ctx
+}
+
+/// Stage I, from the pretrained network, with a cache budget of `mib` (0: none).
+fn stage1(data: &Path, out: &Path, mib: usize) -> Run {
+    let mut ctx = pretrained(data, out, mib);
     let mut stage1 = PolicyMethod::stage1(&ctx, PolicyInit::From(Stage::Pretrain.output()));
     let summary = stage_loop::run(&mut ctx, &mut stage1).expect("stage 1");
     let metrics = std::fs::read_to_string(out.join("metrics.jsonl")).expect("metrics");
@@ -142,5 +155,73 @@ fn a_budget_below_the_dataset_turns_the_cache_off() {
         "1 MiB cannot hold the smoke dataset's tokens"
     );
     assert_eq!(run.losses.len(), STEPS);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_later_stages_read_stage1s_cache_and_another_vit_gets_a_fresh_one() {
+    let dir = temp_dir("shared");
+    let mut ctx = pretrained(&dir.join("data"), &dir.join("run"), 4096);
+    let mut stage1 = PolicyMethod::stage1(&ctx, PolicyInit::From(Stage::Pretrain.output()));
+    stage_loop::run(&mut ctx, &mut stage1).expect("stage 1");
+    let cache = ctx
+        .vision_tokens
+        .clone()
+        .expect("Stage I made the run's cache");
+    let after_stage1 = lock(&cache).len();
+    assert!(after_stage1 > 0);
+
+    // The base continuation starts from Stage I's policy, whose ViT is the same: same cache.
+    let mut base = PolicyMethod::base(&ctx);
+    stage_loop::run(&mut ctx, &mut base).expect("base");
+    assert!(Arc::ptr_eq(
+        &cache,
+        ctx.vision_tokens.as_ref().expect("cache")
+    ));
+    assert!(base.cached_frames().expect("base cached") >= after_stage1);
+
+    // Stage II's relevance from the cached clean tokens is the relevance from encoding them.
+    let policy = ctx.load_policy("stage1", &ctx.device).expect("stage1");
+    let shared = TokenCache::shared(&mut ctx, &policy, false).expect("cache on");
+    assert!(
+        Arc::ptr_eq(&cache, &shared),
+        "Stage I's policy has the same ViT"
+    );
+    let spec = intervention_spec(&ctx).expect("spec");
+    let frames = ctx.data.val_subset(6);
+    let relevance = |cache: Option<&SharedTokenCache>| {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        relevance_batch(&ctx, &policy, &spec, &frames, cache, &mut rng)
+            .expect("relevance")
+            .relevance
+    };
+    let (encoded, cached) = (relevance(None), relevance(Some(&shared)));
+    let flat = |r: &Relevance| -> Vec<f32> {
+        let mut v = r.clean_loss.clone();
+        v.extend(r.r_view.iter().flatten());
+        v.extend(r.r_block.iter().flatten().flatten());
+        v
+    };
+    assert_eq!(encoded.sampled, cached.sampled, "the same candidates");
+    let (a, b) = (flat(&encoded), flat(&cached));
+    let scale = a.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    let worst = a
+        .iter()
+        .zip(&b)
+        .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+    // A frame's tokens do not depend on its batch: measured 0 here (the same bits).
+    assert!(
+        worst <= 1e-6 * scale,
+        "largest difference {worst:e} against {scale:e}"
+    );
+    eprintln!("largest relevance difference, cached against encoded: {worst:e}");
+
+    // Another ViT (fresh weights of another seed) must not read these tokens.
+    ctx.device.seed(99);
+    let other = ctx.policy_config().init(&ctx.device).expect("init");
+    assert!(!lock(&cache).made_by(&other));
+    let fresh = TokenCache::shared(&mut ctx, &other, false).expect("cache on");
+    assert!(!Arc::ptr_eq(&cache, &fresh));
+    assert!(lock(&fresh).is_empty());
     let _ = std::fs::remove_dir_all(&dir);
 }
