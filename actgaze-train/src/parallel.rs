@@ -15,6 +15,8 @@
 //! autodiff leaves (`own_leaves`): micro-batches that shared the parameters' graph nodes
 //! deadlocked inside burn's autodiff, as rayon tasks and as OS threads alike.
 
+use std::sync::Mutex;
+
 use actgaze_gaze::alignment_loss;
 use actgaze_policy::{
     FlowSample, LanguageTokens, LossOutput, Observation, PolicyNet, TokenObservation,
@@ -209,6 +211,28 @@ pub fn threads() -> usize {
     rayon::current_num_threads().max(1)
 }
 
+/// `n` single-thread rayon pools, made the first time they are needed and kept for the process:
+/// part thread `t` runs its parts inside pool `t`, so the kernels' own rayon calls (flex's matmul
+/// and element-wise ops, the fused attention) stay on that thread instead of handing work to the
+/// global pool, whose threads share the same cores with the part threads. On this 2-core machine
+/// that made a quick Stage I step 0.80x as long (0.84x at the probe size), with the same numbers:
+/// every kernel splits its work by output element, so its results do not depend on how many
+/// threads share it.
+fn part_pools(n: usize) -> Vec<&'static rayon::ThreadPool> {
+    static POOLS: Mutex<Vec<&'static rayon::ThreadPool>> = Mutex::new(Vec::new());
+    let mut pools = POOLS.lock().unwrap_or_else(|e| e.into_inner());
+    while pools.len() < n {
+        let i = pools.len();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .thread_name(move |_| format!("actgaze-part-{i}"))
+            .build()
+            .expect("a one-thread rayon pool");
+        pools.push(Box::leak(Box::new(pool)));
+    }
+    pools[..n].to_vec()
+}
+
 /// Runs `step(start, len)` for every part, part `i` on thread `i % threads()`, and returns the
 /// results in part order (the first error, in part order, if any failed).
 pub(crate) fn run_parts<T: Send>(
@@ -220,21 +244,26 @@ pub(crate) fn run_parts<T: Send>(
         return parts.iter().map(|&(s, l)| step(s, l)).collect();
     }
     let step = &step;
+    let pools = &part_pools(n);
     let mut slots: Vec<Option<Result<T>>> = (0..parts.len()).map(|_| None).collect();
     std::thread::scope(|scope| {
         let handles: Vec<_> = (1..n)
             .map(|t| {
                 scope.spawn(move || {
-                    (t..parts.len())
-                        .step_by(n)
-                        .map(|i| (i, step(parts[i].0, parts[i].1)))
-                        .collect::<Vec<_>>()
+                    pools[t].install(|| {
+                        (t..parts.len())
+                            .step_by(n)
+                            .map(|i| (i, step(parts[i].0, parts[i].1)))
+                            .collect::<Vec<_>>()
+                    })
                 })
             })
             .collect();
-        for i in (0..parts.len()).step_by(n) {
-            slots[i] = Some(step(parts[i].0, parts[i].1));
-        }
+        pools[0].install(|| {
+            for i in (0..parts.len()).step_by(n) {
+                slots[i] = Some(step(parts[i].0, parts[i].1));
+            }
+        });
         for h in handles {
             match h.join() {
                 Ok(done) => {
@@ -394,7 +423,7 @@ impl ScalarF32 for Tensor<1> {
 
 #[cfg(test)]
 mod tests {
-    use super::bounds;
+    use super::{bounds, run_parts};
 
     #[test]
     fn bounds_cover_the_batch_in_order() {
@@ -402,5 +431,45 @@ mod tests {
         assert_eq!(bounds(5, 2), vec![(0, 2), (2, 3)]);
         assert_eq!(bounds(3, 8), vec![(0, 1), (1, 1), (2, 1)]);
         assert_eq!(bounds(7, 1), vec![(0, 7)]);
+    }
+
+    #[test]
+    fn parts_run_in_order_each_thread_in_a_pool_of_its_own() {
+        // Two threads as on the 2-core machine: each part sees a one-thread pool (its kernels'
+        // rayon calls stay on its thread), the parts run on two distinct threads, and the
+        // results come back in part order.
+        let two = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .expect("pool");
+        let parts: Vec<(usize, usize)> = (0..6).map(|i| (i, 1)).collect();
+        let out = two
+            .install(|| {
+                run_parts(&parts, |start, _| {
+                    Ok((
+                        start,
+                        rayon::current_num_threads(),
+                        std::thread::current().name().map(str::to_owned),
+                    ))
+                })
+            })
+            .expect("parts");
+        assert_eq!(
+            out.iter().map(|o| o.0).collect::<Vec<_>>(),
+            (0..6).collect::<Vec<_>>()
+        );
+        assert!(out.iter().all(|o| o.1 == 1), "{out:?}");
+        // Part i on thread i % 2.
+        for (i, o) in out.iter().enumerate() {
+            assert_eq!(
+                o.2.as_deref(),
+                Some(format!("actgaze-part-{}", i % 2).as_str())
+            );
+        }
+        // Nested: inside a part, run_parts runs its own parts on the calling thread.
+        let nested = two
+            .install(|| run_parts(&parts[..2], |_, _| run_parts(&parts, |s, _| Ok(s))))
+            .expect("nested");
+        assert_eq!(nested, vec![(0..6).collect::<Vec<_>>(); 2]);
     }
 }
