@@ -215,9 +215,10 @@ pub fn threads() -> usize {
 /// part thread `t` runs its parts inside pool `t`, so the kernels' own rayon calls (flex's matmul
 /// and element-wise ops, the fused attention) stay on that thread instead of handing work to the
 /// global pool, whose threads share the same cores with the part threads. On this 2-core machine
-/// that made a quick Stage I step 0.80x as long (0.84x at the probe size), with the same numbers:
-/// every kernel splits its work by output element, so its results do not depend on how many
-/// threads share it.
+/// that made a quick Stage I step 0.80x as long (0.84x at the probe size). The numbers stay the
+/// same: the kernels split their work by output element (gemm by output block, the fused ops by
+/// batch and head), not along a sum, and a short quick run gave the same weights and metric
+/// lines bit for bit.
 fn part_pools(n: usize) -> Vec<&'static rayon::ThreadPool> {
     static POOLS: Mutex<Vec<&'static rayon::ThreadPool>> = Mutex::new(Vec::new());
     let mut pools = POOLS.lock().unwrap_or_else(|e| e.into_inner());
