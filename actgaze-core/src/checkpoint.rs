@@ -124,6 +124,38 @@ pub fn read_checkpoint<M: WeightsMeta>(
     Ok((record, bytes))
 }
 
+/// `bytes` of a safetensors file with its JSON header's keys in sorted order, so that the same
+/// weights always give the same file (and the same SHA-256). burn writes the header's
+/// `__metadata__` map in hash order, which differs from process to process. The header is
+/// padded with spaces to a multiple of 8 bytes, as safetensors recommends; the tensor data and
+/// their offsets (relative to the end of the header) are unchanged. Bytes that do not hold a
+/// readable header are returned as they are, for the reader to reject with its own error.
+pub fn canonical_safetensors(bytes: Vec<u8>) -> Vec<u8> {
+    let Some(len) = bytes.get(..8) else {
+        return bytes;
+    };
+    let len = u64::from_le_bytes(len.try_into().expect("8 bytes"));
+    let Some(end) = usize::try_from(len).ok().and_then(|n| n.checked_add(8)) else {
+        return bytes;
+    };
+    let Some(header) = bytes.get(8..end) else {
+        return bytes;
+    };
+    // serde_json's maps are B-trees here (no `preserve_order`), so they serialize sorted.
+    let Ok(value) = serde_json::from_slice::<serde_json::Value>(header) else {
+        return bytes;
+    };
+    let mut text = serde_json::to_string(&value).expect("a parsed header serializes");
+    while !text.len().is_multiple_of(8) {
+        text.push(' ');
+    }
+    let mut out = Vec::with_capacity(8 + text.len() + bytes.len() - end);
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(text.as_bytes());
+    out.extend_from_slice(&bytes[end..]);
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -223,6 +255,63 @@ mod tests {
                 assert_eq!((e.op, e.path.as_path()), ("read", missing.as_path()))
             }
             other => panic!("expected Io, got {other}"),
+        }
+    }
+
+    /// A safetensors file of one 2-float tensor whose header's metadata keys are in `order`.
+    fn safetensors(order: &[(&str, &str)]) -> Vec<u8> {
+        let meta: Vec<String> = order
+            .iter()
+            .map(|(k, v)| format!(r#""{k}":"{v}""#))
+            .collect();
+        let header = format!(
+            r#"{{"__metadata__":{{{}}},"w":{{"dtype":"F32","shape":[2],"data_offsets":[0,8]}}}}"#,
+            meta.join(",")
+        );
+        let mut out = (header.len() as u64).to_le_bytes().to_vec();
+        out.extend_from_slice(header.as_bytes());
+        out.extend_from_slice(&[0, 0, 128, 63, 0, 0, 0, 64]);
+        out
+    }
+
+    #[test]
+    fn canonical_safetensors_sorts_the_header_and_keeps_the_data() {
+        let a = safetensors(&[
+            ("version", "0.22.1"),
+            ("format", "pt"),
+            ("producer", "burn"),
+        ]);
+        let b = safetensors(&[
+            ("producer", "burn"),
+            ("version", "0.22.1"),
+            ("format", "pt"),
+        ]);
+        assert_ne!(a, b);
+        let (ca, cb) = (canonical_safetensors(a.clone()), canonical_safetensors(b));
+        assert_eq!(
+            ca, cb,
+            "the same header in another order gives the same bytes"
+        );
+        let n = u64::from_le_bytes(ca[..8].try_into().expect("8 bytes")) as usize;
+        assert_eq!(n % 8, 0, "padded to 8 bytes");
+        let header: serde_json::Value = serde_json::from_slice(&ca[8..8 + n]).expect("json");
+        assert_eq!(
+            header,
+            serde_json::from_slice::<serde_json::Value>(&a[8..a.len() - 8]).expect("json")
+        );
+        assert_eq!(&ca[8 + n..], &a[a.len() - 8..], "the tensor data");
+        assert_eq!(
+            canonical_safetensors(ca.clone()),
+            ca,
+            "canonical is a fixed point"
+        );
+        // Unreadable bytes come back as they are.
+        for junk in [vec![], vec![1, 2, 3], vec![255; 16], {
+            let mut t = a.clone();
+            t[9] = b'x';
+            t
+        }] {
+            assert_eq!(canonical_safetensors(junk.clone()), junk);
         }
     }
 }

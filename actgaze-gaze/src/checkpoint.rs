@@ -81,6 +81,7 @@ pub fn save_gaze_head(
     let bytes = store
         .get_bytes()
         .map_err(|e| checkpoint_error(weights, format!("cannot serialize weights: {e}")))?;
+    let bytes = actgaze_core::checkpoint::canonical_safetensors(bytes);
     atomic_write(weights, &bytes)?;
     let record = GazeCheckpointMeta {
         schema: GazeCheckpointMeta::SCHEMA,
