@@ -7,8 +7,8 @@
 //! injected noise and recoveries ([`demonstrator`]); exact per-frame ground-truth relevance boxes read
 //! from the renderer's ID buffer, and the object-level boxes of the two objects each instruction
 //! names ([`objects`]); the evaluation-time conditions ([`conditions`]); demonstration
-//! datasets on disk ([`dataset`]); the closed-loop vectorized environment ([`env`]); and PNG
-//! renders and contact sheets ([`viz`]).
+//! datasets on disk ([`dataset`]); the closed-loop vectorized environment
+//! ([`env`](mod@env)); and PNG renders and contact sheets ([`viz`]).
 //!
 //! Main types: [`Episode`], [`Expert`], [`Observation`], [`Phase`], [`Dataset`] /
 //! [`EpisodeRecord`] (states and actions as [`Rows`] of the dataset's widths), [`VecEnv`] /

@@ -70,7 +70,7 @@ struct TrainArgs {
     /// Experiment config (TOML).
     #[arg(long, default_value = "configs/quick.toml")]
     config: PathBuf,
-    /// Run directory (default: runs/<preset>-<task>).
+    /// Run directory (default: `runs/<preset>-<task>`).
     #[arg(long)]
     out: Option<PathBuf>,
     /// Task, overriding the config's `task`.
@@ -135,7 +135,7 @@ struct ReproduceArgs {
     /// A config file instead of the preset's.
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Output directory (default: runs/reproduce-<preset>).
+    /// Output directory (default: `runs/reproduce-<preset>`).
     #[arg(long)]
     out: Option<PathBuf>,
     /// Experiments at once, each one process with one thread (default: `reproduce.jobs`).
