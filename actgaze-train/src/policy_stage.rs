@@ -389,14 +389,11 @@ impl Method for PolicyMethod<'_> {
         };
         let align = match self.align {
             Some(a) => {
-                let frozen_tokens = match &self.cache {
-                    Some(cache) if self.align_cached => Some(lock(cache).tokens(
-                        &at.ctx.data,
-                        || a.frozen.clone(),
-                        &at.ctx.device,
-                        at.frames,
-                        &at.ctx.device,
-                    )?),
+                // The frozen policy's ViT is the trainee's: the step's cached tokens serve both.
+                let frozen_tokens = match &tokens {
+                    Some(o) if self.align_cached => {
+                        Some(o.vision_tokens.clone().without_autodiff())
+                    }
                     _ => None,
                 };
                 Some((a, a.g_hat(&batch.obs, frozen_tokens, &train_device)?))
