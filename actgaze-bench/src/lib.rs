@@ -644,7 +644,16 @@ impl Fixture {
         changes.extend(blurred_changes(net, &blurred)?);
         let flows = std::slice::from_ref(flow);
         let losses = |path| {
-            variant_losses(net, obs, &clean_tokens, &changes, flows, path).expect("variant losses")
+            variant_losses(
+                net,
+                obs,
+                &clean_tokens,
+                &changes,
+                flows,
+                path,
+                spec.estimator,
+            )
+            .expect("variant losses")
         };
         let m: Vec<f64> = alternate(
             "relevance parts",

@@ -41,6 +41,7 @@ pub mod relevance_norm;
 pub mod run;
 pub mod sgt;
 pub mod stage;
+pub mod teacher;
 
 pub use candidates::{Candidate, CandidateSet};
 pub use config::{Condition, ExperimentConfig, TaskName};

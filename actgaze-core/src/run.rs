@@ -194,6 +194,10 @@ pub struct MetricLine {
     /// Pretraining: the validation cross-entropy per in-view keypoint (ln 256 = 5.55 uniform).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub val_keypoint_loss: Option<f64>,
+    /// Stage II: S_GT of the gaze head on its validation frames (held-out demonstrations with
+    /// something relevant in view), the curve of the head against Stage II's steps.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_sgt: Option<f64>,
     /// The grounding baselines: `L_act` of the step (the loss is the weighted sum).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub act_loss: Option<f64>,
@@ -222,6 +226,7 @@ impl MetricLine {
             ("gaze_loss", self.gaze_loss),
             ("gaze_grad_norm", self.gaze_grad_norm),
             ("val_keypoint_loss", self.val_keypoint_loss),
+            ("val_sgt", self.val_sgt),
             ("act_loss", self.act_loss),
             ("grounding_loss", self.grounding_loss),
         ]

@@ -11,7 +11,9 @@
 //! |---|---|
 //! | `schema` | this version |
 //! | `task`, `condition`, `episodes`, `seeds` | the closed-loop episodes every method met |
-//! | `s_gt` | `{base_attention, gaze_head, refined_attention, chance, frames}` (missing stages omitted) |
+//! | `s_gt` | `{base_attention, gaze_head, refined_attention, teacher_dense, teacher_sampled, chance, frames}` (missing stages omitted; the teacher's two from the run's `teacher.json`, measured after Stage II on clean S_GT frames, see [`actgaze_core::teacher`]) |
+//! | `teacher` | the run's whole `teacher.json` (the teacher's ceiling: dense and sampled S_GT, both estimators, split-half agreement, the share of views whose sampled blocks held a relevant one), on clean reports only |
+//! | `pretrain_targets` | what the perception pretraining located (`objects`, `task_parts`, `none`; `[pretrain] targets`, `none` when it was off) |
 //! | `success` | `{method: {successes, episodes, ci95: [lo, hi]}}` for `base` and `actgaze` |
 //! | `p_values` | `{"actgaze_vs_base": exact McNemar p}` |
 //! | `steps` | optimization steps per stage (`stage1`, `stage2`, `base`, `stage3`, and any other checkpoint evaluated) |
@@ -27,6 +29,7 @@ use std::time::Instant;
 use actgaze_core::config::Method;
 use actgaze_core::convergence::Convergence;
 use actgaze_core::run::{RunLayout, read_json, write_json};
+use actgaze_core::teacher::TeacherCeiling;
 use actgaze_core::{Condition, ExperimentConfig, Stage};
 use actgaze_gaze::load_gaze_head;
 use actgaze_policy::{Policy, load_checkpoint, read_meta};
@@ -75,6 +78,13 @@ pub struct SgtTable {
     /// The refined (ActGaze) policy's attention.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub refined_attention: Option<f64>,
+    /// The dense teacher map `w * q` (every block of every view intervened on): the ceiling of
+    /// what Stage II's targets hold ([`actgaze_core::teacher::TeacherCeiling::dense`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub teacher_dense: Option<f64>,
+    /// The targets Stage II trains on (`K` sampled blocks per view, `M` draws).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub teacher_sampled: Option<f64>,
     /// S_GT of the uniform map.
     pub chance: f64,
     /// Frames scored (reports before this type wrote it as a float).
@@ -193,10 +203,27 @@ pub struct Report {
     /// `policy.execute_steps` ([`Methods::execute_steps`]); absent when it did not.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub execute_steps: Option<usize>,
+    /// The run's teacher's ceiling (`teacher.json`), on reports of its condition; absent when
+    /// the run measured none and in older reports.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub teacher: Option<TeacherCeiling>,
+    /// What the perception pretraining located ([`pretrain_targets`]); absent in older reports.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pretrain_targets: Option<String>,
     /// Wall time of the evaluation, seconds.
     pub wall_s: f64,
     /// Backend.
     pub backend: String,
+}
+
+/// What a run's perception pretraining located: `[pretrain] targets`, or `none` when it did not
+/// run (`steps = 0`).
+pub fn pretrain_targets(cfg: &ExperimentConfig) -> &'static str {
+    if cfg.pretrain.optim.steps == 0 {
+        "none"
+    } else {
+        cfg.pretrain.targets.as_str()
+    }
 }
 
 /// Which checkpoints of a run the report evaluates.
@@ -275,6 +302,9 @@ pub struct Records {
     pub episodes: BTreeMap<String, Vec<EpisodeOutcome>>,
     /// Per-frame S_GT records.
     pub frames: Vec<SgtRecord>,
+    /// The run's teacher's ceiling (`teacher.json`) when the report is on its condition.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub teacher: Option<TeacherCeiling>,
 }
 
 /// Numbers of a report recomputed from its records: `(s_gt, success, p_values)`.
@@ -285,6 +315,8 @@ pub fn recompute_from_records(r: &Records) -> (SgtTable, SuccessTable, PValues) 
         base_attention: map("base_attention"),
         gaze_head: map("gaze_head"),
         refined_attention: map("refined_attention"),
+        teacher_dense: r.teacher.as_ref().map(|t| t.dense),
+        teacher_sampled: r.teacher.as_ref().map(|t| t.sampled),
         chance: f64::from(scores.chance),
         frames: scores.frames,
     };
@@ -508,9 +540,11 @@ fn evaluate_into(
     if let Some(refined) = &methods.refined {
         run_policy(refined, ACTGAZE)?;
     }
+    let teacher = TeacherCeiling::read(run_dir)?.filter(|t| t.condition == condition);
     let records = Records {
         episodes,
         frames: frame_records,
+        teacher: teacher.clone(),
     };
     let (s_gt, success, p_values) = recompute_from_records(&records);
     let capture = CaptureRange::of_episodes(cfg.task, condition, seeds, &cfg.sim);
@@ -544,6 +578,8 @@ fn evaluate_into(
         method: methods.method,
         stage1_convergence: stage1_convergence(&run, &cfg),
         execute_steps: methods.execute_steps,
+        teacher,
+        pretrain_targets: Some(pretrain_targets(&cfg).to_string()),
         wall_s: started.elapsed().as_secs_f64(),
         backend: backend.to_string(),
     };
@@ -678,8 +714,49 @@ pub fn to_markdown(r: &Report) -> String {
             maps.row([key.to_string(), format!("{v:.4}")]);
         }
     }
+    for (key, v) in [
+        ("teacher, dense (ceiling)", r.s_gt.teacher_dense),
+        (
+            "teacher, Stage II's sampled targets",
+            r.s_gt.teacher_sampled,
+        ),
+    ] {
+        if let Some(v) = v {
+            maps.row([key.to_string(), format!("{v:.4}")]);
+        }
+    }
     maps.row(["chance".to_string(), format!("{:.4}", r.s_gt.chance)]);
     s.push_str(&maps.to_string());
+    if let Some(t) = &r.teacher {
+        let estimators: Vec<String> = t
+            .dense_by_estimator
+            .iter()
+            .map(|(k, v)| format!("{k} {v:.4}"))
+            .collect();
+        s.push_str(&format!(
+            "\nThe teacher (`teacher.json`) on {} of these frames, chance {:.4} there: dense \
+             {:.4} (within views alone {:.4}, camera weights alone {:.4}; by estimator: {}), \
+             Stage II's sampled targets {:.4} (K = {} of {} blocks per view, M = {}); the \
+             sampled blocks hold a relevant one in {:.1} % of the views that have one; \
+             split-half correlation of the block responses {:.3} (`{}`).\n",
+            t.frames,
+            t.chance,
+            t.dense,
+            t.dense_within_view,
+            t.dense_camera,
+            estimators.join(", "),
+            t.sampled,
+            t.k,
+            t.candidates,
+            t.draws,
+            100.0 * t.sampled_holds_relevant,
+            t.split_half,
+            t.estimator.as_str()
+        ));
+    }
+    if let Some(p) = &r.pretrain_targets {
+        s.push_str(&format!("\nPerception pretraining targets: `{p}`.\n"));
+    }
     s.push_str(&format!(
         "\nClosed-loop success, {} paired episodes (seeds {}..={}):\n\n",
         r.episodes,
@@ -823,6 +900,7 @@ mod tests {
                 patches: 768,
                 alignment: [("gaze_head".to_string(), 0.5f32)].into_iter().collect(),
             }],
+            teacher: None,
         };
         let (s_gt, success, p) = recompute_from_records(&records);
         assert_eq!(s_gt.gaze_head, Some(0.5));

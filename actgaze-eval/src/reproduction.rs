@@ -760,10 +760,10 @@ pub fn to_markdown(c: &Combined) -> String {
     t1.row(avg);
     s.push_str(&format!("{t1}\n"));
     s.push_str(
-        "The default gaze head's loss adds a camera-mass term (`gaze.camera_mass_weight`, 1 in \
-         every preset) to the paper's Stage II loss; the paper-loss column is a head trained \
-         with weight 0 from the same Stage I policy, seeds and steps (`literal-<task>`), \
-         scored on the same frames.\n\n",
+        "A config with a camera-mass term (`gaze.camera_mass_weight` > 0; 0, the paper's \
+         loss, in the quick preset) adds it to the paper's Stage II loss; the paper-loss \
+         column is then a head trained with weight 0 from the same Stage I policy, seeds and \
+         steps (`literal-<task>`), scored on the same frames, and the head itself otherwise.\n\n",
     );
 
     s.push_str(
@@ -979,6 +979,8 @@ mod tests {
                 base_attention: Some(0.2),
                 gaze_head: Some(gaze_head),
                 refined_attention: None,
+                teacher_dense: None,
+                teacher_sampled: None,
                 chance: 0.05,
                 frames: 6,
             },
@@ -990,6 +992,8 @@ mod tests {
             stage1_convergence: None,
             method: Default::default(),
             execute_steps: None,
+            teacher: None,
+            pretrain_targets: None,
             wall_s: 0.0,
             backend: "test".into(),
         }

@@ -83,6 +83,7 @@ fn report_and_records() -> (Report, Records) {
         .into_iter()
         .collect(),
         frames: Vec::new(),
+        teacher: None,
     };
     let seeds: Vec<u64> = (0..28).map(|i| SEED0 + i).collect();
     let (s_gt, success, p_values) = recompute_from_records(&records);
@@ -107,6 +108,8 @@ fn report_and_records() -> (Report, Records) {
         method: Default::default(),
         stage1_convergence: None,
         execute_steps: None,
+        teacher: None,
+        pretrain_targets: Some("objects".into()),
         wall_s: 0.0,
         backend: "test".into(),
     };

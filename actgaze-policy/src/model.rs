@@ -392,6 +392,20 @@ impl PolicyNet {
         Ok(self.loss_and_velocity(cache, flow)?.0)
     }
 
+    /// [`PolicyNet::loss_from_cache`] with the predicted velocity `[batch, chunk, action_dim]`
+    /// (for the prediction-change relevance estimator).
+    ///
+    /// # Errors
+    /// [`PolicyError::Shape`] when `flow` does not match the cache's batch and the network.
+    pub fn loss_and_velocity_from_cache(
+        &self,
+        cache: &PrefixCache,
+        flow: &FlowSample,
+    ) -> Result<(LossOutput, Tensor<3>)> {
+        flow.check(self.chunk, self.action_dim, cache.batch_size())?;
+        self.loss_and_velocity(cache, flow)
+    }
+
     /// Whether the expert's prefix keys and values are token-local, a function of each prefix
     /// token alone: true without prefix layers. Then [`PolicyNet::variant_cache`] can reuse the
     /// clean keys of the views an intervention does not touch.

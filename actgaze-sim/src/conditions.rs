@@ -10,24 +10,36 @@
 //! - `glare`: `glare_spots` bright spots of strength `glare_strength` on the surfaces around the
 //!   target that drift from step to step.
 
-use actgaze_core::config::ConditionStrengths;
+use actgaze_core::config::{ConditionStrengths, SceneConfig};
 use actgaze_core::{Condition, TaskName};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::tasks::{LEGO_HEIGHT, Layout, hose::METAL, lego_brick};
-use crate::world::{GlareSpot, Light, Material, Primitive, Pt3, Vec3, pose, role};
+use crate::world::{GlareSpot, Light, Material, Primitive, Pt3, SceneTexture, Vec3, pose, role};
 
 /// Salt of the condition's random stream (kept apart from layout and expert streams).
 const CONDITION_SALT: u64 = 0xC0DE_C0DE_5EED_0001;
+/// Salt of the scene's stream (`[sim.scene]`): the same under every condition, so an episode
+/// seed shows the same scene distractors and texture clean, cluttered or relit.
+const SCENE_SALT: u64 = 0x5CE7_E000_5EED_0002;
+/// Contrast of the table's grain and the backdrop's bands ([`SceneTexture`]).
+const TEXTURE_CONTRAST: f32 = 0.22;
 
-/// The per-episode visual changes of a condition.
+/// The per-episode visual changes of a condition, and the scene's own (`[sim.scene]`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ConditionVisuals {
-    /// Distractor primitives (role [`role::DISTRACTOR`]).
+    /// Distractor primitives: the scene's (role [`role::NONE`]: scenery, seen and occluding
+    /// in every pass, never relevant) and the `clutter` condition's (role
+    /// [`role::DISTRACTOR`], left out of the ground-truth pass so that S_GT's masks are the same
+    /// under every condition).
     pub distractors: Vec<Primitive>,
+    /// Where each distractor object stands (its base centre on the table), scene's first.
+    pub distractor_centres: Vec<Vec3>,
     /// The light.
     pub light: Light,
+    /// The table's and backdrop's texture.
+    pub texture: Option<SceneTexture>,
     glare: Vec<GlarePath>,
 }
 
@@ -43,16 +55,48 @@ struct GlarePath {
 
 impl ConditionVisuals {
     /// The visuals of `condition` for the episode `seed` of `layout`.
-    pub fn new(condition: Condition, seed: u64, layout: &Layout, s: &ConditionStrengths) -> Self {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ CONDITION_SALT ^ ((condition as u64) << 56));
+    pub fn new(
+        condition: Condition,
+        seed: u64,
+        layout: &Layout,
+        s: &ConditionStrengths,
+        scene: &SceneConfig,
+    ) -> Self {
+        let mut scene_rng = ChaCha8Rng::seed_from_u64(seed ^ SCENE_SALT ^ layout.task as u64);
         let mut v = ConditionVisuals {
             distractors: Vec::new(),
+            distractor_centres: Vec::new(),
             light: Light::default(),
+            texture: None,
             glare: Vec::new(),
         };
+        if scene.textured {
+            v.texture = Some(SceneTexture {
+                angle: scene_rng.random_range(0.0..std::f32::consts::PI),
+                phase: scene_rng.random_range(0.0..std::f32::consts::TAU),
+                contrast: TEXTURE_CONTRAST,
+            });
+        }
+        if scene.distractors > 0 {
+            let n = scene_rng.random_range(0..=scene.distractors);
+            let ring = SCENE_RING;
+            let (prims, centres) = place(&mut scene_rng, layout, n, ring, &[]);
+            v.distractors = prims;
+            v.distractor_centres = centres;
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ CONDITION_SALT ^ ((condition as u64) << 56));
         match condition {
             Condition::Clean => {}
-            Condition::Clutter => v.distractors = clutter(&mut rng, layout, s.clutter_objects),
+            Condition::Clutter => {
+                let placed = v.distractor_centres.clone();
+                let (mut prims, centres) =
+                    place(&mut rng, layout, s.clutter_objects, CLUTTER_RING, &placed);
+                for p in &mut prims {
+                    p.role = role::DISTRACTOR;
+                }
+                v.distractors.extend(prims);
+                v.distractor_centres.extend(centres);
+            }
             Condition::Lighting => v.light = lighting(&mut rng, s.lighting_strength),
             Condition::Glare => {
                 v.glare = (0..s.glare_spots)
@@ -127,30 +171,56 @@ fn lighting(rng: &mut ChaCha8Rng, s: f32) -> Light {
     }
 }
 
-/// Places `n` task-like distractors in a ring around the target, away from the target, the
-/// object's start and each other.
-fn clutter(rng: &mut ChaCha8Rng, layout: &Layout, n: usize) -> Vec<Primitive> {
+/// The ring around the target, beyond its keep-out radius, where `clutter` places its
+/// distractors (metres).
+const CLUTTER_RING: (f32, f32) = (0.025, 0.07);
+/// The wider ring of the scene's own distractors (`[sim.scene]`).
+const SCENE_RING: (f32, f32) = (0.03, 0.12);
+
+/// Distance of `p` from the segment `a`-`b` in the table plane.
+fn off_segment(p: Vec3, a: Vec3, b: Vec3) -> f32 {
+    let (p, a, b) = (p.xy(), a.xy(), b.xy());
+    let ab = b - a;
+    let t = ((p - a).dot(&ab) / ab.norm_squared().max(1e-12)).clamp(0.0, 1.0);
+    (p - (a + ab * t)).norm()
+}
+
+/// Places up to `n` task-like distractors in `ring` (offsets beyond the target's keep-out
+/// radius) around the target: away from the object's start, from the straight path between
+/// the start and the target (so none stands where the part is carried), from `placed` and
+/// from each other. Returns their primitives (role [`role::NONE`]) and base centres.
+fn place(
+    rng: &mut ChaCha8Rng,
+    layout: &Layout,
+    n: usize,
+    ring: (f32, f32),
+    placed: &[Vec3],
+) -> (Vec<Primitive>, Vec<Vec3>) {
     let mut out = Vec::new();
-    let mut placed: Vec<Vec3> = Vec::new();
+    let mut centres: Vec<Vec3> = Vec::new();
     let centre = layout.target_centre;
     for _ in 0..n {
         for _attempt in 0..50 {
             let a = rng.random_range(0.0..std::f32::consts::TAU);
-            let r = rng.random_range(layout.target_radius + 0.025..layout.target_radius + 0.07);
+            let r = rng.random_range(layout.target_radius + ring.0..layout.target_radius + ring.1);
             let p = Vec3::new(centre.x + r * a.cos(), centre.y + r * a.sin(), 0.0);
             let far_from_start = (p - layout.object_start).xy().norm() > 0.06;
-            let far_from_others = placed.iter().all(|q| (p - q).xy().norm() > 0.04);
-            if far_from_start && far_from_others {
-                placed.push(p);
+            let off_path = off_segment(p, layout.object_start, centre) > 0.035;
+            let far_from_others = placed
+                .iter()
+                .chain(&centres)
+                .all(|q| (p - q).xy().norm() > 0.04);
+            if far_from_start && off_path && far_from_others {
+                centres.push(p);
                 out.extend(distractor(rng, layout.task, p));
                 break;
             }
         }
     }
     for p in &mut out {
-        p.role = role::DISTRACTOR;
+        p.role = role::NONE;
     }
-    out
+    (out, centres)
 }
 
 const COLOURS: [[f32; 3]; 7] = [

@@ -32,7 +32,7 @@ use crate::objects::{ObjectBoxes, object_boxes};
 use crate::observation::{ACTION_DIM, MAX_STEP_XYZ, MAX_STEP_YAW, Phase, STATE_DIM, VIEWS};
 use crate::render::{RenderedViews, RoleBoxes, render_views};
 use crate::tasks::{Layout, hose::hose_primitives, instruction};
-use crate::world::{Gripper, MAX_GAP, Scene, Vec3, pose, rot_z, wrap_angle};
+use crate::world::{Gripper, MAX_GAP, Scene, Vec3, pose, role, rot_z, wrap_angle};
 
 /// Largest change of the opening per step (fraction of the full opening).
 pub const GRIP_SPEED: f32 = 0.35;
@@ -190,6 +190,19 @@ struct Held {
     rel_yaw: f32,
 }
 
+/// Every object of an episode's scene at one point each ([`Episode::object_centres`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObjectCentres {
+    /// The manipulated object named in the instruction: the mean of its parts' centres.
+    pub object: Vec3,
+    /// The target object named in the instruction (the cup, the plate, the mating brick, the
+    /// board with its socket): the mean of its parts' centres.
+    pub fixture: Vec3,
+    /// Every other object: the scenery's holders and stands, then the distractors (where they
+    /// stand on the table).
+    pub others: Vec<Vec3>,
+}
+
 /// One seeded episode of one task under one visual condition.
 #[derive(Debug, Clone)]
 pub struct Episode {
@@ -244,7 +257,7 @@ impl Episode {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ LAYOUT_SALT ^ ((task as u64) << 60));
         let mut layout = Layout::sample(task, &mut rng);
         layout.apply_difficulty(cfg.difficulty, cfg.image_side);
-        let visuals = ConditionVisuals::new(condition, seed, &layout, &cfg.conditions);
+        let visuals = ConditionVisuals::new(condition, seed, &layout, &cfg.conditions, &cfg.scene);
         Episode {
             task,
             seed,
@@ -646,6 +659,49 @@ impl Episode {
             light: self.visuals.light,
             background: [0.30, 0.32, 0.36],
             glare: self.visuals.glare_at(self.steps),
+            texture: self.visuals.texture,
+        }
+    }
+
+    /// Where every object of the scene stands now, each at one point: what a generic detector
+    /// would locate, never a part of an object (see [`ObjectCentres`]).
+    pub fn object_centres(&self) -> ObjectCentres {
+        let scene = self.scene();
+        let mean_of = |bit: u8| -> Option<Vec3> {
+            let parts: Vec<Vec3> = scene
+                .primitives
+                .iter()
+                .filter(|p| p.role & bit != 0)
+                .map(|p| p.pose.translation.vector)
+                .collect();
+            (!parts.is_empty()).then(|| parts.iter().sum::<Vec3>() / parts.len() as f32)
+        };
+        let object = mean_of(role::OBJECT).unwrap_or(self.object_pos);
+        let fixture = mean_of(role::FIXTURE).unwrap_or(self.layout.target_centre);
+        // The other scenery (holders, stands, the hose's plate), parts within 4 cm of a cluster's
+        // first part taken as one object.
+        let mut clusters: Vec<(Vec3, Vec3, usize)> = Vec::new();
+        let skip =
+            role::OBJECT | role::FIXTURE | role::TABLE | role::GRASP | role::TIP | role::TARGET;
+        for p in self.layout.statics.iter().filter(|p| p.role & skip == 0) {
+            let c = p.pose.translation.vector;
+            match clusters
+                .iter_mut()
+                .find(|(first, _, _)| (first - c).norm() < 0.04)
+            {
+                Some((_, sum, n)) => {
+                    *sum += c;
+                    *n += 1;
+                }
+                None => clusters.push((c, c, 1)),
+            }
+        }
+        let mut others: Vec<Vec3> = clusters.iter().map(|(_, s, n)| s / *n as f32).collect();
+        others.extend(self.visuals.distractor_centres.iter().copied());
+        ObjectCentres {
+            object,
+            fixture,
+            others,
         }
     }
 

@@ -143,7 +143,7 @@ pub use dataset::{
 pub use demonstrator::{Expert, ExpertAction, aligned_episodes, expert_chunk, expert_command};
 pub use env::{EpisodeOutcome, Transition, VecEnv};
 pub use episode::{
-    ContactError, Episode, EpisodeDiagnostics, FailureReason, Frame, Outcome, Status,
+    ContactError, Episode, EpisodeDiagnostics, FailureReason, Frame, ObjectCentres, Outcome, Status,
 };
 pub use error::{Result, SimError};
 pub use objects::{OBJECT_NAMES, OBJECTS, ObjectBoxes, object_boxes, object_phrases};

@@ -409,13 +409,30 @@ fn resolve(
                     let i = sy * w + sx;
                     let id = ids[i];
                     if id == 0 {
+                        let k = scene.texture.map_or(1.0, |t| {
+                            let q = Vec3::new(
+                                (sx as f32 + 0.5 - c) / f,
+                                (sy as f32 + 0.5 - c) / f,
+                                1.0,
+                            );
+                            t.backdrop(rt * q)
+                        });
                         for (a, b) in acc.iter_mut().zip(scene.background) {
-                            *a += b;
+                            *a += b * k;
                         }
                         continue;
                     }
                     let tri = &tris[id as usize - 1];
                     let mut col = tri.colour;
+                    if let Some(t) = scene.texture
+                        && tri.role & role::TABLE != 0
+                    {
+                        let p = world_at(sx, sy, depth[i]);
+                        let k = t.table(p.x, p.y);
+                        for v in &mut col {
+                            *v *= k;
+                        }
+                    }
                     if tri.specular > 0.0 || !scene.glare.is_empty() {
                         let p = world_at(sx, sy, depth[i]);
                         if tri.specular > 0.0 {

@@ -89,6 +89,8 @@ pub mod role {
     /// metal plate, the orange brick, the motherboard socket), a superset of the target region;
     /// the table, holders and stands are neither.
     pub const FIXTURE: u8 = 32;
+    /// The table top: it takes the scene's texture ([`super::SceneTexture`]); never relevant.
+    pub const TABLE: u8 = 64;
 }
 
 /// One renderable primitive: a shape at a world pose with a material and role bits.
@@ -241,6 +243,46 @@ pub struct Scene {
     pub background: [f32; 3],
     /// Glare spots (empty outside the `glare` condition).
     pub glare: Vec<GlareSpot>,
+    /// The table's and the backdrop's texture (`[sim.scene] textured`); `None` is flat colour.
+    pub texture: Option<SceneTexture>,
+}
+
+/// A procedural texture of the table top (wood grain: stripes along a random direction, bent
+/// by a slow wave, with planks of slightly different tone) and of the backdrop (soft vertical
+/// bands), drawn per episode so that the policy cannot learn one fixed pattern.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SceneTexture {
+    /// Direction of the grain on the table, radians.
+    pub angle: f32,
+    /// Phase of the grain and of the bands, radians.
+    pub phase: f32,
+    /// Contrast of the grain (a relative change of brightness, in [0, 1)).
+    pub contrast: f32,
+}
+
+impl SceneTexture {
+    /// Brightness factor of the table top at world `(x, y)`.
+    pub fn table(&self, x: f32, y: f32) -> f32 {
+        let (c, s) = (self.angle.cos(), self.angle.sin());
+        let (u, v) = (c * x + s * y, -s * x + c * y);
+        let tau = std::f32::consts::TAU;
+        // Planks 6 cm wide, each a little lighter or darker; grain of 7 mm bent by 2 mm.
+        let plank = (v / 0.06).floor();
+        let tone = 0.5
+            * ((plank * 12.9898 + self.phase).sin() * 43_758.547)
+                .fract()
+                .abs()
+            - 0.25;
+        let bend = 0.002 * (tau * u / 0.11 + self.phase).sin();
+        let grain = (tau * (v + bend) / 0.007 + 2.0 * self.phase).sin();
+        1.0 + self.contrast * (0.6 * grain + tone)
+    }
+
+    /// Brightness factor of the backdrop along a view ray of world direction `d`.
+    pub fn backdrop(&self, d: Vec3) -> f32 {
+        let azimuth = d.y.atan2(d.x);
+        1.0 + 0.8 * self.contrast * (9.0 * azimuth + self.phase).sin()
+    }
 }
 
 /// Largest finger gap of the gripper, metres.

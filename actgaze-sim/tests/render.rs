@@ -3,7 +3,7 @@
 //! change the images but never the ground truth, object boxes that contain their relevance
 //! regions, and role bits that never change a pixel.
 
-use actgaze_core::config::SimConfig;
+use actgaze_core::config::{SceneConfig, SimConfig};
 use actgaze_core::{Condition, PixelBox, TaskName};
 use actgaze_sim::render::render_views;
 use actgaze_sim::viz::expert_frames;
@@ -109,9 +109,25 @@ fn while_aligning_the_wrist_views_see_the_tip_and_the_target() {
     }
 }
 
+fn scened() -> SimConfig {
+    SimConfig {
+        scene: SceneConfig {
+            distractors: 4,
+            textured: true,
+        },
+        ..SimConfig::default()
+    }
+}
+
 #[test]
 fn every_condition_changes_the_images_but_not_the_ground_truth() {
-    let cfg = SimConfig::default();
+    for cfg in [SimConfig::default(), scened()] {
+        conditions_keep_the_ground_truth(&cfg);
+    }
+}
+
+fn conditions_keep_the_ground_truth(cfg: &SimConfig) {
+    let cfg = cfg.clone();
     for task in TaskName::ALL {
         let (clean, _) = expert_frames(task, Condition::Clean, 4, &cfg);
         for condition in [Condition::Clutter, Condition::Lighting, Condition::Glare] {
@@ -257,5 +273,61 @@ fn role_bits_never_change_a_pixel() {
             );
             ep = Episode::new(task, Condition::Clutter, 5, &cfg);
         }
+    }
+}
+
+#[test]
+fn scene_distractors_stand_in_every_condition_and_the_texture_changes_only_pixels() {
+    let cfg = scened();
+    let flat = SimConfig {
+        scene: SceneConfig {
+            textured: false,
+            ..cfg.scene
+        },
+        ..cfg.clone()
+    };
+    let bare = SimConfig::default();
+    for task in TaskName::ALL {
+        let mut counts = Vec::new();
+        for seed in 0..12 {
+            let clean = Episode::new(task, Condition::Clean, seed, &cfg);
+            let clutter = Episode::new(task, Condition::Clutter, seed, &cfg);
+            let scenery = Episode::new(task, Condition::Clean, seed, &bare).object_centres();
+            let (c, k) = (clean.object_centres(), clutter.object_centres());
+            // The scene's distractors come after the scenery, the same under every condition;
+            // clutter adds its own after them.
+            let n = c.others.len() - scenery.others.len();
+            assert!(n <= cfg.scene.distractors, "{task} seed {seed}: {n}");
+            assert_eq!(
+                k.others[..c.others.len()],
+                c.others[..],
+                "{task} seed {seed}"
+            );
+            assert!(
+                k.others.len() > c.others.len(),
+                "{task} seed {seed}: clutter adds some"
+            );
+            for d in &c.others[scenery.others.len()..] {
+                let from_start = (d - clean.layout().object_start).xy().norm();
+                assert!(
+                    from_start > 0.06,
+                    "{task} seed {seed}: a distractor at the start"
+                );
+            }
+            counts.push(n);
+            // The texture changes pixels, never the ground truth.
+            let (a, b) = (
+                clean.frame(),
+                Episode::new(task, Condition::Clean, seed, &flat).frame(),
+            );
+            assert_ne!(a.rgb, b.rgb, "{task} seed {seed}: texture");
+            assert_eq!(a.gt_boxes, b.gt_boxes, "{task} seed {seed}");
+        }
+        let (lo, hi) = (counts.iter().min(), counts.iter().max());
+        assert!(
+            lo < hi,
+            "{task}: the number of distractors varies ({counts:?})"
+        );
+        assert!(hi > Some(&0), "{task}: {counts:?}");
     }
 }

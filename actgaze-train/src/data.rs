@@ -392,13 +392,18 @@ impl DemoData {
     /// [`DemoData::recorded_actions`] step `k` is the recorded action of step `t + k`, the last
     /// one past the end ([`recorded_action`]).
     pub fn action_chunk(&self, frame: FrameRef) -> Vec<f32> {
-        let ep = &self.dataset.episodes[frame.episode];
+        self.chunk_of(&self.dataset.episodes[frame.episode], frame.t)
+    }
+
+    /// [`DemoData::action_chunk`] of step `t` of any episode of this dataset's kind (a held-out
+    /// one too), normalized with this dataset's statistics.
+    pub fn chunk_of(&self, ep: &EpisodeRecord, t: usize) -> Vec<f32> {
         let mut out = Vec::with_capacity(self.chunk * ep.actions.width());
         for k in 0..self.chunk {
             if self.recorded_actions {
-                out.extend_from_slice(recorded_action(ep, frame.t, k));
+                out.extend_from_slice(recorded_action(ep, t, k));
             } else {
-                out.extend_from_slice(&chunk_action(ep, frame.t, k, self.action_space));
+                out.extend_from_slice(&chunk_action(ep, t, k, self.action_space));
             }
         }
         self.norm.action.normalize(&mut out);

@@ -86,7 +86,10 @@ impl JointMethod {
             head_optim,
             init,
             spec: intervention_spec(ctx)?,
-            lambda: ctx.cfg.stage3.lambda_align,
+            lambda: ctx
+                .cfg
+                .stage3
+                .align_weight(crate::VIEWS * actgaze_core::PATCHES_PER_VIEW),
             pcgrad: ctx.cfg.stage3.pcgrad,
             camera_mass_weight: ctx.cfg.gaze.camera_mass_weight,
             saver: PolicySaver(policy_contents(ctx, &ctx.policy_config())),

@@ -56,6 +56,7 @@ pub mod schedule;
 pub mod stage2;
 pub mod stage_loop;
 pub mod state;
+pub mod teacher;
 pub mod token_cache;
 
 pub use context::{DataSource, RunInfo, TrainContext, VIEWS};

@@ -21,6 +21,7 @@ use std::sync::Mutex;
 
 use actgaze_core::Stage;
 use actgaze_core::config::OptimConfig;
+use actgaze_core::sgt::{MIN_PATCH_COVERAGE, boxes_to_patch_mask, frame_alignment};
 use actgaze_gaze::{GazeHead, GazeInput};
 use actgaze_policy::{
     CheckpointContents, FlowSample, LanguageTokens, Observation, PolicyNet, PolicyNetConfig,
@@ -71,9 +72,28 @@ pub fn cached_validation_loss(
     net: &PolicyNet,
     cache: Option<&Mutex<TokenCache>>,
 ) -> Result<f32> {
+    Ok(validation(ctx, net, cache)?.loss)
+}
+
+/// The validation pass of the policy stages on the [`VAL_FRAMES`] held-out frames: the mean
+/// action loss, and with ground truth (the simulator's demonstrations) `val_sgt`, the S_GT of
+/// the attention `alpha` of the same loss pass (at the drawn flow time, not averaged over the
+/// denoising steps as the report's is) over the frames with something relevant in view: how
+/// far Stage III moved the attention, on held-out demonstrations, at every validation.
+///
+/// # Errors
+/// Batch or loss errors.
+pub fn validation(
+    ctx: &TrainContext,
+    net: &PolicyNet,
+    cache: Option<&Mutex<TokenCache>>,
+) -> Result<Validated> {
     let frames = ctx.data.val_subset(VAL_FRAMES);
     let mut rng = ChaCha8Rng::seed_from_u64(ctx.cfg.seed ^ 0x5EED_0000_0000_0001);
+    let side = ctx.data.dataset.image_side();
+    let grid = actgaze_core::PatchGrid::new(side)?;
     let mut total = 0.0f64;
+    let (mut sgt, mut seen) = (0.0f64, 0usize);
     for chunk in frames.chunks(32) {
         let batch = ctx.data.batch(chunk, &ctx.device)?;
         let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, &mut rng)?;
@@ -95,8 +115,27 @@ pub fn cached_validation_loss(
             .try_into_vec_as::<f32>()
             .expect("f32 losses");
         total += values.iter().map(|&v| v as f64).sum::<f64>();
+        let [_, p] = loss.alpha.dims();
+        let alpha = loss.alpha.try_into_vec_as::<f32>().expect("f32 maps");
+        for (f, map) in chunk.iter().zip(alpha.chunks(p)) {
+            let Some(boxes) = ctx.data.dataset.episodes[f.episode].gt_boxes.get(f.t) else {
+                continue;
+            };
+            let mask: Vec<bool> = boxes
+                .iter()
+                .flat_map(|b| boxes_to_patch_mask(b, grid, MIN_PATCH_COVERAGE))
+                .collect();
+            if mask.iter().any(|&m| m) {
+                sgt += f64::from(frame_alignment(map, &mask)?);
+                seen += 1;
+            }
+        }
     }
-    Ok((total / frames.len().max(1) as f64) as f32)
+    Ok(Validated {
+        loss: (total / frames.len().max(1) as f64) as f32,
+        keypoint_loss: None,
+        sgt: (seen > 0).then(|| sgt / seen as f64),
+    })
 }
 
 /// `obs` with its images replaced by their vision tokens.
@@ -149,7 +188,8 @@ pub struct Alignment {
     pub head: GazeHead,
     /// The frozen Stage I policy whose vision tokens and context the head reads (inference).
     pub frozen: PolicyNet,
-    /// `lambda_align`.
+    /// The weight on `||alpha - g_hat||^2`: `lambda_align`, scaled by `[stage3] alignment`
+    /// ([`actgaze_core::config::Stage3Config::align_weight`]).
     pub lambda: f32,
     /// Combine the two gradients with PCGrad (else: backward of the weighted sum).
     pub pcgrad: bool,
@@ -170,7 +210,10 @@ impl Alignment {
             )?
             .0,
             frozen: ctx.load_policy(frozen, &ctx.device)?,
-            lambda: ctx.cfg.stage3.lambda_align,
+            lambda: ctx
+                .cfg
+                .stage3
+                .align_weight(crate::VIEWS * actgaze_core::PATCHES_PER_VIEW),
             pcgrad: ctx.cfg.stage3.pcgrad,
         })
     }
@@ -427,7 +470,7 @@ impl Method for PolicyMethod<'_> {
     }
 
     fn validate(&self, ctx: &TrainContext, t: &Self::Models) -> Result<Validated> {
-        Ok(cached_validation_loss(ctx, &t.model.valid(), self.cache.as_deref())?.into())
+        validation(ctx, &t.model.valid(), self.cache.as_deref())
     }
 
     fn stop(&self, val_loss: f32) -> bool {

@@ -2,23 +2,28 @@
 //! pretrained vision-language backbone the paper's VLA starts from.
 //!
 //! Trained from scratch on the action loss alone, the encoder barely learns where things are
-//! within the quick budget: a policy that sees only the robot state reaches the same validation
-//! loss and the same 0/50. The pretraining gives the encoder that skill first, from a signal that
-//! is dense and noise-free: from the vision tokens alone it regresses the object's grasp point
-//! and the target's entry in the world, the grasp point relative to the gripper and the entry
-//! relative to the object's tip ([`pose_targets`], z-scored), through [`PoseHead`], attention
-//! pooling over each view's tokens and an MLP. With `[pretrain] keypoint_weight > 0` the first
-//! [`KEYPOINTS`] pooling scores are also trained to locate the grasp point, the entry and the
-//! object's tip projected into each view ([`keypoint_targets`]): a dense signal per token, which
-//! a small object (a LEGO brick covers about two head-camera pixels at 64 px) needs. The head is
-//! dropped afterwards; the network,
-//! saved as the [`PRETRAINED`] checkpoint with freshly initialized (Stage I's) weights
-//! everywhere but the encoder, is where Stage I starts.
+//! within the quick budget. The pretraining gives the encoder that skill first, from a dense,
+//! noise-free signal: from the vision tokens alone it regresses where things are
+//! ([`pose_targets`], z-scored) through [`PoseHead`], attention pooling over each view's tokens
+//! and an MLP. What it locates is `[pretrain] targets` ([`PretrainTargets`]):
+//! - `objects` (the presets): generic grounding, as a VLM backbone is pretrained on. It regresses
+//!   the centres of the two objects the instruction names (in the world, relative to the gripper
+//!   and to each other) and their yaws, and the keypoint term's one map puts every object of the
+//!   scene at its centre (task objects, holders and distractors alike, [`object_keypoints`]).
+//!   Nothing tells it which part of which object matters for the task.
+//! - `task_parts` (a privileged ablation): the grasp point, the target's entry and the object's
+//!   tip, the centres of the very parts S_GT's ground truth is made of ([`keypoint_targets`]).
+//!
+//! With `keypoint_weight > 0` the first pooling scores are trained to locate those points in
+//! each view: a dense signal per token, which a small object (a LEGO brick covers about two
+//! head-camera pixels at 64 px) needs. The head is dropped afterwards; the network, saved as the
+//! [`PRETRAINED`] checkpoint with freshly initialized (Stage I's) weights everywhere but the
+//! encoder, is where Stage I starts.
 
 use std::path::Path;
 
 use actgaze_core::Stage;
-use actgaze_core::config::OptimConfig;
+use actgaze_core::config::{OptimConfig, PretrainTargets};
 use actgaze_core::{NormKind, Normalizer};
 use actgaze_policy::{PolicyNet, save_checkpoint};
 use actgaze_sim::tasks::YawSymmetry;
@@ -43,10 +48,20 @@ use crate::state::TrainerState;
 pub use actgaze_core::stage::PRETRAINED;
 /// Regression targets per frame (see [`pose_targets`]).
 pub const TARGETS: usize = 14;
-/// Pooling queries per view in [`PoseHead`]; the first [`KEYPOINTS`] are the keypoint scores.
+/// Pooling queries per view in [`PoseHead`]; the first [`keypoint_maps`] are the keypoint
+/// scores.
 const QUERIES: usize = 4;
-/// Keypoints located per view: the grasp point, the target's entry, the object's tip.
+/// Keypoints located per view with `targets = "task_parts"`: the grasp point, the target's
+/// entry, the object's tip.
 pub const KEYPOINTS: usize = 3;
+
+/// Keypoint maps per view: one per task part, or one map of every object.
+pub fn keypoint_maps(targets: PretrainTargets) -> usize {
+    match targets {
+        PretrainTargets::TaskParts => KEYPOINTS,
+        PretrainTargets::Objects | PretrainTargets::None => 1,
+    }
+}
 /// Standard deviation of the keypoint targets' Gaussian over the token grid, in patches.
 const KEYPOINT_SIGMA_PATCHES: f32 = 1.0;
 /// Hidden width of [`PoseHead`]'s MLP.
@@ -54,14 +69,33 @@ const HIDDEN: usize = 128;
 /// Validation frames.
 const VAL_FRAMES: usize = 128;
 
-/// Where things are at this step of `ep`: the grasp point and the entry in the world, the grasp
-/// point minus the gripper's position, the entry minus the object's tip (metres), and the two
-/// yaw errors the grasp and the insertion check (radians): the gripper's to the object's grasp
-/// yaw (a half turn apart fit the fingers alike) and the object's to the target's (under the
-/// task's symmetry). Round parts (straw, hose) have no yaw to see: both are 0 there.
-pub fn pose_targets(ep: &Episode) -> [f32; TARGETS] {
-    let (g, e, tip) = (ep.grasp_point(), ep.layout().entry, ep.tip());
+/// Where things are at this step of `ep`, by `targets`.
+///
+/// `task_parts`: the grasp point and the entry in the world, the grasp point minus the gripper's
+/// position, the entry minus the object's tip (metres). `objects`: the same four vectors of the
+/// manipulated object's and the target object's centres ([`Episode::object_centres`]): the
+/// object, the target object, the object minus the gripper, the target object minus the object.
+/// Both end with the two yaw errors the grasp and the insertion check (radians): the gripper's to
+/// the object's yaw (a half turn apart fit the fingers alike) and the object's to the target's
+/// (under the task's symmetry). Round parts (straw, hose) have no yaw to see: both are 0 there.
+pub fn pose_targets(ep: &Episode, targets: PretrainTargets) -> [f32; TARGETS] {
     let s = ep.state();
+    let gripper = actgaze_sim::world::Vec3::new(s[0], s[1], s[2]);
+    let (a, b, a_rel, b_rel) = match targets {
+        PretrainTargets::TaskParts => {
+            let (g, e, tip) = (ep.grasp_point(), ep.layout().entry, ep.tip());
+            (g, e, g - gripper, e - tip)
+        }
+        PretrainTargets::Objects | PretrainTargets::None => {
+            let c = ep.object_centres();
+            (
+                c.object,
+                c.fixture,
+                c.object - gripper,
+                c.fixture - c.object,
+            )
+        }
+    };
     let symmetry = ep.layout().symmetry;
     let grasp_yaw = match symmetry {
         YawSymmetry::Any => 0.0,
@@ -69,84 +103,118 @@ pub fn pose_targets(ep: &Episode) -> [f32; TARGETS] {
     };
     let insert_yaw = symmetry.error(ep.object_yaw(), ep.layout().target_yaw);
     [
-        g.x,
-        g.y,
-        g.z,
-        e.x,
-        e.y,
-        e.z,
-        g.x - s[0],
-        g.y - s[1],
-        g.z - s[2],
-        e.x - tip.x,
-        e.y - tip.y,
-        e.z - tip.z,
-        grasp_yaw,
-        insert_yaw,
+        a.x, a.y, a.z, b.x, b.y, b.z, a_rel.x, a_rel.y, a_rel.z, b_rel.x, b_rel.y, b_rel.z,
+        grasp_yaw, insert_yaw,
     ]
 }
 
-/// Per view, where each keypoint projects: pixel `(x, y)`, or `None` out of view.
-pub type Keypoints = [[Option<(f32, f32)>; KEYPOINTS]; VIEWS];
+/// Per view and keypoint map, the pixels `(x, y)` its points project to (empty: none in view).
+pub type Keypoints = [Vec<Vec<(f32, f32)>>; VIEWS];
 
-/// Where each keypoint (grasp point, entry, tip) projects in each view at this step of `ep`,
-/// in pixels of a `side`-pixel image, or `None` outside the image or behind the camera.
-pub fn keypoint_targets(ep: &Episode, side: usize) -> Keypoints {
-    let points = [ep.grasp_point(), ep.layout().entry, ep.tip()];
+/// Projects `points` into each view of `ep`'s cameras, in pixels of a `side`-pixel image,
+/// keeping those inside the image and in front of the camera.
+fn project(ep: &Episode, side: usize, maps: &[Vec<actgaze_sim::world::Vec3>]) -> Keypoints {
     let cameras = ep.cameras();
     std::array::from_fn(|v| {
-        std::array::from_fn(|k| {
-            let p = actgaze_sim::world::Pt3::from(points[k]);
-            cameras[v].project(&p, side).filter(|&(x, y)| {
-                (0.0..side as f32).contains(&x) && (0.0..side as f32).contains(&y)
+        maps.iter()
+            .map(|points| {
+                points
+                    .iter()
+                    .filter_map(|&p| {
+                        let p = actgaze_sim::world::Pt3::from(p);
+                        cameras[v].project(&p, side).filter(|&(x, y)| {
+                            (0.0..side as f32).contains(&x) && (0.0..side as f32).contains(&y)
+                        })
+                    })
+                    .collect()
             })
-        })
+            .collect()
     })
+}
+
+/// `task_parts`' keypoints: where the grasp point, the entry and the tip project in each view
+/// at this step of `ep` (one map each).
+pub fn keypoint_targets(ep: &Episode, side: usize) -> Keypoints {
+    let points = [ep.grasp_point(), ep.layout().entry, ep.tip()];
+    let maps: Vec<Vec<_>> = points.iter().map(|&p| vec![p]).collect();
+    project(ep, side, &maps)
+}
+
+/// `objects`' keypoints: one map per view holding the centre of every object of the scene
+/// ([`Episode::object_centres`]: the two the instruction names, the holders, the distractors).
+pub fn object_keypoints(ep: &Episode, side: usize) -> Keypoints {
+    let c = ep.object_centres();
+    let mut all = vec![c.object, c.fixture];
+    all.extend(c.others);
+    project(ep, side, &[all])
+}
+
+/// The keypoints of `targets` at this step of `ep`.
+pub fn keypoints_of(ep: &Episode, side: usize, targets: PretrainTargets) -> Keypoints {
+    match targets {
+        PretrainTargets::TaskParts => keypoint_targets(ep, side),
+        PretrainTargets::Objects | PretrainTargets::None => object_keypoints(ep, side),
+    }
 }
 
 /// The keypoint term's targets for a batch of frames.
 struct KeypointBatch {
-    /// Per (frame, view) row, a distribution over the view's tokens for each keypoint
-    /// (`[rows, tokens, KEYPOINTS]`, a Gaussian of [`KEYPOINT_SIGMA_PATCHES`] around the
-    /// projection).
+    /// Per (frame, view) row, a distribution over the view's tokens for each map
+    /// (`[rows, tokens, maps]`): the mean of one Gaussian of [`KEYPOINT_SIGMA_PATCHES`] per
+    /// point, each normalized, so every object weighs the same.
     dist: Tensor<3>,
-    /// Which keypoints are in view (`[rows, KEYPOINTS]`, 1 or 0).
+    /// Which maps have a point in view (`[rows, maps]`, 1 or 0).
     seen: Tensor<2>,
-    /// How many are.
+    /// How many do.
     count: usize,
+    /// Maps per view.
+    maps: usize,
 }
 
-fn keypoint_batch(points: &[Keypoints], side: usize, device: &Device) -> KeypointBatch {
+fn keypoint_batch(
+    points: &[Keypoints],
+    side: usize,
+    maps: usize,
+    device: &Device,
+) -> KeypointBatch {
     let grid = actgaze_core::grid::GRID;
     let patch = side as f32 / grid as f32;
     let tokens = grid * grid;
     let rows = points.len() * VIEWS;
-    let mut dist = vec![0.0f32; rows * tokens * KEYPOINTS];
-    let mut seen = vec![0.0f32; rows * KEYPOINTS];
+    let mut dist = vec![0.0f32; rows * tokens * maps];
+    let mut seen = vec![0.0f32; rows * maps];
     for (r, view) in points.iter().flatten().enumerate() {
-        for (k, p) in view.iter().enumerate() {
-            let Some((x, y)) = *p else { continue };
-            seen[r * KEYPOINTS + k] = 1.0;
-            let (px, py) = (x / patch, y / patch);
-            let mut w: Vec<f32> = (0..tokens)
-                .map(|j| {
-                    let (cx, cy) = ((j % grid) as f32 + 0.5, (j / grid) as f32 + 0.5);
-                    let d2 = (cx - px).powi(2) + (cy - py).powi(2);
-                    (-d2 / (2.0 * KEYPOINT_SIGMA_PATCHES.powi(2))).exp()
-                })
-                .collect();
-            let total: f32 = w.iter().sum();
-            w.iter_mut().for_each(|x| *x /= total);
-            for (j, x) in w.into_iter().enumerate() {
-                dist[(r * tokens + j) * KEYPOINTS + k] = x;
+        for (k, map) in view.iter().enumerate().take(maps) {
+            if map.is_empty() {
+                continue;
+            }
+            seen[r * maps + k] = 1.0;
+            let mut acc = vec![0.0f32; tokens];
+            for &(x, y) in map {
+                let (px, py) = (x / patch, y / patch);
+                let w: Vec<f32> = (0..tokens)
+                    .map(|j| {
+                        let (cx, cy) = ((j % grid) as f32 + 0.5, (j / grid) as f32 + 0.5);
+                        let d2 = (cx - px).powi(2) + (cy - py).powi(2);
+                        (-d2 / (2.0 * KEYPOINT_SIGMA_PATCHES.powi(2))).exp()
+                    })
+                    .collect();
+                let total: f32 = w.iter().sum();
+                for (a, x) in acc.iter_mut().zip(w) {
+                    *a += x / total / map.len() as f32;
+                }
+            }
+            for (j, x) in acc.into_iter().enumerate() {
+                dist[(r * tokens + j) * maps + k] = x;
             }
         }
     }
     let count = seen.iter().filter(|&&x| x > 0.0).count();
     KeypointBatch {
-        dist: Tensor::from_data(TensorData::new(dist, [rows, tokens, KEYPOINTS]), device),
-        seen: Tensor::from_data(TensorData::new(seen, [rows, KEYPOINTS]), device),
+        dist: Tensor::from_data(TensorData::new(dist, [rows, tokens, maps]), device),
+        seen: Tensor::from_data(TensorData::new(seen, [rows, maps]), device),
         count,
+        maps,
     }
 }
 
@@ -154,8 +222,12 @@ fn keypoint_batch(points: &[Keypoints], side: usize, device: &Device) -> Keypoin
 ///
 /// # Errors
 /// See [`replay_demos`].
-pub fn demo_targets(data: &Dataset, dir: &Path) -> Result<Vec<Vec<[f32; TARGETS]>>> {
-    replay_demos(data, dir, pose_targets)
+pub fn demo_targets(
+    data: &Dataset,
+    dir: &Path,
+    targets: PretrainTargets,
+) -> Result<Vec<Vec<[f32; TARGETS]>>> {
+    replay_demos(data, dir, |ep| pose_targets(ep, targets))
 }
 
 /// Attention pooling per view (`QUERIES` learned scores over the view's tokens, softmax over
@@ -219,10 +291,10 @@ fn pose_loss(
     let pose = (pred - targets.clone()).square().mean();
     let keypoint = keypoints.map(|k| {
         let [rows, n, _] = scores.dims();
-        let log_p = log_softmax(scores.slice([0..rows, 0..n, 0..KEYPOINTS]), 1);
+        let log_p = log_softmax(scores.slice([0..rows, 0..n, 0..k.maps]), 1);
         let ce = (k.dist.clone() * log_p)
             .sum_dim(1)
-            .reshape([rows, KEYPOINTS])
+            .reshape([rows, k.maps])
             .neg();
         (ce * k.seen.clone()).sum()
     });
@@ -230,13 +302,13 @@ fn pose_loss(
 }
 
 /// Where Stage I (and the joint ablation) start: [`PolicyInit::Scratch`] with `pretrain.optim.
-/// steps = 0`, else the [`PRETRAINED`] checkpoint, pretrained now unless the run directory
+/// steps = 0` or `targets = "none"`, else the [`PRETRAINED`] checkpoint, pretrained now unless the run directory
 /// already holds it (it is deterministic in the run's config, which the directory is locked to).
 ///
 /// # Errors
 /// See [`pretrain_encoder`].
 pub fn stage1_init(ctx: &mut TrainContext) -> Result<PolicyInit> {
-    if ctx.cfg.pretrain.optim.steps == 0 {
+    if ctx.cfg.pretrain.optim.steps == 0 || ctx.cfg.pretrain.targets == PretrainTargets::None {
         return Ok(PolicyInit::Scratch);
     }
     crate::recipe::ensure(ctx, Stage::Pretrain, true)?;
@@ -259,6 +331,8 @@ pub fn pretrain_encoder(ctx: &mut TrainContext) -> Result<StageSummary> {
 struct PretrainMethod {
     optim: OptimConfig,
     keypoint_weight: f32,
+    /// Keypoint maps per view ([`keypoint_maps`]).
+    maps: usize,
     side: usize,
     /// Per episode and step: the pose targets and the keypoints.
     replayed: Vec<Vec<([f32; TARGETS], Keypoints)>>,
@@ -270,14 +344,16 @@ impl PretrainMethod {
     fn new(ctx: &TrainContext) -> Result<Self> {
         let dir = dataset_dir(&ctx.cfg, ctx.data.dataset.task);
         let side = ctx.data.dataset.sim.image_side;
+        let targets = ctx.cfg.pretrain.targets;
         let replayed = replay_demos(&ctx.data.dataset, &dir, |ep| {
-            (pose_targets(ep), keypoint_targets(ep, side))
+            (pose_targets(ep, targets), keypoints_of(ep, side, targets))
         })?;
         let rows: Vec<[f32; TARGETS]> = replayed.iter().flatten().map(|r| r.0).collect();
         let norm = Normalizer::fit(NormKind::ZScore, &rows, TARGETS)?;
         Ok(PretrainMethod {
             optim: ctx.cfg.pretrain.optim.clone(),
             keypoint_weight: ctx.cfg.pretrain.keypoint_weight,
+            maps: keypoint_maps(targets),
             side,
             replayed,
             norm,
@@ -288,9 +364,9 @@ impl PretrainMethod {
     fn points(&self, frames: &[FrameRef], device: &Device) -> KeypointBatch {
         let p: Vec<Keypoints> = frames
             .iter()
-            .map(|f| self.replayed[f.episode][f.t].1)
+            .map(|f| self.replayed[f.episode][f.t].1.clone())
             .collect();
-        keypoint_batch(&p, self.side, device)
+        keypoint_batch(&p, self.side, self.maps, device)
     }
 
     fn targets(&self, frames: &[FrameRef], device: &Device) -> Tensor<2> {
@@ -348,7 +424,7 @@ impl Method for PretrainMethod {
                 let targets = self.targets(part, &train_device);
                 let (pose, keypoint) =
                     pose_loss(m, at.ctx, part, &targets, keypoints.as_ref(), &train_device)?;
-                let slots = (len * VIEWS * KEYPOINTS) as f32;
+                let slots = (len * VIEWS * self.maps) as f32;
                 Ok(match keypoint {
                     Some(k) => pose + k * (weight / slots),
                     None => pose,
@@ -367,7 +443,7 @@ impl Method for PretrainMethod {
         ))
     }
 
-    /// The validation pose loss, and the mean cross-entropy per in-view keypoint
+    /// The validation pose loss, and the mean cross-entropy per in-view keypoint map
     /// (`val_keypoint_loss`; ln 256 = 5.55 for a uniform guess).
     fn validate(&self, ctx: &TrainContext, t: &Self::Models) -> Result<Validated> {
         let m = t.model.valid();
@@ -385,6 +461,7 @@ impl Method for PretrainMethod {
         Ok(Validated {
             loss: (total / self.val.len().max(1) as f64) as f32,
             keypoint_loss: Some(total_kp / seen.max(1.0)),
+            sgt: None,
         })
     }
 

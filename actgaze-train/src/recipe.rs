@@ -120,6 +120,23 @@ pub fn train(ctx: &mut TrainContext, parts: &[Part]) -> Result<()> {
             Part::Two => match ctx.cfg.method.grounding() {
                 None => {
                     ensure(ctx, Stage::Gaze { round: 1 }, skip)?;
+                    if let Some(t) = crate::teacher::ensure_ceiling(ctx)? {
+                        say(
+                            ctx,
+                            format!(
+                                "teacher: S_GT dense {:.4}, Stage II's sampled targets {:.4} \
+                                 (chance {:.4}; {} frames, {:.0} s), sampled blocks hold a \
+                                 relevant one in {:.0} % of views, split-half r {:.2}",
+                                t.dense,
+                                t.sampled,
+                                t.chance,
+                                t.frames,
+                                t.wall_s,
+                                100.0 * t.sampled_holds_relevant,
+                                t.split_half
+                            ),
+                        );
+                    }
                 }
                 Some(kind) => say(
                     ctx,

@@ -12,7 +12,7 @@
 //! through the action expert in one batched loss call, whose prefix keys and values are the
 //! clean ones with only the changed view's rows recomputed ([`VariantPath::SplicedKeys`]).
 
-use actgaze_core::config::GazeConfig;
+use actgaze_core::config::{GazeConfig, RelevanceEstimator};
 use actgaze_core::relevance_norm::{camera_weights, relevance_to_distribution};
 use actgaze_core::{CandidateSet, Intervention, MaskFill, MultiViewImage, PATCHES_PER_VIEW};
 use actgaze_policy::{FlowSample, Observation, PolicyNet, TokenObservation, ViewChange};
@@ -57,6 +57,8 @@ pub struct InterventionSpec {
     pub draws: usize,
     /// Normalization of responses.
     pub norm: actgaze_core::relevance_norm::RelevanceNorm,
+    /// How a variant's response is measured.
+    pub estimator: RelevanceEstimator,
 }
 
 impl InterventionSpec {
@@ -73,6 +75,7 @@ impl InterventionSpec {
             sigma: g.blur_sigma_patches * (side / actgaze_core::GRID) as f32,
             draws: g.draws,
             norm: g.relevance_norm,
+            estimator: g.estimator,
         })
     }
 }
@@ -243,8 +246,12 @@ pub fn blurred_changes(net: &PolicyNet, blurred: &BlurredViews) -> Result<Vec<Vi
         .collect())
 }
 
-/// Per-sample action losses of the clean batch and its variants, averaged over the `M` flow
-/// draws: `[(1 + changes.len()) * B]`, variant-major (clean first).
+/// Per-sample responses of the clean batch and its variants, averaged over the `M` flow draws:
+/// `[(1 + changes.len()) * B]`, variant-major (clean first). With
+/// [`RelevanceEstimator::LossDifference`] each is the action loss `L_act`; with
+/// [`RelevanceEstimator::PredictionChange`] the mean squared change of the predicted velocity
+/// from the clean one's under the same draw (0 for the clean rows), so that either way a
+/// variant's response minus the clean one's is its `r_t(S)`.
 ///
 /// # Errors
 /// Policy errors (including [`VariantPath::SplicedKeys`] on a network with prefix layers).
@@ -255,12 +262,22 @@ pub fn variant_losses(
     changes: &[ViewChange],
     flows: &[FlowSample],
     path: VariantPath,
+    estimator: RelevanceEstimator,
 ) -> Result<Vec<f32>> {
     let b = obs.batch_size();
     let n = 1 + changes.len();
     let tokens = obs.with_tokens(clean_tokens.clone());
     let mut losses = vec![0.0f32; n * b];
-    let mut add = |per: Tensor<1>| {
+    let mut add = |(out, velocity): (actgaze_policy::LossOutput, Tensor<3>)| {
+        let per = match estimator {
+            RelevanceEstimator::LossDifference => out.per_sample,
+            RelevanceEstimator::PredictionChange => {
+                let [_, h, a] = velocity.dims();
+                let v = velocity.reshape([n, b, h * a]);
+                let clean = v.clone().narrow(0, 0, 1);
+                (v - clean).square().mean_dim(2).reshape([n * b])
+            }
+        };
         for (acc, l) in losses.iter_mut().zip(to_vec(per)) {
             *acc += l / flows.len() as f32;
         }
@@ -269,9 +286,7 @@ pub fn variant_losses(
         VariantPath::SplicedKeys => {
             let cache = net.variant_cache(&net.prefix_from_tokens(&tokens)?, changes)?;
             for flow in flows {
-                add(net
-                    .loss_from_cache(&cache, &flow.repeat_batch(n))?
-                    .per_sample);
+                add(net.loss_and_velocity_from_cache(&cache, &flow.repeat_batch(n))?);
             }
         }
         VariantPath::FullPrefix => {
@@ -284,11 +299,9 @@ pub fn variant_losses(
                 };
                 variants.push(splice_view(clean_tokens.clone(), change.view, fresh)?);
             }
-            let batched = stack(obs, variants);
+            let prefix = net.prefix_from_tokens(&stack(obs, variants))?;
             for flow in flows {
-                add(net
-                    .loss_from_tokens(&batched, &flow.repeat_batch(n))?
-                    .per_sample);
+                add(net.loss_from_prefix(&prefix, &flow.repeat_batch(n))?);
             }
         }
     }
@@ -384,7 +397,7 @@ pub fn estimate_with(
         )?;
         let mut changes = masked.clone();
         changes.extend(blurred_changes(net, &blurred)?);
-        let losses = variant_losses(net, &o, &clean, &changes, &fl, path)?;
+        let losses = variant_losses(net, &o, &clean, &changes, &fl, path, spec.estimator)?;
         Ok((clean, losses))
     })?;
     // loss(variant, frame), from its chunk's variant-major losses.

@@ -128,6 +128,52 @@ pub fn gaze_loss_on(
     Ok(loss.forward(GazeLossInput::new(out.logits, &candidates, targets)?)?)
 }
 
+/// The ground-truth masks (`[views * 256]` each) of demonstration `frames`; empty when the
+/// dataset has no ground truth (a LeRobot dataset).
+fn ground_truth_masks(ctx: &TrainContext, frames: &[FrameRef]) -> Result<Vec<Vec<bool>>> {
+    let grid = actgaze_core::PatchGrid::new(ctx.data.dataset.image_side())?;
+    Ok(frames
+        .iter()
+        .filter_map(|f| {
+            let boxes = ctx.data.dataset.episodes[f.episode].gt_boxes.get(f.t)?;
+            Some(
+                boxes
+                    .iter()
+                    .flat_map(|b| {
+                        actgaze_core::sgt::boxes_to_patch_mask(
+                            b,
+                            grid,
+                            actgaze_core::sgt::MIN_PATCH_COVERAGE,
+                        )
+                    })
+                    .collect(),
+            )
+        })
+        .collect())
+}
+
+/// S_GT of `head` on the validation batch, over the frames with something relevant in view;
+/// `None` without ground truth.
+fn head_sgt(head: &GazeHead, b: &RelevanceBatch, masks: &[Vec<bool>]) -> Result<Option<f64>> {
+    if masks.len() != b.relevance.q.len() {
+        return Ok(None);
+    }
+    let out = head.forward(GazeInput::new(
+        b.relevance.clean_tokens.clone(),
+        b.context.clone(),
+    ))?;
+    let [_, p] = out.g_hat.dims();
+    let g: Vec<f32> = out.g_hat.try_into_vec_as::<f32>().expect("f32 map");
+    let (mut sum, mut n) = (0.0f64, 0usize);
+    for (map, mask) in g.chunks(p).zip(masks) {
+        if mask.iter().any(|&m| m) {
+            sum += f64::from(actgaze_core::sgt::frame_alignment(map, mask)?);
+            n += 1;
+        }
+    }
+    Ok((n > 0).then(|| sum / n as f64))
+}
+
 /// The targets `q` and `w` of a relevance estimate.
 ///
 /// # Errors
@@ -269,6 +315,8 @@ pub struct GazeMethod {
     camera_mass_weight: f32,
     /// The fixed validation batch (built after the head's initialization, in [`Method::start`]).
     val: Option<Validation>,
+    /// The validation frames' ground-truth masks (`[frames][views * 256]`), for `val_sgt`.
+    val_masks: Vec<Vec<bool>>,
     /// The run's cache of the frozen policy's vision tokens, taken in [`Method::start`].
     cache: Option<SharedTokenCache>,
 }
@@ -296,6 +344,7 @@ impl GazeMethod {
             spec: intervention_spec(ctx)?,
             camera_mass_weight: ctx.cfg.gaze.camera_mass_weight,
             val: None,
+            val_masks: Vec::new(),
             cache: None,
         })
     }
@@ -320,6 +369,7 @@ impl Method for GazeMethod {
         }
         // A fixed validation batch: the same frames, candidates and (t, noise) at every pass.
         let val_frames = ctx.data.val_subset(VAL_FRAMES);
+        self.val_masks = ground_truth_masks(ctx, &val_frames)?;
         let mut val_rng = ChaCha8Rng::seed_from_u64(ctx.cfg.seed ^ 0x5EED_0000_0000_0002);
         self.val = Some(match &self.policy_ad {
             None => Validation::Relevance(relevance_batch(
@@ -409,17 +459,21 @@ impl Method for GazeMethod {
 
     fn validate(&self, _ctx: &TrainContext, t: &Self::Models) -> Result<Validated> {
         let head = t.model.valid();
+        let mut sgt = None;
         let loss = match &self.val {
-            Some(Validation::Relevance(b)) => ScalarF32::into_scalar_f32(
-                gaze_loss(&head, &self.spec, b, self.camera_mass_weight)?.loss,
-            ),
+            Some(Validation::Relevance(b)) => {
+                sgt = head_sgt(&head, b, &self.val_masks)?;
+                ScalarF32::into_scalar_f32(
+                    gaze_loss(&head, &self.spec, b, self.camera_mass_weight)?.loss,
+                )
+            }
             // All on the inference device: no graph.
             Some(Validation::Action(b, flow)) => ScalarF32::into_scalar_f32(
                 action_only_loss(&head, &self.policy, &self.policy, &b.obs, flow)?.0,
             ),
             None => f32::NAN,
         };
-        Ok(loss.into())
+        Ok(Validated { sgt, ..loss.into() })
     }
 
     fn save_resume(

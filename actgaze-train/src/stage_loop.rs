@@ -197,6 +197,8 @@ pub struct Validated {
     pub loss: f32,
     /// `val_keypoint_loss` (pretraining).
     pub keypoint_loss: Option<f64>,
+    /// `val_sgt` (Stage II).
+    pub sgt: Option<f64>,
 }
 
 impl From<f32> for Validated {
@@ -204,6 +206,7 @@ impl From<f32> for Validated {
         Validated {
             loss,
             keypoint_loss: None,
+            sgt: None,
         }
     }
 }
@@ -366,10 +369,14 @@ pub fn run<M: Method>(ctx: &mut TrainContext, method: &mut M) -> Result<StageSum
             val_loss = Some(v.loss);
             line.val_loss = Some(f64::from(v.loss));
             line.val_keypoint_loss = v.keypoint_loss;
-            let keypoint = v
+            line.val_sgt = v.sgt;
+            let mut keypoint = v
                 .keypoint_loss
                 .map(|k| format!(", val keypoint {k:.3} (uniform 5.545)"))
                 .unwrap_or_default();
+            if let Some(s) = v.sgt {
+                keypoint.push_str(&format!(", val S_GT {s:.4}"));
+            }
             ctx.line(
                 &progress,
                 format!(

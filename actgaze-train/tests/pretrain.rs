@@ -4,13 +4,14 @@
 
 use std::path::{Path, PathBuf};
 
+use actgaze_core::config::{PretrainTargets, SceneConfig};
 use actgaze_core::{Condition, ExperimentConfig, TaskName};
 use actgaze_sim::tasks::YawSymmetry;
 use actgaze_sim::{Episode, Expert};
 use actgaze_train::data::dataset_dir;
 use actgaze_train::policy_stage::PolicyInit;
 use actgaze_train::pretrain::{
-    PRETRAINED, demo_targets, keypoint_targets, pose_targets, stage1_init,
+    PRETRAINED, demo_targets, keypoint_targets, object_keypoints, pose_targets, stage1_init,
 };
 use actgaze_train::{RunInfo, TrainContext};
 use burn::tensor::Device;
@@ -52,7 +53,8 @@ fn targets_replay_every_demonstration_and_say_where_things_are_from_the_gripper(
     let cfg = smoke(&dir.join("data"), 2);
     let ctx = context(&cfg, &dir.join("run"));
     let data = &ctx.data.dataset;
-    let rows = demo_targets(data, &dataset_dir(&cfg, cfg.task)).expect("replays");
+    let parts = PretrainTargets::TaskParts;
+    let rows = demo_targets(data, &dataset_dir(&cfg, cfg.task), parts).expect("replays");
     assert_eq!(rows.len(), data.episodes.len());
     for (r, e) in rows.iter().zip(&data.episodes) {
         assert_eq!(r.len(), e.len());
@@ -65,14 +67,23 @@ fn targets_replay_every_demonstration_and_say_where_things_are_from_the_gripper(
         let a = expert.act(&ep);
         ep.step(&a.executed);
     }
-    assert_eq!(rows[0][3], pose_targets(&ep));
+    assert_eq!(rows[0][3], pose_targets(&ep, parts));
     let g = ep.grasp_point();
     let s = ep.state();
     assert_eq!(rows[0][3][6..9], [g.x - s[0], g.y - s[1], g.z - s[2]]);
+    // `objects` says where the two named objects' centres are, not their parts.
+    let objects = pose_targets(&ep, PretrainTargets::Objects);
+    let c = ep.object_centres();
+    assert_eq!(objects[0..3], [c.object.x, c.object.y, c.object.z]);
+    assert_eq!(objects[9..12], {
+        let d = c.fixture - c.object;
+        [d.x, d.y, d.z]
+    });
+    assert_ne!(objects[0..6], rows[0][3][0..6]);
     // A dataset whose states the simulator no longer reaches is refused, naming it.
     let mut stale = data.clone();
     stale.episodes[0].states[2][0] += 0.01;
-    let err = demo_targets(&stale, Path::new("data/stale")).expect_err("stale");
+    let err = demo_targets(&stale, Path::new("data/stale"), parts).expect_err("stale");
     let msg = err.to_string();
     assert!(
         msg.contains("data/stale") && msg.contains("step 2"),
@@ -86,7 +97,7 @@ fn the_yaw_targets_are_the_errors_the_grasp_and_the_insertion_check() {
     let cfg = smoke(Path::new("unused"), 1);
     for task in TaskName::ALL {
         let ep = Episode::new(task, Condition::Clean, 3, &cfg.sim);
-        let [.., grasp, insert] = pose_targets(&ep);
+        let [.., grasp, insert] = pose_targets(&ep, PretrainTargets::Objects);
         let layout = ep.layout();
         if layout.symmetry == YawSymmetry::Any {
             assert_eq!(
@@ -124,7 +135,9 @@ fn keypoints_project_onto_the_ground_truth_grasp_region_of_their_view() {
             let ep = Episode::new(task, Condition::Clean, seed, &cfg.sim);
             let frame = ep.frame();
             let points = keypoint_targets(&ep, side);
-            let (x, y) = points[0][0].expect("the head camera sees the grasp point");
+            let (x, y) = *points[0][0]
+                .first()
+                .expect("the head camera sees the grasp point");
             let inside = frame.gt_boxes[0]
                 .iter()
                 .any(|b| b.x0 - 1.0 <= x && x <= b.x1 + 1.0 && b.y0 - 1.0 <= y && y <= b.y1 + 1.0);
@@ -139,6 +152,38 @@ fn keypoints_project_onto_the_ground_truth_grasp_region_of_their_view() {
                 }
             }
         }
+    }
+}
+
+#[test]
+fn object_keypoints_put_every_object_at_its_centre_distractors_included() {
+    let plain = smoke(Path::new("unused"), 1);
+    let mut cfg = plain.clone();
+    cfg.sim.scene = SceneConfig {
+        distractors: 4,
+        textured: true,
+    };
+    let side = cfg.sim.image_side;
+    for task in TaskName::ALL {
+        let mut extra = 0;
+        for seed in 0..6 {
+            let ep = Episode::new(task, Condition::Clean, seed, &cfg.sim);
+            let bare = Episode::new(task, Condition::Clean, seed, &plain.sim);
+            let (c, b) = (ep.object_centres(), bare.object_centres());
+            // The same task objects; the scene's distractors come on top of the scenery.
+            assert_eq!((c.object, c.fixture), (b.object, b.fixture), "{task}");
+            assert!(c.others.len() >= b.others.len(), "{task}");
+            extra += c.others.len() - b.others.len();
+            let maps = object_keypoints(&ep, side);
+            for view in &maps {
+                assert_eq!(view.len(), 1, "{task}: one map of every object per view");
+            }
+            assert!(
+                !maps[0][0].is_empty(),
+                "{task} seed {seed}: the head camera sees objects"
+            );
+        }
+        assert!(extra > 0, "{task}: some episode has distractors");
     }
 }
 

@@ -2,7 +2,9 @@
 //! depends on one known block ranks that block first, and a gaze head trained on its relevance
 //! puts its largest mass there), PCGrad's guarantees, and Stage III lowering the alignment loss.
 
-use actgaze_core::config::{PolicyConfig, PositionInit, VisionConfig, VisionStem};
+use actgaze_core::config::{
+    PolicyConfig, PositionInit, RelevanceEstimator, VisionConfig, VisionStem,
+};
 use actgaze_core::relevance_norm::RelevanceNorm;
 use actgaze_core::{CandidateSet, MaskFill, MultiViewImage, Normalizer};
 use actgaze_gaze::{
@@ -186,6 +188,7 @@ fn spec(k: usize) -> InterventionSpec {
         sigma: (SIDE / 16) as f32,
         draws: 4,
         norm: RelevanceNorm::default(),
+        estimator: RelevanceEstimator::LossDifference,
     }
 }
 
@@ -272,6 +275,29 @@ fn planted_relevance_ranks_the_planted_block_first_and_the_gaze_head_learns_it()
         first >= 4,
         "the planted block ranked first in {first} of 6 frames"
     );
+
+    // The prediction-change estimator on the same frames and draws: never negative, and the
+    // planted block again among the top three of 64.
+    let pc = InterventionSpec {
+        estimator: RelevanceEstimator::PredictionChange,
+        ..spec(64)
+    };
+    // (Its own candidate stream, so the head's training below sees the same draws.)
+    let mut pc_rng = ChaCha8Rng::seed_from_u64(12);
+    let rel = estimate(&policy, &b.obs, &b.images, &flows, &pc, &mut pc_rng).expect("relevance");
+    for (f, views) in rel.r_block.iter().enumerate() {
+        let r = &views[PLANTED_VIEW];
+        assert!(r.iter().all(|&x| x >= 0.0), "frame {f}: {r:?}");
+        let planted = rel.sampled[f][PLANTED_VIEW]
+            .iter()
+            .position(|&c| c == PLANTED)
+            .expect("K = 64 samples every block");
+        let rank = r.iter().filter(|&&x| x > r[planted]).count();
+        assert!(
+            rank < 3,
+            "frame {f}: the planted block ranks {rank} by prediction change"
+        );
+    }
 
     // Stage II on these targets with K = 16 sampled candidates per view (the paper's K = 2 samples
     // the planted block too rarely for a test of seconds).

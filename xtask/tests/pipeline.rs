@@ -105,6 +105,26 @@ fn the_smoke_pipeline_writes_every_output_and_a_consistent_report() {
         let v = v.unwrap_or_else(|| panic!("{key} missing"));
         assert!((0.0..=1.0).contains(&v), "{key} = {v}");
     }
+    // The teacher's ceiling was measured after Stage II on the clean S_GT frames and is in the
+    // report beside the three maps, with what the pretraining located.
+    let teacher = report.teacher.as_ref().expect("teacher.json in the report");
+    assert!(out.join("teacher.json").is_file());
+    assert!(teacher.frames > 0 && teacher.frames <= cfg.eval.teacher_frames);
+    for (key, v) in [
+        ("teacher_dense", s.teacher_dense),
+        ("teacher_sampled", s.teacher_sampled),
+    ] {
+        let v = v.unwrap_or_else(|| panic!("{key} missing"));
+        assert!((0.0..=1.0).contains(&v), "{key} = {v}");
+    }
+    assert_eq!(teacher.dense_by_estimator.len(), 2);
+    assert!((0.0..=1.0).contains(&teacher.sampled_holds_relevant));
+    assert_eq!(report.pretrain_targets.as_deref(), Some("none"));
+    let md = std::fs::read_to_string(out.join("report.md")).expect("md");
+    assert!(md.contains("teacher, dense (ceiling)"), "{md}");
+    // Stage II's and the policy stages' validation lines carry S_GT on held-out frames.
+    assert!(!metric(&out, "stage2", "val_sgt").is_empty());
+    assert!(!metric(&out, "stage3", "val_sgt").is_empty());
     let episodes = |s: &Option<actgaze_eval::report::Success>| s.as_ref().map(|s| s.episodes);
     assert_eq!(episodes(&report.success.base), Some(cfg.eval.episodes));
     assert_eq!(episodes(&report.success.actgaze), Some(cfg.eval.episodes));

@@ -16,7 +16,10 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 pub use grounding::{BoxLabels, GroundingConfig, GroundingKind, Method};
-pub use sim::{ConditionStrengths, Difficulty, SimConfig, TaskDifficulties, TaskDifficulty};
+pub use sim::{
+    ConditionStrengths, Difficulty, MAX_SCENE_DISTRACTORS, SceneConfig, SimConfig,
+    TaskDifficulties, TaskDifficulty,
+};
 
 use crate::candidates::CandidateSet;
 use crate::error::{CoreError, Result};
@@ -550,8 +553,34 @@ pub struct GazeConfig {
     /// Weight of the camera-mass cross-entropy between `w` and the per-view mass of `g_hat`
     /// (0 = the paper-literal loss).
     pub camera_mass_weight: f32,
+    /// How a variant's response is measured (see [`RelevanceEstimator`]).
+    pub estimator: RelevanceEstimator,
 }
 
+/// `[gaze] estimator`: how the response of a variant `S` is measured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RelevanceEstimator {
+    /// The paper's literal `r_t(S) = L_act(I(I_t; S)) - L_act(I_t)` under the same flow time,
+    /// noise and target velocity `u`. It carries the cross term `2 dv . (v_clean - u)`, which
+    /// dominates for a small change `dv` of the predicted velocity.
+    #[default]
+    LossDifference,
+    /// `||v(I(I_t; S)) - v(I_t)||^2` (the mean over chunk and action dimensions), the expectation
+    /// of the loss difference for a calibrated model (the paper's appendix) without the cross
+    /// term's noise; never negative.
+    PredictionChange,
+}
+
+impl RelevanceEstimator {
+    /// The name written in configs and reports.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RelevanceEstimator::LossDifference => "loss_difference",
+            RelevanceEstimator::PredictionChange => "prediction_change",
+        }
+    }
+}
 impl Default for GazeConfig {
     fn default() -> Self {
         GazeConfig {
@@ -565,6 +594,7 @@ impl Default for GazeConfig {
             hidden: 128,
             hidden_layers: 2,
             camera_mass_weight: 1.0,
+            estimator: RelevanceEstimator::LossDifference,
         }
     }
 }
@@ -689,11 +719,12 @@ impl OptimConfig {
 pub struct PretrainConfig {
     /// Optimizer and loop (`[pretrain.optim]`); `steps = 0` skips the pretraining.
     pub optim: OptimConfig,
-    /// Weight of the keypoint term: each view's tokens also locate the grasp point, the
-    /// target's entry and the object's tip projected into that view (a cross-entropy over the
-    /// view's 256 tokens against a Gaussian of one patch around the projection, where it falls
-    /// inside the image), a dense per-token signal where a small object covers a few pixels.
-    /// 0 (the default) is off.
+    /// What the pretraining locates (see [`PretrainTargets`]).
+    pub targets: PretrainTargets,
+    /// Weight of the keypoint term: each view's tokens also locate [`PretrainConfig::targets`]'
+    /// points projected into that view (a cross-entropy over the view's 256 tokens against a
+    /// Gaussian of one patch around each projection, where it falls inside the image), a dense
+    /// per-token signal where a small object covers a few pixels. 0 (the default) is off.
     pub keypoint_weight: f32,
 }
 
@@ -701,7 +732,41 @@ impl Default for PretrainConfig {
     fn default() -> Self {
         PretrainConfig {
             optim: OptimConfig::with_steps(0, 1e-3),
+            targets: PretrainTargets::Objects,
             keypoint_weight: 0.0,
+        }
+    }
+}
+
+/// `[pretrain] targets`: what the perception pretraining regresses and, with the keypoint term,
+/// locates per token.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PretrainTargets {
+    /// Generic grounding, as a VLM backbone is pretrained on: the pose of the two objects the
+    /// instruction names (the manipulated object's and the target object's centres, in the
+    /// world and relative to the gripper and to each other, and their yaws), and the keypoint
+    /// term's map puts every object of the scene at its centre (task objects, holders and
+    /// distractors alike). Never the grasp region, the tip or the opening that define S_GT's
+    /// ground truth. The presets' choice.
+    #[default]
+    Objects,
+    /// The privileged ablation: the grasp point, the target's entry and the object's tip, the
+    /// centres of the very parts that define the ground truth (the pretraining of the runs
+    /// before 2026-12-21). It tells the base policy where to look; off in every preset.
+    TaskParts,
+    /// No pretraining targets at all: Stage I starts from a randomly initialized encoder
+    /// (as `steps = 0`).
+    None,
+}
+
+impl PretrainTargets {
+    /// The name written in configs and in `report.json`'s `pretrain_targets`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PretrainTargets::Objects => "objects",
+            PretrainTargets::TaskParts => "task_parts",
+            PretrainTargets::None => "none",
         }
     }
 }
@@ -762,8 +827,21 @@ pub struct Stage3Config {
     pub optim: OptimConfig,
     /// `lambda_align`, the weight of `||alpha - g_hat||^2`.
     pub lambda_align: f32,
+    /// How `||alpha - g_hat||^2` is scaled (see [`AlignmentScale`]).
+    pub alignment: AlignmentScale,
     /// Resolve conflicts between the action and alignment gradients with PCGrad.
     pub pcgrad: bool,
+}
+
+impl Stage3Config {
+    /// The weight on the paper's summed `||alpha - g_hat||^2` for maps of `patches` patches:
+    /// `lambda_align`, times `patches` with [`AlignmentScale::PerPatch`].
+    pub fn align_weight(&self, patches: usize) -> f32 {
+        match self.alignment {
+            AlignmentScale::Sum => self.lambda_align,
+            AlignmentScale::PerPatch => self.lambda_align * patches as f32,
+        }
+    }
 }
 
 impl Default for Stage3Config {
@@ -771,9 +849,24 @@ impl Default for Stage3Config {
         Stage3Config {
             optim: OptimConfig::with_steps(500, 3e-4),
             lambda_align: 1.0,
+            alignment: AlignmentScale::Sum,
             pcgrad: true,
         }
     }
+}
+
+/// `[stage3] alignment`: the scale of the alignment term.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AlignmentScale {
+    /// The paper's `||alpha - g_hat||^2`, summed over the `V * 256` patches of two maps that
+    /// each sum to 1: about 0.003 for maps 2-3x apart, so its weight depends on the patch count.
+    #[default]
+    Sum,
+    /// The same squared error on maps scaled to a mean of 1 per patch (each map times `P =
+    /// V * 256`), averaged over the patches: `P * ||alpha - g_hat||^2`. The paper's term times
+    /// the constant `P`, so that `lambda_align` means the same at any image size.
+    PerPatch,
 }
 
 /// `[reproduce]`: the experiments of `cargo xtask reproduce` beyond Tables I and II (which
@@ -826,6 +919,9 @@ pub struct EvalConfig {
     pub sgt_frames_per_episode: usize,
     /// Episodes stepped in parallel by the vectorized environment.
     pub parallel_envs: usize,
+    /// S_GT frames (spread evenly over the report's) on which the teacher's ceiling is measured
+    /// after Stage II (`teacher.json`; 0 = not measured).
+    pub teacher_frames: usize,
 }
 
 impl Default for EvalConfig {
@@ -837,6 +933,7 @@ impl Default for EvalConfig {
             sgt_episodes: 10,
             sgt_frames_per_episode: 30,
             parallel_envs: 50,
+            teacher_frames: 0,
         }
     }
 }

@@ -5,6 +5,9 @@ use serde::{Deserialize, Serialize};
 use crate::TaskName;
 use crate::error::{CoreError, Result};
 
+/// The most distractors `[sim.scene]` may ask for.
+pub const MAX_SCENE_DISTRACTORS: usize = 8;
+
 /// Settings of the simulated benchmark (`actgaze-sim`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -32,6 +35,34 @@ pub struct SimConfig {
     pub off_centre_touch_demos: f32,
     /// Strength of the evaluation-time visual conditions.
     pub conditions: ConditionStrengths,
+    /// What every episode's scene holds besides the task (`[sim.scene]`): demonstrations,
+    /// evaluation and S_GT frames alike.
+    pub scene: SceneConfig,
+}
+
+/// `[sim.scene]`: what every episode's scene holds besides the task, in training and evaluation
+/// alike (the `clutter` condition adds its distractors on top). Off by default; the presets turn
+/// it on, so that the base policy has something to be distracted by.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SceneConfig {
+    /// Most distractor objects per episode: each episode draws `0..=distractors` of them, of
+    /// the task's own shapes and colours (cups and straws, plates with nipples, bricks, sockets
+    /// and plugs), on the table around the target and away from the object's start. They are
+    /// only seen: the task's dynamics and the expert never meet them, and they are never
+    /// relevant (the ground-truth pass leaves them out).
+    pub distractors: usize,
+    /// A wood-grain table top and a striped backdrop instead of flat colours.
+    pub textured: bool,
+}
+
+impl Default for SceneConfig {
+    fn default() -> Self {
+        SceneConfig {
+            distractors: 0,
+            textured: false,
+        }
+    }
 }
 
 /// The capture ranges of the insertions: within them a compliant, chamfered insertion
@@ -156,6 +187,7 @@ impl Default for SimConfig {
             missed_grasp_demos: 0.3,
             off_centre_touch_demos: 0.2,
             conditions: ConditionStrengths::default(),
+            scene: SceneConfig::default(),
         }
     }
 }
@@ -254,6 +286,15 @@ impl SimConfig {
         }
         if self.jam_touches == 0 {
             return Err(CoreError::config("sim.jam_touches", "must be >= 1"));
+        }
+        if self.scene.distractors > MAX_SCENE_DISTRACTORS {
+            return Err(CoreError::config(
+                "sim.scene.distractors",
+                format!(
+                    "{} is more than the table holds around a target (at most {MAX_SCENE_DISTRACTORS})",
+                    self.scene.distractors
+                ),
+            ));
         }
         for (field, v) in [
             ("sim.missed_grasp_demos", self.missed_grasp_demos),

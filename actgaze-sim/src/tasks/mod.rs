@@ -17,7 +17,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::camera::wrist_camera;
-use crate::world::{Gripper, Material, Primitive, Pt3, Vec3, rot_z, wrap_angle};
+use crate::world::{Gripper, Material, Primitive, Pt3, Vec3, role, rot_z, wrap_angle};
 
 /// Height of the tip above the entry at which the wrist pixel of [`Layout::wrist_pixel`] is
 /// measured (the expert's hover height while aligning), metres.
@@ -217,7 +217,7 @@ pub(crate) fn table() -> Primitive {
         0.0,
         Vec3::new(0.9, 0.7, 0.04),
         Material::matte([0.62, 0.48, 0.33]),
-        0,
+        role::TABLE,
     )
 }
 
