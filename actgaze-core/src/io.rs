@@ -6,6 +6,9 @@
 //! [`create_dir_all`] are the `std::fs` calls the workspace uses, already named. Atomic writes
 //! are [`crate::run::atomic_write`].
 //!
+//! The message carries the OS error's text itself, so [`IoError`] has no `source()`: a
+//! printer that walks the error chain (`anyhow`'s `{:#}`) names the cause once.
+//!
 //! ```
 //! use actgaze_core::io::{self, IoContext};
 //!
@@ -20,32 +23,32 @@
 
 use std::path::{Path, PathBuf};
 
-/// A file operation that failed: what was being done, to which file, and why.
+/// A file operation that failed: what was being done, to which file, and why. The OS error is
+/// part of the message, not a `source()`, so that it is printed once.
 #[derive(Debug, thiserror::Error)]
-#[error("{op} {path}: {source}")]
+#[error("{op} {path}: {os}")]
 pub struct IoError {
     /// What was being done (`read`, `write`, `create directory`, `rename into`, ...).
     pub op: &'static str,
     /// The file or directory involved.
     pub path: PathBuf,
     /// The operating system's error.
-    #[source]
-    pub source: std::io::Error,
+    pub os: std::io::Error,
 }
 
 impl IoError {
     /// An [`IoError`] for `op` on `path`.
-    pub fn new(op: &'static str, path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+    pub fn new(op: &'static str, path: impl Into<PathBuf>, os: std::io::Error) -> Self {
         IoError {
             op,
             path: path.into(),
-            source,
+            os,
         }
     }
 
     /// Whether the file or directory does not exist.
     pub fn is_not_found(&self) -> bool {
-        self.source.kind() == std::io::ErrorKind::NotFound
+        self.os.kind() == std::io::ErrorKind::NotFound
     }
 }
 
@@ -105,8 +108,26 @@ mod tests {
             text.starts_with(&format!("read {}: ", path.display())),
             "{text}"
         );
-        let source = std::error::Error::source(&err).expect("the OS error is the source");
-        assert_eq!(source.to_string(), err.source.to_string());
+        assert!(text.ends_with(&err.os.to_string()), "{text}");
+        // The cause is in the message, so a chain printer does not print it a second time.
+        assert!(std::error::Error::source(&err).is_none());
+        let chained = format!("{:#}", ChainDisplay(&err));
+        assert_eq!(chained.matches(&err.os.to_string()).count(), 1, "{chained}");
+    }
+
+    /// Prints an error and its `source()` chain as `anyhow`'s `{:#}` does.
+    struct ChainDisplay<'a>(&'a dyn std::error::Error);
+
+    impl std::fmt::Display for ChainDisplay<'_> {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            write!(f, "{}", self.0)?;
+            let mut next = self.0.source();
+            while let Some(e) = next {
+                write!(f, ": {e}")?;
+                next = e.source();
+            }
+            Ok(())
+        }
     }
 
     #[test]

@@ -240,12 +240,24 @@ impl MetricLine {
     }
 }
 
-/// Writes `bytes` to `path` atomically: a temporary file in the same directory, flushed and
-/// synced, then renamed over `path`. Readers see either the old file or the new one.
+/// Writes `bytes` to `path` atomically: a temporary file in the same directory (`.NAME.PID.tmp`),
+/// flushed and synced, then renamed over `path`. Readers see either the old file or the new one,
+/// and a write that fails (a full disk) removes its temporary file and leaves the old file as it
+/// was. What a killed process leaves is cleared by [`crate::lock::clear_temporaries`].
 ///
 /// # Errors
 /// [`CoreError::Io`] naming the file.
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
+    atomic_write_with(path, bytes, |f, bytes| f.write_all(bytes))
+}
+
+/// [`atomic_write`] with the bytes written into the temporary file by `write` (the fault tests'
+/// way to fail part way).
+fn atomic_write_with(
+    path: &Path,
+    bytes: &[u8],
+    write: impl FnOnce(&mut std::fs::File, &[u8]) -> std::io::Result<()>,
+) -> Result<()> {
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
@@ -257,14 +269,15 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
         .unwrap_or_default();
     let tmp = dir.join(format!(".{file_name}.{}.tmp", std::process::id()));
     let mut f = std::fs::File::create(&tmp).io("create", &tmp)?;
-    f.write_all(bytes).io("write", &tmp)?;
-    f.sync_all().io("sync", &tmp)?;
+    let written = write(&mut f, bytes)
+        .io("write", &tmp)
+        .and_then(|()| f.sync_all().io("sync", &tmp));
     drop(f);
-    let renamed = std::fs::rename(&tmp, path).io("rename into", path);
-    if renamed.is_err() {
+    let done = written.and_then(|()| std::fs::rename(&tmp, path).io("rename into", path));
+    if done.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
-    Ok(renamed?)
+    Ok(done?)
 }
 
 /// Lowercase hex SHA-256 of `bytes` (the checksum every manifest and checkpoint JSON records).
@@ -342,6 +355,32 @@ mod tests {
             .map(|e| e.expect("entry").file_name())
             .collect();
         assert_eq!(names.len(), 1, "{names:?}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_write_that_fails_part_way_leaves_the_old_file_and_no_temporary() {
+        let dir = std::env::temp_dir().join(format!("actgaze-run-full-{}", std::process::id()));
+        let path = dir.join("stage1.safetensors");
+        let good = vec![7u8; 4096];
+        atomic_write(&path, &good).expect("the good checkpoint");
+        // A disk that fills after 1000 bytes of the new checkpoint.
+        let err = atomic_write_with(&path, &[9u8; 4096], |f, bytes| {
+            f.write_all(&bytes[..1000])?;
+            Err(std::io::Error::from(std::io::ErrorKind::StorageFull))
+        })
+        .expect_err("the disk is full");
+        let text = err.to_string();
+        assert!(
+            text.starts_with("write ") && text.contains(".tmp"),
+            "{text}"
+        );
+        assert_eq!(std::fs::read(&path).expect("read"), good, "the old file");
+        let names: Vec<_> = std::fs::read_dir(&dir)
+            .expect("list")
+            .map(|e| e.expect("entry").file_name())
+            .collect();
+        assert_eq!(names, vec![std::ffi::OsString::from("stage1.safetensors")]);
         std::fs::remove_dir_all(&dir).ok();
     }
 
