@@ -77,6 +77,16 @@ pub enum CoreError {
     /// Reading or writing a file failed, naming the operation and the file.
     #[error(transparent)]
     Io(#[from] crate::io::IoError),
+    /// An output directory that another process holds ([`crate::lock::DirLock`]).
+    #[error("{}", locked_message(.dir, .file, *.owner))]
+    Locked {
+        /// The directory.
+        dir: PathBuf,
+        /// Its lock file.
+        file: PathBuf,
+        /// The process id the lock file records, when it records one.
+        owner: Option<u32>,
+    },
     /// A JSON document (metadata, manifest, statistics) that cannot be parsed.
     #[error("cannot parse JSON {path}: {message}")]
     Json {
@@ -91,6 +101,22 @@ fn source_suffix(path: &Option<PathBuf>) -> String {
     match path {
         Some(p) => format!(" in {}", p.display()),
         None => String::new(),
+    }
+}
+
+fn locked_message(dir: &std::path::Path, file: &std::path::Path, owner: Option<u32>) -> String {
+    match owner {
+        Some(pid) => format!(
+            "{} is in use by process {pid} (lock file {}); wait for that job to finish, or \
+             remove the lock file if process {pid} is not an actgaze job",
+            dir.display(),
+            file.display()
+        ),
+        None => format!(
+            "{} is locked by {}, which names no process; remove it if no job uses the directory",
+            dir.display(),
+            file.display()
+        ),
     }
 }
 

@@ -4,8 +4,8 @@
 //! `r_t(S)` into distributions `q_{t,v}` and camera weights `w_{t,v}`, the Ground-Truth Alignment
 //! Score `S_GT`, per-dimension state/action normalizers, the noise model of an external object
 //! detector on exact boxes ([`detector`]), the experiment configuration, the run-directory
-//! layout, training stages and Stage I's convergence check shared by training and evaluation,
-//! and the one file-I/O error of the workspace ([`IoError`], in [`io`]) with the checkpoint files'
+//! layout and its lock ([`lock::DirLock`]: one job per output directory), training stages and
+//! Stage I's convergence check shared by training and evaluation, and the one file-I/O error of the workspace ([`IoError`], in [`io`]) with the checkpoint files'
 //! shared checks ([`checkpoint`]).
 //!
 //! Architecture invariant: this crate depends on no other actgaze crate and never on burn. The
@@ -36,6 +36,7 @@ pub mod error;
 pub mod grid;
 pub mod image;
 pub mod io;
+pub mod lock;
 pub mod normalizer;
 pub mod relevance_norm;
 pub mod run;
