@@ -39,9 +39,12 @@ pub enum LeRobotError {
         /// [`crate::CODEBASE_VERSION`].
         expected: &'static str,
     },
-    /// A camera key of the config that is not a video feature of the dataset.
+    /// A camera key of the config that is not a camera feature (video or image) of the
+    /// dataset.
     #[error(
-        "{path}: camera key `{key}` (for view {view}) is not a video feature; the dataset has {available:?}"
+        "{path}: camera key `{key}` (for view {view}) is not a camera feature (dtype video or \
+         image); the dataset's camera features are {}",
+        camera_list(.available)
     )]
     Camera {
         /// `info.json`.
@@ -50,7 +53,8 @@ pub enum LeRobotError {
         key: String,
         /// The model view it was mapped to.
         view: String,
-        /// The video features the dataset has.
+        /// The camera features the dataset has, each with its kind, e.g.
+        /// `observation.images.front (image)`.
         available: Vec<String>,
     },
     /// A value of the wrong type, shape or length: a parquet column, a feature entry, a
@@ -114,6 +118,14 @@ pub enum LeRobotError {
     /// An error of the core crate (normalizer fitting, config).
     #[error(transparent)]
     Core(#[from] actgaze_core::CoreError),
+}
+
+fn camera_list(available: &[String]) -> String {
+    if available.is_empty() {
+        "none".into()
+    } else {
+        available.join(", ")
+    }
 }
 
 /// Result alias of this crate.

@@ -183,6 +183,16 @@ impl Info {
             .collect()
     }
 
+    /// The keys of the image features (`dtype = "image"`: PNG or JPEG bytes in the data
+    /// files, what LeRobot writes with `use_videos=False`).
+    pub fn image_keys(&self) -> Vec<String> {
+        self.features
+            .iter()
+            .filter(|(_, f)| f.dtype == "image")
+            .map(|(k, _)| k.clone())
+            .collect()
+    }
+
     /// The width `n` of the vector feature `key` (`shape = [n]`, `n >= 1`) of a float dtype.
     ///
     /// # Errors

@@ -43,6 +43,7 @@
 //! ```
 
 pub mod error;
+pub mod images;
 pub mod info;
 pub mod read;
 pub mod stats;

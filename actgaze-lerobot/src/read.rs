@@ -17,9 +17,10 @@ use actgaze_sim::{
 };
 
 use crate::error::{LeRobotError, Result};
+use crate::images::decode_frame;
 use crate::info::{Info, fill_template};
 use crate::table::Table;
-use crate::video::{Decoded, ResizeMode, decode};
+use crate::video::{Decoded, Placement, ResizeMode, decode};
 use crate::{
     ACTION_KEY, EPISODES_DIR, EXT_GT_BOXES, EXT_GT_COUNT, EXT_OBJECT_BOXES, EXT_PHASE, INFO_PATH,
     STATE_KEY, TASKS_PATH, camera_key,
@@ -39,7 +40,8 @@ use crate::{
 /// the simulator's widths.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ReadConfig {
-    /// The video feature of each model view, in [`CAMERA_NAMES`] order (`head`,
+    /// The camera feature (dtype `video`, or `image`: PNG or JPEG bytes in the data files) of
+    /// each model view, in [`CAMERA_NAMES`] order (`head`,
     /// `wrist_left`, `wrist_right`), e.g. `observation.images.cam_high` for `head`.
     pub cameras: [String; VIEWS],
     /// The state feature: a float vector, as wide as its `info.json` shape says.
@@ -108,8 +110,9 @@ struct EpisodeMeta {
     index: i64,
     length: usize,
     data_file: (i64, i64),
-    /// Per view: (chunk, file, from_timestamp).
-    videos: Vec<(i64, i64, f64)>,
+    /// Per view: (chunk, file, from_timestamp) of a video feature; `None` for an image
+    /// feature, whose frames are in the data file.
+    videos: Vec<Option<(i64, i64, f64)>>,
     seed: Option<u64>,
     success: Option<bool>,
 }
@@ -127,6 +130,9 @@ struct EpisodeRows {
     phase: Vec<Phase>,
     gt_boxes: Vec<[Vec<PixelBox>; VIEWS]>,
     object_boxes: Vec<ObjectBoxes>,
+    /// Per view of an image feature: the frames, `[rows, 3, side, side]`, and the first
+    /// frame's placement.
+    images: BTreeMap<usize, (Vec<u8>, Placement)>,
 }
 
 fn sorted_parquet(dir: &Path) -> Result<Vec<PathBuf>> {
@@ -186,7 +192,12 @@ fn read_tasks(root: &Path) -> Result<BTreeMap<i64, String>> {
     Ok(idx.into_iter().zip(text).collect())
 }
 
-fn read_episodes(root: &Path, info: &Info, cfg: &ReadConfig) -> Result<Vec<EpisodeMeta>> {
+fn read_episodes(
+    root: &Path,
+    info: &Info,
+    cfg: &ReadConfig,
+    image_views: &BTreeSet<usize>,
+) -> Result<Vec<EpisodeMeta>> {
     let mut out = Vec::new();
     for path in sorted_parquet(&root.join(EPISODES_DIR))? {
         let t = Table::read(&path)?;
@@ -195,11 +206,15 @@ fn read_episodes(root: &Path, info: &Info, cfg: &ReadConfig) -> Result<Vec<Episo
         let chunk = t.i64s("data/chunk_index")?;
         let file = t.i64s("data/file_index")?;
         let mut videos = Vec::new();
-        for key in &cfg.cameras {
+        for (v, key) in cfg.cameras.iter().enumerate() {
+            if image_views.contains(&v) {
+                videos.push(None);
+                continue;
+            }
             let c = t.i64s(&format!("videos/{key}/chunk_index"))?;
             let f = t.i64s(&format!("videos/{key}/file_index"))?;
             let s = t.f64s(&format!("videos/{key}/from_timestamp"))?;
-            videos.push((c, f, s));
+            videos.push(Some((c, f, s)));
         }
         let seed = if t.has("actgaze/seed") && info.actgaze.is_some() {
             Some(t.i64s("actgaze/seed")?)
@@ -223,7 +238,10 @@ fn read_episodes(root: &Path, info: &Info, cfg: &ReadConfig) -> Result<Vec<Episo
                 index: index[i],
                 length: length[i] as usize,
                 data_file: (chunk[i], file[i]),
-                videos: videos.iter().map(|(c, f, s)| (c[i], f[i], s[i])).collect(),
+                videos: videos
+                    .iter()
+                    .map(|cols| cols.as_ref().map(|(c, f, s)| (c[i], f[i], s[i])))
+                    .collect(),
                 seed: seed.as_ref().map(|s| s[i] as u64),
                 success: success.as_ref().map(|s| s[i] != 0),
             });
@@ -259,10 +277,14 @@ fn read_data_file(
     path: &Path,
     cfg: &ReadConfig,
     (state_dim, action_dim): (usize, usize),
-    with_ext: bool,
+    (with_ext, image_views): (bool, &BTreeSet<usize>),
     out: &mut BTreeMap<i64, (PathBuf, EpisodeRows)>,
 ) -> Result<()> {
     let t = Table::read(path)?;
+    let images = image_views
+        .iter()
+        .map(|&v| Ok((v, t.image_bytes(&cfg.cameras[v])?)))
+        .collect::<Result<Vec<_>>>()?;
     let n = t.rows();
     let episode = t.i64s("episode_index")?;
     let frame_index = t.i64s("frame_index")?;
@@ -304,6 +326,20 @@ fn read_data_file(
             .extend_from_slice(&state[i * state_dim..(i + 1) * state_dim]);
         rows.action
             .extend_from_slice(&action[i * action_dim..(i + 1) * action_dim]);
+        for (v, encoded) in &images {
+            let key = &cfg.cameras[*v];
+            let frame = decode_frame(
+                &encoded[i],
+                cfg.image_side,
+                cfg.resize,
+                (path, key.as_str(), i),
+            )?;
+            let (frames, _) = rows
+                .images
+                .entry(*v)
+                .or_insert_with(|| (Vec::new(), frame.placement));
+            frames.extend_from_slice(&frame.chw);
+        }
         match &ext {
             Some((phase, count, gt, obj)) => {
                 let p = u8::try_from(phase[i]).ok().and_then(Phase::from_index);
@@ -345,10 +381,12 @@ fn read_data_file(
 /// Reads the LeRobot v3.0 dataset in `dir`.
 ///
 /// Order of checks: `info.json` (version first, then its keys), the camera keys against its
-/// video features, the state and action features (a float dtype and a one-dimensional,
+/// camera features (video or image, which may be mixed; `video_path` is needed only for a
+/// video camera), the state and action features (a float dtype and a one-dimensional,
 /// non-empty shape `[n]`: the width), the tasks, the episodes' metadata (every file under
 /// `meta/episodes/`, each episode once), the data files the episodes name (column types, and
-/// every state and action row as wide as `info.json` says), then each camera's video files the
+/// every state and action row as wide as `info.json` says, and each image camera's frames
+/// decoded from them, [`crate::images`]), then each video camera's video files the
 /// episodes name, and per episode its rows (count, `frame_index`, one `task_index` that
 /// `meta/tasks.parquet` lists) and its frames, each located at the episode's `from_timestamp`
 /// in its own video file plus the frame's `timestamp`.
@@ -361,24 +399,37 @@ fn read_data_file(
 pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
     let info_path = dir.join(INFO_PATH);
     let info = Info::read(&info_path)?;
-    let videos = info.video_keys();
+    let (videos, images) = (info.video_keys(), info.image_keys());
     for (view, key) in CAMERA_NAMES.iter().zip(&cfg.cameras) {
-        if !videos.contains(key) {
+        if !videos.contains(key) && !images.contains(key) {
+            let kinds = [(&videos, "video"), (&images, "image")];
+            let mut available: Vec<String> = kinds
+                .iter()
+                .flat_map(|(keys, kind)| keys.iter().map(move |k| format!("{k} ({kind})")))
+                .collect();
+            available.sort();
             return Err(LeRobotError::Camera {
                 path: info_path.clone(),
                 key: key.clone(),
                 view: view.to_string(),
-                available: videos.clone(),
+                available,
             });
         }
     }
-    let video_template = info
-        .video_path
-        .clone()
-        .ok_or_else(|| LeRobotError::MissingKey {
-            path: info_path.clone(),
-            key: "video_path".into(),
-        })?;
+    let image_views: BTreeSet<usize> = (0..VIEWS)
+        .filter(|&v| images.contains(&cfg.cameras[v]))
+        .collect();
+    let video_template = match info.video_path.clone() {
+        Some(template) => template,
+        // Only image features: no video file is read.
+        None if image_views.len() == VIEWS => String::new(),
+        None => {
+            return Err(LeRobotError::MissingKey {
+                path: info_path.clone(),
+                key: "video_path".into(),
+            });
+        }
+    };
     let state_dim = info.vector_width(&cfg.state_key)?;
     let action_dim = info.vector_width(&cfg.action_key)?;
     let ours = info.actgaze.as_ref();
@@ -436,7 +487,7 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
         .first_key_value()
         .ok_or_else(|| LeRobotError::field(dir.join(TASKS_PATH), "task_index", "no tasks"))?;
     let instruction = instruction.clone();
-    let episodes = read_episodes(dir, &info, cfg)?;
+    let episodes = read_episodes(dir, &info, cfg, &image_views)?;
     if episodes.is_empty() {
         return Err(LeRobotError::field(
             dir.join(EPISODES_DIR),
@@ -448,13 +499,20 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
     let mut rows: BTreeMap<i64, (PathBuf, EpisodeRows)> = BTreeMap::new();
     for (c, f) in &files {
         let path = dir.join(fill_template(&info.data_path, "", *c, *f));
-        read_data_file(&path, cfg, (state_dim, action_dim), with_ext, &mut rows)?;
+        read_data_file(
+            &path,
+            cfg,
+            (state_dim, action_dim),
+            (with_ext, &image_views),
+            &mut rows,
+        )?;
     }
 
     // Decode each camera's files once.
     let mut decoded: BTreeMap<(usize, i64, i64), (PathBuf, Decoded)> = BTreeMap::new();
     for e in &episodes {
-        for (v, (c, f, _)) in e.videos.iter().enumerate() {
+        for (v, video) in e.videos.iter().enumerate() {
+            let Some((c, f, _)) = video else { continue };
             if let std::collections::btree_map::Entry::Vacant(slot) = decoded.entry((v, *c, *f)) {
                 let path = dir.join(fill_template(&video_template, &cfg.cameras[v], *c, *f));
                 let d = decode(&path, side, cfg.resize)?;
@@ -465,6 +523,11 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
     let mut source_sizes = [(0u32, 0u32); VIEWS];
     for ((v, _, _), (_, d)) in &decoded {
         source_sizes[*v] = d.source_size;
+    }
+    for (_, r) in rows.values() {
+        for (v, (_, placement)) in &r.images {
+            source_sizes[*v] = placement.source;
+        }
     }
 
     let tolerance = 0.4 / info.fps;
@@ -528,7 +591,18 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
         let episode_instruction = episode_task(&r.task_index, &tasks, &data_path, e.index)?;
         let mut images = vec![0u8; e.length * VIEWS * plane];
         let mut placements = Vec::with_capacity(VIEWS);
-        for (v, (c, f, from_ts)) in e.videos.iter().enumerate() {
+        for (v, video) in e.videos.iter().enumerate() {
+            let Some((c, f, from_ts)) = video else {
+                let (frames, placement) = r.images.get(&v).ok_or_else(|| {
+                    LeRobotError::field(&data_path, &cfg.cameras[v], "no image rows")
+                })?;
+                placements.push(*placement);
+                for t in 0..e.length {
+                    let o = (t * VIEWS + v) * plane;
+                    images[o..o + plane].copy_from_slice(&frames[t * plane..(t + 1) * plane]);
+                }
+                continue;
+            };
             let (path, d) = &decoded[&(v, *c, *f)];
             placements.push(d.placement);
             for (t, ts) in r.timestamp.iter().enumerate() {

@@ -6,8 +6,9 @@ use std::path::Path;
 use std::sync::Arc;
 
 use arrow_array::{
-    Array, ArrayRef, FixedSizeListArray, Float32Array, Float64Array, Int32Array, Int64Array,
-    LargeListArray, LargeStringArray, ListArray, RecordBatch, StringArray,
+    Array, ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Float64Array, Int32Array,
+    Int64Array, LargeBinaryArray, LargeListArray, LargeStringArray, ListArray, RecordBatch,
+    StringArray, StructArray,
 };
 use arrow_schema::{DataType, Field, Schema};
 use parquet::arrow::ArrowWriter;
@@ -16,6 +17,18 @@ use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 
 use crate::error::{LeRobotError, Result};
+
+/// An image column as `datasets.Image` stores it: a struct of the encoded `bytes` and a
+/// `path` (null here, the bytes being inline), one row per frame.
+pub fn image_column(encoded: Vec<Vec<u8>>) -> ArrayRef {
+    let n = encoded.len();
+    let bytes: ArrayRef = Arc::new(BinaryArray::from_iter_values(encoded));
+    let paths: ArrayRef = Arc::new(StringArray::from(vec![None::<&str>; n]));
+    Arc::new(StructArray::from(vec![
+        (Arc::new(Field::new("bytes", DataType::Binary, true)), bytes),
+        (Arc::new(Field::new("path", DataType::Utf8, true)), paths),
+    ]))
+}
 
 /// A named column for [`write_parquet`].
 pub type Column = (String, ArrayRef);
@@ -159,6 +172,55 @@ impl Table {
             name,
             format!("expected {want}, found the parquet/arrow type {found}"),
         )
+    }
+
+    /// An image column as LeRobot writes it (`datasets.Image`: a struct of `bytes`, binary, and
+    /// `path`, a string), the encoded bytes of each row; a null row or null bytes are an error.
+    ///
+    /// # Errors
+    /// [`LeRobotError::Field`] naming the file and column for a missing column, another type
+    /// or a row without bytes.
+    pub fn image_bytes(&self, name: &str) -> Result<Vec<Vec<u8>>> {
+        let mut out = Vec::with_capacity(self.rows());
+        for chunk in self.non_null_chunks(name)? {
+            let want = "a struct {bytes: binary, path: string} (an image feature)";
+            let s = chunk
+                .as_any()
+                .downcast_ref::<StructArray>()
+                .ok_or_else(|| self.wrong_type(name, want, chunk.data_type()))?;
+            let bytes = s
+                .column_by_name("bytes")
+                .ok_or_else(|| self.wrong_type(name, want, chunk.data_type()))?;
+            let row = |i: usize| -> Option<&[u8]> {
+                if bytes.is_null(i) {
+                    return None;
+                }
+                if let Some(b) = bytes.as_any().downcast_ref::<BinaryArray>() {
+                    Some(b.value(i))
+                } else {
+                    bytes
+                        .as_any()
+                        .downcast_ref::<LargeBinaryArray>()
+                        .map(|b| b.value(i))
+                }
+            };
+            for i in 0..s.len() {
+                let value = row(i).ok_or_else(|| {
+                    LeRobotError::field(
+                        &self.path,
+                        format!("{name}.bytes"),
+                        format!(
+                            "row {}: no image bytes (binary expected, found {}; an image \
+                             stored only as a path is not read)",
+                            out.len(),
+                            bytes.data_type()
+                        ),
+                    )
+                })?;
+                out.push(value.to_vec());
+            }
+        }
+        Ok(out)
     }
 
     /// An integer column (int64, or int32 widened) as `i64`s; nulls are an error.

@@ -15,7 +15,7 @@ use serde_json::{Map, Value, json};
 
 use crate::error::{LeRobotError, Result};
 use crate::stats::{image_stats, vector_stats};
-use crate::table::{Column, f32_rows, i64_rows, write_parquet};
+use crate::table::{Column, f32_rows, i64_rows, image_column, write_parquet};
 use crate::video::{VideoConfig, codec_name, encode};
 use crate::{
     ACTION_KEY, CODEBASE_VERSION, DATA_PATH, EPISODES_PATH, EXT_GT_BOXES, EXT_GT_COUNT,
@@ -42,6 +42,9 @@ pub struct WriteConfig {
     /// Files per `chunk-XXX` directory, of each kind (`chunks_size` of `info.json`; LeRobot's
     /// default is 1000; at least 1).
     pub files_per_chunk: usize,
+    /// Store the cameras as image features (dtype `image`, each frame's PNG in the data
+    /// files, as LeRobot writes with `use_videos=False`) instead of AV1 videos.
+    pub image_features: bool,
 }
 
 impl Default for WriteConfig {
@@ -52,6 +55,7 @@ impl Default for WriteConfig {
             episodes_per_video_file: usize::MAX,
             episodes_per_meta_file: usize::MAX,
             files_per_chunk: 1000,
+            image_features: false,
         }
     }
 }
@@ -90,6 +94,17 @@ fn features(data: &Dataset, fps: u32, cfg: &WriteConfig) -> Map<String, Value> {
     let side = data.image_side();
     let mut f = Map::new();
     for cam in CAMERA_NAMES {
+        if cfg.image_features {
+            f.insert(
+                camera_key(cam),
+                json!({
+                    "dtype": "image",
+                    "shape": [side, side, 3],
+                    "names": ["height", "width", "channels"],
+                }),
+            );
+            continue;
+        }
         f.insert(
             camera_key(cam),
             json!({
@@ -393,7 +408,7 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
         EXT_OBJECT_BOXES.into(),
         vector_stats(&f64s(&obj_boxes), VIEWS * OBJECTS * 4, false),
     );
-    let columns: Vec<Column> = vec![
+    let mut columns: Vec<Column> = vec![
         (STATE_KEY.into(), f32_rows(state, data.state_dim())),
         (ACTION_KEY.into(), f32_rows(action, data.action_dim())),
         (
@@ -421,6 +436,22 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
         ("index".into(), Arc::new(Int64Array::from(index))),
         ("task_index".into(), Arc::new(Int64Array::from(task_index))),
     ];
+    let frame_bytes = side * side * 3;
+    let mut camera_frames = Vec::with_capacity(VIEWS);
+    for (v, cam) in CAMERA_NAMES.iter().enumerate() {
+        let hwc = frames_of_camera(data, v);
+        stats.insert(camera_key(cam), image_stats(&chw_frames(&hwc, side), side));
+        if cfg.image_features {
+            let png = hwc
+                .chunks_exact(frame_bytes)
+                .map(|frame| actgaze_core::run::encode_png(frame, side, side))
+                .collect::<std::result::Result<Vec<_>, _>>()
+                .map_err(|e| LeRobotError::invalid(camera_key(cam), e))?;
+            columns.push((camera_key(cam), image_column(png)));
+        } else {
+            camera_frames.push(hwc);
+        }
+    }
     let hf = huggingface_features(&columns);
 
     // Each episode's frames in the whole dataset: `from[e]..to[e]`.
@@ -462,10 +493,9 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
             video_from.push(from[e] - from[run.start]);
         }
     }
-    let frame_bytes = side * side * 3;
-    for (v, cam) in CAMERA_NAMES.iter().enumerate() {
+    // Image features have no video files (`camera_frames` is empty).
+    for (cam, hwc) in CAMERA_NAMES.iter().zip(&camera_frames) {
         let key = camera_key(cam);
-        let hwc = frames_of_camera(data, v);
         for run in runs(n_eps, cfg.episodes_per_video_file) {
             let (c, f) = video_file[run.start];
             let bytes =
@@ -474,7 +504,6 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
             let path = root.join(crate::info::fill_template(VIDEO_PATH, &key, c, f));
             encode(&path, &frames, side, side, fps, &cfg.video)?;
         }
-        stats.insert(key, image_stats(&chw_frames(&hwc, side), side));
     }
 
     // Episodes: runs of `episodes_per_meta_file` rows.
@@ -513,7 +542,7 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
         .zip(&lengths)
         .map(|(a, l)| a + l)
         .collect();
-    for cam in CAMERA_NAMES {
+    for cam in CAMERA_NAMES.iter().filter(|_| !cfg.image_features) {
         let key = camera_key(cam);
         ep_cols.push((
             format!("videos/{key}/chunk_index"),
@@ -581,6 +610,12 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
     )?;
 
     write_json(&root.join(crate::STATS_PATH), &Value::Object(stats))?;
+    // Without video features LeRobot writes no video path template.
+    let video_path = if cfg.image_features {
+        Value::Null
+    } else {
+        json!(VIDEO_PATH)
+    };
     let mut info = json!({
         "codebase_version": CODEBASE_VERSION,
         "robot_type": "actgaze_sim",
@@ -593,7 +628,7 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
         "fps": fps,
         "splits": {"train": format!("0:{n_eps}")},
         "data_path": DATA_PATH,
-        "video_path": VIDEO_PATH,
+        "video_path": video_path,
         "features": Value::Object(features(data, fps, cfg)),
     });
     if data.has_sim_widths() {
@@ -627,6 +662,7 @@ fn huggingface_features(columns: &[Column]) -> String {
                 "length": n,
                 "_type": "List",
             }),
+            DataType::Struct(_) => json!({"_type": "Image"}),
             t => json!({"dtype": dtype(t), "_type": "Value"}),
         };
         f.insert(name.clone(), v);
