@@ -279,7 +279,11 @@ pub fn write_dataset(data: &Dataset, out: &Path, cfg: &WriteConfig) -> Result<Wr
         let _ = std::fs::remove_dir_all(&tmp);
         return Err(e);
     }
-    std::fs::rename(&tmp, out).map_err(|e| LeRobotError::io("rename into place", out, e))?;
+    if let Err(e) = std::fs::rename(&tmp, out) {
+        // Another job put a dataset at `out` in between: leave it, and no half of ours.
+        let _ = std::fs::remove_dir_all(&tmp);
+        return Err(LeRobotError::io("rename into place", out, e));
+    }
     Ok(Written {
         dir: out.to_path_buf(),
         episodes: data.episodes.len(),
