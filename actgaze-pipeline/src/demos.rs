@@ -165,7 +165,24 @@ pub fn describe_dataset(cfg: &ExperimentConfig, dir: &Path, shards: Option<&Path
         d.action_dim(),
         d.action_names.join(", ")
     );
-    println!("state mean {:?}", d.norm_stats.state);
+    let states: Vec<Vec<f32>> = d
+        .episodes
+        .iter()
+        .flat_map(|e| e.states.iter().map(<[f32]>::to_vec))
+        .collect();
+    let actions: Vec<Vec<f32>> = d
+        .episodes
+        .iter()
+        .flat_map(|e| e.actions.iter().map(<[f32]>::to_vec))
+        .collect();
+    print!(
+        "{}",
+        stats_table("state", &d.state_names, &states, &d.norm_stats.state)
+    );
+    print!(
+        "{}",
+        stats_table("action", &d.action_names, &actions, &d.norm_stats.action)
+    );
     println!(
         "read in {secs:.2} s: {:.0} frames/s ({} images/s over 3 views)",
         frames as f64 / secs,
@@ -187,9 +204,76 @@ pub fn describe_dataset(cfg: &ExperimentConfig, dir: &Path, shards: Option<&Path
     Ok(())
 }
 
+/// The statistics of one vector feature as a table: per dimension its name, the smallest and
+/// largest value over `rows`, and the fitted normalizer's offset and scale.
+fn stats_table(
+    what: &str,
+    names: &[String],
+    rows: &[Vec<f32>],
+    norm: &actgaze_core::Normalizer,
+) -> String {
+    let fitted = match norm.kind {
+        actgaze_core::NormKind::ZScore => "z-score: offset = mean, scale = std",
+        actgaze_core::NormKind::Quantile => {
+            "quantile: offset = (q01 + q99) / 2, scale = (q99 - q01) / 2"
+        }
+    };
+    let width = names.iter().map(String::len).max().unwrap_or(0).max(9);
+    let mut out = format!(
+        "{what} statistics over {} frames ({fitted}):\n  {:<width$} {:>11} {:>11} {:>11} {:>11}\n",
+        rows.len(),
+        "dimension",
+        "min",
+        "max",
+        "offset",
+        "scale"
+    );
+    for (i, name) in names.iter().enumerate() {
+        let values = rows.iter().filter_map(|r| r.get(i).copied());
+        let (lo, hi) = values.fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), x| {
+            (lo.min(x), hi.max(x))
+        });
+        out.push_str(&format!(
+            "  {name:<width$} {lo:>11.4} {hi:>11.4} {:>11.4} {:>11.4}\n",
+            norm.offset.get(i).copied().unwrap_or(f32::NAN),
+            norm.scale.get(i).copied().unwrap_or(f32::NAN)
+        ));
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn statistics_print_as_a_table_with_one_row_per_dimension() {
+        let names = vec!["x".to_string(), "gripper".to_string()];
+        let rows = vec![vec![1.0, 0.0], vec![3.0, 1.0]];
+        let norm = actgaze_core::Normalizer {
+            kind: actgaze_core::NormKind::ZScore,
+            offset: vec![2.0, 0.5],
+            scale: vec![1.0, 0.5],
+        };
+        let text = stats_table("state", &names, &rows, &norm);
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines.len(), 4, "{text}");
+        assert!(lines[0].starts_with("state statistics over 2 frames (z-score"));
+        let cells = |l: &str| l.split_whitespace().map(str::to_string).collect::<Vec<_>>();
+        assert_eq!(
+            cells(lines[1]),
+            ["dimension", "min", "max", "offset", "scale"]
+        );
+        assert_eq!(
+            cells(lines[2]),
+            ["x", "1.0000", "3.0000", "2.0000", "1.0000"]
+        );
+        assert_eq!(
+            cells(lines[3]),
+            ["gripper", "0.0000", "1.0000", "0.5000", "0.5000"]
+        );
+        assert!(!text.contains("Normalizer"), "not a Debug struct: {text}");
+    }
 
     #[test]
     fn cameras_set_the_named_view_and_reject_what_is_not_one() {
