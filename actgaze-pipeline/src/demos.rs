@@ -34,10 +34,12 @@ pub fn apply_cameras(cfg: &mut ExperimentConfig, cameras: &[String]) -> Result<(
 }
 
 /// `episodes` expert demonstrations of `task` from seed `seed`, in actgaze's format (a JSON
-/// manifest and checksummed safetensors shards) in `out`.
+/// manifest and checksummed safetensors shards) in `out`, which the job holds while it writes
+/// ([`crate::own_dir`]).
 ///
 /// # Errors
-/// [`PipelineError::Dir`] when `out` already holds a dataset; simulator and I/O errors.
+/// [`PipelineError::Dir`] when `out` already holds a dataset; another job holds `out`;
+/// simulator and I/O errors.
 pub fn demos(
     cfg: &ExperimentConfig,
     task: TaskName,
@@ -45,6 +47,7 @@ pub fn demos(
     seed: u64,
     out: &Path,
 ) -> Result<()> {
+    let _lock = crate::own_dir(out)?;
     if out.join("manifest.json").exists() {
         return Err(PipelineError::Dir {
             path: out.to_path_buf(),
@@ -67,7 +70,9 @@ pub fn demos(
 }
 
 /// The same demonstrations as [`demos`], written as a LeRobot v3.0 dataset as `write_cfg`
-/// says (its video settings and episodes per file).
+/// says (its video settings and episodes per file). The dataset is written beside `out` and
+/// renamed into place, so of two jobs writing the same `out` the second fails at the rename
+/// and neither leaves half a dataset.
 ///
 /// # Errors
 /// [`PipelineError::Dir`] when `out` exists; simulator, encoding and I/O errors, and a split

@@ -20,6 +20,9 @@ pub enum PipelineError {
     /// Evaluation error.
     #[error(transparent)]
     Eval(#[from] actgaze_eval::EvalError),
+    /// A file operation failed, naming the operation and the file.
+    #[error(transparent)]
+    Io(#[from] actgaze_core::IoError),
     /// A request that cannot be carried out (an unknown stage, a bad `--camera`, ...).
     #[error("{0}")]
     Invalid(String),

@@ -13,7 +13,7 @@ use actgaze_train::recipe;
 
 use crate::Compute;
 use crate::error::{PipelineError, Result};
-use crate::main_job::{Step, loss_curves, train};
+use crate::main_job::{Start, Step, loss_curves, train};
 
 /// Runs experiment `id` of `cfg`'s plan into its directory under `out`, in this process, and
 /// writes its done marker. Finished parts (checkpoints, reports) are kept, so a rerun resumes.
@@ -48,8 +48,15 @@ pub fn run_experiment(
     println!("{}", compute.banner());
     let c = exp.config(cfg);
     let dir = exp.run_dir(cfg, out);
+    // The main experiment's training holds its directory itself, and the robustness
+    // experiments share the finished main run's directory (each its own report stem, several
+    // at once); every other experiment holds its directory here.
+    let _lock = match exp {
+        Experiment::Main(_) | Experiment::Robust(_) => None,
+        _ => Some(crate::own_dir(&dir)?),
+    };
     if let Experiment::Main(_) = exp {
-        train(c.clone(), &dir, &Step::ALL, true, compute)?;
+        train(c.clone(), &dir, &Step::ALL, Start::Resume, compute)?;
     } else if !exp.stages().is_empty() {
         let (resume, verbose) = (true, true);
         let mut ctx = TrainContext::prepare(

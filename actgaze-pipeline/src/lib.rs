@@ -9,6 +9,9 @@
 //! - [`demos`]: the expert demonstrations in actgaze's format or as a LeRobot dataset, and a
 //!   LeRobot dataset read as training would read it.
 //!
+//! Every job owns its output directory while it runs ([`own_dir`], an
+//! [`actgaze_core::lock::DirLock`]): a second job on the same directory refuses.
+//!
 //! Training (`actgaze-train`) and evaluation (`actgaze-eval`) never import each other; this
 //! crate is where they meet. The process scheduler of `reproduce` and argument parsing stay in
 //! xtask.
@@ -18,7 +21,10 @@ pub mod error;
 pub mod experiment;
 pub mod main_job;
 
+use std::path::Path;
 use std::process::Command;
+
+use actgaze_core::lock::{DirLock, clear_temporaries};
 
 use actgaze_train::RunInfo;
 use burn::tensor::Device;
@@ -56,6 +62,32 @@ impl Compute {
             threads: self.threads,
         }
     }
+}
+
+/// Takes `dir` for this job ([`DirLock`]) and clears the temporary files a killed job's atomic
+/// writes left there; reports a stale lock taken over and the files cleared.
+///
+/// # Errors
+/// [`actgaze_core::CoreError::Locked`] when another running job holds `dir`; I/O errors.
+pub fn own_dir(dir: &Path) -> Result<DirLock> {
+    let lock = DirLock::acquire(dir)?;
+    if let Some(pid) = lock.stale() {
+        eprintln!(
+            "warning: {} was locked by process {pid}, which no longer runs (its job was \
+             interrupted); taken over",
+            dir.display()
+        );
+    }
+    let cleared = clear_temporaries(dir)?;
+    if !cleared.is_empty() {
+        eprintln!(
+            "cleared {} temporary file{} of an interrupted job in {}",
+            cleared.len(),
+            if cleared.len() == 1 { "" } else { "s" },
+            dir.display()
+        );
+    }
+    Ok(lock)
 }
 
 /// The commit of the working tree, or `unknown` outside a git checkout.

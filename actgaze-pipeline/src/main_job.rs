@@ -1,12 +1,17 @@
 //! The main job (`cargo xtask train`): the training recipe's parts, then the report; and the
 //! report of a finished run (`cargo xtask eval`).
 
+use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use actgaze_core::config::Method;
+use actgaze_core::io::IoContext;
+use actgaze_core::lock::LOCK_FILE;
+use actgaze_core::run::RunLayout;
 use actgaze_core::{Condition, ExperimentConfig};
 use actgaze_eval::report::{Methods, evaluate_and_report, free_stem, to_markdown};
+use actgaze_train::metrics::MetricsLog;
 use actgaze_train::recipe::{self, Part};
 use actgaze_train::{DataSource, TrainContext};
 
@@ -59,6 +64,19 @@ impl Step {
     }
 }
 
+/// How [`train`] treats a run directory that already holds a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Start {
+    /// Start a new run; a directory that holds what the steps would write is refused.
+    New,
+    /// Continue the run in the directory (`--resume`): saved stages are kept, an interrupted
+    /// one continues from its last checkpoint.
+    Resume,
+    /// Remove what the steps would write first (`--overwrite`): with Stage I the whole run,
+    /// otherwise the outputs of the stages asked for and of the later stages.
+    Overwrite,
+}
+
 /// The run directory of the main job when none is given: `runs/<preset>-<task or dataset>`,
 /// with `-<method>` for a method other than ActGaze.
 pub fn default_run_dir(cfg: &ExperimentConfig) -> PathBuf {
@@ -94,18 +112,44 @@ pub fn loss_curves(dir: &Path) {
 
 /// The main job: the recipe's training parts among `steps` into `out`, then (with
 /// [`Step::Eval`]) the report: S_GT and paired success on the simulator, or on a foreign
-/// dataset the held-out validation loss and heatmaps; then the loss curves.
+/// dataset the held-out validation loss and heatmaps; then the loss curves. The job holds
+/// `out`'s lock throughout ([`crate::own_dir`]); `start` says what happens to a run already
+/// there.
 ///
 /// # Errors
-/// Config, data, training, evaluation and I/O errors.
+/// [`PipelineError::Dir`] for a directory that holds what `steps` would write, unless `start`
+/// resumes or overwrites it; a directory another job holds; config, data, training,
+/// evaluation and I/O errors.
 pub fn train(
     cfg: ExperimentConfig,
     out: &Path,
     steps: &[Step],
-    resume: bool,
+    start: Start,
     compute: &Compute,
 ) -> Result<()> {
     let started = Instant::now();
+    let _lock = crate::own_dir(out)?;
+    let parts = training_parts(steps);
+    match (start, existing_run(&cfg, out, &parts)) {
+        (Start::New, Some(found)) => {
+            return Err(PipelineError::Dir {
+                path: out.to_path_buf(),
+                reason: format!(
+                    "holds a run ({found}); pass --resume to continue it, or --overwrite to \
+                     remove it and train again"
+                ),
+            });
+        }
+        (Start::Overwrite, Some(_)) => {
+            let removed = remove_run(&cfg, out, &parts)?;
+            println!(
+                "overwrite: removed {removed} files of the old run in {}",
+                out.display()
+            );
+        }
+        _ => {}
+    }
+    let resume = start == Start::Resume;
     println!(
         "run: {} (task {}, preset {})",
         out.display(),
@@ -121,13 +165,6 @@ pub fn train(
         resume,
         verbose,
     )?;
-    let parts: Vec<Part> = steps
-        .iter()
-        .filter_map(|s| match s {
-            Step::Train(p) => Some(*p),
-            Step::Eval => None,
-        })
-        .collect();
     recipe::train(&mut ctx, &parts)?;
     if steps.contains(&Step::Eval) && !ctx.source.simulated() {
         dataset_report(&ctx, out, compute)?;
@@ -146,6 +183,83 @@ pub fn train(
     loss_curves(out);
     println!("done in {:.0} s", started.elapsed().as_secs_f64());
     Ok(())
+}
+
+fn training_parts(steps: &[Step]) -> Vec<Part> {
+    steps
+        .iter()
+        .filter_map(|s| match s {
+            Step::Train(p) => Some(*p),
+            Step::Eval => None,
+        })
+        .collect()
+}
+
+/// What in `out` training `parts` would write over: with Stage I any run at all (its
+/// `config.toml`), otherwise a saved output of a stage of `parts`. `None` when nothing.
+fn existing_run(cfg: &ExperimentConfig, out: &Path, parts: &[Part]) -> Option<String> {
+    let run = RunLayout::new(out);
+    if parts.contains(&Part::One) && run.config().is_file() {
+        return Some(run.config().display().to_string());
+    }
+    parts
+        .iter()
+        .flat_map(|&p| recipe::part_stages(cfg, p))
+        .map(|stage| run.checkpoint_meta(&stage.output()))
+        .find(|meta| meta.is_file())
+        .map(|meta| meta.display().to_string())
+}
+
+/// Removes what training `parts` would write in `out`, and what was trained from it: with
+/// Stage I every entry of the run directory but its lock; otherwise, from the earliest part
+/// asked for on, each stage's output checkpoint, its resume slots and its metric lines
+/// (reports are kept: they are never overwritten, a new one takes the next free stem).
+/// Returns the number of entries removed (output checkpoints, or with Stage I every entry).
+fn remove_run(cfg: &ExperimentConfig, out: &Path, parts: &[Part]) -> Result<usize> {
+    let Some(&first) = parts.iter().min() else {
+        return Ok(0);
+    };
+    if first == Part::One {
+        return remove_all_but_lock(out);
+    }
+    let run = RunLayout::new(out);
+    let mut removed = 0;
+    let later = [Part::Two, Part::Three].into_iter().filter(|&p| p >= first);
+    for stage in later.flat_map(|p| recipe::part_stages(cfg, p)) {
+        let name = stage.name();
+        for file in [
+            run.checkpoint(&stage.output()),
+            run.checkpoint_meta(&stage.output()),
+        ] {
+            if file.is_file() {
+                std::fs::remove_file(&file).io("remove", &file)?;
+                removed += 1;
+            }
+        }
+        actgaze_train::state::clear_resume(&run, &name);
+        if run.metrics().is_file() {
+            MetricsLog::truncate_stage_after(&run.metrics(), &name, 0)?;
+        }
+    }
+    Ok(removed)
+}
+
+/// Removes every entry of `dir` but its lock file; returns how many.
+fn remove_all_but_lock(dir: &Path) -> Result<usize> {
+    let mut removed = 0;
+    for entry in std::fs::read_dir(dir).io("list", dir)? {
+        let path = entry.io("list", dir)?.path();
+        if path.file_name() == Some(OsStr::new(LOCK_FILE)) {
+            continue;
+        }
+        if path.is_dir() {
+            std::fs::remove_dir_all(&path).io("remove", &path)?;
+        } else {
+            std::fs::remove_file(&path).io("remove", &path)?;
+        }
+        removed += 1;
+    }
+    Ok(removed)
 }
 
 /// The standard report of the simulator run `run` on `seeds` under `condition`, under the next
@@ -248,12 +362,11 @@ pub fn evaluate(
     compute: &Compute,
 ) -> Result<()> {
     let cfg =
-        ExperimentConfig::load(&actgaze_core::run::RunLayout::new(run).config()).map_err(|e| {
-            PipelineError::Dir {
-                path: run.to_path_buf(),
-                reason: format!("not a run directory: {e}"),
-            }
+        ExperimentConfig::load(&RunLayout::new(run).config()).map_err(|e| PipelineError::Dir {
+            path: run.to_path_buf(),
+            reason: format!("not a run directory: {e}"),
         })?;
+    let _lock = crate::own_dir(run)?;
     actgaze_vision::set_kernels(cfg.kernels);
     if let Some(n) = execute_steps
         && !(1..=cfg.policy.chunk).contains(&n)
@@ -282,6 +395,55 @@ pub fn evaluate(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn overwriting_stage_ii_removes_it_and_what_was_trained_from_it_and_keeps_the_rest() {
+        let dir = std::env::temp_dir().join(format!("actgaze-overwrite-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
+        let cfg = ExperimentConfig::default();
+        let kept = [
+            "stage1.safetensors",
+            "stage1.json",
+            "report.json",
+            LOCK_FILE,
+        ];
+        let gone = [
+            "gaze.safetensors",
+            "gaze.json",
+            "stage2.resume-a.json",
+            "base.safetensors",
+            "base.json",
+            "stage3.safetensors",
+            "stage3.json",
+        ];
+        for name in kept.iter().chain(&gone) {
+            std::fs::write(dir.join(name), b"x").expect("file");
+        }
+        assert_eq!(
+            existing_run(&cfg, &dir, &[Part::Two]),
+            Some(dir.join("gaze.json").display().to_string())
+        );
+        let removed = remove_run(&cfg, &dir, &[Part::Two]).expect("remove");
+        assert_eq!(
+            removed, 6,
+            "the output checkpoints of Stage II, the base and Stage III"
+        );
+        for name in gone {
+            assert!(!dir.join(name).exists(), "{name} removed");
+        }
+        for name in kept {
+            assert!(dir.join(name).exists(), "{name} kept");
+        }
+        assert_eq!(existing_run(&cfg, &dir, &[Part::Two, Part::Three]), None);
+        assert_eq!(remove_run(&cfg, &dir, &[Part::One]).expect("remove all"), 3);
+        assert_eq!(
+            std::fs::read_dir(&dir).expect("list").count(),
+            1,
+            "only the lock is left"
+        );
+        std::fs::remove_dir_all(&dir).ok();
+    }
 
     #[test]
     fn stages_parse() {

@@ -7,8 +7,8 @@
 //! (`--stages 1,2,3`): perception pretraining and Stage I, Stage II, then the base continuation
 //! and Stage III, which take the same number of steps.
 
-use actgaze_core::Stage;
 use actgaze_core::convergence::Convergence;
+use actgaze_core::{ExperimentConfig, Stage};
 
 use crate::context::TrainContext;
 use crate::error::Result;
@@ -149,11 +149,34 @@ pub fn train(ctx: &mut TrainContext, parts: &[Part]) -> Result<()> {
 /// The stage that trains `ctx`'s `method` after Stage I and Stage II: Stage III for ActGaze,
 /// else the grounding baseline with `grounding.labels`.
 pub fn method_stage(ctx: &TrainContext) -> Stage {
-    match ctx.cfg.method.grounding() {
+    method_stage_of(&ctx.cfg)
+}
+
+fn method_stage_of(cfg: &ExperimentConfig) -> Stage {
+    match cfg.method.grounding() {
         None => Stage::Refine { round: 1 },
         Some(kind) => Stage::Grounding {
             kind,
-            labels: ctx.cfg.grounding.labels,
+            labels: cfg.grounding.labels,
+        },
+    }
+}
+
+/// The stages whose outputs [`train`] writes for `part` under `cfg`: what a new run into a
+/// directory would write over.
+pub fn part_stages(cfg: &ExperimentConfig, part: Part) -> Vec<Stage> {
+    match part {
+        Part::One if cfg.pretrain.optim.steps > 0 => vec![Stage::Pretrain, Stage::Stage1],
+        Part::One => vec![Stage::Stage1],
+        Part::Two if cfg.method.grounding().is_some() => Vec::new(),
+        Part::Two => vec![Stage::Gaze { round: 1 }],
+        Part::Three => match method_stage_of(cfg) {
+            Stage::Grounding { kind, labels } => vec![
+                Stage::Base,
+                Stage::GroundingHead { kind, labels },
+                Stage::Grounding { kind, labels },
+            ],
+            stage => vec![Stage::Base, stage],
         },
     }
 }

@@ -15,7 +15,7 @@ use std::process::ExitCode;
 use actgaze_core::config::{Kernels, Method};
 use actgaze_core::{Condition, ExperimentConfig, TaskName};
 use actgaze_pipeline::demos::{apply_cameras, demos, demos_lerobot, describe_dataset};
-use actgaze_pipeline::main_job::{self, Step};
+use actgaze_pipeline::main_job::{self, Start, Step};
 use anyhow::{Context, bail};
 use clap::{Args, Parser, Subcommand};
 
@@ -82,6 +82,11 @@ struct TrainArgs {
     /// Continue an interrupted run from its last checkpoint.
     #[arg(long)]
     resume: bool,
+    /// Remove the run already in `--out` first (with `--stages` that leave out Stage I, only
+    /// the outputs of the stages asked for and of the later ones trained from them) and train
+    /// again.
+    #[arg(long, conflicts_with = "resume")]
+    overwrite: bool,
     /// CPU kernels (`fused` or `decomposed`), overriding the config's `kernels`.
     #[arg(long)]
     kernels: Option<Kernels>,
@@ -93,8 +98,8 @@ struct TrainArgs {
     /// `data.source`).
     #[arg(long)]
     dataset: Option<PathBuf>,
-    /// The dataset's video feature for a view, `VIEW=KEY` (views `head`, `wrist_left`,
-    /// `wrist_right`), e.g. `head=observation.images.cam_high`; repeatable (sets
+    /// The dataset's camera feature (video or image) for a view, `VIEW=KEY` (views `head`,
+    /// `wrist_left`, `wrist_right`), e.g. `head=observation.images.cam_high`; repeatable (sets
     /// `[data.lerobot]`).
     #[arg(long = "camera", value_name = "VIEW=KEY")]
     cameras: Vec<String>,
@@ -217,7 +222,7 @@ struct DatasetArgs {
     /// The LeRobot v3.0 dataset directory.
     #[arg(long)]
     dataset: PathBuf,
-    /// The dataset's video feature for a view, `VIEW=KEY`; repeatable.
+    /// The dataset's camera feature (video or image) for a view, `VIEW=KEY`; repeatable.
     #[arg(long = "camera", value_name = "VIEW=KEY")]
     cameras: Vec<String>,
     /// Experiment config whose `[sim]`, `[data]` and `task` are used.
@@ -321,7 +326,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let selected = backend::select(args.backend.backend)?;
             println!("{}", selected.banner());
             let out = args.out.unwrap_or_else(|| main_job::default_run_dir(&cfg));
-            Ok(main_job::train(cfg, &out, &stages, args.resume, &selected)?)
+            let start = match (args.resume, args.overwrite) {
+                (true, _) => Start::Resume,
+                (false, true) => Start::Overwrite,
+                (false, false) => Start::New,
+            };
+            Ok(main_job::train(cfg, &out, &stages, start, &selected)?)
         }
         Command::Eval(args) => {
             backend::init_threads(args.backend.threads)?;

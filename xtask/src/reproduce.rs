@@ -51,10 +51,13 @@ const SAVED_CONFIG: &str = "reproduce-config.toml";
 /// Config, training, evaluation and I/O errors; a failed experiment (named, with its log).
 pub fn run(opts: &Options, backend: &Compute) -> anyhow::Result<()> {
     let saved = opts.out.join(SAVED_CONFIG);
-    let cfg = if let Some(id) = &opts.only {
+    if let Some(id) = &opts.only {
+        // A child of the scheduler, which holds the output directory.
         let cfg = ExperimentConfig::load(&saved)?;
         return Ok(run_experiment(&cfg, &opts.out, id, backend)?);
-    } else {
+    }
+    let _lock = actgaze_pipeline::own_dir(&opts.out)?;
+    let cfg = {
         let cfg = ExperimentConfig::load(&opts.config)?;
         if saved.is_file() {
             // Compared as settings, not text: a field added later with its default is the same
