@@ -539,6 +539,7 @@ mod tests {
             light: Light::default(),
             background: [0.2, 0.3, 0.4],
             glare: vec![],
+            texture: None,
         }
     }
 

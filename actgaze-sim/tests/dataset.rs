@@ -582,11 +582,12 @@ fn a_written_dataset_of_one_instruction_is_byte_for_byte_what_it_was() {
     }
     std::fs::remove_dir_all(&dir).ok();
     // Pinned at the commit before episodes carried their own instruction. The manifest's pin
-    // moved when the `[sim]` it records gained straw's own capture radius; the shards did not.
+    // moved when the `[sim]` it records gained straw's own capture radius, and again when it
+    // gained `[sim.scene]` (off here); the shards did not.
     assert_eq!(
         got,
         [
-            "b933ac20663017cb08ee3d888aa854e3816587b8b260cc920be0fab9f2272fdf",
+            "17246e996061d8f3a4cf0b9a999c51354b2df472f99cd4e73c011f0eaeb17d3b",
             "2151eb65aa7e56f5ba2cc8552ffd917c8a4f3da3a602099168304366bfc4b50d",
             "b87f14a1542b0a716b6c7fbe8253b63d694ad17a1874070206249b7436d01d34",
         ]

@@ -43,7 +43,7 @@ pub struct SimConfig {
 /// `[sim.scene]`: what every episode's scene holds besides the task, in training and evaluation
 /// alike (the `clutter` condition adds its distractors on top). Off by default; the presets turn
 /// it on, so that the base policy has something to be distracted by.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SceneConfig {
     /// Most distractor objects per episode: each episode draws `0..=distractors` of them, of
@@ -54,15 +54,6 @@ pub struct SceneConfig {
     pub distractors: usize,
     /// A wood-grain table top and a striped backdrop instead of flat colours.
     pub textured: bool,
-}
-
-impl Default for SceneConfig {
-    fn default() -> Self {
-        SceneConfig {
-            distractors: 0,
-            textured: false,
-        }
-    }
 }
 
 /// The capture ranges of the insertions: within them a compliant, chamfered insertion
