@@ -10,7 +10,7 @@
 #       one-file dataset (`cargo xtask-lerobot train --dataset`), unless --no-train.
 #
 # Usage: bench/lerobot_peer.sh [--no-train] [WORKDIR]
-# Environment: LEROBOT_VENV (default /work/venv-lerobot, outside the repository: torch from
+# Environment: LEROBOT_VENV (default $HOME/.cache/actgaze/venv-lerobot, outside the repository: torch from
 # PyPI is several GB), LEROBOT_VERSION (default 0.4.4). The venv is made with
 # `pip install --no-cache-dir lerobot==$LEROBOT_VERSION` on first use; LeRobot's video decoding
 # (torchcodec) needs the system's FFmpeg libraries (Debian: `apt-get install ffmpeg`).
@@ -23,7 +23,7 @@ if [ "${1:-}" = "--no-train" ]; then
     shift
 fi
 work=${1:-$(mktemp -d -t actgaze-lerobot-peer-XXXXXX)}
-venv=${LEROBOT_VENV:-/work/venv-lerobot}
+venv=${LEROBOT_VENV:-$HOME/.cache/actgaze/venv-lerobot}
 version=${LEROBOT_VERSION:-0.4.4}
 mkdir -p "$work"
 

@@ -1,7 +1,7 @@
 //! Simulator throughput: three-view frames per second at 64 and 224 pixels (one thread and all
 //! threads), and demonstration episodes per second.
 //!
-//! `CARGO_TARGET_DIR=/work/target-sim cargo bench -p actgaze-sim --bench sim`
+//! `cargo bench -p actgaze-sim --bench sim`
 
 #![allow(missing_docs)]
 

@@ -35,6 +35,7 @@ use actgaze_gaze::{GazeInput, load_gaze_head};
 use actgaze_policy::{FlowSample, load_checkpoint, sample_noise};
 use actgaze_train::data::{DemoData, FrameRef, dataset_dir, ensure_dataset};
 use actgaze_train::relevance::{InterventionSpec, estimate};
+use actgaze_train::teacher::pearson;
 use burn::tensor::Device;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -81,15 +82,6 @@ fn parse_args() -> Result<Args, Box<dyn std::error::Error>> {
 
 /// Block responses `[frame][view][candidate id]`.
 type Responses = Vec<Vec<Vec<f64>>>;
-
-fn pearson(a: &[f64], b: &[f64]) -> f64 {
-    let n = a.len().max(1) as f64;
-    let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
-    let cov: f64 = a.iter().zip(b).map(|(x, y)| (x - ma) * (y - mb)).sum();
-    let va: f64 = a.iter().map(|x| (x - ma).powi(2)).sum();
-    let vb: f64 = b.iter().map(|y| (y - mb).powi(2)).sum();
-    cov / (va * vb).sqrt().max(1e-30)
-}
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args = parse_args()?;

@@ -83,7 +83,8 @@ fn frames<'a>(
         .collect())
 }
 
-fn pearson(a: &[f64], b: &[f64]) -> f64 {
+/// The Pearson correlation of `a` and `b` (0 when either is constant).
+pub fn pearson(a: &[f64], b: &[f64]) -> f64 {
     let n = a.len().max(1) as f64;
     let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
     let cov: f64 = a.iter().zip(b).map(|(x, y)| (x - ma) * (y - mb)).sum();
@@ -142,7 +143,8 @@ impl Measure<'_> {
             .iter()
             .flat_map(|f| data.chunk_of(f.ep, f.t))
             .collect();
-        let dims = [group.len(), data.chunk, f_width(group)];
+        let width = group.first().map_or(0, |f| f.ep.actions.width());
+        let dims = [group.len(), data.chunk, width];
         let actions = Tensor::from_data(TensorData::new(actions, dims), &self.device);
         Ok((obs, images, actions))
     }
@@ -160,10 +162,6 @@ impl Measure<'_> {
             .collect::<std::result::Result<Vec<_>, _>>()?;
         estimate(self.net, &obs, &images, &flows, spec, rng)
     }
-}
-
-fn f_width(group: &[TeacherFrame<'_>]) -> usize {
-    group.first().map_or(0, |f| f.ep.actions.width())
 }
 
 /// Spreads each candidate's mass of a within-view distribution `q` (over `ids`) evenly over its
@@ -303,7 +301,7 @@ pub fn measure(ctx: &TrainContext, net: &PolicyNet, max_frames: usize) -> Result
         RelevanceEstimator::PredictionChange,
     ] {
         let d = dense(&m, &frames, &dense_spec(estimator), cfg.seed ^ 0x7EAC_4E12)?;
-        by_estimator.insert(estimator_name(estimator).to_string(), mean_score(&d.joint));
+        by_estimator.insert(estimator.as_str().to_string(), mean_score(&d.joint));
         if estimator == base.estimator {
             chosen = Some(d);
         }
@@ -362,11 +360,6 @@ pub fn measure(ctx: &TrainContext, net: &PolicyNet, max_frames: usize) -> Result
         draws: base.draws,
         wall_s: started.elapsed().as_secs_f64(),
     })
-}
-
-/// The config name of an estimator.
-pub fn estimator_name(e: RelevanceEstimator) -> &'static str {
-    e.as_str()
 }
 
 /// Measures the run's teacher on its Stage I policy and writes `teacher.json` atomically,
