@@ -1,25 +1,13 @@
-//! The actgaze command line: `cargo xtask train | eval | reproduce | render | demos | bench | tidy`.
-//!
-//! A thin layer: it parses arguments into one validated `ExperimentConfig`, picks the backend
-//! and device, schedules `reproduce`'s child processes, and calls the library crates for the
-//! rest (`actgaze-pipeline` for the jobs, `actgaze-sim` for renders, `actgaze-bench`).
-//! Nothing imports this crate; it is the only place that uses `anyhow`.
+//! `cargo xtask`: the actgaze command line inside a clone (`train | eval | reproduce | render |
+//! demos | dataset | bench`, exactly `actgaze-cli`'s, which the installed `actgaze` binary also
+//! runs) and the repository's chores (`tidy`). Nothing imports this crate.
 
-mod backend;
-mod reproduce;
 mod tidy;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use actgaze_core::config::{Kernels, Method};
-use actgaze_core::{Condition, ExperimentConfig, TaskName};
-use actgaze_pipeline::demos::{apply_cameras, demos, demos_lerobot, describe_dataset};
-use actgaze_pipeline::main_job::{self, Start, Step};
-use anyhow::{Context, bail};
-use clap::{Args, Parser, Subcommand};
-
-use backend::BackendChoice;
+use clap::{Parser, Subcommand};
 
 // Training allocates and frees many short-lived tensors per step; mimalloc cuts the time the
 // system allocator spends in the kernel returning and faulting pages.
@@ -28,7 +16,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 /// ActGaze: teach a VLA policy where to look, from its own action loss.
 #[derive(Debug, Parser)]
-#[command(name = "cargo xtask", version, about)]
+#[command(name = "cargo xtask", version)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -36,240 +24,10 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Run the pipeline: demonstrations, Stage I, Stage II, base continuation, Stage III, eval.
-    Train(TrainArgs),
-    /// Re-evaluate a finished run (closed-loop success and S_GT) into a new report.
-    Eval(EvalArgs),
-    /// Run the paper's experiments on the simulator into one combined report.
-    Reproduce(ReproduceArgs),
-    /// Write PNGs of the three camera views, with ground-truth boxes, and a contact sheet.
-    Render(RenderArgs),
-    /// Generate an expert demonstration dataset.
-    Demos(DemosArgs),
-    /// Read a LeRobot v3.0 dataset as training would and print what it holds and how fast.
-    Dataset(DatasetArgs),
-    /// Run the speed benchmarks and write bench.json.
-    Bench(BenchArgs),
-    /// Check crate docs and formatting.
+    #[command(flatten)]
+    User(actgaze_cli::Command),
+    /// Check crate docs, formatting, the docs' relative links and machine paths.
     Tidy,
-}
-
-/// Backend and thread options shared by the commands that compute.
-#[derive(Debug, Args)]
-struct BackendArgs {
-    /// Compute backend: `auto` takes wgpu when compiled in and an adapter exists.
-    #[arg(long, value_enum, default_value = "auto")]
-    backend: BackendChoice,
-    /// CPU worker threads (0 = one per core, or RAYON_NUM_THREADS).
-    #[arg(long, default_value_t = 0)]
-    threads: usize,
-}
-
-#[derive(Debug, Args)]
-struct TrainArgs {
-    /// Experiment config (TOML).
-    #[arg(long, default_value = "configs/quick.toml")]
-    config: PathBuf,
-    /// Run directory (default: `runs/<preset>-<task>`).
-    #[arg(long)]
-    out: Option<PathBuf>,
-    /// Task, overriding the config's `task`.
-    #[arg(long)]
-    task: Option<TaskName>,
-    /// Stages to run, e.g. `1`, `1,2`, `2,3`, `all`; the others are read from the run directory.
-    #[arg(long, default_value = "all")]
-    stages: String,
-    /// Continue an interrupted run from its last checkpoint.
-    #[arg(long)]
-    resume: bool,
-    /// Remove the run already in `--out` first (with `--stages` that leave out Stage I, only
-    /// the outputs of the stages asked for and of the later ones trained from them) and train
-    /// again.
-    #[arg(long, conflicts_with = "resume")]
-    overwrite: bool,
-    /// CPU kernels (`fused` or `decomposed`), overriding the config's `kernels`.
-    #[arg(long)]
-    kernels: Option<Kernels>,
-    /// Training method after Stage I (`actgaze`, `cot_grounding`, `implicit_grounding`),
-    /// overriding the config's `method`.
-    #[arg(long)]
-    method: Option<Method>,
-    /// A LeRobot v3.0 dataset to train on instead of the simulator's demonstrations (sets
-    /// `data.source`).
-    #[arg(long)]
-    dataset: Option<PathBuf>,
-    /// The dataset's camera feature (video or image) for a view, `VIEW=KEY` (views `head`,
-    /// `wrist_left`, `wrist_right`), e.g. `head=observation.images.cam_high`; repeatable (sets
-    /// `[data.lerobot]`).
-    #[arg(long = "camera", value_name = "VIEW=KEY")]
-    cameras: Vec<String>,
-    #[command(flatten)]
-    backend: BackendArgs,
-}
-
-#[derive(Debug, Args)]
-struct EvalArgs {
-    /// The run directory to evaluate.
-    #[arg(long)]
-    run: PathBuf,
-    /// Visual condition.
-    #[arg(long, default_value = "clean")]
-    condition: Condition,
-    /// Number of episodes from the config's first evaluation seed.
-    #[arg(long, conflicts_with = "seeds")]
-    episodes: Option<usize>,
-    /// Seed range `A..B` (B exclusive).
-    #[arg(long)]
-    seeds: Option<String>,
-    /// Actions of each chunk executed before replanning, instead of the checkpoints'
-    /// `policy.execute_steps` (1 to `policy.chunk`; recorded in the report).
-    #[arg(long)]
-    execute_steps: Option<usize>,
-    /// Also evaluate a freshly initialized (untrained) policy on the same seeds.
-    #[arg(long)]
-    untrained: bool,
-    #[command(flatten)]
-    backend: BackendArgs,
-}
-
-#[derive(Debug, Args)]
-struct ReproduceArgs {
-    /// `quick` or `paper` (the config `configs/<preset>.toml`).
-    #[arg(long, default_value = "quick")]
-    preset: String,
-    /// A config file instead of the preset's.
-    #[arg(long)]
-    config: Option<PathBuf>,
-    /// Output directory (default: `runs/reproduce-<preset>`).
-    #[arg(long)]
-    out: Option<PathBuf>,
-    /// Experiments at once, each one process with one thread (default: `reproduce.jobs`).
-    #[arg(long)]
-    jobs: Option<usize>,
-    /// Start at most N experiments, then stop; the same command later resumes.
-    #[arg(long)]
-    stop_after: Option<usize>,
-    /// Only rebuild reproduce.md / reproduce.json from the finished experiments.
-    #[arg(long)]
-    report_only: bool,
-    /// Run one experiment in this process (what the scheduler's children run).
-    #[arg(long, hide = true)]
-    only: Option<String>,
-    #[command(flatten)]
-    backend: BackendArgs,
-}
-
-#[derive(Debug, Args)]
-struct RenderArgs {
-    /// Task.
-    #[arg(long)]
-    task: TaskName,
-    /// Visual condition.
-    #[arg(long, default_value = "clean")]
-    condition: Condition,
-    /// Episode seed.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Output directory.
-    #[arg(long)]
-    out: PathBuf,
-    /// Experiment config whose `[sim]` section is used.
-    #[arg(long, default_value = "configs/quick.toml")]
-    config: PathBuf,
-}
-
-/// The on-disk format of `cargo xtask demos`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-enum DemosFormat {
-    /// actgaze's own: a JSON manifest and checksummed safetensors shards.
-    Safetensors,
-    /// LeRobot v3.0: parquet, AV1 video per camera, metadata.
-    Lerobot,
-}
-
-#[derive(Debug, Args)]
-struct DemosArgs {
-    /// Task.
-    #[arg(long)]
-    task: TaskName,
-    /// Output format.
-    #[arg(long, value_enum, default_value = "safetensors")]
-    format: DemosFormat,
-    /// AV1 constant rate factor of the LeRobot videos (lower keeps more detail).
-    #[arg(long, default_value_t = actgaze_lerobot::VideoConfig::default().crf)]
-    crf: u32,
-    /// Split the LeRobot dataset: at most N episodes a data file, a video file per camera and
-    /// an episodes file (`data/chunk-000/file-000.parquet`, `file-001`, ...); one file of each
-    /// kind when not given.
-    #[arg(long, value_name = "N")]
-    episodes_per_file: Option<std::num::NonZeroUsize>,
-    /// Number of expert episodes.
-    #[arg(long)]
-    episodes: usize,
-    /// Output dataset directory.
-    #[arg(long)]
-    out: PathBuf,
-    /// First episode seed.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Experiment config whose `[sim]` and `[data]` sections are used.
-    #[arg(long, default_value = "configs/quick.toml")]
-    config: PathBuf,
-}
-
-#[derive(Debug, Args)]
-struct DatasetArgs {
-    /// The LeRobot v3.0 dataset directory.
-    #[arg(long)]
-    dataset: PathBuf,
-    /// The dataset's camera feature (video or image) for a view, `VIEW=KEY`; repeatable.
-    #[arg(long = "camera", value_name = "VIEW=KEY")]
-    cameras: Vec<String>,
-    /// Experiment config whose `[sim]`, `[data]` and `task` are used.
-    #[arg(long, default_value = "configs/quick.toml")]
-    config: PathBuf,
-    /// The same demonstrations in actgaze's safetensors format, read and timed beside it.
-    #[arg(long)]
-    shards: Option<PathBuf>,
-}
-
-#[derive(Debug, Args)]
-struct BenchArgs {
-    /// Where to write the results.
-    #[arg(long, default_value = "bench.json")]
-    out: PathBuf,
-    /// Rounds of every comparison (the cases alternate, the first one rotating).
-    #[arg(long, default_value_t = 5)]
-    rounds: usize,
-    /// Iterations of every case per round.
-    #[arg(long, default_value_t = 2)]
-    iters: usize,
-    /// Model sizes: `quick` (configs/quick.toml) and `probe` (configs/bench-probe.toml).
-    #[arg(long, value_enum, value_delimiter = ',', default_value = "quick,probe")]
-    sizes: Vec<BenchSize>,
-    /// Skip the PyTorch twin (bench/twin.py; it installs torch into bench/.venv on first use).
-    #[arg(long)]
-    no_twin: bool,
-    #[command(flatten)]
-    backend: BackendArgs,
-}
-
-/// A model size of `cargo xtask bench` ([`actgaze_bench::suite::Size`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-enum BenchSize {
-    /// The quick preset (`configs/quick.toml`).
-    Quick,
-    /// The small probe model (`configs/bench-probe.toml`).
-    Probe,
-}
-
-impl From<BenchSize> for actgaze_bench::suite::Size {
-    fn from(size: BenchSize) -> Self {
-        match size {
-            BenchSize::Quick => Self::Quick,
-            BenchSize::Probe => Self::Probe,
-        }
-    }
 }
 
 /// The workspace root (the parent of this crate's manifest directory).
@@ -280,193 +38,13 @@ fn workspace_root() -> PathBuf {
         .unwrap_or_default()
 }
 
-fn load_config(path: &Path) -> anyhow::Result<ExperimentConfig> {
-    Ok(ExperimentConfig::load(path)?)
-}
-
-/// Parses `A..B` into the seeds `A, A+1, ..., B-1`.
-fn parse_seed_range(text: &str) -> anyhow::Result<std::ops::Range<u64>> {
-    let (a, b) = text
-        .split_once("..")
-        .with_context(|| format!("--seeds `{text}`: expected A..B"))?;
-    let a: u64 = a
-        .trim()
-        .parse()
-        .with_context(|| format!("--seeds `{text}`: bad start"))?;
-    let b: u64 = b
-        .trim()
-        .parse()
-        .with_context(|| format!("--seeds `{text}`: bad end"))?;
-    if b <= a {
-        bail!("--seeds `{text}`: the range is empty (B must be greater than A)");
-    }
-    Ok(a..b)
-}
-
-fn run(cli: Cli) -> anyhow::Result<()> {
-    match cli.command {
-        Command::Train(args) => {
-            let mut cfg = load_config(&args.config)?;
-            if let Some(task) = args.task {
-                cfg.task = task;
-            }
-            if let Some(kernels) = args.kernels {
-                cfg.kernels = kernels;
-            }
-            if let Some(method) = args.method {
-                cfg.method = method;
-            }
-            apply_cameras(&mut cfg, &args.cameras)?;
-            if let Some(dir) = &args.dataset {
-                cfg.data.source = Some(dir.clone());
-            }
-            cfg.validate()?;
-            let stages = Step::parse_list(&args.stages)?;
-            backend::init_threads(args.backend.threads)?;
-            let selected = backend::select(args.backend.backend)?;
-            println!("{}", selected.banner());
-            let out = args.out.unwrap_or_else(|| main_job::default_run_dir(&cfg));
-            let start = match (args.resume, args.overwrite) {
-                (true, _) => Start::Resume,
-                (false, true) => Start::Overwrite,
-                (false, false) => Start::New,
-            };
-            Ok(main_job::train(cfg, &out, &stages, start, &selected)?)
-        }
-        Command::Eval(args) => {
-            backend::init_threads(args.backend.threads)?;
-            let selected = backend::select(args.backend.backend)?;
-            println!("{}", selected.banner());
-            let seeds = match &args.seeds {
-                Some(text) => Some(parse_seed_range(text)?),
-                None => None,
-            };
-            Ok(main_job::evaluate(
-                &args.run,
-                args.condition,
-                args.episodes,
-                seeds,
-                args.execute_steps,
-                args.untrained,
-                &selected,
-            )?)
-        }
-        Command::Reproduce(args) => {
-            if !matches!(args.preset.as_str(), "quick" | "paper" | "smoke") && args.config.is_none()
-            {
-                bail!(
-                    "--preset {}: unknown preset (quick, paper, smoke, or give --config)",
-                    args.preset
-                );
-            }
-            let config = args
-                .config
-                .unwrap_or_else(|| PathBuf::from(format!("configs/{}.toml", args.preset)));
-            let out = args
-                .out
-                .unwrap_or_else(|| PathBuf::from(format!("runs/reproduce-{}", args.preset)));
-            backend::init_threads(args.backend.threads)?;
-            let selected = backend::select(args.backend.backend)?;
-            if args.only.is_none() {
-                println!("{}", selected.banner());
-            }
-            let opts = reproduce::Options {
-                config,
-                out,
-                jobs: args.jobs,
-                only: args.only,
-                stop_after: args.stop_after,
-                report_only: args.report_only,
-                backend_arg: format!("{:?}", args.backend.backend).to_lowercase(),
-            };
-            reproduce::run(&opts, &selected)
-        }
-        Command::Render(args) => {
-            let cfg = load_config(&args.config)?;
-            let files = actgaze_sim::write_render(
-                args.task,
-                args.condition,
-                args.seed,
-                &args.out,
-                &cfg.sim,
-            )?;
-            for f in &files {
-                println!("wrote {}", f.display());
-            }
-            Ok(())
-        }
-        Command::Demos(args) => {
-            let cfg = load_config(&args.config)?;
-            Ok(match args.format {
-                DemosFormat::Safetensors => {
-                    if args.episodes_per_file.is_some() {
-                        bail!("--episodes-per-file splits a LeRobot dataset: add --format lerobot");
-                    }
-                    demos(&cfg, args.task, args.episodes, args.seed, &args.out)
-                }
-                DemosFormat::Lerobot => {
-                    let per_file = args.episodes_per_file.map_or(usize::MAX, |n| n.get());
-                    let write_cfg = actgaze_lerobot::WriteConfig {
-                        video: actgaze_lerobot::VideoConfig {
-                            crf: args.crf,
-                            ..Default::default()
-                        },
-                        episodes_per_data_file: per_file,
-                        episodes_per_video_file: per_file,
-                        episodes_per_meta_file: per_file,
-                        ..Default::default()
-                    };
-                    demos_lerobot(
-                        &cfg,
-                        args.task,
-                        args.episodes,
-                        args.seed,
-                        &args.out,
-                        &write_cfg,
-                    )
-                }
-            }?)
-        }
-        Command::Dataset(args) => {
-            let mut cfg = load_config(&args.config)?;
-            apply_cameras(&mut cfg, &args.cameras)?;
-            Ok(describe_dataset(
-                &cfg,
-                &args.dataset,
-                args.shards.as_deref(),
-            )?)
-        }
-        Command::Bench(args) => {
-            backend::init_threads(args.backend.threads)?;
-            let selected = backend::select(args.backend.backend)?;
-            println!("{}", selected.banner());
-            let opts = actgaze_bench::suite::Options {
-                out: args.out,
-                rounds: args.rounds,
-                iters: args.iters,
-                sizes: args.sizes.into_iter().map(Into::into).collect(),
-                twin: !args.no_twin,
-            };
-            let backend = actgaze_bench::suite::Backend {
-                device: selected.device.clone(),
-                name: selected.name,
-                description: selected.description.clone(),
-                threads: selected.threads,
-                banner: selected.banner(),
-            };
-            Ok(actgaze_bench::suite::run(
-                &opts,
-                &backend,
-                &workspace_root(),
-            )?)
-        }
-        Command::Tidy => tidy::run(&workspace_root()),
-    }
-}
-
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    match run(cli) {
+    let result = match cli.command {
+        Command::User(command) => actgaze_cli::run(command),
+        Command::Tidy => tidy::run(&workspace_root()),
+    };
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
@@ -478,14 +56,6 @@ fn main() -> ExitCode {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn seed_ranges_parse_and_reject_empty_ranges() {
-        assert_eq!(parse_seed_range("1000..1010").expect("valid"), 1000..1010);
-        assert!(parse_seed_range("5..5").is_err());
-        assert!(parse_seed_range("a..5").is_err());
-        assert!(parse_seed_range("5").is_err());
-    }
 
     #[test]
     fn the_cli_definition_is_consistent() {

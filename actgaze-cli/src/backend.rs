@@ -1,7 +1,7 @@
 //! Backend selection: `--backend auto|cpu|wgpu`.
 //!
 //! `cpu` is burn-flex (pure Rust, SIMD, rayon). `wgpu` exists only in builds with the `wgpu`
-//! feature (`cargo xtask-gpu ...`). `auto` takes wgpu when it is compiled in and an adapter
+//! feature (`cargo xtask-gpu ...`, or `cargo install --path actgaze-cli --features wgpu`). `auto` takes wgpu when it is compiled in and an adapter
 //! initializes, and otherwise the CPU backend with a one-line notice.
 
 use actgaze_pipeline::Compute;
@@ -77,6 +77,6 @@ fn wgpu(threads: usize) -> anyhow::Result<Compute> {
 #[cfg(not(feature = "wgpu"))]
 fn wgpu(_threads: usize) -> anyhow::Result<Compute> {
     anyhow::bail!(
-        "this build has no wgpu backend; run `cargo xtask-gpu ...` (cargo feature `wgpu`) for GPUs"
+        "this build has no wgpu backend; for GPUs run `cargo xtask-gpu ...` or install with `cargo install --path actgaze-cli --features wgpu`"
     )
 }

@@ -1,4 +1,4 @@
-//! `cargo xtask reproduce`: the paper's experiments on the simulator, in one resumable command
+//! `reproduce` (`actgaze reproduce`, `cargo xtask reproduce`): the paper's experiments on the simulator, in one resumable command
 //! that writes one combined report (`reproduce.md`, `reproduce.json`). The experiments, their
 //! directories and the tables are `actgaze_eval::reproduction`'s, one experiment's training and
 //! evaluation is `actgaze_pipeline::experiment`'s; this module schedules them.
@@ -24,7 +24,7 @@ use anyhow::{Context, bail};
 
 use actgaze_pipeline::Compute;
 
-/// Options of `cargo xtask reproduce`.
+/// Options of `reproduce`.
 #[derive(Debug, Clone)]
 pub struct Options {
     /// The preset's config file.
@@ -58,7 +58,7 @@ pub fn run(opts: &Options, backend: &Compute) -> anyhow::Result<()> {
     }
     let _lock = actgaze_pipeline::own_dir(&opts.out)?;
     let cfg = {
-        let cfg = ExperimentConfig::load(&opts.config)?;
+        let cfg = crate::load_config(&opts.config)?;
         if saved.is_file() {
             // Compared as settings, not text: a field added later with its default is the same
             // config.
@@ -103,8 +103,10 @@ fn schedule(cfg: &ExperimentConfig, opts: &Options, backend: &Compute) -> anyhow
     std::fs::create_dir_all(&logs)?;
     std::fs::create_dir_all(out.join("done"))?;
     // A private copy of this binary, so a rebuild during the reproduction changes nothing.
-    let exe = std::env::current_exe().context("locating the xtask binary")?;
-    let bin = out.join(".bin").join("xtask");
+    let exe = std::env::current_exe().context("locating this binary")?;
+    let bin = out
+        .join(".bin")
+        .join(exe.file_name().unwrap_or(std::ffi::OsStr::new("actgaze")));
     std::fs::create_dir_all(bin.parent().expect("has a parent"))?;
     let tmp = bin.with_extension("tmp");
     std::fs::copy(&exe, &tmp)
