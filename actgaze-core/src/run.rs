@@ -253,7 +253,55 @@ impl MetricLine {
 /// # Errors
 /// [`CoreError::Io`] naming the file.
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
-    atomic_write_with(path, bytes, |f, bytes| f.write_all(bytes))
+    atomic_write_with(path, bytes, |f, bytes| {
+        #[cfg(feature = "fault-injection")]
+        if let Some(room) = faults::room_for(bytes.len()) {
+            f.write_all(&bytes[..room])?;
+            return Err(std::io::Error::from_raw_os_error(faults::ENOSPC));
+        }
+        f.write_all(bytes)
+    })
+}
+
+/// A full disk on demand, for the fault tests (cargo feature `fault-injection`, off in every
+/// build but theirs): after [`faults::disk_full_after`]`(n)`, the [`atomic_write`]s of this
+/// process write `n` bytes in all and then fail as a full disk does (`ENOSPC`, part of the file
+/// written), until [`faults::disk_freed`].
+#[cfg(feature = "fault-injection")]
+pub mod faults {
+    use std::sync::atomic::{AtomicU64, Ordering};
+
+    /// Linux's "No space left on device".
+    pub(crate) const ENOSPC: i32 = 28;
+
+    static ROOM: AtomicU64 = AtomicU64::new(u64::MAX);
+
+    /// From now on, atomic writes fail once `bytes` more bytes were written.
+    pub fn disk_full_after(bytes: u64) {
+        ROOM.store(bytes, Ordering::SeqCst);
+    }
+
+    /// Atomic writes succeed again.
+    pub fn disk_freed() {
+        ROOM.store(u64::MAX, Ordering::SeqCst);
+    }
+
+    /// `None` when `len` bytes fit (and takes them), else the bytes that still fit (and leaves
+    /// none).
+    pub(crate) fn room_for(len: usize) -> Option<usize> {
+        let len = len as u64;
+        let left = ROOM.load(Ordering::SeqCst);
+        if left == u64::MAX {
+            return None;
+        }
+        if len <= left {
+            ROOM.store(left - len, Ordering::SeqCst);
+            None
+        } else {
+            ROOM.store(0, Ordering::SeqCst);
+            Some(usize::try_from(left).unwrap_or(usize::MAX))
+        }
+    }
 }
 
 /// [`atomic_write`] with the bytes written into the temporary file by `write` (the fault tests'

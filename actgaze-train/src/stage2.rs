@@ -406,6 +406,11 @@ impl Method for GazeMethod {
                     self.cache.as_ref(),
                     rng,
                 )?;
+                // A NaN or an infinity in the batch reaches the clean loss first; the ReLU and
+                // the normalization of the targets would otherwise hide it.
+                let clean = &batch.relevance.clean_loss;
+                let clean: f32 = clean.iter().sum::<f32>() / clean.len() as f32;
+                at.finite("clean action loss", clean)?;
                 let targets = gaze_targets(&batch.relevance, &self.spec)?;
                 let (candidate_floor, camera_floor) = targets.entropy_floors();
                 let out = gaze_loss_on(
@@ -415,8 +420,6 @@ impl Method for GazeMethod {
                     &targets,
                     self.camera_mass_weight,
                 )?;
-                let clean = &batch.relevance.clean_loss;
-                let clean: f32 = clean.iter().sum::<f32>() / clean.len() as f32;
                 let terms = MetricLine {
                     candidate_term: Some(f64::from(ScalarF32::into_scalar_f32(out.candidate_term))),
                     camera_term: Some(f64::from(ScalarF32::into_scalar_f32(out.camera_term))),
