@@ -38,7 +38,9 @@ pub struct DatasetReport {
     pub s_gt: String,
     /// Why closed-loop success is not reported.
     pub success: String,
-    /// The heatmap sheets written (relative to the run directory).
+    /// The labelled heatmap sheets written (`.svg`, relative to the run directory): the frame
+    /// underneath, a row per map, a column per camera named by its dataset feature, the colour
+    /// bar. Beside each, the bare overlay as `.png`.
     pub heatmaps: Vec<String>,
 }
 
@@ -57,6 +59,8 @@ pub struct DatasetReportInput {
     pub val_loss: Vec<(String, f64)>,
     /// Held-out frames to draw heatmaps of (their masks are empty: no ground truth).
     pub heatmap_frames: Vec<SgtFrame>,
+    /// The column label of each of the model's views, e.g. `head: observation.images.cam_high`.
+    pub cameras: Vec<String>,
 }
 
 /// Draws the heatmaps of `input.heatmap_frames` (base attention, gaze head on Stage I, refined
@@ -132,8 +136,11 @@ fn write_into(
             "held-out frame: episode {}, step {} (no ground truth)",
             f.seed, f.t
         );
-        write_sheet(&heat_dir, &name, &f.images, &f.mask, &rows, &labels, &title)?;
-        heatmaps.push(format!("{stem}-heatmaps/{name}.png"));
+        let cameras: Vec<&str> = input.cameras.iter().map(String::as_str).collect();
+        write_sheet(
+            &heat_dir, &name, &f.images, &f.mask, &rows, &labels, &cameras, &title,
+        )?;
+        heatmaps.push(format!("{stem}-heatmaps/{name}.svg"));
     }
     let val_loss: BTreeMap<String, f64> = input.val_loss.iter().cloned().collect();
     let actgaze_minus_base = match (val_loss.get("stage3"), val_loss.get("base")) {
@@ -182,9 +189,14 @@ pub fn to_markdown(r: &DatasetReport) -> String {
     if let Some(d) = r.actgaze_minus_base {
         s.push_str(&format!("\nActGaze - base: {d:+.5}\n"));
     }
-    s.push_str(&format!("\nS_GT: {}.\n\nSuccess: {}.\n\nHeatmaps (base attention, gaze head, ActGaze attention per row; head, wrist_left, wrist_right per column):\n\n", r.s_gt, r.success));
+    s.push_str(&format!(
+        "\nS_GT: {}.\n\nSuccess: {}.\n\nHeatmaps of held-out frames (base attention, gaze head \
+         and ActGaze attention per row, a camera per column, over the frame; the `.png` beside \
+         each is the same overlay without labels):\n\n",
+        r.s_gt, r.success
+    ));
     for h in &r.heatmaps {
-        s.push_str(&format!("- {h}\n"));
+        s.push_str(&format!("![{h}]({h})\n\n"));
     }
     s
 }

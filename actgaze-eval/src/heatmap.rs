@@ -113,7 +113,9 @@ pub fn labelled_sheet_svg(
 ) -> String {
     use base64::Engine as _;
     use std::fmt::Write as _;
-    let (left, top, bottom) = (150usize, 48usize, 64usize);
+    // A column label `view: key` (a dataset's camera feature) takes two lines.
+    let two_lines = cameras.iter().any(|c| c.contains(": "));
+    let (left, top, bottom) = (150usize, if two_lines { 64 } else { 48 }, 64usize);
     let (w, h) = (left + width + 16, top + height + bottom);
     let mut s = String::new();
     let _ = writeln!(
@@ -129,12 +131,22 @@ pub fn labelled_sheet_svg(
     );
     for (v, name) in cameras.iter().enumerate() {
         let x = left + v * (cell + gap) + cell / 2;
+        let (view, key) = name.split_once(": ").unwrap_or((name, ""));
+        let y = if key.is_empty() { top - 8 } else { top - 22 };
         let _ = writeln!(
             s,
-            "<text x=\"{x}\" y=\"{}\" text-anchor=\"middle\">{}</text>",
-            top - 8,
-            escape(name)
+            "<text x=\"{x}\" y=\"{y}\" text-anchor=\"middle\">{}</text>",
+            escape(view)
         );
+        if !key.is_empty() {
+            let _ = writeln!(
+                s,
+                "<text x=\"{x}\" y=\"{}\" text-anchor=\"middle\" font-size=\"11\" \
+                 fill=\"#444\">{}</text>",
+                top - 8,
+                escape(key)
+            );
+        }
     }
     for (r, name) in rows.iter().enumerate() {
         let y = top + r * (cell + gap) + cell / 2;
@@ -225,10 +237,11 @@ pub fn write_png(path: &Path, rgb: &[u8], width: usize, height: usize) -> Result
 
 /// Writes one frame's heatmap sheet into `dir`: `<name>.png`, the overlay of `rows` on `image`
 /// (enlarged to at least [`MIN_VIEW_PIXELS`] per view), and `<name>.svg`, the same sheet with
-/// `labels` per row, the camera per column, `title` and the colour bar.
+/// `labels` per row, `cameras` per column, `title` and the colour bar.
 ///
 /// # Errors
 /// [`EvalError::Run`] naming the directory on an encoding failure; write errors.
+#[allow(clippy::too_many_arguments)]
 pub fn write_sheet(
     dir: &Path,
     name: &str,
@@ -236,6 +249,7 @@ pub fn write_sheet(
     mask: &[bool],
     rows: &[(&str, &[f32])],
     labels: &[&str],
+    cameras: &[&str],
     title: &str,
 ) -> Result<()> {
     let (rgb, w, h) = overlay(image, rows, mask);
@@ -253,7 +267,7 @@ pub fn write_sheet(
         image.side() * factor,
         GAP * factor,
         labels,
-        &actgaze_sim::CAMERA_NAMES,
+        cameras,
         title,
     );
     actgaze_core::run::atomic_write(&dir.join(format!("{name}.svg")), svg.as_bytes())?;

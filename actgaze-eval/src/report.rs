@@ -504,7 +504,16 @@ fn evaluate_into(
             f.seed,
             f.t
         );
-        write_sheet(&heat_dir, &name, &f.images, &f.mask, &rows, &labels, &title)?;
+        write_sheet(
+            &heat_dir,
+            &name,
+            &f.images,
+            &f.mask,
+            &rows,
+            &labels,
+            &actgaze_sim::CAMERA_NAMES,
+            &title,
+        )?;
     }
 
     // Closed-loop success on paired seeds.
@@ -691,6 +700,59 @@ pub fn free_stem(dir: &Path, stem: &str) -> Result<String> {
     }
 }
 
+/// Removes what an evaluation killed part way left in `dir` under the stem `stem` or
+/// `stem-N`: a reserved `<name>-heatmaps/` with no `<name>.json` (the report proper, written
+/// after the records and the heatmaps), together with that stem's records, Markdown and
+/// contact plot if any. Returns the stems removed, so that [`free_stem`] gives the next report
+/// the first of them again. Call it only while holding the directory's lock
+/// ([`actgaze_core::lock::DirLock`]): then no live evaluation can be writing them.
+///
+/// # Errors
+/// [`EvalError::Core`] naming the directory or file that cannot be listed or removed.
+pub fn clear_unfinished(dir: &Path, stem: &str) -> Result<Vec<String>> {
+    use actgaze_core::io::IoContext as _;
+    let core = |e: actgaze_core::io::IoError| EvalError::Core(e.into());
+    let mut removed = Vec::new();
+    let entries = match std::fs::read_dir(dir) {
+        Ok(entries) => entries,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(removed),
+        Err(e) => return Err(core(actgaze_core::io::IoError::new("list", dir, e))),
+    };
+    for entry in entries {
+        let entry = entry.io("list", dir).map_err(core)?;
+        let file_name = entry.file_name().to_string_lossy().into_owned();
+        let Some(name) = file_name.strip_suffix("-heatmaps") else {
+            continue;
+        };
+        let numbered = name
+            .strip_prefix(stem)
+            .and_then(|rest| rest.strip_prefix('-'))
+            .is_some_and(|k| !k.is_empty() && k.bytes().all(|b| b.is_ascii_digit()));
+        if (name != stem && !numbered) || !entry.path().is_dir() {
+            continue;
+        }
+        let paths = ReportPaths::new(dir, name);
+        if paths.json.exists() {
+            continue;
+        }
+        for file in [&paths.records, &paths.markdown, &paths.contact] {
+            match std::fs::remove_file(file) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                    return Err(core(actgaze_core::io::IoError::new("remove", file, e)));
+                }
+                _ => {}
+            }
+        }
+        let heatmaps = entry.path();
+        std::fs::remove_dir_all(&heatmaps)
+            .io("remove", &heatmaps)
+            .map_err(core)?;
+        removed.push(name.to_string());
+    }
+    removed.sort();
+    Ok(removed)
+}
+
 /// Gives back a stem that [`free_stem`] reserved and nothing was written under: removes
 /// `<stem>-heatmaps/` in `dir` when it is empty, and leaves it (and everything else) alone
 /// otherwise.
@@ -857,6 +919,44 @@ pub fn to_markdown(r: &Report) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_unfinished_report_is_cleared_and_its_stem_taken_again() {
+        let dir = std::env::temp_dir().join(format!("actgaze-unfinished-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
+        // A finished report, a killed one (heatmaps and records, no report.json), another
+        // report kind and a stranger's directory.
+        assert_eq!(free_stem(&dir, "report").expect("stem"), "report");
+        std::fs::write(dir.join("report.json"), "{}").expect("json");
+        assert_eq!(free_stem(&dir, "report").expect("stem"), "report-2");
+        std::fs::write(dir.join("report-2-heatmaps/sheet.png"), b"png").expect("sheet");
+        std::fs::write(dir.join("report-2-records.json"), "{").expect("records");
+        std::fs::create_dir(dir.join("report-dataset-heatmaps")).expect("other kind");
+        std::fs::create_dir(dir.join("report-x-heatmaps")).expect("stranger");
+
+        assert_eq!(
+            clear_unfinished(&dir, "report").expect("cleared"),
+            ["report-2"]
+        );
+        assert!(!dir.join("report-2-heatmaps").exists());
+        assert!(!dir.join("report-2-records.json").exists());
+        for kept in [
+            "report.json",
+            "report-heatmaps",
+            "report-dataset-heatmaps",
+            "report-x-heatmaps",
+        ] {
+            assert!(dir.join(kept).exists(), "{kept}");
+        }
+        assert_eq!(free_stem(&dir, "report").expect("stem"), "report-2");
+        assert!(
+            clear_unfinished(&dir.join("missing"), "report")
+                .expect("none")
+                .is_empty()
+        );
+        std::fs::remove_dir_all(&dir).ok();
+    }
     use actgaze_sim::Phase;
 
     #[test]

@@ -262,6 +262,18 @@ fn remove_all_but_lock(dir: &Path) -> Result<usize> {
     Ok(removed)
 }
 
+/// Removes, and says so, the reports under `stem` in `run` that a killed evaluation left
+/// unfinished (the caller holds the directory's lock).
+fn cleared_unfinished(run: &Path, stem: &str) -> Result<()> {
+    for name in actgaze_eval::report::clear_unfinished(run, stem)? {
+        eprintln!(
+            "removed the unfinished report {name} in {} (its evaluation was interrupted)",
+            run.display()
+        );
+    }
+    Ok(())
+}
+
 /// The standard report of the simulator run `run` on `seeds` under `condition`, under the next
 /// free stem, printed and written.
 fn report(
@@ -271,6 +283,7 @@ fn report(
     execute_steps: Option<usize>,
     compute: &Compute,
 ) -> Result<()> {
+    cleared_unfinished(run, "report")?;
     let stem = free_stem(run, "report")?;
     let (report, path) = evaluate_and_report(
         run,
@@ -290,6 +303,30 @@ fn report(
         path.display()
     );
     Ok(())
+}
+
+/// The heatmap sheets' column labels: each view's name and, on a LeRobot dataset, the camera
+/// feature read as that view.
+fn camera_labels(ctx: &TrainContext) -> Vec<String> {
+    let keys = match &ctx.source {
+        DataSource::LeRobot { .. } => {
+            let k = &ctx.cfg.data.lerobot;
+            vec![
+                k.head.as_str(),
+                k.wrist_left.as_str(),
+                k.wrist_right.as_str(),
+            ]
+        }
+        DataSource::Simulator => Vec::new(),
+    };
+    actgaze_sim::CAMERA_NAMES
+        .iter()
+        .enumerate()
+        .map(|(v, view)| match keys.get(v) {
+            Some(key) => format!("{view}: {key}"),
+            None => (*view).to_string(),
+        })
+        .collect()
 }
 
 /// The report of a run on a foreign LeRobot dataset: held-out validation action loss of
@@ -333,7 +370,9 @@ fn dataset_report(ctx: &TrainContext, out: &Path, compute: &Compute) -> Result<(
             .min(actgaze_train::policy_stage::VAL_FRAMES),
         val_loss,
         heatmap_frames,
+        cameras: camera_labels(ctx),
     };
+    cleared_unfinished(out, "report-dataset")?;
     let stem = free_stem(out, "report-dataset")?;
     let (report, path) =
         actgaze_eval::dataset_report::write_dataset_report(out, &stem, &input, &compute.device)?;

@@ -84,9 +84,31 @@ fn a_foreign_lerobot_dataset_trains_and_reports_validation_loss_and_heatmaps() {
     }
     assert!(report.s_gt.starts_with("unavailable"));
     assert!(!report.heatmaps.is_empty());
+    // The sheets are labelled as the benchmark's are: a row per map, a column per camera named
+    // by the view and the dataset's feature, the frame underneath, the colour bar.
     for h in &report.heatmaps {
-        assert!(run.join(h).is_file(), "{h}");
+        assert!(h.ends_with(".svg"), "{h}");
+        let svg = std::fs::read_to_string(run.join(h)).expect("a labelled sheet");
+        for label in [
+            ">base attention<",
+            ">gaze head<",
+            ">ActGaze attention<",
+            ">head<",
+            ">observation.images.head<",
+            ">wrist_right<",
+            ">observation.images.wrist_right<",
+            "data:image/png;base64,",
+            "linearGradient",
+        ] {
+            assert!(svg.contains(label), "{h} lacks {label}");
+        }
+        assert!(
+            run.join(h.replace(".svg", ".png")).is_file(),
+            "{h}: the overlay beside it"
+        );
     }
+    let md = std::fs::read_to_string(run.join("report-dataset.md")).expect("report.md");
+    assert!(md.contains(&format!("]({})", report.heatmaps[0])), "{md}");
     assert!(
         !run.join("report.json").exists(),
         "no simulator report on foreign data"

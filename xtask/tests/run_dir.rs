@@ -226,3 +226,69 @@ fn of_two_trains_on_one_directory_the_second_refuses_and_the_run_is_owned_after(
     assert_eq!(stage1_steps(&run), steps, "the new run's lines only");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn an_evaluation_killed_part_way_leaves_nothing_the_next_one_trips_on() {
+    let (dir, config) = scratch("killed-eval");
+    let run = dir.join("run");
+    let output = xtask(&["train", "--stages", "1,2,3"], &config, &run)
+        .output()
+        .expect("xtask runs");
+    assert!(
+        output.status.success(),
+        "train:\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let eval = |episodes: &str| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_xtask"));
+        cmd.current_dir(root())
+            .args(["eval", "--backend", "cpu", "--episodes", episodes, "--run"])
+            .arg(&run);
+        cmd
+    };
+    // The heatmaps are drawn before the closed-loop episodes: kill -9 once the first sheet
+    // is on disk, in the middle of the evaluation.
+    let mut child = eval("40")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("eval starts");
+    let sheets = run.join("report-heatmaps");
+    while !sheets.read_dir().is_ok_and(|mut d| d.next().is_some()) {
+        assert!(
+            child.try_wait().expect("eval").is_none(),
+            "the evaluation ended before it drew a heatmap"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    child.kill().expect("kill -9");
+    child.wait().expect("reaped");
+    assert!(
+        !run.join("report.json").exists(),
+        "the evaluation finished before it was killed; nothing was tested"
+    );
+    assert_eq!(lock_owner(&run), Some(child.id()), "the killed job's lock");
+
+    let output = eval("2").output().expect("eval runs");
+    let text = String::from_utf8_lossy(&output.stderr).into_owned();
+    assert!(output.status.success(), "eval after the kill:\n{text}");
+    assert!(
+        text.contains(&format!(
+            "locked by process {}, which no longer runs",
+            child.id()
+        )),
+        "{text}"
+    );
+    assert!(
+        text.contains("removed the unfinished report report"),
+        "{text}"
+    );
+    // The killed evaluation's stem is taken again, whole, and nothing else is left.
+    assert!(run.join("report.json").is_file() && run.join("report.md").is_file());
+    let left: Vec<String> = names(&run)
+        .into_iter()
+        .filter(|n| n.starts_with("report-2") || n.ends_with(".tmp") || n == LOCK_FILE)
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+    std::fs::remove_dir_all(&dir).ok();
+}
