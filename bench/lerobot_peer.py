@@ -136,7 +136,7 @@ def read(root: str, against: str | None) -> dict:
     }
 
 
-def write(root: str, episodes: int, frames: int, split: bool) -> dict:
+def write(root: str, episodes: int, frames: int, split: bool, images: bool = False) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     started = time.time()
@@ -145,9 +145,12 @@ def write(root: str, episodes: int, frames: int, split: bool) -> dict:
         "observation.state": {"dtype": "float32", "shape": (5,), "names": ["x", "y", "z", "yaw", "gripper"]},
         "action": {"dtype": "float32", "shape": (5,), "names": ["x", "y", "z", "yaw", "gripper"]},
     }
+    # `images`: LeRobot's use_videos=False, camera features of dtype `image` (PNG bytes in the
+    # data files' {bytes, path} column), as many datasets on the Hub hold them.
+    kind = "image" if images else "video"
     for k in CAMERAS:
-        features[k] = {"dtype": "video", "shape": (h, w, 3), "names": ["height", "width", "channels"]}
-    ds = LeRobotDataset.create("peer/lerobot-written", fps=10, root=root, features=features, robot_type="peer", use_videos=True)
+        features[k] = {"dtype": kind, "shape": (h, w, 3), "names": ["height", "width", "channels"]}
+    ds = LeRobotDataset.create("peer/lerobot-written", fps=10, root=root, features=features, robot_type="peer", use_videos=not images)
     if split:
         # LeRobot starts a new file when one would grow past its size in MB (100 MB of data and
         # 200 MB of video by default) and a new chunk after `chunks_size` files; an episode here
@@ -187,6 +190,8 @@ def write(root: str, episodes: int, frames: int, split: bool) -> dict:
         "episodes": back.meta.total_episodes,
         "frames": back.meta.total_frames,
         "cameras": CAMERAS,
+        "camera_dtype": kind,
+        "camera_dtypes": sorted({back.meta.features[k]["dtype"] for k in CAMERAS}),
         "camera_shape": [h, w, 3],
         "tasks": sorted(back.meta.tasks.index.tolist()),
         "data_files": sorted(str(p.relative_to(root)) for p in Path(root).glob("data/*/*.parquet")),
@@ -207,9 +212,10 @@ def main() -> None:
     wr.add_argument("--episodes", type=int, default=8)
     wr.add_argument("--frames", type=int, default=40)
     wr.add_argument("--split", action="store_true", help="split into several files and chunks (LeRobot's size limits made tiny)")
+    wr.add_argument("--images", action="store_true", help="cameras as image features (use_videos=False): PNG bytes inside the data files")
     a = p.parse_args()
     print(f"lerobot {version()} (python {sys.version.split()[0]})", file=sys.stderr)
-    out = read(a.root, a.against) if a.cmd == "read" else write(a.root, a.episodes, a.frames, a.split)
+    out = read(a.root, a.against) if a.cmd == "read" else write(a.root, a.episodes, a.frames, a.split, a.images)
     print(json.dumps(out))
 
 

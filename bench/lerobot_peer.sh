@@ -7,7 +7,10 @@
 #       96x72 cameras (`cargo xtask-lerobot dataset`, checked to list both instructions and to
 #       pad the frames), and the same episodes split by LeRobot over several files and chunks
 #       (checked to read as the one-file dataset does), then trains the smoke preset on the
-#       one-file dataset (`cargo xtask-lerobot train --dataset`), unless --no-train.
+#       one-file dataset (`cargo xtask-lerobot train --dataset`), unless --no-train;
+#   (c) actgaze reads a dataset LeRobot wrote with use_videos=False (camera features of dtype
+#       `image`, PNG bytes in the data files) as it reads the video one, and trains the smoke
+#       preset on it, unless --no-train.
 #
 # Usage: bench/lerobot_peer.sh [--no-train] [WORKDIR]
 # Environment: LEROBOT_VENV (default $HOME/.cache/actgaze/venv-lerobot, outside the repository: torch from
@@ -66,9 +69,22 @@ if ! diff <(sed -n '1s|^[^:]*: ||;1,4p' "$work/dataset.txt") <(sed -n '1s|^[^:]*
     exit 1
 fi
 
+echo "== (c) LeRobot writes image features (use_videos=False: PNG bytes in the data files), actgaze reads"
+rm -rf "$work/theirs-images"
+"$venv/bin/python" bench/lerobot_peer.py write --root "$work/theirs-images" --episodes 8 --frames 40 --images 2>"$work/write-images.log" | tee "$work/write-images.json"
+grep -q '"camera_dtypes": \["image"\]' "$work/write-images.json" || { echo "FAIL: LeRobot did not write image features" >&2; exit 1; }
+cargo xtask-lerobot dataset --dataset "$work/theirs-images" --config configs/smoke.toml "${cameras[@]}" | tee "$work/dataset-images.txt"
+# The same episodes as the video dataset: the same episodes, instructions, sizes and widths.
+if ! diff <(sed -n '1s|^[^:]*: ||;1,4p' "$work/dataset.txt") <(sed -n '1s|^[^:]*: ||;1,4p' "$work/dataset-images.txt"); then
+    echo "FAIL: our reader reads LeRobot's image dataset otherwise than its video one" >&2
+    exit 1
+fi
+
 if [ "$train" = 1 ]; then
-    echo "== training the smoke preset on LeRobot's dataset"
-    rm -rf "$work/run"
+    echo "== training the smoke preset on LeRobot's dataset, video and image features"
+    rm -rf "$work/run" "$work/run-images"
     cargo xtask-lerobot train --config configs/smoke.toml --dataset "$work/theirs" "${cameras[@]}" --out "$work/run"
+    cargo xtask-lerobot train --config configs/smoke.toml --dataset "$work/theirs-images" "${cameras[@]}" --out "$work/run-images"
+    test -f "$work/run-images/report-dataset.json" || { echo "FAIL: no report of the image-feature run" >&2; exit 1; }
 fi
 echo "== done: $work"
