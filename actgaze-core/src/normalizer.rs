@@ -115,8 +115,13 @@ impl Normalizer {
     }
 }
 
-/// Linear-interpolated quantile of sorted data.
-fn quantile(sorted: &[f64], q: f64) -> f64 {
+/// The quantile `q` (0 to 1) of `sorted`, linearly interpolated between the two nearest
+/// values (numpy's default method); 0 for no data. The quantile normalizer's and the LeRobot
+/// statistics' one definition.
+pub fn quantile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
     let pos = q * (sorted.len() - 1) as f64;
     let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
     sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)

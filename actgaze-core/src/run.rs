@@ -207,32 +207,19 @@ pub struct MetricLine {
 }
 
 impl MetricLine {
-    /// The finite values of the line by field name, in field order (without `stage` and
-    /// `step`).
-    pub fn values(&self) -> Vec<(&'static str, f64)> {
-        [
-            ("loss", self.loss),
-            ("lr", self.lr),
-            ("grad_norm", self.grad_norm),
-            ("val_loss", self.val_loss),
-            ("align_loss", self.align_loss),
-            ("grad_cosine", self.grad_cosine),
-            ("candidate_term", self.candidate_term),
-            ("camera_term", self.camera_term),
-            ("candidate_floor", self.candidate_floor),
-            ("camera_floor", self.camera_floor),
-            ("clean_action_loss", self.clean_action_loss),
-            ("gaze_entropy", self.gaze_entropy),
-            ("gaze_loss", self.gaze_loss),
-            ("gaze_grad_norm", self.gaze_grad_norm),
-            ("val_keypoint_loss", self.val_keypoint_loss),
-            ("val_sgt", self.val_sgt),
-            ("act_loss", self.act_loss),
-            ("grounding_loss", self.grounding_loss),
-        ]
-        .into_iter()
-        .filter_map(|(k, v)| Some((k, v.filter(|x| x.is_finite())?)))
-        .collect()
+    /// The finite values of the line by field name, sorted by name (without `stage` and
+    /// `step`). The names are the serialized fields' own, so a new metric is one field.
+    pub fn values(&self) -> Vec<(String, f64)> {
+        let serde_json::Value::Object(fields) =
+            serde_json::to_value(self).expect("a metric line serializes")
+        else {
+            unreachable!("a struct serializes to an object")
+        };
+        fields
+            .into_iter()
+            .filter(|(k, _)| k != "stage" && k != "step")
+            .filter_map(|(k, v)| Some((k, v.as_f64().filter(|x| x.is_finite())?)))
+            .collect()
     }
 
     /// Parses one line of `metrics.jsonl`.

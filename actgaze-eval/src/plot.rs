@@ -61,11 +61,7 @@ fn parse_metrics(text: &str, path: &Path) -> Result<BTreeMap<String, Vec<MetricR
             message: format!("line {}: {message}", i + 1),
         };
         let m = MetricLine::parse(line).map_err(|e| bad(e.to_string()))?;
-        let values = m
-            .values()
-            .into_iter()
-            .map(|(k, v)| (k.to_owned(), v))
-            .collect();
+        let values = m.values().into_iter().collect();
         let step = m.step;
         stages
             .entry(m.stage)

@@ -134,6 +134,7 @@ pub fn view_mass(map: Tensor<2>) -> Result<Tensor<2>> {
 mod tests {
     use super::*;
     use actgaze_core::relevance_norm as core;
+    use actgaze_vision::to_vec;
     use burn::tensor::{Device, TensorData};
 
     fn tensor2(values: Vec<f32>, shape: [usize; 2], device: &Device) -> Tensor<2> {
@@ -142,10 +143,6 @@ mod tests {
 
     fn mask(values: Vec<bool>, shape: [usize; 2], device: &Device) -> Tensor<2, Bool> {
         Tensor::from_data(TensorData::new(values, shape), device)
-    }
-
-    fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.try_into_vec_as::<f32>().expect("f32 data")
     }
 
     fn logits(batch: usize, views: usize, scale: f32) -> Vec<f32> {

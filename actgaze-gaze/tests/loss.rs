@@ -8,15 +8,12 @@ use actgaze_gaze::{
     GazeError, GazeLossConfig, GazeLossInput, GazeLossOutput, GazeTargets, SampledCandidates,
     candidate_distribution, candidate_scores,
 };
+use actgaze_vision::to_vec;
 use burn::tensor::{Bool, Device, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 const P: usize = 256;
-
-fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.try_into_vec_as::<f32>().expect("f32 data")
-}
 
 fn logits_tensor(values: &[f32], batch: usize, device: &Device) -> Tensor<2> {
     Tensor::from_data(

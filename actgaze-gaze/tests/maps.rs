@@ -6,16 +6,13 @@ use actgaze_gaze::{
     GazeHeadConfig, GazeInput, SampledCandidates, alignment_loss, candidate_distribution,
     candidate_scores, gaze_map, modulate_tokens, view_mass,
 };
+use actgaze_vision::to_vec;
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Bool, Device, Distribution, Tensor, TensorData};
 use proptest::collection::vec;
 use proptest::prelude::*;
 
 const P: usize = 256;
-
-fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.try_into_vec_as::<f32>().expect("f32 data")
-}
 
 fn uniform(b: usize, n: usize, device: &Device) -> Tensor<2> {
     Tensor::ones([b, n], device).div_scalar(n as f32)

@@ -2,6 +2,7 @@
 //! `max`, `mean`, `std`, `count`, and the quantiles `q01` .. `q99`; images per channel in
 //! [0, 1] with shape `[3, 1, 1]`).
 
+use actgaze_core::normalizer::quantile;
 use serde_json::{Map, Value, json};
 
 /// The quantiles LeRobot stores beside the moments.
@@ -60,17 +61,6 @@ pub fn vector_stats(rows: &[f64], width: usize, integer: bool) -> Value {
         );
     }
     Value::Object(out)
-}
-
-/// Linear-interpolated quantile `q` of the sorted `s` (numpy's default).
-fn quantile(s: &[f64], q: f64) -> f64 {
-    if s.is_empty() {
-        return 0.0;
-    }
-    let pos = q * (s.len() - 1) as f64;
-    let lo = pos.floor() as usize;
-    let hi = pos.ceil() as usize;
-    s[lo] + (s[hi] - s[lo]) * (pos - lo as f64)
 }
 
 /// Per-channel statistics of channel-first frames `[n, 3, side, side]` in [0, 1], each value

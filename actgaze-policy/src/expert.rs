@@ -479,6 +479,7 @@ impl ActionExpert {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use actgaze_vision::to_vec;
     use burn::tensor::Distribution;
 
     /// The layer's attention written the straightforward way: prefix and action keys and values
@@ -516,10 +517,6 @@ mod tests {
         let x = x + layer.proj.forward(context);
         let hidden = gelu(layer.mlp_in.forward(layer.norm_mlp.forward(x.clone())));
         x + layer.mlp_out.forward(hidden)
-    }
-
-    fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.try_into_vec_as::<f32>().expect("f32")
     }
 
     fn max_diff(a: Vec<f32>, b: Vec<f32>) -> f32 {

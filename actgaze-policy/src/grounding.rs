@@ -365,11 +365,8 @@ pub fn crop_pixels(view: &[u8], side: usize, box_px: [f32; 4], crop: usize) -> V
 mod tests {
     use super::*;
     use actgaze_core::PATCHES_PER_VIEW;
+    use actgaze_vision::to_vec;
     use burn::tensor::Distribution;
-
-    fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.try_into_vec_as::<f32>().expect("f32")
-    }
 
     #[test]
     fn a_crop_of_a_uniform_region_is_that_colour_and_a_gradient_is_sampled_in_order() {

@@ -22,6 +22,7 @@ use rand::Rng;
 
 use crate::error::Result;
 use crate::parallel::{bounds, run_parts, slice_flow, slice_observation};
+use actgaze_vision::to_vec;
 
 /// The relevance targets of one batch.
 #[derive(Debug, Clone)]
@@ -78,10 +79,6 @@ impl InterventionSpec {
             estimator: g.estimator,
         })
     }
-}
-
-fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.try_into_vec_as::<f32>().expect("f32 tensor")
 }
 
 /// Fixed groups of frames whose variants are estimated on separate threads (a constant, so the

@@ -13,7 +13,8 @@ use actgaze_policy::{FlowSample, PolicyNet};
 use actgaze_train::grounding::{box_labels, box_targets};
 use actgaze_train::recipe::ensure;
 use actgaze_train::{RunInfo, TrainContext};
-use burn::tensor::{Device, Tensor};
+use actgaze_vision::to_vec;
+use burn::tensor::Device;
 use rand::SeedableRng;
 
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -62,10 +63,6 @@ fn grounding_losses(run: &Path, stage: &str) -> Vec<f64> {
 
 fn mean(v: &[f64]) -> f64 {
     v.iter().sum::<f64>() / v.len() as f64
-}
-
-fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.try_into_vec_as::<f32>().expect("f32")
 }
 
 #[test]

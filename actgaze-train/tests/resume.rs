@@ -74,7 +74,7 @@ fn metric(run: &Path, stage: &str, key: &str) -> Vec<f64> {
         .filter_map(|m| {
             m.values()
                 .into_iter()
-                .find(|(k, _)| *k == key)
+                .find(|(k, _)| k == key)
                 .map(|(_, v)| v)
         })
         .collect()

@@ -139,11 +139,8 @@ pub const MASKED_SCORE: f32 = -1.0e9;
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::to_vec;
     use burn::tensor::{Device, Distribution, TensorData};
-
-    fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.try_into_vec_as::<f32>().expect("f32")
-    }
 
     fn max_diff(a: Vec<f32>, b: Vec<f32>) -> f32 {
         assert_eq!(a.len(), b.len());

@@ -35,6 +35,7 @@ pub mod encoder;
 pub mod error;
 pub mod fused;
 pub mod stem;
+pub mod tensor;
 
 pub use attention::{MASKED_SCORE, attention, softmax};
 pub use block::{Block, BlockConfig};
@@ -42,3 +43,4 @@ pub use encoder::{Vit, VitConfig, sincos_table, splice_view};
 pub use error::{Result, VisionError};
 pub use fused::{Kernels, gelu, kernels, layer_norm, set_kernels};
 pub use stem::{ConvStem, ConvStemConfig, StemLayer};
+pub use tensor::to_vec;

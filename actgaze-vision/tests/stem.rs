@@ -4,6 +4,7 @@
 //! weight).
 
 use actgaze_core::config::VisionStem;
+use actgaze_vision::to_vec;
 use actgaze_vision::{ConvStemConfig, VisionError, VitConfig};
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
@@ -18,10 +19,6 @@ fn config(side: usize, stem: VisionStem) -> VitConfig {
         .with_layers(1)
         .with_heads(2)
         .with_stem(stem)
-}
-
-fn to_vec<const N: usize>(t: Tensor<N>) -> Vec<f32> {
-    t.try_into_vec_as::<f32>().expect("f32")
 }
 
 /// Parameter paths and shapes, in traversal order.

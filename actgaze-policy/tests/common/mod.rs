@@ -6,6 +6,7 @@ use actgaze_core::{MultiViewImage, NormKind, NormStats, Normalizer};
 use actgaze_policy::{
     FlowSample, Frame, Observation, PolicyNetConfig, Tokenizer, build_observation,
 };
+pub use actgaze_vision::to_vec;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -115,10 +116,6 @@ pub fn flow(batch: usize, seed: u64, device: &Device) -> FlowSample {
         .collect();
     let actions = Tensor::<3>::from_data(TensorData::new(actions, [batch, CHUNK, ACTION]), device);
     FlowSample::draw(actions, &config(0).policy, &mut rng).expect("valid Beta")
-}
-
-pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.try_into_vec_as::<f32>().expect("f32 tensor")
 }
 
 pub fn max_abs_diff<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> f32 {

@@ -225,13 +225,10 @@ fn lift<const D: usize>(t: Tensor<D>) -> Tensor<D> {
 mod tests {
     use super::*;
     use crate::attention::{MASKED_SCORE, attention_decomposed, softmax_decomposed};
+    use crate::to_vec;
     use burn::nn::LayerNormConfig;
     use burn::tensor::{Distribution, TensorData};
     use proptest::prelude::*;
-
-    fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.try_into_vec_as::<f32>().expect("f32")
-    }
 
     /// The largest difference relative to the reference's largest magnitude (at least 1).
     fn rel_diff(a: &[f32], b: &[f32]) -> f32 {
