@@ -188,6 +188,10 @@ pub struct DemosArgs {
     /// Output format.
     #[arg(long, value_enum, default_value = "safetensors")]
     format: DemosFormat,
+    /// LeRobot cameras as image features (PNG bytes in the data files, LeRobot's
+    /// `use_videos=False`) instead of AV1 videos; needs no FFmpeg.
+    #[arg(long)]
+    image_features: bool,
     /// AV1 constant rate factor of the LeRobot videos (lower keeps more detail).
     #[arg(long, default_value_t = actgaze_lerobot::VideoConfig::default().crf)]
     crf: u32,
@@ -433,8 +437,11 @@ pub fn run(command: Command) -> anyhow::Result<()> {
             let cfg = load_config(&args.config)?;
             Ok(match args.format {
                 DemosFormat::Safetensors => {
-                    if args.episodes_per_file.is_some() {
-                        bail!("--episodes-per-file splits a LeRobot dataset: add --format lerobot");
+                    if args.episodes_per_file.is_some() || args.image_features {
+                        bail!(
+                            "--episodes-per-file and --image-features are options of a LeRobot \
+                             dataset: add --format lerobot"
+                        );
                     }
                     demos(&cfg, args.task, args.episodes, args.seed, &args.out)
                 }
@@ -448,6 +455,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
                         episodes_per_data_file: per_file,
                         episodes_per_video_file: per_file,
                         episodes_per_meta_file: per_file,
+                        image_features: args.image_features,
                         ..Default::default()
                     };
                     demos_lerobot(

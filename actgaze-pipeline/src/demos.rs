@@ -96,25 +96,24 @@ pub fn demos_lerobot(
     let generated = started.elapsed().as_secs_f64();
     let written = actgaze_lerobot::write_dataset(&data, out, write_cfg)?;
     let files = |per_file: usize| written.episodes.div_ceil(per_file);
+    let plural = |n: usize| if n == 1 { "" } else { "s" };
+    let data_files = files(write_cfg.episodes_per_data_file);
+    let cameras = if write_cfg.image_features {
+        "cameras as PNG image features".to_string()
+    } else {
+        let videos = files(write_cfg.episodes_per_video_file);
+        format!("{videos} AV1 video{} per camera", plural(videos))
+    };
     println!(
-        "wrote LeRobot {} dataset {} ({} episodes, {} frames, {} data file{}, {} AV1 video{} \
-         per camera, {:.1} MB) in {:.1} s ({:.1} s generating)",
+        "wrote LeRobot {} dataset {} ({} episodes, {} frames, {} data file{}, {}, {:.1} MB) in \
+         {:.1} s ({:.1} s generating)",
         actgaze_lerobot::CODEBASE_VERSION,
         out.display(),
         written.episodes,
         written.frames,
-        files(write_cfg.episodes_per_data_file),
-        if files(write_cfg.episodes_per_data_file) == 1 {
-            ""
-        } else {
-            "s"
-        },
-        files(write_cfg.episodes_per_video_file),
-        if files(write_cfg.episodes_per_video_file) == 1 {
-            ""
-        } else {
-            "s"
-        },
+        data_files,
+        plural(data_files),
+        cameras,
         written.bytes as f64 / 1e6,
         started.elapsed().as_secs_f64(),
         generated
