@@ -1,4 +1,4 @@
-//! The Ground-Truth Alignment Score `S_GT` (the paper's gt_alignment equation) and the conversion
+//! The Ground-Truth Alignment Score `S_GT` (eq. 5 of the paper) and the conversion
 //! of ground-truth boxes into binary patch masks.
 //!
 //! `S_GT(Z) = 1/N sum_t sum_v sum_p z_{t,v,p} m_{t,v,p}`: the mean probability mass that the

@@ -1,4 +1,4 @@
-//! `S_GT` (the paper's gt_alignment equation) over frames of held-out expert episodes, for the
+//! `S_GT` (eq. 5 of the paper) over frames of held-out expert episodes, for the
 //! base policy's attention, the gaze head and the refined policy's attention, with the uniform
 //! chance level beside them.
 //!

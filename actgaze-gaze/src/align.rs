@@ -1,4 +1,4 @@
-//! The gaze-guided attention alignment term of Stage III (the paper's eq. `policy_refinement`):
+//! The gaze-guided attention alignment term of Stage III (eq. 4 of the paper):
 //! `||alpha_{theta,t} - g_hat_t||_2^2`, both maps normalized over the valid patches of all views
 //! (use [`crate::normalize_joint`] first where they are not).
 

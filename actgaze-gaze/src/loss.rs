@@ -1,4 +1,4 @@
-//! The gaze loss of Stage II (the paper's eq. `gaze_learning`) and the camera-mass term:
+//! The gaze loss of Stage II (eq. 3 of the paper) and the camera-mass term:
 //!
 //! ```text
 //! L_gaze = - sum_v w_{t,v} sum_k q_{t,v,k} log q_hat_{t,v,k}          (paper)

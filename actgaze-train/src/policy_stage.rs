@@ -5,7 +5,7 @@
 //! - **Base continuation** (`base`): Stage I's policy trained further with `L_act` alone, with
 //!   Stage III's optimizer settings and step count, so base and ActGaze see the same number of
 //!   optimization steps (the paper's fair-comparison protocol).
-//! - **Stage III** (`stage3`, gaze-to-action refinement, the paper's policy_refinement equation):
+//! - **Stage III** (`stage3`, gaze-to-action refinement, eq. 4 of the paper):
 //!   the policy re-initialized from Stage I, trained with
 //!   `L_refine = L_act + lambda_align * ||alpha - g_hat||^2`, where `g_hat` is the frozen gaze
 //!   head's map on the frozen Stage I policy's vision tokens and `alpha` the refined policy's

@@ -1,4 +1,4 @@
-//! Counterfactual relevance (the paper's cf_relevance equation):
+//! Counterfactual relevance (eq. 2 of the paper):
 //! `r_t(S) = L_act(I(I_t; S)) - L_act(I_t)`, evaluated by the frozen policy under identical state,
 //! instruction, flow time `t`, noise, noisy action `x_t` and target velocity `u`, so the only
 //! difference between a variant and the clean frame is the visual evidence in `S`.

@@ -5,9 +5,10 @@
 //! The gaze head can only learn what its targets hold. On the S_GT frames of the report's
 //! episodes (held-out expert episodes, the clean condition, the ground truth of the simulator),
 //! with the frozen Stage I policy Stage II reads:
-//! - `dense`: S_GT of the dense teacher map `w_v * q_v` (the paper's camera weights times the
-//!   within-view distribution, eq. 3-5), every candidate block of every view intervened on,
-//!   each block's mass spread over its patches: the best a gaze head can do with these targets;
+//! - `dense`: S_GT (eq. 5) of the dense teacher map `w_v * q_v` (the paper's camera weights
+//!   times the within-view distribution, normalized as the text around eq. 3 describes), every
+//!   candidate block of every view intervened on, each block's mass spread over its patches: the
+//!   best a gaze head can do with these targets;
 //! - `sampled`: S_GT of the targets Stage II actually trains on: `K` sampled blocks per view and
 //!   `M` flow draws, the mass on the sampled blocks only;
 //! - `sampled_holds_relevant`: the share of views with something relevant in them whose `K`
