@@ -1,8 +1,9 @@
 //! Backend selection: `--backend auto|cpu|wgpu`.
 //!
 //! `cpu` is burn-flex (pure Rust, SIMD, rayon). `wgpu` exists only in builds with the `wgpu`
-//! feature (`cargo xtask-gpu ...`, or `cargo install --path actgaze-cli --features wgpu`). `auto` takes wgpu when it is compiled in and an adapter
-//! initializes, and otherwise the CPU backend with a one-line notice.
+//! feature (`cargo xtask-gpu ...`, or `cargo install --path actgaze-cli --features wgpu`).
+//! `auto` takes wgpu when it is compiled in and an adapter initializes, and otherwise the CPU
+//! backend with a one-line notice.
 
 use actgaze_pipeline::Compute;
 use burn::tensor::Device;
@@ -77,6 +78,7 @@ fn wgpu(threads: usize) -> anyhow::Result<Compute> {
 #[cfg(not(feature = "wgpu"))]
 fn wgpu(_threads: usize) -> anyhow::Result<Compute> {
     anyhow::bail!(
-        "this build has no wgpu backend; for GPUs run `cargo xtask-gpu ...` or install with `cargo install --path actgaze-cli --features wgpu`"
+        "this build has no wgpu backend; for GPUs run `cargo xtask-gpu ...` or install with \
+         `cargo install --path actgaze-cli --features wgpu`"
     )
 }

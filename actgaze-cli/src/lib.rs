@@ -170,7 +170,7 @@ pub struct RenderArgs {
     config: PathBuf,
 }
 
-/// The on-disk format of `cargo xtask demos`.
+/// The on-disk format of `demos`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum DemosFormat {
     /// actgaze's own: a JSON manifest and checksummed safetensors shards.
@@ -253,7 +253,7 @@ pub struct BenchArgs {
     backend: BackendArgs,
 }
 
-/// A model size of `cargo xtask bench` ([`actgaze_bench::suite::Size`]).
+/// A model size of `bench` ([`actgaze_bench::suite::Size`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum BenchSize {
     /// The quick preset (`configs/quick.toml`).

@@ -1,5 +1,6 @@
-//! `reproduce` (`actgaze reproduce`, `cargo xtask reproduce`): the paper's experiments on the simulator, in one resumable command
-//! that writes one combined report (`reproduce.md`, `reproduce.json`). The experiments, their
+//! `reproduce` (`actgaze reproduce`, `cargo xtask reproduce`): the paper's experiments on the
+//! simulator, in one resumable command that writes one combined report (`reproduce.md`,
+//! `reproduce.json`). The experiments, their
 //! directories and the tables are `actgaze_eval::reproduction`'s, one experiment's training and
 //! evaluation is `actgaze_pipeline::experiment`'s; this module schedules them.
 //!
@@ -45,7 +46,7 @@ pub struct Options {
 
 const SAVED_CONFIG: &str = "reproduce-config.toml";
 
-/// `cargo xtask reproduce`.
+/// `reproduce`.
 ///
 /// # Errors
 /// Config, training, evaluation and I/O errors; a failed experiment (named, with its log).
