@@ -919,6 +919,7 @@ pub fn to_markdown(r: &Report) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use actgaze_sim::Phase;
 
     #[test]
     fn an_unfinished_report_is_cleared_and_its_stem_taken_again() {
@@ -957,7 +958,6 @@ mod tests {
         );
         std::fs::remove_dir_all(&dir).ok();
     }
-    use actgaze_sim::Phase;
 
     #[test]
     fn numbers_are_recomputed_from_the_records() {
