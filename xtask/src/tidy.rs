@@ -122,7 +122,7 @@ fn machine_prefixes() -> Vec<String> {
 }
 
 /// Where `text` names an absolute path of a machine: one of [`machine_prefixes`] at the start
-/// of a path (not inside a longer relative path such as `a/work/b`), or `checkout`, the
+/// of a path (not inside a longer relative path, which the tests show), or `checkout`, the
 /// directory this clone sits in.
 fn machine_paths(text: &str, checkout: &str) -> Vec<(usize, String)> {
     let prefixes = machine_prefixes();
@@ -261,7 +261,8 @@ mod tests {
     #[test]
     fn machine_paths_are_found_and_relative_ones_are_not() {
         let home = format!("/{}/someone/actgaze", "home");
-        let text = format!("venv in {home}/venv\nruns/work/x and ./work/y\n$HOME/.cache\n");
+        let work = format!("/{}/", "work");
+        let text = format!("venv in {home}/venv\nruns{work}x and .{work}y\n$HOME/.cache\n");
         let hits = machine_paths(&text, "");
         assert_eq!(hits, [(1, format!("{home}/venv"))]);
         let checkout = format!("/{}/clone", "opt");
