@@ -12,9 +12,7 @@
 //! is left out; the count is reported.
 
 use actgaze_core::config::SimConfig;
-use actgaze_core::sgt::{
-    MIN_PATCH_COVERAGE, boxes_to_patch_mask, chance_level, frame_alignment, s_gt,
-};
+use actgaze_core::sgt::{chance_level, frame_alignment, s_gt};
 use actgaze_core::{Condition, MultiViewImage, NormStats, PatchGrid, TaskName};
 use actgaze_gaze::{GazeHead, GazeInput};
 use actgaze_policy::{Frame, PolicyNet, Tokenizer, build_observation, sample_noise};
@@ -63,17 +61,7 @@ pub fn sgt_frames(
     let mut frames = Vec::new();
     for &seed in seeds {
         let ep = actgaze_sim::dataset::record_episode_under(task, condition, seed, sim);
-        let n = ep.len();
-        let take = per_episode.min(n);
-        for i in 0..take {
-            let t = i * n / take;
-            let mask: Vec<bool> = ep.gt_boxes[t]
-                .iter()
-                .flat_map(|boxes| boxes_to_patch_mask(boxes, grid, MIN_PATCH_COVERAGE))
-                .collect();
-            if !mask.iter().any(|&m| m) {
-                continue;
-            }
+        for (t, mask) in ep.sgt_frames(per_episode, grid) {
             frames.push(SgtFrame {
                 seed,
                 t,

@@ -22,7 +22,6 @@ use std::time::Instant;
 
 use actgaze_core::config::{ExperimentConfig, RelevanceEstimator};
 use actgaze_core::relevance_norm::relevance_to_distribution;
-use actgaze_core::sgt::{MIN_PATCH_COVERAGE, boxes_to_patch_mask};
 use actgaze_core::{Condition, MultiViewImage, PATCHES_PER_VIEW, PatchGrid};
 use actgaze_policy::{FlowSample, Frame, PolicyNet, build_observation};
 use actgaze_sim::EpisodeRecord;
@@ -58,17 +57,8 @@ fn frames<'a>(
     let grid = PatchGrid::new(side)?;
     let mut all = Vec::new();
     for ep in episodes {
-        let n = ep.len();
-        let take = per_episode.min(n);
-        for i in 0..take {
-            let t = i * n / take;
-            let mask: Vec<bool> = ep.gt_boxes[t]
-                .iter()
-                .flat_map(|boxes| boxes_to_patch_mask(boxes, grid, MIN_PATCH_COVERAGE))
-                .collect();
-            if mask.iter().any(|&m| m) {
-                all.push(TeacherFrame { ep, t, mask });
-            }
+        for (t, mask) in ep.sgt_frames(per_episode, grid) {
+            all.push(TeacherFrame { ep, t, mask });
         }
     }
     let len = all.len();

@@ -109,6 +109,31 @@ impl EpisodeRecord {
         self.object_boxes.len() == self.len()
     }
 
+    /// The episode's S_GT frames: `per_episode` steps spread evenly over it (`t = i * len /
+    /// take`), each with its relevant-patch mask over the views on `grid` (a patch counts when
+    /// the boxes cover [`actgaze_core::sgt::MIN_PATCH_COVERAGE`] of it), the steps with nothing
+    /// relevant in any view left out. The one rule the report's S_GT and the teacher's ceiling
+    /// share.
+    pub fn sgt_frames(
+        &self,
+        per_episode: usize,
+        grid: actgaze_core::PatchGrid,
+    ) -> Vec<(usize, Vec<bool>)> {
+        use actgaze_core::sgt::{MIN_PATCH_COVERAGE, boxes_to_patch_mask};
+        let n = self.len();
+        let take = per_episode.min(n);
+        (0..take)
+            .map(|i| i * n / take)
+            .filter_map(|t| {
+                let mask: Vec<bool> = self.gt_boxes[t]
+                    .iter()
+                    .flat_map(|boxes| boxes_to_patch_mask(boxes, grid, MIN_PATCH_COVERAGE))
+                    .collect();
+                mask.iter().any(|&m| m).then_some((t, mask))
+            })
+            .collect()
+    }
+
     /// The bytes of frame `t`, `[views, 3, side, side]`.
     ///
     /// # Panics
