@@ -6,53 +6,16 @@
 //!   cause once, leaves no temporary file, and `--resume` on the freed disk finishes with the
 //!   tensors of a run that was never disturbed.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
 
 use actgaze_core::run::faults;
 use actgaze_core::{ExperimentConfig, Stage};
 use actgaze_sim::Rows;
-use actgaze_train::policy_stage::{PolicyInit, PolicyMethod};
 use actgaze_train::recipe::{self, Part};
-use actgaze_train::stage_loop::{self, StageSummary};
-use actgaze_train::{RunInfo, TrainContext, TrainError};
-use burn::tensor::Device;
-
-/// burn's device seed is process-global on the CPU backend: tests that seed and initialize models
-/// run one at a time so that each sees its own seeded stream.
-static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("actgaze-train-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("temp dir");
-    dir
-}
-
-fn smoke(data: &Path) -> ExperimentConfig {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/smoke.toml");
-    let mut cfg = ExperimentConfig::load(&path).expect("smoke preset");
-    cfg.data.dir = data.to_path_buf();
-    cfg
-}
-
-fn context(cfg: &ExperimentConfig, out: &Path, resume: bool) -> TrainContext {
-    let info = RunInfo {
-        git_commit: "test".into(),
-        backend: "flex".into(),
-        device: "cpu".into(),
-        threads: 1,
-    };
-    TrainContext::prepare(cfg.clone(), out, Device::flex(), &info, resume, false).expect("prepare")
-}
-
-fn stage1(ctx: &mut TrainContext) -> Result<StageSummary, TrainError> {
-    let mut method = PolicyMethod::stage1(ctx, PolicyInit::Scratch);
-    stage_loop::run(ctx, &mut method)
-}
+use actgaze_train::{TrainContext, TrainError};
+use common::{context, serial, smoke, stage1, temp_dir};
 
 /// Every file of `dir` with its bytes, sorted by name.
 fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {

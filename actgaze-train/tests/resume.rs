@@ -1,54 +1,14 @@
 //! Run directories and `--resume`: an interrupted run resumes to the weights of an uninterrupted
 //! one; corrupt resume state and mismatched configs are refused.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
-use actgaze_core::ExperimentConfig;
-use actgaze_train::policy_stage::{PolicyInit, PolicyMethod};
-use actgaze_train::stage_loop::{self, StageSummary};
-use actgaze_train::{RunInfo, TrainContext, TrainError};
+use actgaze_train::stage_loop;
+use actgaze_train::{TrainContext, TrainError};
 use burn::tensor::Device;
-
-/// burn's device seed is process-global on the CPU backend: tests that seed and initialize models
-/// run one at a time so that each sees its own seeded stream.
-static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("actgaze-train-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("temp dir");
-    dir
-}
-
-fn smoke(data: &Path) -> ExperimentConfig {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/smoke.toml");
-    let mut cfg = ExperimentConfig::load(&path).expect("smoke preset");
-    cfg.data.dir = data.to_path_buf();
-    cfg
-}
-
-fn info() -> RunInfo {
-    RunInfo {
-        git_commit: "test".into(),
-        backend: "flex".into(),
-        device: "cpu".into(),
-        threads: 1,
-    }
-}
-
-fn context(cfg: &ExperimentConfig, out: &Path, resume: bool) -> TrainContext {
-    TrainContext::prepare(cfg.clone(), out, Device::flex(), &info(), resume, false)
-        .expect("prepare")
-}
-
-fn stage1(ctx: &mut TrainContext) -> Result<StageSummary, TrainError> {
-    let mut method = PolicyMethod::stage1(ctx, PolicyInit::Scratch);
-    stage_loop::run(ctx, &mut method)
-}
+use common::{context, info, serial, smoke, stage1, temp_dir};
 
 fn read(path: PathBuf) -> Vec<u8> {
     std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
