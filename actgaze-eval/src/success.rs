@@ -142,8 +142,8 @@ pub fn evaluate_run(
         });
     };
     if untrained {
-        device.seed(cfg.seed.wrapping_add(1));
-        let net = net_cfg.init(device)?;
+        let host = actgaze_vision::init_device(device, cfg.seed.wrapping_add(1));
+        let net = actgaze_vision::to_run_device(net_cfg.init(&host)?, device);
         let mut policy = Policy::new(&net, net_cfg, tokenizer, norm, cfg.seed)?;
         let outcomes = evaluate(&mut policy, cfg.task, condition, seeds, &cfg.sim, parallel)?;
         methods.push(summarize("untrained", outcomes));

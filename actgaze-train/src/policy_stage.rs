@@ -286,8 +286,9 @@ pub(crate) fn start_policy(
         |ctx| {
             let net = match init {
                 PolicyInit::Scratch => {
-                    train_device.seed(seed.wrapping_add(init_salt));
-                    net_config.init(&train_device)?
+                    let host =
+                        actgaze_vision::init_device(&train_device, seed.wrapping_add(init_salt));
+                    actgaze_vision::to_run_device(net_config.init(&host)?, &train_device)
                 }
                 PolicyInit::From(name) => ctx.load_policy(name, &train_device)?,
             };

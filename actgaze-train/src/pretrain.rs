@@ -393,9 +393,12 @@ impl Method for PretrainMethod {
     fn start(&mut self, ctx: &mut TrainContext) -> Result<Begin<Self::Models>> {
         let train_device = ctx.device.clone().autodiff();
         let (init_salt, _) = Stage::Pretrain.salts();
-        train_device.seed(ctx.cfg.seed.wrapping_add(init_salt));
-        let net = ctx.policy_config().init(&train_device)?;
-        let head = PoseHead::new(ctx.cfg.vision.d_model, VIEWS, &train_device);
+        let host = actgaze_vision::init_device(&train_device, ctx.cfg.seed.wrapping_add(init_salt));
+        let net = actgaze_vision::to_run_device(ctx.policy_config().init(&host)?, &train_device);
+        let head = actgaze_vision::to_run_device(
+            PoseHead::new(ctx.cfg.vision.d_model, VIEWS, &host),
+            &train_device,
+        );
         Ok(Begin {
             models: Trainee::new(Pretrainer { net, head }, &self.optim),
             rng: ChaCha8Rng::seed_from_u64(ctx.cfg.seed ^ 0x9E7_0000),

@@ -192,10 +192,10 @@ pub fn gaze_targets(r: &Relevance, spec: &InterventionSpec) -> Result<GazeTarget
 /// The fixed validation batch of a Stage II run.
 enum Validation {
     /// Relevance targets (counterfactual supervision): the gaze loss.
-    Relevance(RelevanceBatch),
+    Relevance(Box<RelevanceBatch>),
     /// The action-only ablation: the frozen policy's action loss on modulated tokens (batch on
     /// the inference device).
-    Action(Box<crate::data::TrainBatch>, FlowSample),
+    Action(Box<(crate::data::TrainBatch, FlowSample)>),
 }
 
 /// How a Stage II head is supervised.
@@ -293,8 +293,8 @@ pub(crate) fn start_head(
         || make_optimizer(optim),
         &train_device,
         |ctx| {
-            train_device.seed(seed.wrapping_add(init_salt));
-            let head = head_config(ctx).init(&train_device)?;
+            let host = actgaze_vision::init_device(&train_device, seed.wrapping_add(init_salt));
+            let head = actgaze_vision::to_run_device(head_config(ctx).init(&host)?, &train_device);
             Ok((head, ChaCha8Rng::seed_from_u64(seed.wrapping_add(rng_salt))))
         },
     )?;
@@ -372,18 +372,18 @@ impl Method for GazeMethod {
         self.val_masks = ground_truth_masks(ctx, &val_frames)?;
         let mut val_rng = ChaCha8Rng::seed_from_u64(ctx.cfg.seed ^ 0x5EED_0000_0000_0002);
         self.val = Some(match &self.policy_ad {
-            None => Validation::Relevance(relevance_batch(
+            None => Validation::Relevance(Box::new(relevance_batch(
                 ctx,
                 &self.policy,
                 &self.spec,
                 &val_frames,
                 self.cache.as_ref(),
                 &mut val_rng,
-            )?),
+            )?)),
             Some(_) => {
                 let batch = ctx.data.batch(&val_frames, &ctx.device)?;
                 let flow = FlowSample::draw(batch.actions.clone(), &ctx.cfg.policy, &mut val_rng)?;
-                Validation::Action(Box::new(batch), flow)
+                Validation::Action(Box::new((batch, flow)))
             }
         });
         Ok(start)
@@ -471,8 +471,8 @@ impl Method for GazeMethod {
                 )
             }
             // All on the inference device: no graph.
-            Some(Validation::Action(b, flow)) => ScalarF32::into_scalar_f32(
-                action_only_loss(&head, &self.policy, &self.policy, &b.obs, flow)?.0,
+            Some(Validation::Action(batch)) => ScalarF32::into_scalar_f32(
+                action_only_loss(&head, &self.policy, &self.policy, &batch.0.obs, &batch.1)?.0,
             ),
             None => f32::NAN,
         };

@@ -43,4 +43,4 @@ pub use encoder::{Vit, VitConfig, sincos_table, splice_view};
 pub use error::{Result, VisionError};
 pub use fused::{Kernels, gelu, kernels, layer_norm, set_kernels};
 pub use stem::{ConvStem, ConvStemConfig, StemLayer};
-pub use tensor::to_vec;
+pub use tensor::{init_device, to_run_device, to_vec};
