@@ -3,19 +3,14 @@
 //! FFmpeg, and with its `actgaze` block removed (no boxes, no simulator) `train --dataset` runs
 //! the smoke preset on it end to end in the default build, which has no video codec at all.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output};
 
-use actgaze_core::ExperimentConfig;
 use actgaze_core::run::read_json;
 use actgaze_eval::dataset_report::DatasetReport;
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .expect("workspace root")
-        .to_path_buf()
-}
+mod common;
+use common::root;
 
 fn xtask(args: &[&str]) -> (Output, String) {
     let output = Command::new(env!("CARGO_BIN_EXE_xtask"))
@@ -33,12 +28,8 @@ fn xtask(args: &[&str]) -> (Output, String) {
 
 #[test]
 fn a_lerobot_dataset_of_image_features_trains_the_smoke_preset() {
-    let dir = std::env::temp_dir().join(format!("actgaze-image-dataset-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("temp dir");
-    let cfg = ExperimentConfig::load(&root().join("configs/smoke.toml")).expect("smoke preset");
-    let config = dir.join("smoke.toml");
-    std::fs::write(&config, cfg.to_toml_string()).expect("config");
+    let dir = common::scratch("image-dataset");
+    let config = common::write_config(&dir, &common::smoke());
     let config = config.to_str().expect("utf-8 path");
     let data = dir.join("demos");
     let data = data.to_str().expect("utf-8 path");

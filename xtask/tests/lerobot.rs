@@ -8,7 +8,7 @@
 //! Needs xtask's `lerobot` feature (the system's FFmpeg): `cargo test -p xtask --features lerobot --test lerobot`.
 #![cfg(feature = "lerobot")]
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output};
 
 use actgaze_core::run::{RunLayout, read_json};
@@ -17,12 +17,8 @@ use actgaze_eval::dataset_report::DatasetReport;
 use actgaze_sim::dataset::fit_norm_stats;
 use actgaze_sim::{Dataset, Rows};
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .expect("workspace root")
-        .to_path_buf()
-}
+mod common;
+use common::root;
 
 fn xtask(args: &[&str], paths: &[(&str, &Path)]) -> (Output, String) {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_xtask"));
@@ -41,12 +37,8 @@ fn xtask(args: &[&str], paths: &[(&str, &Path)]) -> (Output, String) {
 
 #[test]
 fn a_foreign_lerobot_dataset_trains_and_reports_validation_loss_and_heatmaps() {
-    let dir = std::env::temp_dir().join(format!("actgaze-xtask-lerobot-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("temp dir");
-    let cfg = ExperimentConfig::load(&root().join("configs/smoke.toml")).expect("smoke preset");
-    let config = dir.join("smoke.toml");
-    std::fs::write(&config, cfg.to_toml_string()).expect("config");
+    let dir = common::scratch("lerobot");
+    let config = common::write_config(&dir, &common::smoke());
     let data = dir.join("demos");
     let (out, text) = xtask(
         &[
@@ -145,9 +137,7 @@ fn a_foreign_lerobot_dataset_trains_and_reports_validation_loss_and_heatmaps() {
 
 #[test]
 fn demos_episodes_per_file_splits_the_export_and_it_reads_back_whole() {
-    let dir = std::env::temp_dir().join(format!("actgaze-xtask-split-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("temp dir");
+    let dir = common::scratch("split");
     let config = root().join("configs/smoke.toml");
     let data = dir.join("demos");
     let demos = |extra: &[&str], out: &Path| {
@@ -216,16 +206,13 @@ fn widened(mut data: Dataset, norm: NormKind) -> Dataset {
 
 #[test]
 fn a_dataset_with_a_7_wide_state_and_an_8_wide_action_trains_a_policy_of_those_widths() {
-    let dir = std::env::temp_dir().join(format!("actgaze-xtask-widths-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("temp dir");
-    let cfg = ExperimentConfig::load(&root().join("configs/smoke.toml")).expect("smoke preset");
+    let dir = common::scratch("widths");
+    let cfg = common::smoke();
     assert!(
         cfg.policy.action_space.is_target(),
         "the preset asks for targets, which do not apply to these widths"
     );
-    let config = dir.join("smoke.toml");
-    std::fs::write(&config, cfg.to_toml_string()).expect("config");
+    let config = common::write_config(&dir, &cfg);
     let sim = Dataset::generate(TaskName::Straw, 4, cfg.seed, &cfg.sim, cfg.data.norm)
         .expect("demonstrations");
     let data = dir.join("arm7");

@@ -1,30 +1,19 @@
 //! `cargo xtask train --method cot_grounding` on the smoke preset: Stage I, no Stage II, the
 //! base and the CoT-grounding baseline, and a report with the baseline in ActGaze's place.
 
-use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use actgaze_core::ExperimentConfig;
 use actgaze_core::config::Method;
 use actgaze_core::run::read_json;
 use actgaze_eval::report::Report;
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .expect("workspace root")
-        .to_path_buf()
-}
+mod common;
+use common::root;
 
 #[test]
 fn train_runs_a_grounding_baseline_in_place_of_stage_ii_and_iii() {
-    let dir = std::env::temp_dir().join(format!("actgaze-method-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("temp dir");
-    let mut cfg = ExperimentConfig::load(&root().join("configs/smoke.toml")).expect("smoke preset");
-    cfg.data.dir = dir.join("data");
-    let config = dir.join("smoke.toml");
-    std::fs::write(&config, cfg.to_toml_string()).expect("config");
+    let dir = common::scratch("method");
+    let config = common::smoke_config(&dir);
     let out = dir.join("run");
     let output = Command::new(env!("CARGO_BIN_EXE_xtask"))
         .current_dir(root())

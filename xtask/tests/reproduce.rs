@@ -3,19 +3,15 @@
 //! an experiment's report, whose numbers are in turn recomputed from its saved records.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 use actgaze_core::run::read_json;
 use actgaze_eval::report::{Records, Report, recompute_from_records};
 use actgaze_eval::reproduction::Combined;
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .expect("workspace root")
-        .to_path_buf()
-}
+mod common;
+use common::root;
 
 fn reproduce(out: &Path, extra: &[&str]) -> std::process::Output {
     let output = Command::new(env!("CARGO_BIN_EXE_xtask"))

@@ -9,25 +9,16 @@ use std::process::{Child, Command, Output, Stdio};
 use actgaze_core::ExperimentConfig;
 use actgaze_core::lock::LOCK_FILE;
 
+mod common;
+use common::root;
+
 /// A process id that runs nowhere: above the kernel's maximum (`pid_max` is at most 2^22).
 const DEAD: u32 = 4_000_000_000;
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .expect("workspace root")
-        .to_path_buf()
-}
-
 /// A fresh scratch directory with the smoke preset's config (its data under it) in `smoke.toml`.
 fn scratch(name: &str) -> (PathBuf, PathBuf) {
-    let dir = std::env::temp_dir().join(format!("actgaze-rundir-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("temp dir");
-    let mut cfg = ExperimentConfig::load(&root().join("configs/smoke.toml")).expect("smoke preset");
-    cfg.data.dir = dir.join("data");
-    let config = dir.join("smoke.toml");
-    std::fs::write(&config, cfg.to_toml_string()).expect("config");
+    let dir = common::scratch(&format!("rundir-{name}"));
+    let config = common::smoke_config(&dir);
     (dir, config)
 }
 

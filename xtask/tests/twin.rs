@@ -4,7 +4,7 @@
 //! torch (`twin.py describe`), so only `python3` (3.11 or newer, for `tomllib`) is needed. Without
 //! it the tests fail and say what is missing; `ACTGAZE_SKIP_TWIN=1` skips them on purpose.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 use actgaze_bench::{ParamShape, param_table, policy_config};
@@ -13,12 +13,8 @@ use burn::module::Module;
 use burn::tensor::Device;
 use serde_json::Value;
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .expect("xtask lies in the workspace")
-        .to_path_buf()
-}
+mod common;
+use common::root;
 
 /// The twin's `(table, total)`, or `None` when `ACTGAZE_SKIP_TWIN=1` asks to skip. A missing
 /// or too old python3 fails the test with what to install: a test that passes without checking
