@@ -2,7 +2,8 @@
 //! forward, fused against decomposed kernels, ...), measured in one process. The command line
 //! parses the arguments into [`Options`], picks the backend ([`Backend`]) and calls [`run`].
 //!
-//! For every size (`quick`: `configs/quick.toml`; `probe`: `configs/bench-probe.toml`), on a
+//! For every size (`quick`: `configs/quick.toml`; `probe`: `configs/bench-probe.toml`; `paper`:
+//! `configs/paper.toml`, for a GPU), on a
 //! [`Fixture`] of that config (real demonstration frames generated in memory):
 //!
 //! - the Rust Stage I training step against the PyTorch twin's ([`Twin`], `bench/twin.py serve`,
@@ -89,6 +90,9 @@ pub enum Size {
     Quick,
     /// The small probe model (`configs/bench-probe.toml`).
     Probe,
+    /// The paper's settings (`configs/paper.toml`: 224-px views): for a GPU, far too slow on a
+    /// laptop CPU.
+    Paper,
 }
 
 impl Size {
@@ -97,6 +101,7 @@ impl Size {
         match self {
             Size::Quick => "quick",
             Size::Probe => "probe",
+            Size::Paper => "paper",
         }
     }
 
@@ -105,6 +110,7 @@ impl Size {
         match self {
             Size::Quick => "configs/quick.toml",
             Size::Probe => "configs/bench-probe.toml",
+            Size::Paper => "configs/paper.toml",
         }
     }
 }

@@ -243,7 +243,8 @@ pub struct BenchArgs {
     /// Iterations of every case per round.
     #[arg(long, default_value_t = 2)]
     iters: usize,
-    /// Model sizes: `quick` (configs/quick.toml) and `probe` (configs/bench-probe.toml).
+    /// Model sizes: `quick` (configs/quick.toml), `probe` (configs/bench-probe.toml) and `paper`
+    /// (configs/paper.toml, for a GPU).
     #[arg(long, value_enum, value_delimiter = ',', default_value = "quick,probe")]
     sizes: Vec<BenchSize>,
     /// Skip the PyTorch twin (bench/twin.py; it installs torch into bench/.venv on first use).
@@ -260,6 +261,8 @@ pub enum BenchSize {
     Quick,
     /// The small probe model (`configs/bench-probe.toml`).
     Probe,
+    /// The paper's settings (`configs/paper.toml`; for a GPU).
+    Paper,
 }
 
 impl From<BenchSize> for actgaze_bench::suite::Size {
@@ -267,6 +270,7 @@ impl From<BenchSize> for actgaze_bench::suite::Size {
         match size {
             BenchSize::Quick => Self::Quick,
             BenchSize::Probe => Self::Probe,
+            BenchSize::Paper => Self::Paper,
         }
     }
 }
