@@ -558,7 +558,7 @@ impl Fixture {
         let align = Alignment {
             head,
             frozen: self.frozen.clone(),
-            lambda: self.cfg.stage3.lambda_align,
+            lambda: self.cfg.stage3.lambda_align(self.cfg.task),
             pcgrad,
         };
         let mut net = self.init.clone();

@@ -89,7 +89,7 @@ impl JointMethod {
             lambda: ctx
                 .cfg
                 .stage3
-                .align_weight(crate::VIEWS * actgaze_core::PATCHES_PER_VIEW),
+                .align_weight(ctx.cfg.task, crate::VIEWS * actgaze_core::PATCHES_PER_VIEW),
             pcgrad: ctx.cfg.stage3.pcgrad,
             camera_mass_weight: ctx.cfg.gaze.camera_mass_weight,
             saver: PolicySaver(policy_contents(ctx, &ctx.policy_config())),

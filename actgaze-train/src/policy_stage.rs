@@ -213,7 +213,7 @@ impl Alignment {
             lambda: ctx
                 .cfg
                 .stage3
-                .align_weight(crate::VIEWS * actgaze_core::PATCHES_PER_VIEW),
+                .align_weight(ctx.cfg.task, crate::VIEWS * actgaze_core::PATCHES_PER_VIEW),
             pcgrad: ctx.cfg.stage3.pcgrad,
         })
     }

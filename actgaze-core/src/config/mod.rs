@@ -818,6 +818,55 @@ impl Default for Stage2Config {
     }
 }
 
+/// One value per benchmark task (`<table>.tasks.<task>` in a config), each left out of the
+/// written config while it is the default.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PerTask<T: Default + PartialEq> {
+    /// Straw's.
+    #[serde(skip_serializing_if = "is_default")]
+    pub straw: T,
+    /// Hose's.
+    #[serde(skip_serializing_if = "is_default")]
+    pub hose: T,
+    /// LEGO's.
+    #[serde(skip_serializing_if = "is_default")]
+    pub lego: T,
+    /// The connector's.
+    #[serde(skip_serializing_if = "is_default")]
+    pub connector: T,
+}
+
+fn is_default<T: Default + PartialEq>(value: &T) -> bool {
+    *value == T::default()
+}
+
+impl<T: Default + PartialEq + Clone> PerTask<T> {
+    /// The value of `task`.
+    pub fn get(&self, task: TaskName) -> T {
+        match task {
+            TaskName::Straw => self.straw.clone(),
+            TaskName::Hose => self.hose.clone(),
+            TaskName::Lego => self.lego.clone(),
+            TaskName::Connector => self.connector.clone(),
+        }
+    }
+
+    /// Whether every task has the default.
+    pub fn is_empty(&self) -> bool {
+        TaskName::ALL.iter().all(|&t| is_default(&self.get(t)))
+    }
+}
+
+/// One task's own Stage III settings (`[stage3.tasks.<task>]`), each overriding `[stage3]`'s.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Stage3Task {
+    /// `lambda_align` on this task.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lambda_align: Option<f32>,
+}
+
 /// `[stage3]`: gaze-to-action refinement.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -831,15 +880,28 @@ pub struct Stage3Config {
     pub alignment: AlignmentScale,
     /// Resolve conflicts between the action and alignment gradients with PCGrad.
     pub pcgrad: bool,
+    /// Per-task overrides (`[stage3.tasks.<task>]`), left out of a written config when empty.
+    #[serde(skip_serializing_if = "PerTask::is_empty")]
+    pub tasks: PerTask<Stage3Task>,
 }
 
 impl Stage3Config {
-    /// The weight on the paper's summed `||alpha - g_hat||^2` for maps of `patches` patches:
-    /// `lambda_align`, times `patches` with [`AlignmentScale::PerPatch`].
-    pub fn align_weight(&self, patches: usize) -> f32 {
+    /// `lambda_align` on `task`: its `[stage3.tasks.<task>]` value, or `[stage3]`'s.
+    pub fn lambda_align(&self, task: TaskName) -> f32 {
+        self.tasks
+            .get(task)
+            .lambda_align
+            .unwrap_or(self.lambda_align)
+    }
+
+    /// The weight on the paper's summed `||alpha - g_hat||^2` on `task` for maps of `patches`
+    /// patches: [`Stage3Config::lambda_align`], times `patches` with
+    /// [`AlignmentScale::PerPatch`].
+    pub fn align_weight(&self, task: TaskName, patches: usize) -> f32 {
+        let lambda = self.lambda_align(task);
         match self.alignment {
-            AlignmentScale::Sum => self.lambda_align,
-            AlignmentScale::PerPatch => self.lambda_align * patches as f32,
+            AlignmentScale::Sum => lambda,
+            AlignmentScale::PerPatch => lambda * patches as f32,
         }
     }
 }
@@ -851,6 +913,7 @@ impl Default for Stage3Config {
             lambda_align: 1.0,
             alignment: AlignmentScale::Sum,
             pcgrad: true,
+            tasks: PerTask::default(),
         }
     }
 }
@@ -1138,11 +1201,14 @@ impl ExperimentConfig {
         }
         self.stage2.optim.validate("stage2")?;
         self.stage3.optim.validate("stage3")?;
-        if !(self.stage3.lambda_align >= 0.0 && self.stage3.lambda_align.is_finite()) {
-            return Err(CoreError::config(
-                "stage3.lambda_align",
-                "must be a finite number >= 0",
-            ));
+        for task in TaskName::ALL {
+            let (lambda, field) = match self.stage3.tasks.get(task).lambda_align {
+                Some(l) => (l, format!("stage3.tasks.{task}.lambda_align")),
+                None => (self.stage3.lambda_align, "stage3.lambda_align".to_string()),
+            };
+            if !(lambda >= 0.0 && lambda.is_finite()) {
+                return Err(CoreError::config(field, "must be a finite number >= 0"));
+            }
         }
         let e = &self.eval;
         if e.episodes == 0 {

@@ -1,5 +1,6 @@
 //! The `[sim]` section: the simulated benchmark's rendering, control and condition settings.
 
+use super::PerTask;
 use serde::{Deserialize, Serialize};
 
 use crate::TaskName;
@@ -104,46 +105,8 @@ pub struct TaskDifficulty {
     pub grasp_yaw_deg: Option<f32>,
 }
 
-impl TaskDifficulty {
-    fn is_default(&self) -> bool {
-        *self == TaskDifficulty::default()
-    }
-}
-
 /// Per-task overrides (`sim.difficulty.tasks.<task>`).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct TaskDifficulties {
-    /// Straw's.
-    #[serde(skip_serializing_if = "TaskDifficulty::is_default")]
-    pub straw: TaskDifficulty,
-    /// Hose's.
-    #[serde(skip_serializing_if = "TaskDifficulty::is_default")]
-    pub hose: TaskDifficulty,
-    /// LEGO's.
-    #[serde(skip_serializing_if = "TaskDifficulty::is_default")]
-    pub lego: TaskDifficulty,
-    /// The connector's.
-    #[serde(skip_serializing_if = "TaskDifficulty::is_default")]
-    pub connector: TaskDifficulty,
-}
-
-impl TaskDifficulties {
-    /// The overrides of `task`.
-    pub fn get(&self, task: TaskName) -> TaskDifficulty {
-        match task {
-            TaskName::Straw => self.straw,
-            TaskName::Hose => self.hose,
-            TaskName::Lego => self.lego,
-            TaskName::Connector => self.connector,
-        }
-    }
-
-    /// Whether no task is overridden.
-    pub fn is_empty(&self) -> bool {
-        TaskName::ALL.iter().all(|&t| self.get(t).is_default())
-    }
-}
+pub type TaskDifficulties = PerTask<TaskDifficulty>;
 
 impl Default for Difficulty {
     fn default() -> Self {

@@ -74,6 +74,10 @@ fn impossible_values_name_their_fields() {
     let cases = [
         ("[stage3]\nlambda_align = -1.0\n", "stage3.lambda_align"),
         (
+            "[stage3.tasks.hose]\nlambda_align = inf\n",
+            "stage3.tasks.hose.lambda_align",
+        ),
+        (
             "[pretrain]\nkeypoint_weight = -0.5\n",
             "pretrain.keypoint_weight",
         ),
@@ -166,6 +170,24 @@ fn a_task_overrides_the_capture_radius_and_the_grasp_tolerance_and_bad_values_ar
     ))
     .expect_err("unknown task");
     assert!(err.to_string().contains("strawberry"), "{err}");
+}
+
+#[test]
+fn a_task_overrides_lambda_align_and_an_empty_override_is_not_written() {
+    let cfg = parse(
+        "[stage3]\nlambda_align = 0.02\n[stage3.tasks]\nconnector = { lambda_align = 0.01 }\n",
+    )
+    .expect("valid override");
+    assert_eq!(cfg.stage3.lambda_align(TaskName::Connector), 0.01);
+    assert_eq!(cfg.stage3.lambda_align(TaskName::Straw), 0.02);
+    assert_eq!(
+        cfg.stage3.align_weight(TaskName::Connector, 768),
+        cfg.stage3.align_weight(TaskName::Lego, 768) / 2.0
+    );
+    assert_eq!(parse(&cfg.to_toml_string()).expect("round trip"), cfg);
+    // A config without overrides writes no `[stage3.tasks]`, so older runs' configs are unchanged.
+    let plain = parse("[stage3]\nlambda_align = 0.02\n").expect("valid");
+    assert!(!plain.to_toml_string().contains("stage3.tasks"));
 }
 
 #[test]
