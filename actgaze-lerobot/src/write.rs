@@ -234,7 +234,10 @@ pub fn write_dataset(data: &Dataset, out: &Path, cfg: &WriteConfig) -> Result<Wr
     if let Some(i) = data.episodes.iter().position(|e| !e.has_object_boxes()) {
         return Err(LeRobotError::invalid(
             "dataset",
-            format!("episode {i} has no object boxes (a format-1 dataset): regenerate it"),
+            format!(
+                "episode {i} has no object boxes, one per step (read from a LeRobot dataset \
+                 without them?); the export writes them with every frame"
+            ),
         ));
     }
     let widths = (data.state_dim(), data.action_dim());

@@ -22,17 +22,19 @@ pub enum SimError {
         /// What is wrong, with the expected and the found value where there are both.
         reason: String,
     },
-    /// A manifest of a format version this reader does not know.
+    /// A manifest of another format version than the one this crate writes and reads; an older
+    /// one (a dataset written by an older version of actgaze) must be regenerated.
     #[error(
-        "{path}: dataset format version {found}, this reader reads version {expected} (and the \
-         older version 1, without object boxes)"
+        "dataset manifest {path}, field `format_version`: {found}, this version of actgaze reads \
+         only format {expected}; {}",
+        format_version_advice(path, *found, *expected)
     )]
     FormatVersion {
         /// The manifest.
         path: PathBuf,
         /// The version in the file.
         found: u32,
-        /// The version this crate writes (it also reads version 1).
+        /// The version this crate writes, the only one it reads.
         expected: u32,
     },
     /// A call whose arguments cannot be served (wrong number of actions, no seeds, a seed in the
@@ -78,6 +80,24 @@ impl SimError {
             what,
             reason: reason.into(),
         }
+    }
+}
+
+/// What a [`SimError::FormatVersion`] tells the user to do: regenerate a dataset of an older
+/// version (deleting its directory), or read one of a newer version with a newer actgaze.
+fn format_version_advice(manifest: &std::path::Path, found: u32, expected: u32) -> String {
+    if found < expected {
+        let dir = manifest
+            .parent()
+            .filter(|d| !d.as_os_str().is_empty())
+            .unwrap_or(std::path::Path::new("."));
+        format!(
+            "the dataset was written by an older version of actgaze and must be regenerated: \
+             delete the directory {} (`cargo xtask train` regenerates its cache)",
+            dir.display()
+        )
+    } else {
+        "the dataset was written by a newer version of actgaze; read it with that version".into()
     }
 }
 

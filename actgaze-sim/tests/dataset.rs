@@ -1,5 +1,5 @@
 //! Datasets on disk: exact round trips, determinism, rejection of corrupted shards, seeds, the
-//! object boxes of format 2 and the reading of format-1 datasets.
+//! object boxes of format 2 and the refusal of datasets of other format versions.
 
 use std::path::{Path, PathBuf};
 
@@ -349,27 +349,51 @@ fn object_boxes_round_trip_through_format_2() {
 }
 
 #[test]
-fn a_format_1_dataset_reads_without_object_boxes_and_other_versions_are_refused() {
+fn a_dataset_of_an_older_format_version_is_refused_and_must_be_regenerated() {
     let data =
         Dataset::generate(TaskName::Hose, 2, 9, &small(), NormKind::ZScore).expect("generates");
     let dir = tmp("format1");
     data.write(&dir).expect("writes");
+    // An episode without object boxes (as read from a LeRobot dataset without them) cannot be
+    // written.
+    let mut bare = data.clone();
+    bare.episodes[1].object_boxes.clear();
+    assert!(!bare.episodes[1].has_object_boxes());
+    let err = bare
+        .write(&tmp("format1-rewrite"))
+        .expect_err("format 2 needs object boxes");
+    assert!(
+        err.to_string().contains("episode 1 has no object boxes"),
+        "{err}"
+    );
+    // A format-1 dataset, as older versions wrote it: no object tensors, version 1.
     rewrite_shard(&dir, 1, &["object_visible", "object_boxes"], |name, t| {
         (!name.ends_with(".object_visible") && !name.ends_with(".object_boxes")).then_some(t)
     });
-    let old = Dataset::read(&dir).expect("a format-1 dataset reads");
-    assert_eq!(old.episodes.len(), 2);
-    for (o, e) in old.episodes.iter().zip(&data.episodes) {
-        assert!(!o.has_object_boxes() && o.object_boxes.is_empty());
-        assert_eq!((&o.images, &o.gt_boxes), (&e.images, &e.gt_boxes));
+    let path = dir.join("manifest.json");
+    let err = Dataset::read(&dir).expect_err("format 1 is no longer read");
+    let text = err.to_string();
+    match &err {
+        SimError::FormatVersion {
+            path: p,
+            found: 1,
+            expected: 2,
+        } => assert_eq!(p, &path),
+        _ => panic!("expected a format-version error, got {err}"),
     }
-    let err = old
-        .write(&tmp("format1-rewrite"))
-        .expect_err("format 2 needs object boxes");
-    assert!(err.to_string().contains("object boxes"), "{err}");
+    for part in [
+        path.display().to_string().as_str(),
+        "`format_version`",
+        "older version",
+        "must be regenerated",
+        "delete the directory",
+        dir.display().to_string().as_str(),
+        "cargo xtask train",
+    ] {
+        assert!(text.contains(part), "`{part}` missing from: {text}");
+    }
 
     // Format 2 without the object tensors is corrupt, naming the tensor.
-    let path = dir.join("manifest.json");
     let text = std::fs::read_to_string(&path).expect("manifest");
     let mut m: serde_json::Value = serde_json::from_str(&text).expect("json");
     m["format_version"] = serde_json::json!(2);
@@ -391,6 +415,7 @@ fn a_format_1_dataset_reads_without_object_boxes_and_other_versions_are_refused(
         ),
         "{err}"
     );
+    assert!(err.to_string().contains("newer version"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -52,7 +52,9 @@ pub fn dataset_dir(cfg: &ExperimentConfig, task: TaskName) -> PathBuf {
 /// Reads the task's dataset from `dir`, or generates and writes it when `dir` holds none.
 ///
 /// A directory that holds a dataset which does not match the config (task, episode count,
-/// simulator settings) is an error rather than silently reused.
+/// simulator settings) is an error rather than silently reused, and so is one of another format
+/// version (one written by an older version of actgaze must be regenerated: the error names its
+/// manifest and says so).
 ///
 /// # Errors
 /// Dataset read, validation, generation and write errors, each naming the file.
@@ -78,12 +80,7 @@ pub fn ensure_dataset(cfg: &ExperimentConfig, task: TaskName, dir: &Path) -> Res
                 reason: format!("the cached dataset {why}; delete it or change data.dir"),
             });
         }
-        if data.episodes.iter().all(|e| e.has_object_boxes()) {
-            return Ok(data);
-        }
-        // A format-1 cache, written before the object boxes existed: the same episodes again
-        // with them (the generator is deterministic; checked below), written over it.
-        return upgrade_dataset(cfg, task, dir, &data);
+        return Ok(data);
     }
     let data = generate(cfg, task)?;
     data.write(dir)?;
@@ -101,39 +98,6 @@ fn generate(cfg: &ExperimentConfig, task: TaskName) -> Result<Dataset> {
         cfg.data.norm,
     )?;
     data.episodes_per_shard = cfg.data.episodes_per_shard;
-    Ok(data)
-}
-
-/// Regenerates the format-1 dataset `old` in `dir` with the object boxes, after checking that
-/// the new episodes repeat the old ones' states, actions and images exactly.
-fn upgrade_dataset(
-    cfg: &ExperimentConfig,
-    task: TaskName,
-    dir: &Path,
-    old: &Dataset,
-) -> Result<Dataset> {
-    eprintln!(
-        "{}: a format-1 dataset without object boxes; regenerating it with them",
-        dir.display()
-    );
-    // The caller checked that `old` holds the config's task, episode count and simulator.
-    let data = generate(cfg, task)?;
-    let same = data.episodes.len() == old.episodes.len()
-        && data.episodes.iter().zip(&old.episodes).all(|(a, b)| {
-            a.seed == b.seed
-                && a.states == b.states
-                && a.actions == b.actions
-                && a.images == b.images
-        });
-    if !same {
-        return Err(crate::TrainError::RunDir {
-            path: dir.to_path_buf(),
-            reason: "the cached format-1 dataset differs from what this version generates; \
-                     delete it or change data.dir"
-                .into(),
-        });
-    }
-    data.write(dir)?;
     Ok(data)
 }
 

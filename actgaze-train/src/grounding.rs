@@ -65,17 +65,23 @@ pub struct BoxLabelSet {
 /// seed, `e` and `t`, so they do not depend on which frames a batch holds.
 ///
 /// # Errors
-/// [`TrainError::RunDir`] when the dataset has no object boxes (written in format 1).
+/// [`TrainError::RunDir`] when the dataset has no object boxes (a LeRobot dataset that does not
+/// carry them).
 pub fn box_labels(ctx: &TrainContext, labels: BoxLabels) -> Result<BoxLabelSet> {
     let data = &ctx.data.dataset;
     let side = data.image_side();
     if let Some(e) = data.episodes.iter().position(|e| !e.has_object_boxes()) {
+        let path = match &ctx.source {
+            crate::DataSource::LeRobot { dir, .. } => dir.clone(),
+            crate::DataSource::Simulator => crate::data::dataset_dir(&ctx.cfg, ctx.cfg.task),
+        };
         return Err(TrainError::RunDir {
-            path: crate::data::dataset_dir(&ctx.cfg, ctx.cfg.task),
+            path,
             reason: format!(
-                "episode {e} of the dataset has no object boxes (a format-1 dataset, written \
-                 before they existed); the grounding baselines need them: delete the directory \
-                 to regenerate it"
+                "episode {e} of the dataset has no object boxes (a LeRobot dataset that does \
+                 not carry them); the grounding baselines need them: train them on the \
+                 simulator's demonstrations or on a LeRobot dataset that actgaze exported from \
+                 them"
             ),
         });
     }

@@ -218,24 +218,42 @@ fn downgrade_to_format_1(dir: &Path) {
 }
 
 #[test]
-fn a_format_1_cache_is_regenerated_once_with_object_boxes_and_the_same_frames() {
+fn a_format_1_cache_is_refused_with_its_manifest_named_and_left_as_it_was() {
     let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = temp_dir("upgrade");
+    let dir = temp_dir("format1");
     let cfg = smoke(&dir.join("data"));
     let cache = actgaze_train::data::dataset_dir(&cfg, cfg.task);
-    let fresh = actgaze_train::data::ensure_dataset(&cfg, cfg.task, &cache).expect("generates");
+    actgaze_train::data::ensure_dataset(&cfg, cfg.task, &cache).expect("generates");
     downgrade_to_format_1(&cache);
-    let old = actgaze_sim::Dataset::read(&cache).expect("format 1 reads");
-    assert!(old.episodes.iter().all(|e| !e.has_object_boxes()));
-    let upgraded = actgaze_train::data::ensure_dataset(&cfg, cfg.task, &cache).expect("upgrades");
+    let manifest = cache.join("manifest.json");
+    let before = std::fs::read(&manifest).expect("manifest");
+    let err = actgaze_train::data::ensure_dataset(&cfg, cfg.task, &cache)
+        .expect_err("a format-1 cache is no longer read");
     assert!(
-        upgraded.episodes == fresh.episodes,
-        "the same episodes, boxes included"
+        matches!(
+            &err,
+            actgaze_train::TrainError::Sim(actgaze_sim::SimError::FormatVersion {
+                path,
+                found: 1,
+                expected: 2,
+            }) if path == &manifest
+        ),
+        "{err}"
     );
-    let back = actgaze_sim::Dataset::read(&cache).expect("reads");
-    assert!(
-        back.episodes.iter().all(|e| e.has_object_boxes()),
-        "written as format 2"
+    let text = err.to_string();
+    for part in [
+        manifest.display().to_string().as_str(),
+        "`format_version`",
+        "older version",
+        "must be regenerated",
+        "delete the directory",
+    ] {
+        assert!(text.contains(part), "`{part}` missing from: {text}");
+    }
+    assert_eq!(
+        std::fs::read(&manifest).expect("manifest"),
+        before,
+        "not upgraded in place"
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -5,8 +5,8 @@
 //! `A` the lengths of the manifest's `state_names` and `action_names`: 5 and 5 for the
 //! simulator's demonstrations, a foreign dataset's own widths otherwise),
 //! `.phase` u8 `[T]` (index into [`Phase::ALL`]), `.gt_count` u8 `[T, 3]`, `.gt_boxes` f32
-//! `[T, 3, MAX_BOXES, 4]` (`x0, y0, x1, y1`; unused slots are zero), and, from format 2 on, the
-//! object-level boxes ([`crate::objects`]): `.object_visible` u8 `[T, 3, OBJECTS = 2]` (0 or 1)
+//! `[T, 3, MAX_BOXES, 4]` (`x0, y0, x1, y1`; unused slots are zero), and the object-level
+//! boxes ([`crate::objects`]): `.object_visible` u8 `[T, 3, OBJECTS = 2]` (0 or 1)
 //! and `.object_boxes` f32 `[T, 3, 2, 4]` (`x0, y0, x1, y1` in pixels; zero where not visible),
 //! the manipulated object first. The manifest records the format version, task, counts, shapes,
 //! camera names, fps, the state and action names (so their widths), state/action statistics,
@@ -16,9 +16,9 @@
 //! atomically and the manifest last (an older manifest is removed first), so an interrupted
 //! write never leaves a dataset that reads as valid.
 //!
-//! Versions: this crate writes [`FORMAT_VERSION`] = 2 and reads 2 and 1. A format-1 dataset (no
-//! object tensors) reads with empty [`EpisodeRecord::object_boxes`], so
-//! [`EpisodeRecord::has_object_boxes`] is false; any other version is refused.
+//! Versions: this crate writes and reads [`FORMAT_VERSION`] = 2 only. A manifest of any other
+//! version is refused with [`SimError::FormatVersion`], naming the manifest; a dataset written by
+//! an older version of actgaze must be regenerated.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -34,10 +34,8 @@ use crate::error::{Result, SimError};
 use crate::objects::{OBJECTS, ObjectBoxes};
 use crate::observation::{CAMERA_NAMES, MAX_BOXES, Phase, VIEWS};
 
-/// The format version this crate writes (and reads, besides [`FORMAT_VERSION_NO_OBJECTS`]).
+/// The format version this crate writes, and the only one it reads.
 pub const FORMAT_VERSION: u32 = 2;
-/// The older format version this crate still reads: without the object-level boxes.
-pub const FORMAT_VERSION_NO_OBJECTS: u32 = 1;
 /// The manifest's file name.
 pub const MANIFEST: &str = "manifest.json";
 
@@ -219,8 +217,8 @@ impl Dataset {
     ///
     /// # Errors
     /// [`SimError::InvalidArgument`] when an episode has no object boxes (it was read from a
-    /// format-1 dataset: regenerate it) or states or actions of another width than
-    /// [`Dataset::state_names`] and [`Dataset::action_names`] say; [`SimError::Io`] /
+    /// LeRobot dataset that has none, or built without them) or states or actions of another
+    /// width than [`Dataset::state_names`] and [`Dataset::action_names`] say; [`SimError::Io`] /
     /// [`SimError::Core`] naming the file on I/O failure.
     pub fn write(&self, dir: &Path) -> Result<Manifest> {
         let widths = (self.state_dim(), self.action_dim());
@@ -246,8 +244,8 @@ impl Dataset {
             return Err(SimError::invalid(
                 "episodes",
                 format!(
-                    "episode {i} has no object boxes (read from a format-{FORMAT_VERSION_NO_OBJECTS} \
-                     dataset?); format {FORMAT_VERSION} needs them: regenerate the dataset"
+                    "episode {i} has no object boxes (read from a LeRobot dataset without \
+                     them?); format {FORMAT_VERSION} needs them, one per step"
                 ),
             ));
         }
@@ -308,15 +306,16 @@ impl Dataset {
     /// Reads and validates the dataset in `dir`: format version, camera names, the state and
     /// action widths (the number of their names, at least one each), every
     /// shard's size and SHA-256, every tensor's dtype and shape, the object boxes' flags and
-    /// extents, and the episode and frame counts. A format-1 dataset reads without object boxes.
+    /// extents, and the episode and frame counts. Only format [`FORMAT_VERSION`] reads.
     ///
     /// # Errors
     /// [`SimError::Corrupt`] naming the file and field of the first mismatch,
-    /// [`SimError::FormatVersion`], or I/O and JSON errors naming the file.
+    /// [`SimError::FormatVersion`] naming the manifest when it is of another format version (a
+    /// dataset of an older one must be regenerated), or I/O and JSON errors naming the file.
     pub fn read(dir: &Path) -> Result<Dataset> {
         let mpath = dir.join(MANIFEST);
         let m: Manifest = read_json(&mpath)?;
-        if m.format_version != FORMAT_VERSION && m.format_version != FORMAT_VERSION_NO_OBJECTS {
+        if m.format_version != FORMAT_VERSION {
             return Err(SimError::FormatVersion {
                 path: mpath,
                 found: m.format_version,
@@ -366,7 +365,6 @@ impl Dataset {
             ),
         )?;
         let side = m.image_side;
-        let with_objects = m.format_version >= FORMAT_VERSION;
         let mut episodes = Vec::with_capacity(m.episodes);
         for shard in &m.shards {
             if shard.file.contains(['/', '\\']) || shard.file.starts_with('.') {
@@ -415,7 +413,6 @@ impl Dataset {
                     (entry, instruction),
                     side,
                     widths,
-                    with_objects,
                 )?);
             }
         }
@@ -487,7 +484,6 @@ fn read_episode(
     (entry, instruction): (&EpisodeEntry, &String),
     side: usize,
     (state_dim, action_dim): (usize, usize),
-    with_objects: bool,
 ) -> Result<EpisodeRecord> {
     let name = format!("ep{:06}", entry.index);
     let t = entry.steps;
@@ -555,11 +551,7 @@ fn read_episode(
             })
         })
         .collect();
-    let object_boxes = if with_objects {
-        read_object_boxes(st, path, &name, t, side)?
-    } else {
-        Vec::new()
-    };
+    let object_boxes = read_object_boxes(st, path, &name, t, side)?;
     Ok(EpisodeRecord {
         seed: entry.seed,
         instruction: instruction.clone(),

@@ -25,7 +25,7 @@ use crate::observation::{
 };
 use crate::tasks::instruction;
 
-pub use io::{EpisodeEntry, FORMAT_VERSION, FORMAT_VERSION_NO_OBJECTS, Manifest, ShardEntry};
+pub use io::{EpisodeEntry, FORMAT_VERSION, Manifest, ShardEntry};
 pub use rows::Rows;
 
 /// Every demonstration episode seed lies below this; evaluation seeds start at or above it.
@@ -88,7 +88,8 @@ pub struct EpisodeRecord {
     /// Ground-truth relevance boxes `[T][views]`, pixel coordinates of each view.
     pub gt_boxes: Vec<[Vec<PixelBox>; VIEWS]>,
     /// Object-level boxes `[T][views][objects]` (the manipulated object, then the target
-    /// object); empty for an episode read from a format-1 dataset.
+    /// object); empty for an episode read from a LeRobot dataset that does not carry them (one
+    /// not exported by actgaze).
     pub object_boxes: Vec<ObjectBoxes>,
 }
 
@@ -104,7 +105,7 @@ impl EpisodeRecord {
     }
 
     /// Whether the episode carries object boxes, one per step (false for an episode read from a
-    /// format-1 dataset, which predates them).
+    /// LeRobot dataset without them, which the grounding baselines and the writers refuse).
     pub fn has_object_boxes(&self) -> bool {
         self.object_boxes.len() == self.len()
     }
