@@ -17,6 +17,8 @@ ROUNDS="${ROUNDS:-3}"
 ITERS="${ITERS:-2}"
 SIZES="${SIZES:-quick,paper}"
 
+commit="$(git rev-parse HEAD 2>/dev/null || echo unknown)"
+git diff --quiet HEAD 2>/dev/null || commit="$commit (with uncommitted changes)"
 card="unknown"
 if command -v nvidia-smi >/dev/null; then
     card="$(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | head -1)"
@@ -50,12 +52,11 @@ if ! cargo xtask-gpu bench --backend wgpu --sizes "$SIZES" --rounds "$ROUNDS" --
 fi
 bench_s=$(( $(date +%s) - start ))
 
-python3 - "$OUT" "$card" "$tests_status" "$tests_s" "$bench_status" "$bench_s" "$build_s" <<'EOF'
-import datetime, json, pathlib, subprocess, sys
+python3 - "$OUT" "$card" "$tests_status" "$tests_s" "$bench_status" "$bench_s" "$build_s" "$commit" <<'EOF'
+import datetime, json, pathlib, sys
 
-out, card, tests, tests_s, bench, bench_s, build_s = sys.argv[1:]
+out, card, tests, tests_s, bench, bench_s, build_s, commit = sys.argv[1:]
 out = pathlib.Path(out)
-commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
 bench_json = out / "bench.json"
 sizes = {}
 if bench_json.is_file():
