@@ -23,7 +23,7 @@
 
 use std::path::Path;
 use std::process::Command;
-use std::sync::OnceLock;
+use std::sync::{Mutex, OnceLock};
 
 use actgaze_core::config::{GazeConfig, PolicyConfig, VisionConfig};
 use actgaze_core::{MultiViewImage, Normalizer};
@@ -110,10 +110,20 @@ fn net_config() -> PolicyNetConfig {
     )
 }
 
+/// Runs `draw` alone: burn-flex's random generator is one for the process, so two tests that
+/// seed it and draw weights at once would interleave their draws (a run draws on one thread).
+fn seeded<T>(draw: impl FnOnce() -> T) -> T {
+    static GENERATOR: Mutex<()> = Mutex::new(());
+    let _alone = GENERATOR.lock().unwrap_or_else(|e| e.into_inner());
+    draw()
+}
+
 /// The same initial weights on `device` as on the CPU (drawn on burn-flex, then moved).
 fn net_on(device: &Device) -> PolicyNet {
-    let host = init_device(device, 7);
-    to_run_device(net_config().init(&host).expect("valid config"), device)
+    seeded(|| {
+        let host = init_device(device, 7);
+        to_run_device(net_config().init(&host).expect("valid config"), device)
+    })
 }
 
 /// Host frames: uniform random images and states.
@@ -408,8 +418,10 @@ fn gaze_loss_and_gradients_match_flex() {
     let run = |batch: &RelevanceBatch, device: &Device| {
         let train = device.clone().autodiff();
         let cfg = GazeHeadConfig::from_core(&GazeConfig::default(), 16, 32, VIEWS);
-        let head = randomized(cfg.init(&init_device(&train, 8)).expect("head"), 8);
-        let head = to_run_device(head, &train);
+        let head = seeded(|| {
+            let head = randomized(cfg.init(&init_device(&train, 8)).expect("head"), 8);
+            to_run_device(head, &train)
+        });
         let out = gaze_loss_on(&head, &spec, batch, &targets, 1.0).expect("gaze loss");
         let value = to_vec(out.loss.clone())[0];
         let grads = GradientsParams::from_grads(out.loss.backward(), &head);
