@@ -1044,7 +1044,30 @@ impl ExperimentConfig {
     pub fn validate(&self) -> Result<()> {
         self.sim.validate()?;
         self.grounding.validate()?;
-        let r = &self.reproduce;
+        self.reproduce.validate()?;
+        if self.tasks.is_empty() {
+            return Err(CoreError::config("tasks", "must name at least one task"));
+        }
+        self.data.validate()?;
+        self.vision.validate()?;
+        self.policy.validate()?;
+        self.gaze.validate()?;
+        self.pretrain.validate()?;
+        self.stage1.validate()?;
+        self.stage2.optim.validate("stage2")?;
+        self.stage3.validate()?;
+        self.eval.validate()?;
+        Ok(())
+    }
+}
+
+impl ReproduceConfig {
+    /// Rejects impossible values of `[reproduce]`, naming the first bad field.
+    ///
+    /// # Errors
+    /// [`CoreError::Config`] with the dotted field path.
+    pub fn validate(&self) -> Result<()> {
+        let r = self;
         if r.rounds == 0 {
             return Err(CoreError::config(
                 "reproduce.rounds",
@@ -1054,16 +1077,17 @@ impl ExperimentConfig {
         if r.jobs == 0 {
             return Err(CoreError::config("reproduce.jobs", "must be >= 1"));
         }
-        if self.eval.conditions.is_empty() {
-            return Err(CoreError::config(
-                "eval.conditions",
-                "must name at least one condition",
-            ));
-        }
-        if self.tasks.is_empty() {
-            return Err(CoreError::config("tasks", "must name at least one task"));
-        }
-        let d = &self.data;
+        Ok(())
+    }
+}
+
+impl DataConfig {
+    /// Rejects impossible values of `[data]`, naming the first bad field.
+    ///
+    /// # Errors
+    /// [`CoreError::Config`] with the dotted field path.
+    pub fn validate(&self) -> Result<()> {
+        let d = self;
         d.lerobot.validate()?;
         if d.demos_per_task < 2 {
             return Err(CoreError::config(
@@ -1080,7 +1104,17 @@ impl ExperimentConfig {
         if d.episodes_per_shard == 0 {
             return Err(CoreError::config("data.episodes_per_shard", "must be > 0"));
         }
-        let v = &self.vision;
+        Ok(())
+    }
+}
+
+impl VisionConfig {
+    /// Rejects impossible values of `[vision]`, naming the first bad field.
+    ///
+    /// # Errors
+    /// [`CoreError::Config`] with the dotted field path.
+    pub fn validate(&self) -> Result<()> {
+        let v = self;
         for (field, value) in [
             ("vision.d_model", v.d_model),
             ("vision.layers", v.layers),
@@ -1099,7 +1133,17 @@ impl ExperimentConfig {
         if v.mlp_ratio == 0 {
             return Err(CoreError::config("vision.mlp_ratio", "must be > 0"));
         }
-        let p = &self.policy;
+        Ok(())
+    }
+}
+
+impl PolicyConfig {
+    /// Rejects impossible values of `[policy]`, naming the first bad field.
+    ///
+    /// # Errors
+    /// [`CoreError::Config`] with the dotted field path.
+    pub fn validate(&self) -> Result<()> {
+        let p = self;
         for (field, value) in [
             ("policy.chunk", p.chunk),
             ("policy.expert_d_model", p.expert_d_model),
@@ -1137,7 +1181,17 @@ impl ExperimentConfig {
         if !(0.0..1.0).contains(&p.time_min) {
             return Err(CoreError::config("policy.time_min", "must lie in [0, 1)"));
         }
-        let g = &self.gaze;
+        Ok(())
+    }
+}
+
+impl GazeConfig {
+    /// Rejects impossible values of `[gaze]`, naming the first bad field.
+    ///
+    /// # Errors
+    /// [`CoreError::Config`] with the dotted field path.
+    pub fn validate(&self) -> Result<()> {
+        let g = self;
         let set = CandidateSet::new(g.block, g.stride).map_err(|e| match e {
             CoreError::Config { field, reason, .. } => CoreError::config(field, reason),
             other => other,
@@ -1185,32 +1239,71 @@ impl ExperimentConfig {
         if !(g.camera_mass_weight >= 0.0) {
             return Err(CoreError::config("gaze.camera_mass_weight", "must be >= 0"));
         }
-        if self.pretrain.optim.steps > 0 {
-            self.pretrain.optim.validate("pretrain")?;
+        Ok(())
+    }
+}
+
+impl PretrainConfig {
+    /// Rejects impossible values of `[pretrain]`, naming the first bad field.
+    ///
+    /// # Errors
+    /// [`CoreError::Config`] with the dotted field path.
+    pub fn validate(&self) -> Result<()> {
+        if self.optim.steps > 0 {
+            self.optim.validate("pretrain")?;
         }
-        let kw = self.pretrain.keypoint_weight;
+        let kw = self.keypoint_weight;
         if !(kw >= 0.0 && kw.is_finite()) {
             return Err(CoreError::config(
                 "pretrain.keypoint_weight",
                 "must be a finite number >= 0",
             ));
         }
-        self.stage1.optim.validate("stage1")?;
-        if !(self.stage1.eps_act >= 0.0) {
+        Ok(())
+    }
+}
+
+impl Stage1Config {
+    /// Rejects impossible values of `[stage1]`, naming the first bad field.
+    ///
+    /// # Errors
+    /// [`CoreError::Config`] with the dotted field path.
+    pub fn validate(&self) -> Result<()> {
+        self.optim.validate("stage1")?;
+        if !(self.eps_act >= 0.0) {
             return Err(CoreError::config("stage1.eps_act", "must be >= 0"));
         }
-        self.stage2.optim.validate("stage2")?;
-        self.stage3.optim.validate("stage3")?;
+        Ok(())
+    }
+}
+
+impl Stage3Config {
+    /// Rejects impossible values of `[stage3]`, naming the first bad field.
+    ///
+    /// # Errors
+    /// [`CoreError::Config`] with the dotted field path.
+    pub fn validate(&self) -> Result<()> {
+        self.optim.validate("stage3")?;
         for task in TaskName::ALL {
-            let (lambda, field) = match self.stage3.tasks.get(task).lambda_align {
+            let (lambda, field) = match self.tasks.get(task).lambda_align {
                 Some(l) => (l, format!("stage3.tasks.{task}.lambda_align")),
-                None => (self.stage3.lambda_align, "stage3.lambda_align".to_string()),
+                None => (self.lambda_align, "stage3.lambda_align".to_string()),
             };
             if !(lambda >= 0.0 && lambda.is_finite()) {
                 return Err(CoreError::config(field, "must be a finite number >= 0"));
             }
         }
-        let e = &self.eval;
+        Ok(())
+    }
+}
+
+impl EvalConfig {
+    /// Rejects impossible values of `[eval]`, naming the first bad field.
+    ///
+    /// # Errors
+    /// [`CoreError::Config`] with the dotted field path.
+    pub fn validate(&self) -> Result<()> {
+        let e = self;
         if e.episodes == 0 {
             return Err(CoreError::config("eval.episodes", "must be > 0"));
         }
