@@ -25,10 +25,10 @@ use std::path::Path;
 use std::process::Command;
 use std::sync::{Mutex, OnceLock};
 
-use actgaze_core::config::{GazeConfig, PolicyConfig, VisionConfig};
-use actgaze_core::{MultiViewImage, Normalizer};
+use actgaze_core::Normalizer;
+use actgaze_core::config::GazeConfig;
 use actgaze_gaze::GazeHeadConfig;
-use actgaze_policy::{FlowSample, Frame, Observation, PolicyNet, PolicyNetConfig, Tokenizer};
+use actgaze_policy::{FlowSample, PolicyNet, PolicyNetConfig};
 use actgaze_train::parallel::refine_grads;
 use actgaze_train::relevance::{InterventionSpec, estimate};
 use actgaze_train::stage2::{RelevanceBatch, gaze_loss_on, gaze_targets};
@@ -41,6 +41,11 @@ use rand_chacha::ChaCha8Rng;
 
 mod common;
 use common::root;
+/// The policy tests' configuration and synthetic frames: two 32-px views, a 3-wide state, a
+/// 2-wide action, chunks of 4.
+#[path = "../../actgaze-policy/tests/common/mod.rs"]
+mod policy;
+use policy::{ACTION, Frames, SIDE, STATE, VIEWS, flow, tokenizer};
 
 /// Largest difference of a value, relative to its tensor's largest magnitude.
 const VALUES: f32 = 1e-4;
@@ -50,13 +55,7 @@ const LOSSES: f64 = 1e-3;
 /// Relative L2 error of a parameter's gradient (see the module docs).
 const GRADS: f64 = 5e-3;
 
-const VIEWS: usize = 2;
-const SIDE: usize = 32;
-const STATE: usize = 3;
-const ACTION: usize = 2;
-const CHUNK: usize = 4;
 const BATCH: usize = 3;
-const INSTRUCTIONS: [&str; 2] = ["insert the straw into the cup", "plug the connector"];
 
 /// The wgpu device, initialized once for the process.
 fn wgpu() -> Device {
@@ -74,40 +73,13 @@ fn wgpu() -> Device {
         .clone()
 }
 
-fn tokenizer() -> Tokenizer {
-    Tokenizer::fit(&INSTRUCTIONS, 6)
-}
-
-/// A small network with every part a run has: a two-layer ViT, a two-layer action expert with
-/// no prefix layers (so relevance takes the spliced-keys path, as the presets' does), two heads.
+/// The policy tests' tiny network with a second ViT layer: a two-layer ViT, a two-layer action
+/// expert with no prefix layers (so relevance takes the spliced-keys path, as the presets' does),
+/// two heads.
 fn net_config() -> PolicyNetConfig {
-    let vision = VisionConfig {
-        d_model: 16,
-        layers: 2,
-        heads: 2,
-        mlp_ratio: 2,
-        ..VisionConfig::default()
-    };
-    let policy = PolicyConfig {
-        chunk: CHUNK,
-        execute_steps: 2,
-        expert_d_model: 16,
-        expert_layers: 2,
-        expert_heads: 2,
-        prefix_layers: 0,
-        max_language_tokens: 6,
-        inference_steps: 3,
-        ..PolicyConfig::default()
-    };
-    PolicyNetConfig::new(
-        vision,
-        policy,
-        SIDE,
-        VIEWS,
-        STATE,
-        ACTION,
-        tokenizer().vocab_size(),
-    )
+    let mut cfg = policy::config(0);
+    cfg.vision.layers = 2;
+    cfg
 }
 
 /// Runs `draw` alone: burn-flex's random generator is one for the process, so two tests that
@@ -124,57 +96,6 @@ fn net_on(device: &Device) -> PolicyNet {
         let host = init_device(device, 7);
         to_run_device(net_config().init(&host).expect("valid config"), device)
     })
-}
-
-/// Host frames: uniform random images and states.
-struct Frames {
-    images: Vec<MultiViewImage>,
-    states: Vec<Vec<f32>>,
-}
-
-impl Frames {
-    fn random(batch: usize, seed: u64) -> Self {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let images = (0..batch)
-            .map(|_| {
-                let data = (0..VIEWS * 3 * SIDE * SIDE)
-                    .map(|_| rng.random::<f32>())
-                    .collect();
-                MultiViewImage::from_vec(VIEWS, SIDE, data).expect("valid image")
-            })
-            .collect();
-        let states = (0..batch)
-            .map(|_| (0..STATE).map(|_| rng.random_range(-1.0..1.0)).collect())
-            .collect();
-        Frames { images, states }
-    }
-
-    fn observation(&self, device: &Device) -> Observation {
-        let frames: Vec<Frame<'_>> = (0..self.images.len())
-            .map(|i| Frame {
-                images: &self.images[i],
-                state: &self.states[i],
-                instruction: INSTRUCTIONS[i % 2],
-            })
-            .collect();
-        actgaze_policy::build_observation(
-            &frames,
-            &tokenizer(),
-            &Normalizer::identity(STATE),
-            device,
-        )
-        .expect("valid frames")
-    }
-}
-
-/// Demonstrated chunks and one flow draw of `(t, noise)`, the same on every device.
-fn flow(batch: usize, seed: u64, device: &Device) -> FlowSample {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let actions: Vec<f32> = (0..batch * CHUNK * ACTION)
-        .map(|_| rng.random_range(-1.0..1.0))
-        .collect();
-    let actions = Tensor::<3>::from_data(TensorData::new(actions, [batch, CHUNK, ACTION]), device);
-    FlowSample::draw(actions, &net_config().policy, &mut rng).expect("valid Beta")
 }
 
 /// Largest `|a - b|` relative to `b`'s largest magnitude (at least `1e-12`).

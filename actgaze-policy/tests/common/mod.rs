@@ -1,4 +1,5 @@
-//! Tiny configurations and synthetic data shared by the integration tests.
+//! Tiny configurations and synthetic data shared by the integration tests (and by xtask's wgpu
+//! tests, through `#[path]`).
 #![allow(dead_code)]
 
 use actgaze_core::config::{PolicyConfig, VisionConfig};
