@@ -108,78 +108,9 @@ impl TrainContext {
         // fails to read leaves no run behind.
         let lerobot = match &cfg.data.source {
             None => None,
-            Some(dir) => {
-                let started = std::time::Instant::now();
-                let read = read_lerobot(&cfg, dir)?;
-                if verbose {
-                    eprintln!(
-                        "data: LeRobot dataset {} ({} episodes, {} frames, {} fps, state {} and \
-                         action {} wide, ground-truth boxes: {}; read in {:.1} s)",
-                        dir.display(),
-                        read.dataset.episodes.len(),
-                        read.dataset.frames(),
-                        read.fps,
-                        read.dataset.state_dim(),
-                        read.dataset.action_dim(),
-                        if read.has_gt_boxes { "yes" } else { "no" },
-                        started.elapsed().as_secs_f64()
-                    );
-                }
-                if !read.from_simulator && cfg.pretrain.optim.steps > 0 {
-                    // Pretraining regresses the simulator's object poses, replayed from the
-                    // demonstrations; a foreign dataset has neither.
-                    return Err(actgaze_core::CoreError::config(
-                        "pretrain.optim.steps",
-                        format!(
-                            "is {}, but perception pretraining regresses the simulator's object \
-                             poses and {} was not exported from the simulator; set it to 0 (and \
-                             stage1.freeze_vision = false, so Stage I trains the encoder), as \
-                             configs/smoke.toml does",
-                            cfg.pretrain.optim.steps,
-                            dir.display()
-                        ),
-                    )
-                    .into());
-                }
-                let source = DataSource::LeRobot {
-                    dir: dir.clone(),
-                    has_gt_boxes: read.has_gt_boxes,
-                    from_simulator: read.from_simulator,
-                };
-                Some((read.dataset, source))
-            }
+            Some(dir) => Some(lerobot_source(&cfg, dir, verbose)?),
         };
-        let run = RunLayout::new(out);
-        let resolved = cfg.to_toml_string();
-        if run.config().is_file() {
-            // Compared as settings, not text: a field added later with its default is the same
-            // config.
-            let existing = ExperimentConfig::load(&run.config())?;
-            if existing != cfg {
-                return Err(TrainError::RunDir {
-                    path: out.to_path_buf(),
-                    reason: "holds a run with a different config.toml; choose another --out (or \
-                             delete the directory) to train with these settings"
-                        .into(),
-                });
-            }
-        } else {
-            actgaze_core::run::atomic_write(&run.config(), resolved.as_bytes())?;
-        }
-        let meta = RunMetadata {
-            schema: RunMetadata::SCHEMA,
-            actgaze_version: env!("CARGO_PKG_VERSION").into(),
-            git_commit: info.git_commit.clone(),
-            backend: info.backend.clone(),
-            device: info.device.clone(),
-            threads: info.threads,
-            seed: cfg.seed,
-            created_unix: std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_secs())
-                .unwrap_or(0),
-        };
-        write_json(&run.metadata(), &meta)?;
+        let run = claim_run_dir(&cfg, out, info)?;
         let task = cfg.task;
         let (dataset, source) = match lerobot {
             None => {
@@ -301,4 +232,94 @@ impl TrainContext {
         bar.set_position(pos);
         bar
     }
+}
+
+/// Reads the LeRobot dataset `dir` of a run's `data.source`, with the source it records.
+///
+/// # Errors
+/// Read errors naming the file; [`actgaze_core::CoreError::Config`] for pretraining on a dataset
+/// the simulator did not export.
+fn lerobot_source(
+    cfg: &ExperimentConfig,
+    dir: &Path,
+    verbose: bool,
+) -> Result<(actgaze_sim::Dataset, DataSource)> {
+    let started = std::time::Instant::now();
+    let read = read_lerobot(cfg, dir)?;
+    if verbose {
+        eprintln!(
+            "data: LeRobot dataset {} ({} episodes, {} frames, {} fps, state {} and \
+                 action {} wide, ground-truth boxes: {}; read in {:.1} s)",
+            dir.display(),
+            read.dataset.episodes.len(),
+            read.dataset.frames(),
+            read.fps,
+            read.dataset.state_dim(),
+            read.dataset.action_dim(),
+            if read.has_gt_boxes { "yes" } else { "no" },
+            started.elapsed().as_secs_f64()
+        );
+    }
+    if !read.from_simulator && cfg.pretrain.optim.steps > 0 {
+        // Pretraining regresses the simulator's object poses, replayed from the
+        // demonstrations; a foreign dataset has neither.
+        return Err(actgaze_core::CoreError::config(
+            "pretrain.optim.steps",
+            format!(
+                "is {}, but perception pretraining regresses the simulator's object \
+                     poses and {} was not exported from the simulator; set it to 0 (and \
+                     stage1.freeze_vision = false, so Stage I trains the encoder), as \
+                     configs/smoke.toml does",
+                cfg.pretrain.optim.steps,
+                dir.display()
+            ),
+        )
+        .into());
+    }
+    let source = DataSource::LeRobot {
+        dir: dir.to_path_buf(),
+        has_gt_boxes: read.has_gt_boxes,
+        from_simulator: read.from_simulator,
+    };
+    Ok((read.dataset, source))
+}
+
+/// The run directory `out` for `cfg`: its `config.toml` written, or checked equal to `cfg` when
+/// it is already there, and its `metadata.json` written.
+///
+/// # Errors
+/// [`TrainError::RunDir`] for a directory whose config differs; I/O errors naming the file.
+fn claim_run_dir(cfg: &ExperimentConfig, out: &Path, info: &RunInfo) -> Result<RunLayout> {
+    let run = RunLayout::new(out);
+    let resolved = cfg.to_toml_string();
+    if run.config().is_file() {
+        // Compared as settings, not text: a field added later with its default is the same
+        // config.
+        let existing = ExperimentConfig::load(&run.config())?;
+        if existing != *cfg {
+            return Err(TrainError::RunDir {
+                path: out.to_path_buf(),
+                reason: "holds a run with a different config.toml; choose another --out (or \
+                         delete the directory) to train with these settings"
+                    .into(),
+            });
+        }
+    } else {
+        actgaze_core::run::atomic_write(&run.config(), resolved.as_bytes())?;
+    }
+    let meta = RunMetadata {
+        schema: RunMetadata::SCHEMA,
+        actgaze_version: env!("CARGO_PKG_VERSION").into(),
+        git_commit: info.git_commit.clone(),
+        backend: info.backend.clone(),
+        device: info.device.clone(),
+        threads: info.threads,
+        seed: cfg.seed,
+        created_unix: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0),
+    };
+    write_json(&run.metadata(), &meta)?;
+    Ok(run)
 }
