@@ -322,79 +322,12 @@ impl Dataset {
                 expected: FORMAT_VERSION,
             });
         }
-        let expect = |field: &str, ok: bool, reason: String| {
-            if ok {
-                Ok(())
-            } else {
-                Err(SimError::corrupt(&mpath, field, reason))
-            }
-        };
-        expect(
-            "camera_names",
-            m.camera_names == CAMERA_NAMES,
-            format!("{:?}, expected {CAMERA_NAMES:?}", m.camera_names),
-        )?;
-        expect(
-            "state_names",
-            !m.state_names.is_empty(),
-            "empty, expected a name per state dimension".into(),
-        )?;
-        expect(
-            "action_names",
-            !m.action_names.is_empty(),
-            "empty, expected a name per action dimension".into(),
-        )?;
+        check_manifest(&m, &mpath)?;
         let (state_dim, action_dim) = (m.state_names.len(), m.action_names.len());
-        expect(
-            "max_boxes",
-            m.max_boxes == MAX_BOXES,
-            format!("{}, expected {MAX_BOXES}", m.max_boxes),
-        )?;
-        expect(
-            "image_side",
-            m.image_side == m.sim.image_side && actgaze_core::PatchGrid::new(m.image_side).is_ok(),
-            format!("{} (sim.image_side = {})", m.image_side, m.sim.image_side),
-        )?;
-        expect(
-            "norm_stats",
-            m.norm_stats.state.dims() == state_dim && m.norm_stats.action.dims() == action_dim,
-            format!(
-                "state {} and action {} dimensions, the names say {state_dim} and {action_dim}",
-                m.norm_stats.state.dims(),
-                m.norm_stats.action.dims()
-            ),
-        )?;
         let side = m.image_side;
         let mut episodes = Vec::with_capacity(m.episodes);
         for shard in &m.shards {
-            if shard.file.contains(['/', '\\']) || shard.file.starts_with('.') {
-                return Err(SimError::corrupt(
-                    &mpath,
-                    "shards.file",
-                    format!("`{}` is not a plain file name", shard.file),
-                ));
-            }
-            let path = dir.join(&shard.file);
-            let bytes = actgaze_core::io::read(&path)?;
-            if bytes.len() as u64 != shard.bytes {
-                return Err(SimError::corrupt(
-                    &path,
-                    "bytes",
-                    format!(
-                        "{} bytes on disk, the manifest says {} (truncated or replaced)",
-                        bytes.len(),
-                        shard.bytes
-                    ),
-                ));
-            }
-            let sum = sha256_hex(&bytes);
-            if sum != shard.sha256 {
-                return Err(SimError::corrupt(
-                    &path,
-                    "sha256",
-                    format!("{sum}, the manifest says {}", shard.sha256),
-                ));
-            }
+            let (path, bytes) = read_shard(dir, &mpath, shard)?;
             let st = SafeTensors::deserialize(&bytes)
                 .map_err(|e| SimError::corrupt(&path, "safetensors", e.to_string()))?;
             for entry in &shard.episodes {
@@ -418,11 +351,13 @@ impl Dataset {
         }
         let frames: usize = episodes.iter().map(EpisodeRecord::len).sum();
         expect(
+            &mpath,
             "episodes",
             episodes.len() == m.episodes,
             format!("{}, the shards hold {}", m.episodes, episodes.len()),
         )?;
         expect(
+            &mpath,
             "frames",
             frames == m.frames,
             format!("{}, the shards hold {frames}", m.frames),
@@ -444,6 +379,101 @@ impl Dataset {
                 .max(1),
         })
     }
+}
+
+/// `Err(Corrupt)` naming `path` and `field` unless `ok`.
+fn expect(path: &Path, field: &str, ok: bool, reason: String) -> Result<()> {
+    if ok {
+        Ok(())
+    } else {
+        Err(SimError::corrupt(path, field, reason))
+    }
+}
+
+/// The manifest's own fields: camera names, state and action names, box slots, image side and
+/// the statistics' widths.
+fn check_manifest(m: &Manifest, mpath: &Path) -> Result<()> {
+    expect(
+        mpath,
+        "camera_names",
+        m.camera_names == CAMERA_NAMES,
+        format!("{:?}, expected {CAMERA_NAMES:?}", m.camera_names),
+    )?;
+    expect(
+        mpath,
+        "state_names",
+        !m.state_names.is_empty(),
+        "empty, expected a name per state dimension".into(),
+    )?;
+    expect(
+        mpath,
+        "action_names",
+        !m.action_names.is_empty(),
+        "empty, expected a name per action dimension".into(),
+    )?;
+    expect(
+        mpath,
+        "max_boxes",
+        m.max_boxes == MAX_BOXES,
+        format!("{}, expected {MAX_BOXES}", m.max_boxes),
+    )?;
+    expect(
+        mpath,
+        "image_side",
+        m.image_side == m.sim.image_side && actgaze_core::PatchGrid::new(m.image_side).is_ok(),
+        format!("{} (sim.image_side = {})", m.image_side, m.sim.image_side),
+    )?;
+    expect(
+        mpath,
+        "norm_stats",
+        m.norm_stats.state.dims() == m.state_names.len()
+            && m.norm_stats.action.dims() == m.action_names.len(),
+        format!(
+            "state {} and action {} dimensions, the names say {} and {}",
+            m.norm_stats.state.dims(),
+            m.norm_stats.action.dims(),
+            m.state_names.len(),
+            m.action_names.len()
+        ),
+    )?;
+    Ok(())
+}
+
+/// A shard's bytes, checked against the manifest's size and SHA-256, and its path.
+fn read_shard(
+    dir: &Path,
+    mpath: &Path,
+    shard: &ShardEntry,
+) -> Result<(std::path::PathBuf, Vec<u8>)> {
+    if shard.file.contains(['/', '\\']) || shard.file.starts_with('.') {
+        return Err(SimError::corrupt(
+            mpath,
+            "shards.file",
+            format!("`{}` is not a plain file name", shard.file),
+        ));
+    }
+    let path = dir.join(&shard.file);
+    let bytes = actgaze_core::io::read(&path)?;
+    if bytes.len() as u64 != shard.bytes {
+        return Err(SimError::corrupt(
+            &path,
+            "bytes",
+            format!(
+                "{} bytes on disk, the manifest says {} (truncated or replaced)",
+                bytes.len(),
+                shard.bytes
+            ),
+        ));
+    }
+    let sum = sha256_hex(&bytes);
+    if sum != shard.sha256 {
+        return Err(SimError::corrupt(
+            &path,
+            "sha256",
+            format!("{sum}, the manifest says {}", shard.sha256),
+        ));
+    }
+    Ok((path, bytes))
 }
 
 fn tensor<'a>(
