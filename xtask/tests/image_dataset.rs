@@ -4,26 +4,15 @@
 //! the smoke preset on it end to end in the default build, which has no video codec at all.
 
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::Output;
 
 use actgaze_core::run::read_json;
 use actgaze_eval::dataset_report::DatasetReport;
 
 mod common;
-use common::root;
 
 fn xtask(args: &[&str]) -> (Output, String) {
-    let output = Command::new(env!("CARGO_BIN_EXE_xtask"))
-        .current_dir(root())
-        .args(args)
-        .output()
-        .expect("xtask runs");
-    let text = format!(
-        "{}\n{}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
-    );
-    (output, text)
+    common::output(common::xtask().args(args))
 }
 
 #[test]

@@ -9,7 +9,7 @@
 #![cfg(feature = "lerobot")]
 
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::Output;
 
 use actgaze_core::run::{RunLayout, read_json};
 use actgaze_core::{ExperimentConfig, NormKind, TaskName};
@@ -21,18 +21,12 @@ mod common;
 use common::root;
 
 fn xtask(args: &[&str], paths: &[(&str, &Path)]) -> (Output, String) {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_xtask"));
-    cmd.current_dir(root()).args(args);
+    let mut cmd = common::xtask();
+    cmd.args(args);
     for (flag, path) in paths {
         cmd.arg(flag).arg(path);
     }
-    let output = cmd.output().expect("xtask runs");
-    let text = format!(
-        "{}\n{}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
-    );
-    (output, text)
+    common::output(&mut cmd)
 }
 
 #[test]

@@ -1,39 +1,30 @@
 //! `cargo xtask train --method cot_grounding` on the smoke preset: Stage I, no Stage II, the
 //! base and the CoT-grounding baseline, and a report with the baseline in ActGaze's place.
 
-use std::process::Command;
-
 use actgaze_core::config::Method;
 use actgaze_core::run::read_json;
 use actgaze_eval::report::Report;
 
 mod common;
-use common::root;
 
 #[test]
 fn train_runs_a_grounding_baseline_in_place_of_stage_ii_and_iii() {
     let dir = common::scratch("method");
     let config = common::smoke_config(&dir);
     let out = dir.join("run");
-    let output = Command::new(env!("CARGO_BIN_EXE_xtask"))
-        .current_dir(root())
-        .args([
-            "train",
-            "--backend",
-            "cpu",
-            "--method",
-            "cot_grounding",
-            "--config",
-        ])
-        .arg(&config)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .expect("xtask runs");
-    let text = format!(
-        "{}\n{}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
+    let (output, text) = common::output(
+        common::xtask()
+            .args([
+                "train",
+                "--backend",
+                "cpu",
+                "--method",
+                "cot_grounding",
+                "--config",
+            ])
+            .arg(&config)
+            .arg("--out")
+            .arg(&out),
     );
     assert!(output.status.success(), "train failed:\n{text}");
     assert!(text.contains("stage2: skipped"), "{text}");

@@ -4,36 +4,28 @@
 
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::process::Command;
 
 use actgaze_core::run::read_json;
 use actgaze_eval::report::{Records, Report, recompute_from_records};
 use actgaze_eval::reproduction::Combined;
 
 mod common;
-use common::root;
 
 fn reproduce(out: &Path, extra: &[&str]) -> std::process::Output {
-    let output = Command::new(env!("CARGO_BIN_EXE_xtask"))
-        .current_dir(root())
-        .args([
-            "reproduce",
-            "--config",
-            "configs/smoke.toml",
-            "--backend",
-            "cpu",
-        ])
-        .arg("--out")
-        .arg(out)
-        .args(extra)
-        .output()
-        .expect("xtask runs");
-    assert!(
-        output.status.success(),
-        "reproduce failed:\n{}\n{}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
+    let (output, text) = common::output(
+        common::xtask()
+            .args([
+                "reproduce",
+                "--config",
+                "configs/smoke.toml",
+                "--backend",
+                "cpu",
+            ])
+            .arg("--out")
+            .arg(out)
+            .args(extra),
     );
+    assert!(output.status.success(), "reproduce failed:\n{text}");
     output
 }
 

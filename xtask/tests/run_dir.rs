@@ -10,7 +10,6 @@ use actgaze_core::ExperimentConfig;
 use actgaze_core::lock::LOCK_FILE;
 
 mod common;
-use common::root;
 
 /// A process id that runs nowhere: above the kernel's maximum (`pid_max` is at most 2^22).
 const DEAD: u32 = 4_000_000_000;
@@ -23,9 +22,8 @@ fn scratch(name: &str) -> (PathBuf, PathBuf) {
 }
 
 fn xtask(args: &[&str], config: &Path, out: &Path) -> Command {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_xtask"));
-    cmd.current_dir(root())
-        .args(args)
+    let mut cmd = common::xtask();
+    cmd.args(args)
         .args(["--backend", "cpu", "--config"])
         .arg(config)
         .arg("--out")
@@ -36,13 +34,7 @@ fn xtask(args: &[&str], config: &Path, out: &Path) -> Command {
 fn train(extra: &[&str], config: &Path, out: &Path) -> (Output, String) {
     let mut args = vec!["train", "--stages", "1"];
     args.extend_from_slice(extra);
-    let output = xtask(&args, config, out).output().expect("xtask runs");
-    let text = format!(
-        "{}\n{}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
-    );
-    (output, text)
+    common::output(&mut xtask(&args, config, out))
 }
 
 /// Every file name in `dir`, sorted.
@@ -90,8 +82,7 @@ fn a_directory_another_job_holds_is_refused_by_train_and_eval_naming_its_lock() 
         "train into a held directory:\n{text}"
     );
     let (eval, eval_text) = {
-        let output = Command::new(env!("CARGO_BIN_EXE_xtask"))
-            .current_dir(root())
+        let output = common::xtask()
             .args(["eval", "--backend", "cpu", "--episodes", "1", "--run"])
             .arg(&run)
             .output()
@@ -231,9 +222,8 @@ fn an_evaluation_killed_part_way_leaves_nothing_the_next_one_trips_on() {
         String::from_utf8_lossy(&output.stderr)
     );
     let eval = |episodes: &str| {
-        let mut cmd = Command::new(env!("CARGO_BIN_EXE_xtask"));
-        cmd.current_dir(root())
-            .args(["eval", "--backend", "cpu", "--episodes", episodes, "--run"])
+        let mut cmd = common::xtask();
+        cmd.args(["eval", "--backend", "cpu", "--episodes", episodes, "--run"])
             .arg(&run);
         cmd
     };

@@ -22,7 +22,6 @@
 //! of the clean loss.
 
 use std::path::Path;
-use std::process::Command;
 use std::sync::{Mutex, OnceLock};
 
 use actgaze_core::Normalizer;
@@ -33,14 +32,13 @@ use actgaze_train::parallel::refine_grads;
 use actgaze_train::relevance::{InterventionSpec, estimate};
 use actgaze_train::stage2::{RelevanceBatch, gaze_loss_on, gaze_targets};
 use actgaze_vision::{init_device, to_run_device, to_vec};
-use burn::module::{Module, ModuleVisitor, Param, ParamId};
+use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 mod common;
-use common::root;
 /// The policy tests' configuration and synthetic frames: two 32-px views, a 3-wide state, a
 /// 2-wide action, chunks of 4.
 #[path = "../../actgaze-policy/tests/common/mod.rs"]
@@ -124,21 +122,21 @@ fn assert_close<const D: usize>(what: &str, wgpu: Tensor<D>, flex: Tensor<D>) {
     );
 }
 
-/// Every float parameter's gradient, by parameter id (absent where the loss does not reach).
+/// Every float parameter's gradient, in visiting order (none where the loss does not reach).
 struct Collect<'a> {
     grads: &'a GradientsParams,
-    out: Vec<(ParamId, Vec<f32>)>,
+    out: Vec<Vec<f32>>,
 }
 
 impl ModuleVisitor for Collect<'_> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         if let Some(g) = self.grads.get::<D>(param.id) {
-            self.out.push((param.id, to_vec(g)));
+            self.out.push(to_vec(g));
         }
     }
 }
 
-fn collect<M: Module>(module: &M, grads: &GradientsParams) -> Vec<(ParamId, Vec<f32>)> {
+fn collect<M: Module>(module: &M, grads: &GradientsParams) -> Vec<Vec<f32>> {
     let mut v = Collect { grads, out: vec![] };
     module.visit(&mut v);
     v.out
@@ -158,13 +156,13 @@ fn assert_grads_close<M: Module>(
     assert_eq!(a.len(), b.len(), "{what}: parameters with a gradient");
     assert!(!b.is_empty(), "{what}: no gradient at all");
     let sq = |v: &[f32]| v.iter().map(|y| f64::from(*y).powi(2)).sum::<f64>();
-    let global = b.iter().map(|(_, g)| sq(g)).sum::<f64>().sqrt();
+    let global = b.iter().map(|g| sq(g)).sum::<f64>().sqrt();
     assert!(global > 0.0, "{what}: the loss reaches no parameter");
     // A parameter's error relative to its own gradient, or to a thousandth of the whole
     // gradient where its own is smaller (a gradient that is zero in exact arithmetic, such as a
     // softmax logit's shared bias, is rounding noise on both backends).
     let mut worst = 0.0f64;
-    for ((_, ga), (_, gb)) in a.iter().zip(&b) {
+    for (ga, gb) in a.iter().zip(&b) {
         assert_eq!(ga.len(), gb.len(), "{what}: parameter order");
         let diff: Vec<f32> = ga.iter().zip(gb).map(|(x, y)| x - y).collect();
         let floor = (sq(gb).sqrt()).max(1e-3 * global);
@@ -447,19 +445,16 @@ fn checkpoints_move_between_wgpu_and_flex() {
 // --- The smoke preset end to end on wgpu ---
 
 fn train(backend: &str, config: &Path, out: &Path) {
-    let output = Command::new(env!("CARGO_BIN_EXE_xtask"))
-        .current_dir(root())
-        .args(["train", "--backend", backend, "--config"])
-        .arg(config)
-        .arg("--out")
-        .arg(out)
-        .output()
-        .expect("xtask runs");
+    let (output, text) = common::output(
+        common::xtask()
+            .args(["train", "--backend", backend, "--config"])
+            .arg(config)
+            .arg("--out")
+            .arg(out),
+    );
     assert!(
         output.status.success(),
-        "train --backend {backend} failed:\n{}\n{}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
+        "train --backend {backend} failed:\n{text}"
     );
 }
 

@@ -3,6 +3,7 @@
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
 
 use actgaze_core::ExperimentConfig;
 
@@ -12,6 +13,25 @@ pub fn root() -> PathBuf {
         .parent()
         .expect("xtask lies in the workspace")
         .to_path_buf()
+}
+
+/// `cargo xtask` as the tests run it: the test build's binary, in the workspace root.
+pub fn xtask() -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_xtask"));
+    cmd.current_dir(root());
+    cmd
+}
+
+/// Runs `cmd` to its end: its output, and its stdout and stderr as one text (for assertion
+/// messages and for what a command printed).
+pub fn output(cmd: &mut Command) -> (Output, String) {
+    let output = cmd.output().expect("xtask runs");
+    let text = format!(
+        "{}\n{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    (output, text)
 }
 
 /// A fresh, empty directory under the system's temporary directory, named for `name` and this
