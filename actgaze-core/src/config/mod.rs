@@ -1284,12 +1284,17 @@ impl Stage3Config {
     /// [`CoreError::Config`] with the dotted field path.
     pub fn validate(&self) -> Result<()> {
         self.optim.validate("stage3")?;
-        for task in TaskName::ALL {
-            let (lambda, field) = match self.tasks.get(task).lambda_align {
-                Some(l) => (l, format!("stage3.tasks.{task}.lambda_align")),
-                None => (self.lambda_align, "stage3.lambda_align".to_string()),
-            };
-            if !(lambda >= 0.0 && lambda.is_finite()) {
+        let weights = std::iter::once(("stage3.lambda_align".to_string(), Some(self.lambda_align)))
+            .chain(TaskName::ALL.into_iter().map(|task| {
+                (
+                    format!("stage3.tasks.{task}.lambda_align"),
+                    self.tasks.get(task).lambda_align,
+                )
+            }));
+        for (field, lambda) in weights {
+            if let Some(l) = lambda
+                && !(l >= 0.0 && l.is_finite())
+            {
                 return Err(CoreError::config(field, "must be a finite number >= 0"));
             }
         }
