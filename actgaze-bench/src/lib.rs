@@ -40,8 +40,6 @@ use actgaze_train::VIEWS;
 use actgaze_train::data::{DemoData, FrameRef, TrainBatch, task_tokenizer};
 use actgaze_train::error::Result;
 use actgaze_train::grads::clip_global_norm;
-use actgaze_train::parallel::refine_grads;
-use actgaze_train::policy_stage::Alignment;
 use actgaze_train::relevance::{
     EstimateOptions, InterventionSpec, Relevance, VariantPath, blurred_changes, blurred_views,
     estimate_with, masked_changes, sample_candidates, variant_losses,
@@ -49,6 +47,7 @@ use actgaze_train::relevance::{
 use actgaze_train::schedule::learning_rate;
 use actgaze_train::stage_loop::make_optimizer;
 use actgaze_train::stage2::{RelevanceBatch, gaze_loss};
+use actgaze_train::stage3::{Alignment, refine_grads};
 
 /// Episodes of the in-memory demonstration dataset of a [`Fixture`].
 pub const EPISODES: usize = 4;

@@ -1,13 +1,13 @@
 //! The two visual-grounding baselines of the paper's Table III, as optional parts of a
 //! [`crate::PolicyNet`]:
 //!
-//! - **CoT grounding** ([`CotGrounding`], ECoT / GraspVLA style): the network first predicts,
+//! - **CoT grounding** ([`CotGrounding`], [`cot_loss`]; ECoT / GraspVLA style): the network first predicts,
 //!   per view and per object named in the instruction, a bounding box and whether the object is
 //!   visible; the action expert is conditioned on that prediction through an embedding `e_b`
 //!   added to every action token (beside the state embedding `e_s`). In training the condition
 //!   is the label boxes (teacher forcing, [`BoxTargets`]); at inference it is the network's own
 //!   prediction ([`crate::PolicyNet::cache`]). Loss: `L_act + box_weight * L_box`.
-//! - **Implicit grounding** ([`CropDecoder`], ReconVLA style): an auxiliary decoder reconstructs
+//! - **Implicit grounding** ([`CropDecoder`], [`implicit_loss`]; ReconVLA style): an auxiliary decoder reconstructs
 //!   the crop of each named object's box from the policy's vision representation during
 //!   training only; the acting policy never calls it. Loss: `L_act + recon_weight * L_recon`.
 //!
@@ -28,6 +28,11 @@ use burn::module::{Module, Param};
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::{sigmoid, silu};
 use burn::tensor::{Device, Tensor, TensorData};
+
+use crate::error::{PolicyError, Result};
+use crate::flow::FlowSample;
+use crate::model::{LossOutput, PolicyNet};
+use crate::observation::Observation;
 
 /// Values per object and view in the expert's box condition: visible, cx, cy, w, h.
 pub const BOX_VALUES: usize = 5;
@@ -287,6 +292,59 @@ pub fn recon_loss(reconstruction: Tensor<4>, targets: &CropTargets) -> Tensor<1>
     diff.powf_scalar(2.0)
         .sum()
         .div_scalar((targets.count * p as f32).max(1.0))
+}
+
+/// CoT grounding's training losses: `L_act` with the expert conditioned on the label boxes
+/// (teacher forcing) and `L_box` of the network's own prediction against them. The acting path
+/// ([`crate::PolicyNet::loss`], the sampler) conditions on the prediction instead.
+///
+/// # Errors
+/// [`PolicyError::Config`] for a network without CoT grounding, shape errors.
+pub fn cot_loss(
+    net: &PolicyNet,
+    obs: &Observation,
+    flow: &FlowSample,
+    labels: &BoxTargets,
+) -> Result<(LossOutput, Tensor<1>)> {
+    let cot = net
+        .grounding
+        .as_ref()
+        .and_then(|g| g.cot.as_ref())
+        .ok_or_else(|| PolicyError::config("grounding", "the network has no CoT grounding"))?;
+    let prefix = net.prefix(obs)?;
+    net.check_flow(flow, prefix.batch_size())?;
+    let mut cache = net.expert.cache(&prefix);
+    let predicted = cot.predict(PolicyNet::grounding_features(&cache));
+    cache.box_embedding = Some(cot.embed(labels.condition()));
+    Ok((net.expert_loss(&cache, flow), box_loss(&predicted, labels)))
+}
+
+/// Implicit grounding's training losses: `L_act` (the acting path unchanged) and `L_recon` of
+/// the decoder's crops against `crops`.
+///
+/// # Errors
+/// [`PolicyError::Config`] for a network without the decoder, shape errors.
+pub fn implicit_loss(
+    net: &PolicyNet,
+    obs: &Observation,
+    flow: &FlowSample,
+    crops: &CropTargets,
+) -> Result<(LossOutput, Tensor<1>)> {
+    let decoder = net
+        .grounding
+        .as_ref()
+        .and_then(|g| g.recon.as_ref())
+        .ok_or_else(|| {
+            PolicyError::config("grounding", "the network has no reconstruction decoder")
+        })?;
+    let prefix = net.prefix(obs)?;
+    net.check_flow(flow, prefix.batch_size())?;
+    let cache = net.cache(&prefix);
+    let reconstruction = decoder.forward(PolicyNet::grounding_features(&cache));
+    Ok((
+        net.expert_loss(&cache, flow),
+        recon_loss(reconstruction, crops),
+    ))
 }
 
 /// The grounding part of a network.

@@ -8,9 +8,12 @@
 //!   prefix and to each other; the prefix never attends to actions, so the expert's per-layer
 //!   prefix keys/values and the state embedding are computed once per chunk ([`PrefixCache`]).
 //! - **Flow matching** ([`flow`]) in openpi's convention (t = 1 is noise) with explicit `t` and
-//!   `noise` ([`FlowSample`]); [`PolicyNet::loss`] returns per-sample losses and `alpha` (action
-//!   attention to vision tokens, differentiable), also from precomputed vision tokens
-//!   ([`PolicyNet::loss_from_tokens`]) for Stage II's counterfactual variants.
+//!   `noise` ([`FlowSample`]); [`PolicyNet::loss`], the one loss entry point, returns per-sample
+//!   losses and `alpha` (action attention to vision tokens, differentiable), from the images or
+//!   from a step of their encoding the caller holds ([`LossInput`]: cached vision tokens, a
+//!   prefix, the expert's prefix cache), as Stage II's counterfactual variants do.
+//! - **Grounding baselines** ([`grounding`], Table III): their parts of the network and their
+//!   own training losses ([`grounding::cot_loss`], [`grounding::implicit_loss`]).
 //! - **Sampler** ([`sampler`]): Euler from t = 1 to 0, prefix cached per chunk.
 //! - **Policy** ([`Policy`]): action queues, `reset`, `select_action`, normalization with
 //!   `actgaze_core::NormStats`; **checkpoints** ([`checkpoint`]): safetensors + JSON, atomic.
@@ -71,10 +74,10 @@ pub use error::{PolicyError, Result};
 pub use expert::{ExpertOutput, PrefixCache, ViewChange};
 pub use flow::{FlowSample, flow_loss, sample_noise, sample_time};
 pub use grounding::{
-    BoxPrediction, BoxTargets, CropTargets, GroundingKind, GroundingNetConfig, box_loss,
-    crop_pixels, recon_loss,
+    BoxPrediction, BoxTargets, CropTargets, GroundingKind, GroundingNetConfig, box_loss, cot_loss,
+    crop_pixels, implicit_loss, recon_loss,
 };
-pub use model::{FlopEstimate, ForwardOutput, LossOutput, PolicyNet};
+pub use model::{FlopEstimate, LossInput, LossOutput, PolicyNet};
 pub use observation::{Frame, LanguageTokens, Observation, TokenObservation, build_observation};
 pub use policy::{ActionQueue, ChunkPrediction, Policy};
 pub use prefix::{Prefix, PrefixLayout};

@@ -9,9 +9,7 @@ use crate::config::PolicyNetConfig;
 use crate::error::{PolicyError, Result};
 use crate::expert::{ActionExpert, ActionExpertConfig, ExpertOutput, PrefixCache, ViewChange};
 use crate::flow::{FlowSample, flow_loss};
-use crate::grounding::{
-    BoxTargets, CropTargets, Grounding, GroundingNetConfig, box_loss, recon_loss,
-};
+use crate::grounding::{Grounding, GroundingNetConfig};
 use crate::observation::{ExpectedDims, Observation, TokenObservation};
 use crate::prefix::{Prefix, PrefixEncoder, PrefixEncoderConfig};
 
@@ -23,6 +21,9 @@ pub struct LossOutput {
     /// `alpha` `[batch, views * 256]`: action-query attention to vision keys, averaged over heads,
     /// layers and queries, renormalized over vision tokens (rows sum to 1; differentiable).
     pub alpha: Tensor<2>,
+    /// The predicted velocity `v_theta` `[batch, chunk, action_dim]` (the prediction-change
+    /// relevance estimator compares it across variants).
+    pub velocity: Tensor<3>,
 }
 
 impl LossOutput {
@@ -32,18 +33,46 @@ impl LossOutput {
     }
 }
 
-/// Everything one training forward pass produces.
-#[derive(Debug, Clone)]
-pub struct ForwardOutput {
-    /// Loss and alpha.
-    pub loss: LossOutput,
-    /// Predicted velocity `[batch, chunk, action_dim]`.
-    pub velocity: Tensor<3>,
-    /// The prefix the expert attended to.
-    pub prefix: Prefix,
-    /// The ViT output `[batch, views * 256, d_vision]` (before any prefix layers), reusable
-    /// with [`PolicyNet::loss_from_tokens`].
-    pub vision_tokens: Tensor<3>,
+/// What a [`PolicyNet::loss`] pass starts from: the camera images, or a step of their encoding
+/// already done, the fast paths of the stages: a frozen ViT's cached vision tokens (Stage I with
+/// `stage1.freeze_vision`, Stage II's modulated tokens), an encoded prefix, or the expert's
+/// prefix cache (counterfactual variants that share one clean prefix).
+#[derive(Debug, Clone, Copy)]
+pub enum LossInput<'a> {
+    /// The observation's images: the ViT runs.
+    Images(&'a Observation),
+    /// Vision tokens in place of the images.
+    Tokens(&'a TokenObservation),
+    /// An encoded prefix ([`PolicyNet::prefix`], [`PolicyNet::prefix_from_tokens`]); the
+    /// expert's cache is built from it ([`PolicyNet::cache`]).
+    Prefix(&'a Prefix),
+    /// The expert's per-layer prefix keys and values ([`PolicyNet::cache`],
+    /// [`PolicyNet::variant_cache`]), used as given.
+    Cache(&'a PrefixCache),
+}
+
+impl<'a> From<&'a Observation> for LossInput<'a> {
+    fn from(obs: &'a Observation) -> Self {
+        LossInput::Images(obs)
+    }
+}
+
+impl<'a> From<&'a TokenObservation> for LossInput<'a> {
+    fn from(obs: &'a TokenObservation) -> Self {
+        LossInput::Tokens(obs)
+    }
+}
+
+impl<'a> From<&'a Prefix> for LossInput<'a> {
+    fn from(prefix: &'a Prefix) -> Self {
+        LossInput::Prefix(prefix)
+    }
+}
+
+impl<'a> From<&'a PrefixCache> for LossInput<'a> {
+    fn from(cache: &'a PrefixCache) -> Self {
+        LossInput::Cache(cache)
+    }
 }
 
 /// Estimated forward FLOPs of one sample (multiply-adds times two).
@@ -268,57 +297,6 @@ impl PolicyNet {
             .reshape([b, cache.vision_len, h * dk])
     }
 
-    /// CoT grounding's training losses: `L_act` with the expert conditioned on the label boxes
-    /// (teacher forcing) and `L_box` of the network's prediction against them.
-    ///
-    /// # Errors
-    /// [`PolicyError::Config`] for a network without CoT grounding, shape errors.
-    pub fn cot_loss(
-        &self,
-        obs: &Observation,
-        flow: &FlowSample,
-        labels: &BoxTargets,
-    ) -> Result<(LossOutput, Tensor<1>)> {
-        let cot = self
-            .grounding
-            .as_ref()
-            .and_then(|g| g.cot.as_ref())
-            .ok_or_else(|| PolicyError::config("grounding", "the network has no CoT grounding"))?;
-        let prefix = self.prefix(obs)?;
-        flow.check(self.chunk, self.action_dim, prefix.batch_size())?;
-        let mut cache = self.expert.cache(&prefix);
-        let predicted = cot.predict(Self::grounding_features(&cache));
-        cache.box_embedding = Some(cot.embed(labels.condition()));
-        let (loss, _) = self.loss_and_velocity(&cache, flow)?;
-        Ok((loss, box_loss(&predicted, labels)))
-    }
-
-    /// Implicit grounding's training losses: `L_act` (the acting path unchanged) and `L_recon`
-    /// of the decoder's crops against `crops`.
-    ///
-    /// # Errors
-    /// [`PolicyError::Config`] for a network without the decoder, shape errors.
-    pub fn implicit_loss(
-        &self,
-        obs: &Observation,
-        flow: &FlowSample,
-        crops: &CropTargets,
-    ) -> Result<(LossOutput, Tensor<1>)> {
-        let decoder = self
-            .grounding
-            .as_ref()
-            .and_then(|g| g.recon.as_ref())
-            .ok_or_else(|| {
-                PolicyError::config("grounding", "the network has no reconstruction decoder")
-            })?;
-        let prefix = self.prefix(obs)?;
-        flow.check(self.chunk, self.action_dim, prefix.batch_size())?;
-        let cache = self.cache(&prefix);
-        let reconstruction = decoder.forward(Self::grounding_features(&cache));
-        let (loss, _) = self.loss_and_velocity(&cache, flow)?;
-        Ok((loss, recon_loss(reconstruction, crops)))
-    }
-
     /// One expert evaluation.
     ///
     /// # Shapes
@@ -345,65 +323,6 @@ impl PolicyNet {
             return Err(PolicyError::shape("t", format!("[{b}]"), t.dims()));
         }
         Ok(self.expert.forward(cache, x_t, t))
-    }
-
-    /// The flow-matching loss given an encoded prefix (the common tail of every loss variant).
-    ///
-    /// # Shapes
-    /// - output per-sample loss `[batch]`, alpha `[batch, views * 256]`, velocity
-    ///   `[batch, chunk, action_dim]`
-    ///
-    /// # Errors
-    /// [`PolicyError::Shape`] when `flow` does not match the prefix batch and the network.
-    pub fn loss_from_prefix(
-        &self,
-        prefix: &Prefix,
-        flow: &FlowSample,
-    ) -> Result<(LossOutput, Tensor<3>)> {
-        flow.check(self.chunk, self.action_dim, prefix.batch_size())?;
-        self.loss_and_velocity(&self.cache(prefix), flow)
-    }
-
-    fn loss_and_velocity(
-        &self,
-        cache: &PrefixCache,
-        flow: &FlowSample,
-    ) -> Result<(LossOutput, Tensor<3>)> {
-        let out = self
-            .expert
-            .forward(cache, flow.noisy_actions(), flow.t.clone());
-        let per_sample = flow_loss(out.velocity.clone(), flow.target_velocity());
-        Ok((
-            LossOutput {
-                per_sample,
-                alpha: out.alpha,
-            },
-            out.velocity,
-        ))
-    }
-
-    /// The flow-matching loss given the expert's prefix cache (from [`PolicyNet::cache`] or
-    /// [`PolicyNet::variant_cache`]).
-    ///
-    /// # Errors
-    /// [`PolicyError::Shape`] when `flow` does not match the cache's batch and the network.
-    pub fn loss_from_cache(&self, cache: &PrefixCache, flow: &FlowSample) -> Result<LossOutput> {
-        flow.check(self.chunk, self.action_dim, cache.batch_size())?;
-        Ok(self.loss_and_velocity(cache, flow)?.0)
-    }
-
-    /// [`PolicyNet::loss_from_cache`] with the predicted velocity `[batch, chunk, action_dim]`
-    /// (for the prediction-change relevance estimator).
-    ///
-    /// # Errors
-    /// [`PolicyError::Shape`] when `flow` does not match the cache's batch and the network.
-    pub fn loss_and_velocity_from_cache(
-        &self,
-        cache: &PrefixCache,
-        flow: &FlowSample,
-    ) -> Result<(LossOutput, Tensor<3>)> {
-        flow.check(self.chunk, self.action_dim, cache.batch_size())?;
-        self.loss_and_velocity(cache, flow)
     }
 
     /// Whether the expert's prefix keys and values are token-local, a function of each prefix
@@ -454,65 +373,55 @@ impl PolicyNet {
         Ok(self.expert.variant_cache(&self.cache(clean), changes))
     }
 
-    /// The full training forward pass from images.
-    ///
-    /// # Errors
-    /// [`PolicyError::Shape`] for mismatched inputs.
-    pub fn forward(&self, obs: &Observation, flow: &FlowSample) -> Result<ForwardOutput> {
-        self.dims().check_observation(obs)?;
-        let vision_tokens = self.encode_vision(obs.images.clone())?;
-        let prefix =
-            self.prefix
-                .forward(vision_tokens.clone(), obs.state.clone(), &obs.language)?;
-        let (loss, velocity) = self.loss_from_prefix(&prefix, flow)?;
-        Ok(ForwardOutput {
-            loss,
-            velocity,
-            prefix,
-            vision_tokens,
-        })
-    }
-
-    /// `L_act` per sample and `alpha`, from images.
+    /// The flow-matching action loss `L_act` per sample and the action-to-vision attention
+    /// `alpha` of the same pass, from `input`: the images, or a step of their encoding that the
+    /// caller already holds ([`LossInput`]; every path gives the same numbers up to float
+    /// rounding).
     ///
     /// # Shapes
-    /// - `obs.images`: `[batch, views, 3, height, width]`; `flow`: see [`FlowSample`]
-    /// - output per-sample loss `[batch]`, alpha `[batch, views * 256]`
+    /// - `Images`: `obs.images` `[batch, views, 3, height, width]`; `Tokens`: `vision_tokens`
+    ///   `[batch, views * 256, d_vision]`; `flow`: see [`FlowSample`]
+    /// - output per-sample loss `[batch]`, alpha `[batch, views * 256]`, velocity
+    ///   `[batch, chunk, action_dim]`
     ///
     /// # Errors
-    /// [`PolicyError::Shape`] for mismatched inputs.
-    pub fn loss(&self, obs: &Observation, flow: &FlowSample) -> Result<LossOutput> {
-        Ok(self.forward(obs, flow)?.loss)
-    }
-
-    /// Like [`PolicyNet::loss`], also returning the vision tokens `[batch, views * 256, d_vision]`
-    /// so that intervention variants can reuse the views they do not touch.
-    ///
-    /// # Errors
-    /// [`PolicyError::Shape`] for mismatched inputs.
-    pub fn loss_with_tokens(
+    /// [`PolicyError::Shape`] when the input or `flow` does not match the network.
+    pub fn loss<'a>(
         &self,
-        obs: &Observation,
-        flow: &FlowSample,
-    ) -> Result<(LossOutput, Tensor<3>)> {
-        let out = self.forward(obs, flow)?;
-        Ok((out.loss, out.vision_tokens))
-    }
-
-    /// `L_act` per sample and `alpha` from precomputed vision tokens.
-    ///
-    /// # Shapes
-    /// - `obs.vision_tokens`: `[batch, views * 256, d_vision]`
-    /// - output per-sample loss `[batch]`, alpha `[batch, views * 256]`
-    ///
-    /// # Errors
-    /// [`PolicyError::Shape`] for mismatched inputs.
-    pub fn loss_from_tokens(
-        &self,
-        obs: &TokenObservation,
+        input: impl Into<LossInput<'a>>,
         flow: &FlowSample,
     ) -> Result<LossOutput> {
-        let prefix = self.prefix_from_tokens(obs)?;
-        Ok(self.loss_from_prefix(&prefix, flow)?.0)
+        match input.into() {
+            LossInput::Images(obs) => self.loss_from_prefix(&self.prefix(obs)?, flow),
+            LossInput::Tokens(obs) => self.loss_from_prefix(&self.prefix_from_tokens(obs)?, flow),
+            LossInput::Prefix(prefix) => self.loss_from_prefix(prefix, flow),
+            LossInput::Cache(cache) => {
+                flow.check(self.chunk, self.action_dim, cache.batch_size())?;
+                Ok(self.expert_loss(cache, flow))
+            }
+        }
+    }
+
+    fn loss_from_prefix(&self, prefix: &Prefix, flow: &FlowSample) -> Result<LossOutput> {
+        flow.check(self.chunk, self.action_dim, prefix.batch_size())?;
+        Ok(self.expert_loss(&self.cache(prefix), flow))
+    }
+
+    /// `L_act`, `alpha` and the velocity of one expert pass on `cache` at `flow`'s draw (the
+    /// common tail of every loss path; `flow` already checked against the cache).
+    pub(crate) fn expert_loss(&self, cache: &PrefixCache, flow: &FlowSample) -> LossOutput {
+        let out = self
+            .expert
+            .forward(cache, flow.noisy_actions(), flow.t.clone());
+        LossOutput {
+            per_sample: flow_loss(out.velocity.clone(), flow.target_velocity()),
+            alpha: out.alpha,
+            velocity: out.velocity,
+        }
+    }
+
+    /// The batch size and shapes of `flow` against the network, for a pass over `batch` frames.
+    pub(crate) fn check_flow(&self, flow: &FlowSample, batch: usize) -> Result<()> {
+        flow.check(self.chunk, self.action_dim, batch)
     }
 }

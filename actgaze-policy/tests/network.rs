@@ -79,23 +79,31 @@ fn action_inputs_leave_the_prefix_unchanged() {
     let device = Device::flex();
     let net = config(1).init(&device).expect("valid config");
     let obs = Frames::random(2, 8).observation(&device);
-    let a = net.forward(&obs, &flow(2, 9, &device)).expect("forward");
-    let b = net.forward(&obs, &flow(2, 10, &device)).expect("forward");
-    assert_eq!(
-        max_abs_diff(a.prefix.tokens.clone(), b.prefix.tokens.clone()),
-        0.0
-    );
+    let prefix = net.prefix(&obs).expect("prefix");
+    let (f9, f10) = (flow(2, 9, &device), flow(2, 10, &device));
+    let a = net.loss(&prefix, &f9).expect("loss");
+    let b = net.loss(&prefix, &f10).expect("loss");
     assert!(
         max_abs_diff(a.velocity.clone(), b.velocity) > 1e-4,
         "the expert must see the action inputs"
     );
+    // From the images, the same pass as from the prefix: the prefix does not see the actions.
+    let from_images = net.loss(&obs, &f9).expect("loss");
+    assert_eq!(max_abs_diff(from_images.velocity, a.velocity), 0.0);
+    assert_eq!(
+        max_abs_diff(from_images.per_sample, a.per_sample.clone()),
+        0.0
+    );
     // The cached prefix keys/values are those of the prefix alone.
-    let cache = net.cache(&net.prefix(&obs).expect("prefix"));
-    let again = net.cache(&a.prefix);
+    let cache = net.cache(&prefix);
+    let again = net.cache(&net.prefix(&obs).expect("prefix"));
     for (x, y) in cache.layers.iter().zip(&again.layers) {
         assert_eq!(max_abs_diff(x.key_t.clone(), y.key_t.clone()), 0.0);
         assert_eq!(max_abs_diff(x.value.clone(), y.value.clone()), 0.0);
     }
+    // The expert's cache as the input is the prefix's pass.
+    let from_cache = net.loss(&cache, &f9).expect("loss");
+    assert_eq!(max_abs_diff(from_cache.per_sample, a.per_sample), 0.0);
 }
 
 #[test]
@@ -145,10 +153,9 @@ fn loss_from_precomputed_tokens_equals_loss_from_images() {
         let net = config(prefix_layers).init(&device).expect("valid config");
         let obs = Frames::random(2, 15).observation(&device);
         let f = flow(2, 16, &device);
-        let (from_images, tokens) = net.loss_with_tokens(&obs, &f).expect("loss");
-        let from_tokens = net
-            .loss_from_tokens(&obs.with_tokens(tokens), &f)
-            .expect("loss");
+        let from_images = net.loss(&obs, &f).expect("loss");
+        let tokens = net.encode_vision(obs.images.clone()).expect("encodes");
+        let from_tokens = net.loss(&obs.with_tokens(tokens), &f).expect("loss");
         assert!(max_abs_diff(from_images.per_sample, from_tokens.per_sample) < 1e-6);
         assert!(max_abs_diff(from_images.alpha, from_tokens.alpha) < 1e-7);
     }
@@ -169,7 +176,7 @@ fn recomputing_one_view_matches_a_full_pass_on_the_intervened_images() {
         .repeat_dim(0, 2);
     let spliced = splice_view(clean_tokens, 0, masked_tokens).expect("splices");
     let via_tokens = net
-        .loss_from_tokens(
+        .loss(
             &TokenObservation {
                 vision_tokens: spliced,
                 state: obs.state.clone(),
@@ -257,8 +264,8 @@ fn variant_caches_equal_the_caches_of_the_spliced_prefixes() {
         "the frames' states differ, so a wrong order would show"
     );
     let f = flow(b, 23, &device).repeat_batch(n);
-    let from_cache = net.loss_from_cache(&spliced, &f).expect("loss");
-    let from_tokens = net.loss_from_tokens(&stacked, &f).expect("loss");
+    let from_cache = net.loss(&spliced, &f).expect("loss");
+    let from_tokens = net.loss(&stacked, &f).expect("loss");
     assert!(max_abs_diff(from_cache.per_sample.clone(), from_tokens.per_sample) < 1e-6);
     assert!(max_abs_diff(from_cache.alpha, from_tokens.alpha) < 1e-7);
     let per = to_vec(from_cache.per_sample);

@@ -254,7 +254,7 @@ fn train(
         for c in val_frames.chunks(64) {
             let obs = token_obs(&rows_of(c), &state_norm, &lang_eval, &net_cfg, device);
             let flow = FlowSample::draw(chunk(c, device), &cfg.policy, &mut vrng)?;
-            let l = net.loss_from_tokens(&obs, &flow)?;
+            let l = net.loss(&obs, &flow)?;
             total += l
                 .per_sample
                 .try_into_vec_as::<f32>()
@@ -277,7 +277,7 @@ fn train(
             &train_device,
         );
         let flow = FlowSample::draw(chunk(&frames, &train_device), &cfg.policy, &mut rng)?;
-        let loss = net.loss_from_tokens(&obs, &flow)?.mean();
+        let loss = net.loss(&obs, &flow)?.mean();
         let value = loss.clone().try_into_vec_as::<f32>().expect("f32 loss")[0];
         let grads = GradientsParams::from_grads(loss.backward(), &net);
         let (grads, _) = clip_global_norm(&net, grads, optim_cfg.grad_clip);

@@ -245,7 +245,7 @@ impl GroundingMethod {
                 } else {
                     t.slice(start, len, n)
                 };
-                net.cot_loss(&o, &f, &t)?
+                actgaze_policy::cot_loss(net, &o, &f, &t)?
             }
             Targets::Crops(t) => {
                 let t = if whole {
@@ -253,7 +253,7 @@ impl GroundingMethod {
                 } else {
                     t.slice(start, len, n)
                 };
-                net.implicit_loss(&o, &f, &t)?
+                actgaze_policy::implicit_loss(net, &o, &f, &t)?
             }
         };
         Ok(vec![(1.0, act.mean()), (self.weight, aux)])

@@ -39,11 +39,11 @@ use crate::context::TrainContext;
 use crate::error::{Result, TrainError};
 use crate::metrics::MetricLine;
 use crate::parallel::ScalarF32;
-use crate::parallel::refine_grads;
 use crate::policy_stage::{PolicyInit, policy_contents, start_policy, validation_loss};
 use crate::relevance::InterventionSpec;
 use crate::stage_loop::{Begin, Method, StepAt, StepOutput, Trainee, Validated};
 use crate::stage2::{gaze_loss, intervention_spec, relevance_batch, start_head};
+use crate::stage3::refine_grads;
 use crate::state::{GazeSaver, PolicySaver, TrainerState};
 
 pub use actgaze_core::stage::{JOINT, JOINT_GAZE};

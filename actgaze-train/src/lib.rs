@@ -7,10 +7,12 @@
 //!   NaN stop, summary); each training method is a [`stage_loop::Method`] with its own step.
 //! - [`recipe`]: which stages a run trains, from which checkpoints, in what order.
 //! - [`pretrain`]: perception pretraining of the ViT before Stage I.
-//! - [`policy_stage`]: the policy steps — Stage I with the `eps_act` stopping rule, the base
-//!   continuation, and Stage III with the alignment term and PCGrad ([`pcgrad`]).
-//! - [`relevance`], [`stage2`]: counterfactual relevance and the gaze-head distillation (and
-//!   the action-only ablation of Stage II).
+//! - [`policy_stage`]: the policy stages' step — Stage I with the `eps_act` stopping rule, the
+//!   base continuation, and Stage III.
+//! - [`relevance`] (eq. 2, `r_t(S)`), [`stage2`] (eq. 3, the gaze-head distillation, and the
+//!   action-only ablation of Stage II).
+//! - [`stage3`] (eq. 4): the refinement objective `L_act + lambda_align ||alpha - g_hat||^2`,
+//!   its guidance `g_hat` and its PCGrad gradient ([`pcgrad`]).
 //! - [`joint`]: the "without staged training" ablation (head and policy trained together).
 //! - [`parallel`]: micro-batches of the policy steps, run on OS threads and summed in a fixed
 //!   order (the same gradient as the whole batch, whatever the thread count).
@@ -54,6 +56,7 @@ pub mod recipe;
 pub mod relevance;
 pub mod schedule;
 pub mod stage2;
+pub mod stage3;
 pub mod stage_loop;
 pub mod state;
 pub mod teacher;

@@ -1,5 +1,6 @@
 //! Micro-batched training steps (perception pretraining: [`mean_loss_grads`]; Stage I and the
-//! base continuation: [`action_grads`]; Stage III and the joint ablation: [`refine_grads`]). A
+//! base continuation: [`action_grads`]; Stage III and the joint ablation:
+//! [`crate::stage3::refine_grads`], on the same machinery). A
 //! batch is split into `shards` contiguous micro-batches; each one's forward and backward pass
 //! runs on one of [`threads`] OS threads (micro-batch `i` on thread `i % threads`), and the
 //! micro-batch gradients are then summed in shard order on the calling thread. Each shard's
@@ -17,7 +18,6 @@
 
 use std::sync::Mutex;
 
-use actgaze_gaze::alignment_loss;
 use actgaze_policy::{
     FlowSample, LanguageTokens, LossOutput, Observation, PolicyNet, TokenObservation,
 };
@@ -27,7 +27,6 @@ use burn::tensor::Tensor;
 
 use crate::error::Result;
 use crate::grads::combine;
-use crate::pcgrad::pcgrad;
 
 /// The `[start, start + len)` slice of an observation and its flow draw.
 pub fn slice(
@@ -100,7 +99,7 @@ impl StepInput for TokenObservation {
     }
 
     fn loss(&self, net: &PolicyNet, flow: &FlowSample) -> Result<LossOutput> {
-        Ok(net.loss_from_tokens(self, flow)?)
+        Ok(net.loss(self, flow)?)
     }
 }
 
@@ -288,7 +287,7 @@ pub(crate) fn run_parts<T: Send>(
 /// with a forward's graph merge on another (a lock-order inversion between its graph locator
 /// and graph state locks, seen in gdb). Gradients are keyed by `ParamId`, so they apply to
 /// `net` unchanged.
-fn own_leaves<M: Module>(net: &M) -> M {
+pub(crate) fn own_leaves<M: Module>(net: &M) -> M {
     struct OwnLeaves;
     impl ModuleMapper for OwnLeaves {
         fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
@@ -303,7 +302,7 @@ fn own_leaves<M: Module>(net: &M) -> M {
 }
 
 /// `acc + g`, in that order.
-fn sum<M: Module>(
+pub(crate) fn sum<M: Module>(
     net: &M,
     acc: Option<GradientsParams>,
     g: GradientsParams,
@@ -311,102 +310,6 @@ fn sum<M: Module>(
     Some(match acc {
         None => g,
         Some(acc) => combine(net, acc, 1.0, g, 1.0),
-    })
-}
-
-/// One Stage III gradient and its loss values.
-pub struct AlignStep {
-    /// The combined gradient.
-    pub grads: GradientsParams,
-    /// `L_act` of the batch.
-    pub act: f32,
-    /// `lambda * L_align` of the batch.
-    pub align: f32,
-    /// Cosine of the two terms' gradients (PCGrad only).
-    pub cosine: Option<f64>,
-}
-
-/// One Stage III gradient, `L_act + lambda * L_align` over `shards` micro-batches: by the
-/// backward of the plain sum, or with PCGrad from the two terms' batch gradients, each summed
-/// over the micro-batches first and then combined by [`pcgrad`] (so the projection sees the
-/// same batch gradients as without micro-batches). PCGrad takes two forward/backward passes
-/// per micro-batch: burn cannot backward one graph twice.
-///
-/// # Shapes
-/// - `g_hat`: `[batch, views * 256]`, a constant
-///
-/// # Errors
-/// Policy and gaze shape errors.
-pub fn refine_grads(
-    net: &PolicyNet,
-    obs: &impl StepInput,
-    flow: &FlowSample,
-    g_hat: Tensor<2>,
-    lambda: f32,
-    use_pcgrad: bool,
-    shards: usize,
-) -> Result<AlignStep> {
-    let batch = flow.batch_size();
-    let parts = bounds(batch, shards);
-    // Per shard: (gradient of L_act or of the plain sum, gradient of L_align with PCGrad, values).
-    let per_shard = run_parts(&parts, |start, len| {
-        let local = own_leaves(net);
-        let net = &local;
-        let (o, f, g) = if parts.len() == 1 {
-            (obs.clone(), flow.clone(), g_hat.clone())
-        } else {
-            (
-                obs.part(start, len),
-                slice_flow(flow, start, len),
-                g_hat.clone().narrow(0, start, len),
-            )
-        };
-        let scale = len as f32 / batch as f32;
-        let terms = || -> Result<(Tensor<1>, Tensor<1>)> {
-            let out = o.loss(net, &f)?;
-            let l_act = out.per_sample.mean().mul_scalar(scale);
-            let l_align = alignment_loss(out.alpha, g.clone())?
-                .mean()
-                .mul_scalar(lambda * scale);
-            Ok((l_act, l_align))
-        };
-        let (l_act, l_align) = terms()?;
-        let values = (
-            l_act.clone().into_scalar_f32(),
-            l_align.clone().into_scalar_f32(),
-        );
-        if !use_pcgrad {
-            let g_sum = GradientsParams::from_grads((l_act + l_align).backward(), net);
-            return Ok((g_sum, None, values));
-        }
-        let g_act = GradientsParams::from_grads(l_act.backward(), net);
-        drop(l_align);
-        let (_, l_align) = terms()?;
-        let g_align = GradientsParams::from_grads(l_align.backward(), net);
-        Ok((g_act, Some(g_align), values))
-    })?;
-    let (mut g_first, mut g_align) = (None, None);
-    let (mut act, mut align) = (0.0f32, 0.0f32);
-    for (first, second, (a, l)) in per_shard {
-        act += a;
-        align += l;
-        g_first = sum(net, g_first, first);
-        if let Some(second) = second {
-            g_align = sum(net, g_align, second);
-        }
-    }
-    let first = g_first.unwrap_or_default();
-    let (grads, cosine) = if use_pcgrad {
-        let (grads, stats) = pcgrad(net, first, g_align.unwrap_or_default());
-        (grads, Some(stats.cosine()))
-    } else {
-        (first, None)
-    };
-    Ok(AlignStep {
-        grads,
-        act,
-        align,
-        cosine,
     })
 }
 

@@ -5,13 +5,9 @@
 //! - **Base continuation** (`base`): Stage I's policy trained further with `L_act` alone, with
 //!   Stage III's optimizer settings and step count, so base and ActGaze see the same number of
 //!   optimization steps (the paper's fair-comparison protocol).
-//! - **Stage III** (`stage3`, gaze-to-action refinement, eq. 4 of the paper):
-//!   the policy re-initialized from Stage I, trained with
-//!   `L_refine = L_act + lambda_align * ||alpha - g_hat||^2`, where `g_hat` is the frozen gaze
-//!   head's map on the frozen Stage I policy's vision tokens and `alpha` the refined policy's
-//!   action-to-vision attention, both normalized over all valid patches; with PCGrad on, the two
-//!   terms' gradients come from two forward/backward passes (burn has no `retain_graph`) and
-//!   are combined by [`crate::pcgrad::pcgrad`].
+//! - **Stage III** (`stage3`, gaze-to-action refinement, eq. 4 of the paper): the policy
+//!   re-initialized from Stage I, trained on the objective of [`crate::stage3`] (its guidance
+//!   [`Alignment`] and its gradient [`refine_grads`]).
 //!
 //! One step: draw `(t, noise)` for the loop's frames, losses, backward, global-norm clip, AdamW
 //! with warm-up + cosine learning rate. A non-finite loss stops the run with the step and the
@@ -22,22 +18,21 @@ use std::sync::Mutex;
 use actgaze_core::Stage;
 use actgaze_core::config::OptimConfig;
 use actgaze_core::sgt::{MIN_PATCH_COVERAGE, boxes_to_patch_mask, frame_alignment};
-use actgaze_gaze::{GazeHead, GazeInput};
 use actgaze_policy::{
-    CheckpointContents, FlowSample, LanguageTokens, Observation, PolicyNet, PolicyNetConfig,
-    TokenObservation,
+    CheckpointContents, FlowSample, Observation, PolicyNet, PolicyNetConfig, TokenObservation,
 };
 use burn::module::Module;
 use burn::optim::GradientsParams;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::context::TrainContext;
 use crate::error::Result;
 use crate::metrics::MetricLine;
-use crate::parallel::{StepInput, refine_grads};
+use crate::parallel::StepInput;
 use crate::stage_loop::{Begin, Method, StepAt, StepOutput, Trainee, Validated, make_optimizer};
+use crate::stage3::{Alignment, refine_grads};
 use crate::state::{PolicySaver, TrainerState, start_or_resume};
 use crate::token_cache::{SharedTokenCache, TokenCache, lock};
 
@@ -179,75 +174,6 @@ pub fn policy_contents(ctx: &TrainContext, config: &PolicyNetConfig) -> Checkpoi
         tokenizer: ctx.data.tokenizer.clone(),
         norm: ctx.data.norm.clone(),
         extra: Default::default(),
-    }
-}
-
-/// The gaze guidance of Stage III.
-pub struct Alignment {
-    /// The frozen gaze head (inference device).
-    pub head: GazeHead,
-    /// The frozen Stage I policy whose vision tokens and context the head reads (inference).
-    pub frozen: PolicyNet,
-    /// The weight on `||alpha - g_hat||^2`: `lambda_align`, scaled by `[stage3] alignment`
-    /// ([`actgaze_core::config::Stage3Config::align_weight`]).
-    pub lambda: f32,
-    /// Combine the two gradients with PCGrad (else: backward of the weighted sum).
-    pub pcgrad: bool,
-}
-
-impl Alignment {
-    /// Stage III's guidance of a run: the saved gaze head `head`, the saved policy `frozen`
-    /// whose tokens it reads, and `[stage3]`'s `lambda_align` and `pcgrad`.
-    ///
-    /// # Errors
-    /// Checkpoint errors naming the file.
-    pub fn load(ctx: &TrainContext, head: &str, frozen: &str) -> Result<Alignment> {
-        Ok(Alignment {
-            head: actgaze_gaze::load_gaze_head(
-                &ctx.run.checkpoint(head),
-                &ctx.run.checkpoint_meta(head),
-                &ctx.device,
-            )?
-            .0,
-            frozen: ctx.load_policy(frozen, &ctx.device)?,
-            lambda: ctx
-                .cfg
-                .stage3
-                .align_weight(ctx.cfg.task, crate::VIEWS * actgaze_core::PATCHES_PER_VIEW),
-            pcgrad: ctx.cfg.stage3.pcgrad,
-        })
-    }
-
-    /// `g_hat` `[B, V * 256]` of a training batch, computed on the inference device and returned
-    /// as a constant on `device`. `tokens` are the frozen policy's vision tokens of `obs` on the
-    /// inference device when the caller has them (a run's token cache); `None` encodes the
-    /// images.
-    ///
-    /// # Errors
-    /// Policy and gaze errors.
-    pub fn g_hat(
-        &self,
-        obs: &Observation,
-        tokens: Option<Tensor<3>>,
-        device: &Device,
-    ) -> Result<Tensor<2>> {
-        let tokens = match tokens {
-            Some(t) => t,
-            None => self
-                .frozen
-                .encode_vision(obs.images.clone().without_autodiff())?,
-        };
-        let inner = TokenObservation {
-            vision_tokens: tokens.clone(),
-            state: obs.state.clone().without_autodiff(),
-            language: LanguageTokens {
-                ids: obs.language.ids.clone().without_autodiff(),
-                padding: obs.language.padding.clone().without_autodiff(),
-            },
-        };
-        let context = self.frozen.prefix_from_tokens(&inner)?.context();
-        let g = self.head.forward(GazeInput::new(tokens, context))?.g_hat;
-        Ok(g.to_device(device).detach())
     }
 }
 

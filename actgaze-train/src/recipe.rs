@@ -14,10 +14,11 @@ use crate::context::TrainContext;
 use crate::error::Result;
 use crate::grounding::GroundingMethod;
 use crate::joint::JointMethod;
-use crate::policy_stage::{Alignment, PolicyMethod};
+use crate::policy_stage::PolicyMethod;
 use crate::pretrain::{pretrain_encoder, stage1_init};
 use crate::stage_loop::{StageSummary, run, summary_of};
 use crate::stage2::GazeMethod;
+use crate::stage3::Alignment;
 
 /// A part of the paper's pipeline, as `cargo xtask train --stages` names them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]

@@ -265,12 +265,12 @@ pub fn variant_losses(
     let n = 1 + changes.len();
     let tokens = obs.with_tokens(clean_tokens.clone());
     let mut losses = vec![0.0f32; n * b];
-    let mut add = |(out, velocity): (actgaze_policy::LossOutput, Tensor<3>)| {
+    let mut add = |out: actgaze_policy::LossOutput| {
         let per = match estimator {
             RelevanceEstimator::LossDifference => out.per_sample,
             RelevanceEstimator::PredictionChange => {
-                let [_, h, a] = velocity.dims();
-                let v = velocity.reshape([n, b, h * a]);
+                let [_, h, a] = out.velocity.dims();
+                let v = out.velocity.reshape([n, b, h * a]);
                 let clean = v.clone().narrow(0, 0, 1);
                 (v - clean).square().mean_dim(2).reshape([n * b])
             }
@@ -283,7 +283,7 @@ pub fn variant_losses(
         VariantPath::SplicedKeys => {
             let cache = net.variant_cache(&net.prefix_from_tokens(&tokens)?, changes)?;
             for flow in flows {
-                add(net.loss_and_velocity_from_cache(&cache, &flow.repeat_batch(n))?);
+                add(net.loss(&cache, &flow.repeat_batch(n))?);
             }
         }
         VariantPath::FullPrefix => {
@@ -298,7 +298,7 @@ pub fn variant_losses(
             }
             let prefix = net.prefix_from_tokens(&stack(obs, variants))?;
             for flow in flows {
-                add(net.loss_from_prefix(&prefix, &flow.repeat_batch(n))?);
+                add(net.loss(&prefix, &flow.repeat_batch(n))?);
             }
         }
     }

@@ -250,9 +250,7 @@ fn action_only_loss(
     let g_hat = head.forward(GazeInput::new(tokens.clone(), context))?.g_hat;
     let entropy = normalized_entropy(g_hat.clone());
     let modulated = actgaze_gaze::modulate_tokens(tokens, g_hat, None)?;
-    let loss = loss_policy
-        .loss_from_tokens(&obs.with_tokens(modulated), flow)?
-        .mean();
+    let loss = loss_policy.loss(&obs.with_tokens(modulated), flow)?.mean();
     Ok((loss, entropy))
 }
 

@@ -119,7 +119,8 @@ fn each_baseline_trains_from_stage1_and_its_grounding_loss_falls() {
                 // both run and differ.
                 let set = box_labels(&ctx, BoxLabels::Oracle).expect("labels");
                 let labels = box_targets(&set, &batch_frames, &device);
-                let (forced, box_loss) = net.cot_loss(&batch.obs, &flow, &labels).expect("runs");
+                let (forced, box_loss) =
+                    actgaze_policy::cot_loss(&net, &batch.obs, &flow, &labels).expect("runs");
                 assert!(to_vec(box_loss)[0].is_finite());
                 let (a, b) = (to_vec(out.per_sample), to_vec(forced.per_sample));
                 assert!(a.iter().zip(&b).any(|(x, y)| (x - y).abs() > 1e-7));

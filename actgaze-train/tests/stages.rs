@@ -590,7 +590,7 @@ fn sharded_refinement_gradients_equal_the_full_batch_ones() {
         let norm = dot(&net, expected, expected);
         assert!(norm > 0.0);
         for shards in [1, 2, 3, 7] {
-            let s = actgaze_train::parallel::refine_grads(
+            let s = actgaze_train::stage3::refine_grads(
                 &net,
                 &b.obs,
                 &flow,
@@ -662,7 +662,7 @@ fn micro_batch_gradients_do_not_depend_on_the_thread_count() {
         exact(&g1, &g2);
         let refine = |pool: &rayon::ThreadPool| {
             pool.install(|| {
-                actgaze_train::parallel::refine_grads(
+                actgaze_train::stage3::refine_grads(
                     &net,
                     &b.obs,
                     &flow,
