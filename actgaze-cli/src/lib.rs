@@ -10,7 +10,10 @@
 //! `anyhow`.
 
 pub mod backend;
+pub mod logging;
 pub mod reproduce;
+
+pub use logging::init_logging;
 
 use std::path::{Path, PathBuf};
 

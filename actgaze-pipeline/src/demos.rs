@@ -58,7 +58,7 @@ pub fn demos(
     let mut data = Dataset::generate(task, episodes, seed, &cfg.sim, cfg.data.norm)?;
     data.episodes_per_shard = cfg.data.episodes_per_shard;
     let manifest = data.write(out)?;
-    println!(
+    tracing::info!(
         "wrote {} ({} episodes, {} frames, {} shards) in {:.1} s",
         out.display(),
         data.episodes.len(),
@@ -104,7 +104,7 @@ pub fn demos_lerobot(
         let videos = files(write_cfg.episodes_per_video_file);
         format!("{videos} AV1 video{} per camera", plural(videos))
     };
-    println!(
+    tracing::info!(
         "wrote LeRobot {} dataset {} ({} episodes, {} frames, {} data file{}, {}, {:.1} MB) in \
          {:.1} s ({:.1} s generating)",
         actgaze_lerobot::CODEBASE_VERSION,
@@ -133,7 +133,7 @@ pub fn describe_dataset(cfg: &ExperimentConfig, dir: &Path, shards: Option<&Path
     let d = &read.dataset;
     let frames = d.frames();
     let instructions = d.instructions();
-    println!(
+    tracing::info!(
         "{}: LeRobot {}, {} episodes, {} frames, {} fps, robot {}, {} instruction{}: {}",
         dir.display(),
         actgaze_lerobot::CODEBASE_VERSION,
@@ -149,7 +149,7 @@ pub fn describe_dataset(cfg: &ExperimentConfig, dir: &Path, shards: Option<&Path
             .collect::<Vec<_>>()
             .join(", ")
     );
-    println!(
+    tracing::info!(
         "views: {} (source sizes {:?}), resized to {} px ({}); ground-truth boxes: {}; from \
          the simulator: {}",
         cfg.data.lerobot.cameras().join(", "),
@@ -162,7 +162,7 @@ pub fn describe_dataset(cfg: &ExperimentConfig, dir: &Path, shards: Option<&Path
         if read.has_gt_boxes { "yes" } else { "no" },
         if read.from_simulator { "yes" } else { "no" }
     );
-    println!(
+    tracing::info!(
         "state {} wide ({}), action {} wide ({})",
         d.state_dim(),
         d.state_names.join(", "),
@@ -187,7 +187,7 @@ pub fn describe_dataset(cfg: &ExperimentConfig, dir: &Path, shards: Option<&Path
         "{}",
         stats_table("action", &d.action_names, &actions, &d.norm_stats.action)
     );
-    println!(
+    tracing::info!(
         "read in {secs:.2} s: {:.0} frames/s ({} images/s over 3 views)",
         frames as f64 / secs,
         (3.0 * frames as f64 / secs).round()
@@ -196,7 +196,7 @@ pub fn describe_dataset(cfg: &ExperimentConfig, dir: &Path, shards: Option<&Path
         let started = Instant::now();
         let own = Dataset::read(shards)?;
         let own_secs = started.elapsed().as_secs_f64();
-        println!(
+        tracing::info!(
             "safetensors shards {}: {} frames in {own_secs:.2} s: {:.0} frames/s; LeRobot / \
              shards time = {:.1}x",
             shards.display(),

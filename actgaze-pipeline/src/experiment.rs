@@ -45,7 +45,7 @@ pub fn run_experiment(
             )));
         }
     }
-    println!("{}", compute.banner());
+    tracing::info!("{}", compute.banner());
     let c = exp.config(cfg);
     let dir = exp.run_dir(cfg, out);
     // The main experiment's training holds its directory itself, and the robustness
@@ -101,7 +101,7 @@ pub fn run_experiment(
             backend: compute.name.into(),
         },
     )?;
-    println!("{id}: done in {:.0} s", started.elapsed().as_secs_f64());
+    tracing::info!("{id}: done in {:.0} s", started.elapsed().as_secs_f64());
     Ok(())
 }
 
@@ -127,7 +127,7 @@ fn report(
         &compute.device,
         compute.name,
     )?;
-    println!("{}", to_markdown(&r));
-    println!("wrote {}", path.display());
+    tracing::info!("{}", to_markdown(&r));
+    tracing::info!("wrote {}", path.display());
     Ok(())
 }

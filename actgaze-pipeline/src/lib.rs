@@ -72,7 +72,7 @@ impl Compute {
 pub fn own_dir(dir: &Path) -> Result<DirLock> {
     let lock = DirLock::acquire(dir)?;
     if let Some(pid) = lock.stale() {
-        eprintln!(
+        tracing::warn!(
             "warning: {} was locked by process {pid}, which no longer runs (its job was \
              interrupted); taken over",
             dir.display()
@@ -80,7 +80,7 @@ pub fn own_dir(dir: &Path) -> Result<DirLock> {
     }
     let cleared = clear_temporaries(dir)?;
     if !cleared.is_empty() {
-        eprintln!(
+        tracing::warn!(
             "cleared {} temporary file{} of an interrupted job in {}",
             cleared.len(),
             if cleared.len() == 1 { "" } else { "s" },

@@ -97,7 +97,7 @@ pub fn default_run_dir(cfg: &ExperimentConfig) -> PathBuf {
 /// Writes the run's loss-curve plots (`loss-<stage>.svg`); a failure is reported, not fatal.
 pub fn loss_curves(dir: &Path) {
     match actgaze_eval::plot::write_loss_curves(dir) {
-        Ok(files) if !files.is_empty() => println!(
+        Ok(files) if !files.is_empty() => tracing::info!(
             "loss curves: {}",
             files
                 .iter()
@@ -106,7 +106,7 @@ pub fn loss_curves(dir: &Path) {
                 .join(", ")
         ),
         Ok(_) => {}
-        Err(e) => eprintln!("warning: no loss-curve plots for {}: {e}", dir.display()),
+        Err(e) => tracing::warn!("warning: no loss-curve plots for {}: {e}", dir.display()),
     }
 }
 
@@ -142,7 +142,7 @@ pub fn train(
         }
         (Start::Overwrite, Some(_)) => {
             let removed = remove_run(&cfg, out, &parts)?;
-            println!(
+            tracing::info!(
                 "overwrite: removed {removed} files of the old run in {}",
                 out.display()
             );
@@ -150,7 +150,7 @@ pub fn train(
         _ => {}
     }
     let resume = start == Start::Resume;
-    println!(
+    tracing::info!(
         "run: {} (task {}, preset {})",
         out.display(),
         cfg.task,
@@ -170,18 +170,18 @@ pub fn train(
         dataset_report(&ctx, out, compute)?;
     } else if steps.contains(&Step::Eval) {
         if resume && out.join("report.json").is_file() {
-            println!(
+            tracing::info!(
                 "eval: {} exists, skipped",
                 out.join("report.json").display()
             );
         } else {
             let seeds = actgaze_sim::eval_seeds(cfg.eval.seed_start, cfg.eval.episodes)?;
-            println!();
+            tracing::info!("");
             report(out, Condition::Clean, &seeds, None, compute)?;
         }
     }
     loss_curves(out);
-    println!("done in {:.0} s", started.elapsed().as_secs_f64());
+    tracing::info!("done in {:.0} s", started.elapsed().as_secs_f64());
     Ok(())
 }
 
@@ -266,7 +266,7 @@ fn remove_all_but_lock(dir: &Path) -> Result<usize> {
 /// unfinished (the caller holds the directory's lock).
 fn cleared_unfinished(run: &Path, stem: &str) -> Result<()> {
     for name in actgaze_eval::report::clear_unfinished(run, stem)? {
-        eprintln!(
+        tracing::warn!(
             "removed the unfinished report {name} in {} (its evaluation was interrupted)",
             run.display()
         );
@@ -297,8 +297,8 @@ fn report(
         &compute.device,
         compute.name,
     )?;
-    println!("{}", to_markdown(&report));
-    println!(
+    tracing::info!("{}", to_markdown(&report));
+    tracing::info!(
         "wrote {} (and .md, -records.json, -heatmaps/)",
         path.display()
     );
@@ -376,8 +376,8 @@ fn dataset_report(ctx: &TrainContext, out: &Path, compute: &Compute) -> Result<(
     let stem = free_stem(out, "report-dataset")?;
     let (report, path) =
         actgaze_eval::dataset_report::write_dataset_report(out, &stem, &input, &compute.device)?;
-    println!("\n{}", actgaze_eval::dataset_report::to_markdown(&report));
-    println!("wrote {} (and .md, -heatmaps/)", path.display());
+    tracing::info!("\n{}", actgaze_eval::dataset_report::to_markdown(&report));
+    tracing::info!("wrote {} (and .md, -heatmaps/)", path.display());
     Ok(())
 }
 
@@ -425,8 +425,8 @@ pub fn evaluate(
         let report =
             actgaze_eval::success::evaluate_run(run, condition, &seeds, &compute.device, true)?;
         let path = actgaze_eval::success::write_new(run, &format!("eval-{condition}"), &report)?;
-        println!("{}", actgaze_eval::success::to_markdown(&report));
-        println!("wrote {}", path.display());
+        tracing::info!("{}", actgaze_eval::success::to_markdown(&report));
+        tracing::info!("wrote {}", path.display());
     }
     Ok(())
 }

@@ -116,7 +116,7 @@ impl TrainContext {
             None => {
                 let dir = dataset_dir(&cfg, task);
                 if verbose {
-                    eprintln!("data: {}", dir.display());
+                    tracing::info!("data: {}", dir.display());
                 }
                 (ensure_dataset(&cfg, task, &dir)?, DataSource::Simulator)
             }
@@ -125,7 +125,7 @@ impl TrainContext {
         let data = DemoData::new(dataset, &cfg);
         if verbose && data.recorded_actions && data.action_space.is_target() {
             let space = format!("{:?}", cfg.policy.action_space).to_lowercase();
-            eprintln!(
+            tracing::info!(
                 "data: the actions are used as recorded: policy.action_space = \"{}\" turns the \
                  simulator's 5-wide pose deltas into targets, and this dataset's state and \
                  action are {} and {} wide",
@@ -193,23 +193,19 @@ impl TrainContext {
         Ok(())
     }
 
-    /// Prints a line (when verbose).
+    /// Logs a line (when verbose), as a `tracing` info event: the binary's subscriber decides
+    /// where it goes.
     pub fn say(&self, line: impl AsRef<str>) {
         if self.verbose {
-            eprintln!("{}", line.as_ref());
+            tracing::info!("{}", line.as_ref());
         }
     }
 
-    /// Prints a line above the progress bar, or plainly when the bar is hidden (not a terminal),
-    /// so logs keep the validation lines.
+    /// Logs a line (when verbose) with the progress bar hidden while the subscriber writes it,
+    /// so the line lands above the bar and the bar is redrawn under it.
     pub fn line(&self, bar: &ProgressBar, line: impl AsRef<str>) {
-        if !self.verbose {
-            return;
-        }
-        if bar.is_hidden() {
-            eprintln!("{}", line.as_ref());
-        } else {
-            bar.println(line.as_ref());
+        if self.verbose {
+            bar.suspend(|| tracing::info!("{}", line.as_ref()));
         }
     }
 
@@ -247,7 +243,7 @@ fn lerobot_source(
     let started = std::time::Instant::now();
     let read = read_lerobot(cfg, dir)?;
     if verbose {
-        eprintln!(
+        tracing::info!(
             "data: LeRobot dataset {} ({} episodes, {} frames, {} fps, state {} and \
                  action {} wide, ground-truth boxes: {}; read in {:.1} s)",
             dir.display(),

@@ -228,6 +228,6 @@ pub fn line(s: &StageSummary) -> String {
 
 fn say(ctx: &TrainContext, line: String) {
     if ctx.verbose {
-        println!("{line}");
+        tracing::info!("{line}");
     }
 }

@@ -397,9 +397,10 @@ pub fn run<M: Method>(ctx: &mut TrainContext, method: &mut M) -> Result<StageSum
             }
         }
         if stopped_early {
-            progress.println(format!(
-                "{name}: validation loss below eps_act at step {step}"
-            ));
+            ctx.line(
+                &progress,
+                format!("{name}: validation loss below eps_act at step {step}"),
+            );
             break;
         }
     }

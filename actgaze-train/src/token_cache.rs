@@ -100,7 +100,7 @@ impl TokenCache {
         let mib = (frames * tokens * width * 4) as f64 / (1024.0 * 1024.0);
         if mib > cfg.vision_cache_mib as f64 {
             if verbose {
-                println!(
+                tracing::info!(
                     "vision tokens: not cached ({frames} frames would take {mib:.0} MiB, over \
                      stage1.vision_cache_mib = {}); the frozen ViT runs at every step",
                     cfg.vision_cache_mib
@@ -113,7 +113,7 @@ impl TokenCache {
             let held = lock(cache);
             if held.fingerprint == fingerprint {
                 if verbose {
-                    println!(
+                    tracing::info!(
                         "vision tokens: the same frozen ViT as before, {} frames already cached",
                         held.len()
                     );
@@ -122,7 +122,7 @@ impl TokenCache {
             }
         }
         if verbose {
-            println!(
+            tracing::info!(
                 "vision tokens: the frozen ViT's tokens are cached per frame (at most {mib:.0} \
                  MiB for {frames} frames)"
             );

@@ -41,7 +41,9 @@ fn workspace_root() -> PathBuf {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::User(command) => actgaze_cli::run(command),
+        Command::User(command) => {
+            actgaze_cli::init_logging().and_then(|()| actgaze_cli::run(command))
+        }
         Command::Tidy => tidy::run(&workspace_root()),
     };
     match result {
