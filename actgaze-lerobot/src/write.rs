@@ -6,6 +6,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use actgaze_core::PixelBox;
 use actgaze_sim::observation::{MAX_BOXES, VIEWS};
 use actgaze_sim::{CAMERA_NAMES, Dataset, OBJECTS};
 use arrow_array::builder::{ListBuilder, StringBuilder};
@@ -325,162 +326,283 @@ fn runs(n: usize, per_file: usize) -> impl Iterator<Item = std::ops::Range<usize
         .map(move |a| a..a.saturating_add(per_file).min(n))
 }
 
+/// Writes every file of `data` under `root`, one named step per file kind: the data files
+/// (the frame columns, and with image features each camera's PNGs), the video files, the
+/// episodes files, the tasks, the statistics and `info.json`.
 fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Result<()> {
-    let side = data.image_side();
-    let n_frames = data.frames();
-    let n_eps = data.episodes.len();
-    let per_chunk = cfg.files_per_chunk;
     // The tasks: the dataset's instruction first (task_index 0), then the episodes' others.
     let instructions = data.instructions();
-    let task_of = |e: &actgaze_sim::EpisodeRecord| -> i64 {
-        instructions
-            .iter()
-            .position(|i| *i == e.instruction)
-            .expect("every episode's instruction is listed") as i64
-    };
+    let frames = FrameValues::gather(data, fps, &instructions);
+    let mut stats = frames.stats(data);
+    let mut columns = frames.into_columns(data);
+    let camera_frames = cameras(data, cfg, &mut stats, &mut columns)?;
+    let layout = Layout::new(data, cfg);
+    write_data_files(root, &columns, &layout, cfg)?;
+    write_videos(root, &camera_frames, &layout, data.image_side(), fps, cfg)?;
+    write_episodes(root, data, &layout, fps, cfg)?;
+    write_tasks(root, &instructions)?;
+    write_json(&root.join(crate::STATS_PATH), &Value::Object(stats))?;
+    write_json(
+        &root.join(crate::INFO_PATH),
+        &info_json(data, fps, cfg, instructions.len()),
+    )
+}
 
-    // Frame columns.
-    let (mut state, mut action) = (Vec::new(), Vec::new());
-    let (mut ts, mut frame_index, mut episode_index, mut index, mut task_index) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    let (mut phase, mut gt_count, mut gt_boxes, mut obj_boxes) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    let mut g = 0i64;
-    for (e, ep) in data.episodes.iter().enumerate() {
-        let task = task_of(ep);
-        for t in 0..ep.len() {
-            state.extend_from_slice(&ep.states[t]);
-            action.extend_from_slice(&ep.actions[t]);
-            ts.push(t as f32 / fps as f32);
-            frame_index.push(t as i64);
-            episode_index.push(e as i64);
-            index.push(g);
-            task_index.push(task);
-            phase.push(ep.phases[t].index() as i64);
-            for view in &ep.gt_boxes[t] {
-                gt_count.push(view.len().min(MAX_BOXES) as i64);
-                for k in 0..MAX_BOXES {
-                    match view.get(k) {
-                        Some(b) => gt_boxes.extend_from_slice(&[b.x0, b.y0, b.x1, b.y1]),
-                        None => gt_boxes.extend_from_slice(&[-1.0; 4]),
-                    }
-                }
-            }
-            for view in &ep.object_boxes[t] {
-                for b in view {
-                    match b {
-                        Some(b) => obj_boxes.extend_from_slice(&[b.x0, b.y0, b.x1, b.y1]),
-                        None => obj_boxes.extend_from_slice(&[-1.0; 4]),
-                    }
-                }
-            }
-            g += 1;
-        }
+/// The values of every column of the data files but the cameras', one row per frame, the
+/// episodes one after another.
+#[derive(Debug, Default)]
+struct FrameValues {
+    /// `[frames, state width]`, row-major.
+    state: Vec<f32>,
+    /// `[frames, action width]`, row-major.
+    action: Vec<f32>,
+    /// Seconds since the episode's first frame.
+    timestamp: Vec<f32>,
+    /// The frame's step in its episode.
+    frame_index: Vec<i64>,
+    /// The frame's episode.
+    episode_index: Vec<i64>,
+    /// The frame's row in the whole dataset.
+    index: Vec<i64>,
+    /// The episode's instruction, as its row in `meta/tasks.parquet`.
+    task_index: Vec<i64>,
+    /// [`EXT_PHASE`].
+    phase: Vec<i64>,
+    /// [`EXT_GT_COUNT`], `[frames, VIEWS]`.
+    gt_count: Vec<i64>,
+    /// [`EXT_GT_BOXES`], `[frames, VIEWS * MAX_BOXES * 4]`.
+    gt_boxes: Vec<f32>,
+    /// [`EXT_OBJECT_BOXES`], `[frames, VIEWS * OBJECTS * 4]`.
+    object_boxes: Vec<f32>,
+}
+
+/// A box as four values `x0, y0, x1, y1`, or -1 in each for an unused slot.
+fn box_values(b: Option<&PixelBox>) -> [f32; 4] {
+    match b {
+        Some(b) => [b.x0, b.y0, b.x1, b.y1],
+        None => [-1.0; 4],
     }
-    let f64s = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<f64>>();
-    let i64s = |v: &[i64]| v.iter().map(|&x| x as f64).collect::<Vec<f64>>();
-    let mut stats = Map::new();
-    stats.insert(
-        STATE_KEY.into(),
-        vector_stats(&f64s(&state), data.state_dim(), false),
-    );
-    stats.insert(
-        ACTION_KEY.into(),
-        vector_stats(&f64s(&action), data.action_dim(), false),
-    );
-    stats.insert("timestamp".into(), vector_stats(&f64s(&ts), 1, false));
-    stats.insert(
-        "frame_index".into(),
-        vector_stats(&i64s(&frame_index), 1, true),
-    );
-    stats.insert(
-        "episode_index".into(),
-        vector_stats(&i64s(&episode_index), 1, true),
-    );
-    stats.insert("index".into(), vector_stats(&i64s(&index), 1, true));
-    stats.insert(
-        "task_index".into(),
-        vector_stats(&i64s(&task_index), 1, true),
-    );
-    stats.insert(EXT_PHASE.into(), vector_stats(&i64s(&phase), 1, true));
-    stats.insert(
-        EXT_GT_COUNT.into(),
-        vector_stats(&i64s(&gt_count), VIEWS, true),
-    );
-    stats.insert(
-        EXT_GT_BOXES.into(),
-        vector_stats(&f64s(&gt_boxes), VIEWS * MAX_BOXES * 4, false),
-    );
-    stats.insert(
-        EXT_OBJECT_BOXES.into(),
-        vector_stats(&f64s(&obj_boxes), VIEWS * OBJECTS * 4, false),
-    );
-    let mut columns: Vec<Column> = vec![
-        (STATE_KEY.into(), f32_rows(state, data.state_dim())),
-        (ACTION_KEY.into(), f32_rows(action, data.action_dim())),
-        (
-            EXT_PHASE.into(),
-            Arc::new(Int64Array::from(phase)) as ArrayRef,
-        ),
-        (EXT_GT_COUNT.into(), i64_rows(gt_count, VIEWS)),
-        (
-            EXT_GT_BOXES.into(),
-            f32_rows(gt_boxes, VIEWS * MAX_BOXES * 4),
-        ),
-        (
-            EXT_OBJECT_BOXES.into(),
-            f32_rows(obj_boxes, VIEWS * OBJECTS * 4),
-        ),
-        ("timestamp".into(), Arc::new(Float32Array::from(ts))),
-        (
-            "frame_index".into(),
-            Arc::new(Int64Array::from(frame_index)),
-        ),
-        (
-            "episode_index".into(),
-            Arc::new(Int64Array::from(episode_index)),
-        ),
-        ("index".into(), Arc::new(Int64Array::from(index))),
-        ("task_index".into(), Arc::new(Int64Array::from(task_index))),
-    ];
-    let frame_bytes = side * side * 3;
+}
+
+impl FrameValues {
+    /// Every frame of `data` at `fps`, its task the position of its episode's instruction in
+    /// `instructions`.
+    fn gather(data: &Dataset, fps: u32, instructions: &[&str]) -> FrameValues {
+        let task_of = |e: &actgaze_sim::EpisodeRecord| -> i64 {
+            instructions
+                .iter()
+                .position(|i| *i == e.instruction)
+                .expect("every episode's instruction is listed") as i64
+        };
+        let mut v = FrameValues::default();
+        let mut g = 0i64;
+        for (e, ep) in data.episodes.iter().enumerate() {
+            let task = task_of(ep);
+            for t in 0..ep.len() {
+                v.state.extend_from_slice(&ep.states[t]);
+                v.action.extend_from_slice(&ep.actions[t]);
+                v.timestamp.push(t as f32 / fps as f32);
+                v.frame_index.push(t as i64);
+                v.episode_index.push(e as i64);
+                v.index.push(g);
+                v.task_index.push(task);
+                v.phase.push(ep.phases[t].index() as i64);
+                for view in &ep.gt_boxes[t] {
+                    v.gt_count.push(view.len().min(MAX_BOXES) as i64);
+                    for k in 0..MAX_BOXES {
+                        v.gt_boxes.extend_from_slice(&box_values(view.get(k)));
+                    }
+                }
+                for view in &ep.object_boxes[t] {
+                    for b in view {
+                        v.object_boxes.extend_from_slice(&box_values(b.as_ref()));
+                    }
+                }
+                g += 1;
+            }
+        }
+        v
+    }
+
+    /// Each column's statistics, as `meta/stats.json` has them (integer columns with integer
+    /// `min` and `max`).
+    fn stats(&self, data: &Dataset) -> Map<String, Value> {
+        let f64s = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<f64>>();
+        let i64s = |v: &[i64]| v.iter().map(|&x| x as f64).collect::<Vec<f64>>();
+        let columns = [
+            (STATE_KEY, f64s(&self.state), data.state_dim(), false),
+            (ACTION_KEY, f64s(&self.action), data.action_dim(), false),
+            ("timestamp", f64s(&self.timestamp), 1, false),
+            ("frame_index", i64s(&self.frame_index), 1, true),
+            ("episode_index", i64s(&self.episode_index), 1, true),
+            ("index", i64s(&self.index), 1, true),
+            ("task_index", i64s(&self.task_index), 1, true),
+            (EXT_PHASE, i64s(&self.phase), 1, true),
+            (EXT_GT_COUNT, i64s(&self.gt_count), VIEWS, true),
+            (
+                EXT_GT_BOXES,
+                f64s(&self.gt_boxes),
+                VIEWS * MAX_BOXES * 4,
+                false,
+            ),
+            (
+                EXT_OBJECT_BOXES,
+                f64s(&self.object_boxes),
+                VIEWS * OBJECTS * 4,
+                false,
+            ),
+        ];
+        columns
+            .into_iter()
+            .map(|(key, rows, width, integer)| (key.into(), vector_stats(&rows, width, integer)))
+            .collect()
+    }
+
+    /// The columns of the data files (before the cameras'), in their order.
+    fn into_columns(self, data: &Dataset) -> Vec<Column> {
+        vec![
+            (STATE_KEY.into(), f32_rows(self.state, data.state_dim())),
+            (ACTION_KEY.into(), f32_rows(self.action, data.action_dim())),
+            (EXT_PHASE.into(), ints(self.phase)),
+            (EXT_GT_COUNT.into(), i64_rows(self.gt_count, VIEWS)),
+            (
+                EXT_GT_BOXES.into(),
+                f32_rows(self.gt_boxes, VIEWS * MAX_BOXES * 4),
+            ),
+            (
+                EXT_OBJECT_BOXES.into(),
+                f32_rows(self.object_boxes, VIEWS * OBJECTS * 4),
+            ),
+            (
+                "timestamp".into(),
+                Arc::new(Float32Array::from(self.timestamp)),
+            ),
+            ("frame_index".into(), ints(self.frame_index)),
+            ("episode_index".into(), ints(self.episode_index)),
+            ("index".into(), ints(self.index)),
+            ("task_index".into(), ints(self.task_index)),
+        ]
+    }
+}
+
+/// An int64 column.
+fn ints(values: Vec<i64>) -> ArrayRef {
+    Arc::new(Int64Array::from(values))
+}
+
+/// The cameras, in [`CAMERA_NAMES`] order: each one's statistics into `stats` and, with image
+/// features, its frames as a PNG column of the data files into `columns`. Returns the frames
+/// (`[frames, side, side, 3]` each) of the cameras stored as videos: every camera's, or none
+/// with image features.
+fn cameras(
+    data: &Dataset,
+    cfg: &WriteConfig,
+    stats: &mut Map<String, Value>,
+    columns: &mut Vec<Column>,
+) -> Result<Vec<Vec<u8>>> {
+    let side = data.image_side();
     let mut camera_frames = Vec::with_capacity(VIEWS);
     for (v, cam) in CAMERA_NAMES.iter().enumerate() {
         let hwc = frames_of_camera(data, v);
         stats.insert(camera_key(cam), image_stats(&chw_frames(&hwc, side), side));
         if cfg.image_features {
-            let png = hwc
-                .chunks_exact(frame_bytes)
-                .map(|frame| actgaze_core::run::encode_png(frame, side, side))
-                .collect::<std::result::Result<Vec<_>, _>>()
-                .map_err(|e| LeRobotError::invalid(camera_key(cam), e))?;
-            columns.push((camera_key(cam), image_column(png)));
+            columns.push((camera_key(cam), png_column(&hwc, side, cam)?));
         } else {
             camera_frames.push(hwc);
         }
     }
-    let hf = huggingface_features(&columns);
+    Ok(camera_frames)
+}
 
-    // Each episode's frames in the whole dataset: `from[e]..to[e]`.
-    let lengths: Vec<i64> = data.episodes.iter().map(|e| e.len() as i64).collect();
-    let mut from = Vec::with_capacity(n_eps);
-    let mut acc = 0i64;
-    for &l in &lengths {
-        from.push(acc);
-        acc += l;
+/// Camera `cam`'s frames (`[frames, side, side, 3]`) as an image column, one PNG a frame.
+fn png_column(hwc: &[u8], side: usize, cam: &str) -> Result<ArrayRef> {
+    let png = hwc
+        .chunks_exact(side * side * 3)
+        .map(|frame| actgaze_core::run::encode_png(frame, side, side))
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(|e| LeRobotError::invalid(camera_key(cam), e))?;
+    Ok(image_column(png))
+}
+
+/// Where every episode goes: its rows in the whole dataset, and the data, video and episodes
+/// files it lies in, `(chunk_index, file_index)` as [`file_of`] numbers them.
+#[derive(Debug, Clone, PartialEq)]
+struct Layout {
+    /// Each episode's frames.
+    lengths: Vec<i64>,
+    /// Each episode's first row in the whole dataset (`dataset_from_index`).
+    from: Vec<i64>,
+    /// One past each episode's last row (`dataset_to_index`).
+    to: Vec<i64>,
+    /// Each episode's data file.
+    data_file: Vec<(i64, i64)>,
+    /// Each episode's video file, every camera's alike.
+    video_file: Vec<(i64, i64)>,
+    /// Each episode's first frame in its video file: the frames of the episodes before it
+    /// there.
+    video_from: Vec<i64>,
+    /// Each episode's episodes file.
+    meta_file: Vec<(i64, i64)>,
+}
+
+impl Layout {
+    /// The layout of `data`'s episodes, split into files as `cfg` says.
+    fn new(data: &Dataset, cfg: &WriteConfig) -> Layout {
+        let n_eps = data.episodes.len();
+        let lengths: Vec<i64> = data.episodes.iter().map(|e| e.len() as i64).collect();
+        let mut from = Vec::with_capacity(n_eps);
+        let mut acc = 0i64;
+        for &l in &lengths {
+            from.push(acc);
+            acc += l;
+        }
+        let to = from.iter().zip(&lengths).map(|(a, l)| a + l).collect();
+        let mut video_from = Vec::with_capacity(n_eps);
+        for run in runs(n_eps, cfg.episodes_per_video_file) {
+            video_from.extend(run.clone().map(|e| from[e] - from[run.start]));
+        }
+        let files = |per_file: usize| -> Vec<(i64, i64)> {
+            (0..n_eps)
+                .map(|e| file_of(e, per_file, cfg.files_per_chunk))
+                .collect()
+        };
+        Layout {
+            data_file: files(cfg.episodes_per_data_file),
+            video_file: files(cfg.episodes_per_video_file),
+            meta_file: files(cfg.episodes_per_meta_file),
+            lengths,
+            from,
+            to,
+            video_from,
+        }
     }
-    let to: Vec<i64> = from.iter().zip(&lengths).map(|(a, l)| a + l).collect();
 
-    // Data files: runs of `episodes_per_data_file` episodes, each its rows of every column.
-    let mut data_file = Vec::with_capacity(n_eps);
-    for run in runs(n_eps, cfg.episodes_per_data_file) {
-        let (c, f) = file_of(run.start, cfg.episodes_per_data_file, per_chunk);
-        data_file.extend(std::iter::repeat_n((c, f), run.len()));
-        let first = from[run.start] as usize;
-        let rows = (to[run.end - 1] - from[run.start]) as usize;
+    /// How many episodes.
+    fn episodes(&self) -> usize {
+        self.lengths.len()
+    }
+
+    /// The rows of the episodes `run` (consecutive) in the whole dataset.
+    fn rows(&self, run: &std::ops::Range<usize>) -> std::ops::Range<usize> {
+        self.from[run.start] as usize..self.to[run.end - 1] as usize
+    }
+}
+
+/// Writes the data files: runs of `episodes_per_data_file` episodes, each file their rows of
+/// every column, with the `huggingface` features `datasets` reads beside them.
+fn write_data_files(
+    root: &Path,
+    columns: &[Column],
+    layout: &Layout,
+    cfg: &WriteConfig,
+) -> Result<()> {
+    let hf = huggingface_features(columns);
+    for run in runs(layout.episodes(), cfg.episodes_per_data_file) {
+        let (c, f) = layout.data_file[run.start];
+        let rows = layout.rows(&run);
         let sliced = columns
             .iter()
-            .map(|(name, a)| (name.clone(), a.slice(first, rows)))
+            .map(|(name, a)| (name.clone(), a.slice(rows.start, rows.len())))
             .collect();
         write_parquet(
             &root.join(crate::info::fill_template(DATA_PATH, "", c, f)),
@@ -488,35 +610,39 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
             HashMap::from([("huggingface".to_string(), hf.clone())]),
         )?;
     }
+    Ok(())
+}
 
-    // Videos: per camera, runs of `episodes_per_video_file` episodes back to back in one file;
-    // an episode starts at `from_timestamp`, its frames before it in that file over fps.
-    let mut video_file = Vec::with_capacity(n_eps);
-    let mut video_from = Vec::with_capacity(n_eps);
-    for run in runs(n_eps, cfg.episodes_per_video_file) {
-        let (c, f) = file_of(run.start, cfg.episodes_per_video_file, per_chunk);
-        for e in run.clone() {
-            video_file.push((c, f));
-            video_from.push(from[e] - from[run.start]);
-        }
-    }
-    // Image features have no video files (`camera_frames` is empty).
-    for (cam, hwc) in CAMERA_NAMES.iter().zip(&camera_frames) {
+/// Writes the video files: per camera of `camera_frames` (none with image features), runs of
+/// `episodes_per_video_file` episodes back to back in one AV1 file at `fps`; an episode starts
+/// at `from_timestamp`, its frames before it in that file ([`Layout::video_from`]) over fps.
+fn write_videos(
+    root: &Path,
+    camera_frames: &[Vec<u8>],
+    layout: &Layout,
+    side: usize,
+    fps: u32,
+    cfg: &WriteConfig,
+) -> Result<()> {
+    let frame_bytes = side * side * 3;
+    for (cam, hwc) in CAMERA_NAMES.iter().zip(camera_frames) {
         let key = camera_key(cam);
-        for run in runs(n_eps, cfg.episodes_per_video_file) {
-            let (c, f) = video_file[run.start];
-            let bytes =
-                from[run.start] as usize * frame_bytes..to[run.end - 1] as usize * frame_bytes;
+        for run in runs(layout.episodes(), cfg.episodes_per_video_file) {
+            let (c, f) = layout.video_file[run.start];
+            let rows = layout.rows(&run);
+            let bytes = rows.start * frame_bytes..rows.end * frame_bytes;
             let frames: Vec<&[u8]> = hwc[bytes].chunks_exact(frame_bytes).collect();
             let path = root.join(crate::info::fill_template(VIDEO_PATH, &key, c, f));
             encode(&path, &frames, side, side, fps, &cfg.video)?;
         }
     }
+    Ok(())
+}
 
-    // Episodes: runs of `episodes_per_meta_file` rows.
-    let meta_file: Vec<(i64, i64)> = (0..n_eps)
-        .map(|e| file_of(e, cfg.episodes_per_meta_file, per_chunk))
-        .collect();
+/// The columns of `meta/episodes`, one row per episode: its index, task, length, data file
+/// and rows, per video camera its video file and span there in seconds at `fps`, its episodes
+/// file, and our seed and success.
+fn episode_columns(data: &Dataset, layout: &Layout, fps: u32, cfg: &WriteConfig) -> Vec<Column> {
     let mut tasks = ListBuilder::new(StringBuilder::new()).with_field(Arc::new(Field::new(
         "element",
         DataType::Utf8,
@@ -526,7 +652,6 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
         tasks.values().append_value(&ep.instruction);
         tasks.append(true);
     }
-    let ints = |v: Vec<i64>| Arc::new(Int64Array::from(v)) as ArrayRef;
     let part = |files: &[(i64, i64)], which: fn(&(i64, i64)) -> i64| {
         ints(files.iter().map(which).collect())
     };
@@ -536,37 +661,47 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
         ))
     };
     let mut ep_cols: Vec<Column> = vec![
-        ("episode_index".into(), ints((0..n_eps as i64).collect())),
+        (
+            "episode_index".into(),
+            ints((0..layout.episodes() as i64).collect()),
+        ),
         ("tasks".into(), Arc::new(tasks.finish())),
-        ("length".into(), ints(lengths.clone())),
-        ("data/chunk_index".into(), part(&data_file, |p| p.0)),
-        ("data/file_index".into(), part(&data_file, |p| p.1)),
-        ("dataset_from_index".into(), ints(from.clone())),
-        ("dataset_to_index".into(), ints(to.clone())),
+        ("length".into(), ints(layout.lengths.clone())),
+        ("data/chunk_index".into(), part(&layout.data_file, |p| p.0)),
+        ("data/file_index".into(), part(&layout.data_file, |p| p.1)),
+        ("dataset_from_index".into(), ints(layout.from.clone())),
+        ("dataset_to_index".into(), ints(layout.to.clone())),
     ];
-    let video_to: Vec<i64> = video_from
+    let video_to: Vec<i64> = layout
+        .video_from
         .iter()
-        .zip(&lengths)
+        .zip(&layout.lengths)
         .map(|(a, l)| a + l)
         .collect();
     for cam in CAMERA_NAMES.iter().filter(|_| !cfg.image_features) {
         let key = camera_key(cam);
         ep_cols.push((
             format!("videos/{key}/chunk_index"),
-            part(&video_file, |p| p.0),
+            part(&layout.video_file, |p| p.0),
         ));
         ep_cols.push((
             format!("videos/{key}/file_index"),
-            part(&video_file, |p| p.1),
+            part(&layout.video_file, |p| p.1),
         ));
-        ep_cols.push((format!("videos/{key}/from_timestamp"), secs(&video_from)));
+        ep_cols.push((
+            format!("videos/{key}/from_timestamp"),
+            secs(&layout.video_from),
+        ));
         ep_cols.push((format!("videos/{key}/to_timestamp"), secs(&video_to)));
     }
     ep_cols.push((
         "meta/episodes/chunk_index".into(),
-        part(&meta_file, |p| p.0),
+        part(&layout.meta_file, |p| p.0),
     ));
-    ep_cols.push(("meta/episodes/file_index".into(), part(&meta_file, |p| p.1)));
+    ep_cols.push((
+        "meta/episodes/file_index".into(),
+        part(&layout.meta_file, |p| p.1),
+    ));
     ep_cols.push((
         "actgaze/seed".into(),
         ints(data.episodes.iter().map(|e| e.seed as i64).collect()),
@@ -575,8 +710,20 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
         "actgaze/success".into(),
         ints(data.episodes.iter().map(|e| e.success as i64).collect()),
     ));
-    for run in runs(n_eps, cfg.episodes_per_meta_file) {
-        let (c, f) = meta_file[run.start];
+    ep_cols
+}
+
+/// Writes the episodes files: runs of `episodes_per_meta_file` rows of [`episode_columns`].
+fn write_episodes(
+    root: &Path,
+    data: &Dataset,
+    layout: &Layout,
+    fps: u32,
+    cfg: &WriteConfig,
+) -> Result<()> {
+    let ep_cols = episode_columns(data, layout, fps, cfg);
+    for run in runs(layout.episodes(), cfg.episodes_per_meta_file) {
+        let (c, f) = layout.meta_file[run.start];
         let sliced = ep_cols
             .iter()
             .map(|(name, a)| (name.clone(), a.slice(run.start, run.len())))
@@ -587,9 +734,13 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
             HashMap::new(),
         )?;
     }
+    Ok(())
+}
 
-    // Tasks: pandas' layout (what `DataFrame.to_parquet` writes), the task strings as the
-    // frame's unnamed index, so that LeRobot's `tasks.loc[task]` finds them.
+/// Writes `meta/tasks.parquet`, the `instructions` by `task_index`, in pandas' layout (what
+/// `DataFrame.to_parquet` writes): the task strings as the frame's unnamed index, so that
+/// LeRobot's `tasks.loc[task]` finds them.
+fn write_tasks(root: &Path, instructions: &[&str]) -> Result<()> {
     let pandas = json!({
         "index_columns": [PANDAS_INDEX],
         "column_indexes": [{"name": null, "field_name": null, "pandas_type": "unicode", "numpy_type": "str", "metadata": {"encoding": "UTF-8"}}],
@@ -610,13 +761,18 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
             ),
             (
                 PANDAS_INDEX.into(),
-                Arc::new(LargeStringArray::from(instructions.clone())),
+                Arc::new(LargeStringArray::from(instructions.to_vec())),
             ),
         ],
         HashMap::from([("pandas".to_string(), pandas.to_string())]),
-    )?;
+    )
+}
 
-    write_json(&root.join(crate::STATS_PATH), &Value::Object(stats))?;
+/// `info.json` of `data` written at `fps` with `total_tasks` tasks: the totals, the split into
+/// files, the path templates and the [`features`], and for a dataset of the simulator's widths
+/// the `actgaze` block (task, seed, simulator settings and the [`extension_doc`]).
+fn info_json(data: &Dataset, fps: u32, cfg: &WriteConfig, total_tasks: usize) -> Value {
+    let n_eps = data.episodes.len();
     // Without video features LeRobot writes no video path template.
     let video_path = if cfg.image_features {
         Value::Null
@@ -627,9 +783,9 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
         "codebase_version": CODEBASE_VERSION,
         "robot_type": "actgaze_sim",
         "total_episodes": n_eps,
-        "total_frames": n_frames,
-        "total_tasks": instructions.len(),
-        "chunks_size": per_chunk,
+        "total_frames": data.frames(),
+        "total_tasks": total_tasks,
+        "chunks_size": cfg.files_per_chunk,
         "data_files_size_in_mb": 100,
         "video_files_size_in_mb": 200,
         "fps": fps,
@@ -646,7 +802,7 @@ fn write_into(data: &Dataset, root: &Path, fps: u32, cfg: &WriteConfig) -> Resul
             "columns": extension_doc(),
         });
     }
-    write_json(&root.join(crate::INFO_PATH), &info)
+    info
 }
 
 /// pandas' name for an unnamed index column.
