@@ -117,6 +117,9 @@ struct EpisodeMeta {
     success: Option<bool>,
 }
 
+/// Each episode's rows by its index, with the data file they are in.
+type RowsByEpisode = BTreeMap<i64, (PathBuf, EpisodeRows)>;
+
 /// The frame rows of one episode.
 #[derive(Debug, Clone, Default)]
 struct EpisodeRows {
@@ -278,7 +281,7 @@ fn read_data_file(
     cfg: &ReadConfig,
     (state_dim, action_dim): (usize, usize),
     (with_ext, image_views): (bool, &BTreeSet<usize>),
-    out: &mut BTreeMap<i64, (PathBuf, EpisodeRows)>,
+    out: &mut RowsByEpisode,
 ) -> Result<()> {
     let t = Table::read(path)?;
     let images = image_views
@@ -397,97 +400,13 @@ fn read_data_file(
 /// # Errors
 /// [`LeRobotError`] naming the file and the field of the first problem.
 pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
-    let info_path = dir.join(INFO_PATH);
-    let info = Info::read(&info_path)?;
-    let (videos, images) = (info.video_keys(), info.image_keys());
-    for (view, key) in CAMERA_NAMES.iter().zip(&cfg.cameras) {
-        if !videos.contains(key) && !images.contains(key) {
-            let kinds = [(&videos, "video"), (&images, "image")];
-            let mut available: Vec<String> = kinds
-                .iter()
-                .flat_map(|(keys, kind)| keys.iter().map(move |k| format!("{k} ({kind})")))
-                .collect();
-            available.sort();
-            return Err(LeRobotError::Camera {
-                path: info_path.clone(),
-                key: key.clone(),
-                view: view.to_string(),
-                available,
-            });
-        }
-    }
-    let image_views: BTreeSet<usize> = (0..VIEWS)
-        .filter(|&v| images.contains(&cfg.cameras[v]))
-        .collect();
-    let video_template = match info.video_path.clone() {
-        Some(template) => template,
-        // Only image features: no video file is read.
-        None if image_views.len() == VIEWS => String::new(),
-        None => {
-            return Err(LeRobotError::MissingKey {
-                path: info_path.clone(),
-                key: "video_path".into(),
-            });
-        }
-    };
-    let state_dim = info.vector_width(&cfg.state_key)?;
-    let action_dim = info.vector_width(&cfg.action_key)?;
-    let ours = info.actgaze.as_ref();
-    if ours.is_some() {
-        // The simulator's export: its closed-loop evaluation needs the simulator's widths.
-        for (key, width, dim) in [
-            (&cfg.state_key, state_dim, STATE_DIM),
-            (&cfg.action_key, action_dim, ACTION_DIM),
-        ] {
-            if width != dim {
-                return Err(LeRobotError::field(
-                    &info_path,
-                    format!("features.{key}.shape"),
-                    format!(
-                        "[{width}] in a dataset exported from the simulator (its `actgaze` \
-                         block), whose states and actions are {dim} wide"
-                    ),
-                ));
-            }
-        }
-    }
-    let state_names = info
-        .feature(&cfg.state_key)?
-        .vector_names(&cfg.state_key, state_dim);
-    let action_names = info
-        .feature(&cfg.action_key)?
-        .vector_names(&cfg.action_key, action_dim);
-    let with_ext = ours.is_some()
-        && [EXT_PHASE, EXT_GT_COUNT, EXT_GT_BOXES, EXT_OBJECT_BOXES]
-            .iter()
-            .all(|k| info.features.contains_key(*k));
-    let (task, sim, seed) = match ours {
-        Some(block) => {
-            let task: TaskName = serde_json::from_value(block["task"].clone())
-                .map_err(|e| LeRobotError::field(&info_path, "actgaze.task", e.to_string()))?;
-            let sim: SimConfig = serde_json::from_value(block["sim"].clone())
-                .map_err(|e| LeRobotError::field(&info_path, "actgaze.sim", e.to_string()))?;
-            let seed = block["seed"].as_u64().ok_or_else(|| {
-                LeRobotError::field(&info_path, "actgaze.seed", "expected an integer")
-            })?;
-            (task, sim, seed)
-        }
-        None => {
-            let mut sim = cfg.sim.clone();
-            sim.control_hz = info.fps as f32;
-            (cfg.task, sim, 0)
-        }
-    };
-    let side = cfg.image_side;
-    let mut sim = sim;
-    sim.image_side = side;
-
+    let schema = Schema::read(dir, cfg)?;
     let tasks = read_tasks(dir)?;
     let (_, instruction) = tasks
         .first_key_value()
         .ok_or_else(|| LeRobotError::field(dir.join(TASKS_PATH), "task_index", "no tasks"))?;
     let instruction = instruction.clone();
-    let episodes = read_episodes(dir, &info, cfg, &image_views)?;
+    let episodes = read_episodes(dir, &schema.info, cfg, &schema.image_views)?;
     if episodes.is_empty() {
         return Err(LeRobotError::field(
             dir.join(EPISODES_DIR),
@@ -495,147 +414,20 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
             "no episodes",
         ));
     }
-    let files: BTreeSet<(i64, i64)> = episodes.iter().map(|e| e.data_file).collect();
-    let mut rows: BTreeMap<i64, (PathBuf, EpisodeRows)> = BTreeMap::new();
-    for (c, f) in &files {
-        let path = dir.join(fill_template(&info.data_path, "", *c, *f));
-        read_data_file(
-            &path,
-            cfg,
-            (state_dim, action_dim),
-            (with_ext, &image_views),
-            &mut rows,
-        )?;
-    }
+    let mut rows = read_data_files(dir, &schema, cfg, &episodes)?;
+    let decoded = decode_videos(dir, &schema.video_template, cfg, &episodes)?;
+    let source_sizes = source_sizes(&decoded, &rows);
 
-    // Decode each camera's files once.
-    let mut decoded: BTreeMap<(usize, i64, i64), (PathBuf, Decoded)> = BTreeMap::new();
-    for e in &episodes {
-        for (v, video) in e.videos.iter().enumerate() {
-            let Some((c, f, _)) = video else { continue };
-            if let std::collections::btree_map::Entry::Vacant(slot) = decoded.entry((v, *c, *f)) {
-                let path = dir.join(fill_template(&video_template, &cfg.cameras[v], *c, *f));
-                let d = decode(&path, side, cfg.resize)?;
-                slot.insert((path, d));
-            }
-        }
-    }
-    let mut source_sizes = [(0u32, 0u32); VIEWS];
-    for ((v, _, _), (_, d)) in &decoded {
-        source_sizes[*v] = d.source_size;
-    }
-    for (_, r) in rows.values() {
-        for (v, (_, placement)) in &r.images {
-            source_sizes[*v] = placement.source;
-        }
-    }
-
-    let tolerance = 0.4 / info.fps;
-    let plane = 3 * side * side;
+    let (state_dim, action_dim) = schema.widths;
     let mut records = Vec::with_capacity(episodes.len());
     for e in &episodes {
-        let data_path = dir.join(fill_template(
-            &info.data_path,
-            "",
-            e.data_file.0,
-            e.data_file.1,
-        ));
-        let (file, mut r) = rows.remove(&e.index).ok_or_else(|| {
-            LeRobotError::field(
-                &data_path,
-                "episode_index",
-                format!(
-                    "no rows of episode {} (meta/episodes names this file)",
-                    e.index
-                ),
-            )
-        })?;
-        if file != data_path {
-            return Err(LeRobotError::field(
-                &data_path,
-                "episode_index",
-                format!(
-                    "no rows of episode {} (meta/episodes names this file); they are in {}",
-                    e.index,
-                    file.display()
-                ),
-            ));
-        }
-        if r.timestamp.len() != e.length {
-            return Err(LeRobotError::field(
-                &data_path,
-                "episode_index",
-                format!(
-                    "episode {} has {} rows, meta/episodes says length {}",
-                    e.index,
-                    r.timestamp.len(),
-                    e.length
-                ),
-            ));
-        }
-        if let Some(t) = r
-            .frame_index
-            .iter()
-            .enumerate()
-            .find(|(t, f)| **f != *t as i64)
-        {
-            return Err(LeRobotError::field(
-                &data_path,
-                "frame_index",
-                format!(
-                    "episode {} row {}: frame_index {}, expected {}",
-                    e.index, t.0, t.1, t.0
-                ),
-            ));
-        }
+        let (c, f) = e.data_file;
+        let data_path = dir.join(fill_template(&schema.info.data_path, "", c, f));
+        let mut r = take_episode_rows(&mut rows, e, &data_path)?;
         let episode_instruction = episode_task(&r.task_index, &tasks, &data_path, e.index)?;
-        let mut images = vec![0u8; e.length * VIEWS * plane];
-        let mut placements = Vec::with_capacity(VIEWS);
-        for (v, video) in e.videos.iter().enumerate() {
-            let Some((c, f, from_ts)) = video else {
-                let (frames, placement) = r.images.get(&v).ok_or_else(|| {
-                    LeRobotError::field(&data_path, &cfg.cameras[v], "no image rows")
-                })?;
-                placements.push(*placement);
-                for t in 0..e.length {
-                    let o = (t * VIEWS + v) * plane;
-                    images[o..o + plane].copy_from_slice(&frames[t * plane..(t + 1) * plane]);
-                }
-                continue;
-            };
-            let (path, d) = &decoded[&(v, *c, *f)];
-            placements.push(d.placement);
-            for (t, ts) in r.timestamp.iter().enumerate() {
-                let time = from_ts + ts;
-                let frame = d
-                    .frame_at(time, tolerance)
-                    .ok_or_else(|| LeRobotError::Timestamp {
-                        path: path.clone(),
-                        episode: e.index,
-                        frame: t,
-                        timestamp: time,
-                        first: d.times.first().copied().unwrap_or(0.0),
-                        last: d.times.last().copied().unwrap_or(0.0),
-                    })?;
-                let o = (t * VIEWS + v) * plane;
-                images[o..o + plane].copy_from_slice(frame);
-            }
-        }
-        // The boxes are in the stored frame's pixels: they move as the frame did.
-        for frame in &mut r.gt_boxes {
-            for (v, boxes) in frame.iter_mut().enumerate() {
-                for b in boxes {
-                    *b = placements[v].map_box(*b);
-                }
-            }
-        }
-        for frame in &mut r.object_boxes {
-            for (v, slots) in frame.iter_mut().enumerate() {
-                for b in slots.iter_mut().flatten() {
-                    *b = placements[v].map_box(*b);
-                }
-            }
-        }
+        let (images, placements) =
+            episode_frames(e, &r, &decoded, schema.info.fps, &data_path, cfg)?;
+        place_boxes(&mut r, &placements);
         records.push(EpisodeRecord {
             seed: e.seed.unwrap_or(e.index as u64),
             instruction: episode_instruction,
@@ -649,26 +441,359 @@ pub fn read_dataset(dir: &Path, cfg: &ReadConfig) -> Result<LeRobotData> {
         });
     }
     let norm_stats = fit_norm_stats(&records, cfg.norm)?;
+    let from_simulator = schema.info.actgaze.is_some();
     Ok(LeRobotData {
         dataset: Dataset {
-            task,
+            task: schema.task,
             instruction,
-            state_names,
-            action_names,
-            seed,
-            sim,
+            state_names: schema.state_names,
+            action_names: schema.action_names,
+            seed: schema.seed,
+            sim: schema.sim,
             norm_stats,
             episodes: records,
             episodes_per_shard: 10,
         },
         dir: dir.to_path_buf(),
-        fps: info.fps,
-        robot_type: info.robot_type,
-        has_gt_boxes: with_ext,
-        from_simulator: ours.is_some(),
+        fps: schema.info.fps,
+        robot_type: schema.info.robot_type,
+        has_gt_boxes: schema.with_ext,
+        from_simulator,
         source_sizes,
         tasks,
     })
+}
+
+/// What a dataset's `info.json` says its files hold, checked against the config: the views
+/// that are image features, the state and action widths and names, whether the simulator's
+/// extra columns are there, and the task, simulator settings and seed the dataset records.
+#[derive(Debug, Clone)]
+struct Schema {
+    /// `info.json` as read.
+    info: Info,
+    /// The views whose camera is an image feature (its frames in the data files); the
+    /// others are video features.
+    image_views: BTreeSet<usize>,
+    /// `video_path` of `info.json`; empty when every camera is an image feature.
+    video_template: String,
+    /// The state and action widths.
+    widths: (usize, usize),
+    /// A name per state value.
+    state_names: Vec<String>,
+    /// A name per action value.
+    action_names: Vec<String>,
+    /// Whether the simulator's extra columns ([`EXT_PHASE`] and the others) are read.
+    with_ext: bool,
+    /// The task the dataset records.
+    task: TaskName,
+    /// The simulator settings the dataset records, at the config's image side.
+    sim: SimConfig,
+    /// The seed the dataset records (0 for a foreign dataset).
+    seed: u64,
+}
+
+impl Schema {
+    /// Reads `dir`'s `info.json` and checks, in this order, the camera keys, `video_path`,
+    /// the state and action features and the `actgaze` block against `cfg`.
+    fn read(dir: &Path, cfg: &ReadConfig) -> Result<Schema> {
+        let info = Info::read(&dir.join(INFO_PATH))?;
+        let image_views = image_views(&info, cfg)?;
+        let video_template = match info.video_path.clone() {
+            Some(template) => template,
+            // Only image features: no video file is read.
+            None if image_views.len() == VIEWS => String::new(),
+            None => {
+                return Err(LeRobotError::MissingKey {
+                    path: info.path.clone(),
+                    key: "video_path".into(),
+                });
+            }
+        };
+        let widths = widths(&info, cfg)?;
+        let state_names = info
+            .feature(&cfg.state_key)?
+            .vector_names(&cfg.state_key, widths.0);
+        let action_names = info
+            .feature(&cfg.action_key)?
+            .vector_names(&cfg.action_key, widths.1);
+        let with_ext = info.actgaze.is_some()
+            && [EXT_PHASE, EXT_GT_COUNT, EXT_GT_BOXES, EXT_OBJECT_BOXES]
+                .iter()
+                .all(|k| info.features.contains_key(*k));
+        let (task, mut sim, seed) = recorded_run(&info, cfg)?;
+        sim.image_side = cfg.image_side;
+        Ok(Schema {
+            info,
+            image_views,
+            video_template,
+            widths,
+            state_names,
+            action_names,
+            with_ext,
+            task,
+            sim,
+            seed,
+        })
+    }
+}
+
+/// The views whose camera key is an image feature of `info`, after checking that every
+/// camera key of `cfg` is a video or an image feature.
+fn image_views(info: &Info, cfg: &ReadConfig) -> Result<BTreeSet<usize>> {
+    let (videos, images) = (info.video_keys(), info.image_keys());
+    for (view, key) in CAMERA_NAMES.iter().zip(&cfg.cameras) {
+        if !videos.contains(key) && !images.contains(key) {
+            let kinds = [(&videos, "video"), (&images, "image")];
+            let mut available: Vec<String> = kinds
+                .iter()
+                .flat_map(|(keys, kind)| keys.iter().map(move |k| format!("{k} ({kind})")))
+                .collect();
+            available.sort();
+            return Err(LeRobotError::Camera {
+                path: info.path.clone(),
+                key: key.clone(),
+                view: view.to_string(),
+                available,
+            });
+        }
+    }
+    Ok((0..VIEWS)
+        .filter(|&v| images.contains(&cfg.cameras[v]))
+        .collect())
+}
+
+/// The widths of the state and action features, which a dataset exported from the simulator
+/// (its `actgaze` block) must have at the simulator's.
+fn widths(info: &Info, cfg: &ReadConfig) -> Result<(usize, usize)> {
+    let state_dim = info.vector_width(&cfg.state_key)?;
+    let action_dim = info.vector_width(&cfg.action_key)?;
+    if info.actgaze.is_some() {
+        // The simulator's export: its closed-loop evaluation needs the simulator's widths.
+        for (key, width, dim) in [
+            (&cfg.state_key, state_dim, STATE_DIM),
+            (&cfg.action_key, action_dim, ACTION_DIM),
+        ] {
+            if width != dim {
+                return Err(LeRobotError::field(
+                    &info.path,
+                    format!("features.{key}.shape"),
+                    format!(
+                        "[{width}] in a dataset exported from the simulator (its `actgaze` \
+                         block), whose states and actions are {dim} wide"
+                    ),
+                ));
+            }
+        }
+    }
+    Ok((state_dim, action_dim))
+}
+
+/// The task, simulator settings and seed of the `actgaze` block, or for a dataset without
+/// one the config's task and simulator at the dataset's fps, and seed 0.
+fn recorded_run(info: &Info, cfg: &ReadConfig) -> Result<(TaskName, SimConfig, u64)> {
+    let Some(block) = info.actgaze.as_ref() else {
+        let mut sim = cfg.sim.clone();
+        sim.control_hz = info.fps as f32;
+        return Ok((cfg.task, sim, 0));
+    };
+    let path = &info.path;
+    let task: TaskName = serde_json::from_value(block["task"].clone())
+        .map_err(|e| LeRobotError::field(path, "actgaze.task", e.to_string()))?;
+    let sim: SimConfig = serde_json::from_value(block["sim"].clone())
+        .map_err(|e| LeRobotError::field(path, "actgaze.sim", e.to_string()))?;
+    let seed = block["seed"]
+        .as_u64()
+        .ok_or_else(|| LeRobotError::field(path, "actgaze.seed", "expected an integer"))?;
+    Ok((task, sim, seed))
+}
+
+/// Reads every data file the `episodes` name, once each.
+fn read_data_files(
+    dir: &Path,
+    schema: &Schema,
+    cfg: &ReadConfig,
+    episodes: &[EpisodeMeta],
+) -> Result<RowsByEpisode> {
+    let files: BTreeSet<(i64, i64)> = episodes.iter().map(|e| e.data_file).collect();
+    let mut rows = RowsByEpisode::new();
+    for (c, f) in &files {
+        let path = dir.join(fill_template(&schema.info.data_path, "", *c, *f));
+        read_data_file(
+            &path,
+            cfg,
+            schema.widths,
+            (schema.with_ext, &schema.image_views),
+            &mut rows,
+        )?;
+    }
+    Ok(rows)
+}
+
+/// The video files decoded, by (view, chunk, file), each with its path.
+type Decodes = BTreeMap<(usize, i64, i64), (PathBuf, Decoded)>;
+
+/// Decodes each video camera's files that the `episodes` name, once each, at the config's side
+/// and resize mode.
+fn decode_videos(
+    dir: &Path,
+    video_template: &str,
+    cfg: &ReadConfig,
+    episodes: &[EpisodeMeta],
+) -> Result<Decodes> {
+    let mut decoded = Decodes::new();
+    for e in episodes {
+        for (v, video) in e.videos.iter().enumerate() {
+            let Some((c, f, _)) = video else { continue };
+            if let std::collections::btree_map::Entry::Vacant(slot) = decoded.entry((v, *c, *f)) {
+                let path = dir.join(fill_template(video_template, &cfg.cameras[v], *c, *f));
+                let d = decode(&path, cfg.image_side, cfg.resize)?;
+                slot.insert((path, d));
+            }
+        }
+    }
+    Ok(decoded)
+}
+
+/// Each view's source size: its video stream's, or its image feature's first frame's.
+fn source_sizes(decoded: &Decodes, rows: &RowsByEpisode) -> [(u32, u32); VIEWS] {
+    let mut source_sizes = [(0u32, 0u32); VIEWS];
+    for ((v, _, _), (_, d)) in decoded {
+        source_sizes[*v] = d.source_size;
+    }
+    for (_, r) in rows.values() {
+        for (v, (_, placement)) in &r.images {
+            source_sizes[*v] = placement.source;
+        }
+    }
+    source_sizes
+}
+
+/// Takes episode `e`'s rows out of `rows`, checking that they come from the data file
+/// `data_path` its metadata names, that there are `length` of them, and that their
+/// `frame_index` counts from 0.
+fn take_episode_rows(
+    rows: &mut RowsByEpisode,
+    e: &EpisodeMeta,
+    data_path: &Path,
+) -> Result<EpisodeRows> {
+    let (file, r) = rows.remove(&e.index).ok_or_else(|| {
+        LeRobotError::field(
+            data_path,
+            "episode_index",
+            format!(
+                "no rows of episode {} (meta/episodes names this file)",
+                e.index
+            ),
+        )
+    })?;
+    if file != data_path {
+        return Err(LeRobotError::field(
+            data_path,
+            "episode_index",
+            format!(
+                "no rows of episode {} (meta/episodes names this file); they are in {}",
+                e.index,
+                file.display()
+            ),
+        ));
+    }
+    if r.timestamp.len() != e.length {
+        return Err(LeRobotError::field(
+            data_path,
+            "episode_index",
+            format!(
+                "episode {} has {} rows, meta/episodes says length {}",
+                e.index,
+                r.timestamp.len(),
+                e.length
+            ),
+        ));
+    }
+    if let Some(t) = r
+        .frame_index
+        .iter()
+        .enumerate()
+        .find(|(t, f)| **f != *t as i64)
+    {
+        return Err(LeRobotError::field(
+            data_path,
+            "frame_index",
+            format!(
+                "episode {} row {}: frame_index {}, expected {}",
+                e.index, t.0, t.1, t.0
+            ),
+        ));
+    }
+    Ok(r)
+}
+
+/// Episode `e`'s frames, `[length, VIEWS, 3, side, side]`, and each view's placement: an image
+/// view's from its rows `r`, a video view's from its decoded file, each frame found at the
+/// episode's `from_timestamp` plus its own `timestamp` (within 0.4 frames at `fps`).
+fn episode_frames(
+    e: &EpisodeMeta,
+    r: &EpisodeRows,
+    decoded: &Decodes,
+    fps: f64,
+    data_path: &Path,
+    cfg: &ReadConfig,
+) -> Result<(Vec<u8>, Vec<Placement>)> {
+    let tolerance = 0.4 / fps;
+    let side = cfg.image_side;
+    let plane = 3 * side * side;
+    let mut images = vec![0u8; e.length * VIEWS * plane];
+    let mut placements = Vec::with_capacity(VIEWS);
+    for (v, video) in e.videos.iter().enumerate() {
+        let Some((c, f, from_ts)) = video else {
+            let (frames, placement) = r
+                .images
+                .get(&v)
+                .ok_or_else(|| LeRobotError::field(data_path, &cfg.cameras[v], "no image rows"))?;
+            placements.push(*placement);
+            for t in 0..e.length {
+                let o = (t * VIEWS + v) * plane;
+                images[o..o + plane].copy_from_slice(&frames[t * plane..(t + 1) * plane]);
+            }
+            continue;
+        };
+        let (path, d) = &decoded[&(v, *c, *f)];
+        placements.push(d.placement);
+        for (t, ts) in r.timestamp.iter().enumerate() {
+            let time = from_ts + ts;
+            let frame = d
+                .frame_at(time, tolerance)
+                .ok_or_else(|| LeRobotError::Timestamp {
+                    path: path.clone(),
+                    episode: e.index,
+                    frame: t,
+                    timestamp: time,
+                    first: d.times.first().copied().unwrap_or(0.0),
+                    last: d.times.last().copied().unwrap_or(0.0),
+                })?;
+            let o = (t * VIEWS + v) * plane;
+            images[o..o + plane].copy_from_slice(frame);
+        }
+    }
+    Ok((images, placements))
+}
+
+/// Moves the ground-truth and object boxes of `r`, in the stored frames' pixels, as each
+/// view's frames moved ([`Placement::map_box`]).
+fn place_boxes(r: &mut EpisodeRows, placements: &[Placement]) {
+    for frame in &mut r.gt_boxes {
+        for (v, boxes) in frame.iter_mut().enumerate() {
+            for b in boxes {
+                *b = placements[v].map_box(*b);
+            }
+        }
+    }
+    for frame in &mut r.object_boxes {
+        for (v, slots) in frame.iter_mut().enumerate() {
+            for b in slots.iter_mut().flatten() {
+                *b = placements[v].map_box(*b);
+            }
+        }
+    }
 }
 
 /// The one instruction of an episode whose rows carry `task_index`: every row the same task,
