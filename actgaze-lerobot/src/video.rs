@@ -147,6 +147,11 @@ mod libav {
         Ok(())
     }
 
+    /// A libav failure while doing `what` to the file `path`.
+    fn failed(path: &Path, what: &str, e: ffmpeg::Error) -> LeRobotError {
+        LeRobotError::video(path, format!("{what}: {e}"))
+    }
+
     /// Encodes `frames` (each `[height, width, 3]` RGB bytes, row-major) at `fps` into the mp4 file
     /// `path`; frame `i` is shown at `i / fps` seconds.
     ///
@@ -171,7 +176,7 @@ mod libav {
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
         init(path)?;
-        let err = |what: &str, e: ffmpeg::Error| LeRobotError::video(path, format!("{what}: {e}"));
+        let err = |what: &str, e: ffmpeg::Error| failed(path, what, e);
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir)
                 .map_err(|e| LeRobotError::io("create directory", dir, e))?;
@@ -194,29 +199,7 @@ mod libav {
             let ost = octx.add_stream(codec).map_err(|e| err("add stream", e))?;
             ost.index()
         };
-        let mut enc = ffmpeg::codec::context::Context::new_with_codec(codec)
-            .encoder()
-            .video()
-            .map_err(|e| err("video encoder", e))?;
-        let tb = ffmpeg::Rational(1, fps as i32);
-        enc.set_width(width as u32);
-        enc.set_height(height as u32);
-        enc.set_format(Pixel::YUV420P);
-        enc.set_time_base(tb);
-        enc.set_frame_rate(Some(ffmpeg::Rational(fps as i32, 1)));
-        enc.set_gop(cfg.gop);
-        if global {
-            enc.set_flags(ffmpeg::codec::Flags::GLOBAL_HEADER);
-        }
-        let mut opts = ffmpeg::Dictionary::new();
-        opts.set("crf", &cfg.crf.to_string());
-        opts.set("preset", &cfg.preset.to_string());
-        let mut enc = enc.open_with(opts).map_err(|e| {
-            err(
-                &format!("open encoder {} at {width}x{height}", cfg.encoder),
-                e,
-            )
-        })?;
+        let mut enc = open_encoder(path, codec, (width, height), fps, global, cfg)?;
         octx.stream_mut(stream_index)
             .expect("the stream was just added")
             .set_parameters(&enc);
@@ -225,10 +208,15 @@ mod libav {
         mux.set("movflags", "faststart");
         octx.write_header_with(mux)
             .map_err(|e| err("write header", e))?;
-        let out_tb = octx
-            .stream(stream_index)
-            .expect("the stream was just added")
-            .time_base();
+        let packets = Packets {
+            stream: stream_index,
+            // The time base `open_encoder` gave the encoder.
+            encoder_tb: ffmpeg::Rational(1, fps as i32),
+            stream_tb: octx
+                .stream(stream_index)
+                .expect("the stream was just added")
+                .time_base(),
+        };
         let mut scaler = scaling::Context::get(
             Pixel::RGB24,
             width as u32,
@@ -240,19 +228,6 @@ mod libav {
         )
         .map_err(|e| err("scaler", e))?;
         let mut rgb = ffmpeg::frame::Video::new(Pixel::RGB24, width as u32, height as u32);
-        let drain = |enc: &mut ffmpeg::encoder::Video,
-                     octx: &mut ffmpeg::format::context::Output|
-         -> Result<()> {
-            let mut packet = ffmpeg::Packet::empty();
-            while enc.receive_packet(&mut packet).is_ok() {
-                packet.set_stream(stream_index);
-                packet.rescale_ts(tb, out_tb);
-                packet
-                    .write_interleaved(octx)
-                    .map_err(|e| err("write packet", e))?;
-            }
-            Ok(())
-        };
         for (i, frame) in frames.iter().enumerate() {
             if frame.len() != width * height * 3 {
                 return Err(LeRobotError::invalid(
@@ -274,12 +249,81 @@ mod libav {
             scaler.run(&rgb, &mut yuv).map_err(|e| err("convert", e))?;
             yuv.set_pts(Some(i as i64));
             enc.send_frame(&yuv).map_err(|e| err("encode", e))?;
-            drain(&mut enc, &mut octx)?;
+            packets.drain(&mut enc, &mut octx, path)?;
         }
         enc.send_eof().map_err(|e| err("flush encoder", e))?;
-        drain(&mut enc, &mut octx)?;
+        packets.drain(&mut enc, &mut octx, path)?;
         octx.write_trailer().map_err(|e| err("write trailer", e))?;
         Ok(())
+    }
+
+    /// The encoder `codec` opened for `(width, height)` yuv420p frames at `fps` (time base
+    /// `1 / fps`), with `cfg`'s keyframe interval, crf and preset, and a global header when the
+    /// container wants one (`global`).
+    fn open_encoder(
+        path: &Path,
+        codec: ffmpeg::Codec,
+        (width, height): (usize, usize),
+        fps: u32,
+        global: bool,
+        cfg: &VideoConfig,
+    ) -> Result<ffmpeg::encoder::Video> {
+        let mut enc = ffmpeg::codec::context::Context::new_with_codec(codec)
+            .encoder()
+            .video()
+            .map_err(|e| failed(path, "video encoder", e))?;
+        enc.set_width(width as u32);
+        enc.set_height(height as u32);
+        enc.set_format(Pixel::YUV420P);
+        enc.set_time_base(ffmpeg::Rational(1, fps as i32));
+        enc.set_frame_rate(Some(ffmpeg::Rational(fps as i32, 1)));
+        enc.set_gop(cfg.gop);
+        if global {
+            enc.set_flags(ffmpeg::codec::Flags::GLOBAL_HEADER);
+        }
+        let mut opts = ffmpeg::Dictionary::new();
+        opts.set("crf", &cfg.crf.to_string());
+        opts.set("preset", &cfg.preset.to_string());
+        enc.open_with(opts).map_err(|e| {
+            failed(
+                path,
+                &format!("open encoder {} at {width}x{height}", cfg.encoder),
+                e,
+            )
+        })
+    }
+
+    /// Where the encoder's packets go: the output's stream, with the encoder's time base and
+    /// the stream's.
+    #[derive(Debug, Clone, Copy)]
+    struct Packets {
+        /// The stream's index in the output.
+        stream: usize,
+        /// The encoder's time base (`1 / fps`), the packets' times.
+        encoder_tb: ffmpeg::Rational,
+        /// The stream's time base, which the muxer chose at the header.
+        stream_tb: ffmpeg::Rational,
+    }
+
+    impl Packets {
+        /// Writes every packet `enc` has ready into `octx` (the file `path`), its times moved
+        /// to the stream's time base.
+        fn drain(
+            &self,
+            enc: &mut ffmpeg::encoder::Video,
+            octx: &mut ffmpeg::format::context::Output,
+            path: &Path,
+        ) -> Result<()> {
+            let mut packet = ffmpeg::Packet::empty();
+            while enc.receive_packet(&mut packet).is_ok() {
+                packet.set_stream(self.stream);
+                packet.rescale_ts(self.encoder_tb, self.stream_tb);
+                packet
+                    .write_interleaved(octx)
+                    .map_err(|e| failed(path, "write packet", e))?;
+            }
+            Ok(())
+        }
     }
 
     /// Decodes every frame of the first video stream of `path`, converted to RGB and resized to
@@ -291,7 +335,7 @@ mod libav {
     /// packet does not decode.
     pub fn decode(path: &Path, side: usize, mode: ResizeMode) -> Result<Decoded> {
         init(path)?;
-        let err = |what: &str, e: ffmpeg::Error| LeRobotError::video(path, format!("{what}: {e}"));
+        let err = |what: &str, e: ffmpeg::Error| failed(path, what, e);
         let mut ictx = ffmpeg::format::input(&path).map_err(|e| err("open", e))?;
         let (index, tb, params) = {
             let stream = ictx
@@ -312,93 +356,131 @@ mod libav {
                 format!("a {}x{} video stream", source_size.0, source_size.1),
             ));
         }
-        let placement = Placement::new(source_size, side, mode);
-        let (rw, rh) = placement.resized;
-        let (ox, oy) = placement.offset;
         let mut out = Decoded {
             times: Vec::new(),
             frames: Vec::new(),
             side,
             source_size,
-            placement,
+            placement: Placement::new(source_size, side, mode),
         };
-        let mut scaler: Option<scaling::Context> = None;
-        let secs = f64::from(tb);
-        let mut receive = |dec: &mut ffmpeg::decoder::Video, out: &mut Decoded| -> Result<()> {
-            let mut frame = ffmpeg::frame::Video::empty();
-            while dec.receive_frame(&mut frame).is_ok() {
-                let pts = frame
-                    .timestamp()
-                    .or(frame.pts())
-                    .ok_or_else(|| LeRobotError::video(path, "a frame without a timestamp"))?;
-                if (frame.width(), frame.height()) != source_size {
-                    return Err(LeRobotError::video(
-                        path,
-                        format!(
-                            "a {}x{} frame in a {}x{} stream",
-                            frame.width(),
-                            frame.height(),
-                            source_size.0,
-                            source_size.1
-                        ),
-                    ));
-                }
-                if scaler.is_none() {
-                    let flags = if (frame.width() as usize) < rw {
-                        scaling::Flags::BICUBIC
-                    } else {
-                        scaling::Flags::AREA
-                    };
-                    scaler = Some(
-                        scaling::Context::get(
-                            frame.format(),
-                            frame.width(),
-                            frame.height(),
-                            Pixel::RGB24,
-                            rw as u32,
-                            rh as u32,
-                            flags | scaling::Flags::ACCURATE_RND | scaling::Flags::FULL_CHR_H_INT,
-                        )
-                        .map_err(|e| err("scaler", e))?,
-                    );
-                }
-                let mut rgb = ffmpeg::frame::Video::empty();
-                scaler
-                    .as_mut()
-                    .expect("created above")
-                    .run(&frame, &mut rgb)
-                    .map_err(|e| err("convert", e))?;
-                let stride = rgb.stride(0);
-                let data = rgb.data(0);
-                let plane = side * side;
-                let base = out.frames.len();
-                // Black where the scaled frame does not reach.
-                out.frames.resize(base + 3 * plane, 0);
-                let dst = &mut out.frames[base..];
-                for y in 0..rh {
-                    for x in 0..rw {
-                        for c in 0..3 {
-                            dst[c * plane + (y + oy) * side + x + ox] =
-                                data[y * stride + x * 3 + c];
-                        }
-                    }
-                }
-                out.times.push(pts as f64 * secs);
-            }
-            Ok(())
+        let mut converter = Converter {
+            path,
+            secs: f64::from(tb),
+            scaler: None,
         };
         for (stream, packet) in ictx.packets() {
             if stream.index() != index {
                 continue;
             }
             dec.send_packet(&packet).map_err(|e| err("decode", e))?;
-            receive(&mut dec, &mut out)?;
+            converter.receive(&mut dec, &mut out)?;
         }
         dec.send_eof().map_err(|e| err("flush decoder", e))?;
-        receive(&mut dec, &mut out)?;
-        // Frames come out in presentation order from a decoder; sort anyway (stable, by time).
+        converter.receive(&mut dec, &mut out)?;
+        sort_by_time(&mut out);
+        Ok(out)
+    }
+
+    /// Turns the decoder's frames into the model's: RGB, scaled as the placement says, and
+    /// timed in seconds.
+    struct Converter<'a> {
+        /// The file (named in errors).
+        path: &'a Path,
+        /// Seconds per tick of the stream's time base.
+        secs: f64,
+        /// The scaler, made for the first frame.
+        scaler: Option<scaling::Context>,
+    }
+
+    impl Converter<'_> {
+        /// Takes every frame `dec` has ready: checks its size against the stream's, converts
+        /// and scales it, and appends it with its time to `out`.
+        fn receive(&mut self, dec: &mut ffmpeg::decoder::Video, out: &mut Decoded) -> Result<()> {
+            let path = self.path;
+            let mut frame = ffmpeg::frame::Video::empty();
+            while dec.receive_frame(&mut frame).is_ok() {
+                let pts = frame
+                    .timestamp()
+                    .or(frame.pts())
+                    .ok_or_else(|| LeRobotError::video(path, "a frame without a timestamp"))?;
+                if (frame.width(), frame.height()) != out.source_size {
+                    return Err(LeRobotError::video(
+                        path,
+                        format!(
+                            "a {}x{} frame in a {}x{} stream",
+                            frame.width(),
+                            frame.height(),
+                            out.source_size.0,
+                            out.source_size.1
+                        ),
+                    ));
+                }
+                let mut rgb = ffmpeg::frame::Video::empty();
+                self.scaler(&frame, out.placement.resized)?
+                    .run(&frame, &mut rgb)
+                    .map_err(|e| failed(path, "convert", e))?;
+                draw(out, &rgb);
+                out.times.push(pts as f64 * self.secs);
+            }
+            Ok(())
+        }
+
+        /// The scaler from frames like `frame` to RGB at `(rw, rh)`, made on the first call:
+        /// bicubic when growing, area averaging when shrinking.
+        fn scaler(
+            &mut self,
+            frame: &ffmpeg::frame::Video,
+            (rw, rh): (usize, usize),
+        ) -> Result<&mut scaling::Context> {
+            if self.scaler.is_none() {
+                let flags = if (frame.width() as usize) < rw {
+                    scaling::Flags::BICUBIC
+                } else {
+                    scaling::Flags::AREA
+                };
+                self.scaler = Some(
+                    scaling::Context::get(
+                        frame.format(),
+                        frame.width(),
+                        frame.height(),
+                        Pixel::RGB24,
+                        rw as u32,
+                        rh as u32,
+                        flags | scaling::Flags::ACCURATE_RND | scaling::Flags::FULL_CHR_H_INT,
+                    )
+                    .map_err(|e| failed(self.path, "scaler", e))?,
+                );
+            }
+            Ok(self.scaler.as_mut().expect("created above"))
+        }
+    }
+
+    /// Appends to `out` a `[3, side, side]` frame with `rgb`, the scaled source frame, drawn at
+    /// the placement's offset, black where it does not reach.
+    fn draw(out: &mut Decoded, rgb: &ffmpeg::frame::Video) {
+        let (rw, rh) = out.placement.resized;
+        let (ox, oy) = out.placement.offset;
+        let side = out.side;
+        let stride = rgb.stride(0);
+        let data = rgb.data(0);
+        let plane = side * side;
+        let base = out.frames.len();
+        out.frames.resize(base + 3 * plane, 0);
+        let dst = &mut out.frames[base..];
+        for y in 0..rh {
+            for x in 0..rw {
+                for c in 0..3 {
+                    dst[c * plane + (y + oy) * side + x + ox] = data[y * stride + x * 3 + c];
+                }
+            }
+        }
+    }
+
+    /// Puts `out`'s frames in presentation order. A decoder gives them in that order already;
+    /// this sorts anyway (stable, by time).
+    fn sort_by_time(out: &mut Decoded) {
         if out.times.windows(2).any(|w| w[1] < w[0]) {
-            let n = 3 * side * side;
+            let n = 3 * out.side * out.side;
             let mut order: Vec<usize> = (0..out.times.len()).collect();
             order.sort_by(|&a, &b| out.times[a].total_cmp(&out.times[b]));
             let times = order.iter().map(|&i| out.times[i]).collect();
@@ -409,7 +491,6 @@ mod libav {
             out.times = times;
             out.frames = frames;
         }
-        Ok(out)
     }
 }
 
