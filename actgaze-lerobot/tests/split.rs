@@ -12,7 +12,7 @@ use std::sync::Arc;
 use actgaze_lerobot::table::Table;
 use actgaze_lerobot::{LeRobotError, WriteConfig, read_dataset, write_dataset};
 use actgaze_sim::observation::VIEWS;
-use actgaze_sim::{CAMERA_NAMES, Dataset};
+use actgaze_sim::{CAMERA_NAMES, Dataset, EpisodeRecord};
 use arrow_array::{ArrayRef, Int64Array};
 
 mod common;
@@ -75,9 +75,20 @@ fn a_dataset_split_over_files_and_chunks_reads_back_like_the_unsplit_one() {
     let data = dataset();
     let whole = common::write_to(&data, "whole");
     let split = common::write_with(&data, "split", &split_cfg());
+    assert_split_files(&split);
+    assert_episode_locations(&split, &data);
 
-    // Episodes 0-2, 3-5 and 6 in data files (0, 0), (0, 1), (1, 0); 0-1, 2-3, 4-5 and 6 in
-    // video files (0, 0), (0, 1), (1, 0), (1, 1); 0-2, 3-5 and 6 in episodes files.
+    let one = read_dataset(&whole, &read_cfg()).expect("reads the unsplit dataset");
+    let many = read_dataset(&split, &read_cfg()).expect("reads the split dataset");
+    std::fs::remove_dir_all(&whole).ok();
+    std::fs::remove_dir_all(&split).ok();
+    assert_reads_alike(&data, &one.dataset, &many.dataset);
+}
+
+/// Episodes 0-2, 3-5 and 6 in data files (0, 0), (0, 1), (1, 0); 0-1, 2-3, 4-5 and 6 in
+/// video files (0, 0), (0, 1), (1, 0), (1, 1); 0-2, 3-5 and 6 in episodes files; 2 files a
+/// chunk in `info.json`.
+fn assert_split_files(split: &Path) {
     let mut want = vec![
         "data/chunk-000/file-000.parquet".to_string(),
         "data/chunk-000/file-001.parquet".into(),
@@ -100,14 +111,19 @@ fn a_dataset_split_over_files_and_chunks_reads_back_like_the_unsplit_one() {
         }
     }
     want.sort();
-    assert_eq!(files(&split), want);
+    assert_eq!(files(split), want);
     let info: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(split.join("meta/info.json")).expect("info"))
             .expect("json");
     assert_eq!(info["chunks_size"], 2);
+}
 
-    // The episodes files say where each episode lives; an episode's frames start where the
-    // previous episode of its video file ends.
+/// An episode's row in `meta/episodes`: its index; its data, head video and episodes files
+/// (chunk, file); and its head video's `from_timestamp`.
+type Location = (i64, (i64, i64), (i64, i64), (i64, i64), f64);
+
+/// Every episode's [`Location`], from the three episodes files in order.
+fn locations(split: &Path) -> Vec<Location> {
     let mut rows = Vec::new();
     for f in [
         "chunk-000/file-000",
@@ -142,6 +158,13 @@ fn a_dataset_split_over_files_and_chunks_reads_back_like_the_unsplit_one() {
             ));
         }
     }
+    rows
+}
+
+/// The episodes files say where each episode lives; an episode's frames start where the
+/// previous episode of its video file ends.
+fn assert_episode_locations(split: &Path, data: &Dataset) {
+    let rows = locations(split);
     let fps = 10.0;
     let len = |e: usize| data.episodes[e].len() as f64 / fps;
     let (a, b, c) = ((0, 0), (0, 1), (1, 0));
@@ -168,17 +191,14 @@ fn a_dataset_split_over_files_and_chunks_reads_back_like_the_unsplit_one() {
             want.4
         );
     }
+}
 
-    let one = read_dataset(&whole, &read_cfg()).expect("reads the unsplit dataset");
-    let many = read_dataset(&split, &read_cfg()).expect("reads the split dataset");
-    std::fs::remove_dir_all(&whole).ok();
-    std::fs::remove_dir_all(&split).ok();
-    let (o, m) = (&one.dataset, &many.dataset);
+/// The split read `m` has the source `data`'s instructions, seeds, states, actions and
+/// phases, the unsplit read `o`'s statistics and boxes, and frames close to both.
+fn assert_reads_alike(data: &Dataset, o: &Dataset, m: &Dataset) {
     assert_eq!(m.instruction, o.instruction);
     assert_eq!(m.norm_stats, o.norm_stats);
     assert_eq!(m.episodes.len(), data.episodes.len());
-    let side = data.image_side();
-    let plane = VIEWS * 3 * side * side;
     let same = o
         .episodes
         .iter()
@@ -189,6 +209,7 @@ fn a_dataset_split_over_files_and_chunks_reads_back_like_the_unsplit_one() {
         "{same} of {} episodes' frames bit-identical to the unsplit read's",
         o.episodes.len()
     );
+    let side = data.image_side();
     for (e, ((src, eo), em)) in data
         .episodes
         .iter()
@@ -204,34 +225,45 @@ fn a_dataset_split_over_files_and_chunks_reads_back_like_the_unsplit_one() {
         assert_eq!(em.phases, src.phases, "episode {e}");
         assert_eq!(em.gt_boxes, eo.gt_boxes, "episode {e}");
         assert_eq!(em.object_boxes, eo.object_boxes, "episode {e}");
-        // The frames: each one closest to its own source frame among its episode's, so none
-        // comes from a neighbour across a file boundary, and within the codec's loss of the
-        // unsplit read's (a video file of other episodes is another AV1 stream, so the bits
-        // may differ).
-        assert_eq!(em.images.len(), src.images.len(), "episode {e}");
-        let frame = |x: &[u8], t: usize| x[t * plane..(t + 1) * plane].to_vec();
-        for t in 0..src.len() {
-            let got = frame(&em.images, t);
-            let own = mean_abs(&got, &frame(&src.images, t));
-            for u in
-                (0..src.len()).filter(|&u| u != t && frame(&src.images, u) != frame(&src.images, t))
-            {
-                let other = mean_abs(&got, &frame(&src.images, u));
-                assert!(
-                    own < other,
-                    "episode {e} frame {t}: {own} to its own, {other} to frame {u}"
-                );
-            }
+        assert_frames_close(e, src, eo, em, side);
+    }
+}
+
+/// Episode `e`'s frames as the split read `em` has them: each one closest to its own source
+/// frame of `src` among its episode's, so none comes from a neighbour across a file boundary,
+/// and within the codec's loss of the unsplit read `eo`'s (a video file of other episodes is
+/// another AV1 stream, so the bits may differ).
+fn assert_frames_close(
+    e: usize,
+    src: &EpisodeRecord,
+    eo: &EpisodeRecord,
+    em: &EpisodeRecord,
+    side: usize,
+) {
+    let plane = VIEWS * 3 * side * side;
+    assert_eq!(em.images.len(), src.images.len(), "episode {e}");
+    let frame = |x: &[u8], t: usize| x[t * plane..(t + 1) * plane].to_vec();
+    for t in 0..src.len() {
+        let got = frame(&em.images, t);
+        let own = mean_abs(&got, &frame(&src.images, t));
+        for u in
+            (0..src.len()).filter(|&u| u != t && frame(&src.images, u) != frame(&src.images, t))
+        {
+            let other = mean_abs(&got, &frame(&src.images, u));
             assert!(
-                own <= 3.0,
-                "episode {e} frame {t}: mean error {own} against its source"
-            );
-            let unsplit = mean_abs(&got, &frame(&eo.images, t));
-            assert!(
-                unsplit <= 3.0,
-                "episode {e} frame {t}: {unsplit} from the unsplit read"
+                own < other,
+                "episode {e} frame {t}: {own} to its own, {other} to frame {u}"
             );
         }
+        assert!(
+            own <= 3.0,
+            "episode {e} frame {t}: mean error {own} against its source"
+        );
+        let unsplit = mean_abs(&got, &frame(&eo.images, t));
+        assert!(
+            unsplit <= 3.0,
+            "episode {e} frame {t}: {unsplit} from the unsplit read"
+        );
     }
 }
 
