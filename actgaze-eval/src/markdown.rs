@@ -1,6 +1,9 @@
 //! Markdown tables for the reports: a [`Table`] is a header, an alignment per column and rows of
 //! cells, rendered as GitHub-flavoured Markdown (`| a | b |`, then `|---|---|`). A row shorter
-//! than the header leaves its last columns blank (`| |`); an empty cell given renders as `|  |`.
+//! than the header leaves its last columns blank (`| |`), as a blank cell does
+//! ([`Table::row_with_blanks`]); an empty cell given renders as `|  |`. [`Table::of`] builds a
+//! table from named [`Column`]s, each with its heading and its cell of a row, so that no caller
+//! places a cell by its column's position.
 //!
 //! ```
 //! use actgaze_eval::markdown::{Align, Table};
@@ -44,8 +47,8 @@ impl Align {
 pub struct Table {
     header: Vec<String>,
     align: Vec<Align>,
-    /// The rows' cells as given (a short row is padded when rendered).
-    rows: Vec<Vec<String>>,
+    /// The rows' cells as given, `None` for a blank one (a short row is padded when rendered).
+    rows: Vec<Vec<Option<String>>>,
 }
 
 impl Table {
@@ -69,8 +72,31 @@ impl Table {
 
     /// Appends a row; the columns a shorter row leaves out render blank.
     pub fn row<S: Into<String>>(&mut self, cells: impl IntoIterator<Item = S>) -> &mut Self {
-        self.rows.push(cells.into_iter().map(Into::into).collect());
+        self.row_with_blanks(cells.into_iter().map(Some))
+    }
+
+    /// Appends a row whose `None` cells render blank (`| |`, as the columns a shorter row
+    /// leaves out do).
+    pub fn row_with_blanks<S: Into<String>>(
+        &mut self,
+        cells: impl IntoIterator<Item = Option<S>>,
+    ) -> &mut Self {
+        self.rows
+            .push(cells.into_iter().map(|c| c.map(Into::into)).collect());
         self
+    }
+
+    /// The table of `rows` under `columns`: the headings, a row of cells per row, and when any
+    /// column has a [`Column::summary`], the summary row under them (blank in the others).
+    pub fn of<R>(columns: &[Column<'_, R>], rows: &[R]) -> Self {
+        let mut t = Table::new(columns.iter().map(|c| c.heading.as_str()));
+        for r in rows {
+            t.row(columns.iter().map(|c| (c.cell)(r)));
+        }
+        if columns.iter().any(|c| c.summary.is_some()) {
+            t.row_with_blanks(columns.iter().map(|c| c.summary.as_ref().map(|s| s(rows))));
+        }
+        t
     }
 
     /// The number of rows (the header and separator not counted).
@@ -84,13 +110,53 @@ impl Table {
     }
 }
 
-/// One line: every cell as `| cell `, then a blank `| ` for each of the `columns` left out.
-fn line(f: &mut fmt::Formatter<'_>, cells: &[String], columns: usize) -> fmt::Result {
-    f.write_str("|")?;
-    for c in cells {
-        write!(f, " {c} |")?;
+/// A named column of a table whose rows are `R`s ([`Table::of`]): its heading, its cell in each
+/// row, and optionally its cell in a summary row under the rows (an average, say).
+pub struct Column<'a, R> {
+    heading: String,
+    cell: CellOf<'a, R>,
+    summary: Option<SummaryOf<'a, R>>,
+}
+
+/// How a [`Column`] fills its cell in a row.
+type CellOf<'a, R> = Box<dyn Fn(&R) -> String + 'a>;
+
+/// How a [`Column`] fills its cell in the summary row, from all the rows.
+type SummaryOf<'a, R> = Box<dyn Fn(&[R]) -> String + 'a>;
+
+impl<'a, R> Column<'a, R> {
+    /// The column `heading` whose cell in a row is `cell(row)`; blank in the summary row.
+    pub fn new(heading: impl Into<String>, cell: impl Fn(&R) -> String + 'a) -> Self {
+        Column {
+            heading: heading.into(),
+            cell: Box::new(cell),
+            summary: None,
+        }
     }
-    for _ in cells.len()..columns {
+
+    /// The column with `summary(rows)` as its cell in the summary row.
+    pub fn summary(mut self, summary: impl Fn(&[R]) -> String + 'a) -> Self {
+        self.summary = Some(Box::new(summary));
+        self
+    }
+}
+
+/// One line: every cell as `| cell ` (a blank one as `| `), then a blank `| ` for each of the
+/// `columns` left out.
+fn line<'s>(
+    f: &mut fmt::Formatter<'_>,
+    cells: impl ExactSizeIterator<Item = Option<&'s str>>,
+    columns: usize,
+) -> fmt::Result {
+    f.write_str("|")?;
+    let given = cells.len();
+    for c in cells {
+        match c {
+            Some(c) => write!(f, " {c} |")?,
+            None => f.write_str(" |")?,
+        }
+    }
+    for _ in given..columns {
         f.write_str(" |")?;
     }
     f.write_str("\n")
@@ -99,14 +165,14 @@ fn line(f: &mut fmt::Formatter<'_>, cells: &[String], columns: usize) -> fmt::Re
 impl fmt::Display for Table {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let columns = self.header.len();
-        line(f, &self.header, columns)?;
+        line(f, self.header.iter().map(|h| Some(h.as_str())), columns)?;
         f.write_str("|")?;
         for a in &self.align {
             write!(f, "{}|", a.separator())?;
         }
         f.write_str("\n")?;
         for row in &self.rows {
-            line(f, row, columns)?;
+            line(f, row.iter().map(Option::as_deref), columns)?;
         }
         Ok(())
     }
@@ -126,6 +192,25 @@ mod tests {
             t.to_string(),
             "| a | b | c |\n|---|---|:-:|\n| 1 | 2 | 3 |\n| x | | |\n|  | y |  |\n"
         );
+    }
+
+    #[test]
+    fn named_columns_fill_their_cells_and_the_summary_row() {
+        let rows = [("a", 1), ("b", 2)];
+        let columns = [
+            Column::new("name", |r: &(&str, i32)| r.0.to_string()).summary(|_| "sum".into()),
+            Column::new("note", |_: &(&str, i32)| String::new()),
+            Column::new("n", |r: &(&str, i32)| r.1.to_string())
+                .summary(|rows: &[(&str, i32)]| rows.iter().map(|r| r.1).sum::<i32>().to_string()),
+            Column::new("last", |_: &(&str, i32)| "-".into()),
+        ];
+        assert_eq!(
+            Table::of(&columns, &rows).to_string(),
+            "| name | note | n | last |\n|---|---|---|---|\n| a |  | 1 | - |\n| b |  | 2 | - |\n\
+             | sum | | 3 | |\n"
+        );
+        let plain = [Column::new("n", |r: &i32| r.to_string())];
+        assert_eq!(Table::of(&plain, &[7]).to_string(), "| n |\n|---|\n| 7 |\n");
     }
 
     #[test]
