@@ -30,7 +30,7 @@ use actgaze_core::config::Method;
 use actgaze_core::convergence::Convergence;
 use actgaze_core::run::{RunLayout, read_json, write_json};
 use actgaze_core::teacher::TeacherCeiling;
-use actgaze_core::{Condition, ExperimentConfig, Stage};
+use actgaze_core::{Condition, ExperimentConfig, Stage, TaskName};
 use actgaze_gaze::load_gaze_head;
 use actgaze_policy::{Policy, load_checkpoint, read_meta};
 use actgaze_sim::EpisodeOutcome;
@@ -43,7 +43,9 @@ use crate::failures::{CaptureRange, Failures, lateral_errors_mm};
 use crate::heatmap::write_sheet;
 use crate::markdown::Table;
 use crate::plot::{ContactRow, contact_svg};
-use crate::sgt::{Reader, SgtRecord, attention_maps, gaze_maps, recompute, score, sgt_frames};
+use crate::sgt::{
+    Reader, SgtFrame, SgtRecord, attention_maps, gaze_maps, recompute, score, sgt_frames,
+};
 use crate::stats::{discordant, mcnemar_exact, wilson95};
 
 /// Version of the report schema.
@@ -421,26 +423,15 @@ fn evaluate_into(
     let started = Instant::now();
     let run = RunLayout::new(run_dir);
     let cfg = ExperimentConfig::load(&run.config())?;
-    let have = |n: &str| run.checkpoint_meta(n).is_file();
-    let needed = methods.checkpoints();
-    if let Some(missing) = needed.iter().find(|n| !have(n)) {
-        return Err(EvalError::Run {
-            path: run_dir.to_path_buf(),
-            reason: format!("holds no `{missing}` checkpoint: train first"),
-        });
-    }
-    let Some(first_policy) = methods
-        .base
-        .as_deref()
-        .or(methods.refined.as_deref())
-        .or(methods.gaze.as_ref().map(|(_, p)| p.as_str()))
-    else {
-        return Err(EvalError::Run {
-            path: run_dir.to_path_buf(),
-            reason: "nothing to evaluate: no base, gaze or refined checkpoint named".into(),
-        });
+    let ev = Evaluation {
+        run,
+        cfg,
+        condition,
+        seeds,
+        methods,
+        device,
     };
-    let meta = read_meta(&run.checkpoint_meta(first_policy))?;
+    let meta = read_meta(&ev.run.checkpoint_meta(ev.first_policy()?))?;
     let reader = Reader {
         tokenizer: &meta.tokenizer,
         norm: &meta.norm,
@@ -449,6 +440,7 @@ fn evaluate_into(
 
     // S_GT on held-out expert frames (seeds above the closed-loop range), rendered under the
     // report's condition.
+    let cfg = &ev.cfg;
     let sgt_seeds = actgaze_sim::sgt_seeds(cfg.eval.seed_start, cfg.eval.sgt_episodes);
     let frames = sgt_frames(
         cfg.task,
@@ -457,37 +449,190 @@ fn evaluate_into(
         &sgt_seeds,
         cfg.eval.sgt_frames_per_episode,
     )?;
-    let load = |name: &str| {
-        load_checkpoint(&run.checkpoint(name), &run.checkpoint_meta(name), device).map(|(n, _)| n)
-    };
-    let mut maps: Vec<(&str, Vec<Vec<f32>>)> = Vec::new();
-    if let Some(base) = &methods.base {
-        maps.push((
-            "base_attention",
-            attention_maps(&load(base)?, &reader, &frames, cfg.seed)?,
-        ));
-    }
-    if let Some((head_name, reads)) = &methods.gaze {
-        let (head, _) = load_gaze_head(
-            &run.checkpoint(head_name),
-            &run.checkpoint_meta(head_name),
-            device,
-        )?;
-        maps.push((
-            "gaze_head",
-            gaze_maps(&head, &load(reads)?, &reader, &frames)?,
-        ));
-    }
-    if let Some(refined) = &methods.refined {
-        maps.push((
-            "refined_attention",
-            attention_maps(&load(refined)?, &reader, &frames, cfg.seed)?,
-        ));
-    }
+    let maps = ev.maps(&reader, &frames)?;
     let (_, frame_records) = score(&frames, &maps)?;
-
-    // Heatmaps of the first frame of each phase.
     let heat_dir = run_dir.join(format!("{stem}-heatmaps"));
+    write_heatmaps(&heat_dir, cfg.task, &frames, &maps)?;
+
+    let episodes = ev.episodes()?;
+    let records = Records {
+        episodes,
+        frames: frame_records,
+        teacher: TeacherCeiling::read(run_dir)?.filter(|t| t.condition == condition),
+    };
+    let report = ev.report(&records, started, backend);
+    let paths = write_report(run_dir, stem, &report, &records)?;
+    Ok((report, paths.json))
+}
+
+/// Maps by their `report.json` names (`base_attention`, ...), one per S_GT frame.
+type NamedMaps = Vec<(&'static str, Vec<Vec<f32>>)>;
+
+/// One evaluation of a run: its config, the checkpoints evaluated, and the condition and seeds
+/// of the closed-loop episodes.
+struct Evaluation<'a> {
+    run: RunLayout,
+    cfg: ExperimentConfig,
+    condition: Condition,
+    seeds: &'a [u64],
+    methods: &'a Methods,
+    device: &'a Device,
+}
+
+impl Evaluation<'_> {
+    /// The first policy the methods name (base, refined, the gaze head's), whose metadata
+    /// gives the tokenizer and normalization.
+    ///
+    /// # Errors
+    /// [`EvalError::Run`] when the run lacks a checkpoint the methods read, or they name none.
+    fn first_policy(&self) -> Result<&str> {
+        let methods = self.methods;
+        let have = |n: &str| self.run.checkpoint_meta(n).is_file();
+        if let Some(missing) = methods.checkpoints().iter().find(|n| !have(n)) {
+            return Err(EvalError::Run {
+                path: self.run.root().to_path_buf(),
+                reason: format!("holds no `{missing}` checkpoint: train first"),
+            });
+        }
+        methods
+            .base
+            .as_deref()
+            .or(methods.refined.as_deref())
+            .or(methods.gaze.as_ref().map(|(_, p)| p.as_str()))
+            .ok_or_else(|| EvalError::Run {
+                path: self.run.root().to_path_buf(),
+                reason: "nothing to evaluate: no base, gaze or refined checkpoint named".into(),
+            })
+    }
+
+    /// The maps of `frames` by their `report.json` names: the base's attention, the gaze
+    /// head's map and the refined policy's attention, each one the methods name.
+    fn maps(&self, reader: &Reader<'_>, frames: &[SgtFrame]) -> Result<NamedMaps> {
+        let (run, device, seed) = (&self.run, self.device, self.cfg.seed);
+        let load = |name: &str| {
+            load_checkpoint(&run.checkpoint(name), &run.checkpoint_meta(name), device)
+                .map(|(n, _)| n)
+        };
+        let mut maps = Vec::new();
+        if let Some(base) = &self.methods.base {
+            maps.push((
+                "base_attention",
+                attention_maps(&load(base)?, reader, frames, seed)?,
+            ));
+        }
+        if let Some((head_name, reads)) = &self.methods.gaze {
+            let (head, _) = load_gaze_head(
+                &run.checkpoint(head_name),
+                &run.checkpoint_meta(head_name),
+                device,
+            )?;
+            maps.push((
+                "gaze_head",
+                gaze_maps(&head, &load(reads)?, reader, frames)?,
+            ));
+        }
+        if let Some(refined) = &self.methods.refined {
+            maps.push((
+                "refined_attention",
+                attention_maps(&load(refined)?, reader, frames, seed)?,
+            ));
+        }
+        Ok(maps)
+    }
+
+    /// The closed-loop outcomes on the paired seeds, by label: the base's (unless the methods
+    /// skip them) and the refined policy's.
+    fn episodes(&self) -> Result<BTreeMap<String, Vec<EpisodeOutcome>>> {
+        let (run, cfg) = (&self.run, &self.cfg);
+        let mut episodes = BTreeMap::new();
+        let mut run_policy = |name: &str, label: &str| -> Result<()> {
+            let mut policy = Policy::load(
+                &run.checkpoint(name),
+                &run.checkpoint_meta(name),
+                self.device,
+                cfg.seed,
+            )?;
+            if let Some(n) = self.methods.execute_steps {
+                policy.set_execute_steps(n)?;
+            }
+            let outcomes = evaluate(
+                &mut policy,
+                cfg.task,
+                self.condition,
+                self.seeds,
+                &cfg.sim,
+                cfg.eval.parallel_envs,
+            )?;
+            episodes.insert(label.to_string(), outcomes);
+            Ok(())
+        };
+        if let Some(base) = self
+            .methods
+            .base
+            .as_deref()
+            .filter(|_| !self.methods.skip_base_episodes)
+        {
+            run_policy(base, BASE)?;
+        }
+        if let Some(refined) = &self.methods.refined {
+            run_policy(refined, ACTGAZE)?;
+        }
+        Ok(episodes)
+    }
+
+    /// The report of `records`: their numbers and failures, the steps of the standard stages
+    /// and of every checkpoint evaluated, the checkpoints behind the methods, and the wall time
+    /// since `started`.
+    fn report(&self, records: &Records, started: Instant, backend: &str) -> Report {
+        let (run, cfg, methods) = (&self.run, &self.cfg, self.methods);
+        let (s_gt, success, p_values) = recompute_from_records(records);
+        let capture = CaptureRange::of_episodes(cfg.task, self.condition, self.seeds, &cfg.sim);
+        let failures = Failures::of(&records.episodes, capture);
+        // Steps of the standard stages and of every checkpoint the report evaluates.
+        let mut names: Vec<&str> = vec!["stage1", "gaze", "base", "stage3"];
+        names.extend(methods.checkpoints());
+        let steps = names
+            .iter()
+            .filter_map(|n| {
+                steps_of(run, n).map(|s| (if *n == "gaze" { "stage2" } else { *n }.to_string(), s))
+            })
+            .collect();
+        let used = Checkpoints {
+            base: methods.base.clone(),
+            gaze_head: methods.gaze.as_ref().map(|(h, p)| format!("{h} on {p}")),
+            actgaze: methods.refined.clone(),
+        };
+        Report {
+            schema: REPORT_SCHEMA,
+            task: cfg.task.to_string(),
+            condition: self.condition,
+            episodes: self.seeds.len(),
+            seeds: self.seeds.to_vec(),
+            s_gt,
+            success,
+            p_values,
+            steps,
+            checkpoints: used,
+            failures,
+            method: methods.method,
+            stage1_convergence: stage1_convergence(run, cfg),
+            execute_steps: methods.execute_steps,
+            teacher: records.teacher.clone(),
+            pretrain_targets: Some(pretrain_targets(cfg).to_string()),
+            wall_s: started.elapsed().as_secs_f64(),
+            backend: backend.to_string(),
+        }
+    }
+}
+
+/// The heatmap sheets in `dir` of the first frame of each phase: the frame under each of
+/// `maps`.
+fn write_heatmaps(
+    dir: &Path,
+    task: TaskName,
+    frames: &[SgtFrame],
+    maps: &[(&str, Vec<Vec<f32>>)],
+) -> Result<()> {
     let mut seen = Vec::new();
     for (i, f) in frames.iter().enumerate() {
         if seen.contains(&f.phase) {
@@ -499,13 +644,13 @@ fn evaluate_into(
         let name = format!("{}-seed{}-t{:03}", f.phase.as_str(), f.seed, f.t);
         let title = format!(
             "{}, held-out expert frame: phase {}, seed {}, step {}",
-            cfg.task,
+            task,
             f.phase.as_str(),
             f.seed,
             f.t
         );
         write_sheet(
-            &heat_dir,
+            dir,
             &name,
             &f.images,
             &f.mask,
@@ -515,85 +660,7 @@ fn evaluate_into(
             &title,
         )?;
     }
-
-    // Closed-loop success on paired seeds.
-    let mut episodes = BTreeMap::new();
-    let mut run_policy = |name: &str, label: &str| -> Result<()> {
-        let mut policy = Policy::load(
-            &run.checkpoint(name),
-            &run.checkpoint_meta(name),
-            device,
-            cfg.seed,
-        )?;
-        if let Some(n) = methods.execute_steps {
-            policy.set_execute_steps(n)?;
-        }
-        let outcomes = evaluate(
-            &mut policy,
-            cfg.task,
-            condition,
-            seeds,
-            &cfg.sim,
-            cfg.eval.parallel_envs,
-        )?;
-        episodes.insert(label.to_string(), outcomes);
-        Ok(())
-    };
-    if let Some(base) = methods
-        .base
-        .as_deref()
-        .filter(|_| !methods.skip_base_episodes)
-    {
-        run_policy(base, BASE)?;
-    }
-    if let Some(refined) = &methods.refined {
-        run_policy(refined, ACTGAZE)?;
-    }
-    let teacher = TeacherCeiling::read(run_dir)?.filter(|t| t.condition == condition);
-    let records = Records {
-        episodes,
-        frames: frame_records,
-        teacher: teacher.clone(),
-    };
-    let (s_gt, success, p_values) = recompute_from_records(&records);
-    let capture = CaptureRange::of_episodes(cfg.task, condition, seeds, &cfg.sim);
-    let failures = Failures::of(&records.episodes, capture);
-    // Steps of the standard stages and of every checkpoint the report evaluates.
-    let mut names: Vec<&str> = vec!["stage1", "gaze", "base", "stage3"];
-    names.extend(methods.checkpoints());
-    let steps = names
-        .iter()
-        .filter_map(|n| {
-            steps_of(&run, n).map(|s| (if *n == "gaze" { "stage2" } else { *n }.to_string(), s))
-        })
-        .collect();
-    let used = Checkpoints {
-        base: methods.base.clone(),
-        gaze_head: methods.gaze.as_ref().map(|(h, p)| format!("{h} on {p}")),
-        actgaze: methods.refined.clone(),
-    };
-    let report = Report {
-        schema: REPORT_SCHEMA,
-        task: cfg.task.to_string(),
-        condition,
-        episodes: seeds.len(),
-        seeds: seeds.to_vec(),
-        s_gt,
-        success,
-        p_values,
-        steps,
-        checkpoints: used,
-        failures,
-        method: methods.method,
-        stage1_convergence: stage1_convergence(&run, &cfg),
-        execute_steps: methods.execute_steps,
-        teacher,
-        pretrain_targets: Some(pretrain_targets(&cfg).to_string()),
-        wall_s: started.elapsed().as_secs_f64(),
-        backend: backend.to_string(),
-    };
-    let paths = write_report(run_dir, stem, &report, &records)?;
-    Ok((report, paths.json))
+    Ok(())
 }
 
 /// The files of the report `stem` in a directory.
@@ -766,10 +833,29 @@ pub fn release_stem(dir: &Path, stem: &str) {
 /// ([`Failures::to_markdown`]).
 pub fn to_markdown(r: &Report) -> String {
     let mut s = format!("# ActGaze report: {} ({})\n\n", r.task, r.condition);
-    s.push_str(&format!(
-        "S_GT over {} held-out expert frames rendered under `{}` (higher is better):\n\n",
-        r.s_gt.frames, r.condition
-    ));
+    s.push_str(&sgt_markdown(r));
+    if let Some(t) = &r.teacher {
+        s.push_str(&teacher_markdown(t));
+    }
+    if let Some(p) = &r.pretrain_targets {
+        s.push_str(&format!("\nPerception pretraining targets: `{p}`.\n"));
+    }
+    s.push_str(&success_markdown(r));
+    let mut failures = r.failures.clone();
+    if r.method.grounding().is_some()
+        && let Some(m) = failures.methods.remove(ACTGAZE)
+    {
+        failures.methods.insert(r.method.as_str().into(), m);
+    }
+    s.push_str(&failures.to_markdown(r.condition));
+    s.push_str(&steps_markdown(r));
+    s.push_str(&convergence_markdown(r.stage1_convergence.as_ref()));
+    s.push_str(&checkpoints_markdown(&r.checkpoints));
+    s
+}
+
+/// `report.md`'s S_GT table: each map the report has, the teacher's two, and chance.
+fn sgt_markdown(r: &Report) -> String {
     let mut maps = Table::new(["map", "S_GT"]);
     for (key, v) in r.s_gt.maps() {
         if let Some(v) = v {
@@ -788,43 +874,50 @@ pub fn to_markdown(r: &Report) -> String {
         }
     }
     maps.row(["chance".to_string(), format!("{:.4}", r.s_gt.chance)]);
-    s.push_str(&maps.to_string());
-    if let Some(t) = &r.teacher {
-        let estimators: Vec<String> = t
-            .dense_by_estimator
-            .iter()
-            .map(|(k, v)| format!("{k} {v:.4}"))
-            .collect();
-        s.push_str(&format!(
-            "\nThe teacher (`teacher.json`) on {} of these frames, chance {:.4} there: dense \
-             {:.4} (within views alone {:.4}, camera weights alone {:.4}; by estimator: {}), \
-             Stage II's sampled targets {:.4} (K = {} of {} blocks per view, M = {}); the \
-             sampled blocks hold a relevant one in {:.1} % of the views that have one; \
-             split-half correlation of the block responses {:.3} (`{}`).\n",
-            t.frames,
-            t.chance,
-            t.dense,
-            t.dense_within_view,
-            t.dense_camera,
-            estimators.join(", "),
-            t.sampled,
-            t.k,
-            t.candidates,
-            t.draws,
-            100.0 * t.sampled_holds_relevant,
-            t.split_half,
-            t.estimator.as_str()
-        ));
-    }
-    if let Some(p) = &r.pretrain_targets {
-        s.push_str(&format!("\nPerception pretraining targets: `{p}`.\n"));
-    }
-    s.push_str(&format!(
+    format!(
+        "S_GT over {} held-out expert frames rendered under `{}` (higher is better):\n\n{maps}",
+        r.s_gt.frames, r.condition
+    )
+}
+
+/// The paragraph on the run's teacher's ceiling (`teacher.json`).
+fn teacher_markdown(t: &TeacherCeiling) -> String {
+    let estimators: Vec<String> = t
+        .dense_by_estimator
+        .iter()
+        .map(|(k, v)| format!("{k} {v:.4}"))
+        .collect();
+    format!(
+        "\nThe teacher (`teacher.json`) on {} of these frames, chance {:.4} there: dense \
+         {:.4} (within views alone {:.4}, camera weights alone {:.4}; by estimator: {}), \
+         Stage II's sampled targets {:.4} (K = {} of {} blocks per view, M = {}); the \
+         sampled blocks hold a relevant one in {:.1} % of the views that have one; \
+         split-half correlation of the block responses {:.3} (`{}`).\n",
+        t.frames,
+        t.chance,
+        t.dense,
+        t.dense_within_view,
+        t.dense_camera,
+        estimators.join(", "),
+        t.sampled,
+        t.k,
+        t.candidates,
+        t.draws,
+        100.0 * t.sampled_holds_relevant,
+        t.split_half,
+        t.estimator.as_str()
+    )
+}
+
+/// The closed-loop success table and paired test, with the `--execute-steps` override and the
+/// grounding baseline that filled the `actgaze` rows, when there are.
+fn success_markdown(r: &Report) -> String {
+    let mut s = format!(
         "\nClosed-loop success, {} paired episodes (seeds {}..={}):\n\n",
         r.episodes,
         r.seeds.first().copied().unwrap_or(0),
         r.seeds.last().copied().unwrap_or(0)
-    ));
+    );
     let grounding = r.method.grounding();
     let mut success = Table::new(["method", "success", "Wilson 95%"]);
     for (k, v) in r.success.rows() {
@@ -866,54 +959,53 @@ pub fn to_markdown(r: &Report) -> String {
             kind.title()
         ));
     }
-    let mut failures = r.failures.clone();
-    if grounding.is_some()
-        && let Some(m) = failures.methods.remove(ACTGAZE)
-    {
-        failures.methods.insert(r.method.as_str().into(), m);
+    s
+}
+
+/// The line of steps per stage, backend and evaluation time.
+fn steps_markdown(r: &Report) -> String {
+    let steps: Vec<String> = r.steps.iter().map(|(k, v)| format!("{k} {v}")).collect();
+    format!(
+        "\nSteps: {}; backend {}; evaluation {:.0} s\n",
+        steps.join(", "),
+        r.backend,
+        r.wall_s
+    )
+}
+
+/// Stage I's convergence line, each warning after it in bold, or that none was recorded.
+fn convergence_markdown(c: Option<&Convergence>) -> String {
+    let Some(c) = c else {
+        return "\nStage I convergence: not recorded (the run holds no `stage1` checkpoint, or \
+                the report predates the field).\n"
+            .into();
+    };
+    let line = c.line();
+    let mut lines = line.lines();
+    let mut s = String::new();
+    if let Some(first) = lines.next() {
+        s.push_str(&format!("\n{first}\n"));
     }
-    s.push_str(&failures.to_markdown(r.condition));
-    s.push_str("\nSteps: ");
-    s.push_str(
-        &r.steps
-            .iter()
-            .map(|(k, v)| format!("{k} {v}"))
-            .collect::<Vec<_>>()
-            .join(", "),
-    );
-    s.push_str(&format!(
-        "; backend {}; evaluation {:.0} s\n",
-        r.backend, r.wall_s
-    ));
-    match &r.stage1_convergence {
-        Some(c) => {
-            let line = c.line();
-            let mut lines = line.lines();
-            if let Some(first) = lines.next() {
-                s.push_str(&format!("\n{first}\n"));
-            }
-            for warning in lines {
-                s.push_str(&format!("\n**{warning}**\n"));
-            }
-        }
-        None => s.push_str("\nStage I convergence: not recorded (the run holds no `stage1` checkpoint, or the report predates the field).\n"),
-    }
-    if !r.checkpoints.is_empty() {
-        s.push_str("\nCheckpoints: ");
-        s.push_str(
-            &[
-                (ACTGAZE, &r.checkpoints.actgaze),
-                (BASE, &r.checkpoints.base),
-                ("gaze_head", &r.checkpoints.gaze_head),
-            ]
-            .iter()
-            .filter_map(|(k, v)| Some(format!("{k} = {}", v.as_ref()?)))
-            .collect::<Vec<_>>()
-            .join(", "),
-        );
-        s.push('\n');
+    for warning in lines {
+        s.push_str(&format!("\n**{warning}**\n"));
     }
     s
+}
+
+/// The line of checkpoints behind the methods, nothing when the report names none.
+fn checkpoints_markdown(c: &Checkpoints) -> String {
+    if c.is_empty() {
+        return String::new();
+    }
+    let named: Vec<String> = [
+        (ACTGAZE, &c.actgaze),
+        (BASE, &c.base),
+        ("gaze_head", &c.gaze_head),
+    ]
+    .iter()
+    .filter_map(|(k, v)| Some(format!("{k} = {}", v.as_ref()?)))
+    .collect();
+    format!("\nCheckpoints: {}\n", named.join(", "))
 }
 
 #[cfg(test)]
