@@ -233,136 +233,142 @@ const COLOURS: [[f32; 3]; 7] = [
     [0.55, 0.20, 0.70],
 ];
 
+/// A task-like distractor standing at `at`: its colour and yaw are drawn first, then the
+/// task's own shape ([`straw_distractor`], [`hose_distractor`], [`lego_distractor`],
+/// [`connector_distractor`]).
 fn distractor(rng: &mut ChaCha8Rng, task: TaskName, at: Vec3) -> Vec<Primitive> {
     let colour = COLOURS[rng.random_range(0..COLOURS.len())];
     let yaw = rng.random_range(0.0..std::f32::consts::PI);
-    let dark = Material::matte([0.05, 0.05, 0.06]);
     match task {
-        TaskName::Straw => {
-            if rng.random_bool(0.6) {
-                let (r, h) = (
-                    rng.random_range(0.022..0.032),
-                    rng.random_range(0.035..0.06),
-                );
-                vec![
-                    Primitive::upright_cylinder(at, r, h, 16, Material::matte(colour), 0),
-                    Primitive::upright_cylinder(
-                        at + Vec3::new(0.0, 0.0, h),
-                        r + 0.002,
-                        0.003,
-                        16,
-                        Material::matte([0.92; 3]),
-                        0,
-                    ),
-                    Primitive::upright_cylinder(
-                        at + Vec3::new(0.0, 0.0, h + 0.003),
-                        0.0069,
-                        0.001,
-                        12,
-                        dark,
-                        0,
-                    ),
-                ]
-            } else {
-                let d = Vec3::new(yaw.cos(), yaw.sin(), 0.0) * 0.04;
-                let lift = Vec3::new(0.0, 0.0, 0.006);
-                vec![Primitive::cylinder_between(
-                    at - d + lift,
-                    at + d + lift,
-                    0.0059,
-                    12,
-                    Material::matte(colour),
-                    0,
-                )]
-            }
-        }
-        TaskName::Hose => {
-            let p = pose(at, yaw);
-            vec![
-                Primitive::cuboid(
-                    Vec3::new(0.0, 0.0, 0.006),
-                    0.0,
-                    Vec3::new(0.04, 0.03, 0.012),
-                    Material::matte([0.25; 3]),
-                    0,
-                )
-                .transformed(&p),
-                Primitive::cuboid(
-                    Vec3::new(0.0, 0.0, 0.013),
-                    0.0,
-                    Vec3::new(0.036, 0.026, 0.002),
-                    METAL,
-                    0,
-                )
-                .transformed(&p),
-                Primitive::upright_cylinder(
-                    Vec3::new(0.008, 0.0, 0.014),
-                    0.0055,
-                    0.002,
-                    12,
-                    METAL,
-                    0,
-                )
-                .transformed(&p),
-                Primitive::upright_cylinder(
-                    Vec3::new(0.008, 0.0, 0.016),
-                    0.0025,
-                    0.0006,
-                    10,
-                    dark,
-                    0,
-                )
-                .transformed(&p),
-            ]
-        }
-        TaskName::Lego => {
-            let (nx, ny) = [(2, 2), (4, 2), (3, 2), (2, 1)][rng.random_range(0..4)];
-            let p = pose(at, yaw);
-            let mut bricks = lego_brick(nx, ny, colour, 0, 0);
-            if rng.random_bool(0.3) {
-                bricks.extend(
-                    lego_brick(2, 2, COLOURS[rng.random_range(0..COLOURS.len())], 0, 0)
-                        .into_iter()
-                        .map(|b| b.transformed(&pose(Vec3::new(0.0, 0.0, LEGO_HEIGHT), 0.0))),
-                );
-            }
-            bricks.into_iter().map(|b| b.transformed(&p)).collect()
-        }
-        TaskName::Connector => {
-            let p = pose(at, yaw);
-            let black = Material::matte([0.10, 0.10, 0.11]);
-            if rng.random_bool(0.5) {
-                let len = rng.random_range(0.02..0.05);
-                vec![
-                    Primitive::cuboid(
-                        Vec3::new(0.0, 0.0, 0.0045),
-                        0.0,
-                        Vec3::new(len + 0.005, 0.015, 0.009),
-                        black,
-                        0,
-                    )
-                    .transformed(&p),
-                    Primitive::cuboid(
-                        Vec3::new(0.0, 0.0, 0.0091),
-                        0.0,
-                        Vec3::new(len, 0.010, 0.0002),
-                        Material::matte([0.16; 3]),
-                        0,
-                    )
-                    .transformed(&p),
-                ]
-            } else {
-                vec![
-                    Primitive::cuboid(
-                        Vec3::new(0.0, 0.0, 0.005),
-                        0.0,
-                        Vec3::new(0.03, 0.01, 0.01),
-                        Material::matte([0.9, 0.88, 0.8]),
-                        0,
-                    )
-                    .transformed(&p),
-                ]
-            }
-        }
+        TaskName::Straw => straw_distractor(rng, at, colour, yaw),
+        TaskName::Hose => hose_distractor(at, yaw),
+        TaskName::Lego => lego_distractor(rng, at, colour, yaw),
+        TaskName::Connector => connector_distractor(rng, at, yaw),
+    }
+}
+
+/// Matte near-black: the openings of the straw task's lids and the hose's fittings.
+const DARK: [f32; 3] = [0.05, 0.05, 0.06];
+
+/// A cup with a lid and its opening (60 %), or a straw lying on the table.
+fn straw_distractor(rng: &mut ChaCha8Rng, at: Vec3, colour: [f32; 3], yaw: f32) -> Vec<Primitive> {
+    let dark = Material::matte(DARK);
+    if rng.random_bool(0.6) {
+        let (r, h) = (
+            rng.random_range(0.022..0.032),
+            rng.random_range(0.035..0.06),
+        );
+        vec![
+            Primitive::upright_cylinder(at, r, h, 16, Material::matte(colour), 0),
+            Primitive::upright_cylinder(
+                at + Vec3::new(0.0, 0.0, h),
+                r + 0.002,
+                0.003,
+                16,
+                Material::matte([0.92; 3]),
+                0,
+            ),
+            Primitive::upright_cylinder(
+                at + Vec3::new(0.0, 0.0, h + 0.003),
+                0.0069,
+                0.001,
+                12,
+                dark,
+                0,
+            ),
+        ]
+    } else {
+        let d = Vec3::new(yaw.cos(), yaw.sin(), 0.0) * 0.04;
+        let lift = Vec3::new(0.0, 0.0, 0.006);
+        vec![Primitive::cylinder_between(
+            at - d + lift,
+            at + d + lift,
+            0.0059,
+            12,
+            Material::matte(colour),
+            0,
+        )]
+    }
+}
+
+/// A grey block topped by a metal plate with a fitting and its dark bore.
+fn hose_distractor(at: Vec3, yaw: f32) -> Vec<Primitive> {
+    let dark = Material::matte(DARK);
+    let p = pose(at, yaw);
+    vec![
+        Primitive::cuboid(
+            Vec3::new(0.0, 0.0, 0.006),
+            0.0,
+            Vec3::new(0.04, 0.03, 0.012),
+            Material::matte([0.25; 3]),
+            0,
+        )
+        .transformed(&p),
+        Primitive::cuboid(
+            Vec3::new(0.0, 0.0, 0.013),
+            0.0,
+            Vec3::new(0.036, 0.026, 0.002),
+            METAL,
+            0,
+        )
+        .transformed(&p),
+        Primitive::upright_cylinder(Vec3::new(0.008, 0.0, 0.014), 0.0055, 0.002, 12, METAL, 0)
+            .transformed(&p),
+        Primitive::upright_cylinder(Vec3::new(0.008, 0.0, 0.016), 0.0025, 0.0006, 10, dark, 0)
+            .transformed(&p),
+    ]
+}
+
+/// A LEGO brick of one of four sizes, with a 2x2 brick of another colour on top (30 %).
+fn lego_distractor(rng: &mut ChaCha8Rng, at: Vec3, colour: [f32; 3], yaw: f32) -> Vec<Primitive> {
+    let (nx, ny) = [(2, 2), (4, 2), (3, 2), (2, 1)][rng.random_range(0..4)];
+    let p = pose(at, yaw);
+    let mut bricks = lego_brick(nx, ny, colour, 0, 0);
+    if rng.random_bool(0.3) {
+        bricks.extend(
+            lego_brick(2, 2, COLOURS[rng.random_range(0..COLOURS.len())], 0, 0)
+                .into_iter()
+                .map(|b| b.transformed(&pose(Vec3::new(0.0, 0.0, LEGO_HEIGHT), 0.0))),
+        );
+    }
+    bricks.into_iter().map(|b| b.transformed(&p)).collect()
+}
+
+/// A black socket housing of random length with its grey slot (50 %), or a cream plug-like
+/// block.
+fn connector_distractor(rng: &mut ChaCha8Rng, at: Vec3, yaw: f32) -> Vec<Primitive> {
+    let p = pose(at, yaw);
+    let black = Material::matte([0.10, 0.10, 0.11]);
+    if rng.random_bool(0.5) {
+        let len = rng.random_range(0.02..0.05);
+        vec![
+            Primitive::cuboid(
+                Vec3::new(0.0, 0.0, 0.0045),
+                0.0,
+                Vec3::new(len + 0.005, 0.015, 0.009),
+                black,
+                0,
+            )
+            .transformed(&p),
+            Primitive::cuboid(
+                Vec3::new(0.0, 0.0, 0.0091),
+                0.0,
+                Vec3::new(len, 0.010, 0.0002),
+                Material::matte([0.16; 3]),
+                0,
+            )
+            .transformed(&p),
+        ]
+    } else {
+        vec![
+            Primitive::cuboid(
+                Vec3::new(0.0, 0.0, 0.005),
+                0.0,
+                Vec3::new(0.03, 0.01, 0.01),
+                Material::matte([0.9, 0.88, 0.8]),
+                0,
+            )
+            .transformed(&p),
+        ]
     }
 }

@@ -5,7 +5,7 @@
 use rand_chacha::ChaCha8Rng;
 
 use super::{Layout, YawSymmetry, sym, table};
-use crate::world::{Material, Primitive, Vec3, pose, role};
+use crate::world::{Iso3, Material, Primitive, Vec3, pose, role};
 use actgaze_core::TaskName;
 
 /// Plug housing length x width x height.
@@ -23,6 +23,8 @@ pub const CAPTURE_YAW_DEG: f32 = 1.5;
 
 /// Position of the latch (and the socket's key) along the plug, clear of the fingers.
 const LATCH_X: f32 = 0.016;
+/// Height of the socket's walls' top above the table (the entry's height).
+const SOCKET_TOP: f32 = 0.012;
 
 /// Draws a connector plug-in layout.
 pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
@@ -39,13 +41,45 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
     );
     let board_yaw = sym(rng, 5f32.to_radians());
     let b = pose(board, board_yaw);
+    let mut statics = vec![table()];
+    statics.extend(board_and_socket(&b));
+    let object = plug_primitives();
+    let socket_centre = b * nalgebra::Point3::new(0.0, 0.0, 0.0);
+    let entry = Vec3::new(socket_centre.x, socket_centre.y, SOCKET_TOP);
+    Layout {
+        task: TaskName::Connector,
+        statics,
+        object,
+        object_start: plug,
+        object_yaw: plug_yaw,
+        grasp_offset: Vec3::new(0.0, 0.0, 0.008),
+        grasp_width: PLUG[1],
+        symmetry: YawSymmetry::Full,
+        entry,
+        target_yaw: board_yaw,
+        footprint: [0.055, 0.014],
+        insert_depth: 0.006,
+        capture_xy: CAPTURE_XY,
+        capture_yaw: CAPTURE_YAW_DEG.to_radians(),
+        clear_z: entry.z + 0.03,
+        compliance: None,
+        target_centre: entry,
+        target_radius: 0.04,
+        grasp_tolerance: crate::episode::GRASP_TOLERANCE,
+        grasp_yaw_tolerance: crate::episode::GRASP_YAW_TOLERANCE,
+    }
+}
+
+/// The motherboard under board pose `b`: the board itself, then the socket's floor, walls and
+/// key, then its 2 x 12 pins. The socket and its pins are the fixture ("the motherboard
+/// socket"); the board around it is not.
+fn board_and_socket(b: &Iso3) -> Vec<Primitive> {
     let black = Material::matte([0.10, 0.10, 0.11]);
     let wall = 0.0024;
     let (cx, cy) = (CAVITY[0] * 0.5, CAVITY[1] * 0.5);
-    let (board_top, floor_top, socket_top) = (0.003, 0.005, 0.012);
-    let wall_h = socket_top - board_top;
+    let (board_top, floor_top) = (0.003, 0.005);
+    let wall_h = SOCKET_TOP - board_top;
     let mut statics = vec![
-        table(),
         Primitive::cuboid(
             Vec3::new(0.0, 0.0, 0.0015),
             0.0,
@@ -53,7 +87,7 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
             Material::matte([0.10, 0.42, 0.22]),
             role::NONE,
         )
-        .transformed(&b),
+        .transformed(b),
     ];
     let socket = [
         (
@@ -83,15 +117,13 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
         ),
         // The key: a catch on the +y wall that the plug's latch clips onto.
         (
-            Vec3::new(LATCH_X, cy + wall + 0.001, socket_top - 0.002),
+            Vec3::new(LATCH_X, cy + wall + 0.001, SOCKET_TOP - 0.002),
             Vec3::new(0.007, 0.002, 0.004),
             black,
         ),
     ];
-    // The socket (floor, walls, key, pins) is the fixture ("the motherboard socket"); the board
-    // around it is not.
     for (c, s, m) in socket {
-        statics.push(Primitive::cuboid(c, 0.0, s, m, role::TARGET | role::FIXTURE).transformed(&b));
+        statics.push(Primitive::cuboid(c, 0.0, s, m, role::TARGET | role::FIXTURE).transformed(b));
     }
     let pin = Material::matte([0.70, 0.62, 0.35]);
     for i in 0..12 {
@@ -106,12 +138,18 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
                     pin,
                     role::TARGET | role::FIXTURE,
                 )
-                .transformed(&b),
+                .transformed(b),
             );
         }
     }
+    statics
+}
+
+/// The plug in its own frame: the housing (grasped, its tip the inserted end), the latch that
+/// matches the socket's key, and the cable bundle.
+fn plug_primitives() -> Vec<Primitive> {
     let cream = Material::matte([0.90, 0.88, 0.80]);
-    let object = vec![
+    vec![
         Primitive::cuboid(
             Vec3::new(0.0, 0.0, PLUG[2] * 0.5),
             0.0,
@@ -135,29 +173,5 @@ pub fn layout(rng: &mut ChaCha8Rng) -> Layout {
             Material::matte([0.08, 0.08, 0.09]),
             role::OBJECT,
         ),
-    ];
-    let socket_centre = b * nalgebra::Point3::new(0.0, 0.0, 0.0);
-    let entry = Vec3::new(socket_centre.x, socket_centre.y, socket_top);
-    Layout {
-        task: TaskName::Connector,
-        statics,
-        object,
-        object_start: plug,
-        object_yaw: plug_yaw,
-        grasp_offset: Vec3::new(0.0, 0.0, 0.008),
-        grasp_width: PLUG[1],
-        symmetry: YawSymmetry::Full,
-        entry,
-        target_yaw: board_yaw,
-        footprint: [0.055, 0.014],
-        insert_depth: 0.006,
-        capture_xy: CAPTURE_XY,
-        capture_yaw: CAPTURE_YAW_DEG.to_radians(),
-        clear_z: entry.z + 0.03,
-        compliance: None,
-        target_centre: entry,
-        target_radius: 0.04,
-        grasp_tolerance: crate::episode::GRASP_TOLERANCE,
-        grasp_yaw_tolerance: crate::episode::GRASP_YAW_TOLERANCE,
-    }
+    ]
 }
