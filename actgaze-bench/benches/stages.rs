@@ -24,11 +24,11 @@ use std::error::Error;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use actgaze_bench::{Case, Fixture, MATMUL_N, Timing, alternate, matmul, median};
+use actgaze_bench::{Case, Fixture, MATMUL_N, RelevanceParts, Timing, alternate, matmul, median};
 use actgaze_core::ExperimentConfig;
 use actgaze_train::VIEWS;
 use burn::tensor::Device;
-use serde_json::json;
+use serde_json::{Value, json};
 
 // As in the product's binary (xtask): training allocates and frees many short-lived tensors.
 #[global_allocator]
@@ -57,14 +57,51 @@ fn target_dir() -> PathBuf {
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../target"))
 }
 
+/// The medians of every timed case (seconds), and the rates derived from them.
+#[derive(Debug, Clone, Copy)]
+struct Medians {
+    /// Stage I step, Stage II step, clean forward, data batch, matmul (group 1).
+    s1: f64,
+    s2: f64,
+    fwd: f64,
+    batch_ms: f64,
+    mm: f64,
+    /// Within the Stage II step: the relevance estimate (with context) and the gaze head.
+    rel: f64,
+    head_s: f64,
+    /// The relevance estimate's parts (group 2).
+    parts: RelevanceParts,
+    /// Stage III with PCGrad and with the plain sum (group 3).
+    s3_pc: f64,
+    s3_plain: f64,
+    /// Inference at batch 1 cached and uncached, at [`BIG_BATCH`] cached (group 4).
+    inf1: f64,
+    inf1_unc: f64,
+    inf50: f64,
+    /// The Stage I step's achieved GFLOP/s and the matmul's.
+    achieved: f64,
+    matmul_gflops: f64,
+}
+
+/// How the bench ran: rounds and iterations, and the machine's parallelism.
+#[derive(Debug, Clone, Copy)]
+struct RunInfo {
+    rounds: usize,
+    iters: usize,
+    nproc: usize,
+    threads: usize,
+}
+
 fn main() -> BenchResult<()> {
     let started = Instant::now();
-    let rounds = env_usize("ACTGAZE_BENCH_ROUNDS", 5);
-    let iters = env_usize("ACTGAZE_BENCH_ITERS", 2);
+    let run = RunInfo {
+        rounds: env_usize("ACTGAZE_BENCH_ROUNDS", 5),
+        iters: env_usize("ACTGAZE_BENCH_ITERS", 2),
+        nproc: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        threads: rayon::current_num_threads(),
+    };
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let cfg = ExperimentConfig::load(&root.join("configs/quick.toml"))?;
-    let nproc = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let threads = rayon::current_num_threads();
 
     let t = Instant::now();
     let device = Device::flex();
@@ -76,12 +113,25 @@ fn main() -> BenchResult<()> {
         fx.data.train_frames().len(),
         t.elapsed().as_secs_f64()
     );
-    let batch_size = fx.batch_size();
-    let flops = fx.net_cfg.flops();
-    let side = cfg.sim.image_side;
-    let spec = &fx.spec;
-    let params = fx.params();
+    let m = measure(&fx, &device, run)?;
+    print_table(&fx, run, &m);
 
+    let report = report_json(&fx, run, &m, started);
+    let dir = target_dir();
+    std::fs::create_dir_all(&dir)?;
+    let path = dir.join("bench-stages.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")?;
+    println!(
+        "wrote {} ({:.0} s in all)",
+        path.display(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// Times the four groups, each alternating its cases in rounds.
+fn measure(fx: &Fixture, device: &Device, run: RunInfo) -> BenchResult<Medians> {
+    let RunInfo { rounds, iters, .. } = run;
     // ---- Group 1: Stage I step, Stage II step, clean forward, data batch, large matmul. ----
     // (relevance estimate incl. context, gaze head forward/backward/step) seconds per step.
     let mut stage2_parts: Vec<(f64, f64)> = Vec::new();
@@ -93,7 +143,7 @@ fn main() -> BenchResult<()> {
             Case::new("stage2 step", || stage2_parts.push(stage2())),
             Case::new("clean forward", fx.clean_forward()),
             Case::new("data batch", fx.data_batch()),
-            Case::new("matmul 1024^3", matmul(MATMUL_N, &device)),
+            Case::new("matmul 1024^3", matmul(MATMUL_N, device)),
         ],
         rounds,
         iters,
@@ -132,12 +182,59 @@ fn main() -> BenchResult<()> {
     ));
     let (inf1, inf1_unc, inf50) = (gi[0], gi[1], gi[2]);
 
-    // ---- Report. ----
-    let b = batch_size as f64;
-    let train_gflop = flops.train_step as f64 * b / 1e9;
-    let achieved = train_gflop / s1;
-    let matmul_gflops = actgaze_bench::matmul_gflops(MATMUL_N, mm);
-    let ms = |s: f64| s * 1e3;
+    let train_gflop = fx.train_step_gflop();
+    Ok(Medians {
+        s1,
+        s2,
+        fwd,
+        batch_ms,
+        mm,
+        rel,
+        head_s,
+        parts,
+        s3_pc,
+        s3_plain,
+        inf1,
+        inf1_unc,
+        inf50,
+        achieved: train_gflop / s1,
+        matmul_gflops: actgaze_bench::matmul_gflops(MATMUL_N, mm),
+    })
+}
+
+/// Milliseconds of `s` seconds.
+fn ms(s: f64) -> f64 {
+    s * 1e3
+}
+
+/// One row of the table: the median in ms and, where given, a ratio and what it is of.
+fn row(name: &str, s: f64, ratio: Option<(f64, &str)>) {
+    match ratio {
+        Some((r, of)) => println!("{name:<46} {:>10.1} {r:>9.2}x  {of}", ms(s)),
+        None => println!("{name:<46} {:>10.1}", ms(s)),
+    }
+}
+
+/// Prints the table: the setup's lines, then one row per measure.
+fn print_table(fx: &Fixture, run: RunInfo, m: &Medians) {
+    print_header(fx, run);
+    print_stage1(fx, m);
+    print_stage2(m);
+    row("data batch (sample + decode + upload)", m.batch_ms, None);
+    print_stage3(m);
+    print_inference(fx, m);
+}
+
+/// The preset, backend and model size, and the table's column headings.
+fn print_header(fx: &Fixture, run: RunInfo) {
+    let RunInfo { nproc, threads, .. } = run;
+    let (side, batch_size, spec, params) = (
+        fx.cfg.sim.image_side,
+        fx.batch_size(),
+        &fx.spec,
+        fx.params(),
+    );
+    let flops = fx.net_cfg.flops();
     println!();
     println!(
         "actgaze-train stages bench: quick preset, {VIEWS} views of {side} px, batch {batch_size}, \
@@ -151,10 +248,19 @@ fn main() -> BenchResult<()> {
         flops.inference as f64 / 1e9
     );
     println!("{:<46} {:>10} {:>10}", "measure", "ms", "ratio");
-    let row = |name: &str, s: f64, ratio: Option<(f64, &str)>| match ratio {
-        Some((r, of)) => println!("{name:<46} {:>10.1} {r:>9.2}x  {of}", ms(s)),
-        None => println!("{name:<46} {:>10.1}", ms(s)),
-    };
+}
+
+/// The Stage I step with its throughput, the matmul, and the clean forward.
+fn print_stage1(fx: &Fixture, m: &Medians) {
+    let Medians {
+        s1,
+        mm,
+        fwd,
+        achieved,
+        matmul_gflops,
+        ..
+    } = *m;
+    let b = fx.batch_size() as f64;
     row("Stage I step (fwd+bwd+clip+AdamW)", s1, None);
     println!("{:<46} {:>10.1}", "  samples/s", b / s1);
     println!(
@@ -166,6 +272,19 @@ fn main() -> BenchResult<()> {
     row(&format!("matmul {MATMUL_N}^3 f32"), mm, None);
     println!("{:<46} {:>10.2}", "  matmul GFLOP/s", matmul_gflops);
     row("clean forward (net.loss, inference)", fwd, None);
+}
+
+/// The Stage II step against the clean forward and Stage I, its relevance estimate with the
+/// estimate's parts, and its gaze-head step.
+fn print_stage2(m: &Medians) {
+    let Medians {
+        s1,
+        s2,
+        fwd,
+        rel,
+        head_s,
+        ..
+    } = *m;
     row("Stage II step", s2, Some((s2 / fwd, "of clean forward")));
     row("", s2, Some((s2 / s1, "of Stage I step")));
     row(
@@ -173,6 +292,16 @@ fn main() -> BenchResult<()> {
         rel,
         Some((rel / fwd, "of clean forward")),
     );
+    print_relevance_parts(&m.parts);
+    row(
+        "  gaze head fwd+bwd+step",
+        head_s,
+        Some((head_s / s2, "of Stage II step")),
+    );
+}
+
+/// The relevance estimate's parts, each against the clean forward of their own rotation.
+fn print_relevance_parts(parts: &RelevanceParts) {
     println!(
         "  its parts, timed in their own rotation with a clean forward of {:.1} ms:",
         ms(parts.clean_forward)
@@ -216,12 +345,16 @@ fn main() -> BenchResult<()> {
             "of spliced keys",
         )),
     );
-    row(
-        "  gaze head fwd+bwd+step",
-        head_s,
-        Some((head_s / s2, "of Stage II step")),
-    );
-    row("data batch (sample + decode + upload)", batch_ms, None);
+}
+
+/// The Stage III step, plain and with PCGrad.
+fn print_stage3(m: &Medians) {
+    let Medians {
+        s1,
+        s3_pc,
+        s3_plain,
+        ..
+    } = *m;
     row("Stage III step, plain sum", s3_plain, None);
     row(
         "Stage III step, PCGrad",
@@ -229,10 +362,20 @@ fn main() -> BenchResult<()> {
         Some((s3_pc / s3_plain, "of plain sum")),
     );
     row("", s3_pc, Some((s3_pc / s1, "of Stage I step")));
+}
+
+/// Chunk inference at batch 1 cached and uncached, and at [`BIG_BATCH`].
+fn print_inference(fx: &Fixture, m: &Medians) {
+    let Medians {
+        inf1,
+        inf1_unc,
+        inf50,
+        ..
+    } = *m;
     row(
         &format!(
             "inference chunk, batch 1, {} steps, cached",
-            cfg.policy.inference_steps
+            fx.cfg.policy.inference_steps
         ),
         inf1,
         None,
@@ -252,10 +395,44 @@ fn main() -> BenchResult<()> {
         "  per sample at batch 50",
         ms(inf50) / BIG_BATCH as f64
     );
+}
 
-    let report = json!({
+/// `bench-stages.json`: the setup, every median in ms, and the ratios.
+fn report_json(fx: &Fixture, run: RunInfo, m: &Medians, started: Instant) -> Value {
+    let Medians {
+        s1,
+        s2,
+        fwd,
+        batch_ms,
+        mm,
+        rel,
+        head_s,
+        parts,
+        s3_pc,
+        s3_plain,
+        inf1,
+        inf1_unc,
+        inf50,
+        achieved,
+        matmul_gflops,
+    } = *m;
+    let RunInfo {
+        rounds,
+        iters,
+        nproc,
+        threads,
+    } = run;
+    let (side, batch_size, spec, params) = (
+        fx.cfg.sim.image_side,
+        fx.batch_size(),
+        &fx.spec,
+        fx.params(),
+    );
+    let flops = fx.net_cfg.flops();
+    let b = batch_size as f64;
+    json!({
         "bench": "actgaze-train/stages",
-        "preset": cfg.name,
+        "preset": fx.cfg.name,
         "backend": "flex",
         "nproc": nproc,
         "rayon_threads": threads,
@@ -314,15 +491,5 @@ fn main() -> BenchResult<()> {
             },
         },
         "wall_s": started.elapsed().as_secs_f64(),
-    });
-    let dir = target_dir();
-    std::fs::create_dir_all(&dir)?;
-    let path = dir.join("bench-stages.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")?;
-    println!(
-        "wrote {} ({:.0} s in all)",
-        path.display(),
-        started.elapsed().as_secs_f64()
-    );
-    Ok(())
+    })
 }

@@ -348,27 +348,7 @@ fn finish(
     ));
     let (step, twin_step) = versus.unwrap_or((peak[0], f64::NAN));
 
-    // Fused against decomposed kernels (attention, softmax, LayerNorm, GELU), one network each.
-    let configured = actgaze_vision::kernels();
-    let kernel_step = medians(&alternate(
-        &format!("{name}: training step, fused vs decomposed kernels"),
-        vec![
-            with_kernels(Kernels::Fused, fx.stage1_step()),
-            with_kernels(Kernels::Decomposed, fx.stage1_step()),
-        ],
-        rounds,
-        iters,
-    ));
-    let kernel_forward = medians(&alternate(
-        &format!("{name}: clean forward, fused vs decomposed kernels"),
-        vec![
-            with_kernels(Kernels::Fused, fx.clean_forward()),
-            with_kernels(Kernels::Decomposed, fx.clean_forward()),
-        ],
-        rounds,
-        iters,
-    ));
-    actgaze_vision::set_kernels(configured);
+    let (kernel_step, kernel_forward) = kernel_groups(name, fx, rounds, iters);
 
     // The ViT frozen (`stage1.freeze_vision`): vision tokens from the cache against the ViT's
     // forward pass at every step.
@@ -382,37 +362,8 @@ fn finish(
         iters,
     ));
 
-    let mut parts: Vec<(f64, f64)> = Vec::new();
-    let mut stage2 = fx.stage2_step()?;
-    let s2 = medians(&alternate(
-        &format!("{name}: Stage II step vs clean forward"),
-        vec![
-            Case::new("Stage II step", || parts.push(stage2())),
-            Case::new("clean forward", fx.clean_forward()),
-        ],
-        rounds,
-        iters,
-    ));
-    // The first entry is the warm-up.
-    let measured = &parts[1.min(parts.len())..];
-    let relevance = median(&measured.iter().map(|p| p.0).collect::<Vec<_>>());
-
-    let fixed = medians(&alternate(
-        &format!("{name}: relevance estimate at K = {FIXED_K}, M = {FIXED_DRAWS} vs clean forward"),
-        vec![
-            Case::new(
-                "relevance estimate, clean views encoded",
-                fx.relevance_estimate(FIXED_K, FIXED_DRAWS, false)?,
-            ),
-            Case::new(
-                "relevance estimate, clean tokens cached",
-                fx.relevance_estimate(FIXED_K, FIXED_DRAWS, true)?,
-            ),
-            Case::new("clean forward", fx.clean_forward()),
-        ],
-        rounds,
-        iters,
-    ));
+    let (s2, relevance) = stage2_group(name, fx, rounds, iters)?;
+    let fixed = relevance_fixed_group(name, fx, rounds, iters)?;
 
     let s3 = medians(&alternate(
         &format!("{name}: Stage III step, PCGrad vs plain sum"),
@@ -462,6 +413,84 @@ fn finish(
     })
 }
 
+/// Fused against decomposed kernels (attention, softmax, LayerNorm, GELU), one network each:
+/// the medians of the training step's group and of the clean forward's, fused first. The
+/// configured kernels are selected again afterwards.
+fn kernel_groups(name: &str, fx: &Fixture, rounds: usize, iters: usize) -> (Vec<f64>, Vec<f64>) {
+    let configured = actgaze_vision::kernels();
+    let kernel_step = medians(&alternate(
+        &format!("{name}: training step, fused vs decomposed kernels"),
+        vec![
+            with_kernels(Kernels::Fused, fx.stage1_step()),
+            with_kernels(Kernels::Decomposed, fx.stage1_step()),
+        ],
+        rounds,
+        iters,
+    ));
+    let kernel_forward = medians(&alternate(
+        &format!("{name}: clean forward, fused vs decomposed kernels"),
+        vec![
+            with_kernels(Kernels::Fused, fx.clean_forward()),
+            with_kernels(Kernels::Decomposed, fx.clean_forward()),
+        ],
+        rounds,
+        iters,
+    ));
+    actgaze_vision::set_kernels(configured);
+    (kernel_step, kernel_forward)
+}
+
+/// The Stage II step against a clean forward: the group's medians (Stage II step, clean
+/// forward) and the median of the relevance estimate within the measured steps.
+fn stage2_group(
+    name: &str,
+    fx: &Fixture,
+    rounds: usize,
+    iters: usize,
+) -> Result<(Vec<f64>, f64), BenchError> {
+    let mut parts: Vec<(f64, f64)> = Vec::new();
+    let mut stage2 = fx.stage2_step()?;
+    let s2 = medians(&alternate(
+        &format!("{name}: Stage II step vs clean forward"),
+        vec![
+            Case::new("Stage II step", || parts.push(stage2())),
+            Case::new("clean forward", fx.clean_forward()),
+        ],
+        rounds,
+        iters,
+    ));
+    // The first entry is the warm-up.
+    let measured = &parts[1.min(parts.len())..];
+    let relevance = median(&measured.iter().map(|p| p.0).collect::<Vec<_>>());
+    Ok((s2, relevance))
+}
+
+/// The relevance estimate alone at [`FIXED_K`] and [`FIXED_DRAWS`], with the clean views
+/// encoded and with their tokens cached, against a clean forward: the group's three medians.
+fn relevance_fixed_group(
+    name: &str,
+    fx: &Fixture,
+    rounds: usize,
+    iters: usize,
+) -> Result<Vec<f64>, BenchError> {
+    Ok(medians(&alternate(
+        &format!("{name}: relevance estimate at K = {FIXED_K}, M = {FIXED_DRAWS} vs clean forward"),
+        vec![
+            Case::new(
+                "relevance estimate, clean views encoded",
+                fx.relevance_estimate(FIXED_K, FIXED_DRAWS, false)?,
+            ),
+            Case::new(
+                "relevance estimate, clean tokens cached",
+                fx.relevance_estimate(FIXED_K, FIXED_DRAWS, true)?,
+            ),
+            Case::new("clean forward", fx.clean_forward()),
+        ],
+        rounds,
+        iters,
+    )))
+}
+
 /// Three-view frames per second of the simulator, on one thread and on the whole pool.
 fn sim_frames(cfg: &SimConfig, rounds: usize, iters: usize) -> (f64, f64) {
     let eps = aligned_episodes(cfg, SIM_EPISODES);
@@ -505,10 +534,43 @@ fn cell(v: f64, unit: &str) -> String {
     }
 }
 
+/// Prints the table: the machine, the backend and each size's twin, then one row per measure
+/// ([`rows`]) with a column per size, and the simulator's frame rates.
 fn print_table(results: &[SizeResult], sim: (f64, f64), machine: &str, selected: &Backend) {
     println!();
     println!("cargo xtask bench | {machine}");
     println!("{}", selected.banner);
+    print_twins(results);
+    let mut header = format!("{:<50}", "measure");
+    for r in results {
+        header += &format!(" {:>16}", format!("{} (b{})", r.size.name(), r.batch));
+    }
+    println!();
+    println!("{header}");
+    for (label, f) in rows() {
+        let mut line = format!("{label:<50}");
+        for r in results {
+            line += &format!(" {:>16}", f(r));
+        }
+        println!("{line}");
+    }
+    println!(
+        "{:<50} {:>16}",
+        "simulator three-view frames/s, one thread",
+        cell(sim.0, "")
+    );
+    println!(
+        "{:<50} {:>16}",
+        format!(
+            "simulator three-view frames/s, {} threads",
+            selected.threads
+        ),
+        cell(sim.1, "")
+    );
+}
+
+/// How the PyTorch twin fared at each size, one line each.
+fn print_twins(results: &[SizeResult]) {
     for r in results {
         let twin = match &r.twin {
             TwinOutcome::Off => "off (--no-twin)".to_string(),
@@ -525,14 +587,14 @@ fn print_table(results: &[SizeResult], sim: (f64, f64), machine: &str, selected:
         };
         println!("PyTorch twin at {}: {twin}", r.size.name());
     }
-    let mut header = format!("{:<50}", "measure");
-    for r in results {
-        header += &format!(" {:>16}", format!("{} (b{})", r.size.name(), r.batch));
-    }
-    println!();
-    println!("{header}");
-    type Row = (&'static str, fn(&SizeResult) -> String);
-    let rows: Vec<Row> = vec![
+}
+
+/// One measure of the table: its label, and its cell from a size's results.
+type Row = (&'static str, fn(&SizeResult) -> String);
+
+/// The table's measures, in order.
+fn rows() -> Vec<Row> {
+    vec![
         ("parameters, Rust / twin", |r| {
             let twin = r.twin_params.map_or("-".into(), |p| p.to_string());
             format!("{} / {twin}", r.params)
@@ -605,27 +667,7 @@ fn print_table(results: &[SizeResult], sim: (f64, f64), machine: &str, selected:
         ("  ratio recomputed / cached", |r| {
             cell(r.inference_uncached / r.inference_cached, "x")
         }),
-    ];
-    for (label, f) in rows {
-        let mut line = format!("{label:<50}");
-        for r in results {
-            line += &format!(" {:>16}", f(r));
-        }
-        println!("{line}");
-    }
-    println!(
-        "{:<50} {:>16}",
-        "simulator three-view frames/s, one thread",
-        cell(sim.0, "")
-    );
-    println!(
-        "{:<50} {:>16}",
-        format!(
-            "simulator three-view frames/s, {} threads",
-            selected.threads
-        ),
-        cell(sim.1, "")
-    );
+    ]
 }
 
 /// Runs the benchmark (see the module docs).
