@@ -3,6 +3,8 @@
 //!
 //! `cargo run --release -p actgaze-bench --example shards [-- CONFIG ROUNDS]`
 
+use std::path::PathBuf;
+
 use actgaze_bench::{Case, Fixture, alternate};
 use actgaze_core::ExperimentConfig;
 use actgaze_train::grads::clip_global_norm;
@@ -10,16 +12,26 @@ use actgaze_train::parallel::action_grads;
 use actgaze_train::schedule::learning_rate;
 use actgaze_train::stage_loop::make_optimizer;
 use burn::tensor::Device;
+use clap::Parser;
 
 // The allocator of the xtask binary, so the times match a real run's.
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// Times a Stage I step split into 1, 2, 4 and 8 micro-batches, alternating in one process.
+#[derive(Debug, Parser)]
+struct Args {
+    /// The experiment config.
+    #[arg(default_value = "configs/quick.toml")]
+    config: PathBuf,
+    /// Rounds of the alternation (one iteration of each case per round).
+    #[arg(default_value_t = 4)]
+    rounds: usize,
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let args: Vec<String> = std::env::args().collect();
-    let config = args.get(1).map_or("configs/quick.toml", String::as_str);
-    let rounds: usize = args.get(2).map_or(Ok(4), |s| s.parse())?;
-    let cfg = ExperimentConfig::load(config.as_ref())?;
+    let Args { config, rounds } = Args::parse();
+    let cfg = ExperimentConfig::load(&config)?;
     let fx = Fixture::new(cfg, Device::flex())?;
     let o = fx.cfg.stage1.optim.clone();
     let lr = learning_rate(o.warmup_steps, &o);
