@@ -350,165 +350,202 @@ fn parse_seed_range(text: &str) -> anyhow::Result<std::ops::Range<u64>> {
 /// file, a non-finite loss, ...), with its causes.
 pub fn run(command: Command) -> anyhow::Result<()> {
     match command {
-        Command::Train(args) => {
-            let mut cfg = load_config(&args.config)?;
-            if let Some(task) = args.task {
-                cfg.task = task;
-            }
-            if let Some(kernels) = args.kernels {
-                cfg.kernels = kernels;
-            }
-            if let Some(method) = args.method {
-                cfg.method = method;
-            }
-            apply_cameras(&mut cfg, &args.cameras)?;
-            if let Some(dir) = &args.dataset {
-                cfg.data.source = Some(dir.clone());
-            }
-            cfg.validate()?;
-            let stages = Step::parse_list(&args.stages)?;
-            backend::init_threads(args.backend.threads)?;
-            let selected = backend::select(args.backend.backend)?;
+        Command::Train(args) => args.run(),
+        Command::Eval(args) => args.run(),
+        Command::Reproduce(args) => args.run(),
+        Command::Render(args) => args.run(),
+        Command::Demos(args) => args.run(),
+        Command::Dataset(args) => args.run(),
+        Command::Bench(args) => args.run(),
+    }
+}
+
+impl TrainArgs {
+    /// The config of `--config` with the command line's overrides (`--task`, `--kernels`,
+    /// `--method`, `--camera`, `--dataset`), validated.
+    fn config(&self) -> anyhow::Result<ExperimentConfig> {
+        let mut cfg = load_config(&self.config)?;
+        if let Some(task) = self.task {
+            cfg.task = task;
+        }
+        if let Some(kernels) = self.kernels {
+            cfg.kernels = kernels;
+        }
+        if let Some(method) = self.method {
+            cfg.method = method;
+        }
+        apply_cameras(&mut cfg, &self.cameras)?;
+        if let Some(dir) = &self.dataset {
+            cfg.data.source = Some(dir.clone());
+        }
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// `train`: the pipeline's stages ([`TrainArgs::config`]'s experiment) on the selected
+    /// backend.
+    fn run(self) -> anyhow::Result<()> {
+        let cfg = self.config()?;
+        let stages = Step::parse_list(&self.stages)?;
+        backend::init_threads(self.backend.threads)?;
+        let selected = backend::select(self.backend.backend)?;
+        println!("{}", selected.banner());
+        let out = self.out.unwrap_or_else(|| main_job::default_run_dir(&cfg));
+        let start = match (self.resume, self.overwrite) {
+            (true, _) => Start::Resume,
+            (false, true) => Start::Overwrite,
+            (false, false) => Start::New,
+        };
+        Ok(main_job::train(cfg, &out, &stages, start, &selected)?)
+    }
+}
+
+impl EvalArgs {
+    /// `eval`: re-evaluates the run on the selected backend.
+    fn run(self) -> anyhow::Result<()> {
+        backend::init_threads(self.backend.threads)?;
+        let selected = backend::select(self.backend.backend)?;
+        println!("{}", selected.banner());
+        let seeds = match &self.seeds {
+            Some(text) => Some(parse_seed_range(text)?),
+            None => None,
+        };
+        Ok(main_job::evaluate(
+            &self.run,
+            self.condition,
+            self.episodes,
+            seeds,
+            self.execute_steps,
+            self.untrained,
+            &selected,
+        )?)
+    }
+}
+
+impl ReproduceArgs {
+    /// `reproduce`: the preset's (or `--config`'s) experiments, scheduled by [`reproduce::run`].
+    fn run(self) -> anyhow::Result<()> {
+        if !matches!(self.preset.as_str(), "quick" | "paper" | "smoke") && self.config.is_none() {
+            bail!(
+                "--preset {}: unknown preset (quick, paper, smoke, or give --config)",
+                self.preset
+            );
+        }
+        let config = self
+            .config
+            .unwrap_or_else(|| PathBuf::from(format!("configs/{}.toml", self.preset)));
+        let out = self
+            .out
+            .unwrap_or_else(|| PathBuf::from(format!("runs/reproduce-{}", self.preset)));
+        backend::init_threads(self.backend.threads)?;
+        let selected = backend::select(self.backend.backend)?;
+        if self.only.is_none() {
             println!("{}", selected.banner());
-            let out = args.out.unwrap_or_else(|| main_job::default_run_dir(&cfg));
-            let start = match (args.resume, args.overwrite) {
-                (true, _) => Start::Resume,
-                (false, true) => Start::Overwrite,
-                (false, false) => Start::New,
-            };
-            Ok(main_job::train(cfg, &out, &stages, start, &selected)?)
         }
-        Command::Eval(args) => {
-            backend::init_threads(args.backend.threads)?;
-            let selected = backend::select(args.backend.backend)?;
-            println!("{}", selected.banner());
-            let seeds = match &args.seeds {
-                Some(text) => Some(parse_seed_range(text)?),
-                None => None,
-            };
-            Ok(main_job::evaluate(
-                &args.run,
-                args.condition,
-                args.episodes,
-                seeds,
-                args.execute_steps,
-                args.untrained,
-                &selected,
-            )?)
+        let opts = reproduce::Options {
+            config,
+            out,
+            jobs: self.jobs,
+            only: self.only,
+            stop_after: self.stop_after,
+            report_only: self.report_only,
+            backend_arg: format!("{:?}", self.backend.backend).to_lowercase(),
+        };
+        reproduce::run(&opts, &selected)
+    }
+}
+
+impl RenderArgs {
+    /// `render`: writes the episode's views and their contact sheet, naming each file.
+    fn run(self) -> anyhow::Result<()> {
+        let cfg = load_config(&self.config)?;
+        let files =
+            actgaze_sim::write_render(self.task, self.condition, self.seed, &self.out, &cfg.sim)?;
+        for f in &files {
+            println!("wrote {}", f.display());
         }
-        Command::Reproduce(args) => {
-            if !matches!(args.preset.as_str(), "quick" | "paper" | "smoke") && args.config.is_none()
-            {
-                bail!(
-                    "--preset {}: unknown preset (quick, paper, smoke, or give --config)",
-                    args.preset
-                );
-            }
-            let config = args
-                .config
-                .unwrap_or_else(|| PathBuf::from(format!("configs/{}.toml", args.preset)));
-            let out = args
-                .out
-                .unwrap_or_else(|| PathBuf::from(format!("runs/reproduce-{}", args.preset)));
-            backend::init_threads(args.backend.threads)?;
-            let selected = backend::select(args.backend.backend)?;
-            if args.only.is_none() {
-                println!("{}", selected.banner());
-            }
-            let opts = reproduce::Options {
-                config,
-                out,
-                jobs: args.jobs,
-                only: args.only,
-                stop_after: args.stop_after,
-                report_only: args.report_only,
-                backend_arg: format!("{:?}", args.backend.backend).to_lowercase(),
-            };
-            reproduce::run(&opts, &selected)
-        }
-        Command::Render(args) => {
-            let cfg = load_config(&args.config)?;
-            let files = actgaze_sim::write_render(
-                args.task,
-                args.condition,
-                args.seed,
-                &args.out,
-                &cfg.sim,
-            )?;
-            for f in &files {
-                println!("wrote {}", f.display());
-            }
-            Ok(())
-        }
-        Command::Demos(args) => {
-            let cfg = load_config(&args.config)?;
-            Ok(match args.format {
-                DemosFormat::Safetensors => {
-                    if args.episodes_per_file.is_some() || args.image_features {
-                        bail!(
-                            "--episodes-per-file and --image-features are options of a LeRobot \
-                             dataset: add --format lerobot"
-                        );
-                    }
-                    demos(&cfg, args.task, args.episodes, args.seed, &args.out)
+        Ok(())
+    }
+}
+
+impl DemosArgs {
+    /// `demos`: the expert dataset in the asked format.
+    fn run(self) -> anyhow::Result<()> {
+        let cfg = load_config(&self.config)?;
+        Ok(match self.format {
+            DemosFormat::Safetensors => {
+                if self.episodes_per_file.is_some() || self.image_features {
+                    bail!(
+                        "--episodes-per-file and --image-features are options of a LeRobot \
+                         dataset: add --format lerobot"
+                    );
                 }
-                DemosFormat::Lerobot => {
-                    let per_file = args.episodes_per_file.map_or(usize::MAX, |n| n.get());
-                    let write_cfg = actgaze_lerobot::WriteConfig {
-                        video: actgaze_lerobot::VideoConfig {
-                            crf: args.crf,
-                            ..Default::default()
-                        },
-                        episodes_per_data_file: per_file,
-                        episodes_per_video_file: per_file,
-                        episodes_per_meta_file: per_file,
-                        image_features: args.image_features,
+                demos(&cfg, self.task, self.episodes, self.seed, &self.out)
+            }
+            DemosFormat::Lerobot => {
+                let per_file = self.episodes_per_file.map_or(usize::MAX, |n| n.get());
+                let write_cfg = actgaze_lerobot::WriteConfig {
+                    video: actgaze_lerobot::VideoConfig {
+                        crf: self.crf,
                         ..Default::default()
-                    };
-                    demos_lerobot(
-                        &cfg,
-                        args.task,
-                        args.episodes,
-                        args.seed,
-                        &args.out,
-                        &write_cfg,
-                    )
-                }
-            }?)
-        }
-        Command::Dataset(args) => {
-            let mut cfg = load_config(&args.config)?;
-            apply_cameras(&mut cfg, &args.cameras)?;
-            Ok(describe_dataset(
-                &cfg,
-                &args.dataset,
-                args.shards.as_deref(),
-            )?)
-        }
-        Command::Bench(args) => {
-            backend::init_threads(args.backend.threads)?;
-            let selected = backend::select(args.backend.backend)?;
-            println!("{}", selected.banner());
-            let opts = actgaze_bench::suite::Options {
-                out: args.out,
-                rounds: args.rounds,
-                iters: args.iters,
-                sizes: args.sizes.into_iter().map(Into::into).collect(),
-                twin: !args.no_twin,
-            };
-            let backend = actgaze_bench::suite::Backend {
-                device: selected.device.clone(),
-                name: selected.name,
-                description: selected.description.clone(),
-                threads: selected.threads,
-                banner: selected.banner(),
-            };
-            Ok(actgaze_bench::suite::run(
-                &opts,
-                &backend,
-                &workspace_root(),
-            )?)
-        }
+                    },
+                    episodes_per_data_file: per_file,
+                    episodes_per_video_file: per_file,
+                    episodes_per_meta_file: per_file,
+                    image_features: self.image_features,
+                    ..Default::default()
+                };
+                demos_lerobot(
+                    &cfg,
+                    self.task,
+                    self.episodes,
+                    self.seed,
+                    &self.out,
+                    &write_cfg,
+                )
+            }
+        }?)
+    }
+}
+
+impl DatasetArgs {
+    /// `dataset`: reads the LeRobot dataset as training would and describes it.
+    fn run(self) -> anyhow::Result<()> {
+        let mut cfg = load_config(&self.config)?;
+        apply_cameras(&mut cfg, &self.cameras)?;
+        Ok(describe_dataset(
+            &cfg,
+            &self.dataset,
+            self.shards.as_deref(),
+        )?)
+    }
+}
+
+impl BenchArgs {
+    /// `bench`: the speed benchmarks on the selected backend ([`actgaze_bench::suite::run`]).
+    fn run(self) -> anyhow::Result<()> {
+        backend::init_threads(self.backend.threads)?;
+        let selected = backend::select(self.backend.backend)?;
+        println!("{}", selected.banner());
+        let opts = actgaze_bench::suite::Options {
+            out: self.out,
+            rounds: self.rounds,
+            iters: self.iters,
+            sizes: self.sizes.into_iter().map(Into::into).collect(),
+            twin: !self.no_twin,
+        };
+        let backend = actgaze_bench::suite::Backend {
+            device: selected.device.clone(),
+            name: selected.name,
+            description: selected.description.clone(),
+            threads: selected.threads,
+            banner: selected.banner(),
+        };
+        Ok(actgaze_bench::suite::run(
+            &opts,
+            &backend,
+            &workspace_root(),
+        )?)
     }
 }
 

@@ -96,6 +96,9 @@ struct Running {
     started: Instant,
 }
 
+/// Runs every experiment of the plan that is not done: the demonstrations first, then the
+/// experiments as children, [`Options::jobs`] at a time, each once its dependencies are done;
+/// stops launching at the first failure or after [`Options::stop_after`] launches.
 fn schedule(cfg: &ExperimentConfig, opts: &Options, backend: &Compute) -> anyhow::Result<()> {
     let all = plan(cfg);
     let out = &opts.out;
@@ -103,7 +106,47 @@ fn schedule(cfg: &ExperimentConfig, opts: &Options, backend: &Compute) -> anyhow
     let logs = out.join("logs");
     std::fs::create_dir_all(&logs)?;
     std::fs::create_dir_all(out.join("done"))?;
-    // A private copy of this binary, so a rebuild during the reproduction changes nothing.
+    let bin = private_binary(out)?;
+    demonstrations(cfg, &all)?;
+
+    let mut s = Scheduler {
+        cfg,
+        opts,
+        all,
+        logs,
+        bin,
+        jobs,
+        started: Instant::now(),
+        running: Vec::new(),
+        launched: 0,
+        failed: Vec::new(),
+    };
+    println!(
+        "reproduce: {} experiments ({} already done), {jobs} at a time, backend {}, output {}",
+        s.all.len(),
+        s.done(),
+        backend.name,
+        out.display()
+    );
+    let mut last_status = Instant::now();
+    loop {
+        s.reap()?;
+        s.launch_ready()?;
+        if s.running.is_empty() {
+            break;
+        }
+        if last_status.elapsed() >= Duration::from_secs(60) {
+            last_status = Instant::now();
+            s.print_status();
+        }
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    s.finish()
+}
+
+/// Copies this binary into `out/.bin`, so a rebuild during the reproduction changes nothing,
+/// and returns the copy's path.
+fn private_binary(out: &Path) -> anyhow::Result<PathBuf> {
     let exe = std::env::current_exe().context("locating this binary")?;
     let bin = out
         .join(".bin")
@@ -113,11 +156,14 @@ fn schedule(cfg: &ExperimentConfig, opts: &Options, backend: &Compute) -> anyhow
     std::fs::copy(&exe, &tmp)
         .with_context(|| format!("copying {} to {}", exe.display(), tmp.display()))?;
     std::fs::rename(&tmp, &bin)?;
+    Ok(bin)
+}
 
-    // Demonstrations first, one task at a time: children of the same task must not race to
-    // generate the same dataset.
+/// The demonstrations of every task in `all`, one task at a time, before any child starts:
+/// children of the same task must not race to generate the same dataset.
+fn demonstrations(cfg: &ExperimentConfig, all: &[Experiment]) -> anyhow::Result<()> {
     let mut tasks: Vec<TaskName> = Vec::new();
-    for e in &all {
+    for e in all {
         let t = e.task(cfg);
         if !tasks.contains(&t) {
             tasks.push(t);
@@ -129,31 +175,52 @@ fn schedule(cfg: &ExperimentConfig, opts: &Options, backend: &Compute) -> anyhow
         actgaze_train::data::ensure_dataset(&c, t, &dir)
             .with_context(|| format!("demonstrations of {t} in {}", dir.display()))?;
     }
+    Ok(())
+}
 
-    let started = Instant::now();
-    let total = all.len();
-    let done_at_start = all.iter().filter(|e| is_done(out, &e.id())).count();
-    println!(
-        "reproduce: {total} experiments ({done_at_start} already done), {jobs} at a time, \
-         backend {}, output {}",
-        backend.name,
-        out.display()
-    );
-    let mut running: Vec<Running> = Vec::new();
-    let mut launched = 0usize;
-    let mut failed: Vec<String> = Vec::new();
-    let mut last_status = Instant::now();
-    loop {
-        // Reap finished children.
+/// The scheduler's state while its children run.
+struct Scheduler<'a> {
+    cfg: &'a ExperimentConfig,
+    opts: &'a Options,
+    /// The plan.
+    all: Vec<Experiment>,
+    /// The children's logs (`<out>/logs/<id>.log`).
+    logs: PathBuf,
+    /// The private copy of this binary the children run.
+    bin: PathBuf,
+    /// Children at once.
+    jobs: usize,
+    started: Instant,
+    running: Vec<Running>,
+    /// Children started so far.
+    launched: usize,
+    /// The experiments whose child failed.
+    failed: Vec<String>,
+}
+
+impl Scheduler<'_> {
+    /// Experiments of the plan that are done.
+    fn done(&self) -> usize {
+        self.all
+            .iter()
+            .filter(|e| is_done(&self.opts.out, &e.id()))
+            .count()
+    }
+
+    /// Reaps the children that have exited: a finished one rewrites the combined report, a
+    /// failed one prints its log's last lines and is recorded.
+    fn reap(&mut self) -> anyhow::Result<()> {
+        let out = &self.opts.out;
+        let total = self.all.len();
         let mut i = 0;
-        while i < running.len() {
-            if let Some(status) = running[i].child.try_wait()? {
-                let r = running.remove(i);
+        while i < self.running.len() {
+            if let Some(status) = self.running[i].child.try_wait()? {
+                let r = self.running.remove(i);
                 let ok = status.success() && is_done(out, &r.id);
-                let done = all.iter().filter(|e| is_done(out, &e.id())).count();
+                let done = self.done();
                 println!(
                     "[{done}/{total} | {}] {} {} in {}",
-                    clock(started.elapsed()),
+                    clock(self.started.elapsed()),
                     r.id,
                     if ok { "finished" } else { "FAILED" },
                     clock(r.started.elapsed())
@@ -163,108 +230,127 @@ fn schedule(cfg: &ExperimentConfig, opts: &Options, backend: &Compute) -> anyhow
                     for line in tail(&r.log, 8) {
                         println!("  | {line}");
                     }
-                    failed.push(r.id);
+                    self.failed.push(r.id);
                 } else {
-                    write_combined(cfg, out)?;
+                    write_combined(self.cfg, out)?;
                 }
             } else {
                 i += 1;
             }
         }
-        // Launch ready experiments.
-        let stop = opts.stop_after.is_some_and(|n| launched >= n);
-        while failed.is_empty() && !stop && running.len() < jobs {
-            let busy: Vec<&str> = running.iter().map(|r| r.id.as_str()).collect();
-            let next = all.iter().find(|e| {
+        Ok(())
+    }
+
+    /// Starts the experiments that are ready (not done, not running, their dependencies done)
+    /// while fewer than `jobs` run, none has failed and `--stop-after` allows.
+    fn launch_ready(&mut self) -> anyhow::Result<()> {
+        let out = &self.opts.out;
+        let stop = self.opts.stop_after.is_some_and(|n| self.launched >= n);
+        while self.failed.is_empty() && !stop && self.running.len() < self.jobs {
+            let busy: Vec<&str> = self.running.iter().map(|r| r.id.as_str()).collect();
+            let next = self.all.iter().find(|e| {
                 let id = e.id();
                 !is_done(out, &id)
                     && !busy.contains(&id.as_str())
-                    && e.deps(cfg).iter().all(|d| is_done(out, d))
+                    && e.deps(self.cfg).iter().all(|d| is_done(out, d))
             });
             let Some(next) = next else { break };
-            if opts.stop_after.is_some_and(|n| launched >= n) {
+            if self.opts.stop_after.is_some_and(|n| self.launched >= n) {
                 break;
             }
-            let id = next.id();
-            let log = logs.join(format!("{id}.log"));
-            let file = std::fs::OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(&log)
-                .with_context(|| format!("opening {}", log.display()))?;
-            let child = Command::new(&bin)
-                .args(["reproduce", "--out"])
-                .arg(out)
-                .args([
-                    "--only",
-                    &id,
-                    "--threads",
-                    "1",
-                    "--backend",
-                    &opts.backend_arg,
-                ])
-                .stdout(Stdio::from(file.try_clone()?))
-                .stderr(Stdio::from(file))
-                .spawn()
-                .with_context(|| format!("starting {}", bin.display()))?;
+            let running = self.spawn(next.id())?;
+            self.running.push(running);
+            self.launched += 1;
+        }
+        Ok(())
+    }
+
+    /// Starts the child of experiment `id`, its output appended to its log.
+    fn spawn(&self, id: String) -> anyhow::Result<Running> {
+        let out = &self.opts.out;
+        let log = self.logs.join(format!("{id}.log"));
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log)
+            .with_context(|| format!("opening {}", log.display()))?;
+        let child = Command::new(&self.bin)
+            .args(["reproduce", "--out"])
+            .arg(out)
+            .args([
+                "--only",
+                &id,
+                "--threads",
+                "1",
+                "--backend",
+                &self.opts.backend_arg,
+            ])
+            .stdout(Stdio::from(file.try_clone()?))
+            .stderr(Stdio::from(file))
+            .spawn()
+            .with_context(|| format!("starting {}", self.bin.display()))?;
+        println!(
+            "[{}/{} | {}] started {id} (log {})",
+            self.done(),
+            self.all.len(),
+            clock(self.started.elapsed()),
+            log.display()
+        );
+        Ok(Running {
+            id,
+            child,
+            log,
+            started: Instant::now(),
+        })
+    }
+
+    /// Each running child's last log line.
+    fn print_status(&self) {
+        let (done, total) = (self.done(), self.all.len());
+        for r in &self.running {
+            let last = tail(&r.log, 1).pop().unwrap_or_default();
             println!(
-                "[{}/{total} | {}] started {id} (log {})",
-                all.iter().filter(|e| is_done(out, &e.id())).count(),
-                clock(started.elapsed()),
-                log.display()
+                "[{done}/{total} | {}] {} ({}): {last}",
+                clock(self.started.elapsed()),
+                r.id,
+                clock(r.started.elapsed())
             );
-            running.push(Running {
-                id,
-                child,
-                log,
-                started: Instant::now(),
-            });
-            launched += 1;
         }
-        if running.is_empty() {
-            break;
+    }
+
+    /// Once no child runs: the failed experiments as the error, else whether all are done or
+    /// which are left.
+    fn finish(self) -> anyhow::Result<()> {
+        if !self.failed.is_empty() {
+            bail!(
+                "experiments failed: {} (logs in {}); fix the cause and rerun the same command \
+                 to resume",
+                self.failed.join(", "),
+                self.logs.display()
+            );
         }
-        if last_status.elapsed() >= Duration::from_secs(60) {
-            last_status = Instant::now();
-            let done = all.iter().filter(|e| is_done(out, &e.id())).count();
-            for r in &running {
-                let last = tail(&r.log, 1).pop().unwrap_or_default();
-                println!(
-                    "[{done}/{total} | {}] {} ({}): {last}",
-                    clock(started.elapsed()),
-                    r.id,
-                    clock(r.started.elapsed())
-                );
-            }
+        let total = self.all.len();
+        let left: Vec<String> = self
+            .all
+            .iter()
+            .map(Experiment::id)
+            .filter(|id| !is_done(&self.opts.out, id))
+            .collect();
+        if left.is_empty() {
+            println!(
+                "reproduce: all {total} experiments done in {}",
+                clock(self.started.elapsed())
+            );
+        } else {
+            println!(
+                "reproduce: stopped with {} experiments left ({}); rerun the same command to \
+                 resume",
+                left.len(),
+                left.join(", ")
+            );
         }
-        std::thread::sleep(Duration::from_millis(500));
+        Ok(())
     }
-    if !failed.is_empty() {
-        bail!(
-            "experiments failed: {} (logs in {}); fix the cause and rerun the same command to \
-             resume",
-            failed.join(", "),
-            logs.display()
-        );
-    }
-    let left: Vec<String> = all
-        .iter()
-        .map(Experiment::id)
-        .filter(|id| !is_done(out, id))
-        .collect();
-    if left.is_empty() {
-        println!(
-            "reproduce: all {total} experiments done in {}",
-            clock(started.elapsed())
-        );
-    } else {
-        println!(
-            "reproduce: stopped with {} experiments left ({}); rerun the same command to resume",
-            left.len(),
-            left.join(", ")
-        );
-    }
-    Ok(())
 }
 
 fn clock(d: Duration) -> String {
