@@ -8,8 +8,8 @@ use actgaze_core::config::{
 use actgaze_core::relevance_norm::RelevanceNorm;
 use actgaze_core::{CandidateSet, MaskFill, MultiViewImage, Normalizer};
 use actgaze_gaze::{
-    GazeHeadConfig, GazeInput, GazeLossConfig, GazeLossInput, GazeTargets, SampledCandidates,
-    alignment_loss,
+    GazeHead, GazeHeadConfig, GazeInput, GazeLossConfig, GazeLossInput, GazeTargets,
+    SampledCandidates, alignment_loss,
 };
 use actgaze_policy::{
     FlowSample, Frame, Observation, PolicyNet, PolicyNetConfig, Tokenizer, build_observation,
@@ -248,7 +248,41 @@ fn planted_relevance_ranks_the_planted_block_first_and_the_gaze_head_learns_it()
     let flows: Vec<FlowSample> = (0..4)
         .map(|_| FlowSample::draw(b.actions.clone(), &cfg.policy, &mut rng).expect("flow"))
         .collect();
-    let rel = estimate(&policy, &b.obs, &b.images, &flows, &spec(64), &mut rng).expect("relevance");
+    let first = assert_loss_difference_ranks_the_planted_block(&policy, &b, &flows, &mut rng);
+    assert_prediction_change_ranks_the_planted_block(&policy, &b, &flows);
+
+    let head = train_gaze_head(&policy, &tokenizer, &mut rng, &device);
+    // On fresh frames, the head's largest 2x2-block mass lies on the planted block.
+    let g = gaze_on_fresh_frames(&head, &policy, &tokenizer, &mut rng, &device);
+    let hits = g
+        .chunks(VIEWS * 256)
+        .filter(|frame| best_block(frame) == (PLANTED_VIEW, PLANTED))
+        .count();
+    let mean: Vec<f32> = (0..VIEWS * 256)
+        .map(|p| g.chunks(VIEWS * 256).map(|f| f[p]).sum::<f32>() / 8.0)
+        .collect();
+    eprintln!("planted: ranked first in {first} of 6 frames; gaze head on it in {hits} of 8");
+    assert_eq!(
+        best_block(&mean),
+        (PLANTED_VIEW, PLANTED),
+        "the mean gaze map's largest block"
+    );
+    assert!(
+        hits >= 6,
+        "the gaze head's largest block is the planted one in {hits} of 8 frames"
+    );
+}
+
+/// The loss-difference estimate with every block sampled (K = 64, drawn from `rng`): the
+/// planted block is among the top three of 64 in every frame and first in at least 4 of 6,
+/// and masking its view costs more than masking the other. Returns how often it ranked first.
+fn assert_loss_difference_ranks_the_planted_block(
+    policy: &PolicyNet,
+    b: &Batch,
+    flows: &[FlowSample],
+    rng: &mut ChaCha8Rng,
+) -> usize {
+    let rel = estimate(policy, &b.obs, &b.images, flows, &spec(64), rng).expect("relevance");
     let mut first = 0;
     for (f, views) in rel.r_block.iter().enumerate() {
         let ids = &rel.sampled[f][PLANTED_VIEW];
@@ -275,16 +309,23 @@ fn planted_relevance_ranks_the_planted_block_first_and_the_gaze_head_learns_it()
         first >= 4,
         "the planted block ranked first in {first} of 6 frames"
     );
+    first
+}
 
-    // The prediction-change estimator on the same frames and draws: never negative, and the
-    // planted block again among the top three of 64.
+/// The prediction-change estimator on the same frames and draws: never negative, and the
+/// planted block again among the top three of 64.
+fn assert_prediction_change_ranks_the_planted_block(
+    policy: &PolicyNet,
+    b: &Batch,
+    flows: &[FlowSample],
+) {
     let pc = InterventionSpec {
         estimator: RelevanceEstimator::PredictionChange,
         ..spec(64)
     };
     // (Its own candidate stream, so the head's training below sees the same draws.)
     let mut pc_rng = ChaCha8Rng::seed_from_u64(12);
-    let rel = estimate(&policy, &b.obs, &b.images, &flows, &pc, &mut pc_rng).expect("relevance");
+    let rel = estimate(policy, &b.obs, &b.images, flows, &pc, &mut pc_rng).expect("relevance");
     for (f, views) in rel.r_block.iter().enumerate() {
         let r = &views[PLANTED_VIEW];
         assert!(r.iter().all(|&x| x >= 0.0), "frame {f}: {r:?}");
@@ -298,9 +339,18 @@ fn planted_relevance_ranks_the_planted_block_first_and_the_gaze_head_learns_it()
             "frame {f}: the planted block ranks {rank} by prediction change"
         );
     }
+}
 
-    // Stage II on these targets with K = 16 sampled candidates per view (the paper's K = 2 samples
-    // the planted block too rarely for a test of seconds).
+/// Stage II on the policy's relevance targets with K = 16 sampled candidates per view (the
+/// paper's K = 2 samples the planted block too rarely for a test of seconds): 200 steps on
+/// fresh batches drawn from `rng`. Returns the head on the inference device.
+fn train_gaze_head(
+    policy: &PolicyNet,
+    tokenizer: &Tokenizer,
+    rng: &mut ChaCha8Rng,
+    device: &Device,
+) -> GazeHead {
+    let cfg = net_config();
     let ad = Device::flex().autodiff();
     ad.seed(5);
     let head_cfg = GazeHeadConfig::new(16, 32, VIEWS)
@@ -311,10 +361,9 @@ fn planted_relevance_ranks_the_planted_block_first_and_the_gaze_head_learns_it()
     let loss_fn = GazeLossConfig::new().init().expect("loss");
     let spec2 = spec(16);
     for _ in 0..200 {
-        let b = batch(8, &mut rng, &tokenizer, &device);
-        let flow = FlowSample::draw(b.actions.clone(), &cfg.policy, &mut rng).expect("flow");
-        let rel =
-            estimate(&policy, &b.obs, &b.images, &[flow], &spec2, &mut rng).expect("relevance");
+        let b = batch(8, rng, tokenizer, device);
+        let flow = FlowSample::draw(b.actions.clone(), &cfg.policy, rng).expect("flow");
+        let rel = estimate(policy, &b.obs, &b.images, &[flow], &spec2, rng).expect("relevance");
         let context = policy
             .prefix_from_tokens(&b.obs.with_tokens(rel.clean_tokens.clone()))
             .expect("prefix")
@@ -341,9 +390,19 @@ fn planted_relevance_ranks_the_planted_block_first_and_the_gaze_head_learns_it()
         let grads = GradientsParams::from_grads(loss.backward(), &head);
         head = optim.step(3e-3, head, grads);
     }
-    // On fresh frames, the head's largest 2x2-block mass lies on the planted block.
-    let head = head.valid();
-    let b = batch(8, &mut rng, &tokenizer, &device);
+    head.valid()
+}
+
+/// The head's gaze maps (`g_hat`, `[8, VIEWS * 256]` flattened) on a fresh batch of 8 frames
+/// drawn from `rng`.
+fn gaze_on_fresh_frames(
+    head: &GazeHead,
+    policy: &PolicyNet,
+    tokenizer: &Tokenizer,
+    rng: &mut ChaCha8Rng,
+    device: &Device,
+) -> Vec<f32> {
+    let b = batch(8, rng, tokenizer, device);
     let tokens = policy.encode_vision(b.obs.images.clone()).expect("tokens");
     let context = policy
         .prefix_from_tokens(&b.obs.with_tokens(tokens.clone()))
@@ -353,34 +412,18 @@ fn planted_relevance_ranks_the_planted_block_first_and_the_gaze_head_learns_it()
         .forward(GazeInput::new(tokens, context))
         .expect("head")
         .g_hat;
-    let g: Vec<f32> = g.try_into_vec_as::<f32>().expect("f32");
+    g.try_into_vec_as::<f32>().expect("f32")
+}
+
+/// The (view, stride-2 candidate) whose 2x2 block holds the most of one frame's gaze `map`.
+fn best_block(map: &[f32]) -> (usize, usize) {
     let set = CandidateSet::new(2, 2).expect("valid");
-    let best_block = |map: &[f32]| -> (usize, usize) {
-        let mass = |v: usize, c: usize| -> f32 {
-            set.as_slice()[c].patches().map(|p| map[v * 256 + p]).sum()
-        };
-        (0..VIEWS)
-            .flat_map(|v| (0..set.len()).map(move |c| (v, c)))
-            .max_by(|a, b| mass(a.0, a.1).total_cmp(&mass(b.0, b.1)))
-            .expect("candidates")
-    };
-    let hits = g
-        .chunks(VIEWS * 256)
-        .filter(|frame| best_block(frame) == (PLANTED_VIEW, PLANTED))
-        .count();
-    let mean: Vec<f32> = (0..VIEWS * 256)
-        .map(|p| g.chunks(VIEWS * 256).map(|f| f[p]).sum::<f32>() / 8.0)
-        .collect();
-    eprintln!("planted: ranked first in {first} of 6 frames; gaze head on it in {hits} of 8");
-    assert_eq!(
-        best_block(&mean),
-        (PLANTED_VIEW, PLANTED),
-        "the mean gaze map's largest block"
-    );
-    assert!(
-        hits >= 6,
-        "the gaze head's largest block is the planted one in {hits} of 8 frames"
-    );
+    let mass =
+        |v: usize, c: usize| -> f32 { set.as_slice()[c].patches().map(|p| map[v * 256 + p]).sum() };
+    (0..VIEWS)
+        .flat_map(|v| (0..set.len()).map(move |c| (v, c)))
+        .max_by(|a, b| mass(a.0, a.1).total_cmp(&mass(b.0, b.1)))
+        .expect("candidates")
 }
 
 fn gradients(
