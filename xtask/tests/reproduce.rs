@@ -49,9 +49,29 @@ fn reproduce_stops_resumes_and_reports_only_recomputable_numbers() {
     let out = std::env::temp_dir().join(format!("actgaze-reproduce-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
 
+    let combined = stop_then_resume(&out);
+    let reports = recomputed_reports(&out, &combined);
+    check_tables_1_and_2(&out, &combined, &reports);
+    check_ablation(&out, &combined, &reports);
+    check_robustness_and_rounds(&combined, &reports);
+    check_table3(&out, &combined, &reports);
+    // Loss curves of every trained stage.
+    for f in [
+        "main-lego/loss-stage1.svg",
+        "joint-lego/loss-joint.svg",
+        "rounds-lego/loss-stage3-r2.svg",
+    ] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    std::fs::remove_dir_all(&out).ok();
+}
+
+/// A slice of three experiments and a stop, then the same command finishing the rest
+/// without redoing the finished ones; returns the combined report.
+fn stop_then_resume(out: &Path) -> Combined {
     // A slice of three experiments, then a stop.
-    reproduce(&out, &["--stop-after", "3"]);
-    let first = markers(&out);
+    reproduce(out, &["--stop-after", "3"]);
+    let first = markers(out);
     assert_eq!(first.len(), 3, "three experiments finished: {first:?}");
     let partial: Combined = read_json(&out.join("reproduce.json")).expect("partial report");
     assert!(!partial.pending.is_empty());
@@ -62,16 +82,19 @@ fn reproduce_stops_resumes_and_reports_only_recomputable_numbers() {
     );
 
     // The same command finishes the rest and leaves the finished ones alone.
-    reproduce(&out, &[]);
-    let all = markers(&out);
+    reproduce(out, &[]);
+    let all = markers(out);
     for (name, text) in &first {
         assert_eq!(&all[name], text, "{name} was not redone");
     }
     let combined: Combined = read_json(&out.join("reproduce.json")).expect("report");
     assert!(combined.pending.is_empty());
     assert_eq!(all.len(), combined.done.len());
+    combined
+}
 
-    // Every experiment's report is recomputed from its records.
+/// Every experiment's report, each checked to be recomputed from its records.
+fn recomputed_reports(out: &Path, combined: &Combined) -> BTreeMap<String, Report> {
     let mut reports: BTreeMap<String, Report> = BTreeMap::new();
     for (id, rel) in &combined.sources {
         let report: Report = read_json(&out.join(rel)).expect("report json");
@@ -83,8 +106,12 @@ fn reproduce_stops_resumes_and_reports_only_recomputable_numbers() {
         assert_eq!(p, report.p_values, "{id}");
         reports.insert(id.clone(), report);
     }
+    reports
+}
 
-    // Table I and II cells are the main runs' numbers, for all four tasks.
+/// Table I and II cells are the main runs' numbers, for all four tasks, and the paper-loss
+/// column is the literal heads' (scored on the same frames, differing somewhere).
+fn check_tables_1_and_2(out: &Path, combined: &Combined, reports: &BTreeMap<String, Report>) {
     assert_eq!(combined.table1.len(), 4);
     let mut literal_differs = false;
     for row in &combined.table1 {
@@ -126,7 +153,17 @@ fn reproduce_stops_resumes_and_reports_only_recomputable_numbers() {
         assert!(row.actgaze.is_some());
         assert_eq!(row.p, main.p_values.actgaze_vs_base);
     }
-    // The ablation, robustness and refinement tables are filled from their own experiments.
+    let md = std::fs::read_to_string(out.join("reproduce.md")).expect("md");
+    assert!(
+        md.contains("gaze head (paper loss, camera-mass weight 0)"),
+        "{md}"
+    );
+}
+
+/// The ablation table is filled from its own experiments: its cells, the joint ablation's
+/// budget, its note in reproduce.md and the w/o-CF head.
+fn check_ablation(out: &Path, combined: &Combined, reports: &BTreeMap<String, Report>) {
+    // A cell for each of the three methods on both tasks.
     for method in ["w/o CF supervision", "w/o staged training", "ActGaze"] {
         for task in ["straw", "lego"] {
             assert!(
@@ -153,15 +190,16 @@ fn reproduce_stops_resumes_and_reports_only_recomputable_numbers() {
         reports["main-lego"].steps["stage1"] + reports["main-lego"].steps["stage3"]
     );
     let md = std::fs::read_to_string(out.join("reproduce.md")).expect("md");
-    assert!(
-        md.contains("gaze head (paper loss, camera-mass weight 0)"),
-        "{md}"
-    );
     assert!(md.contains("is an interpretation"), "{md}");
     assert_eq!(
         reports["nocf-lego"].checkpoints.gaze_head.as_deref(),
         Some("gaze on stage1")
     );
+}
+
+/// The robustness table and the refinement rounds are filled from their own experiments, and
+/// robustness S_GT is scored on frames rendered under clutter.
+fn check_robustness_and_rounds(combined: &Combined, reports: &BTreeMap<String, Report>) {
     assert!(combined.robustness.iter().any(|c| c.column == "clutter"));
     let (robust, clean) = (&reports["robust-clutter"], &reports["main-lego"]);
     assert_eq!(robust.condition.as_str(), "clutter");
@@ -190,9 +228,11 @@ fn reproduce_stops_resumes_and_reports_only_recomputable_numbers() {
         combined.rounds[2].s_gt_attention,
         reports["round-2"].s_gt.refined_attention
     );
-    // Loss curves of every trained stage.
-    // Table III on the smoke preset's grounding task: base, the four baselines, ActGaze; each
-    // baseline's row is its own report's, tested in pairs against ActGaze's episodes.
+}
+
+/// Table III on the smoke preset's grounding task: base, the four baselines, ActGaze; each
+/// baseline's row is its own report's, tested in pairs against ActGaze's episodes.
+fn check_table3(out: &Path, combined: &Combined, reports: &BTreeMap<String, Report>) {
     let hose: Vec<_> = combined
         .table3
         .iter()
@@ -227,12 +267,4 @@ fn reproduce_stops_resumes_and_reports_only_recomputable_numbers() {
             .expect("md")
             .contains("## Table III")
     );
-    for f in [
-        "main-lego/loss-stage1.svg",
-        "joint-lego/loss-joint.svg",
-        "rounds-lego/loss-stage3-r2.svg",
-    ] {
-        assert!(out.join(f).is_file(), "{f}");
-    }
-    std::fs::remove_dir_all(&out).ok();
 }
