@@ -93,6 +93,13 @@ struct RunInfo {
 }
 
 fn main() -> BenchResult<()> {
+    // The harness's per-group lines are tracing events: print them as bare lines.
+    tracing_subscriber::fmt()
+        .without_time()
+        .with_level(false)
+        .with_target(false)
+        .with_ansi(false)
+        .init();
     let started = Instant::now();
     let run = RunInfo {
         rounds: env_usize("ACTGAZE_BENCH_ROUNDS", 5),

@@ -170,12 +170,12 @@ pub fn alternate(
             times_s,
         })
         .collect();
-    eprintln!(
+    tracing::info!(
         "{group}: {rounds} rounds x {iters} iterations in {:.1} s",
         started.elapsed().as_secs_f64()
     );
     for t in &timings {
-        eprintln!(
+        tracing::info!(
             "  {:<28} median {:>9.2} ms  (min {:.2}, max {:.2})",
             t.name,
             t.median() * 1e3,

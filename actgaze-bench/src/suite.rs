@@ -264,7 +264,7 @@ fn bench_size(
         size: size.name(),
         source,
     })?;
-    eprintln!(
+    tracing::info!(
         "{}: {} parameters, batch {}, fixture ready in {:.1} s",
         size.name(),
         fx.params(),
@@ -285,7 +285,7 @@ fn bench_size(
         match Twin::start(root, &path, fx.batch_size(), selected.threads, twin_device) {
             Ok(t) => twin = Some(t),
             Err(why) => {
-                eprintln!("twin skipped: {why}");
+                tracing::warn!("twin skipped: {why}");
                 outcome = TwinOutcome::Failed(why);
             }
         }
@@ -537,29 +537,29 @@ fn cell(v: f64, unit: &str) -> String {
 /// Prints the table: the machine, the backend and each size's twin, then one row per measure
 /// ([`rows`]) with a column per size, and the simulator's frame rates.
 fn print_table(results: &[SizeResult], sim: (f64, f64), machine: &str, selected: &Backend) {
-    println!();
-    println!("cargo xtask bench | {machine}");
-    println!("{}", selected.banner);
+    tracing::info!("");
+    tracing::info!("cargo xtask bench | {machine}");
+    tracing::info!("{}", selected.banner);
     print_twins(results);
     let mut header = format!("{:<50}", "measure");
     for r in results {
         header += &format!(" {:>16}", format!("{} (b{})", r.size.name(), r.batch));
     }
-    println!();
-    println!("{header}");
+    tracing::info!("");
+    tracing::info!("{header}");
     for (label, f) in rows() {
         let mut line = format!("{label:<50}");
         for r in results {
             line += &format!(" {:>16}", f(r));
         }
-        println!("{line}");
+        tracing::info!("{line}");
     }
-    println!(
+    tracing::info!(
         "{:<50} {:>16}",
         "simulator three-view frames/s, one thread",
         cell(sim.0, "")
     );
-    println!(
+    tracing::info!(
         "{:<50} {:>16}",
         format!(
             "simulator three-view frames/s, {} threads",
@@ -585,7 +585,7 @@ fn print_twins(results: &[SizeResult]) {
                     .unwrap_or("unset")
             ),
         };
-        println!("PyTorch twin at {}: {twin}", r.size.name());
+        tracing::info!("PyTorch twin at {}: {twin}", r.size.name());
     }
 }
 
@@ -720,7 +720,7 @@ pub fn run(opts: &Options, selected: &Backend, root: &Path) -> Result<(), BenchE
         "wall_s": started.elapsed().as_secs_f64(),
     });
     actgaze_core::run::write_json(&opts.out, &report)?;
-    println!(
+    tracing::info!(
         "wrote {} ({:.0} s in all)",
         opts.out.display(),
         started.elapsed().as_secs_f64()

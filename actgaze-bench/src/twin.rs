@@ -127,7 +127,7 @@ impl Twin {
         match times {
             Ok(t) => t,
             Err(e) => {
-                eprintln!("twin: {e}");
+                tracing::warn!("twin: {e}");
                 self.error = Some(e);
                 Vec::new()
             }
