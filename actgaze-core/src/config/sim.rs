@@ -70,17 +70,16 @@ pub enum Difficulty {
     WristPixels {
         /// Capture radius in wrist pixels of the round parts, straw and hose (> 0).
         pixels: f32,
-        /// Capture radius in wrist pixels of the keyed parts, LEGO and connector (> 0); absent
-        /// means `pixels`. Their targets sit closer to the wrist cameras (1.35-1.39 mm per
-        /// wrist pixel against 2.19-2.27 mm), so the default 4.0 px gives them the round parts'
-        /// 5.4-5.7 mm, and they must meet a yaw range as well.
-        #[serde(default, skip_serializing_if = "Option::is_none")]
-        keyed_pixels: Option<f32>,
-        /// Per-task overrides of the capture radius and the grasp tolerances. Absent means none,
-        /// so a `[sim.difficulty]` table that names no `tasks` (an older run's `config.toml`)
-        /// keeps straw's 2.5 px and LEGO's 23 degrees; the default (no `[sim.difficulty]` at
-        /// all) has straw's 1 px and LEGO's 15 degrees.
-        #[serde(default, skip_serializing_if = "TaskDifficulties::is_empty")]
+        /// Capture radius in wrist pixels of the keyed parts, LEGO and connector (> 0; default
+        /// 4.0). Their targets sit closer to the wrist cameras (1.35-1.39 mm per wrist pixel
+        /// against 2.19-2.27 mm), so 4.0 px gives them the round parts' 5.4-5.7 mm, and they
+        /// must meet a yaw range as well.
+        #[serde(default = "default_keyed_pixels")]
+        keyed_pixels: f32,
+        /// Per-task overrides of the capture radius and the grasp tolerances. Absent means the
+        /// defaults' (straw 1 px, LEGO's yaw grasp tolerance 15 degrees), as for every other
+        /// field; an empty `[sim.difficulty.tasks]` table means none.
+        #[serde(default = "default_task_difficulties")]
         tasks: TaskDifficulties,
     },
     /// The paper's millimetre clearances (0.7-1.2 wrist pixels at 64 px): for larger views.
@@ -108,22 +107,33 @@ pub struct TaskDifficulty {
 /// Per-task overrides (`sim.difficulty.tasks.<task>`).
 pub type TaskDifficulties = PerTask<TaskDifficulty>;
 
+/// The default capture radius of the keyed parts, in wrist pixels.
+fn default_keyed_pixels() -> f32 {
+    4.0
+}
+
+/// The default per-task overrides: straw's capture radius 1 px (its 2.3 mm clearance), LEGO's
+/// yaw grasp tolerance 15 degrees.
+fn default_task_difficulties() -> TaskDifficulties {
+    TaskDifficulties {
+        straw: TaskDifficulty {
+            pixels: Some(1.0),
+            ..TaskDifficulty::default()
+        },
+        lego: TaskDifficulty {
+            grasp_yaw_deg: Some(15.0),
+            ..TaskDifficulty::default()
+        },
+        ..TaskDifficulties::default()
+    }
+}
+
 impl Default for Difficulty {
     fn default() -> Self {
         Difficulty::WristPixels {
             pixels: 2.5,
-            keyed_pixels: Some(4.0),
-            tasks: TaskDifficulties {
-                straw: TaskDifficulty {
-                    pixels: Some(1.0),
-                    ..TaskDifficulty::default()
-                },
-                lego: TaskDifficulty {
-                    grasp_yaw_deg: Some(15.0),
-                    ..TaskDifficulty::default()
-                },
-                ..TaskDifficulties::default()
-            },
+            keyed_pixels: default_keyed_pixels(),
+            tasks: default_task_difficulties(),
         }
     }
 }
@@ -207,7 +217,10 @@ impl SimConfig {
         {
             let mut fields = vec![
                 ("sim.difficulty.pixels".to_string(), Some(pixels)),
-                ("sim.difficulty.keyed_pixels".to_string(), keyed_pixels),
+                (
+                    "sim.difficulty.keyed_pixels".to_string(),
+                    Some(keyed_pixels),
+                ),
             ];
             for task in TaskName::ALL {
                 let t = tasks.get(task);

@@ -173,6 +173,30 @@ fn a_task_overrides_the_capture_radius_and_the_grasp_tolerance_and_bad_values_ar
 }
 
 #[test]
+fn an_absent_difficulty_field_takes_its_default_and_no_overrides_round_trip() {
+    // A `[sim.difficulty]` table that leaves `keyed_pixels` and `tasks` out gets the defaults'
+    // values, as any other absent field does.
+    let partial =
+        parse("[sim.difficulty]\nlevel = \"wrist_pixels\"\npixels = 2.5\n").expect("valid");
+    assert_eq!(partial.sim.difficulty, Difficulty::default());
+    // An empty tasks table means no overrides, and it stays so through the run's config.toml.
+    let none =
+        parse("[sim.difficulty]\nlevel = \"wrist_pixels\"\npixels = 3.0\n[sim.difficulty.tasks]\n")
+            .expect("valid");
+    let Difficulty::WristPixels {
+        keyed_pixels,
+        tasks,
+        ..
+    } = none.sim.difficulty
+    else {
+        panic!("wrist_pixels expected");
+    };
+    assert_eq!(keyed_pixels, 4.0);
+    assert!(tasks.is_empty());
+    assert_eq!(parse(&none.to_toml_string()).expect("round trip"), none);
+}
+
+#[test]
 fn a_task_overrides_lambda_align_and_an_empty_override_is_not_written() {
     let cfg = parse(
         "[stage3]\nlambda_align = 0.02\n[stage3.tasks]\nconnector = { lambda_align = 0.01 }\n",

@@ -179,7 +179,7 @@ impl Layout {
             }
             let pixels = own.pixels.unwrap_or(match self.symmetry {
                 YawSymmetry::Any => pixels,
-                _ => keyed_pixels.unwrap_or(pixels),
+                _ => keyed_pixels,
             });
             let xy = pixels * self.wrist_pixel(side);
             let scale = xy / self.capture_xy;
