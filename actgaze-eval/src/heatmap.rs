@@ -1,34 +1,22 @@
 //! PNG heatmap overlays: one row per map (base attention, gaze, refined attention), one column
 //! per camera view, each map upsampled from its 16x16 patch grid and blended over the image with
-//! a perceptual colour ramp; the ground-truth patches are outlined.
+//! plotters' viridis colour map; the ground-truth patches are outlined. The labelled sheet around
+//! it (map and camera names, title, colour bar, legend) is drawn with plotters' SVG backend.
 
 use std::path::Path;
 
 use actgaze_core::{GRID, MultiViewImage, PATCHES_PER_VIEW};
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use plotters::style::colors::colormaps::ViridisRGB;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use crate::error::{EvalError, Result};
 
-/// A dark-blue to yellow ramp (viridis-like) for `x` in [0, 1].
-fn ramp(x: f32) -> [f32; 3] {
-    const STOPS: [[f32; 3]; 5] = [
-        [0.27, 0.00, 0.33],
-        [0.23, 0.32, 0.55],
-        [0.13, 0.57, 0.55],
-        [0.37, 0.79, 0.38],
-        [0.99, 0.91, 0.14],
-    ];
-    let x = x.clamp(0.0, 1.0) * (STOPS.len() - 1) as f32;
-    let i = (x.floor() as usize).min(STOPS.len() - 2);
-    let f = x - i as f32;
-    let (a, b) = (STOPS[i], STOPS[i + 1]);
-    [
-        a[0] + (b[0] - a[0]) * f,
-        a[1] + (b[1] - a[1]) * f,
-        a[2] + (b[2] - a[2]) * f,
-    ]
+/// The colour of `x` in [0, 1] on plotters' viridis colour map (dark blue to yellow), the
+/// overlay's and its colour bar's; `x` is clamped to [0, 1] and NaN reads as 0.
+fn viridis(x: f32) -> RGBColor {
+    ViridisRGB::get_color(if x.is_nan() { 0.0 } else { x })
 }
 
 /// Renders the overlay sheet of one frame: `rows` are `(label, map [views * 256])`; `mask` marks
@@ -59,7 +47,8 @@ pub fn overlay(
                 for x in 0..side {
                     let p = (y / patch) * GRID + x / patch;
                     let z = map[v * PATCHES_PER_VIEW + p] / peak;
-                    let colour = ramp(z.sqrt());
+                    let RGBColor(red, green, blue) = viridis(z.sqrt());
+                    let colour = [red, green, blue].map(|byte| f32::from(byte) / 255.0);
                     let alpha = 0.65 * z.sqrt().clamp(0.0, 1.0) + 0.15;
                     let edge = mask[v * PATCHES_PER_VIEW + p]
                         && (y % patch == 0
@@ -114,13 +103,6 @@ const BAR_EDGE: RGBColor = RGBColor(0x33, 0x33, 0x33);
 
 /// What drawing on plotters' SVG backend returns.
 type Drawn = std::result::Result<(), Box<dyn std::error::Error>>;
-
-/// The ramp's colour at `x` in [0, 1], as plotters draws it.
-fn ramp_colour(x: f32) -> RGBColor {
-    let c = ramp(x);
-    let byte = |v: f32| (v * 255.0).round() as u8;
-    RGBColor(byte(c[0]), byte(c[1]), byte(c[2]))
-}
 
 /// Where the parts of a labelled sheet go, in SVG pixels.
 struct Layout {
@@ -206,7 +188,7 @@ fn label(
 /// PNG (`png`, `width` x `height` pixels, each view `cell` pixels square with `gap` pixels
 /// between) embedded, the map's name left of each row, the camera's above each column (a
 /// camera named `view: key` takes two lines, the key smaller and grey), a title, the colour bar
-/// of the ramp (a patch's value over the view's peak, colour at its square root) and the
+/// of the colour map (a patch's value over the view's peak, colour at its square root) and the
 /// ground-truth outline's legend. Text is SVG text (plotters escapes it), so no font is needed
 /// to write it. plotters' SVG backend embeds a bitmap only by re-encoding it (with the `image`
 /// crate, under a `data:png` URL) and cannot set `image-rendering`, so the PNG goes in as one
@@ -276,11 +258,11 @@ fn headings(
     Ok(())
 }
 
-/// The colour bar under the sheet: the ramp from `sqrt(z)` = 0 to 1, one rectangle per run of
+/// The colour bar under the sheet: the colour map from `sqrt(z)` = 0 to 1, one rectangle per run of
 /// equal colour, outlined, with ticks at z = 0, 0.25 and 1 and a caption.
 fn colour_bar(root: &DrawingArea<SVGBackend<'_>, Shift>, layout: &Layout) -> Drawn {
     let (bx, by) = layout.bar();
-    let colour = |i: usize| ramp_colour((i as f32 + 0.5) / BAR_W as f32);
+    let colour = |i: usize| viridis((i as f32 + 0.5) / BAR_W as f32);
     let mut start = 0;
     while start < BAR_W {
         let c = colour(start);
@@ -456,6 +438,29 @@ mod tests {
         assert!(lum(0, 0) > lum(15, 15));
     }
 
+    #[test]
+    fn the_overlay_blends_the_colour_map_that_the_bar_shows() {
+        // On a black frame a pixel is the map's colour times its opacity: 0.8 at the peak,
+        // 0.15 at zero.
+        let image = MultiViewImage::zeros(1, 16).expect("valid");
+        let mut map = vec![0.0; 256];
+        map[0] = 1.0;
+        let (rgb, w, _) = overlay(&image, &[("a", &map)], &vec![false; 256]);
+        let pixel = |x: usize, y: usize| &rgb[(y * w + x) * 3..(y * w + x) * 3 + 3];
+        for ((x, y), at, alpha) in [((0, 0), 1.0, 0.8), ((15, 15), 0.0, 0.15)] {
+            let RGBColor(red, green, blue) = viridis(at);
+            for (got, want) in pixel(x, y).iter().zip([red, green, blue]) {
+                let want = f32::from(want) * alpha;
+                assert!(
+                    (f32::from(*got) - want).abs() <= 0.5,
+                    "{got} against {want}"
+                );
+            }
+        }
+        assert_eq!(viridis(f32::NAN), viridis(0.0));
+        assert_eq!(viridis(2.0), viridis(1.0));
+    }
+
     /// The sheet of two maps over three 16-pixel views, as [`write_sheet`] draws it (each view
     /// enlarged 12 times to 192 pixels), and the PNG it embeds.
     fn sheet(rows: &[&str], cameras: &[&str], title: &str) -> (String, Vec<u8>) {
@@ -609,7 +614,7 @@ mod tests {
     }
 
     #[test]
-    fn the_colour_bar_runs_the_ramp_under_its_ticks_beside_the_legend() {
+    fn the_colour_bar_runs_the_colour_map_under_its_ticks_beside_the_legend() {
         let (svg, _) = sheet(&ROWS, &CAMERAS, "t");
         let (bx, by) = (LEFT as f64, (TOP_ONE_LINE + SHEET.1 + 14) as f64);
         let hex = |c: RGBColor| format!("#{:02X}{:02X}{:02X}", c.0, c.1, c.2);
@@ -630,9 +635,9 @@ mod tests {
         assert_eq!(x, bx + BAR_W as f64);
         assert_eq!(
             attr(bar[0], "fill"),
-            Some(hex(ramp_colour(0.5 / 240.0)).as_str())
+            Some(hex(viridis(0.5 / 240.0)).as_str())
         );
-        let last = ramp_colour(239.5 / 240.0);
+        let last = viridis(239.5 / 240.0);
         assert_eq!(attr(bar[bar.len() - 1], "fill"), Some(hex(last).as_str()));
         let outline = tags(&svg, "rect")
             .into_iter()
