@@ -75,19 +75,20 @@ fn a_foreign_lerobot_dataset_trains_and_reports_validation_loss_and_heatmaps() {
     for h in &report.heatmaps {
         assert!(h.ends_with(".svg"), "{h}");
         let svg = std::fs::read_to_string(run.join(h)).expect("a labelled sheet");
+        let labels = text_elements(&svg);
         for label in [
-            ">base attention<",
-            ">gaze head<",
-            ">ActGaze attention<",
-            ">head<",
-            ">observation.images.head<",
-            ">wrist_right<",
-            ">observation.images.wrist_right<",
-            "data:image/png;base64,",
-            "linearGradient",
+            "base attention",
+            "gaze head",
+            "ActGaze attention",
+            "head",
+            "observation.images.head",
+            "wrist_right",
+            "observation.images.wrist_right",
+            "map value / the view&apos;s peak over all rows",
         ] {
-            assert!(svg.contains(label), "{h} lacks {label}");
+            assert!(labels.iter().any(|t| t == label), "{h} lacks {label}: {labels:?}");
         }
+        assert!(svg.contains("data:image/png;base64,"), "{h} lacks its frame");
         assert!(
             run.join(h.replace(".svg", ".png")).is_file(),
             "{h}: the overlay beside it"
@@ -273,4 +274,15 @@ fn a_dataset_with_a_7_wide_state_and_an_8_wide_action_trains_a_policy_of_those_w
         "{text}"
     );
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The trimmed contents of an SVG document's `<text>` elements.
+fn text_elements(svg: &str) -> Vec<String> {
+    svg.split("<text")
+        .skip(1)
+        .filter_map(|rest| {
+            let body = &rest[rest.find('>')? + 1..];
+            Some(body[..body.find("</text>")?].trim().to_owned())
+        })
+        .collect()
 }
