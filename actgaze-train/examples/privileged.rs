@@ -22,10 +22,13 @@
 //! `eval.seed_start`). The vision tokens are zeros (the ViT is not run), so a step costs the
 //! expert's and the prefix keys' share of a Stage I step.
 
+use std::path::PathBuf;
 use std::time::Instant;
 
 use actgaze_core::config::{ABSOLUTE_DIMS, ActionSpace};
-use actgaze_core::{Condition, ExperimentConfig, NormKind, Normalizer, PATCHES_PER_VIEW, TaskName};
+use actgaze_core::{
+    Condition, CoreError, ExperimentConfig, NormKind, Normalizer, PATCHES_PER_VIEW, TaskName,
+};
 use actgaze_policy::{
     ActionQueue, FlowSample, PolicyNet, PolicyNetConfig, TokenObservation, sample_noise,
 };
@@ -37,6 +40,7 @@ use actgaze_train::stage_loop::make_optimizer;
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
+use clap::{Parser, ValueEnum};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -65,9 +69,12 @@ fn privileged(ep: &Episode) -> [f32; PRIV_DIM] {
     ]
 }
 
-#[derive(Clone, Copy, PartialEq)]
+/// What the expert is fed besides the instruction.
+#[derive(Debug, Clone, Copy, PartialEq, ValueEnum)]
 enum Features {
+    /// The robot state and the simulator's true object and target poses.
     Privileged,
+    /// The robot state alone: the control, which cannot know where the object is.
     State,
 }
 
@@ -79,16 +86,68 @@ fn features(ep: &Episode, which: Features) -> Vec<f32> {
     f
 }
 
+/// Rung 2 of the learning ladder: the flow-matching action expert trained and evaluated on the
+/// robot state and the simulator's true poses instead of images.
+#[derive(Debug, Parser)]
 struct Args {
-    config: String,
-    tasks: Vec<TaskName>,
+    /// The experiment config.
+    #[arg(long, default_value = "configs/quick.toml")]
+    config: PathBuf,
+    /// The task trained and evaluated, or `all` for each task in turn.
+    #[arg(long = "task", value_name = "TASK|all", default_value = "straw")]
+    tasks: Tasks,
+    /// Training steps, in place of `[stage1.optim]`'s.
+    #[arg(long, value_name = "N")]
     steps: Option<usize>,
+    /// Learning rate, in place of `[stage1.optim]`'s.
+    #[arg(long, value_name = "X")]
     lr: Option<f64>,
+    /// Batch size, in place of `[stage1.optim]`'s.
+    #[arg(long, value_name = "B")]
     batch: Option<usize>,
+    /// Evaluation episodes per seed range, in place of `eval.episodes`.
+    #[arg(long, value_name = "E")]
     episodes: Option<usize>,
+    /// The features fed to the expert.
+    #[arg(long, value_enum, default_value_t = Features::Privileged)]
     features: Features,
+    /// First seed of each evaluated range, comma separated (default `eval.seed_start`; the
+    /// development seeds start at 2000000).
+    #[arg(long = "seed-start", value_name = "S", value_delimiter = ',')]
     seed_starts: Vec<u64>,
+    /// How the trained expert is sampled, one evaluation per entry, comma separated (default
+    /// `1:<policy.execute_steps>`).
+    #[arg(long, value_name = "SCALE:EXECUTE[:fixed]", value_delimiter = ',')]
     sampling: Vec<Sampling>,
+}
+
+/// The tasks of `--task`: one, or all of them.
+#[derive(Debug, Clone, Copy)]
+enum Tasks {
+    /// One task.
+    One(TaskName),
+    /// Every task, in `TaskName::ALL`'s order.
+    All,
+}
+
+impl Tasks {
+    /// The tasks, in the order they run.
+    fn names(self) -> Vec<TaskName> {
+        match self {
+            Tasks::One(task) => vec![task],
+            Tasks::All => TaskName::ALL.to_vec(),
+        }
+    }
+}
+
+impl std::str::FromStr for Tasks {
+    type Err = CoreError;
+    fn from_str(s: &str) -> Result<Self, CoreError> {
+        if s == "all" {
+            return Ok(Tasks::All);
+        }
+        s.parse().map(Tasks::One)
+    }
 }
 
 /// How chunks are drawn from the trained expert at evaluation.
@@ -106,7 +165,7 @@ impl std::str::FromStr for Sampling {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
         let parts: Vec<&str> = s.split(':').collect();
-        let bad = || format!("--sampling {s}: expected SCALE:EXECUTE[:fixed]");
+        let bad = || format!("{s}: expected SCALE:EXECUTE[:fixed]");
         if !(2..=3).contains(&parts.len()) || parts.get(2).is_some_and(|p| *p != "fixed") {
             return Err(bad());
         }
@@ -123,51 +182,6 @@ impl std::fmt::Display for Sampling {
         let fixed = if self.fixed { ", fixed noise" } else { "" };
         write!(f, "noise x{}, execute {}{fixed}", self.scale, self.execute)
     }
-}
-
-fn parse_args() -> Result<Args, Box<dyn std::error::Error>> {
-    let mut a = Args {
-        config: "configs/quick.toml".into(),
-        tasks: vec![TaskName::Straw],
-        steps: None,
-        lr: None,
-        batch: None,
-        episodes: None,
-        features: Features::Privileged,
-        seed_starts: Vec::new(),
-        sampling: Vec::new(),
-    };
-    let mut it = std::env::args().skip(1);
-    while let Some(flag) = it.next() {
-        let value = it.next().ok_or_else(|| format!("{flag} needs a value"))?;
-        match flag.as_str() {
-            "--config" => a.config = value,
-            "--task" if value == "all" => a.tasks = TaskName::ALL.to_vec(),
-            "--task" => a.tasks = vec![value.parse().map_err(|e| format!("--task: {e}"))?],
-            "--steps" => a.steps = Some(value.parse()?),
-            "--lr" => a.lr = Some(value.parse()?),
-            "--batch" => a.batch = Some(value.parse()?),
-            "--episodes" => a.episodes = Some(value.parse()?),
-            "--seed-start" => {
-                a.seed_starts = value.split(',').map(str::parse).collect::<Result<_, _>>()?
-            }
-            "--sampling" => {
-                a.sampling = value
-                    .split(',')
-                    .map(str::parse)
-                    .collect::<Result<_, String>>()?
-            }
-            "--features" => {
-                a.features = match value.as_str() {
-                    "privileged" => Features::Privileged,
-                    "state" => Features::State,
-                    _ => return Err(format!("--features {value}: privileged or state").into()),
-                }
-            }
-            _ => return Err(format!("unknown flag {flag}").into()),
-        }
-    }
-    Ok(a)
 }
 
 /// Per-frame features of every demonstration, replayed from the recorded expert.
@@ -377,8 +391,8 @@ fn evaluate(
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let args = parse_args()?;
-    let mut cfg = ExperimentConfig::load(args.config.as_ref())?;
+    let args = Args::parse();
+    let mut cfg = ExperimentConfig::load(&args.config)?;
     if let Some(s) = args.steps {
         cfg.stage1.optim.steps = s;
     }
@@ -428,7 +442,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         cfg.policy.chunk,
         cfg.policy.action_space,
     );
-    for &task in &args.tasks {
+    for task in args.tasks.names() {
         let started = Instant::now();
         let dataset = ensure_dataset(&cfg, task, &dataset_dir(&cfg, task))?;
         let data = DemoData::new(dataset, &cfg);

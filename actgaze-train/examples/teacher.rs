@@ -28,6 +28,8 @@
 //!
 //! If the dense teacher is at chance, no gaze head can learn from it, whatever K or its steps.
 
+use std::path::PathBuf;
+
 use actgaze_core::relevance_norm::relevance_to_distribution;
 use actgaze_core::sgt::{MIN_PATCH_COVERAGE, boxes_to_patch_mask, chance_level, s_gt};
 use actgaze_core::{ExperimentConfig, PATCHES_PER_VIEW, PatchGrid};
@@ -37,54 +39,46 @@ use actgaze_train::data::{DemoData, FrameRef, dataset_dir, ensure_dataset};
 use actgaze_train::relevance::{InterventionSpec, estimate};
 use actgaze_train::teacher::pearson;
 use burn::tensor::Device;
+use clap::Parser;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// The Stage II teacher of a trained policy, estimated densely on held-out frames and scored
+/// against the simulator's ground-truth boxes with S_GT.
+#[derive(Debug, Parser)]
 struct Args {
-    run: std::path::PathBuf,
+    /// The run directory.
+    #[arg(long, default_value = "runs/quick-straw")]
+    run: PathBuf,
+    /// The policy checkpoint whose relevance is estimated.
+    #[arg(long, default_value = "stage1")]
     checkpoint: String,
+    /// A gaze head of the run, scored on the same frames.
+    #[arg(long, value_name = "NAME")]
     gaze: Option<String>,
+    /// Policy checkpoints whose attention `alpha` and held-out action loss are scored, comma
+    /// separated (`stage1,base,stage3`).
+    #[arg(long, value_name = "NAMES", value_delimiter = ',')]
     attention: Vec<String>,
+    /// Held-out frames scored.
+    #[arg(long, default_value_t = 32)]
     frames: usize,
+    /// Flow draws per half of the split-half estimate (0: only the gaze head).
+    #[arg(long, default_value_t = 2)]
     draws: usize,
+    /// Blur sigma in patches, in place of the config's `gaze.blur_sigma_patches`.
+    #[arg(long, value_name = "X")]
     sigma_patches: Option<f32>,
-}
-
-fn parse_args() -> Result<Args, Box<dyn std::error::Error>> {
-    let mut a = Args {
-        run: "runs/quick-straw".into(),
-        checkpoint: "stage1".into(),
-        gaze: None,
-        attention: Vec::new(),
-        frames: 32,
-        draws: 2,
-        sigma_patches: None,
-    };
-    let mut it = std::env::args().skip(1);
-    while let Some(flag) = it.next() {
-        let value = it.next().ok_or_else(|| format!("{flag} needs a value"))?;
-        match flag.as_str() {
-            "--run" => a.run = value.into(),
-            "--checkpoint" => a.checkpoint = value,
-            "--gaze" => a.gaze = Some(value),
-            "--attention" => a.attention = value.split(',').map(str::to_owned).collect(),
-            "--frames" => a.frames = value.parse()?,
-            "--draws" => a.draws = value.parse()?,
-            "--sigma-patches" => a.sigma_patches = Some(value.parse()?),
-            _ => return Err(format!("unknown flag {flag}").into()),
-        }
-    }
-    Ok(a)
 }
 
 /// Block responses `[frame][view][candidate id]`.
 type Responses = Vec<Vec<Vec<f64>>>;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let args = parse_args()?;
+    let args = Args::parse();
     let cfg = ExperimentConfig::load(&args.run.join("config.toml"))?;
     let device = Device::flex();
     let dataset = ensure_dataset(&cfg, cfg.task, &dataset_dir(&cfg, cfg.task))?;
