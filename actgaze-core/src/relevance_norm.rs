@@ -1,6 +1,7 @@
-//! Normalizations of ActGaze: relevance responses `r_t(S)` to distributions (`q_{t,v}` within a
-//! candidate set, camera weights `w_{t,v}` over views), joint normalization of a patch map over
-//! the valid patches of all views, and log-sum-exp candidate aggregation.
+//! Normalizations of ActGaze: relevance responses `r_t(S)` (eq. 2) to distributions (`q_{t,v}`
+//! within a candidate set, camera weights `w_{t,v}` over views: the normalization the text
+//! around eq. 3 describes, the targets of the gaze loss), joint normalization of a patch map
+//! over the valid patches of all views, and log-sum-exp candidate aggregation.
 
 use crate::candidates::Candidate;
 use crate::error::{CoreError, Result};

@@ -1,7 +1,9 @@
 //! Counterfactual relevance (eq. 2 of the paper):
 //! `r_t(S) = L_act(I(I_t; S)) - L_act(I_t)`, evaluated by the frozen policy under identical state,
 //! instruction, flow time `t`, noise, noisy action `x_t` and target velocity `u`, so the only
-//! difference between a variant and the clean frame is the visual evidence in `S`.
+//! difference between a variant and the clean frame is the visual evidence in `S`. With
+//! `[gaze] estimator = "prediction_change"` the response is instead the change of the predicted
+//! velocity, the appendix's predictive value (eqs. 8-9; [`RelevanceEstimator`]).
 //!
 //! Variants of a batch of `B` frames: the clean frame, `V` camera masks (`S` = a whole view) and
 //! `V * K` blurred candidate blocks (`S` = one sampled 2x2-patch block of one view). The ViT

@@ -566,9 +566,9 @@ pub enum RelevanceEstimator {
     /// dominates for a small change `dv` of the predicted velocity.
     #[default]
     LossDifference,
-    /// `||v(I(I_t; S)) - v(I_t)||^2` (the mean over chunk and action dimensions), the expectation
-    /// of the loss difference for a calibrated model (the paper's appendix) without the cross
-    /// term's noise; never negative.
+    /// `||v(I(I_t; S)) - v(I_t)||^2` (the mean over chunk and action dimensions): the predictive
+    /// value of the appendix, `V(S) = E||Y_hat - Y_hat^{-S}||^2` (eqs. 8-9: the expected loss
+    /// difference of a calibrated model), without the cross term's noise; never negative.
     PredictionChange,
 }
 
