@@ -196,13 +196,13 @@ fn expert_forward_and_alpha_match_flex() {
     let frames = Frames::random(BATCH, 2);
     let run = |device: &Device| {
         net_on(device)
-            .forward(&frames.observation(device), &flow(BATCH, 3, device))
-            .expect("forward")
+            .loss(&frames.observation(device), &flow(BATCH, 3, device))
+            .expect("loss")
     };
     let (a, b) = (run(&gpu), run(&flex));
     assert_close("velocity", a.velocity, b.velocity);
-    assert_close("alpha", a.loss.alpha, b.loss.alpha);
-    assert_close("per-sample L_act", a.loss.per_sample, b.loss.per_sample);
+    assert_close("alpha", a.alpha, b.alpha);
+    assert_close("per-sample L_act", a.per_sample, b.per_sample);
 }
 
 #[test]
