@@ -86,9 +86,15 @@ fn a_foreign_lerobot_dataset_trains_and_reports_validation_loss_and_heatmaps() {
             "observation.images.wrist_right",
             "map value / the view&apos;s peak over all rows",
         ] {
-            assert!(labels.iter().any(|t| t == label), "{h} lacks {label}: {labels:?}");
+            assert!(
+                labels.iter().any(|t| t == label),
+                "{h} lacks {label}: {labels:?}"
+            );
         }
-        assert!(svg.contains("data:image/png;base64,"), "{h} lacks its frame");
+        assert!(
+            svg.contains("data:image/png;base64,"),
+            "{h} lacks its frame"
+        );
         assert!(
             run.join(h.replace(".svg", ".png")).is_file(),
             "{h}: the overlay beside it"
