@@ -84,6 +84,9 @@ type Responses = Vec<Vec<Vec<f64>>>;
 
 fn main() -> Result<()> {
     let args = Args::parse();
+    if args.draws == 0 && args.gaze.is_none() {
+        return Err("--draws 0 scores only the gaze head: name it with --gaze".into());
+    }
     let setup = Setup::load(&args)?;
     let frames = setup.held_out_frames(args.frames);
     println!(
