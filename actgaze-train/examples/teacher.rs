@@ -39,7 +39,7 @@ use actgaze_gaze::{GazeHead, GazeInput, load_gaze_head};
 use actgaze_policy::{FlowSample, Observation, PolicyNet, load_checkpoint, sample_noise};
 use actgaze_train::data::{DemoData, FrameRef, TrainBatch, dataset_dir, ensure_dataset};
 use actgaze_train::relevance::{InterventionSpec, estimate};
-use actgaze_train::teacher::pearson;
+use actgaze_train::teacher::{pearson, score};
 use burn::tensor::Device;
 use clap::Parser;
 use rand::SeedableRng;
@@ -343,15 +343,6 @@ fn distribution(r: &[f64], norm: RelevanceNorm) -> Vec<f64> {
         .into_iter()
         .map(f64::from)
         .collect()
-}
-
-/// A map's mass on the relevant patches of `mask`.
-fn score(map: &[f64], mask: &[bool]) -> f64 {
-    map.iter()
-        .zip(mask)
-        .filter(|(_, m)| **m)
-        .map(|(z, _)| z)
-        .sum()
 }
 
 /// A patch map over all views: view `v`'s map `inner(v)` times its camera weight `cam[v]`.

@@ -84,7 +84,9 @@ pub fn pearson(a: &[f64], b: &[f64]) -> f64 {
     cov / (va * vb).sqrt().max(1e-30)
 }
 
-fn score(map: &[f64], mask: &[bool]) -> f64 {
+/// A map's mass on the relevant patches of `mask` (one frame's S_GT term, eq. 5, for a map
+/// that sums to 1).
+pub fn score(map: &[f64], mask: &[bool]) -> f64 {
     map.iter()
         .zip(mask)
         .filter(|(_, m)| **m)
