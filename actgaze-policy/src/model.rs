@@ -396,14 +396,14 @@ impl PolicyNet {
             LossInput::Tokens(obs) => self.loss_from_prefix(&self.prefix_from_tokens(obs)?, flow),
             LossInput::Prefix(prefix) => self.loss_from_prefix(prefix, flow),
             LossInput::Cache(cache) => {
-                flow.check(self.chunk, self.action_dim, cache.batch_size())?;
+                self.check_flow(flow, cache.batch_size())?;
                 Ok(self.expert_loss(cache, flow))
             }
         }
     }
 
     fn loss_from_prefix(&self, prefix: &Prefix, flow: &FlowSample) -> Result<LossOutput> {
-        flow.check(self.chunk, self.action_dim, prefix.batch_size())?;
+        self.check_flow(flow, prefix.batch_size())?;
         Ok(self.expert_loss(&self.cache(prefix), flow))
     }
 

@@ -69,10 +69,10 @@ pub fn ensure(ctx: &mut TrainContext, stage: Stage, skip_saved: bool) -> Result<
             },
             _ => summary_of(ctx, stage)?,
         };
-        say(
-            ctx,
-            format!("{stage}: saved in {}, reused", ctx.run.root().display()),
-        );
+        ctx.say(format!(
+            "{stage}: saved in {}, reused",
+            ctx.run.root().display()
+        ));
         return Ok(Outcome::Saved(s));
     }
     let s = match stage {
@@ -101,7 +101,7 @@ pub fn ensure(ctx: &mut TrainContext, stage: Stage, skip_saved: bool) -> Result<
             run(ctx, &mut GroundingMethod::new(ctx, stage)?)?
         }
     };
-    say(ctx, line(&s));
+    ctx.say(line(&s));
     Ok(Outcome::Trained(s))
 }
 
@@ -116,48 +116,42 @@ pub fn train(ctx: &mut TrainContext, parts: &[Part]) -> Result<()> {
         match part {
             Part::One => {
                 let stage1 = ensure(ctx, Stage::Stage1, skip)?;
-                say(ctx, stage1_convergence(ctx, stage1.summary()).line());
+                ctx.say(stage1_convergence(ctx, stage1.summary()).line());
             }
             Part::Two => match ctx.cfg.method.grounding() {
                 None => {
                     ensure(ctx, Stage::Gaze { round: 1 }, skip)?;
                     if let Some(t) = crate::teacher::ensure_ceiling(ctx)? {
-                        say(
-                            ctx,
-                            format!(
-                                "teacher: S_GT dense {:.4}, Stage II's sampled targets {:.4} \
+                        ctx.say(format!(
+                            "teacher: S_GT dense {:.4}, Stage II's sampled targets {:.4} \
                                  (chance {:.4}; {} frames, {:.0} s), sampled blocks hold a \
                                  relevant one in {:.0} % of views, split-half r {:.2}",
-                                t.dense,
-                                t.sampled,
-                                t.chance,
-                                t.frames,
-                                t.wall_s,
-                                100.0 * t.sampled_holds_relevant,
-                                t.split_half
-                            ),
-                        );
+                            t.dense,
+                            t.sampled,
+                            t.chance,
+                            t.frames,
+                            t.wall_s,
+                            100.0 * t.sampled_holds_relevant,
+                            t.split_half
+                        ));
                     }
                 }
-                Some(kind) => say(
-                    ctx,
-                    format!("stage2: skipped, {} has no gaze head", kind.title()),
-                ),
+                Some(kind) => ctx.say(format!(
+                    "stage2: skipped, {} has no gaze head",
+                    kind.title()
+                )),
             },
             Part::Three => {
                 let base = ensure(ctx, Stage::Base, skip)?;
                 let refined = ensure(ctx, method_stage(ctx), skip)?;
                 let (b, r) = (base.summary(), refined.summary());
-                say(
-                    ctx,
-                    format!(
-                        "{}: {} steps against base's {}, validation action loss change {:+.5}",
-                        r.stage,
-                        r.steps,
-                        b.steps,
-                        r.val_loss - b.val_loss
-                    ),
-                );
+                ctx.say(format!(
+                    "{}: {} steps against base's {}, validation action loss change {:+.5}",
+                    r.stage,
+                    r.steps,
+                    b.steps,
+                    r.val_loss - b.val_loss
+                ));
             }
         }
     }
@@ -224,10 +218,4 @@ pub fn line(s: &StageSummary) -> String {
         },
         s.wall_s
     )
-}
-
-fn say(ctx: &TrainContext, line: String) {
-    if ctx.verbose {
-        tracing::info!("{line}");
-    }
 }
