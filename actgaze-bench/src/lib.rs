@@ -26,6 +26,7 @@ use std::time::Instant;
 pub mod suite;
 pub mod twin;
 
+use actgaze_core::config::Kernels;
 use actgaze_core::{ExperimentConfig, MultiViewImage};
 use actgaze_gaze::{GazeHead, GazeHeadConfig};
 use actgaze_policy::{FlowSample, PolicyNet, PolicyNetConfig, TokenObservation};
@@ -318,7 +319,7 @@ impl Fixture {
         let train_device = device.clone().autodiff();
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(0xBE4C));
         train_device.seed(cfg.seed);
-        let init = net_cfg.init(&train_device)?;
+        let init = net_cfg.init(&train_device)?.with_kernels(cfg.kernels);
         let frozen = init.valid();
         let frames = data.sample_train(cfg.stage1.optim.batch_size, &mut rng);
         let images = data.images(&frames)?;
@@ -376,9 +377,18 @@ impl Fixture {
 
     /// [`Fixture::stage1_step`] with `shards` micro-batches (1 = the whole batch at once).
     pub fn stage1_step_sharded(&self, shards: usize) -> impl FnMut() + '_ {
+        self.stage1_step_of(self.init.clone(), shards)
+    }
+
+    /// [`Fixture::stage1_step`] with the network's ops on `kernels` instead of the config's.
+    pub fn stage1_step_with(&self, kernels: Kernels) -> impl FnMut() + '_ {
+        let net = self.init.clone().with_kernels(kernels);
+        self.stage1_step_of(net, self.cfg.stage1.optim.shards)
+    }
+
+    fn stage1_step_of(&self, mut net: PolicyNet, shards: usize) -> impl FnMut() + '_ {
         let o = &self.cfg.stage1.optim;
         let lr = learning_rate(o.warmup_steps, o);
-        let mut net = self.init.clone();
         let mut optim = make_optimizer(o);
         move || {
             let (grads, _) = actgaze_train::parallel::action_grads(
@@ -465,9 +475,14 @@ impl Fixture {
 
     /// A clean forward pass (`net.loss` on the inference device).
     pub fn clean_forward(&self) -> impl FnMut() + '_ {
+        self.clean_forward_with(self.cfg.kernels)
+    }
+
+    /// [`Fixture::clean_forward`] with the network's ops on `kernels`.
+    pub fn clean_forward_with(&self, kernels: Kernels) -> impl FnMut() + '_ {
+        let net = self.frozen.clone().with_kernels(kernels);
         move || {
-            let out = self
-                .frozen
+            let out = net
                 .loss(&self.batch_inf.obs, &self.flow_inf)
                 .expect("loss of the fixture's batch");
             sync(out.per_sample);

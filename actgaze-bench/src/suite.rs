@@ -258,7 +258,6 @@ fn bench_size(
 ) -> Result<SizeResult, BenchError> {
     let path = root.join(size.config());
     let cfg = ExperimentConfig::load(&path)?;
-    actgaze_vision::set_kernels(cfg.kernels);
     let started = Instant::now();
     let fx = Fixture::new(cfg, selected.device.clone()).map_err(|source| BenchError::Fixture {
         size: size.name(),
@@ -315,14 +314,6 @@ fn bench_size(
     let mut result = finish(size, &fx, outcome, versus, rounds, iters, selected)?;
     result.twin_params = twin_params;
     Ok(result)
-}
-
-/// A case that selects `kernels` before each run of `run`.
-fn with_kernels<'a>(kernels: Kernels, mut run: impl FnMut() + 'a) -> Case<'a> {
-    Case::new(kernels.as_str(), move || {
-        actgaze_vision::set_kernels(kernels);
-        run()
-    })
 }
 
 /// The measurements of a size other than the twin's (`versus`: the Rust and twin medians
@@ -414,15 +405,16 @@ fn finish(
 }
 
 /// Fused against decomposed kernels (attention, softmax, LayerNorm, GELU), one network each:
-/// the medians of the training step's group and of the clean forward's, fused first. The
-/// configured kernels are selected again afterwards.
+/// the medians of the training step's group and of the clean forward's, fused first.
 fn kernel_groups(name: &str, fx: &Fixture, rounds: usize, iters: usize) -> (Vec<f64>, Vec<f64>) {
-    let configured = actgaze_vision::kernels();
     let kernel_step = medians(&alternate(
         &format!("{name}: training step, fused vs decomposed kernels"),
         vec![
-            with_kernels(Kernels::Fused, fx.stage1_step()),
-            with_kernels(Kernels::Decomposed, fx.stage1_step()),
+            Case::new(Kernels::Fused.as_str(), fx.stage1_step_with(Kernels::Fused)),
+            Case::new(
+                Kernels::Decomposed.as_str(),
+                fx.stage1_step_with(Kernels::Decomposed),
+            ),
         ],
         rounds,
         iters,
@@ -430,13 +422,18 @@ fn kernel_groups(name: &str, fx: &Fixture, rounds: usize, iters: usize) -> (Vec<
     let kernel_forward = medians(&alternate(
         &format!("{name}: clean forward, fused vs decomposed kernels"),
         vec![
-            with_kernels(Kernels::Fused, fx.clean_forward()),
-            with_kernels(Kernels::Decomposed, fx.clean_forward()),
+            Case::new(
+                Kernels::Fused.as_str(),
+                fx.clean_forward_with(Kernels::Fused),
+            ),
+            Case::new(
+                Kernels::Decomposed.as_str(),
+                fx.clean_forward_with(Kernels::Decomposed),
+            ),
         ],
         rounds,
         iters,
     ));
-    actgaze_vision::set_kernels(configured);
     (kernel_step, kernel_forward)
 }
 

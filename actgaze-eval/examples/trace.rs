@@ -53,7 +53,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         &run.checkpoint_meta(name),
         &device,
         0,
-    )?;
+    )?
+    .with_kernels(cfg.kernels);
     // The development seeds by default; `SEED_START` picks others.
     let start: u64 = env_or("SEED_START", 2_000_000);
     let shown: usize = env_or("SHOW", 2);

@@ -6,6 +6,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use actgaze_core::config::Kernels;
 use actgaze_core::run::{RunLayout, write_json};
 use actgaze_gaze::load_gaze_head;
 use actgaze_policy::load_checkpoint;
@@ -61,6 +62,8 @@ pub struct DatasetReportInput {
     pub heatmap_frames: Vec<SgtFrame>,
     /// The column label of each of the model's views, e.g. `head: observation.images.cam_high`.
     pub cameras: Vec<String>,
+    /// The kernels the networks run on (the run config's `kernels`).
+    pub kernels: Kernels,
 }
 
 /// Draws the heatmaps of `input.heatmap_frames` (base attention, gaze head on Stage I, refined
@@ -97,8 +100,10 @@ fn write_into(
             });
         }
     }
-    let load =
-        |name: &str| load_checkpoint(&run.checkpoint(name), &run.checkpoint_meta(name), device);
+    let load = |name: &str| {
+        load_checkpoint(&run.checkpoint(name), &run.checkpoint_meta(name), device)
+            .map(|(net, meta)| (net.with_kernels(input.kernels), meta))
+    };
     let (base, meta) = load("base")?;
     let reader = Reader {
         tokenizer: &meta.tokenizer,

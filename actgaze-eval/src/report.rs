@@ -511,7 +511,7 @@ impl Evaluation<'_> {
         let (run, device, seed) = (&self.run, self.device, self.cfg.seed);
         let load = |name: &str| {
             load_checkpoint(&run.checkpoint(name), &run.checkpoint_meta(name), device)
-                .map(|(n, _)| n)
+                .map(|(n, _)| n.with_kernels(self.cfg.kernels))
         };
         let mut maps = Vec::new();
         if let Some(base) = &self.methods.base {
@@ -551,7 +551,8 @@ impl Evaluation<'_> {
                 &run.checkpoint_meta(name),
                 self.device,
                 cfg.seed,
-            )?;
+            )?
+            .with_kernels(cfg.kernels);
             if let Some(n) = self.methods.execute_steps {
                 policy.set_execute_steps(n)?;
             }

@@ -126,7 +126,7 @@ pub fn evaluate_run(
         if !meta.is_file() {
             continue;
         }
-        let mut policy = Policy::load(&weights, &meta, device, cfg.seed)?;
+        let mut policy = Policy::load(&weights, &meta, device, cfg.seed)?.with_kernels(cfg.kernels);
         template = Some((
             policy.config().clone(),
             policy.tokenizer().clone(),
@@ -143,7 +143,8 @@ pub fn evaluate_run(
     };
     if untrained {
         let host = actgaze_vision::init_device(device, cfg.seed.wrapping_add(1));
-        let net = actgaze_vision::to_run_device(net_cfg.init(&host)?, device);
+        let net = net_cfg.init(&host)?.with_kernels(cfg.kernels);
+        let net = actgaze_vision::to_run_device(net, device);
         let mut policy = Policy::new(&net, net_cfg, tokenizer, norm, cfg.seed)?;
         let outcomes = evaluate(&mut policy, cfg.task, condition, seeds, &cfg.sim, parallel)?;
         methods.push(summarize("untrained", outcomes));

@@ -371,6 +371,7 @@ fn dataset_report(ctx: &TrainContext, out: &Path, compute: &Compute) -> Result<(
         val_loss,
         heatmap_frames,
         cameras: camera_labels(ctx),
+        kernels: ctx.cfg.kernels,
     };
     cleared_unfinished(out, "report-dataset")?;
     let stem = free_stem(out, "report-dataset")?;
@@ -406,7 +407,6 @@ pub fn evaluate(
             reason: format!("not a run directory: {e}"),
         })?;
     let _lock = crate::own_dir(run)?;
-    actgaze_vision::set_kernels(cfg.kernels);
     if let Some(n) = execute_steps
         && !(1..=cfg.policy.chunk).contains(&n)
     {

@@ -21,7 +21,7 @@
 //! `alpha = renorm_vision( mean_{layers, heads, action queries} P[query, vision key] )`.
 
 use actgaze_core::PATCHES_PER_VIEW;
-use actgaze_vision::{MASKED_SCORE, gelu, layer_norm, softmax};
+use actgaze_vision::{Kernels, MASKED_SCORE, gelu, layer_norm, softmax};
 use burn::config::Config;
 use burn::module::{Module, Param};
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
@@ -224,13 +224,13 @@ pub fn time_embedding(t: Tensor<1>, dim: usize) -> Tensor<2> {
 }
 
 impl ExpertLayer {
-    fn key_value(&self, prefix: Tensor<3>) -> LayerKeyValue {
+    fn key_value(&self, prefix: Tensor<3>, kernels: Kernels) -> LayerKeyValue {
         let [b, n, _] = prefix.dims();
         let d = self.proj.weight.dims()[0];
         let (h, dk) = (self.heads, d / self.heads);
         let kv = self
             .prefix_kv
-            .forward(layer_norm(&self.prefix_norm, prefix))
+            .forward(layer_norm(&self.prefix_norm, prefix, kernels))
             .reshape([b, n, 2, h, dk]);
         LayerKeyValue {
             key_t: kv
@@ -253,12 +253,13 @@ impl ExpertLayer {
         kv: &LayerKeyValue,
         key_bias: Tensor<4>,
         vision_len: usize,
+        kernels: Kernels,
     ) -> (Tensor<3>, Tensor<2>) {
         let [b, n, d] = x.dims();
         let (h, dk) = (self.heads, d / self.heads);
         let qkv = self
             .qkv
-            .forward(layer_norm(&self.norm_attn, x.clone()))
+            .forward(layer_norm(&self.norm_attn, x.clone(), kernels))
             .reshape([b, n, 3, h, dk])
             .permute([2, 0, 3, 1, 4]);
         let part = |i: usize| qkv.clone().narrow(0, i, 1).reshape([b, h, n, dk]);
@@ -275,7 +276,7 @@ impl ExpertLayer {
             3,
         ) + key_bias;
         // [b, h, n, prefix + n]; the fused softmax on burn-flex (`actgaze_vision::fused`).
-        let probs = softmax(scores, 3);
+        let probs = softmax(scores, 3, kernels);
         let alpha = probs
             .clone()
             .narrow(3, 0, vision_len)
@@ -286,7 +287,8 @@ impl ExpertLayer {
             + probs.narrow(3, np, n).matmul(part(2));
         let context = context.swap_dims(1, 2).reshape([b, n, d]);
         let x = x + self.proj.forward(context);
-        let hidden = gelu(self.mlp_in.forward(layer_norm(&self.norm_mlp, x.clone())));
+        let norm = layer_norm(&self.norm_mlp, x.clone(), kernels);
+        let hidden = gelu(self.mlp_in.forward(norm), kernels);
         (x + self.mlp_out.forward(hidden), alpha)
     }
 
@@ -328,7 +330,7 @@ impl ActionExpert {
     /// - `prefix.tokens`: `[batch, prefix_len, d_prefix]`; `prefix.state`: `[batch, state_dim]`
     /// - cache keys (transposed) `[batch, heads, d_head, prefix_len]` and values
     ///   `[batch, heads, prefix_len, d_head]` per layer; state embedding `[batch, 1, d_model]`
-    pub fn cache(&self, prefix: &Prefix) -> PrefixCache {
+    pub fn cache(&self, prefix: &Prefix, kernels: Kernels) -> PrefixCache {
         let [b, np, _] = prefix.tokens.dims();
         let chunk = self.pos.dims()[0];
         let device = prefix.tokens.device();
@@ -339,7 +341,7 @@ impl ActionExpert {
             layers: self
                 .layers
                 .iter()
-                .map(|l| l.key_value(prefix.tokens.clone()))
+                .map(|l| l.key_value(prefix.tokens.clone(), kernels))
                 .collect(),
             key_bias,
             vision_len: prefix.layout.vision,
@@ -364,7 +366,12 @@ impl ActionExpert {
     /// - `clean`: batch `B`, vision tokens `views * 256` at the start of the prefix
     /// - `changes[i].tokens`: `[B or 1, 256, d_prefix]` (a batch of 1 is shared by all frames)
     /// - output: batch `(1 + changes.len()) * B`, in the order clean, `changes[0]`, ...
-    pub fn variant_cache(&self, clean: &PrefixCache, changes: &[ViewChange]) -> PrefixCache {
+    pub fn variant_cache(
+        &self,
+        clean: &PrefixCache,
+        changes: &[ViewChange],
+        kernels: Kernels,
+    ) -> PrefixCache {
         let b = clean.batch_size();
         let n = 1 + changes.len();
         let layers = self
@@ -376,7 +383,7 @@ impl ActionExpert {
                 let mut keys = vec![kv.key_t.clone()];
                 let mut values = vec![kv.value.clone()];
                 for change in changes {
-                    let fresh = layer.key_value(change.tokens.clone());
+                    let fresh = layer.key_value(change.tokens.clone(), kernels);
                     let start = change.view * PATCHES_PER_VIEW;
                     // The prefix axis is 3 for the transposed keys and 2 for the values.
                     let splice = |clean: &Tensor<4>, fresh: Tensor<4>, axis: usize| {
@@ -427,7 +434,13 @@ impl ActionExpert {
     /// - `x_t`: `[batch, chunk, action_dim]`
     /// - `t`: `[batch]`
     /// - output velocity `[batch, chunk, action_dim]`, alpha `[batch, views * 256]`
-    pub fn forward(&self, cache: &PrefixCache, x_t: Tensor<3>, t: Tensor<1>) -> ExpertOutput {
+    pub fn forward(
+        &self,
+        cache: &PrefixCache,
+        x_t: Tensor<3>,
+        t: Tensor<1>,
+        kernels: Kernels,
+    ) -> ExpertOutput {
         let [b, n, _] = x_t.dims();
         let d = self.d_model;
         let time = time_embedding(t, d).reshape([b, 1, d]).expand([b, n, d]);
@@ -443,7 +456,8 @@ impl ActionExpert {
         }
         let mut alpha_sum: Option<Tensor<2>> = None;
         for (layer, kv) in self.layers.iter().zip(&cache.layers) {
-            let (next, alpha) = layer.forward(x, kv, cache.key_bias.clone(), cache.vision_len);
+            let (next, alpha) =
+                layer.forward(x, kv, cache.key_bias.clone(), cache.vision_len, kernels);
             x = next;
             alpha_sum = Some(match alpha_sum {
                 Some(sum) => sum + alpha,
@@ -454,7 +468,9 @@ impl ActionExpert {
         // Mean over layers, then renormalized over the vision keys (the 1/layers cancels).
         let alpha = alpha.clone().div(alpha.sum_dim(1));
         ExpertOutput {
-            velocity: self.action_out.forward(layer_norm(&self.norm_out, x)),
+            velocity: self
+                .action_out
+                .forward(layer_norm(&self.norm_out, x, kernels)),
             alpha,
         }
     }
@@ -515,7 +531,8 @@ mod tests {
         let probs = burn::tensor::activation::softmax(scores, 3);
         let context = probs.matmul(values).swap_dims(1, 2).reshape([b, n, d]);
         let x = x + layer.proj.forward(context);
-        let hidden = gelu(layer.mlp_in.forward(layer.norm_mlp.forward(x.clone())));
+        let hidden =
+            burn::tensor::activation::gelu(layer.mlp_in.forward(layer.norm_mlp.forward(x.clone())));
         x + layer.mlp_out.forward(hidden)
     }
 
@@ -552,9 +569,10 @@ mod tests {
         };
         let (fast, _) = layer.forward(
             x.clone(),
-            &layer.key_value(prefix.clone()),
+            &layer.key_value(prefix.clone(), Kernels::Fused),
             bias.clone(),
             np - 1,
+            Kernels::Fused,
         );
         let slow = reference(layer, prefix.clone(), x.clone(), bias);
         assert!(max_diff(to_vec(fast.clone()), to_vec(slow.clone())) < 1e-5);

@@ -22,7 +22,7 @@
 //! (`actgaze_core::NormBox`).
 
 pub use actgaze_core::config::GroundingKind;
-use actgaze_vision::{gelu, layer_norm, softmax};
+use actgaze_vision::{Kernels, gelu, layer_norm, softmax};
 use burn::config::Config;
 use burn::module::{Module, Param};
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
@@ -78,15 +78,17 @@ impl SlotReadout {
         }
     }
 
+    /// The per-object readout, its ops on `kernels`.
+    ///
     /// # Shapes
     /// - `features`: `[batch, views * 256, d_in]`
     /// - output: `[batch, views, objects, hidden]`
-    pub fn forward(&self, features: Tensor<3>) -> Tensor<4> {
+    pub fn forward(&self, features: Tensor<3>, kernels: Kernels) -> Tensor<4> {
         let [b, n, d] = features.dims();
         let [views, hidden] = self.view_embed.dims();
         let [objects, _] = self.queries.dims();
         let p = n / views;
-        let x = layer_norm(&self.norm, features).reshape([b * views, p, d]);
+        let x = layer_norm(&self.norm, features, kernels).reshape([b * views, p, d]);
         let k = self.key.forward(x.clone());
         let v = self.value.forward(x);
         let q = self
@@ -95,7 +97,7 @@ impl SlotReadout {
             .mul_scalar(1.0 / (hidden as f32).sqrt())
             .reshape([1, objects, hidden])
             .expand([b * views, objects, hidden]);
-        let attention = softmax(q.matmul(k.swap_dims(1, 2)), 2);
+        let attention = softmax(q.matmul(k.swap_dims(1, 2)), 2, kernels);
         attention.matmul(v).reshape([b, views, objects, hidden])
             + self.view_embed.val().reshape([1, views, 1, hidden])
     }
@@ -209,14 +211,14 @@ pub struct CotGrounding {
 }
 
 impl CotGrounding {
-    /// The box prediction from the grounding features.
+    /// The box prediction from the grounding features, its ops on `kernels`.
     ///
     /// # Shapes
     /// - `features`: `[batch, views * 256, d_in]`
     /// - output boxes `[batch, views, objects, 4]`, logits `[batch, views, objects]`
-    pub fn predict(&self, features: Tensor<3>) -> BoxPrediction {
-        let pooled = self.readout.forward(features);
-        let out = self.out.forward(gelu(self.hidden.forward(pooled)));
+    pub fn predict(&self, features: Tensor<3>, kernels: Kernels) -> BoxPrediction {
+        let pooled = self.readout.forward(features, kernels);
+        let out = self.out.forward(gelu(self.hidden.forward(pooled), kernels));
         let [b, v, o, _] = out.dims();
         BoxPrediction {
             boxes: sigmoid(out.clone().narrow(3, 1, 4)),
@@ -273,14 +275,14 @@ impl CropDecoder {
         self.crop_side
     }
 
-    /// The reconstruction, in `[0, 1]`.
+    /// The reconstruction, in `[0, 1]`, its ops on `kernels`.
     ///
     /// # Shapes
     /// - `features`: `[batch, views * 256, d_in]`
     /// - output: `[batch, views, objects, 3 * crop * crop]`
-    pub fn forward(&self, features: Tensor<3>) -> Tensor<4> {
-        let pooled = self.readout.forward(features);
-        sigmoid(self.out.forward(gelu(self.hidden.forward(pooled))))
+    pub fn forward(&self, features: Tensor<3>, kernels: Kernels) -> Tensor<4> {
+        let pooled = self.readout.forward(features, kernels);
+        sigmoid(self.out.forward(gelu(self.hidden.forward(pooled), kernels)))
     }
 }
 
@@ -313,8 +315,8 @@ pub fn cot_loss(
         .ok_or_else(|| PolicyError::config("grounding", "the network has no CoT grounding"))?;
     let prefix = net.prefix(obs)?;
     net.check_flow(flow, prefix.batch_size())?;
-    let mut cache = net.expert.cache(&prefix);
-    let predicted = cot.predict(PolicyNet::grounding_features(&cache));
+    let mut cache = net.expert.cache(&prefix, net.kernels());
+    let predicted = cot.predict(PolicyNet::grounding_features(&cache), net.kernels());
     cache.box_embedding = Some(cot.embed(labels.condition()));
     Ok((net.expert_loss(&cache, flow), box_loss(&predicted, labels)))
 }
@@ -340,7 +342,7 @@ pub fn implicit_loss(
     let prefix = net.prefix(obs)?;
     net.check_flow(flow, prefix.batch_size())?;
     let cache = net.cache(&prefix);
-    let reconstruction = decoder.forward(PolicyNet::grounding_features(&cache));
+    let reconstruction = decoder.forward(PolicyNet::grounding_features(&cache), net.kernels());
     Ok((
         net.expert_loss(&cache, flow),
         recon_loss(reconstruction, crops),
@@ -503,7 +505,7 @@ mod tests {
             Distribution::Normal(0.0, 1.0),
             &device,
         );
-        let p = cot.predict(features.clone());
+        let p = cot.predict(features.clone(), Kernels::Fused);
         assert_eq!(p.boxes.dims(), [2, 3, 2, 4]);
         assert_eq!(p.visible_logit.dims(), [2, 3, 2]);
         let e = cot.embed(p.condition());
@@ -520,7 +522,7 @@ mod tests {
             ],
             1,
         );
-        let q = cot.predict(changed);
+        let q = cot.predict(changed, Kernels::Fused);
         let (a, b) = (to_vec(p.boxes), to_vec(q.boxes));
         let per_view = 2 * 4;
         for v in 0..3 {

@@ -2,6 +2,7 @@
 //! It holds no state between calls; the stateful policy is [`crate::Policy`].
 
 use actgaze_core::PATCHES_PER_VIEW;
+use actgaze_vision::Kernels;
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
@@ -215,6 +216,19 @@ impl PolicyNet {
         self.inference_steps
     }
 
+    /// The network with every op (ViT, prefix layers, expert, grounding part) on `kernels`; a
+    /// network is built and loaded with [`Kernels::Fused`]. Its ViT holds the choice.
+    #[must_use]
+    pub fn with_kernels(mut self, kernels: Kernels) -> Self {
+        self.prefix.vit = self.prefix.vit.with_kernels(kernels);
+        self
+    }
+
+    /// The kernels the network's ops run on ([`PolicyNet::with_kernels`]).
+    pub fn kernels(&self) -> Kernels {
+        self.prefix.vit.kernels()
+    }
+
     /// Encodes all views.
     ///
     /// # Shapes
@@ -251,7 +265,7 @@ impl PolicyNet {
         self.dims().check_observation(obs)?;
         let vision = self.encode_vision(obs.images.clone())?;
         self.prefix
-            .forward(vision, obs.state.clone(), &obs.language)
+            .forward(vision, obs.state.clone(), &obs.language, self.kernels())
     }
 
     /// Encodes the prefix from precomputed vision tokens.
@@ -260,16 +274,20 @@ impl PolicyNet {
     /// [`PolicyError::Shape`] when the observation does not match the network.
     pub fn prefix_from_tokens(&self, obs: &TokenObservation) -> Result<Prefix> {
         self.dims().check_tokens(obs)?;
-        self.prefix
-            .forward(obs.vision_tokens.clone(), obs.state.clone(), &obs.language)
+        self.prefix.forward(
+            obs.vision_tokens.clone(),
+            obs.state.clone(),
+            &obs.language,
+            self.kernels(),
+        )
     }
 
     /// The expert's per-layer prefix keys and values (once per chunk); under CoT grounding also
     /// the embedding of the network's own box prediction.
     pub fn cache(&self, prefix: &Prefix) -> PrefixCache {
-        let mut cache = self.expert.cache(prefix);
+        let mut cache = self.expert.cache(prefix, self.kernels());
         if let Some(cot) = self.grounding.as_ref().and_then(|g| g.cot.as_ref()) {
-            let predicted = cot.predict(Self::grounding_features(&cache));
+            let predicted = cot.predict(Self::grounding_features(&cache), self.kernels());
             cache.box_embedding = Some(cot.embed(predicted.condition()));
         }
         cache
@@ -322,7 +340,7 @@ impl PolicyNet {
         if t.dims() != [b] {
             return Err(PolicyError::shape("t", format!("[{b}]"), t.dims()));
         }
-        Ok(self.expert.forward(cache, x_t, t))
+        Ok(self.expert.forward(cache, x_t, t, self.kernels()))
     }
 
     /// Whether the expert's prefix keys and values are token-local, a function of each prefix
@@ -370,7 +388,9 @@ impl PolicyNet {
                 ));
             }
         }
-        Ok(self.expert.variant_cache(&self.cache(clean), changes))
+        Ok(self
+            .expert
+            .variant_cache(&self.cache(clean), changes, self.kernels()))
     }
 
     /// The flow-matching action loss `L_act` per sample and the action-to-vision attention
@@ -412,7 +432,7 @@ impl PolicyNet {
     pub(crate) fn expert_loss(&self, cache: &PrefixCache, flow: &FlowSample) -> LossOutput {
         let out = self
             .expert
-            .forward(cache, flow.noisy_actions(), flow.t.clone());
+            .forward(cache, flow.noisy_actions(), flow.t.clone(), self.kernels());
         LossOutput {
             per_sample: flow_loss(out.velocity.clone(), flow.target_velocity()),
             alpha: out.alpha,

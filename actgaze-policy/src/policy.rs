@@ -166,6 +166,14 @@ impl Policy {
         Policy::new(&net, meta.config, meta.tokenizer, meta.norm, seed)
     }
 
+    /// The policy with its network's ops on `kernels` (a loaded policy runs on
+    /// [`actgaze_vision::Kernels::Fused`]).
+    #[must_use]
+    pub fn with_kernels(mut self, kernels: actgaze_vision::Kernels) -> Self {
+        self.net = self.net.with_kernels(kernels);
+        self
+    }
+
     /// Saves the network, config, tokenizer and statistics (both files atomically).
     ///
     /// # Errors

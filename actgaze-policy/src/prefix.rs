@@ -5,7 +5,7 @@
 //! Token order (so vision keys are a contiguous leading block): `[vision (views * 256),
 //! language (max_language_tokens), state (1)]`.
 
-use actgaze_vision::{Block, BlockConfig, Vit};
+use actgaze_vision::{Block, BlockConfig, Kernels, Vit};
 use burn::config::Config;
 use burn::module::{Module, Param};
 use burn::nn::{Embedding, EmbeddingConfig, Initializer, Linear, LinearConfig};
@@ -168,7 +168,8 @@ impl PrefixEncoder {
         !self.layers.is_empty()
     }
 
-    /// Builds the prefix from vision tokens (shapes are checked by the caller).
+    /// Builds the prefix from vision tokens (shapes are checked by the caller), the prefix
+    /// layers on `kernels`.
     ///
     /// # Shapes
     /// - `vision_tokens`: `[batch, views * 256, d_vision]`
@@ -179,6 +180,7 @@ impl PrefixEncoder {
         vision_tokens: Tensor<3>,
         state: Tensor<2>,
         language: &LanguageTokens,
+        kernels: Kernels,
     ) -> Result<Prefix> {
         let [b, nv, d] = vision_tokens.dims();
         let l = self.language_len;
@@ -195,7 +197,7 @@ impl PrefixEncoder {
         };
         let key_padding = Tensor::cat(vec![no_pad(nv), language.padding.clone(), no_pad(1)], 1);
         for layer in &self.layers {
-            tokens = layer.forward(tokens, Some(key_padding.clone()));
+            tokens = layer.forward(tokens, Some(key_padding.clone()), kernels);
         }
         Ok(Prefix {
             tokens,

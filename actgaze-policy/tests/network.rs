@@ -4,7 +4,8 @@
 mod common;
 
 use actgaze_policy::{PolicyError, TokenObservation, Tokenizer, ViewChange};
-use actgaze_vision::splice_view;
+use actgaze_vision::{Kernels, splice_view};
+use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use common::*;
 
@@ -441,4 +442,31 @@ fn without_state_to_actions_the_network_has_no_extra_parameters() {
     let a = net_off.loss(&obs, &f).expect("loss").per_sample;
     let b = net_off.loss(&moved, &f).expect("loss").per_sample;
     assert!(max_abs_diff(a, b) > 1e-7);
+}
+
+#[test]
+fn the_kernel_choice_survives_copies_and_takes_the_other_ops() {
+    let device = Device::flex().autodiff();
+    let net = config(1).init(&device).expect("valid config");
+    assert_eq!(
+        net.kernels(),
+        Kernels::Fused,
+        "a network is built on the fused kernels"
+    );
+    let decomposed = net.clone().with_kernels(Kernels::Decomposed);
+    assert_eq!(decomposed.clone().kernels(), Kernels::Decomposed);
+    assert_eq!(decomposed.valid().kernels(), Kernels::Decomposed);
+    let policy =
+        actgaze_policy::Policy::new(&decomposed, config(1), tokenizer(), identity_norm(), 1)
+            .expect("fits");
+    assert_eq!(policy.net().kernels(), Kernels::Decomposed);
+    // The same weights through the other ops: equal within rounding, not bit for bit.
+    let obs = Frames::random(2, 1).observation(&device);
+    let f = flow(2, 2, &device);
+    let fused = to_vec(net.loss(&obs, &f).expect("loss").per_sample);
+    let reference = to_vec(decomposed.loss(&obs, &f).expect("loss").per_sample);
+    for (a, b) in fused.iter().zip(&reference) {
+        assert!((a - b).abs() <= 1e-5 * b.abs().max(1.0), "{a} vs {b}");
+    }
+    assert_ne!(fused, reference, "the decomposed network ran the fused ops");
 }

@@ -240,7 +240,7 @@ fn train(
         PolicyNetConfig::from_experiment(cfg, 3, dim, ACTION_DIM, data.tokenizer.vocab_size());
     let train_device = device.clone().autodiff();
     train_device.seed(cfg.seed.wrapping_add(1));
-    let mut net = net_cfg.init(&train_device)?;
+    let mut net = net_cfg.init(&train_device)?.with_kernels(cfg.kernels);
     let mut optim = make_optimizer(optim_cfg);
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(1));
     let b = optim_cfg.batch_size;

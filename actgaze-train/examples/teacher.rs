@@ -157,6 +157,7 @@ impl Setup {
             &args.run.join(format!("{}.json", args.checkpoint)),
             &device,
         )?;
+        let net = net.with_kernels(cfg.kernels);
         let mut gaze = cfg.gaze.clone();
         if let Some(s) = args.sigma_patches {
             gaze.blur_sigma_patches = s;
@@ -216,6 +217,7 @@ fn attention(
         &run.join(format!("{name}.json")),
         &setup.device,
     )?;
+    let policy = policy.with_kernels(setup.cfg.kernels);
     let mut noise_rng = ChaCha8Rng::seed_from_u64(11);
     let mut flow_rng = ChaCha8Rng::seed_from_u64(13);
     let (mut maps, mut loss) = (Vec::with_capacity(frames.len()), 0.0f64);

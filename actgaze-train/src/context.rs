@@ -102,8 +102,6 @@ impl TrainContext {
         verbose: bool,
     ) -> Result<Self> {
         cfg.validate()?;
-        // Process-wide: every network this run builds uses the config's kernels.
-        actgaze_vision::set_kernels(cfg.kernels);
         // A LeRobot dataset is read before the run directory is touched, so a dataset that
         // fails to read leaves no run behind.
         let lerobot = match &cfg.data.source {
@@ -169,7 +167,8 @@ impl TrainContext {
         config
     }
 
-    /// Loads the saved stage output `name` (e.g. `stage1`) onto `device`.
+    /// Loads the saved stage output `name` (e.g. `stage1`) onto `device`, on the config's
+    /// kernels.
     ///
     /// # Errors
     /// Checkpoint errors naming the file.
@@ -179,7 +178,7 @@ impl TrainContext {
             &self.run.checkpoint_meta(name),
             device,
         )?;
-        Ok(net)
+        Ok(net.with_kernels(self.cfg.kernels))
     }
 
     /// Drops `stage`'s metric records after `step` (lines an interrupted run wrote past its last

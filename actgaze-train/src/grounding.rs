@@ -40,7 +40,7 @@ use crate::data::FrameRef;
 use crate::error::{Result, TrainError};
 use crate::metrics::MetricLine;
 use crate::parallel::{mean_terms_grads, slice};
-use crate::policy_stage::{PolicyInit, policy_contents, start_policy, validation_loss};
+use crate::policy_stage::{PolicyInit, start_policy, validation_loss};
 use crate::stage_loop::{Begin, Method, StepAt, StepOutput, Trainee, Validated};
 use crate::state::{PolicySaver, TrainerState};
 
@@ -220,7 +220,7 @@ impl GroundingMethod {
                 GroundingKind::Implicit => g.recon_weight,
             },
             set: box_labels(ctx, labels)?,
-            saver: PolicySaver(policy_contents(ctx, &config)),
+            saver: PolicySaver::new(ctx, &config),
         })
     }
 

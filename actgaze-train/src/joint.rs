@@ -39,7 +39,7 @@ use crate::context::TrainContext;
 use crate::error::{Result, TrainError};
 use crate::metrics::MetricLine;
 use crate::parallel::ScalarF32;
-use crate::policy_stage::{PolicyInit, policy_contents, start_policy, validation_loss};
+use crate::policy_stage::{PolicyInit, start_policy, validation_loss};
 use crate::relevance::InterventionSpec;
 use crate::stage_loop::{Begin, Method, StepAt, StepOutput, Trainee, Validated};
 use crate::stage2::{gaze_loss, intervention_spec, relevance_batch, start_head};
@@ -92,7 +92,7 @@ impl JointMethod {
                 .align_weight(ctx.cfg.task, crate::VIEWS * actgaze_core::PATCHES_PER_VIEW),
             pcgrad: ctx.cfg.stage3.pcgrad,
             camera_mass_weight: ctx.cfg.gaze.camera_mass_weight,
-            saver: PolicySaver(policy_contents(ctx, &ctx.policy_config())),
+            saver: PolicySaver::new(ctx, &ctx.policy_config()),
         })
     }
 }

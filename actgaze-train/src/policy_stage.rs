@@ -214,7 +214,8 @@ pub(crate) fn start_policy(
                 PolicyInit::Scratch => {
                     let host =
                         actgaze_vision::init_device(&train_device, seed.wrapping_add(init_salt));
-                    actgaze_vision::to_run_device(net_config.init(&host)?, &train_device)
+                    let net = net_config.init(&host)?.with_kernels(ctx.cfg.kernels);
+                    actgaze_vision::to_run_device(net, &train_device)
                 }
                 PolicyInit::From(name) => ctx.load_policy(name, &train_device)?,
             };
@@ -297,7 +298,7 @@ impl<'a> PolicyMethod<'a> {
             init,
             eps_act,
             align,
-            saver: PolicySaver(policy_contents(ctx, &ctx.policy_config())),
+            saver: PolicySaver::new(ctx, &ctx.policy_config()),
             cache: None,
             align_cached: false,
         }

@@ -23,7 +23,7 @@
 use std::path::Path;
 
 use actgaze_core::Stage;
-use actgaze_core::config::{OptimConfig, PretrainTargets};
+use actgaze_core::config::{Kernels, OptimConfig, PretrainTargets};
 use actgaze_core::{NormKind, Normalizer};
 use actgaze_policy::{PolicyNet, save_checkpoint};
 use actgaze_sim::tasks::YawSymmetry;
@@ -255,14 +255,24 @@ impl PoseHead {
     /// # Shapes
     /// - `tokens`: `[batch, views * n, d]`, view-major
     /// - output: `[batch, TARGETS]` and `[batch * views, n, QUERIES]`
-    pub fn forward(&self, tokens: Tensor<3>, views: usize) -> (Tensor<2>, Tensor<3>) {
+    ///
+    /// Its softmax and GELU run on `kernels` (the encoder's).
+    pub fn forward(
+        &self,
+        tokens: Tensor<3>,
+        views: usize,
+        kernels: Kernels,
+    ) -> (Tensor<2>, Tensor<3>) {
         let [b, n, d] = tokens.dims();
         let t = tokens.reshape([b * views, n / views, d]);
         let scores = self.score.forward(t.clone());
-        let w = actgaze_vision::softmax(scores.clone(), 1);
+        let w = actgaze_vision::softmax(scores.clone(), 1, kernels);
         let pooled = w.swap_dims(1, 2).matmul(t);
         let x = pooled.reshape([b, views * QUERIES * d]);
-        (self.out.forward(gelu(self.hidden.forward(x))), scores)
+        (
+            self.out.forward(gelu(self.hidden.forward(x), kernels)),
+            scores,
+        )
     }
 }
 
@@ -287,7 +297,7 @@ fn pose_loss(
 ) -> Result<(Tensor<1>, Option<Tensor<1>>)> {
     let batch = ctx.data.batch(frames, device)?;
     let tokens = model.net.encode_vision(batch.obs.images)?;
-    let (pred, scores) = model.head.forward(tokens, VIEWS);
+    let (pred, scores) = model.head.forward(tokens, VIEWS, model.net.kernels());
     let pose = (pred - targets.clone()).square().mean();
     let keypoint = keypoints.map(|k| {
         let [rows, n, _] = scores.dims();
@@ -394,7 +404,11 @@ impl Method for PretrainMethod {
         let train_device = ctx.device.clone().autodiff();
         let (init_salt, _) = Stage::Pretrain.salts();
         let host = actgaze_vision::init_device(&train_device, ctx.cfg.seed.wrapping_add(init_salt));
-        let net = actgaze_vision::to_run_device(ctx.policy_config().init(&host)?, &train_device);
+        let net = ctx
+            .policy_config()
+            .init(&host)?
+            .with_kernels(ctx.cfg.kernels);
+        let net = actgaze_vision::to_run_device(net, &train_device);
         let head = actgaze_vision::to_run_device(
             PoseHead::new(ctx.cfg.vision.d_model, VIEWS, &host),
             &train_device,

@@ -9,15 +9,19 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use actgaze_core::config::Kernels;
 use actgaze_core::run::{RunLayout, atomic_write, sha256_hex};
 use actgaze_gaze::{GazeHead, load_gaze_head, save_gaze_head};
-use actgaze_policy::{CheckpointContents, PolicyNet, load_checkpoint, save_checkpoint};
+use actgaze_policy::{
+    CheckpointContents, PolicyNet, PolicyNetConfig, load_checkpoint, save_checkpoint,
+};
 use burn::optim::ModuleOptimizer;
 use burn::tensor::{Bytes, Device};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
+use crate::context::TrainContext;
 use crate::error::{Result, TrainError};
 
 /// The exact position of a ChaCha8 generator.
@@ -110,12 +114,28 @@ pub trait Saver<M> {
 /// The JSON `extra` map of a checkpoint.
 pub type Extra = BTreeMap<String, Value>;
 
-/// Saves policy networks with their config, tokenizer and statistics.
-pub struct PolicySaver(pub CheckpointContents);
+/// Saves policy networks with their config, tokenizer and statistics; loads them with the
+/// run's kernels.
+pub struct PolicySaver {
+    /// What is saved beside the weights.
+    pub contents: CheckpointContents,
+    /// The kernels a loaded network runs on (the config's `kernels`).
+    pub kernels: Kernels,
+}
+
+impl PolicySaver {
+    /// The saver of a run's networks of `config`.
+    pub fn new(ctx: &TrainContext, config: &PolicyNetConfig) -> Self {
+        PolicySaver {
+            contents: crate::policy_stage::policy_contents(ctx, config),
+            kernels: ctx.cfg.kernels,
+        }
+    }
+}
 
 impl Saver<PolicyNet> for PolicySaver {
     fn save(&self, model: &PolicyNet, weights: &Path, meta: &Path, extra: Extra) -> Result<()> {
-        let mut contents = self.0.clone();
+        let mut contents = self.contents.clone();
         contents.extra.extend(extra);
         save_checkpoint(model, &contents, weights, meta)?;
         Ok(())
@@ -123,7 +143,7 @@ impl Saver<PolicyNet> for PolicySaver {
 
     fn load(&self, weights: &Path, meta: &Path, device: &Device) -> Result<(PolicyNet, Extra)> {
         let (net, record) = load_checkpoint(weights, meta, device)?;
-        Ok((net, record.extra))
+        Ok((net.with_kernels(self.kernels), record.extra))
     }
 }
 

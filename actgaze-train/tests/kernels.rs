@@ -1,6 +1,6 @@
 //! The fused CPU kernels (`kernels = "fused"`, the default) train Stage I as the decomposed burn
-//! ops do: 50 steps from the same initialization give the same losses within 1e-5 (relative). Its own test binary: the kernel choice is process-wide, so no other test may run
-//! beside it.
+//! ops do: 50 steps from the same initialization give the same losses within 1e-5 (relative),
+//! and not bit for bit, which shows that the config's choice reached every network the run built.
 
 use std::path::{Path, PathBuf};
 
@@ -73,7 +73,6 @@ fn fused_kernels_train_stage1_as_the_decomposed_ops_do() {
     let data = dir.join("data");
     let (fused, val_fused) = stage1(&data, &dir.join("fused"), Kernels::Fused);
     let (reference, val_ref) = stage1(&data, &dir.join("decomposed"), Kernels::Decomposed);
-    actgaze_vision::set_kernels(Kernels::Fused);
     assert_eq!(fused.len(), STEPS);
     assert_eq!(reference.len(), STEPS);
     // The first step sees the same weights: only rounding differs.
@@ -91,6 +90,12 @@ fn fused_kernels_train_stage1_as_the_decomposed_ops_do() {
         .map(|(a, b)| (a - b).abs() / b.abs())
         .fold(0.0, f64::max);
     assert!(worst < 1e-5, "largest relative loss difference {worst:e}");
+    // The two runs took different ops: equal losses at every step would mean the decomposed
+    // run's networks ignored `kernels`.
+    assert!(
+        worst > 0.0,
+        "the decomposed run trained on the fused kernels"
+    );
     assert!(
         ((val_fused - val_ref) / val_ref).abs() < 1e-5,
         "validation {val_fused} vs {val_ref}"

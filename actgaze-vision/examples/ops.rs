@@ -5,7 +5,7 @@
 use std::time::Instant;
 
 use actgaze_vision::attention::{attention_decomposed, softmax_decomposed};
-use actgaze_vision::{Kernels, attention, gelu, layer_norm, set_kernels, softmax};
+use actgaze_vision::{Kernels, attention, gelu, layer_norm, softmax};
 use burn::module::Module;
 use burn::nn::LayerNormConfig;
 use burn::tensor::{Device, Distribution, Tensor};
@@ -40,16 +40,16 @@ fn main() {
         {
             continue;
         }
-        set_kernels(if fused {
+        let kernels = if fused {
             Kernels::Fused
         } else {
             Kernels::Decomposed
-        });
+        };
         let tag = if fused { "fused" } else { "decomposed" };
         time(&format!("attention fwd+bwd {tag}"), || {
             let q = q.clone().require_grad();
             let out = if fused {
-                attention(q.clone(), k.clone(), v.clone(), None)
+                attention(q.clone(), k.clone(), v.clone(), None, kernels)
             } else {
                 attention_decomposed(q.clone(), k.clone(), v.clone(), None)
             };
@@ -60,14 +60,14 @@ fn main() {
         let norm = LayerNormConfig::new(64).init(&device);
         time(&format!("layer_norm fwd+bwd {tag}"), || {
             let x = x.clone().require_grad();
-            let y = layer_norm(&norm, x.clone());
+            let y = layer_norm(&norm, x.clone(), kernels);
             let g = y.sum().backward();
             let _ = x.grad(&g).expect("g").into_data();
         });
         let h = Tensor::<3>::random([seqs, 256, 128], Distribution::Normal(0.0, 1.0), &device);
         time(&format!("gelu fwd+bwd {tag}"), || {
             let x = h.clone().require_grad();
-            let y = gelu(x.clone());
+            let y = gelu(x.clone(), kernels);
             let g = y.sum().backward();
             let _ = x.grad(&g).expect("g").into_data();
         });
@@ -75,7 +75,7 @@ fn main() {
         time(&format!("softmax fwd+bwd {tag}"), || {
             let x = s.clone().require_grad();
             let y = if fused {
-                softmax(x.clone(), 3)
+                softmax(x.clone(), 3, kernels)
             } else {
                 softmax_decomposed(x.clone(), 3)
             };
@@ -84,11 +84,11 @@ fn main() {
         });
         let xi = x.clone().without_autodiff();
         time(&format!("layer_norm fwd (inference) {tag}"), || {
-            let _ = layer_norm(&norm.valid(), xi.clone()).into_data();
+            let _ = layer_norm(&norm.valid(), xi.clone(), kernels).into_data();
         });
         let hi = h.clone().without_autodiff();
         time(&format!("gelu fwd (inference) {tag}"), || {
-            let _ = gelu(hi.clone()).into_data();
+            let _ = gelu(hi.clone(), kernels).into_data();
         });
     }
 }

@@ -20,10 +20,12 @@ use burn::tensor::module;
 use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Bool, Tensor};
 
-/// Softmax over `dim`: the fused kernel ([`crate::fused::softmax`]) on burn-flex, otherwise
-/// [`softmax_decomposed`].
-pub fn softmax<const D: usize>(scores: Tensor<D>, dim: usize) -> Tensor<D> {
-    crate::fused::softmax(scores, dim)
+use crate::fused::Kernels;
+
+/// Softmax over `dim`: the fused kernel ([`crate::fused::softmax`]) on burn-flex with
+/// [`Kernels::Fused`], otherwise [`softmax_decomposed`].
+pub fn softmax<const D: usize>(scores: Tensor<D>, dim: usize, kernels: Kernels) -> Tensor<D> {
+    crate::fused::softmax(scores, dim, kernels)
 }
 
 /// Softmax over `dim` from burn's ops with a cheap backward (see the module docs); the
@@ -43,7 +45,7 @@ pub fn softmax_decomposed<const D: usize>(scores: Tensor<D>, dim: usize) -> Tens
 /// Scaled dot-product attention `softmax(q k^T / sqrt(d_k)) v` over `[batch, heads, n, d_k]`.
 ///
 /// Without autodiff: burn's fused [`module::attention`] (no probabilities materialized). Under
-/// autodiff on burn-flex with [`crate::Kernels::Fused`]: one fused op with its own backward
+/// autodiff on burn-flex with [`Kernels::Fused`]: one fused op with its own backward
 /// (`crate::fused`). Otherwise the explicit product with [`softmax_decomposed`], the query
 /// scaled before the product (a `d_k`-wide tensor instead of the `n`-wide scores).
 /// `key_padding` marks keys no query may attend to.
@@ -57,8 +59,9 @@ pub fn attention(
     k: Tensor<4>,
     v: Tensor<4>,
     key_padding: Option<Tensor<2, Bool>>,
+    kernels: Kernels,
 ) -> Tensor<4> {
-    if crate::fused::attention_applies(&q) {
+    if crate::fused::attention_applies(&q.device(), kernels) {
         crate::fused::attention(q, k, v, key_padding)
     } else {
         attention_decomposed(q, k, v, key_padding)
@@ -77,13 +80,14 @@ pub fn attention_packed(
     qkv: Tensor<3>,
     heads: usize,
     key_padding: Option<Tensor<2, Bool>>,
+    kernels: Kernels,
 ) -> Tensor<3> {
     let width = qkv.dims()[2];
     assert!(
         heads > 0 && width.is_multiple_of(3 * heads),
         "attention_packed: width {width} is not 3 * {heads} heads * d_k"
     );
-    if crate::fused::attention_applies_to(&qkv.device()) {
+    if crate::fused::attention_applies(&qkv.device(), kernels) {
         crate::fused::attention_packed(qkv, heads, key_padding)
     } else {
         attention_packed_decomposed(qkv, heads, key_padding)
@@ -170,7 +174,7 @@ mod tests {
             let run = |fast: bool| {
                 let s = (base.clone() + bias.clone()).detach().require_grad();
                 let p = if fast {
-                    softmax(s.clone(), dim)
+                    softmax(s.clone(), dim, Kernels::Fused)
                 } else {
                     activation::softmax(s.clone(), dim)
                 };
@@ -211,9 +215,16 @@ mod tests {
                 k.clone().without_autodiff(),
                 v.clone().without_autodiff(),
                 mask.clone().map(|m| m.without_autodiff()),
+                Kernels::Fused,
             );
             let q = q.clone().detach().require_grad();
-            let out = attention(q.clone(), k.clone(), v.clone(), mask.clone());
+            let out = attention(
+                q.clone(),
+                k.clone(),
+                v.clone(),
+                mask.clone(),
+                Kernels::Fused,
+            );
             assert!(max_diff(to_vec(out.clone()), to_vec(fused)) < 1e-5);
             // The gradient equals that of burn's own (primitive-op) attention.
             let grads = out.sum().backward();

@@ -10,7 +10,7 @@ use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::{Bool, Device, Tensor};
 
 use crate::attention::attention_packed;
-use crate::fused::{gelu, layer_norm};
+use crate::fused::{Kernels, gelu, layer_norm};
 
 /// Configuration of a [`Block`].
 #[derive(Config, Debug)]
@@ -59,17 +59,25 @@ pub struct Block {
 }
 
 impl Block {
-    /// Applies the block.
+    /// Applies the block with `kernels` (its owner's choice).
     ///
     /// # Shapes
     /// - `x`: `[batch, tokens, d_model]`
     /// - `key_padding`: `[batch, tokens]`, `true` marks a padding key no query may attend to
     /// - output: `[batch, tokens, d_model]`
-    pub fn forward(&self, x: Tensor<3>, key_padding: Option<Tensor<2, Bool>>) -> Tensor<3> {
-        let qkv = self.qkv.forward(layer_norm(&self.norm_attn, x.clone()));
-        let context = attention_packed(qkv, self.heads, key_padding);
+    pub fn forward(
+        &self,
+        x: Tensor<3>,
+        key_padding: Option<Tensor<2, Bool>>,
+        kernels: Kernels,
+    ) -> Tensor<3> {
+        let qkv = self
+            .qkv
+            .forward(layer_norm(&self.norm_attn, x.clone(), kernels));
+        let context = attention_packed(qkv, self.heads, key_padding, kernels);
         let x = x + self.proj.forward(context);
-        let hidden = gelu(self.mlp_in.forward(layer_norm(&self.norm_mlp, x.clone())));
+        let norm = layer_norm(&self.norm_mlp, x.clone(), kernels);
+        let hidden = gelu(self.mlp_in.forward(norm), kernels);
         x + self.mlp_out.forward(hidden)
     }
 

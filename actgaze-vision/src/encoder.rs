@@ -11,6 +11,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::block::{Block, BlockConfig};
 use crate::error::{Result, VisionError};
+use crate::fused::Kernels;
 use crate::stem::{ConvStem, ConvStemConfig};
 
 /// Configuration of a [`Vit`].
@@ -124,6 +125,7 @@ impl VitConfig {
             image_side: self.image_side,
             views: self.views,
             d_model: d,
+            kernels: Kernels::default(),
         })
     }
 
@@ -177,9 +179,25 @@ pub struct Vit {
     image_side: usize,
     views: usize,
     d_model: usize,
+    /// The kernels of its stem, blocks and final LayerNorm ([`Kernels::Fused`] when built;
+    /// [`Vit::with_kernels`]). Not part of the record: a loaded encoder keeps its own.
+    #[module(skip)]
+    kernels: Kernels,
 }
 
 impl Vit {
+    /// The encoder with its ops on `kernels`.
+    #[must_use]
+    pub fn with_kernels(mut self, kernels: Kernels) -> Self {
+        self.kernels = kernels;
+        self
+    }
+
+    /// The kernels its ops run on.
+    pub fn kernels(&self) -> Kernels {
+        self.kernels
+    }
+
     /// Token width.
     pub fn d_model(&self) -> usize {
         self.d_model
@@ -266,7 +284,7 @@ impl Vit {
         let view = self.view_embed.val().select(0, ids).reshape([1, k, 1, d]);
         let pos = self.pos_embed.val().reshape([1, 1, n, d]);
         let embedded = match (&self.stem, &self.patch_embed) {
-            (Some(stem), _) => stem.forward(pixels.reshape([b * k, c, h, w])),
+            (Some(stem), _) => stem.forward(pixels.reshape([b * k, c, h, w]), self.kernels),
             (None, Some(linear)) => {
                 // [b*k, 3, 16, p, 16, p] -> [b*k, 16, 16, 3, p, p] -> flattened patches
                 let patches = pixels
@@ -280,9 +298,9 @@ impl Vit {
         let x = embedded.reshape([b, k, n, d]) + pos + view;
         let mut x = x.reshape([b * k, n, d]);
         for block in &self.blocks {
-            x = block.forward(x, None);
+            x = block.forward(x, None, self.kernels);
         }
-        Ok(crate::fused::layer_norm(&self.norm, x).reshape([b, k * n, d]))
+        Ok(crate::fused::layer_norm(&self.norm, x, self.kernels).reshape([b, k * n, d]))
     }
 }
 

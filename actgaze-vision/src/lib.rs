@@ -41,6 +41,6 @@ pub use attention::{MASKED_SCORE, attention, softmax};
 pub use block::{Block, BlockConfig};
 pub use encoder::{Vit, VitConfig, sincos_table, splice_view};
 pub use error::{Result, VisionError};
-pub use fused::{Kernels, gelu, kernels, layer_norm, set_kernels};
+pub use fused::{Kernels, gelu, layer_norm};
 pub use stem::{ConvStem, ConvStemConfig, StemLayer};
 pub use tensor::{init_device, to_run_device, to_vec};

@@ -11,7 +11,7 @@
 //! stride-2 layers, `p = 1` (16 px) the projection alone. Layer `i` has `min(16 * 2^i, d_model)`
 //! output channels.
 
-use crate::fused::gelu;
+use crate::fused::{Kernels, gelu};
 use actgaze_core::GRID;
 use burn::config::Config;
 use burn::module::Module;
@@ -143,16 +143,17 @@ pub struct ConvStem {
 }
 
 impl ConvStem {
-    /// Applies the stem (the side is checked by [`crate::Vit::encode_views`]).
+    /// Applies the stem with `kernels` (its owner's choice; the side is checked by
+    /// [`crate::Vit::encode_views`]).
     ///
     /// # Shapes
     /// - `images`: `[n, 3, 16 p, 16 p]` (already mapped to [-1, 1])
     /// - output: `[n, 256, d_model]`, row-major over the grid (`row * 16 + col`)
-    pub fn forward(&self, images: Tensor<4>) -> Tensor<3> {
+    pub fn forward(&self, images: Tensor<4>, kernels: Kernels) -> Tensor<3> {
         let n = images.dims()[0];
         let mut x = images;
         for conv in &self.convs {
-            x = gelu(conv.forward(x));
+            x = gelu(conv.forward(x), kernels);
         }
         let x = self.proj.forward(x);
         debug_assert_eq!(

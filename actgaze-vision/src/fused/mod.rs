@@ -3,8 +3,9 @@
 //! Under autodiff, burn 0.22 records attention as about ten tracked ops (with the
 //! `[sequences, heads, n, n]` probabilities stored for the backward), LayerNorm as about eleven,
 //! and evaluates `exp`/`erf` with scalar libm calls. On burn-flex, with [`Kernels::Fused`]
-//! selected ([`set_kernels`]; the config's top-level `kernels`), the four ops here are one
-//! autodiff node each, with their own kernels ([`cpu`]) and backward:
+//! selected (the config's top-level `kernels`: each network holds the choice as a value and
+//! passes it to every op here), the four ops here are one autodiff node each, with their own
+//! kernels ([`cpu`]) and backward:
 //!
 //! - attention ([`crate::attention::attention`]): `softmax(q k^T / sqrt(d_k) + mask) v`. The
 //!   forward keeps only the output and each query row's softmax maximum and normalizer; the
@@ -28,35 +29,11 @@
 pub mod cpu;
 mod ops;
 
-use std::sync::atomic::{AtomicU8, Ordering};
-
 use burn::backend::{Autodiff, DispatchDevice, Flex};
 use burn::nn::LayerNorm;
 use burn::tensor::{Bool, Device, Tensor};
 
 pub use actgaze_core::config::Kernels;
-
-static KERNELS: AtomicU8 = AtomicU8::new(0);
-
-/// Selects the kernels for the whole process (a run sets it once, from its config, before it
-/// builds a network).
-pub fn set_kernels(kernels: Kernels) {
-    KERNELS.store(
-        match kernels {
-            Kernels::Fused => 0,
-            Kernels::Decomposed => 1,
-        },
-        Ordering::Relaxed,
-    );
-}
-
-/// The kernels selected by [`set_kernels`] ([`Kernels::Fused`] unless set).
-pub fn kernels() -> Kernels {
-    match KERNELS.load(Ordering::Relaxed) {
-        0 => Kernels::Fused,
-        _ => Kernels::Decomposed,
-    }
-}
 
 /// Where a tensor's fused op runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -69,8 +46,8 @@ enum Route {
     Decomposed,
 }
 
-fn route(device: &Device) -> Route {
-    if kernels() == Kernels::Decomposed {
+fn route(device: &Device, kernels: Kernels) -> Route {
+    if kernels == Kernels::Decomposed {
         return Route::Decomposed;
     }
     // Gradient checkpointing would need a different autodiff type; the project never enables it.
@@ -101,8 +78,8 @@ fn flex<const D: usize>(t: Tensor<D>) -> burn::backend::tensor::FloatTensor<Flex
 }
 
 /// Exact GELU, `x Phi(x)`.
-pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    match route(&x.device()) {
+pub fn gelu<const D: usize>(x: Tensor<D>, kernels: Kernels) -> Tensor<D> {
+    match route(&x.device(), kernels) {
         Route::FlexAutodiff => Tensor::from_primitive::<AdFlex>(ops::gelu_autodiff(ad(x))),
         Route::Flex => Tensor::from_primitive::<Flex>(ops::gelu_flex(flex(x))),
         Route::Decomposed => burn::tensor::activation::gelu(x),
@@ -114,8 +91,8 @@ pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
 /// `norm` must have its shift (`LayerNormConfig::bias`, the default) and the default epsilon
 /// `1e-5` ([`LAYER_NORM_EPS`]), as every LayerNorm in the workspace does; burn does not expose
 /// a module's epsilon, so a module without a shift takes burn's own path.
-pub fn layer_norm<const D: usize>(norm: &LayerNorm, x: Tensor<D>) -> Tensor<D> {
-    let route = route(&x.device());
+pub fn layer_norm<const D: usize>(norm: &LayerNorm, x: Tensor<D>, kernels: Kernels) -> Tensor<D> {
+    let route = route(&x.device(), kernels);
     let Some(beta) = norm.beta.as_ref().filter(|_| route != Route::Decomposed) else {
         return norm.forward(x);
     };
@@ -141,8 +118,8 @@ pub fn layer_norm<const D: usize>(norm: &LayerNorm, x: Tensor<D>) -> Tensor<D> {
 pub const LAYER_NORM_EPS: f32 = 1e-5;
 
 /// Softmax over `dim`.
-pub fn softmax<const D: usize>(x: Tensor<D>, dim: usize) -> Tensor<D> {
-    match route(&x.device()) {
+pub fn softmax<const D: usize>(x: Tensor<D>, dim: usize, kernels: Kernels) -> Tensor<D> {
+    match route(&x.device(), kernels) {
         Route::FlexAutodiff => {
             Tensor::from_primitive::<AdFlex>(ops::softmax_autodiff(ad(x.swap_dims(dim, D - 1))))
                 .swap_dims(dim, D - 1)
@@ -154,12 +131,8 @@ pub fn softmax<const D: usize>(x: Tensor<D>, dim: usize) -> Tensor<D> {
 
 /// Whether [`attention`] runs for these queries (burn-flex with [`Kernels::Fused`], with or
 /// without autodiff); otherwise the caller takes the decomposed path.
-pub(crate) fn attention_applies(q: &Tensor<4>) -> bool {
-    attention_applies_to(&q.device())
-}
-
-pub(crate) fn attention_applies_to(device: &Device) -> bool {
-    route(device) != Route::Decomposed
+pub(crate) fn attention_applies(device: &Device, kernels: Kernels) -> bool {
+    route(device, kernels) != Route::Decomposed
 }
 
 /// Scaled dot-product attention over `[batch, heads, n, d_k]` as one op (under autodiff, with
@@ -172,7 +145,8 @@ pub(crate) fn attention(
     key_padding: Option<Tensor<2, Bool>>,
 ) -> Tensor<4> {
     let bias = key_padding.map(key_bias);
-    if route(&q.device()) == Route::Flex {
+    // The caller chose the fused route; only the autodiff side is left to tell.
+    if route(&q.device(), Kernels::Fused) == Route::Flex {
         return Tensor::from_primitive::<Flex>(ops::attention_flex(
             flex(q),
             flex(k),
@@ -199,7 +173,8 @@ pub(crate) fn attention_packed(
     key_padding: Option<Tensor<2, Bool>>,
 ) -> Tensor<3> {
     let bias = key_padding.map(key_bias);
-    if route(&qkv.device()) == Route::Flex {
+    // As in `attention`: the caller chose the fused route.
+    if route(&qkv.device(), Kernels::Fused) == Route::Flex {
         return Tensor::from_primitive::<Flex>(ops::attention_packed_flex(flex(qkv), heads, bias));
     }
     Tensor::from_primitive::<AdFlex>(ops::attention_packed_autodiff(ad(qkv), heads, bias))
@@ -269,7 +244,7 @@ mod tests {
     ) -> [Vec<f32>; 4] {
         let [q, k, v, w] = inputs.clone().map(|t| t.detach().require_grad());
         let out = if fused {
-            assert!(attention_applies(&q));
+            assert!(attention_applies(&q.device(), Kernels::Fused));
             attention(q.clone(), k.clone(), v.clone(), key_padding)
         } else {
             attention_decomposed(q.clone(), k.clone(), v.clone(), key_padding)
@@ -282,8 +257,18 @@ mod tests {
 
     #[test]
     fn flex_routes_to_the_fused_kernels_and_others_do_not() {
-        assert_eq!(route(&Device::flex().autodiff()), Route::FlexAutodiff);
-        assert_eq!(route(&Device::flex()), Route::Flex);
+        let fused = Kernels::Fused;
+        assert_eq!(
+            route(&Device::flex().autodiff(), fused),
+            Route::FlexAutodiff
+        );
+        assert_eq!(route(&Device::flex(), fused), Route::Flex);
+        let decomposed = Kernels::Decomposed;
+        assert_eq!(
+            route(&Device::flex().autodiff(), decomposed),
+            Route::Decomposed
+        );
+        assert_eq!(route(&Device::flex(), decomposed), Route::Decomposed);
         assert!(matches!("fused".parse::<Kernels>(), Ok(Kernels::Fused)));
         assert!("fast".parse::<Kernels>().is_err());
     }
@@ -300,7 +285,7 @@ mod tests {
         use crate::attention::{attention_packed, attention_packed_decomposed};
         let x = qkv.clone().detach().require_grad();
         let out = if fused {
-            attention_packed(x.clone(), heads, key_padding)
+            attention_packed(x.clone(), heads, key_padding, Kernels::Fused)
         } else {
             attention_packed_decomposed(x.clone(), heads, key_padding)
         };
@@ -378,7 +363,7 @@ mod tests {
             let x = qkv.clone().without_autodiff();
             let first_keys = (0..b).fold(0u64, |acc, r| acc | 1 << (r * n % 64));
             let pad = masked.then(|| mask(b, n, bits & !first_keys).without_autodiff());
-            let fused = to_vec(attention_packed(x.clone(), h, pad.clone()));
+            let fused = to_vec(attention_packed(x.clone(), h, pad.clone(), Kernels::Fused));
             let reference = to_vec(attention_packed_decomposed(x, h, pad));
             prop_assert!(rel_diff(&fused, &reference) < 2e-6, "inference output");
         }
@@ -394,7 +379,7 @@ mod tests {
             let v = inference(random([b, h, n, dk], seed + 2, 1.0));
             let first_keys = (0..b).fold(0u64, |acc, r| acc | 1 << (r * n % 64));
             let pad = masked.then(|| mask(b, n, bits & !first_keys).without_autodiff());
-            prop_assert!(attention_applies(&q));
+            prop_assert!(attention_applies(&q.device(), Kernels::Fused));
             let fused = to_vec(attention(q.clone(), k.clone(), v.clone(), pad.clone()));
             let reference = to_vec(attention_decomposed(q, k, v, pad));
             let d = rel_diff(&fused, &reference);
@@ -410,7 +395,7 @@ mod tests {
             let w = random([a, b, c], seed + 1, 1.0);
             let run = |fused: bool| {
                 let x = x.clone().detach().require_grad();
-                let p = if fused { softmax(x.clone(), dim) } else { softmax_decomposed(x.clone(), dim) };
+                let p = if fused { softmax(x.clone(), dim, Kernels::Fused) } else { softmax_decomposed(x.clone(), dim) };
                 let value = to_vec(p.clone());
                 let grads = (p * w.clone()).sum().backward();
                 (value, to_vec(x.grad(&grads).expect("a gradient")))
@@ -437,7 +422,7 @@ mod tests {
             let w = random([rows, d], seed + 1, 1.0);
             let run = |fused: bool| {
                 let x = x.clone().detach().require_grad();
-                let y = if fused { layer_norm(&norm, x.clone()) } else { norm.forward(x.clone()) };
+                let y = if fused { layer_norm(&norm, x.clone(), Kernels::Fused) } else { norm.forward(x.clone()) };
                 let value = to_vec(y.clone());
                 let grads = (y * w.clone()).sum().backward();
                 let beta = norm.beta.as_ref().expect("a shift").val();
@@ -463,7 +448,7 @@ mod tests {
             let w = random([n], seed + 1, 1.0);
             let run = |fused: bool| {
                 let x = x.clone().detach().require_grad();
-                let y = if fused { gelu(x.clone()) } else { burn::tensor::activation::gelu(x.clone()) };
+                let y = if fused { gelu(x.clone(), Kernels::Fused) } else { burn::tensor::activation::gelu(x.clone()) };
                 let value = to_vec(y.clone());
                 let grads = (y * w.clone()).sum().backward();
                 (value, to_vec(x.grad(&grads).expect("dx")))
@@ -539,7 +524,7 @@ mod tests {
         // modules see such inputs): the fused op treats its parameters as constants.
         let norm = LayerNormConfig::new(8).init(&Device::flex());
         let x = random([5, 8], 21, 1.0).require_grad();
-        let y = layer_norm(&norm, x.clone());
+        let y = layer_norm(&norm, x.clone(), Kernels::Fused);
         let want = norm.forward(x.clone().without_autodiff());
         assert!(rel_diff(&to_vec(y.clone()), &to_vec(want)) < 2e-6);
         let grads = (y * random([5, 8], 22, 1.0)).sum().backward();
@@ -548,7 +533,8 @@ mod tests {
         let q = random([1, 2, 4, 3], 23, 1.0).require_grad();
         let k = random([1, 2, 4, 3], 24, 1.0).without_autodiff();
         let v = random([1, 2, 4, 3], 25, 1.0).without_autodiff();
-        let out = crate::attention::attention(q.clone(), k.clone(), v.clone(), None);
+        let out =
+            crate::attention::attention(q.clone(), k.clone(), v.clone(), None, Kernels::Fused);
         let want = attention_decomposed(q.clone(), k.autodiff(), v.autodiff(), None);
         assert!(rel_diff(&to_vec(out), &to_vec(want)) < 2e-6);
     }
