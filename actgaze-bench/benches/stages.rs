@@ -64,7 +64,7 @@ struct Medians {
     s1: f64,
     s2: f64,
     fwd: f64,
-    batch_ms: f64,
+    data_batch: f64,
     mm: f64,
     /// Within the Stage II step: the relevance estimate (with context) and the gaze head.
     rel: f64,
@@ -155,7 +155,7 @@ fn measure(fx: &Fixture, device: &Device, run: RunInfo) -> BenchResult<Medians> 
         rounds,
         iters,
     ));
-    let [s1, s2, fwd, batch_ms, mm] = [g1[0], g1[1], g1[2], g1[3], g1[4]];
+    let [s1, s2, fwd, data_batch, mm] = [g1[0], g1[1], g1[2], g1[3], g1[4]];
     // The warm-up iteration is the first entry; medians over the measured ones.
     let measured = &stage2_parts[1.min(stage2_parts.len())..];
     let rel = median(&measured.iter().map(|p| p.0).collect::<Vec<_>>());
@@ -194,7 +194,7 @@ fn measure(fx: &Fixture, device: &Device, run: RunInfo) -> BenchResult<Medians> 
         s1,
         s2,
         fwd,
-        batch_ms,
+        data_batch,
         mm,
         rel,
         head_s,
@@ -227,7 +227,7 @@ fn print_table(fx: &Fixture, run: RunInfo, m: &Medians) {
     print_header(fx, run);
     print_stage1(fx, m);
     print_stage2(m);
-    row("data batch (sample + decode + upload)", m.batch_ms, None);
+    row("data batch (sample + decode + upload)", m.data_batch, None);
     print_stage3(m);
     print_inference(fx, m);
 }
@@ -410,7 +410,7 @@ fn report_json(fx: &Fixture, run: RunInfo, m: &Medians, started: Instant) -> Val
         s1,
         s2,
         fwd,
-        batch_ms,
+        data_batch,
         mm,
         rel,
         head_s,
@@ -468,7 +468,7 @@ fn report_json(fx: &Fixture, run: RunInfo, m: &Medians, started: Instant) -> Val
             "relevance_variants_loss": ms(parts.variants_loss),
             "relevance_variants_loss_full_prefix": ms(parts.variants_loss_full_prefix),
             "clean_forward": ms(fwd),
-            "data_batch": ms(batch_ms),
+            "data_batch": ms(data_batch),
             "stage3_pcgrad": ms(s3_pc),
             "stage3_plain": ms(s3_plain),
             "matmul_1024": ms(mm),

@@ -100,6 +100,19 @@ const GT_EDGE: RGBColor = RGBColor(0xff, 0x1a, 0x99);
 const KEY_GREY: RGBColor = RGBColor(0x44, 0x44, 0x44);
 /// The colour bar's outline.
 const BAR_EDGE: RGBColor = RGBColor(0x33, 0x33, 0x33);
+/// The colour bar's caption, right of the bar.
+const BAR_CAPTION: &str = "map value / the view's peak over all rows";
+/// The legend's text, right of its square.
+const LEGEND_TEXT: &str = "ground-truth relevant patch";
+/// Where the caption and the legend start, right of the bar's left edge.
+const BAR_TEXT_X: usize = BAR_W + 12;
+
+/// A generous estimate of the width, in SVG pixels, of `text` at `size` (before
+/// [`SVG_FONT_SCALE`]): 0.6 em a character, wider than sans-serif's average, so that a sheet is
+/// never narrower than what is written on it.
+fn text_width(text: &str, size: f64) -> usize {
+    (text.chars().count() as f64 * size * SVG_FONT_SCALE * 0.6).ceil() as usize
+}
 
 /// What drawing on plotters' SVG backend returns.
 type Drawn = std::result::Result<(), Box<dyn std::error::Error>>;
@@ -114,31 +127,43 @@ struct Layout {
     gap: usize,
     /// Top of the overlay image.
     top: usize,
+    /// The document's width: the overlay's or, where wider, the title's or the colour bar's
+    /// caption and legend.
+    document_width: usize,
 }
 
 impl Layout {
-    /// The layout of an overlay `width` x `height` with views `cell` square and `gap` apart;
-    /// `two_lines` when a column label takes two lines.
-    fn new(width: usize, height: usize, cell: usize, gap: usize, two_lines: bool) -> Layout {
+    /// The layout of an overlay `width` x `height` with views `cell` square and `gap` apart,
+    /// under `title`; `two_lines` when a column label takes two lines.
+    fn new(
+        width: usize,
+        height: usize,
+        (cell, gap): (usize, usize),
+        title: &str,
+        two_lines: bool,
+    ) -> Layout {
         let top = if two_lines {
             TOP_TWO_LINES
         } else {
             TOP_ONE_LINE
         };
+        let under =
+            BAR_TEXT_X + text_width(BAR_CAPTION, 12.0).max(18 + text_width(LEGEND_TEXT, 12.0));
+        let document_width = width.max(under).max(text_width(title, 15.0));
         Layout {
             width,
             height,
             cell,
             gap,
             top,
+            document_width: LEFT + document_width + RIGHT,
         }
     }
 
     /// The whole document's size.
     fn size(&self) -> (u32, u32) {
-        let w = LEFT + self.width + RIGHT;
         let h = self.top + self.height + BOTTOM;
-        (w as u32, h as u32)
+        (self.document_width as u32, h as u32)
     }
 
     /// The centre of view (column) or map (row) `i` along its axis, from the image's edge.
@@ -208,7 +233,7 @@ pub fn labelled_sheet_svg(
     title: &str,
 ) -> Result<String> {
     let two_lines = cameras.iter().any(|c| c.contains(": "));
-    let layout = Layout::new(width, height, cell, gap, two_lines);
+    let layout = Layout::new(width, height, (cell, gap), title, two_lines);
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, layout.size()).into_drawing_area();
@@ -281,19 +306,15 @@ fn colour_bar(root: &DrawingArea<SVGBackend<'_>, Shift>, layout: &Layout) -> Dra
         root.draw(&label(tick, (x, by + BAR_H + 14), below.clone()))?;
     }
     let right = text_style(12.0, FontStyle::Normal, BLACK, (HPos::Left, VPos::Bottom));
-    let at = (bx + BAR_W + 12, by + BAR_H - 1);
-    root.draw(&label(
-        "map value / the view's peak over all rows",
-        at,
-        right,
-    ))?;
+    let at = (bx + BAR_TEXT_X, by + BAR_H - 1);
+    root.draw(&label(BAR_CAPTION, at, right))?;
     Ok(())
 }
 
 /// The ground-truth outline's legend: its square (2 pixels wide) and what it marks.
 fn legend(root: &DrawingArea<SVGBackend<'_>, Shift>, layout: &Layout) -> Drawn {
     let (bx, by) = layout.bar();
-    let (lx, ly) = (bx + BAR_W + 12, by + BAR_H + 22);
+    let (lx, ly) = (bx + BAR_TEXT_X, by + BAR_H + 22);
     let (x0, y0, side) = (lx, ly - 11, 12);
     // Starting mid-edge, so that the path's two ends meet on a straight stretch.
     let square = [
@@ -307,7 +328,7 @@ fn legend(root: &DrawingArea<SVGBackend<'_>, Shift>, layout: &Layout) -> Drawn {
     let square = PathElement::new(square.map(coord).to_vec(), GT_EDGE.stroke_width(2));
     root.draw(&square)?;
     let style = text_style(12.0, FontStyle::Normal, BLACK, (HPos::Left, VPos::Bottom));
-    root.draw(&label("ground-truth relevant patch", (lx + 18, ly), style))?;
+    root.draw(&label(LEGEND_TEXT, (lx + 18, ly), style))?;
     Ok(())
 }
 
@@ -595,6 +616,34 @@ mod tests {
             svg.starts_with(&format!("<svg width=\"{w}\" height=\"{h}\"")),
             "{svg}"
         );
+    }
+
+    #[test]
+    fn a_one_camera_sheet_is_wide_enough_for_its_caption_legend_and_title() {
+        let image = MultiViewImage::zeros(1, 16).expect("valid");
+        let map = vec![1.0 / 256.0; 256];
+        let (rgb, w, h) = overlay(&image, &[("a", &map)], &[false; 256]);
+        let (rgb, w, h) = enlarge(&rgb, w, h, 12);
+        let png = actgaze_core::run::encode_png(&rgb, w, h).expect("encodes");
+        let title = "a title longer than one 192-pixel view and the row labels beside it";
+        let svg = labelled_sheet_svg(&png, w, h, CELL, GAP * 12, &["a"], &["head"], title)
+            .expect("drawn");
+        assert_well_formed(&svg);
+        let width: f64 = svg
+            .lines()
+            .next()
+            .and_then(|l| attr(l, "width"))
+            .and_then(|v| v.parse().ok())
+            .expect("the document's width");
+        // Each text's end at half an em a character, less than any sans-serif font takes.
+        for (text, size) in [(BAR_CAPTION, 12.0), (LEGEND_TEXT, 12.0), (title, 15.0)] {
+            let (x, _) = text_at(&svg, &text.replace('\'', "&apos;"));
+            let end = x + text.chars().count() as f64 * size * 0.5;
+            assert!(
+                end <= width,
+                "{text:?} ends at {end}, the sheet is {width} wide"
+            );
+        }
     }
 
     #[test]
