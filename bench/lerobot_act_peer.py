@@ -30,7 +30,9 @@ the three steps in turn:
             action                                     the dataset's action at those frames
         With --keys FILE, also every tensor of model.safetensors, its shape and dtype, a line each.
     python bench/lerobot_act_peer.py select --checkpoint DIR --root DATASET [--frames N]
-        Loads a checkpoint directory (LeRobot's or one actgaze wrote) as `predict` does and runs
+        Loads a checkpoint directory (LeRobot's or one actgaze wrote) as `predict` does (both
+        check model.safetensors strictly: every tensor of LeRobot's ACT under its name, with its
+        shape, float32, nothing else; LeRobot itself only logs a missing one) and runs
         `policy.select_action` on the first N frames of the dataset, one at a time, through the
         pre- and postprocessor; checks that the actions are finite and that the first one is the
         first action of the chunk `predict_action_chunk` gives. Exits non-zero on any error.
@@ -122,11 +124,34 @@ def train(root: str, out: str, steps: int, batch_size: int, seed: int) -> dict:
 
 
 def load(checkpoint: str):
+    """The policy and its processors, loaded as LeRobot loads them, and checked strictly.
+
+    `from_pretrained` loads model.safetensors with strict=False and casts on the way: a missing
+    tensor would keep its random initial value and only be logged, one of another dtype would be
+    converted. So every tensor of the policy's state dict must be in the file under its name with
+    its shape, as float32, nothing else may be there, and each must have arrived unchanged.
+    """
+    import torch
     from lerobot.policies.act.modeling_act import ACTPolicy
     from lerobot.policies.factory import make_pre_post_processors
+    from safetensors import safe_open
 
     policy = ACTPolicy.from_pretrained(checkpoint)
     policy.eval()
+    state = policy.state_dict()
+    problems = []
+    with safe_open(str(Path(checkpoint) / "model.safetensors"), "pt") as f:
+        names = set(f.keys())
+        problems += [f"missing {k}" for k in sorted(set(state) - names)]
+        problems += [f"unexpected {k}" for k in sorted(names - set(state))]
+        for k in sorted(names & set(state)):
+            t = f.get_tensor(k)
+            if t.dtype != torch.float32 or t.shape != state[k].shape:
+                problems.append(f"{k}: {t.dtype} {list(t.shape)}, the policy's {state[k].dtype} {list(state[k].shape)}")
+            elif not torch.equal(t, state[k].cpu()):
+                problems.append(f"{k}: loaded otherwise than stored")
+    if problems:
+        raise SystemExit(f"{checkpoint}/model.safetensors does not match LeRobot's ACT ({len(problems)}): " + "; ".join(problems[:20]))
     pre, post = make_pre_post_processors(policy.config, pretrained_path=checkpoint)
     return policy, pre, post
 
