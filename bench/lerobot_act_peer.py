@@ -152,6 +152,24 @@ def load(checkpoint: str):
                 problems.append(f"{k}: loaded otherwise than stored")
     if problems:
         raise SystemExit(f"{checkpoint}/model.safetensors does not match LeRobot's ACT ({len(problems)}): " + "; ".join(problems[:20]))
+    # LeRobot's normalizer passes a feature through untouched where its stats lack it; here each
+    # feature the (un)normalizer lists must have the stats its mode needs.
+    need = {"MEAN_STD": ("mean", "std"), "MIN_MAX": ("min", "max"), "QUANTILES": ("q01", "q99"), "QUANTILE10": ("q10", "q90")}
+    for name in ("policy_preprocessor.json", "policy_postprocessor.json"):
+        path = Path(checkpoint) / name
+        if not path.is_file():
+            raise SystemExit(f"{checkpoint} lacks {name}")
+        for step in json.loads(path.read_text())["steps"]:
+            if step.get("registry_name") not in ("normalizer_processor", "unnormalizer_processor"):
+                continue
+            with safe_open(str(Path(checkpoint) / step["state_file"]), "pt") as f:
+                have = set(f.keys())
+            cfg = step["config"]
+            for feature, spec in cfg["features"].items():
+                mode = cfg["norm_map"].get(spec["type"], "IDENTITY")
+                missing = [f"{feature}.{s}" for s in need.get(mode, ()) if f"{feature}.{s}" not in have]
+                if missing:
+                    raise SystemExit(f"{step['state_file']} lacks {', '.join(missing)} ({mode}): LeRobot would leave {feature} unnormalized")
     pre, post = make_pre_post_processors(policy.config, pretrained_path=checkpoint)
     return policy, pre, post
 
@@ -197,9 +215,9 @@ def predict(checkpoint: str, root: str, out: str, n: int, keys: str | None) -> d
         # The first frame on its own: batch elements must not see each other.
         alone = policy.predict_action_chunk(pre({k: v[:1] for k, v in raw.items()}))
     chunk = post(chunk_n.clone())
-    tensors = {k: v for k, v in raw.items()}
+    tensors = {k: v.clone() for k, v in raw.items()}
     for k in inputs:
-        tensors[f"normalized.{k}"] = batch[k].float().contiguous()
+        tensors[f"normalized.{k}"] = batch[k].float().clone()
     tensors["chunk.normalized"] = chunk_n.float().contiguous()
     tensors["chunk"] = chunk.float().contiguous()
     for cam, fmap in zip(cfg.image_features, seen["backbone"]):
