@@ -1,0 +1,20 @@
+//! LeRobot 0.4.4's ACT policy (Action Chunking Transformer, Zhao et al. 2023) in burn.
+//!
+//! It reads the directory LeRobot writes for a trained policy, `pretrained_model/`:
+//! `config.json` ([`config::ActConfig`]; what this crate does not build is refused with an error
+//! naming the key) and `model.safetensors` (the torch state dict, `model.*` keys), and predicts
+//! action chunks from camera images and the robot state as LeRobot's `predict_action_chunk`
+//! does at inference, with the VAE's prior latent (zeros). The VAE encoder's tensors, only
+//! needed for training, are kept so that a checkpoint round-trips.
+//!
+//! The network: a torchvision ResNet-18 backbone with frozen batch norms per camera, a
+//! transformer encoder over a latent token, the state token(s) and the image feature maps
+//! (1-D learned and 2-D sinusoidal position embeddings), and a transformer decoder whose
+//! `chunk_size` queries cross-attend to the encoder; a linear head gives the actions.
+//! Modules are named after LeRobot's (`ActEncoderLayer` ~ `ACTEncoderLayer`, ...).
+
+pub mod config;
+pub mod error;
+
+pub use config::ActConfig;
+pub use error::{ActError, Result};
