@@ -18,3 +18,13 @@ pub mod error;
 
 pub use config::ActConfig;
 pub use error::{ActError, Result};
+pub mod backbone;
+pub mod model;
+pub mod nn;
+pub mod normalize;
+pub mod policy;
+pub mod transformer;
+pub mod weights;
+
+pub use model::{Act, ActTrace};
+pub use policy::ActPolicy;

@@ -1,0 +1,248 @@
+//! LeRobot 0.4.4's normalizer and unnormalizer processor steps: `policy_preprocessor.json`'s
+//! `normalizer_processor` and `policy_postprocessor.json`'s `unnormalizer_processor`, each with
+//! its statistics in the `state_file` beside it (`<feature>.mean`, `.std`, `.min`, `.max`).
+//!
+//! `MEAN_STD`: `(x - mean) / (std + eps)`, inverse `x * std + mean`. `MIN_MAX`:
+//! `2 (x - min) / (max - min) - 1` (a zero range replaced by `eps`), inverse
+//! `(x + 1) / 2 * (max - min) + min`. `IDENTITY`: unchanged. The mode of a feature is the
+//! step's `norm_map` entry for its type.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use burn::tensor::{Device, Tensor, TensorData};
+use serde::Deserialize;
+
+use crate::config::{FeatureType, Features};
+use crate::error::{ActError, Result};
+use crate::weights::{RawTensor, StateDict};
+
+/// How one feature is normalized.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NormMode {
+    /// `(x - mean) / (std + eps)`.
+    MeanStd,
+    /// To `[-1, 1]` from `[min, max]`.
+    MinMax,
+    /// Unchanged.
+    Identity,
+}
+
+impl NormMode {
+    fn parse(s: &str) -> Option<Self> {
+        match s {
+            "MEAN_STD" => Some(Self::MeanStd),
+            "MIN_MAX" => Some(Self::MinMax),
+            "IDENTITY" => Some(Self::Identity),
+            _ => None,
+        }
+    }
+
+    /// LeRobot's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::MeanStd => "MEAN_STD",
+            Self::MinMax => "MIN_MAX",
+            Self::Identity => "IDENTITY",
+        }
+    }
+}
+
+/// One (un)normalizer step: its features, modes and statistics.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Normalizer {
+    /// Added to `std` (LeRobot's default 1e-8).
+    pub eps: f32,
+    /// The features it handles.
+    pub features: Features,
+    /// Feature type name (`VISUAL`, ...) to mode name.
+    pub norm_map: BTreeMap<String, String>,
+    /// `<feature>.<stat>` for the statistics the modes use.
+    pub stats: StateDict,
+}
+
+#[derive(Deserialize)]
+struct Pipeline {
+    steps: Vec<Step>,
+}
+
+#[derive(Deserialize)]
+struct Step {
+    registry_name: String,
+    #[serde(default)]
+    config: serde_json::Value,
+    #[serde(default)]
+    state_file: Option<String>,
+}
+
+#[derive(Deserialize)]
+struct StepConfig {
+    #[serde(default = "default_eps")]
+    eps: f32,
+    features: Features,
+    norm_map: BTreeMap<String, String>,
+}
+
+fn default_eps() -> f32 {
+    1e-8
+}
+
+fn type_name(kind: FeatureType) -> &'static str {
+    match kind {
+        FeatureType::Visual => "VISUAL",
+        FeatureType::State => "STATE",
+        FeatureType::Env => "ENV",
+        FeatureType::Action => "ACTION",
+    }
+}
+
+fn stat_names(mode: NormMode) -> &'static [&'static str] {
+    match mode {
+        NormMode::MeanStd => &["mean", "std"],
+        NormMode::MinMax => &["min", "max"],
+        NormMode::Identity => &[],
+    }
+}
+
+/// Reads the F32 tensors of `path` whose keys are in `keys` (others, of any dtype, are skipped).
+fn read_stats(path: &Path, keys: &[String]) -> Result<StateDict> {
+    let bytes = std::fs::read(path).map_err(|e| ActError::io(path, e))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| ActError::weights(path, format!("not a safetensors file: {e}")))?;
+    let mut out = StateDict::new();
+    for key in keys {
+        let view = st
+            .tensor(key)
+            .map_err(|_| ActError::weights(path, format!("missing statistic `{key}`")))?;
+        if view.dtype() != safetensors::Dtype::F32 {
+            return Err(ActError::weights(path, format!("`{key}` is not F32")));
+        }
+        let data = view
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        out.insert(
+            key.clone(),
+            RawTensor {
+                shape: view.shape().to_vec(),
+                data,
+            },
+        );
+    }
+    Ok(out)
+}
+
+impl Normalizer {
+    /// Reads the step named `registry_name` of the processor file `path` and its statistics.
+    ///
+    /// # Errors
+    /// [`ActError::Config`] naming the key when the step is absent or malformed, or a mode
+    /// unknown; [`ActError::Weights`] when a statistic a mode needs is missing.
+    pub fn from_processor(path: &Path, registry_name: &str) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| ActError::io(path, e))?;
+        let pipeline: Pipeline = serde_json::from_str(&text)
+            .map_err(|e| ActError::config(path, "steps", e.to_string()))?;
+        let (i, step) = pipeline
+            .steps
+            .iter()
+            .enumerate()
+            .find(|(_, s)| s.registry_name == registry_name)
+            .ok_or_else(|| ActError::config(path, "steps", format!("no `{registry_name}` step")))?;
+        let key = |k: &str| format!("steps.{i}.{k}");
+        let config: StepConfig = serde_json::from_value(step.config.clone())
+            .map_err(|e| ActError::config(path, key("config"), e.to_string()))?;
+        let state_file = step
+            .state_file
+            .as_ref()
+            .ok_or_else(|| ActError::config(path, key("state_file"), "missing"))?;
+        let mut keys = Vec::new();
+        for (name, f) in &config.features.0 {
+            let t = type_name(f.kind);
+            let mode = match config.norm_map.get(t) {
+                None => NormMode::Identity,
+                Some(m) => NormMode::parse(m).ok_or_else(|| {
+                    ActError::config(path, key(&format!("config.norm_map.{t}")), format!("{m:?}"))
+                })?,
+            };
+            keys.extend(stat_names(mode).iter().map(|s| format!("{name}.{s}")));
+        }
+        let dir = path.parent().unwrap_or(Path::new("."));
+        let stats = read_stats(&dir.join(state_file), &keys)?;
+        Ok(Self {
+            eps: config.eps,
+            features: config.features,
+            norm_map: config.norm_map,
+            stats,
+        })
+    }
+
+    /// The mode of feature `name`; `None` when the step does not handle it.
+    pub fn mode(&self, name: &str) -> Option<NormMode> {
+        let (_, f) = self.features.0.iter().find(|(n, _)| n == name)?;
+        Some(
+            self.norm_map
+                .get(type_name(f.kind))
+                .and_then(|m| NormMode::parse(m))
+                .unwrap_or(NormMode::Identity),
+        )
+    }
+
+    fn stat<const D: usize>(&self, name: &str, stat: &str, device: &Device) -> Result<Tensor<D>> {
+        let key = format!("{name}.{stat}");
+        let t = self
+            .stats
+            .get(&key)
+            .ok_or_else(|| ActError::Input(format!("no statistic `{key}`")))?;
+        if t.shape.len() > D {
+            return Err(ActError::Input(format!(
+                "`{key}` has rank {}",
+                t.shape.len()
+            )));
+        }
+        let mut shape = [1usize; D];
+        shape[D - t.shape.len()..].copy_from_slice(&t.shape);
+        Ok(Tensor::from_data(
+            TensorData::new(t.data.clone(), shape),
+            device,
+        ))
+    }
+
+    /// Normalizes (`inverse = false`) or unnormalizes feature `name`, its statistics broadcast
+    /// over the leading (batch, time) dimensions; a feature the step does not handle passes.
+    ///
+    /// # Errors
+    /// [`ActError::Input`] when a statistic is missing.
+    pub fn apply<const D: usize>(
+        &self,
+        name: &str,
+        x: Tensor<D>,
+        inverse: bool,
+    ) -> Result<Tensor<D>> {
+        let device = x.device();
+        match self.mode(name) {
+            None | Some(NormMode::Identity) => Ok(x),
+            Some(NormMode::MeanStd) => {
+                let mean = self.stat::<D>(name, "mean", &device)?;
+                let std = self.stat::<D>(name, "std", &device)?;
+                Ok(if inverse {
+                    x * std + mean
+                } else {
+                    (x - mean) / (std + self.eps)
+                })
+            }
+            Some(NormMode::MinMax) => {
+                let min = self.stat::<D>(name, "min", &device)?;
+                let max = self.stat::<D>(name, "max", &device)?;
+                let range = max - min.clone();
+                let zero = range.clone().equal_elem(0.0);
+                let range = range.mask_fill(zero, self.eps);
+                Ok(if inverse {
+                    (x + 1.0) / 2.0 * range + min
+                } else {
+                    (x - min) / range * 2.0 - 1.0
+                })
+            }
+        }
+    }
+}
