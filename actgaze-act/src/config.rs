@@ -122,7 +122,7 @@ pub struct ActConfig {
     #[serde(default)]
     pub pretrained_backbone_weights: Option<String>,
     /// Dilated layer4 (refused: torchvision's BasicBlock does not support it either).
-    #[serde(default)]
+    #[serde(default = "no")]
     pub replace_final_stride_with_dilation: serde_json::Value,
     /// Pre-norm transformer layers.
     pub pre_norm: bool,
@@ -157,6 +157,10 @@ pub struct ActConfig {
 
 fn one() -> usize {
     1
+}
+
+fn no() -> serde_json::Value {
+    serde_json::Value::Bool(false)
 }
 
 impl ActConfig {

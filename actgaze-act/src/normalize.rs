@@ -69,10 +69,18 @@ struct Pipeline {
 #[derive(Deserialize)]
 struct Step {
     registry_name: String,
-    #[serde(default)]
-    config: serde_json::Value,
+    config: StepConfigIn,
     #[serde(default)]
     state_file: Option<String>,
+}
+
+/// A step's config: a normalizer's, or another step's (ignored). Untagged (buffered by serde
+/// in document order), not a `serde_json::Value`, whose maps would sort the features.
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum StepConfigIn {
+    Norm(StepConfig),
+    Other(serde::de::IgnoredAny),
 }
 
 #[derive(Deserialize)]
@@ -150,8 +158,13 @@ impl Normalizer {
             .find(|(_, s)| s.registry_name == registry_name)
             .ok_or_else(|| ActError::config(path, "steps", format!("no `{registry_name}` step")))?;
         let key = |k: &str| format!("steps.{i}.{k}");
-        let config: StepConfig = serde_json::from_value(step.config.clone())
-            .map_err(|e| ActError::config(path, key("config"), e.to_string()))?;
+        let StepConfigIn::Norm(config) = &step.config else {
+            return Err(ActError::config(
+                path,
+                key("config"),
+                "is not a normalizer's config (eps, features, norm_map)",
+            ));
+        };
         let state_file = step
             .state_file
             .as_ref()
@@ -171,8 +184,8 @@ impl Normalizer {
         let stats = read_stats(&dir.join(state_file), &keys)?;
         Ok(Self {
             eps: config.eps,
-            features: config.features,
-            norm_map: config.norm_map,
+            features: config.features.clone(),
+            norm_map: config.norm_map.clone(),
             stats,
         })
     }
@@ -244,5 +257,106 @@ impl Normalizer {
                 })
             }
         }
+    }
+}
+
+#[derive(serde::Serialize)]
+struct PipelineOut<'a> {
+    name: &'a str,
+    steps: Vec<StepOut<'a>>,
+}
+
+#[derive(serde::Serialize)]
+struct StepOut<'a> {
+    registry_name: &'a str,
+    config: StepConfigOut<'a>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    state_file: Option<&'a str>,
+}
+
+#[derive(serde::Serialize)]
+#[serde(untagged)]
+enum StepConfigOut<'a> {
+    Norm {
+        eps: f32,
+        features: &'a Features,
+        norm_map: &'a BTreeMap<String, String>,
+    },
+    Other(serde_json::Value),
+}
+
+/// Which processor file a [`Normalizer`] is written as.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Processor {
+    /// `policy_preprocessor.json`: rename, to-batch, device, then `normalizer_processor`.
+    Pre,
+    /// `policy_postprocessor.json`: `unnormalizer_processor`, then device.
+    Post,
+}
+
+impl Normalizer {
+    /// Writes the processor file LeRobot 0.4.4 reads (`policy_preprocessor.json` or
+    /// `policy_postprocessor.json`) and its statistics file, in `dir`, with LeRobot's step list
+    /// (the other steps carry no state: no renames, CPU, dtype kept).
+    ///
+    /// # Errors
+    /// [`ActError::Io`] or [`ActError::Weights`] when a file cannot be written.
+    pub fn write_processor(&self, dir: &Path, which: Processor) -> Result<()> {
+        use serde_json::json;
+        let norm = StepConfigOut::Norm {
+            eps: self.eps,
+            features: &self.features,
+            norm_map: &self.norm_map,
+        };
+        let step = |registry_name, config, state_file| StepOut {
+            registry_name,
+            config,
+            state_file,
+        };
+        let device = || {
+            let config = json!({"device": "cpu", "float_dtype": null});
+            step("device_processor", StepConfigOut::Other(config), None)
+        };
+        let (file, name, state_file, steps) = match which {
+            Processor::Pre => {
+                let state_file = "policy_preprocessor_step_3_normalizer_processor.safetensors";
+                let steps = vec![
+                    step(
+                        "rename_observations_processor",
+                        StepConfigOut::Other(json!({"rename_map": {}})),
+                        None,
+                    ),
+                    step("to_batch_processor", StepConfigOut::Other(json!({})), None),
+                    device(),
+                    step("normalizer_processor", norm, Some(state_file)),
+                ];
+                (
+                    crate::policy::PREPROCESSOR,
+                    "policy_preprocessor",
+                    state_file,
+                    steps,
+                )
+            }
+            Processor::Post => {
+                let state_file = "policy_postprocessor_step_0_unnormalizer_processor.safetensors";
+                let steps = vec![
+                    step("unnormalizer_processor", norm, Some(state_file)),
+                    device(),
+                ];
+                (
+                    crate::policy::POSTPROCESSOR,
+                    "policy_postprocessor",
+                    state_file,
+                    steps,
+                )
+            }
+        };
+        let path = dir.join(file);
+        // Serialized from structs, not through `serde_json::Value` (whose maps sort their keys):
+        // the features keep their order.
+        let text = serde_json::to_string_pretty(&PipelineOut { name, steps })
+            .map_err(|e| ActError::config(&path, "(document)", e.to_string()))?;
+        std::fs::write(&path, text).map_err(|e| ActError::io(&path, e))?;
+        crate::weights::write_safetensors(&self.stats, &dir.join(state_file))
     }
 }

@@ -9,7 +9,7 @@ use crate::config::ActConfig;
 use crate::error::{ActError, Result};
 use crate::model::{Act, ActTrace};
 use crate::nn::Loader;
-use crate::normalize::Normalizer;
+use crate::normalize::{Normalizer, Processor};
 use crate::weights::{
     RawTensor, StateDict, check_keys, expected_keys, read_safetensors, write_safetensors,
 };
@@ -140,7 +140,8 @@ impl ActPolicy {
         Self::from_state_dict(config, &dict, Path::new("(random)"), device)
     }
 
-    /// Writes `config.json` and `model.safetensors` (LeRobot's keys, shapes, F32) to `dir`.
+    /// Writes `config.json` and `model.safetensors` (LeRobot's keys, shapes, F32) to `dir`,
+    /// and the processor files with their statistics when the policy has normalizers.
     ///
     /// # Errors
     /// [`ActError::Io`] when a file cannot be written.
@@ -150,7 +151,14 @@ impl ActPolicy {
         let text = serde_json::to_string_pretty(&self.config)
             .map_err(|e| ActError::config(&config, "(document)", e.to_string()))?;
         std::fs::write(&config, text).map_err(|e| ActError::io(&config, e))?;
-        write_safetensors(&self.model.state_dict(), &dir.join("model.safetensors"))
+        write_safetensors(&self.model.state_dict(), &dir.join("model.safetensors"))?;
+        if let Some(n) = &self.normalizer {
+            n.write_processor(dir, Processor::Pre)?;
+        }
+        if let Some(n) = &self.unnormalizer {
+            n.write_processor(dir, Processor::Post)?;
+        }
+        Ok(())
     }
 
     /// The chunk from already-normalized inputs, normalized, with the intermediates.
