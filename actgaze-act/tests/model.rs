@@ -185,3 +185,44 @@ fn a_missing_or_misshapen_key_is_named() {
     assert!(e.contains("model.decoder.norm.bias"), "{e}");
     assert!(e.contains("model.action_head.weight: [4, 16, 2]"), "{e}");
 }
+
+#[test]
+fn pre_norm_gelu_env_state_and_no_vae_build_and_run() {
+    let text = r#"{
+        "type": "act",
+        "input_features": {
+            "observation.environment_state": {"type": "ENV", "shape": [6]},
+            "observation.images.cam": {"type": "VISUAL", "shape": [3, 32, 32]}
+        },
+        "output_features": {"action": {"type": "ACTION", "shape": [2]}},
+        "chunk_size": 3, "n_action_steps": 1,
+        "vision_backbone": "resnet18", "pre_norm": true,
+        "dim_model": 16, "n_heads": 4, "dim_feedforward": 24,
+        "feedforward_activation": "gelu", "n_encoder_layers": 2, "n_decoder_layers": 2,
+        "use_vae": false, "latent_dim": 4, "n_vae_encoder_layers": 1
+    }"#;
+    let config = ActConfig::from_json(text, Path::new("c.json")).expect("valid");
+    let keys: Vec<String> = expected_keys(&config).into_iter().map(|(k, _)| k).collect();
+    let has = |k: &str| keys.iter().any(|x| x == k);
+    assert!(
+        has("model.encoder.norm.weight"),
+        "pre-norm has the encoder's final norm"
+    );
+    assert!(has("model.encoder_env_state_input_proj.weight"));
+    assert!(has("model.decoder.layers.1.norm3.bias"));
+    assert!(!has("model.encoder_robot_state_input_proj.weight"));
+    assert!(
+        !keys.iter().any(|k| k.starts_with("model.vae_encoder")),
+        "no VAE without use_vae"
+    );
+    let policy = ActPolicy::random(config, 3, &Device::flex()).expect("builds");
+    let images = vec![t(vec![0.3; 3 * 32 * 32], [1, 3, 32, 32])];
+    let env = t(vec![0.1, 0.2, 0.3, 0.4, 0.5, 0.6], [1, 6]);
+    let trace = policy
+        .forward_normalized(&images, None, Some(env))
+        .expect("runs");
+    // latent + env + 1 image token (32 / 32 = 1).
+    assert_eq!(trace.encoder_in_tokens.dims(), [1, 3, 16]);
+    assert_eq!(trace.actions.dims(), [1, 3, 2]);
+    assert!(values(trace.actions).iter().all(|v| v.is_finite()));
+}
