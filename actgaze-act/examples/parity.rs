@@ -3,7 +3,8 @@
 //! the predictions file as the second), runs the raw inputs LeRobot used, and prints the largest
 //! absolute and relative differences to LeRobot's chunks and intermediates.
 //!
-//! `cargo run -p actgaze-act --example parity [-- MODEL_DIR CHUNKS_FILE]`
+//! `cargo run -p actgaze-act --example parity [-- MODEL_DIR CHUNKS_FILE [KEEP_DIR]]`: with
+//! `KEEP_DIR`, the checkpoint this crate writes back is kept there (for LeRobot to load).
 
 use std::path::Path;
 
@@ -127,14 +128,17 @@ fn main() -> Result<(), Fail> {
         get::<3>(&st, "chunk.normalized", &device)?,
     )?;
     println!("worst unnormalized chunk difference: {worst:.3e}");
-    resave(&policy, Path::new(model_dir))?;
+    resave(&policy, Path::new(model_dir), args.get(3).map(Path::new))?;
     Ok(())
 }
 
 /// Writes the loaded policy back and checks that every tensor of LeRobot's `model.safetensors`
 /// comes back with the same key, shape and bits.
-fn resave(policy: &ActPolicy, model_dir: &Path) -> Result<(), Fail> {
-    let out = std::env::temp_dir().join(format!("actgaze-act-parity-{}", std::process::id()));
+fn resave(policy: &ActPolicy, model_dir: &Path, keep: Option<&Path>) -> Result<(), Fail> {
+    let out = keep.map_or_else(
+        || std::env::temp_dir().join(format!("actgaze-act-parity-{}", std::process::id())),
+        Path::to_path_buf,
+    );
     policy.save(&out)?;
     let theirs = read_safetensors(&model_dir.join("model.safetensors"))?;
     let ours = read_safetensors(&out.join("model.safetensors"))?;
@@ -149,7 +153,10 @@ fn resave(policy: &ActPolicy, model_dir: &Path) -> Result<(), Fail> {
             })
         });
     let reloaded = ActPolicy::load(&out, &Device::flex())?;
-    std::fs::remove_dir_all(&out)?;
+    match keep {
+        Some(dir) => println!("re-saved checkpoint kept in {}", dir.display()),
+        None => std::fs::remove_dir_all(&out)?,
+    }
     println!(
         "re-saved: {} tensors, identical to LeRobot's (keys, shapes, bits): {same}; \
          reloads with the same normalizers: {}",
