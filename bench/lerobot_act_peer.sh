@@ -12,6 +12,10 @@
 #                                    tensors, shapes and dtypes
 #   WORKDIR/bn/pretrained_model      the checkpoint with random backbone batch-norm buffers
 #                                    (lerobot_act_peer.py perturb), chunks-bn.safetensors its chunks
+#   WORKDIR/ours*/pretrained_model   the same checkpoints loaded by actgaze-act, their chunks
+#                                    compared with LeRobot's (examples/parity.rs: relative
+#                                    difference at most 1e-4, state dict re-saved bit for bit),
+#                                    written back by actgaze-act and loaded by LeRobot again
 #   WORKDIR/*.json                   each step's JSON line
 #
 # Usage: bench/lerobot_act_peer.sh [--select CHECKPOINT] [WORKDIR]
@@ -64,10 +68,20 @@ echo "== LeRobot predicts chunks on 8 frames"
 "$py" bench/lerobot_act_peer.py predict --checkpoint "$ckpt" --root "$work/dataset" --out "$work/chunks.safetensors" --keys "$work/keys.txt" 2>"$work/predict.log" | tee "$work/predict.json"
 echo "== LeRobot loads its checkpoint back and runs select_action"
 "$py" bench/lerobot_act_peer.py select --checkpoint "$ckpt" --root "$work/dataset" 2>"$work/select.log" | tee "$work/select.json"
+echo "== actgaze-act loads LeRobot's checkpoint, matches its chunks and writes it back"
+rm -rf "$work/ours"
+cargo run --quiet --release --package actgaze-act --example parity -- \
+    "$ckpt" "$work/chunks.safetensors" "$work/ours/pretrained_model" | tee "$work/parity.txt"
+echo "== LeRobot loads the checkpoint actgaze-act wrote and runs select_action"
+"$py" bench/lerobot_act_peer.py select --checkpoint "$work/ours/pretrained_model" --root "$work/dataset" 2>"$work/select-ours.log" | tee "$work/select-ours.json"
 
 echo "== the same with random backbone batch norms"
 rm -rf "$work/bn"
 "$py" bench/lerobot_act_peer.py perturb --checkpoint "$ckpt" --out "$work/bn/pretrained_model" 2>"$work/perturb.log" | tee "$work/perturb.json"
 "$py" bench/lerobot_act_peer.py predict --checkpoint "$work/bn/pretrained_model" --root "$work/dataset" --out "$work/chunks-bn.safetensors" 2>"$work/predict-bn.log" | tee "$work/predict-bn.json"
 "$py" bench/lerobot_act_peer.py select --checkpoint "$work/bn/pretrained_model" --root "$work/dataset" 2>"$work/select-bn.log" | tee "$work/select-bn.json"
+rm -rf "$work/ours-bn"
+cargo run --quiet --release --package actgaze-act --example parity -- \
+    "$work/bn/pretrained_model" "$work/chunks-bn.safetensors" "$work/ours-bn/pretrained_model" | tee "$work/parity-bn.txt"
+"$py" bench/lerobot_act_peer.py select --checkpoint "$work/ours-bn/pretrained_model" --root "$work/dataset" 2>"$work/select-ours-bn.log" | tee "$work/select-ours-bn.json"
 echo "== done: $work"

@@ -1,10 +1,13 @@
-//! Parity with LeRobot 0.4.4: loads the reference checkpoint that LeRobot itself trained and
-//! wrote (`/tmp/act-ref/pretrained_model`, or the directory given as the first argument, with
-//! the predictions file as the second), runs the raw inputs LeRobot used, and prints the largest
-//! absolute and relative differences to LeRobot's chunks and intermediates.
+//! Parity with LeRobot 0.4.4: loads a checkpoint that LeRobot itself trained and wrote
+//! (`MODEL_DIR`, a `pretrained_model/`) and LeRobot's predictions on it (`CHUNKS_FILE`, written by
+//! `bench/lerobot_act_peer.py predict`), runs the raw inputs LeRobot used, and prints the largest
+//! absolute and relative differences to LeRobot's chunks and intermediates. Fails when the
+//! unnormalized chunks differ by more than [`TOLERANCE`] relative to their largest magnitude, or
+//! when the checkpoint written back differs from LeRobot's.
 //!
-//! `cargo run -p actgaze-act --example parity [-- MODEL_DIR CHUNKS_FILE [KEEP_DIR]]`: with
-//! `KEEP_DIR`, the checkpoint this crate writes back is kept there (for LeRobot to load).
+//! `cargo run --release -p actgaze-act --example parity -- MODEL_DIR CHUNKS_FILE [KEEP_DIR]`:
+//! with `KEEP_DIR`, the checkpoint this crate writes back is kept there (for LeRobot to load,
+//! `bench/lerobot_act_peer.sh` does).
 
 use std::path::Path;
 
@@ -14,6 +17,10 @@ use burn::tensor::{Device, Tensor, TensorData};
 use safetensors::SafeTensors;
 
 type Fail = Box<dyn std::error::Error>;
+
+/// The largest difference of the unnormalized chunks accepted, relative to LeRobot's largest
+/// magnitude (measured 2026-12-24: 4.3e-6, and 2.6e-6 with random backbone batch norms).
+const TOLERANCE: f32 = 1e-4;
 
 fn get<const D: usize>(st: &SafeTensors, key: &str, device: &Device) -> Result<Tensor<D>, Fail> {
     let view = st.tensor(key).map_err(|e| format!("{key}: {e}"))?;
@@ -30,7 +37,7 @@ fn get<const D: usize>(st: &SafeTensors, key: &str, device: &Device) -> Result<T
     Ok(Tensor::from_data(TensorData::new(data, shape), device))
 }
 
-/// Max |a - b| and max |a - b| / max |b|.
+/// Prints max |a - b| and max |a - b| / max |b|, and returns the latter.
 fn diff<const D: usize>(what: &str, ours: Tensor<D>, theirs: Tensor<D>) -> Result<f32, Fail> {
     if ours.dims() != theirs.dims() {
         return Err(format!("{what}: {:?} vs {:?}", ours.dims(), theirs.dims()).into());
@@ -49,21 +56,18 @@ fn diff<const D: usize>(what: &str, ours: Tensor<D>, theirs: Tensor<D>) -> Resul
         .map(|(x, y)| (x - y).abs())
         .fold(0f32, f32::max);
     let scale = b.iter().map(|y| y.abs()).fold(0f32, f32::max);
+    let relative = max_abs / scale.max(f32::MIN_POSITIVE);
     println!(
-        "{what:<48} max abs diff {max_abs:.3e}   relative to max |LeRobot| {:.3e}   (max |LeRobot| {scale:.3e})",
-        max_abs / scale.max(f32::MIN_POSITIVE)
+        "{what:<48} max abs diff {max_abs:.3e}   relative to max |LeRobot| {relative:.3e}   (max |LeRobot| {scale:.3e})"
     );
-    Ok(max_abs)
+    Ok(relative)
 }
 
 fn main() -> Result<(), Fail> {
     let args: Vec<String> = std::env::args().collect();
-    let model_dir = args
-        .get(1)
-        .map_or("/tmp/act-ref/pretrained_model", String::as_str);
-    let chunks = args
-        .get(2)
-        .map_or("/tmp/act-ref/chunks.safetensors", String::as_str);
+    let (Some(model_dir), Some(chunks)) = (args.get(1), args.get(2)) else {
+        return Err("usage: parity MODEL_DIR CHUNKS_FILE [KEEP_DIR]".into());
+    };
     let device = Device::flex();
     let policy = ActPolicy::load(Path::new(model_dir), &device)?;
     let bytes = std::fs::read(chunks)?;
@@ -127,8 +131,13 @@ fn main() -> Result<(), Fail> {
         trace.actions,
         get::<3>(&st, "chunk.normalized", &device)?,
     )?;
-    println!("worst unnormalized chunk difference: {worst:.3e}");
+    println!("unnormalized chunks: relative difference {worst:.3e} (tolerance {TOLERANCE:.0e})");
     resave(&policy, Path::new(model_dir), args.get(3).map(Path::new))?;
+    if worst > TOLERANCE {
+        return Err(
+            format!("the chunks differ from LeRobot's by {worst:.3e} > {TOLERANCE:.0e}").into(),
+        );
+    }
     Ok(())
 }
 
