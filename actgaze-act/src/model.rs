@@ -22,8 +22,42 @@ pub struct ActTrace {
     pub encoder_out: Tensor<3>,
     /// Decoder output after its final norm `[B, chunk, d]`.
     pub decoder_out: Tensor<3>,
+    /// Per decoder layer, the cross-attention of the action queries to the encoder tokens,
+    /// averaged over the heads, `[B, chunk, S]` (see [`ActTrace::image_attention`]).
+    pub cross_attention: Vec<Tensor<3>>,
+    /// The number of encoder tokens before the image tokens (latent, state, environment state).
+    pub n_1d_tokens: usize,
+    /// Each camera's feature grid `[h, w]`, in `input_features` order.
+    pub feature_grids: Vec<[usize; 2]>,
     /// The normalized action chunk `[B, chunk, action_dim]`.
     pub actions: Tensor<3>,
+}
+
+impl ActTrace {
+    /// The policy's own attention to the images: the last decoder layer's cross-attention
+    /// averaged over heads and action queries, restricted to the image tokens and renormalized
+    /// over them (all cameras together), split per camera: `[B, h * w]` per camera on its
+    /// feature grid (row-major), the values of a sample summing to 1 over all cameras.
+    /// Empty without cameras or decoder layers.
+    pub fn image_attention(&self) -> Vec<Tensor<2>> {
+        let Some(last) = self.cross_attention.last() else {
+            return Vec::new();
+        };
+        if self.feature_grids.is_empty() {
+            return Vec::new();
+        }
+        let [b, _, s] = last.dims();
+        let per_token = last.clone().mean_dim(1).reshape([b, s]);
+        let image = per_token.narrow(1, self.n_1d_tokens, s - self.n_1d_tokens);
+        let image = image.clone() / image.sum_dim(1);
+        let mut out = Vec::with_capacity(self.feature_grids.len());
+        let mut at = 0;
+        for [h, w] in &self.feature_grids {
+            out.push(image.clone().narrow(1, at, h * w));
+            at += h * w;
+        }
+        out
+    }
 }
 
 /// LeRobot's `ACT` module.
@@ -243,15 +277,35 @@ impl Act {
             .unsqueeze_dim::<3>(0)
             .expand([batch, chunk, d]);
         let x = Tensor::<3>::zeros([batch, chunk, d], &self.device());
-        let decoder_out = self.decoder.forward(x, &encoder_out, &dpos, &enc_pos);
+        let (decoder_out, cross_attention) = self.decoder.forward(x, &encoder_out, &dpos, &enc_pos);
         let actions = self.action_head.forward(decoder_out.clone());
+        let feature_grids = backbone
+            .iter()
+            .map(|m| {
+                let [_, _, h, w] = m.dims();
+                [h, w]
+            })
+            .collect();
         Ok(ActTrace {
+            cross_attention,
+            n_1d_tokens: s - feature_grids_len(&backbone),
             backbone,
             encoder_in_tokens: tokens,
             encoder_in_pos_embed: pos,
             encoder_out,
             decoder_out,
+            feature_grids,
             actions,
         })
     }
+}
+
+/// The number of image tokens of the backbone's maps.
+fn feature_grids_len(maps: &[Tensor<4>]) -> usize {
+    maps.iter()
+        .map(|m| {
+            let [_, _, h, w] = m.dims();
+            h * w
+        })
+        .sum()
 }

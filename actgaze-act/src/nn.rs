@@ -271,13 +271,25 @@ impl MultiheadAttention {
 
     /// Attends `query: [B, Lq, d]` to `key`, `value: [B, Lk, d]`; returns `[B, Lq, d]`.
     pub fn forward(&self, query: Tensor<3>, key: Tensor<3>, value: Tensor<3>) -> Tensor<3> {
+        self.forward_weights(query, key, value).0
+    }
+
+    /// [`Self::forward`] with the attention weights averaged over the heads, `[B, Lq, Lk]`
+    /// (each row sums to 1; torch's `average_attn_weights=True`).
+    pub fn forward_weights(
+        &self,
+        query: Tensor<3>,
+        key: Tensor<3>,
+        value: Tensor<3>,
+    ) -> (Tensor<3>, Tensor<3>) {
         let [b, lq, d] = query.dims();
         let d_head = d / self.n_heads;
         let q = self.project(query, 0) * (1.0 / d_head as f64).sqrt();
         let k = self.project(key, 1);
         let v = self.project(value, 2);
         let p = activation::softmax(q.matmul(k.swap_dims(2, 3)), 3);
-        let o = p.matmul(v).swap_dims(1, 2).reshape([b, lq, d]);
-        self.out_proj.forward(o)
+        let o = p.clone().matmul(v).swap_dims(1, 2).reshape([b, lq, d]);
+        let weights = p.mean_dim(1).squeeze_dim::<3>(1);
+        (self.out_proj.forward(o), weights)
     }
 }

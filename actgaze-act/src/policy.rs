@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Bool, Device, Tensor};
 
 use crate::config::ActConfig;
 use crate::error::{ActError, Result};
@@ -235,4 +235,52 @@ impl ActPolicy {
         };
         Ok((images, state, env_state))
     }
+
+    /// Normalizes an action chunk `[B, chunk, action_dim]` with the preprocessor's statistics
+    /// (LeRobot normalizes the dataset's actions there before the loss); unchanged without a
+    /// preprocessor.
+    ///
+    /// # Errors
+    /// [`ActError::Input`] when a statistic is missing.
+    pub fn normalize_actions(&self, actions: Tensor<3>) -> Result<Tensor<3>> {
+        match &self.normalizer {
+            Some(n) => n.apply(&self.config.action().0, actions, false),
+            None => Ok(actions),
+        }
+    }
+}
+
+/// ACT's L1 chunk loss per sample, LeRobot's `(|a - a_hat| * ~is_pad).mean()` taken per sample:
+/// the mean over the chunk steps and action dimensions of `|target - predicted|`, padded steps
+/// (`is_pad: [B, chunk]`, `true` = padded) contributing zero but still counted. Both chunks
+/// `[B, chunk, action_dim]`, normalized. Returns `[B]`.
+///
+/// # Errors
+/// [`ActError::Input`] when the shapes differ.
+pub fn l1_chunk_loss(
+    predicted: Tensor<3>,
+    target: Tensor<3>,
+    is_pad: Option<Tensor<2, Bool>>,
+) -> Result<Tensor<1>> {
+    let [b, chunk, dim] = predicted.dims();
+    if target.dims() != [b, chunk, dim] {
+        return Err(ActError::Input(format!(
+            "target chunk {:?} for a prediction of {:?}",
+            target.dims(),
+            [b, chunk, dim]
+        )));
+    }
+    let mut err = (target - predicted).abs();
+    if let Some(pad) = is_pad {
+        if pad.dims() != [b, chunk] {
+            return Err(ActError::Input(format!(
+                "is_pad {:?} for a chunk of {:?}",
+                pad.dims(),
+                [b, chunk]
+            )));
+        }
+        let keep = pad.bool_not().float().unsqueeze_dim::<3>(2);
+        err = err * keep;
+    }
+    Ok(err.reshape([b, chunk * dim]).mean_dim(1).reshape([b]))
 }

@@ -198,14 +198,16 @@ impl ActDecoderLayer {
         self.norm3.save(&format!("{name}.norm3"), out);
     }
 
-    /// `x, dpos: [B, chunk, d]`; `enc, enc_pos: [B, S, d]`.
+    /// `x, dpos: [B, chunk, d]`; `enc, enc_pos: [B, S, d]`. Returns the layer's output and its
+    /// cross-attention weights of the queries to the encoder tokens averaged over the heads,
+    /// `[B, chunk, S]`.
     pub fn forward(
         &self,
         x: Tensor<3>,
         enc: &Tensor<3>,
         dpos: &Tensor<3>,
         enc_pos: &Tensor<3>,
-    ) -> Tensor<3> {
+    ) -> (Tensor<3>, Tensor<3>) {
         let skip = x.clone();
         let x = if self.pre_norm {
             self.norm1.forward(x)
@@ -220,7 +222,7 @@ impl ActDecoderLayer {
             let x = self.norm1.forward(x);
             (x.clone(), x)
         };
-        let cross = self.multihead_attn.forward(
+        let (cross, weights) = self.multihead_attn.forward_weights(
             x + dpos.clone(),
             enc.clone() + enc_pos.clone(),
             enc.clone(),
@@ -236,11 +238,12 @@ impl ActDecoderLayer {
             + self
                 .linear2
                 .forward(activate(self.linear1.forward(x), self.activation));
-        if self.pre_norm {
+        let x = if self.pre_norm {
             x
         } else {
             self.norm3.forward(x)
-        }
+        };
+        (x, weights)
     }
 }
 
@@ -276,18 +279,22 @@ impl ActDecoder {
         self.norm.save(&format!("{name}.norm"), out);
     }
 
-    /// See [`ActDecoderLayer::forward`].
+    /// See [`ActDecoderLayer::forward`]; returns the output after the final norm and each
+    /// layer's head-averaged cross-attention weights `[B, chunk, S]`.
     pub fn forward(
         &self,
         mut x: Tensor<3>,
         enc: &Tensor<3>,
         dpos: &Tensor<3>,
         enc_pos: &Tensor<3>,
-    ) -> Tensor<3> {
+    ) -> (Tensor<3>, Vec<Tensor<3>>) {
+        let mut weights = Vec::with_capacity(self.layers.len());
         for layer in &self.layers {
-            x = layer.forward(x, enc, dpos, enc_pos);
+            let (y, w) = layer.forward(x, enc, dpos, enc_pos);
+            x = y;
+            weights.push(w);
         }
-        self.norm.forward(x)
+        (self.norm.forward(x), weights)
     }
 }
 
