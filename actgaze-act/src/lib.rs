@@ -15,6 +15,7 @@
 
 pub mod config;
 pub mod error;
+pub mod explain;
 
 pub use config::ActConfig;
 pub use error::{ActError, Result};
