@@ -1,5 +1,5 @@
 //! The actgaze command line, for users: `train | eval | reproduce | render | demos | dataset |
-//! bench`, as the installed `actgaze` binary (`cargo install --path actgaze-cli`) and, with the
+//! bench | explain`, as the installed `actgaze` binary (`cargo install --path actgaze-cli`) and, with the
 //! repository chores added, as `cargo xtask` inside a clone. Both parse [`Command`] and call
 //! [`run`], so the two cannot drift.
 //!
@@ -10,6 +10,7 @@
 //! `anyhow`.
 
 pub mod backend;
+pub mod explain;
 pub mod logging;
 pub mod reproduce;
 
@@ -43,6 +44,8 @@ pub enum Command {
     Dataset(DatasetArgs),
     /// Run the speed benchmarks and write bench.json.
     Bench(BenchArgs),
+    /// Explain a LeRobot ACT policy on dataset frames: counterfactual relevance and attention.
+    Explain(explain::ExplainArgs),
 }
 
 /// Backend and thread options shared by the commands that compute.
@@ -357,6 +360,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Demos(args) => args.run(),
         Command::Dataset(args) => args.run(),
         Command::Bench(args) => args.run(),
+        Command::Explain(args) => args.run(),
     }
 }
 

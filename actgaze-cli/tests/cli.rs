@@ -25,6 +25,7 @@ fn every_user_command_has_help() {
         "demos",
         "dataset",
         "bench",
+        "explain",
     ] {
         assert!(
             text.contains(command),
