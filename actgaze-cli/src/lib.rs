@@ -1,7 +1,7 @@
 //! The actgaze command line, for users: `train | eval | reproduce | render | demos | dataset |
-//! bench | explain`, as the installed `actgaze` binary (`cargo install --path actgaze-cli`) and, with the
-//! repository chores added, as `cargo xtask` inside a clone. Both parse [`Command`] and call
-//! [`run`], so the two cannot drift.
+//! bench | explain`, as the installed `actgaze` binary (`cargo install --path actgaze-cli`)
+//! and, with the repository chores added, as `cargo xtask` inside a clone. Both parse
+//! [`Command`] and call [`run`], so the two cannot drift.
 //!
 //! A thin layer: it parses arguments into one validated `ExperimentConfig`, picks the backend
 //! and device, schedules `reproduce`'s child processes, and calls the library crates for the

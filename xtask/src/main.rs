@@ -1,6 +1,6 @@
 //! `cargo xtask`: the actgaze command line inside a clone (`train | eval | reproduce | render |
-//! demos | dataset | bench`, exactly `actgaze-cli`'s, which the installed `actgaze` binary also
-//! runs) and the repository's chores (`tidy`). Nothing imports this crate.
+//! demos | dataset | bench | explain`, exactly `actgaze-cli`'s, which the installed `actgaze`
+//! binary also runs) and the repository's chores (`tidy`). Nothing imports this crate.
 
 mod tidy;
 
