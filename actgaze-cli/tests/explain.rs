@@ -24,9 +24,18 @@ fn temp_dir(name: &str) -> PathBuf {
 
 /// A small random ACT over `cameras` (64x64), state 5, action 5, chunk 4, saved to `dir/policy`.
 fn policy(dir: &Path, cameras: &[&str]) -> PathBuf {
+    save_policy(dir, cameras, 64, "policy")
+}
+
+/// The same with one camera of `side` pixels, saved to `dir/policy-<side>`.
+fn policy_of_side(dir: &Path, camera: &str, side: usize) -> PathBuf {
+    save_policy(dir, &[camera], side, &format!("policy-{side}"))
+}
+
+fn save_policy(dir: &Path, cameras: &[&str], side: usize, name: &str) -> PathBuf {
     let cams: Vec<String> = cameras
         .iter()
-        .map(|c| format!(r#""{c}": {{"type": "VISUAL", "shape": [3, 64, 64]}},"#))
+        .map(|c| format!(r#""{c}": {{"type": "VISUAL", "shape": [3, {side}, {side}]}},"#))
         .collect();
     let text = format!(
         r#"{{
@@ -47,7 +56,7 @@ fn policy(dir: &Path, cameras: &[&str]) -> PathBuf {
     );
     let config = ActConfig::from_json(&text, Path::new("small.json")).expect("valid");
     let policy = ActPolicy::random(config, 4, &burn::tensor::Device::flex()).expect("builds");
-    let out = dir.join("policy");
+    let out = dir.join(name);
     policy.save(&out).expect("saves");
     out
 }
@@ -183,6 +192,27 @@ fn bad_input_is_refused_without_an_explain_json() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(stderr.contains("--frames"), "{stderr}");
+    assert!(!dir.join("out/explain.json").exists());
+    // A camera side that is not a multiple of 16 is refused, naming the feature.
+    let pol = policy_of_side(&dir, "observation.images.head", 40);
+    let out = actgaze(
+        &[
+            "explain",
+            "--policy",
+            pol.to_str().expect("utf-8"),
+            "--dataset",
+            ds.to_str().expect("utf-8"),
+            "--out",
+            "out",
+        ],
+        &dir,
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("observation.images.head") && stderr.contains("multiple of 16"),
+        "{stderr}"
+    );
     assert!(!dir.join("out/explain.json").exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
