@@ -12,6 +12,10 @@
 //! (1-D learned and 2-D sinusoidal position embeddings), and a transformer decoder whose
 //! `chunk_size` queries cross-attend to the encoder; a linear head gives the actions.
 //! Modules are named after LeRobot's (`ActEncoderLayer` ~ `ACTEncoderLayer`, ...).
+//!
+//! [`explain`] measures the counterfactual relevance of one frame (how much the chunk changes
+//! when a camera is removed or a block of a view blurred) beside the policy's own attention
+//! ([`ActTrace::image_attention`]).
 
 pub mod config;
 pub mod error;
