@@ -12,6 +12,8 @@
 #                                    tensors, shapes and dtypes
 #   WORKDIR/bn/pretrained_model      the checkpoint with random backbone batch-norm buffers
 #                                    (lerobot_act_peer.py perturb), chunks-bn.safetensors its chunks
+#   WORKDIR/explain                  `cargo xtask explain` of LeRobot's checkpoint: heatmap sheets
+#                                    of the relevance w*q and the ACT attention, explain.json
 #   WORKDIR/ours*/pretrained_model   the same checkpoints loaded by actgaze-act, their chunks
 #                                    compared with LeRobot's (examples/parity.rs: relative
 #                                    difference at most 1e-4, state dict re-saved bit for bit),
@@ -74,6 +76,10 @@ cargo run --quiet --release --package actgaze-act --example parity -- \
     "$ckpt" "$work/chunks.safetensors" "$work/ours/pretrained_model" | tee "$work/parity.txt"
 echo "== LeRobot loads the checkpoint actgaze-act wrote and runs select_action"
 "$py" bench/lerobot_act_peer.py select --checkpoint "$work/ours/pretrained_model" --root "$work/dataset" 2>"$work/select-ours.log" | tee "$work/select-ours.json"
+echo "== actgaze explains LeRobot's policy: relevance and the policy's own attention, per frame"
+rm -rf "$work/explain"
+cargo xtask explain --policy "$ckpt" --dataset "$work/dataset" --out "$work/explain"
+test -s "$work/explain/explain.json" && ls "$work/explain"/frame-*.svg >/dev/null
 
 echo "== the same with random backbone batch norms"
 rm -rf "$work/bn"
