@@ -46,6 +46,18 @@ pub struct ExplainArgs {
     pub out: PathBuf,
 }
 
+/// One frame explained, before anything is written.
+struct Explained {
+    /// Global frame index in the dataset, its episode and its index there.
+    index: usize,
+    episode: usize,
+    frame_index: usize,
+    frame: Frame,
+    relevance: FrameRelevance,
+    /// The ground-truth patch mask over the views (all false without boxes).
+    mask: Vec<bool>,
+}
+
 /// One explained frame in `explain.json`.
 #[derive(Debug, Serialize)]
 struct FrameOut {
@@ -208,15 +220,21 @@ impl ExplainArgs {
         };
         let data = read_dataset(&self.dataset, &cfg)
             .with_context(|| format!("reading the dataset {}", self.dataset.display()))?;
+        // Every frame is explained before anything is written: a frame that fails leaves an
+        // earlier run's sheets and explain.json as they were.
+        let explained = self.explain_all(&policy, &data, &names, side)?;
         std::fs::create_dir_all(&self.out)
             .with_context(|| format!("creating {}", self.out.display()))?;
-        // A stale explain.json must not sit beside this run's sheets if the run fails.
+        // A stale explain.json must not sit beside this run's sheets if writing them fails.
         let report = self.out.join("explain.json");
         if report.exists() {
             std::fs::remove_file(&report)
                 .with_context(|| format!("removing the old {}", report.display()))?;
         }
-        let frames = self.explain_all(&policy, &data, &names, side)?;
+        let frames = explained
+            .into_iter()
+            .map(|x| self.write_frame(x, &names, side, data.has_gt_boxes))
+            .collect::<anyhow::Result<Vec<_>>>()?;
         self.write_report(names, frames, start.elapsed().as_secs_f64())
     }
 
@@ -226,7 +244,7 @@ impl ExplainArgs {
         data: &actgaze_lerobot::LeRobotData,
         names: &[String],
         side: usize,
-    ) -> anyhow::Result<Vec<FrameOut>> {
+    ) -> anyhow::Result<Vec<Explained>> {
         let episodes = &data.dataset.episodes;
         let lengths: Vec<usize> = episodes.iter().map(|e| e.states.len()).collect();
         let total: usize = lengths.iter().sum();
@@ -259,32 +277,35 @@ impl ExplainArgs {
             } else {
                 vec![false; names.len() * PATCHES_PER_VIEW]
             };
-            let (s_rel, s_att) =
-                self.write_frame(&frame, &rel, names, side, index, &mask, data.has_gt_boxes)?;
-            out.push(FrameOut {
+            out.push(Explained {
                 index,
                 episode: e,
-                frame: t,
+                frame_index: t,
+                frame,
                 relevance: rel,
-                s_gt_relevance: s_rel,
-                s_gt_attention: s_att,
+                mask,
             });
         }
         Ok(out)
     }
 
-    /// The frame's sheet; S_GT of both maps when `gt`.
-    #[allow(clippy::too_many_arguments)]
+    /// The frame's sheet, and its record with S_GT of both maps when `gt`.
     fn write_frame(
         &self,
-        frame: &Frame,
-        rel: &FrameRelevance,
+        explained: Explained,
         names: &[String],
         side: usize,
-        index: usize,
-        mask: &[bool],
         gt: bool,
-    ) -> anyhow::Result<(Option<f32>, Option<f32>)> {
+    ) -> anyhow::Result<FrameOut> {
+        let Explained {
+            index,
+            episode,
+            frame_index,
+            frame,
+            relevance: rel,
+            mask,
+        } = explained;
+        let mask = &mask[..];
         let relevance: Vec<f32> = rel.relevance.concat();
         let mut attention: Vec<f32> = rel
             .attention
@@ -309,13 +330,21 @@ impl ExplainArgs {
             &cams,
             &format!("frame {index}: counterfactual relevance and ACT attention"),
         )?;
-        Ok(if gt {
+        let (s_gt_relevance, s_gt_attention) = if gt {
             (
                 Some(frame_alignment(&relevance, mask)?),
                 Some(frame_alignment(&attention, mask)?),
             )
         } else {
             (None, None)
+        };
+        Ok(FrameOut {
+            index,
+            episode,
+            frame: frame_index,
+            relevance: rel,
+            s_gt_relevance,
+            s_gt_attention,
         })
     }
 
