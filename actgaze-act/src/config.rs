@@ -209,6 +209,21 @@ impl ActConfig {
             .collect()
     }
 
+    /// [`ActConfig::cameras`], checked against `images` given ones.
+    ///
+    /// # Errors
+    /// [`ActError::Input`] when their counts differ.
+    pub fn cameras_for(&self, images: usize) -> Result<Vec<(String, [usize; 2])>> {
+        let cams = self.cameras();
+        if images != cams.len() {
+            return Err(ActError::Input(format!(
+                "{images} images for {} cameras",
+                cams.len()
+            )));
+        }
+        Ok(cams)
+    }
+
     /// The robot state's name and size, if any.
     pub fn state(&self) -> Option<(String, usize)> {
         self.input_features

@@ -106,14 +106,7 @@ pub struct FrameRelevance {
 
 /// The square sides of the policy's cameras, checked against the frame.
 fn camera_sides(policy: &ActPolicy, frame: &Frame) -> Result<Vec<usize>> {
-    let cams = policy.config.cameras();
-    if frame.images.len() != cams.len() {
-        return Err(ActError::Input(format!(
-            "{} images for {} cameras",
-            frame.images.len(),
-            cams.len()
-        )));
-    }
+    let cams = policy.config.cameras_for(frame.images.len())?;
     let mut sides = Vec::with_capacity(cams.len());
     for ((name, [h, w]), img) in cams.iter().zip(&frame.images) {
         if h != w {

@@ -244,14 +244,7 @@ impl Act {
         state: Option<Tensor<2>>,
         env_state: Option<Tensor<2>>,
     ) -> Result<ActTrace> {
-        let cams = self.config.cameras();
-        if images.len() != cams.len() {
-            return Err(ActError::Input(format!(
-                "{} images for {} cameras",
-                images.len(),
-                cams.len()
-            )));
-        }
+        let cams = self.config.cameras_for(images.len())?;
         let batch = images
             .first()
             .map(|i| i.dims()[0])

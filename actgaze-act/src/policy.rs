@@ -212,14 +212,7 @@ impl ActPolicy {
         let Some(n) = &self.normalizer else {
             return Ok((images.to_vec(), state, env_state));
         };
-        let cams = self.config.cameras();
-        if images.len() != cams.len() {
-            return Err(ActError::Input(format!(
-                "{} images for {} cameras",
-                images.len(),
-                cams.len()
-            )));
-        }
+        let cams = self.config.cameras_for(images.len())?;
         let images = images
             .iter()
             .zip(&cams)
