@@ -26,6 +26,15 @@ pub enum EstimatorArg {
     LossDifference,
 }
 
+impl From<EstimatorArg> for Estimator {
+    fn from(arg: EstimatorArg) -> Self {
+        match arg {
+            EstimatorArg::PredictionChange => Estimator::PredictionChange,
+            EstimatorArg::LossDifference => Estimator::LossDifference,
+        }
+    }
+}
+
 /// Options of `explain`.
 #[derive(Debug, Args)]
 pub struct ExplainArgs {
@@ -252,10 +261,7 @@ impl ExplainArgs {
             bail!("{}: the dataset has no frames", self.dataset.display());
         }
         let opts = ExplainOptions {
-            estimator: match self.estimator {
-                EstimatorArg::PredictionChange => Estimator::PredictionChange,
-                EstimatorArg::LossDifference => Estimator::LossDifference,
-            },
+            estimator: self.estimator.into(),
             ..ExplainOptions::default()
         };
         let grid = PatchGrid::new(side)?;
@@ -366,10 +372,7 @@ impl ExplainArgs {
         let report = ExplainOut {
             policy: self.policy.clone(),
             dataset: self.dataset.clone(),
-            estimator: match self.estimator {
-                EstimatorArg::PredictionChange => Estimator::PredictionChange,
-                EstimatorArg::LossDifference => Estimator::LossDifference,
-            },
+            estimator: self.estimator.into(),
             s_gt_relevance: mean(|f| f.s_gt_relevance),
             s_gt_attention: mean(|f| f.s_gt_attention),
             cameras,
