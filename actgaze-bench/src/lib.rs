@@ -318,8 +318,8 @@ impl Fixture {
         );
         let train_device = device.clone().autodiff();
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(0xBE4C));
-        train_device.seed(cfg.seed);
-        let init = net_cfg.init(&train_device)?.with_kernels(cfg.kernels);
+        let init = actgaze_vision::init_seeded(&train_device, cfg.seed, |d| net_cfg.init(d))?
+            .with_kernels(cfg.kernels);
         let frozen = init.valid();
         let frames = data.sample_train(cfg.stage1.optim.batch_size, &mut rng);
         let images = data.images(&frames)?;
@@ -500,8 +500,10 @@ impl Fixture {
         let o = &self.cfg.stage2.optim;
         let lr = learning_rate(o.warmup_steps, o);
         let weight = self.cfg.gaze.camera_mass_weight;
-        self.train_device.seed(self.cfg.seed.wrapping_add(20));
-        let mut head = self.head_cfg.init(&self.train_device)?;
+        let mut head =
+            actgaze_vision::init_seeded(&self.train_device, self.cfg.seed.wrapping_add(20), |d| {
+                self.head_cfg.init(d)
+            })?;
         let mut optim = make_optimizer(o);
         let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed.wrapping_add(21));
         Ok(move || {
@@ -567,8 +569,10 @@ impl Fixture {
     pub fn stage3_step(&self, pcgrad: bool) -> Result<impl FnMut() + '_> {
         let o = &self.cfg.stage3.optim;
         let lr = learning_rate(o.warmup_steps, o);
-        self.device.seed(self.cfg.seed.wrapping_add(30));
-        let head: GazeHead = self.head_cfg.init(&self.device)?;
+        let head: GazeHead =
+            actgaze_vision::init_seeded(&self.device, self.cfg.seed.wrapping_add(30), |d| {
+                self.head_cfg.init(d)
+            })?;
         let align = Alignment {
             head,
             frozen: self.frozen.clone(),

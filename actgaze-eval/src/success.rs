@@ -142,9 +142,9 @@ pub fn evaluate_run(
         });
     };
     if untrained {
-        let host = actgaze_vision::init_device(device, cfg.seed.wrapping_add(1));
-        let net = net_cfg.init(&host)?.with_kernels(cfg.kernels);
-        let net = actgaze_vision::to_run_device(net, device);
+        let net = actgaze_vision::init_seeded(device, cfg.seed.wrapping_add(1), |host| {
+            Ok::<_, EvalError>(net_cfg.init(host)?.with_kernels(cfg.kernels))
+        })?;
         let mut policy = Policy::new(&net, net_cfg, tokenizer, norm, cfg.seed)?;
         let outcomes = evaluate(&mut policy, cfg.task, condition, seeds, &cfg.sim, parallel)?;
         methods.push(summarize("untrained", outcomes));

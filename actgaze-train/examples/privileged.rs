@@ -239,8 +239,9 @@ fn train(
     let net_cfg =
         PolicyNetConfig::from_experiment(cfg, 3, dim, ACTION_DIM, data.tokenizer.vocab_size());
     let train_device = device.clone().autodiff();
-    train_device.seed(cfg.seed.wrapping_add(1));
-    let mut net = net_cfg.init(&train_device)?.with_kernels(cfg.kernels);
+    let mut net =
+        actgaze_vision::init_seeded(&train_device, cfg.seed.wrapping_add(1), |d| net_cfg.init(d))?
+            .with_kernels(cfg.kernels);
     let mut optim = make_optimizer(optim_cfg);
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(1));
     let b = optim_cfg.batch_size;

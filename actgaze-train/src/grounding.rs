@@ -289,12 +289,12 @@ impl Method for GroundingMethod {
             // The head phase's fresh start from Stage I's policy: the grounding part from its
             // own salt.
             let device = ctx.device.clone().autodiff();
-            let host = actgaze_vision::init_device(
+            let model = begin.models.model;
+            begin.models.model = actgaze_vision::init_seeded(
                 &device,
                 ctx.cfg.seed.wrapping_add(self.stage.salts().0),
-            );
-            let model = begin.models.model.with_grounding(&self.net, &host);
-            begin.models.model = actgaze_vision::to_run_device(model, &device);
+                |host| Ok::<_, crate::error::TrainError>(model.with_grounding(&self.net, host)),
+            )?;
         }
         if self.head_only {
             // Stage I's policy stays where it is; only the grounding part learns.

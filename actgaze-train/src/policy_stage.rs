@@ -211,12 +211,15 @@ pub(crate) fn start_policy(
         &train_device,
         |ctx| {
             let net = match init {
-                PolicyInit::Scratch => {
-                    let host =
-                        actgaze_vision::init_device(&train_device, seed.wrapping_add(init_salt));
-                    let net = net_config.init(&host)?.with_kernels(ctx.cfg.kernels);
-                    actgaze_vision::to_run_device(net, &train_device)
-                }
+                PolicyInit::Scratch => actgaze_vision::init_seeded(
+                    &train_device,
+                    seed.wrapping_add(init_salt),
+                    |host| {
+                        Ok::<_, crate::error::TrainError>(
+                            net_config.init(host)?.with_kernels(ctx.cfg.kernels),
+                        )
+                    },
+                )?,
                 PolicyInit::From(name) => ctx.load_policy(name, &train_device)?,
             };
             Ok((net, ChaCha8Rng::seed_from_u64(seed.wrapping_add(rng_salt))))

@@ -403,16 +403,20 @@ impl Method for PretrainMethod {
     fn start(&mut self, ctx: &mut TrainContext) -> Result<Begin<Self::Models>> {
         let train_device = ctx.device.clone().autodiff();
         let (init_salt, _) = Stage::Pretrain.salts();
-        let host = actgaze_vision::init_device(&train_device, ctx.cfg.seed.wrapping_add(init_salt));
-        let net = ctx
-            .policy_config()
-            .init(&host)?
-            .with_kernels(ctx.cfg.kernels);
-        let net = actgaze_vision::to_run_device(net, &train_device);
-        let head = actgaze_vision::to_run_device(
-            PoseHead::new(ctx.cfg.vision.d_model, VIEWS, &host),
+        let (net, head) = actgaze_vision::init_seeded(
             &train_device,
-        );
+            ctx.cfg.seed.wrapping_add(init_salt),
+            |host| {
+                let net = ctx
+                    .policy_config()
+                    .init(host)?
+                    .with_kernels(ctx.cfg.kernels);
+                Ok::<_, crate::error::TrainError>((
+                    net,
+                    PoseHead::new(ctx.cfg.vision.d_model, VIEWS, host),
+                ))
+            },
+        )?;
         Ok(Begin {
             models: Trainee::new(Pretrainer { net, head }, &self.optim),
             rng: ChaCha8Rng::seed_from_u64(ctx.cfg.seed ^ 0x9E7_0000),

@@ -291,8 +291,10 @@ pub(crate) fn start_head(
         || make_optimizer(optim),
         &train_device,
         |ctx| {
-            let host = actgaze_vision::init_device(&train_device, seed.wrapping_add(init_salt));
-            let head = actgaze_vision::to_run_device(head_config(ctx).init(&host)?, &train_device);
+            let head =
+                actgaze_vision::init_seeded(&train_device, seed.wrapping_add(init_salt), |host| {
+                    Ok::<_, crate::error::TrainError>(head_config(ctx).init(host)?)
+                })?;
             Ok((head, ChaCha8Rng::seed_from_u64(seed.wrapping_add(rng_salt))))
         },
     )?;

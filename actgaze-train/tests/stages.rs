@@ -20,19 +20,12 @@ use actgaze_train::relevance::{
     EstimateOptions, InterventionSpec, VariantPath, estimate, estimate_with,
 };
 use actgaze_train::stage_loop::make_optimizer;
+use actgaze_vision::init_seeded;
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-
-/// burn's device seed is process-global on the CPU backend: tests that seed and initialize models
-/// run one at a time so that each sees its own seeded stream.
-static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
 
 const SIDE: usize = 32;
 const VIEWS: usize = 2;
@@ -139,9 +132,8 @@ fn batch_min(
 /// A policy trained until its action depends on the planted block.
 fn trained_policy(tokenizer: &Tokenizer) -> PolicyNet {
     let device = Device::flex().autodiff();
-    device.seed(3);
     let cfg = net_config();
-    let mut net = cfg.init(&device).expect("init");
+    let mut net = init_seeded(&device, 3, |d| cfg.init(d)).expect("init");
     let mut optim = make_optimizer(&actgaze_core::config::OptimConfig::default());
     let mut rng = ChaCha8Rng::seed_from_u64(4);
     for _ in 0..250 {
@@ -163,9 +155,8 @@ fn net_and_batch(
     n: usize,
 ) -> (PolicyNet, Batch, FlowSample, ChaCha8Rng) {
     let tokenizer = Tokenizer::fit(&["go"], 2);
-    device.seed(net_seed);
     let cfg = net_config();
-    let net = cfg.init(device).expect("init");
+    let net = init_seeded(device, net_seed, |d| cfg.init(d)).expect("init");
     let mut rng = ChaCha8Rng::seed_from_u64(rng_seed);
     let b = batch(n, &mut rng, &tokenizer, device);
     let flow = FlowSample::draw(b.actions.clone(), &cfg.policy, &mut rng).expect("flow");
@@ -194,7 +185,6 @@ fn spec(k: usize) -> InterventionSpec {
 
 #[test]
 fn spliced_keys_give_the_full_prefix_relevance() {
-    let _serial = serial();
     let (net, b, first, mut rng) = net_and_batch(&Device::flex(), 9, 12, 5);
     assert_eq!(VariantPath::for_net(&net), VariantPath::SplicedKeys);
     let second = FlowSample::draw(b.actions.clone(), &net_config().policy, &mut rng).expect("flow");
@@ -236,7 +226,6 @@ fn spliced_keys_give_the_full_prefix_relevance() {
 
 #[test]
 fn planted_relevance_ranks_the_planted_block_first_and_the_gaze_head_learns_it() {
-    let _serial = serial();
     let tokenizer = Tokenizer::fit(&["go"], 2);
     let policy = trained_policy(&tokenizer);
     let device = Device::flex();
@@ -352,11 +341,10 @@ fn train_gaze_head(
 ) -> GazeHead {
     let cfg = net_config();
     let ad = Device::flex().autodiff();
-    ad.seed(5);
     let head_cfg = GazeHeadConfig::new(16, 32, VIEWS)
         .with_hidden(32)
         .with_hidden_layers(1);
-    let mut head = head_cfg.init(&ad).expect("head");
+    let mut head = init_seeded(&ad, 5, |d| head_cfg.init(d)).expect("head");
     let mut optim = make_optimizer(&actgaze_core::config::OptimConfig::default());
     let loss_fn = GazeLossConfig::new().init().expect("loss");
     let spec2 = spec(16);
@@ -444,12 +432,10 @@ fn gradients(
 
 #[test]
 fn pcgrad_removes_conflicts_on_real_gradients_and_leaves_agreement_alone() {
-    let _serial = serial();
     let device = Device::flex().autodiff();
-    device.seed(8);
     let tokenizer = Tokenizer::fit(&["go"], 2);
     let cfg = net_config();
-    let net = cfg.init(&device).expect("init");
+    let net = init_seeded(&device, 8, |d| cfg.init(d)).expect("init");
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let b = batch(4, &mut rng, &tokenizer, &device);
     let flow = FlowSample::draw(b.actions.clone(), &cfg.policy, &mut rng).expect("flow");
@@ -515,12 +501,10 @@ fn pcgrad_removes_conflicts_on_real_gradients_and_leaves_agreement_alone() {
 
 #[test]
 fn refinement_steps_lower_the_alignment_loss() {
-    let _serial = serial();
     let device = Device::flex().autodiff();
-    device.seed(12);
     let tokenizer = Tokenizer::fit(&["go"], 2);
     let cfg = net_config();
-    let mut net = cfg.init(&device).expect("init");
+    let mut net = init_seeded(&device, 12, |d| cfg.init(d)).expect("init");
     let mut optim = make_optimizer(&actgaze_core::config::OptimConfig::default());
     let mut rng = ChaCha8Rng::seed_from_u64(13);
     // A fixed gaze target concentrated on the planted block.
@@ -558,12 +542,10 @@ fn refinement_steps_lower_the_alignment_loss() {
 /// mean loss and its gradient, whatever the number of shards (up to float summation order).
 #[test]
 fn sharded_gradients_equal_the_full_batch_gradient() {
-    let _guard = serial();
     let tokenizer = Tokenizer::fit(&["go"], 2);
     let device = Device::flex().autodiff();
-    device.seed(11);
     let cfg = net_config();
-    let net = cfg.init(&device).expect("init");
+    let net = init_seeded(&device, 11, |d| cfg.init(d)).expect("init");
     let mut rng = ChaCha8Rng::seed_from_u64(12);
     let b = batch(7, &mut rng, &tokenizer, &device);
     let flow = FlowSample::draw(b.actions, &cfg.policy, &mut rng).expect("flow");
@@ -597,7 +579,6 @@ fn sharded_gradients_equal_the_full_batch_gradient() {
 /// whole-batch gradients (the projection must see batch gradients, not per-shard ones).
 #[test]
 fn sharded_refinement_gradients_equal_the_full_batch_ones() {
-    let _guard = serial();
     let n = 7;
     let device = Device::flex().autodiff();
     let (net, b, flow, mut rng) = net_and_batch(&device, 14, 15, n);
@@ -648,7 +629,8 @@ fn sharded_refinement_gradients_equal_the_full_batch_ones() {
                 "{shards} shards: L_act {} against {act}",
                 s.act
             );
-            assert!(s.align > 0.0);
+            // `align` is `lambda * L_align`, and lambda may be negative here.
+            assert!(s.align / lambda > 0.0, "L_align {}", s.align / lambda);
             if use_pcgrad {
                 let c = s.cosine.expect("PCGrad reports the cosine");
                 assert!(
@@ -679,7 +661,6 @@ fn sharded_refinement_gradients_equal_the_full_batch_ones() {
 /// order, so the numbers are bit-identical with one thread and with two.
 #[test]
 fn micro_batch_gradients_do_not_depend_on_the_thread_count() {
-    let _guard = serial();
     let n = 6;
     let device = Device::flex().autodiff();
     let (net, b, flow, _) = net_and_batch(&device, 16, 17, n);
@@ -729,7 +710,6 @@ fn micro_batch_gradients_do_not_depend_on_the_thread_count() {
 /// estimated alone (to float rounding).
 #[test]
 fn relevance_chunks_do_not_depend_on_the_thread_count_or_on_the_other_frames() {
-    let _serial = serial();
     let (net, b, flow, _) = net_and_batch(&Device::flex(), 18, 19, 5);
     let run = |threads| {
         pool(threads).install(|| {

@@ -217,8 +217,8 @@ fn the_later_stages_read_stage1s_cache_and_another_vit_gets_a_fresh_one() {
     eprintln!("largest relevance difference, cached against encoded: {worst:e}");
 
     // Another ViT (fresh weights of another seed) must not read these tokens.
-    ctx.device.seed(99);
-    let other = ctx.policy_config().init(&ctx.device).expect("init");
+    let other = actgaze_vision::init_seeded(&ctx.device, 99, |d| ctx.policy_config().init(d))
+        .expect("init");
     assert!(!lock(&cache).made_by(&other));
     let fresh = TokenCache::shared(&mut ctx, &other, false).expect("cache on");
     assert!(!Arc::ptr_eq(&cache, &fresh));

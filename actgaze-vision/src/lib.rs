@@ -43,4 +43,4 @@ pub use encoder::{Vit, VitConfig, sincos_table, splice_view};
 pub use error::{Result, VisionError};
 pub use fused::{Kernels, gelu, layer_norm};
 pub use stem::{ConvStem, ConvStemConfig, StemLayer};
-pub use tensor::{init_device, to_run_device, to_vec};
+pub use tensor::{init_seeded, to_run_device, to_vec};

@@ -31,7 +31,7 @@ use actgaze_policy::{FlowSample, PolicyNet, PolicyNetConfig};
 use actgaze_train::relevance::{InterventionSpec, estimate};
 use actgaze_train::stage2::{RelevanceBatch, gaze_loss_on, gaze_targets};
 use actgaze_train::stage3::refine_grads;
-use actgaze_vision::{init_device, to_run_device, to_vec};
+use actgaze_vision::{init_seeded, to_vec};
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -80,20 +80,9 @@ fn net_config() -> PolicyNetConfig {
     cfg
 }
 
-/// Runs `draw` alone: burn-flex's random generator is one for the process, so two tests that
-/// seed it and draw weights at once would interleave their draws (a run draws on one thread).
-fn seeded<T>(draw: impl FnOnce() -> T) -> T {
-    static GENERATOR: Mutex<()> = Mutex::new(());
-    let _alone = GENERATOR.lock().unwrap_or_else(|e| e.into_inner());
-    draw()
-}
-
 /// The same initial weights on `device` as on the CPU (drawn on burn-flex, then moved).
 fn net_on(device: &Device) -> PolicyNet {
-    seeded(|| {
-        let host = init_device(device, 7);
-        to_run_device(net_config().init(&host).expect("valid config"), device)
-    })
+    init_seeded(device, 7, |host| net_config().init(host)).expect("valid config")
 }
 
 /// Largest `|a - b|` relative to `b`'s largest magnitude (at least `1e-12`).
@@ -337,10 +326,8 @@ fn gaze_loss_and_gradients_match_flex() {
     let run = |batch: &RelevanceBatch, device: &Device| {
         let train = device.clone().autodiff();
         let cfg = GazeHeadConfig::from_core(&GazeConfig::default(), 16, 32, VIEWS);
-        let head = seeded(|| {
-            let head = randomized(cfg.init(&init_device(&train, 8)).expect("head"), 8);
-            to_run_device(head, &train)
-        });
+        let head =
+            init_seeded(&train, 8, |host| cfg.init(host).map(|h| randomized(h, 8))).expect("head");
         let out = gaze_loss_on(&head, &spec, batch, &targets, 1.0).expect("gaze loss");
         let value = to_vec(out.loss.clone())[0];
         let grads = GradientsParams::from_grads(out.loss.backward(), &head);
