@@ -22,7 +22,7 @@
 //! of the clean loss.
 
 use std::path::Path;
-use std::sync::{Mutex, OnceLock};
+use std::sync::OnceLock;
 
 use actgaze_core::Normalizer;
 use actgaze_core::config::GazeConfig;
