@@ -4,8 +4,8 @@
 //! `config.json` ([`config::ActConfig`]; what this crate does not build is refused with an error
 //! naming the key) and `model.safetensors` (the torch state dict, `model.*` keys), and predicts
 //! action chunks from camera images and the robot state as LeRobot's `predict_action_chunk`
-//! does at inference, with the VAE's prior latent (zeros). The VAE encoder's tensors, only
-//! needed for training, are kept so that a checkpoint round-trips.
+//! does at inference, with the VAE's prior latent (zeros). The VAE encoder
+//! ([`model::ActVaeEncoder`]) runs in the training forward ([`Act::forward_train`]).
 //!
 //! The network: a torchvision ResNet-18 backbone with frozen batch norms per camera, a
 //! transformer encoder over a latent token, the state token(s) and the image feature maps
@@ -31,5 +31,5 @@ pub mod policy;
 pub mod transformer;
 pub mod weights;
 
-pub use model::{Act, ActTrace};
+pub use model::{Act, ActTrace, ActTrainOutput, ActVaeEncoder};
 pub use policy::ActPolicy;

@@ -1,6 +1,7 @@
-//! `Act`: LeRobot's `ACT` module (the `model.*` part of the state dict) at inference.
+//! `Act`: LeRobot's `ACT` module (the `model.*` part of the state dict): its forward at inference
+//! (prior latent) and in training mode (the VAE encoder's posterior sample).
 
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Bool, Device, Tensor, TensorData};
 
 use crate::backbone::ResNet18Backbone;
 use crate::config::ActConfig;
@@ -85,8 +86,146 @@ pub struct Act {
     pub decoder_pos_embed: Tensor<2>,
     /// `model.action_head`.
     pub action_head: Linear,
-    /// The VAE encoder's tensors (`model.vae_encoder*`), unused at inference, kept as read.
-    pub vae: StateDict,
+    /// The VAE encoder (`model.vae_encoder*`), when the config has `use_vae`; only the
+    /// training forward ([`Act::forward_train`]) runs it.
+    pub vae: Option<ActVaeEncoder>,
+}
+
+/// The VAE encoder of LeRobot's `ACT` (its `vae_encoder*` modules): from the robot state and
+/// the target action chunk, the parameters of the latent's posterior.
+#[derive(Debug, Clone)]
+pub struct ActVaeEncoder {
+    /// `model.vae_encoder` (an `ACTEncoder` with `n_vae_encoder_layers` layers).
+    pub encoder: ActEncoder,
+    /// `model.vae_encoder_cls_embed.weight` `[1, d]`.
+    pub cls_embed: Tensor<2>,
+    /// `model.vae_encoder_robot_state_input_proj` (when the config has a state).
+    pub robot_state_input_proj: Option<Linear>,
+    /// `model.vae_encoder_action_input_proj`.
+    pub action_input_proj: Linear,
+    /// `model.vae_encoder_latent_output_proj` (`d -> 2 * latent_dim`: mu, then log sigma^2).
+    pub latent_output_proj: Linear,
+    /// The buffer `model.vae_encoder_pos_enc` `[1, S, d]`, `S = 1 (+1 state) + chunk`: fixed
+    /// (LeRobot's `create_sinusoidal_pos_embedding`), never trained.
+    pub pos_enc: Tensor<3>,
+    /// `latent_dim`.
+    pub latent_dim: usize,
+}
+
+impl ActVaeEncoder {
+    /// Loads it from `model.vae_encoder*`.
+    ///
+    /// # Errors
+    /// When a tensor is missing.
+    pub fn load(config: &ActConfig, l: &Loader) -> Result<Self> {
+        Ok(Self {
+            encoder: ActEncoder::load(l, "model.vae_encoder", config, config.n_vae_encoder_layers)?,
+            cls_embed: l.get("model.vae_encoder_cls_embed.weight")?,
+            robot_state_input_proj: if config.state().is_some() {
+                Some(Linear::load(l, "model.vae_encoder_robot_state_input_proj")?)
+            } else {
+                None
+            },
+            action_input_proj: Linear::load(l, "model.vae_encoder_action_input_proj")?,
+            latent_output_proj: Linear::load(l, "model.vae_encoder_latent_output_proj")?,
+            pos_enc: l.get("model.vae_encoder_pos_enc")?,
+            latent_dim: config.latent_dim,
+        })
+    }
+
+    /// Saves under LeRobot's keys.
+    pub fn save(&self, out: &mut StateDict) {
+        self.encoder.save("model.vae_encoder", out);
+        put(
+            out,
+            "model.vae_encoder_cls_embed.weight".into(),
+            &self.cls_embed,
+        );
+        if let Some(p) = &self.robot_state_input_proj {
+            p.save("model.vae_encoder_robot_state_input_proj", out);
+        }
+        self.action_input_proj
+            .save("model.vae_encoder_action_input_proj", out);
+        self.latent_output_proj
+            .save("model.vae_encoder_latent_output_proj", out);
+        put(out, "model.vae_encoder_pos_enc".into(), &self.pos_enc);
+    }
+
+    /// The VAE branch of LeRobot's `ACT.forward` in training mode: the tokens
+    /// `[cls, state?, action_1..chunk]` (each projected to `d`) with the fixed position
+    /// encoding, the encoder over them with the key padding mask `[false, false?, is_pad]`, the
+    /// class token's output projected to `(mu, log_sigma_x2)`, each `[B, latent_dim]`.
+    /// `actions` is the normalized target chunk `[B, chunk, action_dim]`, `is_pad` `[B, chunk]`
+    /// (`true` = padded; `None`: nothing padded).
+    ///
+    /// # Errors
+    /// [`ActError::Input`] when the state is missing or not expected, or shapes differ.
+    pub fn forward(
+        &self,
+        state: Option<Tensor<2>>,
+        actions: Tensor<3>,
+        is_pad: Option<&Tensor<2, Bool>>,
+    ) -> Result<(Tensor<2>, Tensor<2>)> {
+        let [b, chunk, _] = actions.dims();
+        let [_, s_pos, d] = self.pos_enc.dims();
+        let cls = self
+            .cls_embed
+            .clone()
+            .unsqueeze_dim::<3>(0)
+            .expand([b, 1, d]);
+        let mut tokens = vec![cls];
+        match (&self.robot_state_input_proj, state) {
+            (Some(p), Some(x)) => tokens.push(p.forward(x).unsqueeze_dim(1)),
+            (None, None) => {}
+            (Some(_), None) => return Err(ActError::Input("the state is missing".into())),
+            (None, Some(_)) => return Err(ActError::Input("the config has no state".into())),
+        }
+        let n_front = tokens.len();
+        tokens.push(self.action_input_proj.forward(actions));
+        if n_front + chunk != s_pos {
+            return Err(ActError::Input(format!(
+                "{chunk} actions; the VAE encoder takes {}",
+                s_pos - n_front
+            )));
+        }
+        let x = Tensor::cat(tokens, 1);
+        let device = x.device();
+        let pos = self.pos_enc.clone().expand([b, s_pos, d]);
+        let mask = match is_pad {
+            Some(pad) => {
+                if pad.dims() != [b, chunk] {
+                    return Err(ActError::Input(format!(
+                        "action_is_pad {:?} for a chunk of {:?}",
+                        pad.dims(),
+                        [b, chunk]
+                    )));
+                }
+                let front = Tensor::<2, Bool>::from_data(
+                    TensorData::new(vec![false; b * n_front], [b, n_front]),
+                    &device,
+                );
+                Some(Tensor::cat(vec![front, pad.clone()], 1))
+            }
+            None => None,
+        };
+        let out = self.encoder.forward_masked(x, &pos, mask.as_ref());
+        let cls_out = out.narrow(1, 0, 1).reshape([b, d]);
+        let params = self.latent_output_proj.forward(cls_out);
+        let l = self.latent_dim;
+        Ok((params.clone().narrow(1, 0, l), params.narrow(1, l, l)))
+    }
+}
+
+/// What [`Act::forward_train`] gives: the trace of the main network, and the posterior's
+/// parameters (`None` without the VAE).
+#[derive(Debug, Clone)]
+pub struct ActTrainOutput {
+    /// The main network's intermediates; `actions` is the predicted normalized chunk.
+    pub trace: ActTrace,
+    /// `mu` `[B, latent_dim]`.
+    pub mu: Option<Tensor<2>>,
+    /// `log_sigma_x2` (log of sigma squared) `[B, latent_dim]`.
+    pub log_sigma_x2: Option<Tensor<2>>,
 }
 
 impl Act {
@@ -136,18 +275,20 @@ impl Act {
             decoder: ActDecoder::load(l, "model.decoder", config)?,
             decoder_pos_embed: l.get("model.decoder_pos_embed.weight")?,
             action_head: Linear::load(l, "model.action_head")?,
-            vae: l
-                .dict
-                .iter()
-                .filter(|(k, _)| k.starts_with("model.vae_encoder"))
-                .map(|(k, v)| (k.clone(), v.clone()))
-                .collect(),
+            vae: if config.use_vae {
+                Some(ActVaeEncoder::load(config, l)?)
+            } else {
+                None
+            },
         })
     }
 
     /// The state dict, with LeRobot's keys.
     pub fn state_dict(&self) -> StateDict {
-        let mut out = self.vae.clone();
+        let mut out = StateDict::new();
+        if let Some(v) = &self.vae {
+            v.save(&mut out);
+        }
         if let Some(b) = &self.backbone {
             b.save("model.backbone", &mut out);
         }
@@ -188,12 +329,12 @@ impl Act {
         images: &[Tensor<4>],
         state: Option<Tensor<2>>,
         env_state: Option<Tensor<2>>,
-        batch: usize,
+        latent: Tensor<2>,
     ) -> Result<(Tensor<3>, Tensor<2>, Vec<Tensor<4>>)> {
         let c = &self.config;
         let d = c.dim_model;
         let device = self.device();
-        let latent = Tensor::<2>::zeros([batch, c.latent_dim], &device);
+        let batch = latent.dims()[0];
         let mut tokens = vec![
             self.encoder_latent_input_proj
                 .forward(latent)
@@ -244,13 +385,84 @@ impl Act {
         state: Option<Tensor<2>>,
         env_state: Option<Tensor<2>>,
     ) -> Result<ActTrace> {
-        let cams = self.config.cameras_for(images.len())?;
-        let batch = images
+        let batch = Self::batch_of(images, state.as_ref(), env_state.as_ref())?;
+        let latent = Tensor::<2>::zeros([batch, self.config.latent_dim], &self.device());
+        self.forward_latent(images, state, env_state, latent)
+    }
+
+    fn batch_of(
+        images: &[Tensor<4>],
+        state: Option<&Tensor<2>>,
+        env_state: Option<&Tensor<2>>,
+    ) -> Result<usize> {
+        images
             .first()
             .map(|i| i.dims()[0])
-            .or_else(|| state.as_ref().map(|s| s.dims()[0]))
-            .or_else(|| env_state.as_ref().map(|s| s.dims()[0]))
-            .ok_or_else(|| ActError::Input("no inputs".into()))?;
+            .or_else(|| state.map(|s| s.dims()[0]))
+            .or_else(|| env_state.map(|s| s.dims()[0]))
+            .ok_or_else(|| ActError::Input("no inputs".into()))
+    }
+
+    /// LeRobot's `ACT.forward` in training mode (`model.train()`, actions given) with dropout
+    /// off: with the VAE, its encoder gives `(mu, log_sigma_x2)` from the state and the target
+    /// chunk `actions` (normalized, `[B, chunk, action_dim]`, `is_pad` `[B, chunk]`), and the
+    /// latent is the reparametrized sample `mu + exp(log_sigma_x2 / 2) * eps`, `eps`
+    /// `[B, latent_dim]` given by the caller (LeRobot draws it with `torch.randn_like`); the
+    /// main network then runs on that latent. Without the VAE the latent is zeros and `eps`
+    /// is ignored.
+    ///
+    /// LeRobot trains with dropout (`dropout`, 0.1 by default) in every transformer layer; it is
+    /// not applied here (the same as LeRobot's model with its dropout modules at `p = 0`).
+    ///
+    /// # Errors
+    /// [`ActError::Input`] when the inputs do not fit the configuration.
+    pub fn forward_train(
+        &self,
+        images: &[Tensor<4>],
+        state: Option<Tensor<2>>,
+        env_state: Option<Tensor<2>>,
+        actions: Tensor<3>,
+        is_pad: Option<&Tensor<2, Bool>>,
+        eps: Tensor<2>,
+    ) -> Result<ActTrainOutput> {
+        let batch = Self::batch_of(images, state.as_ref(), env_state.as_ref())?;
+        let (latent, mu, log_sigma_x2) = match &self.vae {
+            Some(vae) => {
+                let (mu, lv) = vae.forward(state.clone(), actions, is_pad)?;
+                if eps.dims() != mu.dims() {
+                    return Err(ActError::Input(format!(
+                        "eps {:?} for a latent of {:?}",
+                        eps.dims(),
+                        mu.dims()
+                    )));
+                }
+                let latent = mu.clone() + (lv.clone() / 2.0).exp() * eps;
+                (latent, Some(mu), Some(lv))
+            }
+            None => (
+                Tensor::<2>::zeros([batch, self.config.latent_dim], &self.device()),
+                None,
+                None,
+            ),
+        };
+        let trace = self.forward_latent(images, state, env_state, latent)?;
+        Ok(ActTrainOutput {
+            trace,
+            mu,
+            log_sigma_x2,
+        })
+    }
+
+    /// The main network on a given latent `[B, latent_dim]`.
+    fn forward_latent(
+        &self,
+        images: &[Tensor<4>],
+        state: Option<Tensor<2>>,
+        env_state: Option<Tensor<2>>,
+        latent: Tensor<2>,
+    ) -> Result<ActTrace> {
+        let batch = latent.dims()[0];
+        let cams = self.config.cameras_for(images.len())?;
         for (img, (name, [h, w])) in images.iter().zip(&cams) {
             if img.dims() != [batch, 3, *h, *w] {
                 return Err(ActError::Input(format!(
@@ -259,7 +471,7 @@ impl Act {
                 )));
             }
         }
-        let (tokens, pos, backbone) = self.encoder_inputs(images, state, env_state, batch)?;
+        let (tokens, pos, backbone) = self.encoder_inputs(images, state, env_state, latent)?;
         let [_, s, d] = tokens.dims();
         let enc_pos = pos.clone().unsqueeze_dim::<3>(0).expand([batch, s, d]);
         let encoder_out = self.encoder.forward(tokens.clone(), &enc_pos);

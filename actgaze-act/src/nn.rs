@@ -5,7 +5,9 @@
 use burn::tensor::activation;
 use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
-use burn::tensor::{Device, Tensor};
+use std::collections::BTreeMap;
+
+use burn::tensor::{Bool, Device, Tensor};
 
 use crate::error::{ActError, Result};
 use crate::weights::{RawTensor, StateDict};
@@ -18,19 +20,38 @@ pub struct Loader<'a> {
     pub device: Device,
     /// The file the state dict came from (for errors).
     pub path: &'a std::path::Path,
+    /// Flat tensors that take the place of the state dict's values (their shapes still come
+    /// from `dict`): a model built from them is a function of them, so that autodiff reaches
+    /// them (what `train::ActParams` does). `None` reads the values of `dict`.
+    pub live: Option<&'a BTreeMap<String, Tensor<1>>>,
 }
 
-impl Loader<'_> {
+impl<'a> Loader<'a> {
+    /// A loader of `dict`'s values onto `device`.
+    pub fn new(dict: &'a StateDict, device: Device, path: &'a std::path::Path) -> Self {
+        Self {
+            dict,
+            device,
+            path,
+            live: None,
+        }
+    }
+
     /// The tensor `key`, of rank `D`.
     ///
     /// # Errors
     /// [`ActError::Weights`] when it is missing or of another rank.
     pub fn get<const D: usize>(&self, key: &str) -> Result<Tensor<D>> {
-        self.dict
+        let raw = self
+            .dict
             .get(key)
-            .ok_or_else(|| ActError::weights(self.path, format!("missing `{key}`")))?
-            .to_tensor::<D>(&self.device)
-            .ok_or_else(|| ActError::weights(self.path, format!("`{key}` is not of rank {D}")))
+            .ok_or_else(|| ActError::weights(self.path, format!("missing `{key}`")))?;
+        let rank = || ActError::weights(self.path, format!("`{key}` is not of rank {D}"));
+        if let Some(flat) = self.live.and_then(|m| m.get(key)) {
+            let shape: [usize; D] = raw.shape.clone().try_into().map_err(|_| rank())?;
+            return Ok(flat.clone().reshape(shape));
+        }
+        raw.to_tensor::<D>(&self.device).ok_or_else(rank)
     }
 }
 
@@ -282,12 +303,33 @@ impl MultiheadAttention {
         key: Tensor<3>,
         value: Tensor<3>,
     ) -> (Tensor<3>, Tensor<3>) {
+        self.forward_masked(query, key, value, None)
+    }
+
+    /// [`Self::forward_weights`] with torch's `key_padding_mask`: `[B, Lk]`, `true` where a key
+    /// is ignored (its score set to `-inf` before the softmax, so it gets weight 0).
+    pub fn forward_masked(
+        &self,
+        query: Tensor<3>,
+        key: Tensor<3>,
+        value: Tensor<3>,
+        key_padding_mask: Option<&Tensor<2, Bool>>,
+    ) -> (Tensor<3>, Tensor<3>) {
         let [b, lq, d] = query.dims();
+        let lk = key.dims()[1];
         let d_head = d / self.n_heads;
         let q = self.project(query, 0) * (1.0 / d_head as f64).sqrt();
         let k = self.project(key, 1);
         let v = self.project(value, 2);
-        let p = activation::softmax(q.matmul(k.swap_dims(2, 3)), 3);
+        let mut scores = q.matmul(k.swap_dims(2, 3));
+        if let Some(mask) = key_padding_mask {
+            let mask = mask
+                .clone()
+                .reshape([b, 1, 1, lk])
+                .expand([b, self.n_heads, lq, lk]);
+            scores = scores.mask_fill(mask, f32::NEG_INFINITY);
+        }
+        let p = activation::softmax(scores, 3);
         let o = p.clone().matmul(v).swap_dims(1, 2).reshape([b, lq, d]);
         let weights = p.mean_dim(1).squeeze_dim::<3>(1);
         (self.out_proj.forward(o), weights)

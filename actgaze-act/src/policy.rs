@@ -10,6 +10,7 @@ use crate::error::{ActError, Result};
 use crate::model::{Act, ActTrace};
 use crate::nn::Loader;
 use crate::normalize::{Normalizer, Processor};
+use crate::transformer::sinusoidal_1d;
 use crate::weights::{
     RawTensor, StateDict, check_keys, expected_keys, read_safetensors, write_safetensors,
 };
@@ -81,11 +82,7 @@ impl ActPolicy {
         device: &Device,
     ) -> Result<Self> {
         check_keys(dict, &config, path)?;
-        let loader = Loader {
-            dict,
-            device: device.clone(),
-            path,
-        };
+        let loader = Loader::new(dict, device.clone(), path);
         let model = Act::load(&config, &loader)?;
         Ok(Self {
             config,
@@ -97,7 +94,7 @@ impl ActPolicy {
 
     /// A freshly initialized policy (no normalizers): every tensor of the state dict drawn from
     /// a seeded generator, weights uniform in `±1/sqrt(fan_in)`, norm scales and batch-norm
-    /// variances around 1.
+    /// variances around 1; the VAE's position encoding is LeRobot's fixed sinusoidal table.
     ///
     /// # Errors
     /// [`ActError::Config`] when `config` is refused.
@@ -136,6 +133,10 @@ impl ActPolicy {
                 })
                 .collect();
             dict.insert(key, RawTensor { shape, data });
+        }
+        if let Some(pe) = dict.get_mut("model.vae_encoder_pos_enc") {
+            // A buffer, fixed in LeRobot: the sinusoidal table, not drawn.
+            pe.data = sinusoidal_1d(pe.shape[1], pe.shape[2]);
         }
         Self::from_state_dict(config, &dict, Path::new("(random)"), device)
     }

@@ -4,8 +4,8 @@
 //! Sequences are batch first here, `[B, S, d]` (LeRobot's are `[S, B, d]`; the arithmetic is the
 //! same per token).
 
-use burn::tensor::Tensor;
 use burn::tensor::activation::{gelu, relu};
+use burn::tensor::{Bool, Tensor};
 
 use crate::config::{ActConfig, Activation};
 use crate::error::Result;
@@ -66,6 +66,17 @@ impl ActEncoderLayer {
 
     /// `x: [B, S, d]`, `pos: [B, S, d]`.
     pub fn forward(&self, x: Tensor<3>, pos: &Tensor<3>) -> Tensor<3> {
+        self.forward_masked(x, pos, None)
+    }
+
+    /// [`Self::forward`] with the self-attention's `key_padding_mask` `[B, S]` (`true`: the
+    /// token is not attended to), as LeRobot's VAE encoder passes it.
+    pub fn forward_masked(
+        &self,
+        x: Tensor<3>,
+        pos: &Tensor<3>,
+        key_padding_mask: Option<&Tensor<2, Bool>>,
+    ) -> Tensor<3> {
         let skip = x.clone();
         let x = if self.pre_norm {
             self.norm1.forward(x)
@@ -73,7 +84,11 @@ impl ActEncoderLayer {
             x
         };
         let qk = x.clone() + pos.clone();
-        let x = skip + self.self_attn.forward(qk.clone(), qk, x);
+        let x = skip
+            + self
+                .self_attn
+                .forward_masked(qk.clone(), qk, x, key_padding_mask)
+                .0;
         let (skip, x) = if self.pre_norm {
             (x.clone(), self.norm2.forward(x))
         } else {
@@ -129,9 +144,20 @@ impl ActEncoder {
     }
 
     /// `x: [B, S, d]`, `pos: [B, S, d]`.
-    pub fn forward(&self, mut x: Tensor<3>, pos: &Tensor<3>) -> Tensor<3> {
+    pub fn forward(&self, x: Tensor<3>, pos: &Tensor<3>) -> Tensor<3> {
+        self.forward_masked(x, pos, None)
+    }
+
+    /// [`Self::forward`] with a `key_padding_mask` `[B, S]` for every layer (LeRobot's
+    /// `ACTEncoder.forward(x, pos_embed, key_padding_mask)`).
+    pub fn forward_masked(
+        &self,
+        mut x: Tensor<3>,
+        pos: &Tensor<3>,
+        key_padding_mask: Option<&Tensor<2, Bool>>,
+    ) -> Tensor<3> {
         for layer in &self.layers {
-            x = layer.forward(x, pos);
+            x = layer.forward_masked(x, pos, key_padding_mask);
         }
         match &self.norm {
             Some(n) => n.forward(x),
@@ -321,6 +347,21 @@ pub fn sinusoidal_2d(dim_model: usize, h: usize, w: usize) -> Vec<f32> {
                 out[(i * h + r) * w + c] = wave(axis(h, r));
                 out[((half + i) * h + r) * w + c] = wave(axis(w, c));
             }
+        }
+    }
+    out
+}
+
+/// LeRobot's `create_sinusoidal_pos_embedding(num_positions, dimension)` (the VAE encoder's
+/// fixed `vae_encoder_pos_enc`): `[n * dim]` values, row-major `[n, dim]`; position `p`,
+/// channel `j`: `p / 10000^(2 floor(j / 2) / dim)`, its `sin` for even `j`, `cos` for odd,
+/// computed in f64 (numpy) and rounded to f32.
+pub fn sinusoidal_1d(n: usize, dim: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(n * dim);
+    for p in 0..n {
+        for j in 0..dim {
+            let angle = p as f64 / 10000f64.powf((2 * (j / 2)) as f64 / dim as f64);
+            out.push(if j % 2 == 0 { angle.sin() } else { angle.cos() } as f32);
         }
     }
     out
