@@ -153,6 +153,25 @@ pub struct ActConfig {
     /// KL weight (training only).
     #[serde(default)]
     pub kl_weight: f64,
+    /// AdamW's learning rate of every parameter outside the backbone (training only; LeRobot's
+    /// default 1e-5).
+    #[serde(default = "lr_default")]
+    pub optimizer_lr: f64,
+    /// AdamW's decoupled weight decay, all parameters (training only; LeRobot's default 1e-4).
+    #[serde(default = "weight_decay_default")]
+    pub optimizer_weight_decay: f64,
+    /// AdamW's learning rate of the `model.backbone.*` parameters (training only; LeRobot's
+    /// default 1e-5).
+    #[serde(default = "lr_default")]
+    pub optimizer_lr_backbone: f64,
+}
+
+fn lr_default() -> f64 {
+    1e-5
+}
+
+fn weight_decay_default() -> f64 {
+    1e-4
 }
 
 fn one() -> usize {

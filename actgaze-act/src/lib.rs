@@ -5,7 +5,9 @@
 //! naming the key) and `model.safetensors` (the torch state dict, `model.*` keys), and predicts
 //! action chunks from camera images and the robot state as LeRobot's `predict_action_chunk`
 //! does at inference, with the VAE's prior latent (zeros). The VAE encoder
-//! ([`model::ActVaeEncoder`]) runs in the training forward ([`Act::forward_train`]).
+//! ([`model::ActVaeEncoder`]) runs in the training forward ([`Act::forward_train`]), and
+//! [`train`] has LeRobot's loss, the weights as trainable tensors on burn's autodiff backend and
+//! its AdamW step.
 //!
 //! The network: a torchvision ResNet-18 backbone with frozen batch norms per camera, a
 //! transformer encoder over a latent token, the state token(s) and the image feature maps
@@ -28,6 +30,7 @@ pub mod model;
 pub mod nn;
 pub mod normalize;
 pub mod policy;
+pub mod train;
 pub mod transformer;
 pub mod weights;
 
