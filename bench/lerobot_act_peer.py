@@ -37,6 +37,26 @@ the three steps in turn:
         pre- and postprocessor; checks that the actions are finite and that the first one is the
         first action of the chunk `predict_action_chunk` gives. Exits non-zero on any error.
 
+    python bench/lerobot_act_peer.py loss --checkpoint DIR --root DATASET --out FILE [--seed S]
+        One training step of LeRobot's ACT as `lerobot-train` takes it, made deterministic: the
+        dataset opened with the policy's `delta_timestamps` (the action chunk and its
+        `action_is_pad`), 8 frames (spread over the dataset, and episode ends so that some steps
+        are padded) collated and run through the preprocessor, the policy in train mode with
+        its dropout at p = 0 (`nn.Dropout.p` and `nn.MultiheadAttention.dropout`; LeRobot trains
+        with 0.1), the VAE's noise `eps` drawn from a seeded generator and handed to
+        `torch.randn_like`, `policy.forward` (L1 + kl_weight * KL), backward,
+        `clip_grad_norm_(policy.parameters(), grad_clip_norm)` and one step of the optimizer
+        `ACTConfig.get_optimizer_preset()` builds over `policy.get_optim_params()` (AdamW, the
+        backbone's group at `optimizer_lr_backbone`). Writes to FILE (safetensors):
+            batch.<camera>, batch.observation.state   the normalized inputs
+            batch.action, batch.action_is_pad         the normalized target chunk, the pad mask
+                                                      (float32, 1 = padded)
+            batch.eps                                 the noise [B, latent_dim]
+            mu, log_sigma_x2, chunk                   the VAE's posterior, the predicted chunk
+            l1, kld, total, grad_norm                 [1] each; grad_norm before clipping
+            grad.<param>, after.<param>               each parameter's gradient (before
+                                                      clipping) and its value after the step
+
 Each prints the LeRobot version it ran under, and one JSON line with what it found.
 Offline: HF_HUB_OFFLINE is set, so nothing is fetched from the Hub.
 """
@@ -330,6 +350,88 @@ def select(checkpoint: str, root: str, n: int) -> dict:
     }
 
 
+def loss(checkpoint: str, root: str, out: str, seed: int) -> dict:
+    import numpy as np
+    import torch
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from safetensors.torch import save_file
+
+    started = time.time()
+    policy, pre, _ = load(checkpoint)
+    cfg = policy.config
+    meta = LeRobotDatasetMetadata("actgaze/act-peer", root=root)
+    ds = LeRobotDataset("actgaze/act-peer", root=root, delta_timestamps=resolve_delta_timestamps(cfg, meta))
+    episodes = np.asarray(ds.hf_dataset["episode_index"])
+    ends = [int(np.nonzero(episodes == e)[0].max()) for e in np.unique(episodes)]
+    idx = [int(i) for i in np.linspace(0, len(ds) - 1, 5).round()[:-1]]
+    idx += [ends[0] - 3, ends[1 % len(ends)], ends[-1] - 6, ends[-1]]
+    batch = torch.utils.data.default_collate([ds[i] for i in idx])
+    batch = pre(batch)
+    if "action_is_pad" not in batch or not bool(batch["action_is_pad"].any()):
+        raise SystemExit("the batch has no padded action step")
+    policy.train()
+    for m in policy.modules():
+        if isinstance(m, torch.nn.Dropout):
+            m.p = 0.0
+        elif isinstance(m, torch.nn.MultiheadAttention):
+            m.dropout = 0.0
+    eps = torch.randn(len(idx), cfg.latent_dim, generator=torch.Generator().manual_seed(seed))
+    seen = {}
+    hook = policy.model.register_forward_hook(lambda m, a, o: seen.update(chunk=o[0], mu=o[1][0], lv=o[1][1]))
+    randn_like = torch.randn_like
+    torch.randn_like = lambda x, *a, **k: eps.clone().to(x.dtype)
+    try:
+        total, info = policy.forward(batch)
+    finally:
+        torch.randn_like = randn_like
+        hook.remove()
+    l1 = (torch.nn.functional.l1_loss(batch["action"], seen["chunk"], reduction="none") * ~batch["action_is_pad"].unsqueeze(-1)).mean()
+    lv, mu = seen["lv"], seen["mu"]
+    kld = (-0.5 * (1 + lv - mu.pow(2) - lv.exp())).sum(-1).mean()
+    optim_cfg = cfg.get_optimizer_preset()
+    optimizer = optim_cfg.build(policy.get_optim_params())
+    optimizer.zero_grad()
+    total.backward()
+    params = dict(policy.named_parameters())
+    grads = {n: p.grad.detach().clone() for n, p in params.items() if p.grad is not None}
+    grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), optim_cfg.grad_clip_norm, error_if_nonfinite=False)
+    optimizer.step()
+    tensors = {}
+    for k in list(cfg.image_features) + (["observation.state"] if cfg.robot_state_feature else []):
+        tensors[f"batch.{k}"] = batch[k]
+    tensors["batch.action"] = batch["action"]
+    tensors["batch.action_is_pad"] = batch["action_is_pad"].float()
+    tensors["batch.eps"] = eps
+    tensors["mu"], tensors["log_sigma_x2"], tensors["chunk"] = mu, lv, seen["chunk"]
+    for name, v in (("l1", l1), ("kld", kld), ("total", total), ("grad_norm", grad_norm)):
+        tensors[name] = v.reshape(1)
+    for n, g in grads.items():
+        tensors[f"grad.{n}"] = g
+    for n, p in params.items():
+        tensors[f"after.{n}"] = p
+    tensors = {k: v.detach().float().contiguous().clone() for k, v in tensors.items()}
+    save_file(tensors, out, metadata={"lerobot": version(), "image_features": ",".join(cfg.image_features)})
+    return {
+        "mode": "loss",
+        "lerobot": version(),
+        "checkpoint": checkpoint,
+        "out": out,
+        "frames": idx,
+        "padded_steps": int(batch["action_is_pad"].sum()),
+        "l1": float(l1.detach()),
+        "kld": float(kld.detach()),
+        "total": float(total.detach()),
+        "loss_dict": info,
+        "grad_norm": float(grad_norm),
+        "params": len(params),
+        "params_with_grad": len(grads),
+        "optimizer": {k: v for k, v in vars(optim_cfg).items() if isinstance(v, (int, float, tuple))},
+        "lr_backbone": cfg.optimizer_lr_backbone,
+        "seconds": round(time.time() - started, 2),
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -353,6 +455,11 @@ def main() -> None:
     pt.add_argument("--checkpoint", required=True)
     pt.add_argument("--out", required=True, help="the pretrained_model directory to write")
     pt.add_argument("--seed", type=int, default=0)
+    lo = sub.add_parser("loss")
+    lo.add_argument("--checkpoint", required=True)
+    lo.add_argument("--root", required=True)
+    lo.add_argument("--out", required=True, help="the safetensors file to write")
+    lo.add_argument("--seed", type=int, default=0, help="of the VAE's noise eps")
     a = p.parse_args()
     print(f"lerobot {version()} (python {sys.version.split()[0]})", file=sys.stderr)
     # LeRobot prints as it loads ("Loading weights from local directory"): stdout is the JSON line's.
@@ -366,6 +473,8 @@ def run(a: argparse.Namespace) -> dict:
         out = train(a.root, a.out, a.steps, a.batch_size, a.seed)
     elif a.cmd == "predict":
         out = predict(a.checkpoint, a.root, a.out, a.frames, a.keys)
+    elif a.cmd == "loss":
+        out = loss(a.checkpoint, a.root, a.out, a.seed)
     elif a.cmd == "perturb":
         out = perturb(a.checkpoint, a.out, a.seed)
     else:

@@ -18,6 +18,11 @@
 #                                    compared with LeRobot's (examples/parity.rs: relative
 #                                    difference at most 1e-4, state dict re-saved bit for bit),
 #                                    written back by actgaze-act and loaded by LeRobot again
+#   WORKDIR/loss.safetensors         one training step of LeRobot's on 8 frames (dropout 0, the
+#                                    VAE's noise fixed): batch, posterior, chunk, losses, gradients
+#                                    and the weights after one AdamW step (lerobot_act_peer.py
+#                                    loss); train-parity.txt: actgaze-act's step on the same batch
+#                                    compared with it (examples/train_parity.rs)
 #   WORKDIR/*.json                   each step's JSON line
 #
 # Usage: bench/lerobot_act_peer.sh [--select CHECKPOINT] [WORKDIR]
@@ -76,6 +81,10 @@ cargo run --quiet --release --package actgaze-act --example parity -- \
     "$ckpt" "$work/chunks.safetensors" "$work/ours/pretrained_model" | tee "$work/parity.txt"
 echo "== LeRobot loads the checkpoint actgaze-act wrote and runs select_action"
 "$py" bench/lerobot_act_peer.py select --checkpoint "$work/ours/pretrained_model" --root "$work/dataset" 2>"$work/select-ours.log" | tee "$work/select-ours.json"
+echo "== LeRobot takes one training step on a fixed batch; actgaze-act takes the same and compares"
+"$py" bench/lerobot_act_peer.py loss --checkpoint "$ckpt" --root "$work/dataset" --out "$work/loss.safetensors" 2>"$work/loss.log" | tee "$work/loss.json"
+cargo run --quiet --release --package actgaze-act --example train_parity -- \
+    "$ckpt" "$work/loss.safetensors" | tee "$work/train-parity.txt"
 echo "== actgaze explains LeRobot's policy: relevance and the policy's own attention, per frame"
 rm -rf "$work/explain"
 cargo xtask explain --policy "$ckpt" --dataset "$work/dataset" --out "$work/explain"
