@@ -22,7 +22,8 @@
 #                                    VAE's noise fixed): batch, posterior, chunk, losses, gradients
 #                                    and the weights after one AdamW step (lerobot_act_peer.py
 #                                    loss); train-parity.txt: actgaze-act's step on the same batch
-#                                    compared with it (examples/train_parity.rs)
+#                                    compared with it (examples/train_parity.rs); *-bn.*: the same
+#                                    on the checkpoint with random batch norms
 #   WORKDIR/*.json                   each step's JSON line
 #
 # Usage: bench/lerobot_act_peer.sh [--select CHECKPOINT] [WORKDIR]
@@ -99,4 +100,7 @@ rm -rf "$work/ours-bn"
 cargo run --quiet --release --package actgaze-act --example parity -- \
     "$work/bn/pretrained_model" "$work/chunks-bn.safetensors" "$work/ours-bn/pretrained_model" | tee "$work/parity-bn.txt"
 "$py" bench/lerobot_act_peer.py select --checkpoint "$work/ours-bn/pretrained_model" --root "$work/dataset" 2>"$work/select-ours-bn.log" | tee "$work/select-ours-bn.json"
+"$py" bench/lerobot_act_peer.py loss --checkpoint "$work/bn/pretrained_model" --root "$work/dataset" --out "$work/loss-bn.safetensors" 2>"$work/loss-bn.log" | tee "$work/loss-bn.json"
+cargo run --quiet --release --package actgaze-act --example train_parity -- \
+    "$work/bn/pretrained_model" "$work/loss-bn.safetensors" | tee "$work/train-parity-bn.txt"
 echo "== done: $work"

@@ -17,6 +17,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use actgaze_act::train::{ActLoss, ActParams, AdamW, Grads, TrainBatch, act_loss, grad_norm};
+use actgaze_act::transformer::sinusoidal_1d;
 use actgaze_act::weights::StateDict;
 use actgaze_act::{ActConfig, ActPolicy};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -363,6 +364,17 @@ fn main() -> Result<(), Fail> {
     };
     let policy = ActPolicy::load(Path::new(ckpt), &Device::flex())?;
     let config = policy.config.clone();
+    let vae = policy
+        .model
+        .vae
+        .as_ref()
+        .ok_or("the checkpoint has no VAE")?;
+    let [_, n, d] = vae.pos_enc.dims();
+    let pos_diff = report(
+        "vae_encoder_pos_enc vs sinusoidal_1d",
+        &values(vae.pos_enc.clone())?,
+        &sinusoidal_1d(n, d),
+    )?;
     let mut params = ActParams::new(&policy.model, &Device::flex());
     let bytes = std::fs::read(file)?;
     let st = SafeTensors::deserialize(&bytes)?;
@@ -395,6 +407,11 @@ fn main() -> Result<(), Fail> {
         check_step(&params.state_dict(), &before, &ours_grads, step_change, &st)?;
 
     let mut fail = Vec::new();
+    if pos_diff > 1e-6 {
+        fail.push(format!(
+            "vae_encoder_pos_enc {pos_diff:.3e} from LeRobot's table"
+        ));
+    }
     if worst_loss > LOSS_TOLERANCE {
         fail.push(format!(
             "losses/posterior/chunk {worst_loss:.3e} > {LOSS_TOLERANCE:e}"

@@ -287,3 +287,29 @@ fn the_posterior_does_not_depend_on_padded_actions_but_on_the_others() {
     );
     assert!(diff(row(&mu, 1), row(&mu2, 1)) > 1e-6, "sample 1 has");
 }
+
+#[test]
+fn the_vae_position_encoding_by_hand() {
+    // LeRobot's create_sinusoidal_pos_embedding(2, 4): position p, channel j:
+    // p / 10000^(2 floor(j / 2) / 4), sin for even j, cos for odd.
+    let pe = actgaze_act::transformer::sinusoidal_1d(2, 4);
+    let want = [
+        0.0,
+        1.0,
+        0.0,
+        1.0,
+        1f64.sin(),
+        1f64.cos(),
+        0.01f64.sin(),
+        0.01f64.cos(),
+    ];
+    for (i, (x, y)) in pe.iter().zip(want).enumerate() {
+        assert!((f64::from(*x) - y).abs() < 1e-7, "[{i}] {x} vs {y}");
+    }
+    // The random policy carries it as its buffer.
+    let p = params();
+    let n = 1 + 1 + CHUNK;
+    let buffer = p.state_dict()["model.vae_encoder_pos_enc"].clone();
+    assert_eq!(buffer.shape, vec![1, n, 32]);
+    assert_eq!(buffer.data, actgaze_act::transformer::sinusoidal_1d(n, 32));
+}
