@@ -2,11 +2,11 @@
 //! state dict loads and saves without any transposition: `Linear`, `LayerNorm`, `Conv2d`,
 //! torchvision's `FrozenBatchNorm2d` and torch's `MultiheadAttention` (packed `in_proj`).
 
+use std::collections::BTreeMap;
+
 use burn::tensor::activation;
 use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
-use std::collections::BTreeMap;
-
 use burn::tensor::{Bool, Device, Tensor};
 
 use crate::error::{ActError, Result};
