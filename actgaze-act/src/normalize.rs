@@ -15,7 +15,7 @@ use serde::Deserialize;
 
 use crate::config::{FeatureType, Features};
 use crate::error::{ActError, Result};
-use crate::weights::{RawTensor, StateDict};
+use crate::weights::{StateDict, f32_tensor};
 
 /// How one feature is normalized.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -122,21 +122,7 @@ fn read_stats(path: &Path, keys: &[String]) -> Result<StateDict> {
         let view = st
             .tensor(key)
             .map_err(|_| ActError::weights(path, format!("missing statistic `{key}`")))?;
-        if view.dtype() != safetensors::Dtype::F32 {
-            return Err(ActError::weights(path, format!("`{key}` is not F32")));
-        }
-        let data = view
-            .data()
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect();
-        out.insert(
-            key.clone(),
-            RawTensor {
-                shape: view.shape().to_vec(),
-                data,
-            },
-        );
+        out.insert(key.clone(), f32_tensor(&view, path, key)?);
     }
     Ok(out)
 }

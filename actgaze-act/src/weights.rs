@@ -45,6 +45,28 @@ impl RawTensor {
 /// A state dict: key to tensor, sorted by key.
 pub type StateDict = BTreeMap<String, RawTensor>;
 
+/// The values of `view` (tensor `name` of `path`), which must be F32.
+///
+/// # Errors
+/// [`ActError::Weights`] naming `path` and `name` for another dtype.
+pub(crate) fn f32_tensor(view: &TensorView<'_>, path: &Path, name: &str) -> Result<RawTensor> {
+    if view.dtype() != Dtype::F32 {
+        return Err(ActError::weights(
+            path,
+            format!("`{name}` is {:?}; only F32 is read", view.dtype()),
+        ));
+    }
+    let data = view
+        .data()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    Ok(RawTensor {
+        shape: view.shape().to_vec(),
+        data,
+    })
+}
+
 /// Reads `path` (a safetensors file of f32 tensors).
 ///
 /// # Errors
@@ -56,24 +78,8 @@ pub fn read_safetensors(path: &Path) -> Result<StateDict> {
         .map_err(|e| ActError::weights(path, format!("not a safetensors file: {e}")))?;
     let mut out = StateDict::new();
     for (name, view) in st.tensors() {
-        if view.dtype() != Dtype::F32 {
-            return Err(ActError::weights(
-                path,
-                format!("`{name}` is {:?}; only F32 is read", view.dtype()),
-            ));
-        }
-        let data = view
-            .data()
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect();
-        out.insert(
-            name,
-            RawTensor {
-                shape: view.shape().to_vec(),
-                data,
-            },
-        );
+        let raw = f32_tensor(&view, path, &name)?;
+        out.insert(name, raw);
     }
     Ok(out)
 }
